@@ -1,0 +1,387 @@
+"""Vessel ends of an aorta surface: find them, open capped ones, name them, crop to the thorax.
+
+Works on open meshes (the ends are the boundary loops) and on closed ones (the ends are found from
+the interior skeleton, :mod:`ssm_lib.skeleton`, and each cap is cut off perpendicular to the vessel
+where the vessel reaches its full radius). Roles: the ``inlet`` at the aortic root, the ``outlet``
+of the descending aorta, the arch ``branch`` ends named BCA, LCCA, LSA in order along the arch from
+the root (a trunk that divides again, as the brachiocephalic trunk does, is one branch whose ends
+are ``BCA_1``, ``BCA_2``), and ``other`` ends that join the descending aorta. A whole-aorta mesh is
+cut to its thoracic part: above the first abdominal branch, or at a given length along the
+centerline from the root.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ssm_lib.errors import SampleError
+from ssm_lib.mesh import boundary_loops, keep_component_containing
+from ssm_lib.skeleton import VoxelSkeleton, build_skeleton, find_ends
+
+STAGE = "cohort"
+ARCH_NAMES = ("BCA", "LCCA", "LSA")
+
+
+@dataclass
+class VesselEnd:
+    """One open end of the vessel tree (mm).
+
+    ``center``/``normal``/``radius`` are those of its boundary loop, ``normal`` pointing out of the
+    vessel; ``branch`` is the arch branch it belongs to (``None`` for inlet and outlet);
+    ``junction_mm`` the abscissa along the main centerline, from the root, where its path joins it;
+    ``opened`` says whether the loop was there (``"loop"``), a cap was cut off (``"cut"``) or the
+    mesh was cropped there (``"crop"``).
+    """
+
+    name: str
+    role: str
+    center: np.ndarray
+    normal: np.ndarray
+    radius: float
+    branch: str | None = None
+    junction_mm: float = 0.0
+    opened: str = "loop"
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "role": self.role, "branch": self.branch,
+                "center": [round(float(v), 4) for v in self.center],
+                "normal": [round(float(v), 6) for v in self.normal],
+                "radius": round(float(self.radius), 4), "junction_mm": round(self.junction_mm, 3),
+                "opened": self.opened}
+
+
+@dataclass
+class OpenedAorta:
+    """An aorta surface with every end open and named, and the main centerline it was found on."""
+
+    mesh: object
+    ends: list[VesselEnd]
+    superior: np.ndarray
+    main_path: np.ndarray
+    main_radius: np.ndarray
+    cropped_at_mm: float | None = None
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def branches(self) -> list[str]:
+        """Arch branch names in order along the arch."""
+        seen = []
+        for e in sorted(self.ends, key=lambda e: e.junction_mm):
+            if e.branch and e.branch not in seen:
+                seen.append(e.branch)
+        return seen
+
+
+def _arc(points: np.ndarray) -> np.ndarray:
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
+
+
+def _cut_end(mesh, origin, normal, tip, keep_point):
+    """Cut off the end of a vessel at the plane (``origin``, ``normal`` pointing out of it).
+
+    Removed: the part of the surface beyond the plane that is connected, beyond the plane, to the
+    surface point nearest ``tip``; the rest of the surface, even where it crosses the plane
+    elsewhere, is kept. The cut is exact on the plane. Returns the component nearest
+    ``keep_point``.
+    """
+    from scipy import sparse
+    from scipy.sparse import csgraph
+
+    from ssm_lib.mesh import faces_array
+
+    p = np.asarray(mesh.points, dtype=float)
+    h = (p - origin) @ normal
+    f = faces_array(mesh)
+    beyond = h > 0
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    e = e[beyond[e[:, 0]] & beyond[e[:, 1]]]
+    n = len(p)
+    _, lab = csgraph.connected_components(
+        sparse.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)), directed=False)
+    cand = np.nonzero(beyond)[0]
+    if len(cand) == 0:
+        raise ValueError("the cut plane does not cross the surface")
+    start = cand[np.argmin(np.linalg.norm(p[cand] - tip, axis=1))]
+    region = beyond & (lab == lab[start])
+    g = np.where(region | ~beyond, -h, 1.0)
+    m = mesh.copy()
+    m.point_data["_g"] = g
+    out = m.clip_scalar(scalars="_g", value=0.0, invert=False)
+    out = out.extract_surface(algorithm="dataset_surface").triangulate().clean(tolerance=0.0)
+    out = keep_component_containing(out, keep_point)
+    out.point_data.pop("_g", None)
+    return out, float(np.linalg.norm(p[region] - origin, axis=1).max())
+
+
+class _Tree:
+    """Paths of a skeleton's medial shortest-path tree rooted at one voxel."""
+
+    def __init__(self, sk: VoxelSkeleton, root: int):
+        self.sk, self.root, self.pred = sk, root, sk.medial_tree(root)
+
+    def path(self, voxel: int) -> np.ndarray:
+        return self.sk.path(self.pred, voxel)
+
+
+def _end_radius(sk: VoxelSkeleton, path: np.ndarray, branch_length: float) -> float:
+    """Vessel radius near an end: upper quartile of the wall distance along its first stretch."""
+    arc = _arc(sk.coords[path])
+    span = min(30.0, 0.6 * branch_length) if np.isfinite(branch_length) else 30.0
+    seg = sk.radius[path[arc <= max(span, 3 * sk.spacing)]]
+    return float(np.percentile(seg, 75))
+
+
+def open_ends(surface, sample: str, *, spacing: float = 1.0, distal_cut="auto",
+              abdominal_margin_mm: float = 20.0, min_end_radius: float = 1.5, overrides: dict | None = None, debug=False) -> OpenedAorta:
+    """Find, open, name and (for whole aortas) crop the ends of a validated aorta surface.
+
+    ``distal_cut``: ``"auto"`` crops above the first branch that joins the aorta below the arch
+    (``abdominal_margin_mm`` above it), ``None`` never crops, a number crops at that abscissa (mm)
+    along the centerline from the root. ``overrides`` (from the per-sample sidecar) may give
+    ``inlet``, ``outlet`` and ``branches`` ({name: point}) near the ends, ``superior`` (a direction)
+    and ``distal_cut_mm``.
+    """
+    ov = overrides or {}
+    notes: list[str] = []
+    loops = boundary_loops(surface)
+    closed = surface.fill_holes(1e9) if loops else surface
+    try:
+        sk = find_ends(build_skeleton(closed, spacing))
+    except ValueError as exc:
+        raise SampleError(sample, STAGE, f"no vessel interior found ({exc})",
+                          "check the mesh is a closed or open vessel surface in mm") from exc
+    tips = list(sk.ends)
+    if len(tips) < 2:
+        raise SampleError(sample, STAGE, f"found {len(tips)} vessel end(s); an aorta has at least "
+                          "an inlet and an outlet", "name the ends in a sidecar <sample>.json")
+    first = _Tree(sk, int(np.argmax(sk.radius)))  # rooted at the widest point: no path is empty
+    paths = [first.path(t) for t in tips]
+    radii = [_end_radius(sk, p, L) for p, L in zip(paths, sk.branch_length)]
+
+    # The main path joins the two widest ends (root and descending aorta). When only one end is
+    # wide (a whole aorta, whose far ends are iliac or femoral arteries), it joins the widest end
+    # to the end farthest from it inside the vessel.
+    by_r = np.argsort(radii)[::-1]
+    if radii[by_r[1]] >= 0.5 * radii[by_r[0]]:
+        pair = (int(by_r[0]), int(by_r[1]))
+    else:
+        d = sk.euclidean_distance(tips[by_r[0]])
+        pair = (int(by_r[0]), int(np.argmax([d[t] for t in tips])))
+    main = sk.coords[_Tree(sk, tips[pair[0]]).path(tips[pair[1]])]
+
+    if "superior" in ov:
+        up = np.asarray(ov["superior"], float)
+        up /= np.linalg.norm(up)
+    else:
+        z = main[:, 2]
+        k = max(1, len(z) // 10)
+        inner = z[k:-k] if len(z) > 2 * k else z
+        if inner.max() > max(z[0], z[-1]) + 10.0:
+            up = np.array([0.0, 0.0, 1.0])
+        elif inner.min() < min(z[0], z[-1]) - 10.0:
+            up = np.array([0.0, 0.0, -1.0])
+            notes.append("the arch is the lowest part of the main path: +z is inferior in this "
+                         "frame, so superior was taken as -z")
+        else:
+            up = np.array([0.0, 0.0, 1.0])
+            notes.append("no arch found above both main ends; superior taken as +z")
+
+    def nearest_tip(point):
+        return int(np.argmin([np.linalg.norm(sk.coords[t] - np.asarray(point, float))
+                              for t in tips]))
+
+    i_root, i_dist = pair
+    if sk.coords[tips[i_dist]] @ up > sk.coords[tips[i_root]] @ up:
+        i_root, i_dist = i_dist, i_root
+    if "inlet" in ov:
+        i_root = nearest_tip(ov["inlet"])
+    if "outlet" in ov:
+        i_dist = nearest_tip(ov["outlet"])
+    if i_root == i_dist:
+        raise SampleError(sample, STAGE, "the inlet and the outlet are the same end",
+                          "check the inlet/outlet points in the sidecar")
+
+    tree = _Tree(sk, tips[i_root])
+    main_ids = tree.path(tips[i_dist])[::-1]  # root -> distal
+    main = sk.coords[main_ids]
+    main_r = sk.radius[main_ids]
+    s_main = _arc(main)
+    pos = {int(v): i for i, v in enumerate(main_ids)}
+    height = main @ up
+    apex = int(np.argmax(height))
+    below = np.nonzero(height[apex:] < height[0])[0]
+    s_down = s_main[apex + below[0]] if len(below) else s_main[-1]
+
+    h_root, h_apex = height[0], height[apex]
+    main_tree = cKDTree(main)
+    info = {}  # tip index -> junction abscissa (mm), where its path enters the main lumen
+    ignored = []
+    for i, t in enumerate(tips):
+        if i in (i_root, i_dist):
+            continue
+        if radii[i] < min_end_radius:
+            ignored.append(i)
+            continue
+        p = sk.coords[tree.path(t)]
+        dist, near = main_tree.query(p)
+        inside = np.nonzero(dist < main_r[near])[0]
+        info[i] = float(s_main[near[inside[0] if len(inside) else -1]])
+    # Arch branches join the upper half of the arch and run upwards from there; the rest (e.g.
+    # coronary stubs at the root, intercostal or abdominal branches) are "other" ends.
+    arch = []
+    for i, s_j in info.items():
+        k = min(int(np.searchsorted(s_main, s_j)), len(main) - 1)
+        if (s_j < s_down and height[k] >= h_root + 0.5 * (h_apex - h_root)
+                and sk.coords[tips[i]] @ up > height[k]):
+            arch.append(i)
+    arch.sort(key=lambda i: info[i])
+    distal = [i for i in info if i not in arch]
+    if ignored:
+        notes.append(f"{len(ignored)} thin end(s) (radius < {min_end_radius} mm) left closed")
+    if debug:
+        print("s_down", s_down, "main len", s_main[-1], "apex", s_main[apex])
+        for i in info:
+            print("  end", i, sk.coords[tips[i]].round(1), "r", round(radii[i], 1), "junction",
+                  round(info[i]), "arch" if i in arch else "distal")
+    # Crop a whole aorta to its thoracic part.
+    cut = ov.get("distal_cut_mm", distal_cut)
+    cut_s = None
+    if cut == "auto":
+        abdominal = [info[i] for i in distal if info[i] > s_down]
+        if abdominal:
+            cut_s = min(abdominal) - abdominal_margin_mm
+    elif cut is not None:
+        cut_s = float(cut)
+    if cut_s is not None and cut_s >= s_main[-1] - 5.0:
+        cut_s = None
+    if cut_s is not None:
+        last_arch = max([info[i] for i in arch], default=s_main[apex])
+        if cut_s < last_arch + 30.0:
+            raise SampleError(sample, STAGE, f"the distal cut at {cut_s:.0f} mm along the "
+                              f"centerline is within 30 mm of the last arch branch "
+                              f"({last_arch:.0f} mm)", "give distal_cut_mm further down")
+        distal = [i for i in distal if info[i] < cut_s]
+
+    # Group arch ends by where they join the main path: a trunk that divides is one branch.
+    groups: list[list[int]] = []
+    for i in arch:
+        k = min(int(np.searchsorted(s_main, info[i])), len(main) - 1)
+        if groups and info[i] - info[groups[-1][-1]] <= float(np.clip(0.4 * main_r[k], 3, 6)):
+            groups[-1].append(i)
+        else:
+            groups.append([i])
+    if len(groups) == 1:
+        names = ["BCA"]
+    elif len(groups) == 2:
+        names = ["BCA", "LSA"]
+        notes.append("two arch branches: BCA and LCCA taken to share an ostium (bovine arch)")
+    else:
+        names = ["BCA", "LCCA"] + [f"ARCH{k + 3}" for k in range(len(groups) - 3)] + ["LSA"]
+        if len(groups) > 3:
+            notes.append(f"{len(groups)} arch branches: the extra ones are named "
+                         f"{', '.join(names[2:-1])}")
+    if not groups:
+        notes.append("no arch branches found")
+    for name, point in (ov.get("branches") or {}).items():
+        gi = next((g for g, members in enumerate(groups) if nearest_tip(point) in members), None)
+        if gi is None:
+            raise SampleError(sample, STAGE, f"the sidecar's branch {name} is not near an arch "
+                              "branch end", "check its point")
+        names[gi] = name
+
+    # Open the mesh: crop, then cut each capped end a little inside its cap.
+    mesh = surface
+    keep = main[len(main) // 2]
+    if cut_s is not None:
+        k = int(np.searchsorted(s_main, cut_s))
+        a, b = main[max(k - 3, 0)], main[min(k + 3, len(main) - 1)]
+        n = (b - a) / np.linalg.norm(b - a)
+        mesh, _ = _cut_end(mesh, main[k], n, main[-1], keep)
+        notes.append(f"cropped to the thorax at {cut_s:.0f} mm along the centerline")
+
+    def loop_near(point, r):
+        # A tip at an open end lies on the temporary flat fill of that end's loop.
+        tol = 3 * sk.spacing
+        for k, lp in enumerate(loops):
+            off = point - lp.center
+            if abs(off @ lp.normal) < tol and np.linalg.norm(off) < lp.radius + tol:
+                return k
+        return None
+
+    wanted = [i_root] + [i for g in groups for i in g] + distal + ([] if cut_s else [i_dist])
+    for i in wanted:
+        tip = sk.coords[tips[i]]
+        if loop_near(tip, radii[i]) is not None:
+            continue
+        p = tree.path(tips[i])
+        if i == i_root:  # the root's own path runs away from it along the main path
+            p = main_ids
+        pts, arc, r = sk.coords[p], _arc(sk.coords[p]), sk.radius[p]
+        limit = 0.5 * sk.branch_length[i] if np.isfinite(sk.branch_length[i]) else 40.0
+        full = np.nonzero(r >= 0.9 * radii[i])[0]
+        s_cut = min((arc[full[0]] if len(full) else 0.0) + 1.0, limit)
+        k = int(np.searchsorted(arc, s_cut))
+        k2 = int(np.searchsorted(arc, s_cut + max(4.0, radii[i])))
+        k2 = min(k2, len(p) - 1)
+        if k2 <= k:
+            raise SampleError(sample, STAGE, f"the end near {np.round(tip, 1).tolist()} is too "
+                              "short to open", "open it yourself or name the ends in a sidecar")
+        n = pts[k] - pts[k2]
+        n /= np.linalg.norm(n)
+        before = len(boundary_loops(mesh))
+        try:
+            cut_mesh, reach = _cut_end(mesh, pts[k], n, tip, keep)
+        except ValueError as exc:
+            raise SampleError(sample, STAGE, f"could not cut the cap near "
+                              f"{np.round(tip, 1).tolist()} ({exc})",
+                              "open the ends yourself or give a sidecar naming them") from exc
+        if reach > 3.0 * (radii[i] + s_cut) + 5.0:
+            raise SampleError(sample, STAGE, f"cutting the cap near {np.round(tip, 1).tolist()} "
+                              f"would remove surface up to {reach:.0f} mm away",
+                              "open the ends yourself or give a sidecar naming them")
+        mesh = cut_mesh
+        after = boundary_loops(mesh)
+        if len(after) != before + 1:
+            raise SampleError(sample, STAGE, f"cutting the cap near {np.round(tip, 1).tolist()} "
+                              f"made {len(after) - before} new openings instead of one",
+                              "open the ends yourself or give a sidecar naming them")
+
+    final = boundary_loops(mesh)
+    used: set[int] = set()
+    ends: list[VesselEnd] = []
+
+    def take(i, name, role, branch=None, junction=0.0, point=None):
+        point = sk.coords[tips[i]] if point is None else point
+        d = [np.linalg.norm(lp.center - point) if k not in used else np.inf
+             for k, lp in enumerate(final)]
+        k = int(np.argmin(d))
+        if not np.isfinite(d[k]):
+            raise SampleError(sample, STAGE, f"no opening found for the {name} end",
+                              "check the mesh or give a sidecar")
+        used.add(k)
+        lp = final[k]
+        opened = "crop" if role == "outlet" and cut_s is not None else (
+            "loop" if loop_near(sk.coords[tips[i]], radii[i]) is not None else "cut")
+        ends.append(VesselEnd(name, role, lp.center, lp.normal, lp.radius, branch,
+                              float(junction), opened))
+
+    take(i_root, "inlet", "inlet")
+    if cut_s is not None:
+        take(i_dist, "outlet", "outlet", junction=cut_s,
+             point=main[int(np.searchsorted(s_main, cut_s))])
+    else:
+        take(i_dist, "outlet", "outlet", junction=s_main[-1])
+    for name, g in zip(names, groups):
+        for k, i in enumerate(g):
+            take(i, name if len(g) == 1 else f"{name}_{k + 1}", "branch", name, info[i])
+    for k, i in enumerate(sorted(distal, key=lambda i: info[i])):
+        take(i, f"other_{k + 1}", "other", None, info[i])
+    if len(final) != len(ends):
+        notes.append(f"{len(final) - len(ends)} openings of the mesh match no vessel end")
+    if cut_s is not None:
+        keep_s = s_main <= cut_s
+        main, main_r = main[keep_s], main_r[keep_s]
+    return OpenedAorta(mesh, ends, up, main, main_r, cut_s, notes)

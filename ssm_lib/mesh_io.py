@@ -1,0 +1,77 @@
+"""Reading and writing surface mesh files (VTP, VTK, STL, PLY, OBJ) and their per-sample sidecars."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from ssm_lib.errors import SampleError
+
+MESH_SUFFIXES = (".vtp", ".vtk", ".stl", ".ply", ".obj")
+STAGE = "cohort"
+
+
+def sample_id(path) -> str:
+    """Sample ids are the mesh file stems (``saitta_0001``)."""
+    return Path(path).stem
+
+
+def read_mesh(path):
+    """Read one mesh file through pyvista; a clear error names the file when it cannot be read."""
+    import pyvista as pv
+
+    path = Path(path)
+    sid = sample_id(path)
+    if path.suffix.lower() not in MESH_SUFFIXES:
+        raise SampleError(sid, STAGE, f"{path.name}: unsupported file type {path.suffix!r}",
+                          f"give one of {', '.join(MESH_SUFFIXES)}")
+    if not path.is_file():
+        raise SampleError(sid, STAGE, f"{path} does not exist")
+    try:
+        return pv.read(path)
+    except Exception as exc:  # vtk readers raise many kinds; the user needs the file and reason
+        raise SampleError(sid, STAGE, f"{path.name} could not be read ({exc})",
+                          "check that the file is a complete, uncorrupted mesh") from exc
+
+
+def read_sidecar(path) -> dict:
+    """The per-sample override beside a mesh (``<stem>.json`` or ``<stem>.yaml``), or ``{}``.
+
+    Keys (all optional): ``inlet``, ``outlet`` ([x, y, z] near that vessel end, mm), ``branches``
+    ({name: [x, y, z]} near each branch end), ``superior`` ([x, y, z] direction), ``units``,
+    ``distal_cut_mm`` (crop length along the centerline from the root), ``keep_largest``.
+    """
+    path = Path(path)
+    for suffix in (".json", ".yaml", ".yml"):
+        side = path.with_suffix(suffix)
+        if side.is_file():
+            text = side.read_text()
+            try:
+                if suffix == ".json":
+                    return json.loads(text)
+                import yaml
+
+                return yaml.safe_load(text) or {}
+            except Exception as exc:
+                raise SampleError(sample_id(path), STAGE, f"the override {side.name} is not valid "
+                                  f"{suffix[1:].upper()} ({exc})", "fix or remove it") from exc
+    return {}
+
+
+def list_meshes(folder) -> list[Path]:
+    """Mesh files in a folder, sorted by name; an error if there are none."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"cohort folder {folder} does not exist")
+    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in MESH_SUFFIXES)
+    if not files:
+        raise FileNotFoundError(f"no meshes ({', '.join(MESH_SUFFIXES)}) in {folder}")
+    return files
+
+
+def write_mesh(mesh, path) -> Path:
+    """Write a mesh (format from the suffix, VTP recommended: it keeps every field)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    mesh.save(path)
+    return path
