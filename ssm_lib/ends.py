@@ -116,6 +116,69 @@ def _cut_end(mesh, origin, normal, tip, keep_point):
     return out, float(np.linalg.norm(p[region] - origin, axis=1).max())
 
 
+def _section_radius(mesh, origin, normal) -> float:
+    """Equivalent radius sqrt(area / pi) of the surface's cross-section loop around ``origin``."""
+    sl = mesh.slice(normal=normal, origin=origin)
+    if sl.n_points < 3:
+        return 0.0
+    sl = sl.connectivity("closest", closest_point=origin)
+    lines = np.asarray(sl.lines).reshape(-1, 3)[:, 1:] if sl.n_lines else np.zeros((0, 2), int)
+    if len(lines) < 3:
+        return 0.0
+    # Shoelace over the section's segments in the plane: works for any segment order.
+    u = np.cross(normal, [1.0, 0, 0] if abs(normal[0]) < 0.9 else [0, 1.0, 0])
+    u /= np.linalg.norm(u)
+    v = np.cross(normal, u)
+    q = np.asarray(sl.points) - origin
+    x, y = q @ u, q @ v
+    a, b = lines[:, 0], lines[:, 1]
+    return float(np.sqrt(abs(0.5 * np.sum(x[a] * y[b] - x[b] * y[a])) / np.pi))
+
+
+def _cap_plane(mesh, path: np.ndarray, tip: np.ndarray, radius: float, limit: float):
+    """Where to cut a capped end: (origin, outward normal, depth from the tip in mm).
+
+    The axis comes from the medial path past the cap's influence (arc ``radius`` to
+    ``2 radius``); planes perpendicular to it are moved in from the tip 1 mm at a time until the
+    cross-section reaches 95 % of its full size, and the cut is 1 mm further in.
+    """
+    arc = _arc(path)
+    a0, a1 = radius + 2.0, 2.0 * radius + 6.0
+    if arc[-1] < a1:
+        a0, a1 = 0.3 * arc[-1], arc[-1]
+    seg = path[(arc >= a0) & (arc <= a1)]
+    if len(seg) < 3:
+        raise ValueError("too short to find its axis")
+    c = seg.mean(axis=0)
+    _, _, vt = np.linalg.svd(seg - c, full_matrices=False)
+    n = vt[0] if vt[0] @ (tip - c) > 0 else -vt[0]
+    t_tip = float(n @ (tip - c))
+    depths = np.arange(1.0, max(2.0, min(limit, radius + 4.0)) + 0.5, 1.0)
+    rho = np.array([_section_radius(mesh, c + (t_tip - d) * n, n) for d in depths])
+    if rho.max() <= 0:
+        raise ValueError("no cross-section found near it")
+    # The cap's rounding ends where the section stops growing fast: within 3 % of the next 3 mm.
+    # (Not "95 % of the largest": the vessel may widen further in, e.g. at an aneurysm.)
+    ahead = np.array([rho[k:k + 4].max() for k in range(len(rho))])
+    full = np.nonzero((rho >= 0.97 * ahead) & (rho > 0))[0]
+    depth = min(float(depths[full[0]] if len(full) else depths[-1]) + 1.0, limit)
+    return c + (t_tip - depth) * n, n, depth
+
+
+def _open_cap(mesh, path, tip, radius, limit, keep_point):
+    """Cut one capped end off ``mesh`` (see :func:`_cap_plane`, :func:`_cut_end`), checked: the
+    cut removes only the cap and makes exactly one new opening. Raises ValueError otherwise."""
+    origin, n, depth = _cap_plane(mesh, path, tip, radius, limit)
+    before = len(boundary_loops(mesh))
+    out, reach = _cut_end(mesh, origin, n, tip, keep_point)
+    if reach > 3.0 * (radius + depth) + 5.0:
+        raise ValueError(f"the cut would remove surface up to {reach:.0f} mm away")
+    made = len(boundary_loops(out)) - before
+    if made != 1:
+        raise ValueError(f"the cut made {made} new openings instead of one")
+    return out
+
+
 class _Tree:
     """Paths of a skeleton's medial shortest-path tree rooted at one voxel."""
 
@@ -135,7 +198,8 @@ def _end_radius(sk: VoxelSkeleton, path: np.ndarray, branch_length: float) -> fl
 
 
 def open_ends(surface, sample: str, *, spacing: float = 1.0, distal_cut="auto",
-              abdominal_margin_mm: float = 20.0, min_end_radius: float = 1.5, overrides: dict | None = None, debug=False) -> OpenedAorta:
+              abdominal_margin_mm: float = 20.0, thoracic_descending_mm: float = 200.0,
+              min_end_radius: float = 1.5, overrides: dict | None = None) -> OpenedAorta:
     """Find, open, name and (for whole aortas) crop the ends of a validated aorta surface.
 
     ``distal_cut``: ``"auto"`` crops above the first branch that joins the aorta below the arch
@@ -161,15 +225,16 @@ def open_ends(surface, sample: str, *, spacing: float = 1.0, distal_cut="auto",
     paths = [first.path(t) for t in tips]
     radii = [_end_radius(sk, p, L) for p, L in zip(paths, sk.branch_length)]
 
-    # The main path joins the two widest ends (root and descending aorta). When only one end is
-    # wide (a whole aorta, whose far ends are iliac or femoral arteries), it joins the widest end
-    # to the end farthest from it inside the vessel.
-    by_r = np.argsort(radii)[::-1]
-    if radii[by_r[1]] >= 0.5 * radii[by_r[0]]:
-        pair = (int(by_r[0]), int(by_r[1]))
-    else:
-        d = sk.euclidean_distance(tips[by_r[0]])
-        pair = (int(by_r[0]), int(np.argmax([d[t] for t in tips])))
+    # The main path joins the root to the descending aorta: of the two widest ends, the one whose
+    # farthest end (inside the vessel) is the other. A whole aorta has one wide end (the root);
+    # its main path runs to the end farthest from it (an iliac or femoral artery).
+    by_r = [int(i) for i in np.argsort(radii)[::-1]]
+    far = {}
+    for i in by_r[:2]:
+        d = sk.euclidean_distance(tips[i])
+        far[i] = int(np.argmax([d[t] for t in tips]))
+    a_, b_ = by_r[0], by_r[1]
+    pair = (a_, b_) if far[a_] == b_ or far[b_] == a_ else (a_, far[a_])
     main = sk.coords[_Tree(sk, tips[pair[0]]).path(tips[pair[1]])]
 
     if "superior" in ov:
@@ -218,17 +283,18 @@ def open_ends(surface, sample: str, *, spacing: float = 1.0, distal_cut="auto",
     h_root, h_apex = height[0], height[apex]
     main_tree = cKDTree(main)
     info = {}  # tip index -> junction abscissa (mm), where its path enters the main lumen
-    ignored = []
+    ignored = {}  # thin ends: not opened, but they still mark where abdominal branches are
     for i, t in enumerate(tips):
         if i in (i_root, i_dist):
-            continue
-        if radii[i] < min_end_radius:
-            ignored.append(i)
             continue
         p = sk.coords[tree.path(t)]
         dist, near = main_tree.query(p)
         inside = np.nonzero(dist < main_r[near])[0]
-        info[i] = float(s_main[near[inside[0] if len(inside) else -1]])
+        s_j = float(s_main[near[inside[0] if len(inside) else -1]])
+        if radii[i] < min_end_radius:
+            ignored[i] = s_j
+            continue
+        info[i] = s_j
     # Arch branches join the upper half of the arch and run upwards from there; the rest (e.g.
     # coronary stubs at the root, intercostal or abdominal branches) are "other" ends.
     arch = []
@@ -241,18 +307,21 @@ def open_ends(surface, sample: str, *, spacing: float = 1.0, distal_cut="auto",
     distal = [i for i in info if i not in arch]
     if ignored:
         notes.append(f"{len(ignored)} thin end(s) (radius < {min_end_radius} mm) left closed")
-    if debug:
-        print("s_down", s_down, "main len", s_main[-1], "apex", s_main[apex])
-        for i in info:
-            print("  end", i, sk.coords[tips[i]].round(1), "r", round(radii[i], 1), "junction",
-                  round(info[i]), "arch" if i in arch else "distal")
     # Crop a whole aorta to its thoracic part.
     cut = ov.get("distal_cut_mm", distal_cut)
     cut_s = None
     if cut == "auto":
-        abdominal = [info[i] for i in distal if info[i] > s_down]
+        abdominal = [s_j for i, s_j in list(info.items()) + list(ignored.items())
+                     if s_j > s_down and i not in arch]
         if abdominal:
             cut_s = min(abdominal) - abdominal_margin_mm
+        k_down = min(int(np.searchsorted(s_main, s_down)), len(main) - 1)
+        if cut_s is None and radii[i_dist] < 0.5 * main_r[k_down]:
+            # No abdominal branch was segmented, but the main path narrows to an iliac or
+            # femoral artery: keep a typical thoracic descending aorta below the arch.
+            cut_s = s_down + thoracic_descending_mm
+            notes.append(f"no abdominal branch found; the main path narrows distally, so it was "
+                         f"cut {thoracic_descending_mm:.0f} mm below the arch")
     elif cut is not None:
         cut_s = float(cut)
     if cut_s is not None and cut_s >= s_main[-1] - 5.0:
@@ -302,52 +371,39 @@ def open_ends(surface, sample: str, *, spacing: float = 1.0, distal_cut="auto",
         mesh, _ = _cut_end(mesh, main[k], n, main[-1], keep)
         notes.append(f"cropped to the thorax at {cut_s:.0f} mm along the centerline")
 
-    def loop_near(point, r):
-        # A tip at an open end lies on the temporary flat fill of that end's loop.
-        tol = 3 * sk.spacing
-        for k, lp in enumerate(loops):
-            off = point - lp.center
-            if abs(off @ lp.normal) < tol and np.linalg.norm(off) < lp.radius + tol:
-                return k
-        return None
+    # On an open mesh each loop is the end whose tip lies nearest its centre.
+    loop_of: dict[int, int] = {}
+    for k, lp in enumerate(loops):
+        d = [np.linalg.norm(sk.coords[t] - lp.center) for t in tips]
+        i = int(np.argmin(d))
+        if d[i] < 2.0 * lp.radius + 5.0:
+            loop_of[i] = k
 
+    # The inlet, the outlet and one end of each arch branch must open; another end of a
+    # dividing branch, or a side end, that cannot be opened cleanly is left closed, with a note.
+    essential = {i_root, i_dist}
     wanted = [i_root] + [i for g in groups for i in g] + distal + ([] if cut_s else [i_dist])
+    left_closed = set()
     for i in wanted:
         tip = sk.coords[tips[i]]
-        if loop_near(tip, radii[i]) is not None:
+        if i in loop_of:
             continue
-        p = tree.path(tips[i])
-        if i == i_root:  # the root's own path runs away from it along the main path
-            p = main_ids
-        pts, arc, r = sk.coords[p], _arc(sk.coords[p]), sk.radius[p]
+        p = main_ids if i == i_root else tree.path(tips[i])  # the root's path runs away from it
         limit = 0.5 * sk.branch_length[i] if np.isfinite(sk.branch_length[i]) else 40.0
-        full = np.nonzero(r >= 0.9 * radii[i])[0]
-        s_cut = min((arc[full[0]] if len(full) else 0.0) + 1.0, limit)
-        k = int(np.searchsorted(arc, s_cut))
-        k2 = int(np.searchsorted(arc, s_cut + max(4.0, radii[i])))
-        k2 = min(k2, len(p) - 1)
-        if k2 <= k:
-            raise SampleError(sample, STAGE, f"the end near {np.round(tip, 1).tolist()} is too "
-                              "short to open", "open it yourself or name the ends in a sidecar")
-        n = pts[k] - pts[k2]
-        n /= np.linalg.norm(n)
-        before = len(boundary_loops(mesh))
         try:
-            cut_mesh, reach = _cut_end(mesh, pts[k], n, tip, keep)
+            mesh = _open_cap(mesh, sk.coords[p], tip, radii[i], limit, keep)
         except ValueError as exc:
-            raise SampleError(sample, STAGE, f"could not cut the cap near "
-                              f"{np.round(tip, 1).tolist()} ({exc})",
-                              "open the ends yourself or give a sidecar naming them") from exc
-        if reach > 3.0 * (radii[i] + s_cut) + 5.0:
-            raise SampleError(sample, STAGE, f"cutting the cap near {np.round(tip, 1).tolist()} "
-                              f"would remove surface up to {reach:.0f} mm away",
-                              "open the ends yourself or give a sidecar naming them")
-        mesh = cut_mesh
-        after = boundary_loops(mesh)
-        if len(after) != before + 1:
-            raise SampleError(sample, STAGE, f"cutting the cap near {np.round(tip, 1).tolist()} "
-                              f"made {len(after) - before} new openings instead of one",
-                              "open the ends yourself or give a sidecar naming them")
+            where = f"the end near {np.round(tip, 1).tolist()}"
+            if i in essential:
+                raise SampleError(sample, STAGE, f"{where} could not be opened: {exc}",
+                                  "open the ends yourself or name them in a sidecar") from exc
+            left_closed.add(i)
+            notes.append(f"{where} was left closed: {exc}")
+    groups = [[i for i in g if i not in left_closed] for g in groups]
+    if not all(groups):
+        raise SampleError(sample, STAGE, "an arch branch could not be opened at any of its ends",
+                          "open the ends yourself or name them in a sidecar")
+    distal = [i for i in distal if i not in left_closed]
 
     final = boundary_loops(mesh)
     used: set[int] = set()
@@ -364,7 +420,7 @@ def open_ends(surface, sample: str, *, spacing: float = 1.0, distal_cut="auto",
         used.add(k)
         lp = final[k]
         opened = "crop" if role == "outlet" and cut_s is not None else (
-            "loop" if loop_near(sk.coords[tips[i]], radii[i]) is not None else "cut")
+            "loop" if i in loop_of else "cut")
         ends.append(VesselEnd(name, role, lp.center, lp.normal, lp.radius, branch,
                               float(junction), opened))
 

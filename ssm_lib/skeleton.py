@@ -170,14 +170,14 @@ def find_ends(sk: VoxelSkeleton, *, shell_width: float | None = None,
         reach = (top[ch] - comp_shell[base]) * w
         return reach >= max(min_branch_mm, min_branch_radii * vessel_radius(base))
 
-    best: dict[int, tuple[int, int, float]] = {}  # chain start -> (leaf, tip voxel, length)
+    best: dict[int, tuple] = {}  # chain start -> (leaf, tip voxel, length, preference)
     order = np.argsort(comp, kind="stable")
     starts = np.searchsorted(comp[order], np.arange(ncomp + 1))
     for leaf in range(ncomp):
         if leaf in children or comp_shell[leaf] == 0:
             continue
         # Walk down towards the first end until another significant branch parts from this one.
-        c, rmax, junction = leaf, comp_rmax[leaf], None
+        c, rmax, junction, steps, r_tip = leaf, comp_rmax[leaf], None, 0, comp_rmax[leaf]
         while parents.get(c):
             p = max(parents[c], key=lambda q: top[q])
             if any(significant(ch, p) for ch in children[p] if ch != c):
@@ -185,14 +185,20 @@ def find_ends(sk: VoxelSkeleton, *, shell_width: float | None = None,
                 break
             c = p
             rmax = max(rmax, comp_rmax[c])
+            steps += 1
+            if steps * w <= 8.0:
+                r_tip = rmax
         if junction is None:
             continue
         length = float(comp_shell[leaf] - comp_shell[junction]) * w
         if length < max(min_branch_mm, min_branch_radii * rmax):
             continue
-        if c not in best or comp_shell[leaf] > comp_shell[best[c][0]]:
+        # Leaves that reach the same branch are one end (the sinuses of a closed aortic root, a
+        # coronary stub on it): keep the one that widens fastest, i.e. the vessel's own end.
+        key = (round(r_tip / sk.spacing), comp_shell[leaf])
+        if c not in best or key > best[c][3]:
             members = order[starts[leaf]:starts[leaf + 1]]
-            best[c] = (leaf, int(members[np.argmax(d[members])]), length)
-    sk.ends = [first] + [t for _, t, _ in best.values()]
-    sk.branch_length = [float("inf")] + [ln for _, _, ln in best.values()]
+            best[c] = (leaf, int(members[np.argmax(d[members])]), length, key)
+    sk.ends = [first] + [b[1] for b in best.values()]
+    sk.branch_length = [float("inf")] + [b[2] for b in best.values()]
     return sk
