@@ -116,31 +116,41 @@ def _cut_end(mesh, origin, normal, tip, keep_point):
     return out, float(np.linalg.norm(p[region] - origin, axis=1).max())
 
 
-def _section_radius(mesh, origin, normal) -> float:
-    """Equivalent radius sqrt(area / pi) of the surface's cross-section loop around ``origin``."""
+def _section(mesh, origin, normal) -> tuple[float, np.ndarray]:
+    """The surface's cross-section loop around ``origin`` in the plane (``origin``, ``normal``):
+    its equivalent radius sqrt(area / pi) (mm) and its centroid; (0, origin) if there is none."""
     sl = mesh.slice(normal=normal, origin=origin)
     if sl.n_points < 3:
-        return 0.0
+        return 0.0, origin
     sl = sl.connectivity("closest", closest_point=origin)
     lines = np.asarray(sl.lines).reshape(-1, 3)[:, 1:] if sl.n_lines else np.zeros((0, 2), int)
     if len(lines) < 3:
-        return 0.0
+        return 0.0, origin
     # Shoelace over the section's segments in the plane: works for any segment order.
     u = np.cross(normal, [1.0, 0, 0] if abs(normal[0]) < 0.9 else [0, 1.0, 0])
     u /= np.linalg.norm(u)
     v = np.cross(normal, u)
-    q = np.asarray(sl.points) - origin
+    pts = np.asarray(sl.points)
+    q = pts - origin
     x, y = q @ u, q @ v
     a, b = lines[:, 0], lines[:, 1]
-    return float(np.sqrt(abs(0.5 * np.sum(x[a] * y[b] - x[b] * y[a])) / np.pi))
+    cross = x[a] * y[b] - x[b] * y[a]
+    area = 0.5 * np.sum(cross)
+    if abs(area) < 1e-9:
+        return 0.0, origin
+    cx = np.sum((x[a] + x[b]) * cross) / (6 * area)
+    cy = np.sum((y[a] + y[b]) * cross) / (6 * area)
+    return float(np.sqrt(abs(area) / np.pi)), origin + cx * u + cy * v
 
 
 def _cap_plane(mesh, path: np.ndarray, tip: np.ndarray, radius: float, limit: float):
     """Where to cut a capped end: (origin, outward normal, depth from the tip in mm).
 
-    The axis comes from the medial path past the cap's influence (arc ``radius`` to
-    ``2 radius``); planes perpendicular to it are moved in from the tip 1 mm at a time until the
-    cross-section reaches 95 % of its full size, and the cut is 1 mm further in.
+    The axis is first taken from the medial path past the cap's influence (arc ``radius`` to
+    ``2 radius``), then refined from the centroids of two cross-sections of the surface (a voxel
+    path wanders in a wide vessel; section centroids lie on the axis). Planes perpendicular to
+    it are moved in from the tip 1 mm at a time until the cross-section stops growing, and the
+    cut is 1 mm further in.
     """
     arc = _arc(path)
     a0, a1 = radius + 2.0, 2.0 * radius + 6.0
@@ -153,8 +163,20 @@ def _cap_plane(mesh, path: np.ndarray, tip: np.ndarray, radius: float, limit: fl
     _, _, vt = np.linalg.svd(seg - c, full_matrices=False)
     n = vt[0] if vt[0] @ (tip - c) > 0 else -vt[0]
     t_tip = float(n @ (tip - c))
+    near, far = min(radius + 2.0, 0.5 * limit), min(2.0 * radius + 6.0, limit)
+    for _ in range(2):
+        if far - near < 3.0:
+            break
+        (r1, c1), (r2, c2) = (_section(mesh, c + (t_tip - d) * n, n) for d in (near, far))
+        if r1 <= 0 or r2 <= 0 or np.linalg.norm(c1 - c2) < 1.0:
+            break
+        n_new = (c1 - c2) / np.linalg.norm(c1 - c2)
+        if n_new @ n < np.cos(np.radians(45)):
+            break
+        n, c = n_new, c2
+        t_tip = float(n @ (tip - c))
     depths = np.arange(1.0, max(2.0, min(limit, radius + 4.0)) + 0.5, 1.0)
-    rho = np.array([_section_radius(mesh, c + (t_tip - d) * n, n) for d in depths])
+    rho = np.array([_section(mesh, c + (t_tip - d) * n, n)[0] for d in depths])
     if rho.max() <= 0:
         raise ValueError("no cross-section found near it")
     # The cap's rounding ends where the section stops growing fast: within 3 % of the next 3 mm.
@@ -199,7 +221,8 @@ def _end_radius(sk: VoxelSkeleton, path: np.ndarray, branch_length: float) -> fl
 
 def open_ends(surface, sample: str, *, spacing: float = 1.0, distal_cut="auto",
               abdominal_margin_mm: float = 20.0, thoracic_descending_mm: float = 200.0,
-              min_end_radius: float = 1.5, overrides: dict | None = None) -> OpenedAorta:
+              min_end_radius: float = 1.5, require_branches: bool = True,
+              overrides: dict | None = None) -> OpenedAorta:
     """Find, open, name and (for whole aortas) crop the ends of a validated aorta surface.
 
     ``distal_cut``: ``"auto"`` crops above the first branch that joins the aorta below the arch
@@ -283,6 +306,7 @@ def open_ends(surface, sample: str, *, spacing: float = 1.0, distal_cut="auto",
     h_root, h_apex = height[0], height[apex]
     main_tree = cKDTree(main)
     info = {}  # tip index -> junction abscissa (mm), where its path enters the main lumen
+    trunk_probe = {}  # tip index -> (point, radius) on its path just outside the main lumen
     ignored = {}  # thin ends: not opened, but they still mark where abdominal branches are
     for i, t in enumerate(tips):
         if i in (i_root, i_dist):
@@ -295,6 +319,11 @@ def open_ends(surface, sample: str, *, spacing: float = 1.0, distal_cut="auto",
             ignored[i] = s_j
             continue
         info[i] = s_j
+        # Where the path runs 8 mm before it enters the main lumen: inside a shared trunk if any.
+        e = inside[0] if len(inside) else len(p) - 1
+        arc_p = _arc(p)
+        k_out = int(np.searchsorted(arc_p, max(arc_p[e] - 8.0, 0.0)))
+        trunk_probe[i] = (p[k_out], float(sk.radius[tree.path(t)][k_out]))
     # Arch branches join the upper half of the arch and run upwards from there; the rest (e.g.
     # coronary stubs at the root, intercostal or abdominal branches) are "other" ends.
     arch = []
@@ -334,14 +363,19 @@ def open_ends(surface, sample: str, *, spacing: float = 1.0, distal_cut="auto",
                               f"({last_arch:.0f} mm)", "give distal_cut_mm further down")
         distal = [i for i in distal if info[i] < cut_s]
 
-    # Group arch ends by where they join the main path: a trunk that divides is one branch.
+    # Group arch ends into branches: ends whose paths run in one vessel just before the main
+    # lumen share a trunk (the brachiocephalic trunk, or a bovine BCA-LCCA origin).
+    def same_trunk(a: int, b: int) -> bool:
+        (pa, ra), (pb, rb) = trunk_probe[a], trunk_probe[b]
+        return abs(info[a] - info[b]) <= 15.0 and np.linalg.norm(pa - pb) <= 0.5 * max(ra, rb) + 1.0
+
     groups: list[list[int]] = []
     for i in arch:
-        k = min(int(np.searchsorted(s_main, info[i])), len(main) - 1)
-        if groups and info[i] - info[groups[-1][-1]] <= float(np.clip(0.4 * main_r[k], 3, 6)):
-            groups[-1].append(i)
-        else:
+        g = next((g for g in groups if any(same_trunk(i, j) for j in g)), None)
+        if g is None:
             groups.append([i])
+        else:
+            g.append(i)
     if len(groups) == 1:
         names = ["BCA"]
     elif len(groups) == 2:
@@ -353,6 +387,11 @@ def open_ends(surface, sample: str, *, spacing: float = 1.0, distal_cut="auto",
             notes.append(f"{len(groups)} arch branches: the extra ones are named "
                          f"{', '.join(names[2:-1])}")
     if not groups:
+        if require_branches:
+            raise SampleError(sample, STAGE, f"no arch branches found ({len(tips)} vessel ends in "
+                              "all): this pipeline models the aorta with its head vessels",
+                              "check the mesh includes the arch branches, or name them in a "
+                              "sidecar")
         notes.append("no arch branches found")
     for name, point in (ov.get("branches") or {}).items():
         gi = next((g for g, members in enumerate(groups) if nearest_tip(point) in members), None)

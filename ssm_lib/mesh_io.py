@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 
 from ssm_lib.errors import SampleError
@@ -27,11 +28,19 @@ def read_mesh(path):
                           f"give one of {', '.join(MESH_SUFFIXES)}")
     if not path.is_file():
         raise SampleError(sid, STAGE, f"{path} does not exist")
-    try:
-        return pv.read(path)
-    except Exception as exc:  # vtk readers raise many kinds; the user needs the file and reason
-        raise SampleError(sid, STAGE, f"{path.name} could not be read ({exc})",
-                          "check that the file is a complete, uncorrupted mesh") from exc
+    hint = "check that the file is a complete, uncorrupted mesh"
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            mesh = pv.read(path)
+        except Exception as exc:  # vtk readers raise many kinds; the user needs file and reason
+            raise SampleError(sid, STAGE, f"{path.name} could not be read ({exc})", hint) from exc
+    # VTK's readers report a corrupt file through a warning and return an empty mesh.
+    errors = [str(w.message) for w in caught if "error" in str(w.message).lower()]
+    if errors or mesh.n_points == 0:
+        why = errors[0].splitlines()[-1].strip().strip('"') if errors else "no points in it"
+        raise SampleError(sid, STAGE, f"{path.name} could not be read ({why})", hint)
+    return mesh
 
 
 def read_sidecar(path) -> dict:

@@ -188,9 +188,9 @@ def find_ends(sk: VoxelSkeleton, *, shell_width: float | None = None,
             steps += 1
             if steps * w <= 8.0:
                 r_tip = rmax
-        if junction is None:
-            continue
-        length = float(comp_shell[leaf] - comp_shell[junction]) * w
+        # No other branch all the way down: the far end of an unbranched vessel.
+        base = comp_shell[junction] if junction is not None else 0
+        length = float(comp_shell[leaf] - base) * w
         if length < max(min_branch_mm, min_branch_radii * rmax):
             continue
         # Leaves that reach the same branch are one end (the sinuses of a closed aortic root, a

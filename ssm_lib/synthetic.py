@@ -811,10 +811,15 @@ def cohort_params(n: int = 24, seed: int = 0, ends: str = "open", bovine_fractio
     ``round(n * bovine_fraction)`` samples, evenly spread (indices ``floor((i + 1/2) n / n_bovine)``),
     are bovine; every sample gets a small seeded jitter (scaled by ``jitter``) on radii, branch
     positions/directions/lengths and the descending length. ``overrides`` set any AortaParams field
-    for every sample. Sample i has ``seed = seed * 1000 + i``.
+    for every sample. Sample i has ``seed = seed * 1000 + i``. With fewer than
+    ``len(COHORT_FACTORS) + 2`` aortas the factors cannot be orthogonalised: the cohort is then the
+    first ``n`` samples of the 24-aorta cohort.
     """
+    if n < 1:
+        raise ValueError(f"cohort_params: n={n}; a cohort needs at least one aorta")
     if n < len(COHORT_FACTORS) + 2:
-        raise ValueError(f"cohort_params: n={n} too small to orthogonalise {len(COHORT_FACTORS)} factors (need >= {len(COHORT_FACTORS) + 2})")
+        # Too few to orthogonalise the factors: take the first n of the default-size cohort.
+        return cohort_params(24, seed, ends, bovine_fraction, jitter, **overrides)[:n]
     rng = np.random.default_rng(np.random.SeedSequence([seed, 2024]))
     nb = int(round(n * bovine_fraction))
     bovine = np.zeros(n, dtype=bool)

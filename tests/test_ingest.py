@@ -1,0 +1,135 @@
+"""Ingest on the synthetic cohort (against its ground truth) and on every real mesh."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from ssm_lib import synthetic as S
+from ssm_lib.ingest import ingest_folder, ingest_surface, summary_table
+from ssm_lib.mesh import boundary_loops, edge_face_counts, faces_array
+
+CASES = {
+    "normal_open": S.AortaParams(),
+    "normal_closed": S.AortaParams(ends="closed"),
+    "bovine_closed": S.AortaParams(variant="bovine", ends="closed"),
+    "four_branch_open": S.AortaParams(variant="four_branch"),
+    "aneurysm_closed": S.AortaParams(ends="closed", aneurysm_location=0.12,
+                                     aneurysm_amplitude=8.0, aneurysm_extent=14.0),
+}
+# Which ingest branch each ground-truth branch must land in, per variant.
+EXPECTED = {
+    "normal": {"BCA": "BCA", "LCCA": "LCCA", "LSA": "LSA"},
+    "bovine": {"BCA": "BCA", "LCCA": "BCA", "LSA": "LSA"},
+    "four_branch": {"BCA": "BCA", "LCCA": "LCCA", "LVA": "ARCH3", "LSA": "LSA"},
+}
+
+
+@pytest.fixture(scope="module")
+def ingested():
+    out = {}
+    for name, p in CASES.items():
+        truth = S.make_aorta(p, name)
+        out[name] = (truth, ingest_surface(truth.mesh, name))
+    return out
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_synthetic_ends_named_as_the_ground_truth(ingested, case):
+    """Every true vessel end is found once and named right: inlet, outlet, and each head vessel
+    in the arch branch the variant implies; the opened mesh is manifold with one loop per end."""
+    truth, res = ingested[case]
+    ends = res.aorta.ends
+    assert len(ends) == len(truth.ends)
+    for gt in truth.ends:
+        found = min(ends, key=lambda e: np.linalg.norm(e.center - gt.center))
+        if gt.name in ("inlet", "outlet"):
+            assert found.name == gt.name
+        else:
+            assert found.role == "branch"
+            assert found.branch == EXPECTED[truth.params.variant][gt.name]
+    assert len(boundary_loops(res.mesh)) == len(ends)
+    assert edge_face_counts(faces_array(res.mesh))[1].max() == 2
+
+
+@pytest.mark.parametrize("case", [c for c in CASES if c.endswith("open")])
+def test_open_ends_are_the_true_loops(ingested, case):
+    """On an open mesh the ends are the loops themselves: centre within 0.5 mm of the true end
+    centre (a polygonal loop's centroid vs the circle's centre), radius within 2 %, normal
+    within 1 degree, and nothing is cut off (same vertex count)."""
+    truth, res = ingested[case]
+    assert res.mesh.n_points == truth.mesh.n_points
+    for gt in truth.ends:
+        e = min(res.aorta.ends, key=lambda e: np.linalg.norm(e.center - gt.center))
+        assert np.linalg.norm(e.center - gt.center) < 0.5
+        assert e.radius == pytest.approx(gt.radius, rel=0.02)
+        assert np.degrees(np.arccos(np.clip(e.normal @ gt.normal, -1, 1))) < 1.0
+        assert e.opened == "loop"
+
+
+@pytest.mark.parametrize("case", [c for c in CASES if c.endswith("closed")])
+def test_closed_caps_are_cut_a_few_mm_inside(ingested, case):
+    """Flat caps are found from the interior and cut perpendicular to the vessel: each opening
+    lies 1-6 mm inside the true end (the cut is placed 1 mm past where the section reaches full
+    size, found 1 mm at a time, from a tip voxel of 1 mm), within 12 degrees of the true end
+    plane (the axis is a voxel path), with the true radius within 5 %."""
+    truth, res = ingested[case]
+    for gt in truth.ends:
+        e = min(res.aorta.ends, key=lambda e: np.linalg.norm(e.center - gt.center))
+        depth = float((gt.center - e.center) @ gt.normal)
+        assert 1.0 <= depth <= 6.0, (gt.name, depth)
+        assert np.degrees(np.arccos(np.clip(e.normal @ gt.normal, -1, 1))) < 12.0
+        assert e.radius == pytest.approx(gt.radius, rel=0.05)
+        assert e.opened == "cut"
+
+
+def test_summary_names_branches_and_counts(ingested):
+    done = {name: res for name, (_, res) in ingested.items()}
+    table = summary_table(done, {"bad": "[cohort] bad: 3 non-manifold edges"})
+    assert "BCA+LCCA+LSA" in table and "BCA+LCCA+ARCH3+LSA" in table
+    assert "bad  FAILED  [cohort] bad: 3 non-manifold edges" in table
+    assert "6 samples: 5 ingested, 1 refused" in table
+
+
+# ---- the real meshes: every one is ingested or refused with a reason a person can act on
+
+REAL_EXPECT_REFUSED = {  # not surfaces: VMTK centerlines shipped beside the prepared mesh
+    "saitta_0001_prepped_centerlines": "no surface cells",
+    "saitta_0001_prepped_centerlines_ras": "no surface cells",
+}
+
+
+@pytest.mark.real
+@pytest.mark.slow
+def test_real_meshes_are_ingested(real_data, tmp_path):
+    """All 22 real surfaces (8 + 2 prepared saitta, 12 AVT) get through: inlet and outlet found,
+    at least two arch branches, an opened manifold mesh with one loop per end; the AVT whole
+    aortas are cropped to under 600 mm of centerline; the two centerline files are refused
+    because they hold no surface. The record is written next to the test's tmp folder."""
+    done, failed = {}, {}
+    for folder in sorted(p for p in real_data.iterdir() if p.is_dir()):
+        d, f = ingest_folder(folder, workers=2)
+        done.update(d)
+        failed.update(f)
+    record = {"ingested": {k: done[k].summary() for k in sorted(done)}, "refused": failed}
+    (tmp_path / "real_ingest.json").write_text(json.dumps(record, indent=1))
+    print(summary_table(done, failed))
+    assert set(failed) == set(REAL_EXPECT_REFUSED), failed
+    for sid, reason in REAL_EXPECT_REFUSED.items():
+        assert reason in failed[sid]
+    assert len(done) == 22
+    for sid, res in done.items():
+        roles = [e.role for e in res.aorta.ends]
+        assert roles.count("inlet") == 1 and roles.count("outlet") == 1, sid
+        assert len(res.aorta.branches) >= 2, (sid, res.aorta.branches)
+        assert len(boundary_loops(res.mesh)) == len(res.aorta.ends), sid
+        assert edge_face_counts(faces_array(res.mesh))[1].max() == 2, sid
+        if sid.startswith("avt_"):
+            assert res.aorta.cropped_at_mm is not None and res.aorta.cropped_at_mm < 600, sid
+    prepped = done["saitta_0001_prepped_open_ras"]
+    assert [e.opened for e in prepped.aorta.ends] == ["loop"] * 6
+    assert prepped.aorta.branches == ["BCA", "LCCA", "LSA"]
+    assert sum(e.branch == "BCA" for e in prepped.aorta.ends) == 2  # RSA and RCCA
