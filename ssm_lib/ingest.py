@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import multiprocessing as mp
 import os
 import warnings
 from concurrent.futures import ProcessPoolExecutor
@@ -94,7 +95,8 @@ def _run(jobs, workers: int | None, progress: bool):
     if workers <= 1:
         results = map(_ingest_one, jobs)
     else:
-        pool = ProcessPoolExecutor(max_workers=workers)
+        # spawn, not fork: the parent may hold VTK/OpenMP threads, and a forked child can deadlock.
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
         results = pool.map(_ingest_one, jobs)
     for res, err in tqdm(results, total=len(jobs), disable=not progress, desc="ingest",
                          unit="sample"):
