@@ -44,21 +44,106 @@ def _report(done, failed, out: Path | None) -> int:
     return 0 if done else 1
 
 
-def cmd_run(args) -> int:
-    """The main job. Today: build the cohort (synthetic by default) and ingest it."""
-    from ssm_lib.ingest import ingest_folder, ingest_synthetic
+def _registry(args):
+    from ssm_lib.registry import Registry
 
-    kw = _ingest_kwargs(args)
-    if args.cohort:
-        done, failed = ingest_folder(args.cohort, workers=args.workers, progress=True, **kw)
-    else:
-        done, failed = ingest_synthetic(args.synthetic, seed=args.seed, ends=args.ends,
-                                        workers=args.workers, progress=True, **kw)
-    return _report(done, failed, args.out)
+    return Registry(args.registry)
+
+
+def _run_parameters(args) -> dict:
+    from ssm_lib.pipeline import parse_overrides, resolve_parameters
+
+    overrides = parse_overrides(args.p or [], args.params)
+    if getattr(args, "cohort", None):
+        overrides.setdefault("cohort", {})["source"] = str(args.cohort.resolve())
+    elif getattr(args, "synthetic", None):
+        overrides.setdefault("cohort", {}).update(source="synthetic", n_synthetic=args.synthetic)
+    return resolve_parameters(overrides)
+
+
+def cmd_run(args) -> int:
+    """Run the pipeline's stage notebooks in order (papermill), each into its registry entry;
+    a stage whose entry exists (same parameters, inputs and code) is not run again. Then print
+    the cohort's summary."""
+    from ssm_lib.cohort import summarize
+    from ssm_lib.pipeline import run
+
+    reg = _registry(args)
+    run(_run_parameters(args), registry=reg, until=args.until, workers=args.workers,
+        scheduler=args.scheduler or "", max_failures=args.max_failures, reports=args.reports)
+    entry = reg.entry("cohort", "latest")
+    print(summarize(entry.open_dataset("data"), entry.open_dataset("ends"), entry.failed))
+    return 0
+
+
+def cmd_status(args) -> int:
+    """Say for each stage whether it is fresh or stale, and which parameter, input or code change
+    made it stale."""
+    from ssm_lib.pipeline import status
+
+    rows = status(_run_parameters(args), registry=_registry(args))
+    for stage, state, why in rows:
+        print(f"{stage:14s} {state:6s} {why}")
+    return 0
+
+
+def _stage_ref(text: str, reg) -> tuple[str, str]:
+    """``STAGE/REF`` or a bare id (prefix) searched in every stage."""
+    if "/" in text:
+        stage, _, ref = text.partition("/")
+        return stage, reg.resolve(stage, ref)
+    hits = [(k.stage, k.id) for k in reg.list_entries() if k.id.startswith(text)]
+    if len(hits) != 1:
+        raise ValueError(f"{text!r} matches {len(hits)} entries; write STAGE/ID")
+    return hits[0]
+
+
+def cmd_registry(args) -> int:
+    """Inspect and manage the registry."""
+    from ssm_lib.registry import canonical_json
+
+    reg = _registry(args)
+    if args.action == "list":
+        refs = reg.refs()
+        for key in reg.list_entries(args.stage):
+            names = [n for n, i in refs.get(key.stage, {}).items() if i == key.id]
+            try:
+                meta = reg.entry(key.stage, key.id).meta
+                info = f"{len(meta['samples'])} samples, {len(meta['failed'])} failed, " \
+                       f"{meta['end_time']}"
+            except Exception as exc:  # a corrupt entry is listed, not fatal
+                info = f"unreadable: {exc}"
+            print(f"{key.stage}/{key.id}  {info}  {' '.join(names)}")
+    elif args.action == "show":
+        stage, eid = _stage_ref(args.target, reg)
+        print(canonical_json(reg.entry(stage, eid).meta, indent=1))
+    elif args.action == "log":
+        stage, eid = _stage_ref(args.target, reg)
+        for k in reg.lineage(stage, eid):
+            meta = reg.entry(k.stage, k.id).meta
+            params = ", ".join(f"{a}={b!r}" for a, b in sorted(meta["parameters"].items()))
+            print(f"{k.stage}/{k.id}  {meta['end_time']}  inputs {meta['inputs'] or '{}'}\n"
+                  f"    {params}")
+    elif args.action == "verify":
+        problems = reg.verify()
+        for prob in problems:
+            print(prob)
+        n = len(reg.list_entries())
+        print(f"{n} entries checked, {len(problems)} problem(s)")
+        return 1 if problems else 0
+    elif args.action == "tag":
+        stage, eid = _stage_ref(args.target, reg)
+        reg.set_ref(stage, args.name, eid)
+        print(f"{stage}/{args.name} -> {eid}")
+    elif args.action == "export":
+        stage, eid = _stage_ref(args.target, reg)
+        out = reg.export(stage, eid, args.file)
+        print(f"wrote {stage}/{eid} with its lineage to {out}")
+    return 0
 
 
 def cmd_ingest(args) -> int:
-    """Ingest mesh files or folders and print what was found in each."""
+    """Ingest mesh files or folders (no registry) and print what was found in each."""
     from ssm_lib.ingest import _run
 
     jobs = []
@@ -94,17 +179,60 @@ def build_parser() -> argparse.ArgumentParser:
         "vessels (GSDF). Each verb has its own --help.")
     sub = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
 
-    p = sub.add_parser("run", help="run the main job on a cohort (default: the synthetic one)",
+    def registry_option(p):
+        p.add_argument("--registry", type=Path, default=None,
+                       help="registry folder (default: $SSM_REGISTRY or ./registry)")
+
+    def parameter_options(p):
+        src = p.add_mutually_exclusive_group()
+        src.add_argument("--cohort", type=Path, help="a folder of meshes (VTP, VTK, STL, PLY, OBJ)")
+        src.add_argument("--synthetic", type=int, default=None, metavar="N",
+                         help="the synthetic cohort of N aortas (the default cohort: 24)")
+        p.add_argument("--params", type=Path, help="YAML file {stage: {name: value}}")
+        p.add_argument("-p", action="append", metavar="STAGE.NAME=VALUE",
+                       help="set one stage parameter (repeatable), e.g. -p cohort.seed=3")
+        registry_option(p)
+
+    p = sub.add_parser("run", help="run the pipeline (default: on the synthetic cohort)",
                        description=cmd_run.__doc__)
-    src = p.add_mutually_exclusive_group()
-    src.add_argument("--cohort", type=Path, help="a folder of meshes (VTP, VTK, STL, PLY, OBJ)")
-    src.add_argument("--synthetic", type=int, default=24, metavar="N",
-                     help="the synthetic cohort of N aortas (default 24)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the synthetic cohort")
-    p.add_argument("--ends", choices=["open", "closed"], default="open",
-                   help="synthetic vessel ends: open or flat-capped")
-    _add_ingest_options(p)
+    parameter_options(p)
+    p.add_argument("--until", help="stop after this stage")
+    p.add_argument("--workers", type=int, default=2,
+                   help="local dask workers for per-sample work (0 = in-process)")
+    p.add_argument("--scheduler", help="address of an existing dask scheduler")
+    p.add_argument("--max-failures", type=int, default=-1, metavar="K",
+                   help="stop when more than K samples fail (default: no limit)")
+    p.add_argument("--reports", type=Path, default=Path("reports"),
+                   help="where HTML copies of the executed notebooks go (default reports/)")
     p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("status", help="which stages are fresh or stale, and why",
+                       description=cmd_status.__doc__)
+    parameter_options(p)
+    p.set_defaults(func=cmd_status)
+
+    p = sub.add_parser("registry", help="list, show, log, verify, tag, export entries",
+                       description=cmd_registry.__doc__)
+    rsub = p.add_subparsers(dest="action", required=True, metavar="ACTION")
+    q = rsub.add_parser("list", help="every entry with its samples and names")
+    q.add_argument("stage", nargs="?", help="only this stage")
+    registry_option(q)
+    for action, helptext in [("show", "an entry's meta.json"),
+                             ("log", "an entry's lineage back to the cohort")]:
+        q = rsub.add_parser(action, help=helptext)
+        q.add_argument("target", help="STAGE/ID, STAGE/NAME or an id (prefix)")
+        registry_option(q)
+    q = rsub.add_parser("verify", help="re-hash every file; exit 1 on any change")
+    registry_option(q)
+    q = rsub.add_parser("tag", help="name an entry: refs/<stage>/NAME")
+    q.add_argument("name")
+    q.add_argument("target", help="STAGE/ID or an id (prefix)")
+    registry_option(q)
+    q = rsub.add_parser("export", help="one self-describing netCDF file with the lineage")
+    q.add_argument("target", help="STAGE/ID, STAGE/NAME or an id (prefix)")
+    q.add_argument("file", type=Path)
+    registry_option(q)
+    p.set_defaults(func=cmd_registry)
 
     p = sub.add_parser("ingest", help="validate and open meshes, name their ends",
                        description=cmd_ingest.__doc__)
@@ -123,10 +251,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from ssm_lib.registry import RegistryError
+
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (FileNotFoundError, ValueError) as exc:
+    except (FileNotFoundError, ValueError, RuntimeError, RegistryError) as exc:
         print(f"ssm {args.verb}: error: {exc}", file=sys.stderr)
         return 2
 

@@ -37,5 +37,7 @@ def cylinder():
 @pytest.fixture(scope="session")
 def real_data() -> Path:
     if not REAL_DATA.is_dir():
+        if os.environ.get("SSM_REQUIRE_REAL_DATA"):
+            pytest.fail(f"real meshes not found at {REAL_DATA} (SSM_REQUIRE_REAL_DATA is set)")
         pytest.skip(f"real meshes not found at {REAL_DATA} (set SSM_REAL_DATA)")
     return REAL_DATA

@@ -9,7 +9,7 @@ import pytest
 
 from ssm_lib.cli import build_parser, main
 
-VERBS = ["run", "ingest", "synth"]
+VERBS = ["run", "status", "registry", "ingest", "synth"]
 
 
 def test_every_verb_has_help(capsys):
@@ -34,16 +34,47 @@ def test_console_script_is_installed():
 
 
 def test_main_job_prints_cohort_summary(capsys, tmp_path):
-    """`ssm run --synthetic 2` generates and ingests two aortas and prints one row each (vertex
-    count, 5 ends, BCA+LCCA+LSA) and the totals line; --out writes the opened meshes."""
-    assert main(["run", "--synthetic", "2", "--workers", "1", "--out", str(tmp_path)]) == 0
+    """`ssm run --synthetic 2` runs the cohort notebook into the registry and prints one row per
+    aorta (5 ends, BCA+LCCA+LSA) and the totals; a second run runs nothing and says so."""
+    args = ["run", "--synthetic", "2", "--workers", "0", "--registry", str(tmp_path / "reg"),
+            "--reports", str(tmp_path / "reports")]
+    assert main(args) == 0
     out = capsys.readouterr().out
+    assert "cohort: running 00_cohort.ipynb" in out
     rows = [line for line in out.splitlines() if line.startswith("synth_")]
-    assert len(rows) == 2
-    assert all(" 5 " in r and "BCA+LCCA+LSA" in r for r in rows)
-    assert "2 samples: 2 ingested, 0 refused" in out
-    assert sorted(p.name for p in tmp_path.iterdir()) == [
-        "synth_000.ends.json", "synth_000.vtp", "synth_001.ends.json", "synth_001.vtp"]
+    assert len(rows) == 2 and all("    5  BCA+LCCA+LSA" in r for r in rows)
+    assert "2 samples: 2 in the cohort, 0 refused" in out
+    assert main(args) == 0
+    assert "nothing changed: no stage ran" in capsys.readouterr().out
+
+
+def test_registry_verbs(capsys, tmp_path):
+    """list, show, log, tag, verify and export work on a run's entry; verify exits 1 after one
+    byte of data.nc is flipped and names the entry."""
+    reg = str(tmp_path / "reg")
+    assert main(["run", "--synthetic", "1", "--workers", "0", "--registry", reg,
+                 "--reports", str(tmp_path / "reports")]) == 0
+    capsys.readouterr()
+    assert main(["registry", "list", "--registry", reg]) == 0
+    line = capsys.readouterr().out.strip().splitlines()[0]
+    assert line.startswith("cohort/") and "1 samples, 0 failed" in line and "latest" in line
+    eid = line.split()[0].split("/")[1]
+    assert main(["registry", "show", eid[:6], "--registry", reg]) == 0
+    assert f'"id": "{eid}"' in capsys.readouterr().out
+    assert main(["registry", "log", "cohort/latest", "--registry", reg]) == 0
+    assert f"cohort/{eid}" in capsys.readouterr().out
+    assert main(["registry", "tag", "paper", f"cohort/{eid}", "--registry", reg]) == 0
+    assert main(["registry", "export", "cohort/paper", str(tmp_path / "x.nc"),
+                 "--registry", reg]) == 0
+    assert (tmp_path / "x.nc").stat().st_size > 0
+    assert main(["registry", "verify", "--registry", reg]) == 0
+    data = tmp_path / "reg" / "cohort" / eid / "data.nc"
+    raw = bytearray(data.read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    data.write_bytes(bytes(raw))
+    capsys.readouterr()
+    assert main(["registry", "verify", "--registry", reg]) == 1
+    assert eid in capsys.readouterr().out
 
 
 def test_ingest_reports_a_bad_file_and_goes_on(capsys, tmp_path):
@@ -59,4 +90,4 @@ def test_ingest_reports_a_bad_file_and_goes_on(capsys, tmp_path):
 
 def test_parser_knows_its_verbs():
     parser = build_parser()
-    assert parser.parse_args(["run"]).synthetic == 24
+    assert parser.parse_args(["run"]).until is None

@@ -1,0 +1,57 @@
+"""The pipeline's stage table: one place that declares every stage's notebook, inputs,
+parameters (with defaults) and output. The runner (:mod:`ssm_lib.pipeline`) reads only this."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ssm_lib import cohort
+
+NOTEBOOKS = Path(__file__).resolve().parent.parent / "notebooks"
+
+#: every stage of the method in pipeline order (DESIGN.md); the names are the registry's folders,
+#: ``--until`` values and the ``stage`` of ``-p stage.name=value``.
+STAGE_NAMES = ("cohort", "parent", "parameterize", "branches", "scale", "gsdf", "remesh",
+               "align", "pca", "reconstruct", "generate", "figures", "explorer")
+
+#: parameters every notebook takes from the runner; they are not part of an entry's identity.
+RUN_SETTINGS = {
+    "registry_dir": "",    # the registry folder ("" = $SSM_REGISTRY or ./registry)
+    "output_dir": "",      # the entry's temporary folder, set by `ssm run` ("" = scratch)
+    "input_ids": "{}",     # JSON {input stage: entry id}, set by `ssm run` ("{}" = latest)
+    "workers": 2,          # local dask workers for per-sample work (0 = in this process)
+    "scheduler": "",       # address of an existing dask scheduler ("" = a local cluster)
+    "max_failures": -1,    # stop when more samples fail (-1 = no limit)
+}
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One stage: its notebook (in ``notebooks/``), the stages it reads, its parameters with
+    defaults, what it writes, and an optional fingerprint of external inputs (a cohort folder's
+    content hash) that enters the entry id beside the parameters."""
+
+    name: str
+    notebook: str
+    inputs: tuple[str, ...]
+    parameters: dict
+    output: str
+    fingerprint: Callable[[dict], dict] | None = field(default=None, compare=False)
+
+    @property
+    def path(self) -> Path:
+        p = Path(self.notebook)
+        return p if p.is_absolute() else NOTEBOOKS / p
+
+
+STAGES: dict[str, Stage] = {
+    s.name: s
+    for s in [
+        Stage("cohort", "00_cohort.ipynb", (), dict(cohort.PARAMETERS),
+              "data: opened meshes (ragged); ends: vessel ends; truth: synthetic ground truth",
+              fingerprint=lambda p: cohort.source_fingerprint(p["source"])),
+    ]
+}
+assert all(n in STAGE_NAMES for n in STAGES), "stage names must come from STAGE_NAMES"

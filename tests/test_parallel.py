@@ -1,0 +1,131 @@
+"""map_samples: per-sample results and errors through dask.distributed (small, ~1 s clusters)."""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+
+import dask
+import pytest
+
+from ssm_lib.errors import SampleError
+from ssm_lib.parallel import TooManyFailures, map_samples
+
+# ------------------------------------------------------------------------------------------------
+# What the workers run: top-level functions of this module. The LocalCluster's worker processes
+# are spawned with this process's sys.path (where pytest put tests/), so they import
+# ``test_parallel`` by reference like any package module.
+
+
+def work(arg):
+    """``("ok", delay, value)`` -> value after delay; ``("raise", msg)``; ``("sample_error",)``;
+    ``("die",)`` kills the worker process."""
+    kind = arg[0]
+    if kind == "ok":
+        time.sleep(arg[1])
+        return arg[2]
+    if kind == "raise":
+        raise ValueError(arg[1])
+    if kind == "sample_error":
+        raise SampleError("s3", "skeleton", "no centerline found", "check the mesh is closed")
+    if kind == "die":
+        time.sleep(0.2)
+        os._exit(1)
+    raise AssertionError(kind)
+
+
+def worker_pid(_arg):
+    return os.getpid()
+
+
+# ------------------------------------------------------------------------------------------------
+
+
+def test_results_in_input_order_with_two_workers():
+    """Results come back keyed in the input order although they complete in another order,
+    computed in worker processes (not this one)."""
+    items = {"s1": ("ok", 0.6, 1), "s2": ("ok", 0.0, 2), "s3": ("ok", 0.3, 3), "s4": ("ok", 0.0, 4)}
+    results, failed = map_samples(work, items, workers=2, progress=False, stage="t")
+    assert failed == {}
+    assert list(results) == ["s1", "s2", "s3", "s4"]
+    assert results == {"s1": 1, "s2": 2, "s3": 3, "s4": 4}
+    pids, _ = map_samples(worker_pid, {"a": 0, "b": 1}, workers=2, progress=False)
+    assert os.getpid() not in pids.values()
+
+
+def test_serial_workers_zero_same_results_in_process():
+    """workers=0 runs serially in this process (no dask), same ordered results and caught errors."""
+    items = {"b": ("ok", 0.0, "B"), "a": ("raise", "boom"), "c": ("ok", 0.0, "C")}
+    results, failed = map_samples(work, items, workers=0, progress=False, stage="t")
+    assert list(results) == ["b", "c"] and results == {"b": "B", "c": "C"}
+    assert failed == {"a": "[t] a: ValueError: boom"}
+    pids, _ = map_samples(worker_pid, {"x": 0}, workers=0, progress=False)
+    assert pids == {"x": os.getpid()}
+
+
+def test_raising_sample_recorded_others_succeed():
+    """A sample whose function raises is recorded as "[stage] sample: Type: message"; the other
+    samples still return their results; a message starting with "[" (SampleError) is verbatim."""
+    items = {"s1": ("ok", 0.0, 1), "s2": ("raise", "bad mesh"), "s3": ("sample_error",),
+             "s4": ("ok", 0.0, 4)}
+    results, failed = map_samples(work, items, workers=2, progress=False, stage="ingest")
+    assert results == {"s1": 1, "s4": 4}
+    assert list(failed) == ["s2", "s3"]
+    assert failed["s2"] == "[ingest] s2: ValueError: bad mesh"
+    assert failed["s3"] == "[skeleton] s3: no centerline found. check the mesh is closed"
+
+
+def test_dead_worker_recorded_others_succeed():
+    """A sample whose worker process dies (os._exit) is recorded as died, is not retried, and the
+    three others (including any queued behind it) still complete on the replaced worker."""
+    items = {"s1": ("ok", 0.3, 1), "s2": ("die",), "s3": ("ok", 0.3, 3), "s4": ("ok", 0.3, 4)}
+    results, failed = map_samples(work, items, workers=2, progress=False, stage="mesh")
+    assert results == {"s1": 1, "s3": 3, "s4": 4}
+    assert list(failed) == ["s2"]
+    assert "worker process" in failed["s2"] and "died" in failed["s2"]
+    assert failed["s2"].startswith("[mesh] s2: ")
+
+
+def test_max_failures():
+    """max_failures=0 with one failure raises TooManyFailures naming the sample and the flag to
+    allow more, after all samples ran (full record attached); max_failures=1 does not raise."""
+    items = {"s1": ("ok", 0.0, 1), "bad": ("raise", "boom"), "s3": ("ok", 0.0, 3)}
+    with pytest.raises(TooManyFailures) as info:
+        map_samples(work, items, workers=0, max_failures=0, progress=False, stage="t")
+    msg = str(info.value)
+    assert "bad" in msg and "boom" in msg and "--max-failures" in msg
+    assert info.value.results == {"s1": 1, "s3": 3}
+    assert info.value.failed == {"bad": "[t] bad: ValueError: boom"}
+    results, failed = map_samples(work, items, workers=0, max_failures=1, progress=False)
+    assert results == {"s1": 1, "s3": 3} and list(failed) == ["bad"]
+
+
+def test_max_failures_through_dask():
+    """The TooManyFailures check also applies on the distributed path."""
+    items = {"s1": ("ok", 0.0, 1), "bad": ("raise", "boom")}
+    with pytest.raises(TooManyFailures, match="bad"):
+        map_samples(work, items, workers=1, max_failures=0, progress=False)
+
+
+def test_existing_scheduler_is_used_and_left_running():
+    """With scheduler=address, the work runs on that cluster and only our client is closed: the
+    cluster still serves a second call."""
+    from distributed import LocalCluster
+
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0}), LocalCluster(
+            n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None,
+            silence_logs=logging.ERROR) as cluster:
+        items = {"a": ("ok", 0.0, "A"), "b": ("raise", "x")}
+        for _ in range(2):
+            results, failed = map_samples(work, items, scheduler=cluster.scheduler_address,
+                                          progress=False, stage="t")
+            assert results == {"a": "A"} and failed == {"b": "[t] b: ValueError: x"}
+        assert len(cluster.scheduler_info["workers"]) == 1
+
+
+def test_empty_and_invalid():
+    """No samples: nothing to do (no cluster); negative workers is a clear error."""
+    assert map_samples(work, {}, progress=False) == ({}, {})
+    with pytest.raises(ValueError, match="workers"):
+        map_samples(work, {"a": ("ok", 0, 1)}, workers=-1)

@@ -1,0 +1,237 @@
+"""The runner and the stage notebooks: papermill into a temporary registry, caching, staleness,
+crashes and concurrency."""
+
+from __future__ import annotations
+
+import ast
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import nbformat
+import papermill as pm
+import pytest
+import xarray as xr
+
+from ssm_lib.pipeline import PipelineError, parse_overrides, plan, resolve_parameters, run, status
+from ssm_lib.registry import Registry
+from ssm_lib.stages import RUN_SETTINGS, STAGE_NAMES, STAGES, Stage
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("name", list(STAGES))
+def test_stage_table_matches_its_notebook(name):
+    """Each notebook has exactly one `parameters` cell whose names, defaults and types are the
+    table's (plus the run settings), each with a help comment, and is committed without outputs."""
+    stage = STAGES[name]
+    nb = nbformat.read(stage.path, as_version=4)
+    tagged = [c for c in nb.cells if "parameters" in c.metadata.get("tags", [])]
+    assert len(tagged) == 1
+    assert all(not c.get("outputs") for c in nb.cells if c.cell_type == "code")
+    declared = pm.inspect_notebook(str(stage.path))
+    expected = {**stage.parameters, **RUN_SETTINGS}
+    assert set(declared) == set(expected)
+    for pname, info in declared.items():
+        assert ast.literal_eval(info["default"]) == expected[pname], pname
+        assert info["inferred_type_name"] == type(expected[pname]).__name__, pname
+        assert info["help"], f"{pname} has no help comment"
+    assert name in STAGE_NAMES
+
+
+def test_parameters_are_checked():
+    """Unknown stages or parameters and values of the wrong type are errors, not warnings."""
+    with pytest.raises(PipelineError, match="unknown parameter cohort.sed"):
+        resolve_parameters({"cohort": {"sed": 1}})
+    with pytest.raises(PipelineError, match="unknown stage 'pca' \\(not built yet\\)"):
+        resolve_parameters({"pca": {"n": 1}})
+    with pytest.raises(PipelineError, match="expected int"):
+        resolve_parameters({"cohort": {"seed": "three"}})
+    with pytest.raises(PipelineError, match="write stage.name=value"):
+        parse_overrides(["seed=3"])
+    p = resolve_parameters(parse_overrides(["cohort.seed=3", "cohort.keep_largest=true"]))
+    assert p["cohort"]["seed"] == 3 and p["cohort"]["keep_largest"] is True
+
+
+# ---- the real stage 00 notebook, on a small synthetic cohort
+
+
+@pytest.fixture(scope="module")
+def cohort_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("pipe")
+    reg = Registry(root / "registry")
+    params = resolve_parameters({"cohort": {"n_synthetic": 2}})
+    log: list[str] = []
+    result = run(params, registry=reg, workers=2, reports=root / "reports", log=log.append)
+    return reg, params, result, log, root
+
+
+def test_cohort_notebook_writes_its_entry(cohort_run):
+    """Stage 00 under papermill writes `cohort/<id>/` with data.nc (ragged meshes: points(point,
+    xyz) in mm, faces(face, corner), point_count/face_count(sample), label(point)), ends.nc (5
+    ends per aorta), truth.nc, the executed notebook, a meta.json listing every file's sha256;
+    refs/cohort/latest points at it and reports/00_cohort.html exists."""
+    reg, params, result, log, root = cohort_run
+    (stage, eid, state), = result
+    assert (stage, state) == ("cohort", "ran")
+    entry = reg.entry("cohort", "latest")
+    assert entry.id == eid
+    meta = entry.meta
+    assert meta["samples"] == ["synth_000", "synth_001"] and meta["failed"] == {}
+    assert set(meta["files"]) >= {"data.nc", "ends.nc", "truth.nc", "notebook.ipynb",
+                                  "cohort.png"}
+    assert meta["parameters"]["n_synthetic"] == 2 and meta["inputs"] == {}
+    data = entry.open_dataset("data")
+    assert data["points"].dims == ("point", "xyz") and data["points"].attrs["units"] == "mm"
+    assert data["faces"].dims == ("face", "corner")
+    assert data["point_count"].dims == ("sample",)
+    assert int(data["point_count"].sum()) == data.sizes["point"]
+    assert data["label"].dims == ("point",)
+    ends = entry.open_dataset("ends")
+    assert ends.sizes["end"] == 10
+    assert sorted(set(ends["end_role"].values)) == ["branch", "inlet", "outlet"]
+    truth = json.loads(str(entry.open_dataset("truth")["ground_truth"].values[0]))
+    assert {"params", "ostia", "ends"} <= set(truth)
+    assert (root / "reports" / "00_cohort.html").stat().st_size > 10_000
+    executed = nbformat.read(entry.path / "notebook.ipynb", as_version=4)
+    assert any("injected-parameters" in c.metadata.get("tags", []) for c in executed.cells)
+
+
+def test_second_run_runs_nothing_and_same_id(cohort_run):
+    """Nothing changed: the second run executes no notebook, says so, and plans the same id."""
+    reg, params, result, log, root = cohort_run
+    log2: list[str] = []
+    again = run(params, registry=reg, workers=2, reports=root / "reports", log=log2.append)
+    assert [state for _, _, state in again] == ["fresh"]
+    assert again[0][1] == result[0][1] == plan(params)[0].id
+    assert "nothing changed: no stage ran" in log2
+
+
+def test_status_names_the_changed_parameter(cohort_run):
+    reg, params, result, log, root = cohort_run
+    assert status(params, registry=reg) == [("cohort", "fresh", result[0][1])]
+    changed = resolve_parameters({"cohort": {"n_synthetic": 2, "seed": 5}})
+    (name, state, why), = status(changed, registry=reg)
+    assert state == "stale" and "parameter seed changed (0 -> 5)" in why
+
+
+# ---- the runner's mechanics, on two toy stages (cheap notebooks)
+
+
+def _toy_notebook(path: Path, body: str, params: str) -> None:
+    nb = nbformat.v4.new_notebook()
+    settings = "\n".join(f"{k}: {type(v).__name__} = {v!r}  # run setting"
+                         for k, v in RUN_SETTINGS.items())
+    nb.cells = [nbformat.v4.new_code_cell(params + "\n" + settings,
+                                          metadata={"tags": ["parameters"]}),
+                nbformat.v4.new_code_cell(
+                    "import numpy as np, xarray as xr\nfrom ssm_lib.notebook import StageContext\n"
+                    + body)]
+    nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3",
+                                 "language": "python"}
+    nbformat.write(nb, path)
+
+
+@pytest.fixture
+def toy_stages(tmp_path):
+    a, b = tmp_path / "a.ipynb", tmp_path / "b.ipynb"
+    _toy_notebook(a, "ctx = StageContext('cohort', registry_dir, output_dir, input_ids)\n"
+                     "ds = xr.Dataset({'v': ('sample', np.full(2, float(scale)))}, "
+                     "coords={'sample': ['s0', 's1']})\n"
+                     "ctx.write({'data': ds}, ['s0', 's1'], {})",
+                  "scale: int = 1  # a toy parameter")
+    _toy_notebook(b, "ctx = StageContext('parent', registry_dir, output_dir, input_ids)\n"
+                     "ds = ctx.load('cohort') + offset\n"
+                     "ctx.write({'data': ds}, ['s0', 's1'], {})",
+                  "offset: float = 0.0  # a toy parameter")
+    return {"cohort": Stage("cohort", str(a), (), {"scale": 1}, "toy"),
+            "parent": Stage("parent", str(b), ("cohort",), {"offset": 0.0}, "toy")}
+
+
+def test_changing_a_parameter_reruns_exactly_the_stages_after_it(tmp_path, toy_stages):
+    """Change parent's parameter: only parent runs; change cohort's: both run; the downstream
+    entry reads the upstream entry of the same run (by id), and status says why it was stale."""
+    reg = Registry(tmp_path / "reg")
+
+    def go(over):
+        return run(resolve_parameters(over, toy_stages), registry=reg, workers=0, reports=None,
+                   stages=toy_stages, log=lambda *_: None)
+
+    first = go({})
+    assert [s for *_, s in first] == ["ran", "ran"]
+    assert [s for *_, s in go({"parent": {"offset": 1.5}})] == ["fresh", "ran"]
+    p_stale = status(resolve_parameters({"cohort": {"scale": 3}}, toy_stages), registry=reg,
+                     stages=toy_stages)
+    assert p_stale[0][1] == "stale" and "parameter scale changed (1 -> 3)" in p_stale[0][2]
+    assert p_stale[1][1] == "stale" and "input cohort changed" in p_stale[1][2]
+    third = go({"cohort": {"scale": 3}, "parent": {"offset": 1.5}})
+    assert [s for *_, s in third] == ["ran", "ran"]
+    out = reg.entry("parent", third[1][1]).open_dataset("data")
+    assert out["v"].values.tolist() == [4.5, 4.5]
+    assert reg.entry("parent", third[1][1]).inputs == {"cohort": third[0][1]}
+    assert [s for *_, s in go({"cohort": {"scale": 3}, "parent": {"offset": 1.5}})] == \
+        ["fresh", "fresh"]
+
+
+def _ssm(*args, registry: Path, **kw):
+    env = dict(os.environ, PYTHONWARNINGS="ignore")
+    return subprocess.Popen([sys.executable, "-m", "ssm_lib.cli", "run", "--synthetic", "2",
+                             "--workers", "0", "--registry", str(registry), "--reports",
+                             str(registry.parent / "reports"), *args], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True, **kw)
+
+
+def test_sigkill_mid_run_leaves_no_entry_and_next_run_completes(tmp_path):
+    """A run killed hard while its notebook executes leaves no cohort entry (only a stale temp
+    folder, which the next writer cleans); the next run completes and registers the entry."""
+    registry = tmp_path / "registry"
+    proc = _ssm(registry=registry)
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        tmp = registry / ".tmp"
+        if tmp.is_dir() and any(p.is_dir() for p in tmp.iterdir()):
+            break
+        time.sleep(0.2)
+    time.sleep(3.0)  # well inside the notebook: two aortas take ~10 s
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert not (registry / "cohort").exists() or not any((registry / "cohort").iterdir())
+    out, _ = _ssm(registry=registry).communicate(timeout=300)
+    assert "cohort: running" in out and "2 samples: 2 in the cohort" in out
+    assert len(list((registry / "cohort").iterdir())) == 1
+    assert not [p for p in (registry / ".tmp").iterdir() if p.is_dir()]
+
+
+def test_two_runs_at_once_both_end_correctly(tmp_path):
+    """Two runs started together on one registry both succeed; one entry results (the later
+    commit keeps the existing identical entry) and latest points at it."""
+    registry = tmp_path / "registry"
+    procs = [_ssm(registry=registry) for _ in range(2)]
+    outs = [p.communicate(timeout=300)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    entries = list((registry / "cohort").iterdir())
+    assert len(entries) == 1
+    assert (registry / "refs" / "cohort" / "latest").read_text().strip() == entries[0].name
+
+
+def test_a_bad_mesh_is_recorded_and_left_out(tmp_path):
+    """A cohort folder with one good mesh and one broken file: the entry holds the good sample,
+    meta.json records the broken one with its error, and the run goes on."""
+    from ssm_lib import synthetic
+
+    folder = tmp_path / "meshes"
+    folder.mkdir()
+    synthetic.make_aorta(synthetic.AortaParams(), "good").to_polydata().save(folder / "good.vtp")
+    (folder / "broken.stl").write_text("solid x\nendsolid x\n")
+    reg = Registry(tmp_path / "registry")
+    run(resolve_parameters({"cohort": {"source": str(folder)}}), registry=reg, workers=0,
+        reports=None, log=lambda *_: None)
+    meta = reg.entry("cohort", "latest").meta
+    assert meta["samples"] == ["good"]
+    assert set(meta["failed"]) == {"broken"} and "[cohort] broken:" in meta["failed"]["broken"]
+    assert meta["parameters"]["source_files"] == 2 and len(meta["parameters"]["source_sha256"]) == 64
