@@ -17,13 +17,14 @@ STAGE_NAMES = ("cohort", "parent", "parameterize", "branches", "scale", "gsdf", 
                "align", "pca", "reconstruct", "generate", "figures", "explorer")
 
 #: parameters every notebook takes from the runner; they are not part of an entry's identity.
+#: (Help comments in a parameters cell must not contain "=": papermill cannot parse them.)
 RUN_SETTINGS = {
-    "registry_dir": "",    # the registry folder ("" = $SSM_REGISTRY or ./registry)
-    "output_dir": "",      # the entry's temporary folder, set by `ssm run` ("" = scratch)
-    "input_ids": "{}",     # JSON {input stage: entry id}, set by `ssm run` ("{}" = latest)
-    "workers": 2,          # local dask workers for per-sample work (0 = in this process)
-    "scheduler": "",       # address of an existing dask scheduler ("" = a local cluster)
-    "max_failures": -1,    # stop when more samples fail (-1 = no limit)
+    "registry_dir": "",    # the registry folder (empty: $SSM_REGISTRY or ./registry)
+    "output_dir": "",      # the temporary folder of the entry, set by `ssm run` (empty: scratch)
+    "input_ids": "{}",     # JSON {input stage: entry id}, set by `ssm run` ({}: latest)
+    "workers": 2,          # local dask workers for per-sample work (0: in this process)
+    "scheduler": "",       # address of an existing dask scheduler (empty: a local cluster)
+    "max_failures": -1,    # stop when more samples fail (-1: no limit)
 }
 
 
