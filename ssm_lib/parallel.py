@@ -30,7 +30,7 @@ from collections import Counter, deque
 from collections.abc import Callable
 from contextlib import ExitStack
 
-from tqdm.auto import tqdm
+from tqdm import tqdm  # plain text bars: they stream to the console through papermill
 
 __all__ = ["TooManyFailures", "map_samples"]
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -132,6 +133,37 @@ def plan(params: dict[str, dict], until: str | None = None,
     return out
 
 
+def canonical_notebook(path: Path, replace: dict[str, str] | None = None) -> None:
+    """Make an executed notebook reproducible byte for byte: drop papermill's and Jupyter's
+    timings and the progress bars (stderr streams, whose rates vary), give the injected cell a
+    fixed id, and write run-specific paths through ``replace`` ({text: placeholder}); keep code,
+    results and papermill's record of the parameters and of any exception."""
+    import nbformat
+
+    def sub(text: str) -> str:
+        for old, new in (replace or {}).items():
+            text = text.replace(old, new)
+        return text
+
+    nb = nbformat.read(path, as_version=4)
+    pm_meta = nb.metadata.get("papermill", {})
+    for key in ("start_time", "end_time", "duration", "input_path", "output_path"):
+        pm_meta.pop(key, None)
+    pm_meta["parameters"] = {k: sub(v) if isinstance(v, str) else v
+                             for k, v in pm_meta.get("parameters", {}).items()}
+    for cell in nb.cells:
+        cell.metadata.pop("execution", None)
+        for key in ("start_time", "end_time", "duration"):
+            cell.metadata.get("papermill", {}).pop(key, None)
+        if "injected-parameters" in cell.metadata.get("tags", []):
+            cell.id = "injected-parameters"
+            cell.source = sub(cell.source)
+        if cell.cell_type == "code":
+            cell.outputs = [o for o in cell.outputs
+                            if not (o.get("output_type") == "stream" and o.get("name") == "stderr")]
+    nbformat.write(nb, path)
+
+
 def _export_html(notebook: Path, target: Path) -> None:
     from nbconvert import HTMLExporter
 
@@ -143,7 +175,7 @@ def _export_html(notebook: Path, target: Path) -> None:
 def run(params: dict[str, dict], *, registry: Registry, until: str | None = None,
         workers: int = 2, scheduler: str = "", max_failures: int = -1,
         reports: Path | None = Path("reports"), stages: dict[str, Stage] = STAGES,
-        log=print) -> list[tuple[str, str, str]]:
+        log=print, progress: bool = True) -> list[tuple[str, str, str]]:
     """Run the pipeline; returns (stage, id, "ran" | "fresh") per stage. A stage whose entry
     exists is not run; ``<stage>/latest`` points at this run's entry afterwards."""
     import papermill as pm
@@ -171,9 +203,11 @@ def run(params: dict[str, dict], *, registry: Registry, until: str | None = None
                         "input_ids": json.dumps(p.inputs), "workers": int(workers),
                         "scheduler": scheduler or "", "max_failures": int(max_failures)}
             try:
+                # The notebook's stderr (its per-sample tqdm bars) streams to ours as it runs.
                 pm.execute_notebook(str(p.stage.path), str(executed),
                                     parameters={**p.run_parameters, **settings},
-                                    progress_bar=False, cwd=str(w.path))
+                                    progress_bar=False, cwd=str(w.path),
+                                    stderr_file=sys.stderr if progress else None)
             except pm.PapermillExecutionError as exc:
                 if reports is not None:
                     failed_copy = reports / f"{p.stage.path.stem}.failed.ipynb"
@@ -184,6 +218,8 @@ def run(params: dict[str, dict], *, registry: Registry, until: str | None = None
                     where = ""
                 raise PipelineError(f"stage {name} failed: {exc.ename}: {exc.evalue}{where}"
                                     ) from None
+            canonical_notebook(executed, {str(w.path): f"$REGISTRY/{name}/{p.id}",
+                                          str(registry.root): "$REGISTRY"})
             status_path = w.path / STATUS_FILE
             if not status_path.is_file():
                 raise PipelineError(f"stage {name}: its notebook wrote no output (no "

@@ -235,3 +235,19 @@ def test_a_bad_mesh_is_recorded_and_left_out(tmp_path):
     assert meta["samples"] == ["good"]
     assert set(meta["failed"]) == {"broken"} and "[cohort] broken:" in meta["failed"]["broken"]
     assert meta["parameters"]["source_files"] == 2 and len(meta["parameters"]["source_sha256"]) == 64
+
+
+def test_same_run_twice_gives_byte_identical_meta_apart_from_times(tmp_path, cohort_run):
+    """The same parameters and code in a fresh registry give the same entry id, the same file
+    hashes (data.nc, ends.nc, the canonicalized executed notebook, the picture) and a meta.json
+    identical byte for byte except its start_time and end_time lines."""
+    reg, params, result, log, root = cohort_run
+    other = Registry(tmp_path / "registry")
+    (_, eid, _), = run(params, registry=other, workers=2, reports=None, log=lambda *_: None)
+    assert eid == result[0][1]
+
+    def lines(r):
+        text = (r.root / "cohort" / eid / "meta.json").read_text().splitlines()
+        return [t for t in text if '"start_time"' not in t and '"end_time"' not in t]
+
+    assert lines(other) == lines(reg)
