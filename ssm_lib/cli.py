@@ -17,16 +17,16 @@ def _add_ingest_options(p: argparse.ArgumentParser) -> None:
                    help="crop whole aortas: 'auto' (above the first abdominal branch), 'none', "
                         "or a length in mm along the centerline from the root")
     p.add_argument("--workers", type=int, default=None,
-                   help="parallel worker processes (default: one per core)")
+                   help="parallel worker processes (default: one per core, at most one per mesh; 0 = in this process)")
     p.add_argument("--out", type=Path, default=None,
                    help="write each opened mesh as <out>/<sample>.vtp with its ends in "
                         "<sample>.ends.json")
 
 
 def _ingest_kwargs(args) -> dict:
-    cut = args.distal_cut
-    cut = None if cut == "none" else (cut if cut == "auto" else float(cut))
-    return {"units": args.units, "keep_largest": args.keep_largest, "distal_cut": cut}
+    from ssm_lib.ingest import ingest_options
+
+    return ingest_options(args.units or "", args.keep_largest, args.distal_cut)
 
 
 def _report(done, failed, out: Path | None) -> int:
@@ -144,17 +144,10 @@ def cmd_registry(args) -> int:
 
 def cmd_ingest(args) -> int:
     """Ingest mesh files or folders (no registry) and print what was found in each."""
-    from ssm_lib.ingest import _run
+    from ssm_lib.ingest import ingest_paths
 
-    jobs = []
-    for path in args.paths:
-        if path.is_dir():
-            from ssm_lib.mesh_io import list_meshes
-
-            jobs += [("file", p, _ingest_kwargs(args)) for p in list_meshes(path)]
-        else:
-            jobs.append(("file", path, _ingest_kwargs(args)))
-    done, failed = _run(jobs, args.workers, progress=len(jobs) > 1)
+    done, failed = ingest_paths(args.paths, workers=args.workers, progress=True,
+                                **_ingest_kwargs(args))
     return _report(done, failed, args.out)
 
 

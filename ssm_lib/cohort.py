@@ -45,11 +45,6 @@ def source_fingerprint(source: str) -> dict:
     return {"source_sha256": h.hexdigest(), "source_files": len(files)}
 
 
-def _ingest_kwargs(units: str, keep_largest: bool, distal_cut: str) -> dict:
-    cut = None if distal_cut == "none" else ("auto" if distal_cut == "auto" else float(distal_cut))
-    return {"units": units or None, "keep_largest": keep_largest, "distal_cut": cut}
-
-
 def ingest_synthetic_sample(job):
     """One synthetic sample: (AortaParams, sample id, ingest kwargs) -> (IngestedSample, truth)."""
     from ssm_lib import synthetic
@@ -79,7 +74,9 @@ def build_cohort(source: str = "synthetic", n_synthetic: int = 24, seed: int = 0
     from ssm_lib.mesh_io import sample_id
     from ssm_lib.parallel import map_samples
 
-    kw = _ingest_kwargs(units, keep_largest, distal_cut)
+    from ssm_lib.ingest import ingest_options
+
+    kw = ingest_options(units, keep_largest, distal_cut)
     if source == "synthetic":
         params = synthetic.cohort_params(n_synthetic, seed=seed, ends=ends)
         items = {sid: (p, sid, kw) for p, sid in zip(params, synthetic.sample_ids(n_synthetic))}

@@ -297,7 +297,6 @@ def open_ends(surface, sample: str, *, spacing: float = 1.0, distal_cut="auto",
     main = sk.coords[main_ids]
     main_r = sk.radius[main_ids]
     s_main = _arc(main)
-    pos = {int(v): i for i, v in enumerate(main_ids)}
     height = main @ up
     apex = int(np.argmax(height))
     below = np.nonzero(height[apex:] < height[0])[0]

@@ -2,17 +2,14 @@
 
 from __future__ import annotations
 
-import multiprocessing as mp
-import os
 import warnings
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 
 from ssm_lib.ends import OpenedAorta, open_ends
-from ssm_lib.errors import SampleError
 from ssm_lib.mesh import validate_surface
 from ssm_lib.mesh_io import list_meshes, read_mesh, read_sidecar, sample_id
 
@@ -70,61 +67,38 @@ def ingest_file(path, **kwargs) -> IngestedSample:
                           overrides=read_sidecar(path), **kwargs)
 
 
-def _ingest_one(job):
-    kind, item, kwargs = job
-    try:
-        if kind == "file":
-            return ingest_file(item, **kwargs), None
-        from ssm_lib import synthetic
-
-        params, sid = item
-        aorta = synthetic.make_aorta(params, sid)
-        return ingest_surface(aorta.to_polydata(), sid, source="synthetic", **kwargs), None
-    except SampleError as exc:
-        return None, (exc.sample, str(exc))
-    except Exception as exc:  # a bug or a library failure: still one sample's failure, named
-        sid = sample_id(item) if kind == "file" else item[1]
-        return None, (sid, f"[{STAGE}] {sid}: unexpected {type(exc).__name__}: {exc}")
-
-
-def _run(jobs, workers: int | None, progress: bool):
-    from tqdm import tqdm
-
-    workers = workers or min(len(jobs), os.cpu_count() or 1)
-    done, failed = {}, {}
-    if workers <= 1:
-        results = map(_ingest_one, jobs)
+def ingest_options(units: str = "", keep_largest: bool = False, distal_cut="auto") -> dict:
+    """Keyword arguments of :func:`ingest_surface` from the stage's and the CLI's text options:
+    ``units`` "" (refuse m/cm) or mm/cm/m; ``distal_cut`` "auto", "none" or a length in mm."""
+    if distal_cut in (None, "none"):
+        cut = None
+    elif distal_cut == "auto":
+        cut = "auto"
     else:
-        # spawn, not fork: the parent may hold VTK/OpenMP threads, and a forked child can deadlock.
-        pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
-        results = pool.map(_ingest_one, jobs)
-    for res, err in tqdm(results, total=len(jobs), disable=not progress, desc="ingest",
-                         unit="sample"):
-        if err:
-            failed[err[0]] = err[1]
-        else:
-            done[res.sample] = res
-    if workers > 1:
-        pool.shutdown()
-    return done, failed
+        try:
+            cut = float(distal_cut)
+        except ValueError:
+            raise ValueError(f"distal_cut={distal_cut!r}: use 'auto', 'none' or a length in mm"
+                             ) from None
+    return {"units": units or None, "keep_largest": bool(keep_largest), "distal_cut": cut}
 
 
-def ingest_folder(folder, *, workers: int | None = None, progress: bool = False,
-                  **kwargs) -> tuple[dict[str, IngestedSample], dict[str, str]]:
-    """Ingest every mesh in a folder: ({sample: result}, {sample: error}) - one bad mesh fails
-    alone."""
-    jobs = [("file", p, kwargs) for p in list_meshes(folder)]
-    return _run(jobs, workers, progress)
+def ingest_paths(paths, *, workers: int | None = None, progress: bool = False, **kwargs
+                 ) -> tuple[dict[str, IngestedSample], dict[str, str]]:
+    """Ingest mesh files (and every mesh of the folders among ``paths``), one bad mesh failing
+    alone: ({sample: result}, {sample: error}). ``workers`` as :func:`ssm_lib.parallel.map_samples`."""
+    from ssm_lib.parallel import map_samples
+
+    files = []
+    for path in map(Path, paths):
+        files += list_meshes(path) if path.is_dir() else [path]
+    return map_samples(partial(ingest_file, **kwargs), {sample_id(f): f for f in files},
+                       workers=workers, progress=progress, desc="ingest", stage=STAGE)
 
 
-def ingest_synthetic(n: int = 24, seed: int = 0, ends: str = "open", *,
-                     workers: int | None = None, progress: bool = False, **kwargs):
-    """Generate the synthetic cohort (:func:`ssm_lib.synthetic.cohort_params`) and ingest it."""
-    from ssm_lib import synthetic
-
-    params = synthetic.cohort_params(n, seed=seed, ends=ends)
-    ids = synthetic.sample_ids(n)
-    return _run([("synthetic", (p, s), kwargs) for p, s in zip(params, ids)], workers, progress)
+def ingest_folder(folder, **kwargs) -> tuple[dict[str, IngestedSample], dict[str, str]]:
+    """Every mesh in a folder (see :func:`ingest_paths`)."""
+    return ingest_paths([folder], **kwargs)
 
 
 def summary_table(done: dict[str, IngestedSample], failed: dict[str, str]) -> str:

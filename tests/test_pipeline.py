@@ -15,7 +15,6 @@ from pathlib import Path
 import nbformat
 import papermill as pm
 import pytest
-import xarray as xr
 
 from ssm_lib.pipeline import PipelineError, parse_overrides, plan, resolve_parameters, run, status
 from ssm_lib.registry import Registry
