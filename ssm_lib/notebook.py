@@ -46,7 +46,10 @@ class StageContext:
     def write(self, datasets: dict, samples: list[str], failed: dict[str, str]) -> Path:
         """Write ``{name: Dataset}`` as ``<name>.nc`` (netCDF4) and the sample record."""
         for name, ds in datasets.items():
-            ds.to_netcdf(self.out / f"{name}.nc", engine="netcdf4")
+            # zlib on numeric variables: a 24-aorta cohort goes from 47 MB to about half.
+            enc = {v: {"zlib": True, "complevel": 4} for v in ds.variables
+                   if ds[v].dtype.kind in "biuf"}
+            ds.to_netcdf(self.out / f"{name}.nc", engine="netcdf4", encoding=enc)
         (self.out / STATUS_FILE).write_text(json.dumps(
             {"samples": list(samples), "failed": dict(failed)}, sort_keys=True, indent=1))
         if not self.output_dir:
