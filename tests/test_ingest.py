@@ -132,3 +132,31 @@ def test_real_meshes_are_ingested(real_data, tmp_path):
     assert [e.opened for e in prepped.aorta.ends] == ["loop"] * 6
     assert prepped.aorta.branches == ["BCA", "LCCA", "LSA"]
     assert sum(e.branch == "BCA" for e in prepped.aorta.ends) == 2  # RSA and RCCA
+
+
+def test_sidecar_overrides_what_the_heuristics_decide(tmp_path):
+    """A sidecar `<stem>.json` beside the mesh names ends by point: the inlet and outlet given
+    the other way round are taken as given, and a branch named at its end gets that name; the
+    same override as YAML works the same."""
+    from ssm_lib.ingest import ingest_file
+
+    truth = S.make_aorta(S.AortaParams(), "sc")
+    ends = {e.name: e.center.tolist() for e in truth.ends}
+    for suffix, dump in ((".json", json.dumps), (".yaml", None)):
+        folder = tmp_path / suffix[1:]
+        folder.mkdir()
+        truth.mesh.save(folder / "sc.vtp")
+        side = {"inlet": ends["outlet"], "outlet": ends["inlet"],
+                "branches": {"TRUNK": ends["BCA"]}}
+        if dump:
+            (folder / "sc.json").write_text(dump(side))
+        else:
+            import yaml
+
+            (folder / "sc.yaml").write_text(yaml.safe_dump(side))
+        res = ingest_file(folder / "sc.vtp")
+        by_name = {e.name: e for e in res.aorta.ends}
+        assert np.linalg.norm(by_name["inlet"].center - np.array(ends["outlet"])) < 1.0
+        assert np.linalg.norm(by_name["outlet"].center - np.array(ends["inlet"])) < 1.0
+        assert "TRUNK" in res.aorta.branches
+        assert np.linalg.norm(by_name["TRUNK"].center - np.array(ends["BCA"])) < 1.0
