@@ -13,6 +13,7 @@ centerline from the root.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -116,16 +117,27 @@ def _cut_end(mesh, origin, normal, tip, keep_point):
     return out, float(np.linalg.norm(p[region] - origin, axis=1).max())
 
 
-def _section(mesh, origin, normal) -> tuple[float, np.ndarray]:
-    """The surface's cross-section loop around ``origin`` in the plane (``origin``, ``normal``):
-    its equivalent radius sqrt(area / pi) (mm) and its centroid; (0, origin) if there is none."""
+class Section(NamedTuple):
+    """A cross-section loop of a surface: equivalent radius sqrt(area / pi) (mm), centroid, and
+    the largest distance of the loop from its centroid (mm): ``reach / radius`` is 1 for a
+    circle and grows where the section runs into a branch."""
+
+    radius: float
+    centroid: np.ndarray
+    reach: float
+
+
+def cross_section(mesh, origin, normal) -> Section:
+    """The surface's cross-section loop around ``origin`` in the plane (``origin``, ``normal``);
+    radius 0 if there is none (the plane misses the surface or the loop is open)."""
+    none = Section(0.0, np.asarray(origin, float), 0.0)
     sl = mesh.slice(normal=normal, origin=origin)
     if sl.n_points < 3:
-        return 0.0, origin
+        return none
     sl = sl.connectivity("closest", closest_point=origin)
     lines = np.asarray(sl.lines).reshape(-1, 3)[:, 1:] if sl.n_lines else np.zeros((0, 2), int)
     if len(lines) < 3:
-        return 0.0, origin
+        return none
     # Shoelace over the section's segments in the plane: works for any segment order.
     u = np.cross(normal, [1.0, 0, 0] if abs(normal[0]) < 0.9 else [0, 1.0, 0])
     u /= np.linalg.norm(u)
@@ -137,10 +149,12 @@ def _section(mesh, origin, normal) -> tuple[float, np.ndarray]:
     cross = x[a] * y[b] - x[b] * y[a]
     area = 0.5 * np.sum(cross)
     if abs(area) < 1e-9:
-        return 0.0, origin
+        return none
     cx = np.sum((x[a] + x[b]) * cross) / (6 * area)
     cy = np.sum((y[a] + y[b]) * cross) / (6 * area)
-    return float(np.sqrt(abs(area) / np.pi)), origin + cx * u + cy * v
+    centroid = origin + cx * u + cy * v
+    return Section(float(np.sqrt(abs(area) / np.pi)), centroid,
+                   float(np.linalg.norm(pts - centroid, axis=1).max()))
 
 
 def _cap_plane(mesh, path: np.ndarray, tip: np.ndarray, radius: float, limit: float):
@@ -167,7 +181,8 @@ def _cap_plane(mesh, path: np.ndarray, tip: np.ndarray, radius: float, limit: fl
     for _ in range(2):
         if far - near < 3.0:
             break
-        (r1, c1), (r2, c2) = (_section(mesh, c + (t_tip - d) * n, n) for d in (near, far))
+        (r1, c1, _), (r2, c2, _) = (cross_section(mesh, c + (t_tip - d) * n, n)
+                                    for d in (near, far))
         if r1 <= 0 or r2 <= 0 or np.linalg.norm(c1 - c2) < 1.0:
             break
         n_new = (c1 - c2) / np.linalg.norm(c1 - c2)
@@ -176,7 +191,7 @@ def _cap_plane(mesh, path: np.ndarray, tip: np.ndarray, radius: float, limit: fl
         n, c = n_new, c2
         t_tip = float(n @ (tip - c))
     depths = np.arange(1.0, max(2.0, min(limit, radius + 4.0)) + 0.5, 1.0)
-    rho = np.array([_section(mesh, c + (t_tip - d) * n, n)[0] for d in depths])
+    rho = np.array([cross_section(mesh, c + (t_tip - d) * n, n).radius for d in depths])
     if rho.max() <= 0:
         raise ValueError("no cross-section found near it")
     # The cap's rounding ends where the section stops growing fast: within 3 % of the next 3 mm.
