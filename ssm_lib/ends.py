@@ -45,6 +45,7 @@ class VesselEnd:
     branch: str | None = None
     junction_mm: float = 0.0
     opened: str = "loop"
+    path: np.ndarray | None = field(default=None, repr=False)  # medial path, tip to root (mm)
 
     def to_dict(self) -> dict:
         return {"name": self.name, "role": self.role, "branch": self.branch,
@@ -474,8 +475,9 @@ def open_ends(surface, sample: str, *, spacing: float = 1.0, distal_cut="auto",
         lp = final[k]
         opened = "crop" if role == "outlet" and cut_s is not None else (
             "loop" if i in loop_of else "cut")
+        path = sk.coords[tree.path(tips[i])] if role in ("branch", "other") else None
         ends.append(VesselEnd(name, role, lp.center, lp.normal, lp.radius, branch,
-                              float(junction), opened))
+                              float(junction), opened, path))
 
     take(i_root, "inlet", "inlet")
     if cut_s is not None:

@@ -1,0 +1,193 @@
+"""Parent-vessel extraction: cut each arch branch off at its ostium, keep the holes, fill them.
+
+The ostium of a branch is where the surface is as near the branch's tube as the parent's: with
+``f(p) = |p - c(s*)| - r(s*)`` the distance from a point to a tube (centerline ``c`` with
+inscribed radii ``r``, ``s*`` the nearest centerline point), the branch is the part of the surface
+where ``f_branch < f_parent``, and the ostium is the curve ``f_parent = f_branch``: the bisector of
+the two tubes across the blended junction (the same definition as the synthetic ground truth).
+The branch tube is its refined centerline from its end to where it leaves the parent's maximal
+inscribed spheres. Cutting along that curve is exact (linear interpolation on the mesh edges), so
+the hole boundaries are the ostium loops. Each hole is then filled with a patch of concentric
+rings, projected onto the parent tube and smoothed with its boundary fixed, so it continues the
+parent wall.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ssm_lib.centerline import Centerline, parent_centerline, refine_centerline
+from ssm_lib.errors import SampleError
+from ssm_lib.mesh import boundary_loops, faces_array, keep_component_containing
+
+STAGE = "parent"
+
+
+@dataclass
+class OstiumLoop:
+    """One hole of the parent: the branch it belongs to (``"BCA+LCCA"`` when two share it) and
+    its ordered point ids (in both the parent with holes and the filled parent, whose first
+    points are the same)."""
+
+    branch: str
+    point_ids: np.ndarray
+
+
+@dataclass
+class Parent:
+    """The parent vessel of one aorta: ``with_holes`` (branches cut off at their ostia),
+    ``filled`` (the holes patched; its first ``with_holes.n_points`` points are the same),
+    ``loops`` (the ostium loops) and the parent ``centerline``."""
+
+    with_holes: object
+    filled: object
+    loops: list[OstiumLoop]
+    centerline: Centerline
+    branch_centerlines: dict[str, list[Centerline]] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+
+
+class _Tube:
+    """Distance to a tube given by a centerline with radii (resampled every 0.5 mm)."""
+
+    def __init__(self, cl: Centerline):
+        s = cl.abscissa
+        q = np.append(np.arange(0.0, s[-1], 0.5), s[-1])
+        self.points = np.column_stack([np.interp(q, s, cl.points[:, k]) for k in range(3)])
+        self.radius = np.interp(q, s, cl.radius)
+        self.tree = cKDTree(self.points)
+
+    def distance(self, p: np.ndarray) -> np.ndarray:
+        d, i = self.tree.query(p)
+        return d - self.radius[i]
+
+    def project(self, p: np.ndarray) -> np.ndarray:
+        """Points moved radially onto the tube's wall."""
+        _, i = self.tree.query(p)
+        c = self.points[i]
+        v = p - c
+        return c + v / np.linalg.norm(v, axis=1)[:, None] * self.radius[i][:, None]
+
+
+def _branch_centerline(mesh, end, parent: _Tube) -> Centerline:
+    """The branch's refined centerline from its end to where it leaves the parent's inscribed
+    spheres (the ostium's first approximation). Its radii are capped at 1.2 times the branch's
+    own (the median over the outer half): near the parent the inscribed sphere grows into the
+    junction's blend and would make the tube swallow the parent wall, and two close ostia
+    into one hole."""
+    path = np.asarray(end.path, float)
+    outside = parent.distance(path) > 0.0  # outside the parent's tube: in the branch
+    k = int(np.argmin(outside)) if not outside.all() else len(path)
+    cl = refine_centerline(mesh, path[: max(k, 3)], start=(end.center, end.normal, end.radius))
+    own = float(np.median(cl.radius[: max(1, len(cl.radius) // 2)]))
+    return Centerline(cl.points, np.minimum(cl.radius, 1.2 * own), cl.abscissa)
+
+
+def _fill_hole(points: np.ndarray, loop: np.ndarray, tube: _Tube, n_rings: int | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """A patch over one hole: (new points (k, 3), triangles (t, 3) indexing [points; new])."""
+    ring0 = points[loop]
+    c = ring0.mean(axis=0)
+    radius = np.linalg.norm(ring0 - c, axis=1).mean()
+    edge = np.linalg.norm(np.diff(np.vstack([ring0, ring0[:1]]), axis=0), axis=1).mean()
+    n_rings = n_rings or max(2, int(np.ceil(radius / max(edge, 1e-6))))
+    m = len(loop)
+    base = len(points)
+    new = [c + (1.0 - k / n_rings) * (ring0 - c) for k in range(1, n_rings)]
+    rings = [np.asarray(loop)] + [base + (k - 1) * m + np.arange(m) for k in range(1, n_rings)]
+    centre_id = base + (n_rings - 1) * m
+    tris = []
+    for a, b in zip(rings[:-1], rings[1:], strict=True):
+        for j in range(m):
+            j2 = (j + 1) % m
+            tris += [[a[j], a[j2], b[j2]], [a[j], b[j2], b[j]]]
+    last = rings[-1]
+    for j in range(m):
+        tris.append([last[j], last[(j + 1) % m], centre_id])
+    new_pts = np.vstack(new + [c[None]])
+    # Onto the parent wall, then smooth with the hole's boundary fixed, a few times.
+    allp = np.vstack([points[loop], new_pts])
+    local = {int(v): i for i, v in enumerate(loop)}
+    local.update({base + i: m + i for i in range(len(new_pts))})
+    tl = np.array([[local[int(v)] for v in t] for t in tris])
+    nbr = [set() for _ in range(len(allp))]
+    for t in tl:
+        for x in range(3):
+            nbr[t[x]].update((t[(x + 1) % 3], t[(x + 2) % 3]))
+    inner = np.arange(m, len(allp))
+    for _ in range(10):
+        allp[inner] = tube.project(allp[inner])
+        allp[inner] = np.array([allp[list(nbr[i])].mean(axis=0) for i in inner])
+    allp[inner] = tube.project(allp[inner])
+    return allp[m:], np.asarray(tris)
+
+
+def extract_parent(aorta, sample: str = "") -> Parent:
+    """Cut the arch branches of an opened aorta (:class:`ssm_lib.ends.OpenedAorta`) off at their
+    ostia and fill the holes. Raises :class:`SampleError` when a branch cannot be cut cleanly."""
+    import pyvista as pv
+
+    mesh = aorta.mesh
+    pcl = parent_centerline(aorta)
+    ptube = _Tube(pcl)
+    groups: dict[str, list] = {}
+    for e in aorta.ends:
+        if e.role == "branch":
+            groups.setdefault(e.branch, []).append(e)
+    if not groups:
+        raise SampleError(sample, STAGE, "no arch branches to cut off",
+                          "check the cohort stage found the head vessels")
+    pts = np.asarray(mesh.points, float)
+    f_parent = ptube.distance(pts)
+    f_branch = np.full(len(pts), np.inf)
+    owner = np.full(len(pts), -1)
+    bcls: dict[str, list[Centerline]] = {}
+    names = list(groups)
+    for gi, name in enumerate(names):
+        for e in groups[name]:
+            cl = _branch_centerline(mesh, e, ptube)
+            bcls.setdefault(name, []).append(cl)
+            fb = _Tube(cl).distance(pts)
+            better = fb < f_branch
+            f_branch[better], owner[better] = fb[better], gi
+    m = mesh.copy()
+    m.point_data["_h"] = f_parent - f_branch  # > 0 on the branches
+    cut = m.clip_scalar(scalars="_h", value=0.0, invert=True)
+    cut = cut.extract_surface(algorithm="dataset_surface").triangulate().clean(tolerance=0.0)
+    inlet = next(e for e in aorta.ends if e.role == "inlet")
+    cut = keep_component_containing(cut, inlet.center)
+    cut.point_data.clear()
+    loops = boundary_loops(cut)
+    open_ends = [e for e in aorta.ends if e.role in ("inlet", "outlet", "other")]
+    holes = [lp for lp in loops
+             if min(np.linalg.norm(lp.center - e.center) for e in open_ends) > 1.0]
+    if not holes or len(holes) > len(names):
+        raise SampleError(sample, STAGE, f"cutting the {len(names)} arch branches left "
+                          f"{len(holes)} holes", "check the branch ends found by the cohort stage")
+    # Each branch goes to the hole whose loop lies on its tube. Two branches in one hole share
+    # an ostium (a bovine arch, or ostia so close that no parent wall is left between them).
+    tubes = {name: [_Tube(cl) for cl in bcls[name]] for name in names}
+    cpts_all = np.asarray(cut.points, float)
+    members: list[list[str]] = [[] for _ in holes]
+    for name in names:
+        on_loop = [np.median(np.min([np.abs(t.distance(cpts_all[lp.point_ids]))
+                                     for t in tubes[name]], axis=0)) for lp in holes]
+        members[int(np.argmin(on_loop))].append(name)
+    if not all(members):
+        raise SampleError(sample, STAGE, "a hole matches no arch branch",
+                          "check the branch ends found by the cohort stage")
+    named = [OstiumLoop("+".join(m), lp.point_ids) for m, lp in zip(members, holes, strict=True)]
+    notes = [f"the {' and '.join(m)} ostia touch: one hole" for m in members if len(m) > 1]
+    fpts = np.asarray(cut.points, float)
+    faces = [faces_array(cut)]
+    for lp in named:  # each patch's new points are numbered after all the points so far
+        new, tris = _fill_hole(fpts, lp.point_ids, ptube)
+        fpts = np.vstack([fpts, new])
+        faces.append(tris)
+    f = np.vstack(faces)
+    filled = pv.PolyData(fpts, np.column_stack([np.full(len(f), 3), f]).ravel())
+    order = sorted(named, key=lambda lp: names.index(lp.branch.split("+")[0]))
+    return Parent(cut, filled, order, pcl, bcls, notes)

@@ -1,0 +1,81 @@
+"""Parent extraction on the synthetic cohort (against its ground truth) and on a real mesh."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from ssm_lib import synthetic as S
+from ssm_lib.centerline import resample
+from ssm_lib.ingest import ingest_file, ingest_surface
+from ssm_lib.mesh import boundary_loops, component_sizes, edge_face_counts, faces_array
+from ssm_lib.parent import extract_parent
+
+CASES = {"normal_open": S.AortaParams(), "bovine_closed": S.AortaParams(variant="bovine",
+                                                                         ends="closed"),
+         "four_branch_open": S.AortaParams(variant="four_branch")}
+EXPECTED = {"normal_open": ["BCA", "LCCA", "LSA"], "bovine_closed": ["BCA", "LSA"],
+            "four_branch_open": ["BCA", "LCCA", "ARCH3", "LSA"]}
+
+
+@pytest.fixture(scope="module", params=list(CASES))
+def extracted(request):
+    truth = S.make_aorta(CASES[request.param], request.param)
+    return request.param, truth, extract_parent(ingest_surface(truth.mesh, "x").aorta, "x")
+
+
+def _true_wall_distance(truth, points):
+    """| |p - c| - r | to the true parent tube (centerline c with radius r, by arc length)."""
+    c, r = truth.centerlines["parent"]
+    s = np.r_[0, np.cumsum(np.linalg.norm(np.diff(c, axis=0), axis=1))]
+    dense = resample(c, 0.2)
+    sd = np.r_[0, np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))]
+    d, j = cKDTree(dense).query(points)
+    return np.abs(d - np.interp(sd[j], s, r))
+
+
+def test_one_hole_per_ostium_named_in_order(extracted):
+    """Each true ostium becomes one hole, named by its arch branch in order along the arch; the
+    parent with holes has 2 + n_ostia boundary loops, the filled parent is one manifold component
+    with only the inlet and outlet open."""
+    case, truth, par = extracted
+    assert [lp.branch for lp in par.loops] == EXPECTED[case]
+    assert len(boundary_loops(par.with_holes)) == 2 + len(truth.ostia)
+    assert len(boundary_loops(par.filled)) == 2
+    assert edge_face_counts(faces_array(par.filled))[1].max() == 2
+    assert len(component_sizes(par.filled)) == 1
+
+
+def test_ostium_loops_lie_on_the_true_ostia(extracted):
+    """Each ostium loop is within 1.5 mm (mean distance of its points) of the true ostium curve
+    (the issue's target; measured 0.1-0.4 mm: both use the tube bisector, ours with refined
+    centerlines and radii)."""
+    case, truth, par = extracted
+    for lp in par.loops:
+        pts = par.with_holes.points[lp.point_ids]
+        gt = min(truth.ostia, key=lambda o: np.linalg.norm(o.points.mean(0) - pts.mean(0)))
+        d, _ = cKDTree(resample(np.vstack([gt.points, gt.points[:1]]), 0.1)).query(pts)
+        assert d.mean() < 1.5, (lp.branch, d.mean())
+
+
+def test_filled_patch_continues_the_true_parent_wall(extracted):
+    """Every point added to fill the holes lies within 1 mm of the true parent tube (measured:
+    at most 0.65 mm), i.e. the patch continues the parent wall rather than capping it flat."""
+    case, truth, par = extracted
+    new = par.filled.points[par.with_holes.n_points:]
+    assert len(new) > 0
+    assert _true_wall_distance(truth, new).max() < 1.0
+
+
+@pytest.mark.real
+def test_real_prepared_mesh_gets_a_parent(real_data):
+    """On the author's prepared open mesh of saitta 0001 the branches come off: the holes are the
+    BCA (trunk of the right subclavian and carotid) and LCCA ostia, which touch and make one
+    hole, and the LSA; the filled parent is one manifold component with two open ends."""
+    res = ingest_file(real_data / "saitta_vmp" / "saitta_0001_prepped_open_ras.vtp")
+    par = extract_parent(res.aorta, res.sample)
+    assert [lp.branch for lp in par.loops] == ["BCA+LCCA", "LSA"]
+    assert len(boundary_loops(par.filled)) == 2
+    assert edge_face_counts(faces_array(par.filled))[1].max() == 2
+    assert len(component_sizes(par.filled)) == 1
