@@ -77,6 +77,19 @@ class OpenedAorta:
         return seen
 
 
+def arch_branch_names(n: int) -> list[str]:
+    """Names of ``n`` arch branches in order from the root: BCA, LCCA, LSA; with two, BCA and
+    LSA (the commonest variant, a bovine arch, has BCA and LCCA share an ostium); a fourth and
+    further ones between LCCA and LSA are ARCH3, ARCH4, ..."""
+    if n <= 0:
+        return []
+    if n == 1:
+        return ["BCA"]
+    if n == 2:
+        return ["BCA", "LSA"]
+    return ["BCA", "LCCA"] + [f"ARCH{k + 3}" for k in range(n - 3)] + ["LSA"]
+
+
 def _arc(points: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
 
@@ -391,16 +404,12 @@ def open_ends(surface, sample: str, *, spacing: float = 1.0, distal_cut="auto",
             groups.append([i])
         else:
             g.append(i)
-    if len(groups) == 1:
-        names = ["BCA"]
-    elif len(groups) == 2:
-        names = ["BCA", "LSA"]
+    names = arch_branch_names(len(groups))
+    if len(groups) == 2:
         notes.append("two arch branches: BCA and LCCA taken to share an ostium (bovine arch)")
-    else:
-        names = ["BCA", "LCCA"] + [f"ARCH{k + 3}" for k in range(len(groups) - 3)] + ["LSA"]
-        if len(groups) > 3:
-            notes.append(f"{len(groups)} arch branches: the extra ones are named "
-                         f"{', '.join(names[2:-1])}")
+    elif len(groups) > 3:
+        notes.append(f"{len(groups)} arch branches: the extra ones are named "
+                     f"{', '.join(names[2:-1])}")
     if not groups:
         if require_branches:
             raise SampleError(sample, STAGE, f"no arch branches found ({len(tips)} vessel ends in "

@@ -20,6 +20,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ssm_lib.centerline import Centerline, parent_centerline, refine_centerline
+from ssm_lib.ends import arch_branch_names
 from ssm_lib.errors import SampleError
 from ssm_lib.mesh import boundary_loops, faces_array, keep_component_containing
 
@@ -128,8 +129,6 @@ def _fill_hole(points: np.ndarray, loop: np.ndarray, tube: _Tube, n_rings: int |
 def extract_parent(aorta, sample: str = "") -> Parent:
     """Cut the arch branches of an opened aorta (:class:`ssm_lib.ends.OpenedAorta`) off at their
     ostia and fill the holes. Raises :class:`SampleError` when a branch cannot be cut cleanly."""
-    import pyvista as pv
-
     mesh = aorta.mesh
     pcl = parent_centerline(aorta)
     ptube = _Tube(pcl)
@@ -164,9 +163,24 @@ def extract_parent(aorta, sample: str = "") -> Parent:
     open_ends = [e for e in aorta.ends if e.role in ("inlet", "outlet", "other")]
     holes = [lp for lp in loops
              if min(np.linalg.norm(lp.center - e.center) for e in open_ends) > 1.0]
-    if not holes or len(holes) > len(names):
-        raise SampleError(sample, STAGE, f"cutting the {len(names)} arch branches left "
-                          f"{len(holes)} holes", "check the branch ends found by the cohort stage")
+    if not holes:
+        raise SampleError(sample, STAGE, f"cutting the {len(names)} arch branches left no hole",
+                          "check the branch ends found by the cohort stage")
+    notes = []
+    if len(holes) > len(names):
+        # The cohort stage took separate branches for one (e.g. two stubs read as a trunk): the
+        # holes say how many ostia there are; name them in order along the parent centerline.
+        _, at = cKDTree(pcl.points).query(np.array([lp.center for lp in holes]))
+        holes = [holes[k] for k in np.argsort(pcl.abscissa[at], kind="stable")]
+        renamed = arch_branch_names(len(holes))
+        notes.append(f"{len(holes)} ostia for the {len(names)} arch branches of the cohort "
+                     f"stage ({', '.join(names)}): named {', '.join(renamed)} along the arch")
+        d = [[np.median(np.min([np.abs(t.distance(np.asarray(cut.points)[lp.point_ids]))
+                                for t in [_Tube(cl) for cl in bcls[n]]], axis=0)) for n in names]
+             for lp in holes]
+        bcls = {new: bcls[names[int(np.argmin(row))]] for new, row in zip(renamed, d, strict=True)}
+        order = [OstiumLoop(n, lp.point_ids) for n, lp in zip(renamed, holes, strict=True)]
+        return Parent(cut, _filled(cut, order, ptube), order, pcl, bcls, notes)
     # Each branch goes to the hole whose loop lies on its tube. Two branches in one hole share
     # an ostium (a bovine arch, or ostia so close that no parent wall is left between them).
     tubes = {name: [_Tube(cl) for cl in bcls[name]] for name in names}
@@ -180,14 +194,20 @@ def extract_parent(aorta, sample: str = "") -> Parent:
         raise SampleError(sample, STAGE, "a hole matches no arch branch",
                           "check the branch ends found by the cohort stage")
     named = [OstiumLoop("+".join(m), lp.point_ids) for m, lp in zip(members, holes, strict=True)]
-    notes = [f"the {' and '.join(m)} ostia touch: one hole" for m in members if len(m) > 1]
+    notes += [f"the {' and '.join(m)} ostia touch: one hole" for m in members if len(m) > 1]
+    order = sorted(named, key=lambda lp: names.index(lp.branch.split("+")[0]))
+    return Parent(cut, _filled(cut, order, ptube), order, pcl, bcls, notes)
+
+
+def _filled(cut, loops: list[OstiumLoop], tube: _Tube):
+    """The parent with every hole patched (its first points are those of ``cut``)."""
+    import pyvista as pv
+
     fpts = np.asarray(cut.points, float)
     faces = [faces_array(cut)]
-    for lp in named:  # each patch's new points are numbered after all the points so far
-        new, tris = _fill_hole(fpts, lp.point_ids, ptube)
+    for lp in loops:  # each patch's new points are numbered after all the points so far
+        new, tris = _fill_hole(fpts, lp.point_ids, tube)
         fpts = np.vstack([fpts, new])
         faces.append(tris)
     f = np.vstack(faces)
-    filled = pv.PolyData(fpts, np.column_stack([np.full(len(f), 3), f]).ravel())
-    order = sorted(named, key=lambda lp: names.index(lp.branch.split("+")[0]))
-    return Parent(cut, filled, order, pcl, bcls, notes)
+    return pv.PolyData(fpts, np.column_stack([np.full(len(f), 3), f]).ravel())
