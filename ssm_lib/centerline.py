@@ -27,13 +27,14 @@ class Centerline:
     abscissa: np.ndarray
 
 
-def _arc(points: np.ndarray) -> np.ndarray:
+def arc_length(points: np.ndarray) -> np.ndarray:
+    """Cumulative arc length (mm) along a polyline of shape (n, 3), starting at 0."""
     return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
 
 
 def resample(points: np.ndarray, step: float) -> np.ndarray:
     """A polyline resampled at equal arc-length steps (the last point kept)."""
-    s = _arc(points)
+    s = arc_length(points)
     q = np.append(np.arange(0.0, s[-1], step), s[-1])
     return np.column_stack([np.interp(q, s, points[:, k]) for k in range(3)])
 
@@ -118,7 +119,7 @@ def refine_centerline(mesh, path: np.ndarray, *, start=None, end=None, step: flo
     if end is not None:
         pts[-1] = end[0]
     out = resample(pts, step)
-    return Centerline(out, inscribed_radius(mesh, out), _arc(out))
+    return Centerline(out, inscribed_radius(mesh, out), arc_length(out))
 
 
 def parent_centerline(aorta) -> Centerline:

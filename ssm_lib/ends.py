@@ -18,6 +18,7 @@ from typing import NamedTuple
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ssm_lib.centerline import arc_length
 from ssm_lib.errors import SampleError
 from ssm_lib.mesh import boundary_loops, keep_component_containing
 from ssm_lib.skeleton import VoxelSkeleton, build_skeleton, find_ends
@@ -63,7 +64,6 @@ class OpenedAorta:
     ends: list[VesselEnd]
     superior: np.ndarray
     main_path: np.ndarray
-    main_radius: np.ndarray
     cropped_at_mm: float | None = None
     notes: list[str] = field(default_factory=list)
 
@@ -88,10 +88,6 @@ def arch_branch_names(n: int) -> list[str]:
     if n == 2:
         return ["BCA", "LSA"]
     return ["BCA", "LCCA"] + [f"ARCH{k + 3}" for k in range(n - 3)] + ["LSA"]
-
-
-def _arc(points: np.ndarray) -> np.ndarray:
-    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
 
 
 def _cut_end(mesh, origin, normal, tip, keep_point):
@@ -180,7 +176,7 @@ def _cap_plane(mesh, path: np.ndarray, tip: np.ndarray, radius: float, limit: fl
     it are moved in from the tip 1 mm at a time until the cross-section stops growing, and the
     cut is 1 mm further in.
     """
-    arc = _arc(path)
+    arc = arc_length(path)
     a0, a1 = radius + 2.0, 2.0 * radius + 6.0
     if arc[-1] < a1:
         a0, a1 = 0.3 * arc[-1], arc[-1]
@@ -242,7 +238,7 @@ class _Tree:
 
 def _end_radius(sk: VoxelSkeleton, path: np.ndarray, branch_length: float) -> float:
     """Vessel radius near an end: upper quartile of the wall distance along its first stretch."""
-    arc = _arc(sk.coords[path])
+    arc = arc_length(sk.coords[path])
     span = min(30.0, 0.6 * branch_length) if np.isfinite(branch_length) else 30.0
     seg = sk.radius[path[arc <= max(span, 3 * sk.spacing)]]
     return float(np.percentile(seg, 75))
@@ -325,7 +321,7 @@ def open_ends(surface, sample: str, *, spacing: float = 1.0, distal_cut="auto",
     main_ids = tree.path(tips[i_dist])[::-1]  # root -> distal
     main = sk.coords[main_ids]
     main_r = sk.radius[main_ids]
-    s_main = _arc(main)
+    s_main = arc_length(main)
     height = main @ up
     apex = int(np.argmax(height))
     below = np.nonzero(height[apex:] < height[0])[0]
@@ -349,7 +345,7 @@ def open_ends(surface, sample: str, *, spacing: float = 1.0, distal_cut="auto",
         info[i] = s_j
         # Where the path runs 8 mm before it enters the main lumen: inside a shared trunk if any.
         e = inside[0] if len(inside) else len(p) - 1
-        arc_p = _arc(p)
+        arc_p = arc_length(p)
         k_out = int(np.searchsorted(arc_p, max(arc_p[e] - 8.0, 0.0)))
         trunk_probe[i] = (p[k_out], float(sk.radius[tree.path(t)][k_out]))
     # Arch branches join the upper half of the arch and run upwards from there; the rest (e.g.
@@ -503,5 +499,5 @@ def open_ends(surface, sample: str, *, spacing: float = 1.0, distal_cut="auto",
         notes.append(f"{len(final) - len(ends)} openings of the mesh match no vessel end")
     if cut_s is not None:
         keep_s = s_main <= cut_s
-        main, main_r = main[keep_s], main_r[keep_s]
-    return OpenedAorta(mesh, ends, up, main, main_r, cut_s, notes)
+        main = main[keep_s]
+    return OpenedAorta(mesh, ends, up, main, cut_s, notes)

@@ -142,16 +142,15 @@ def extract_parent(aorta, sample: str = "") -> Parent:
     pts = np.asarray(mesh.points, float)
     f_parent = ptube.distance(pts)
     f_branch = np.full(len(pts), np.inf)
-    owner = np.full(len(pts), -1)
     bcls: dict[str, list[Centerline]] = {}
     names = list(groups)
-    for gi, name in enumerate(names):
+    tubes: dict[str, list[_Tube]] = {}
+    for name in names:
         for e in groups[name]:
             cl = _branch_centerline(mesh, e, ptube)
             bcls.setdefault(name, []).append(cl)
-            fb = _Tube(cl).distance(pts)
-            better = fb < f_branch
-            f_branch[better], owner[better] = fb[better], gi
+            tubes.setdefault(name, []).append(_Tube(cl))
+            f_branch = np.minimum(f_branch, tubes[name][-1].distance(pts))
     m = mesh.copy()
     m.point_data["_h"] = f_parent - f_branch  # > 0 on the branches
     cut = m.clip_scalar(scalars="_h", value=0.0, invert=True)
@@ -176,14 +175,13 @@ def extract_parent(aorta, sample: str = "") -> Parent:
         notes.append(f"{len(holes)} ostia for the {len(names)} arch branches of the cohort "
                      f"stage ({', '.join(names)}): named {', '.join(renamed)} along the arch")
         d = [[np.median(np.min([np.abs(t.distance(np.asarray(cut.points)[lp.point_ids]))
-                                for t in [_Tube(cl) for cl in bcls[n]]], axis=0)) for n in names]
+                                for t in tubes[n]], axis=0)) for n in names]
              for lp in holes]
         bcls = {new: bcls[names[int(np.argmin(row))]] for new, row in zip(renamed, d, strict=True)}
         order = [OstiumLoop(n, lp.point_ids) for n, lp in zip(renamed, holes, strict=True)]
         return Parent(cut, _filled(cut, order, ptube), order, pcl, bcls, notes)
     # Each branch goes to the hole whose loop lies on its tube. Two branches in one hole share
     # an ostium (a bovine arch, or ostia so close that no parent wall is left between them).
-    tubes = {name: [_Tube(cl) for cl in bcls[name]] for name in names}
     cpts_all = np.asarray(cut.points, float)
     members: list[list[str]] = [[] for _ in holes]
     for name in names:
