@@ -129,3 +129,29 @@ def parent_centerline(aorta) -> Centerline:
     anchor = {k: (e.center, e.normal, e.radius) for k, e in ends.items()}
     return refine_centerline(aorta.mesh, aorta.main_path, start=anchor.get("inlet"),
                              end=anchor.get("outlet"))
+
+
+def centerlines_to_dataset(centerlines: dict):
+    """``{sample: Centerline}`` as CF ragged arrays: ``cl_points(cl_point, xyz)`` mm,
+    ``cl_radius(cl_point)`` mm, ``cl_abscissa(cl_point)`` mm, ``cl_count(sample)``."""
+    import xarray as xr
+
+    cls = list(centerlines.values())
+    return xr.Dataset(
+        {"cl_points": (("cl_point", "xyz"), np.vstack([c.points for c in cls] + [np.zeros((0, 3))]),
+                       {"units": "mm", "long_name": "centerline points, root to outlet"}),
+         "cl_radius": ("cl_point", np.concatenate([c.radius for c in cls] + [np.zeros(0)]),
+                       {"units": "mm", "long_name": "radius of the maximal inscribed sphere"}),
+         "cl_abscissa": ("cl_point", np.concatenate([c.abscissa for c in cls] + [np.zeros(0)]),
+                         {"units": "mm", "long_name": "arc length from the root"}),
+         "cl_count": ("sample", np.array([len(c.points) for c in cls], dtype=np.int64),
+                      {"sample_dimension": "cl_point"})},
+        coords={"sample": np.array(list(centerlines), dtype=object), "xyz": ["x", "y", "z"]})
+
+
+def dataset_to_centerlines(ds) -> dict:
+    """Inverse of :func:`centerlines_to_dataset`."""
+    off = np.concatenate([[0], np.cumsum(ds["cl_count"].values)])
+    p, r, s = ds["cl_points"].values, ds["cl_radius"].values, ds["cl_abscissa"].values
+    return {str(sid): Centerline(p[off[i]:off[i + 1]], r[off[i]:off[i + 1]], s[off[i]:off[i + 1]])
+            for i, sid in enumerate(ds["sample"].values)}

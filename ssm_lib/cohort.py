@@ -71,10 +71,9 @@ def build_cohort(source: str = "synthetic", n_synthetic: int = 24, seed: int = 0
                  progress: bool = True):
     """Ingest the cohort: ({sample: (IngestedSample, truth json or None)}, {sample: error})."""
     from ssm_lib import synthetic
+    from ssm_lib.ingest import ingest_options
     from ssm_lib.mesh_io import sample_id
     from ssm_lib.parallel import map_samples
-
-    from ssm_lib.ingest import ingest_options
 
     kw = ingest_options(units, keep_largest, distal_cut)
     if source == "synthetic":
@@ -131,6 +130,24 @@ def cohort_datasets(done: dict, parameters: dict) -> dict[str, xr.Dataset]:
         },
         coords={"xyz": ["x", "y", "z"]},
     )
+    # The medial paths (tip to root) let the next stage rebuild each opened aorta without
+    # a new skeleton: one ragged path per end, and the main path per sample.
+    paths = [np.asarray(e.path if e.path is not None else np.zeros((0, 3)), float)
+             for _, e in rows]
+    mains = [np.asarray(done[sid][0].aorta.main_path, float) for sid in samples]
+    ends["end_path_count"] = ("end", np.array([len(p) for p in paths], dtype=np.int64),
+                              {"sample_dimension": "end_path_point",
+                               "long_name": "points of each end's medial path"})
+    ends["end_path"] = (("end_path_point", "xyz"), np.vstack(paths + [np.zeros((0, 3))]),
+                        {"units": "mm", "long_name": "medial path of each end, tip to root"})
+    ends["main_sample"] = ("main", np.array(samples, dtype=object))
+    ends["main_path_count"] = ("main", np.array([len(p) for p in mains], dtype=np.int64),
+                               {"sample_dimension": "main_path_point"})
+    ends["main_path"] = (("main_path_point", "xyz"), np.vstack(mains + [np.zeros((0, 3))]),
+                         {"units": "mm", "long_name": "medial path from the root to the outlet"})
+    ends["superior"] = (("main", "xyz"),
+                        np.array([done[sid][0].aorta.superior for sid in samples]).reshape(-1, 3),
+                        {"units": "1", "long_name": "superior direction of each sample"})
     ends.attrs["title"] = "vessel ends of each sample (stage 00)"
     out = {"data": data, "ends": ends}
     truths = {sid: done[sid][1] for sid in samples if done[sid][1] is not None}
@@ -165,3 +182,38 @@ def summarize(data: xr.Dataset, ends: xr.Dataset, failed: dict[str, str] | None 
                  f"{len(failed or {})} refused; vertices {min(v) if v else 0}-{max(v) if v else 0}"
                  f"; ends {len(es)}; arch branches {branches_total}")
     return "\n".join(lines)
+
+
+def _ragged(values: np.ndarray, counts: np.ndarray) -> list[np.ndarray]:
+    off = np.concatenate([[0], np.cumsum(counts)])
+    return [values[off[i]:off[i + 1]] for i in range(len(counts))]
+
+
+def opened_aortas(data: xr.Dataset, ends: xr.Dataset, samples=None) -> dict:
+    """The cohort entry's opened aortas again: ``{sample: OpenedAorta}`` with their named ends
+    and medial paths, as the ingest left them (see :func:`cohort_datasets`)."""
+    from ssm_lib.dataset import dataset_to_meshes
+    from ssm_lib.ends import OpenedAorta, VesselEnd
+
+    meshes = dataset_to_meshes(data, samples)
+    if "main_path" not in ends:
+        raise ValueError("the cohort entry has no medial paths (it was written by an older "
+                         "version): run the cohort stage again")
+    end_paths = _ragged(ends["end_path"].values, ends["end_path_count"].values)
+    mains = dict(zip(np.asarray(ends["main_sample"].values, dtype=str),
+                     _ragged(ends["main_path"].values, ends["main_path_count"].values)))
+    sup = dict(zip(np.asarray(ends["main_sample"].values, dtype=str), ends["superior"].values))
+    es = np.asarray(ends["end_sample"].values, dtype=str)
+    out = {}
+    for sid, mesh in meshes.items():
+        rows = np.flatnonzero(es == sid)
+        vessel_ends = [
+            VesselEnd(str(ends["end_name"].values[i]), str(ends["end_role"].values[i]),
+                      ends["end_center"].values[i], ends["end_normal"].values[i],
+                      float(ends["end_radius"].values[i]),
+                      str(ends["end_branch"].values[i]) or None,
+                      float(ends["end_junction"].values[i]), str(ends["end_opened"].values[i]),
+                      end_paths[i] if len(end_paths[i]) else None)
+            for i in rows]
+        out[sid] = OpenedAorta(mesh, vessel_ends, sup[sid], mains[sid])
+    return out

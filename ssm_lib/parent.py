@@ -14,6 +14,7 @@ parent wall.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -49,6 +50,7 @@ class Parent:
     centerline: Centerline
     branch_centerlines: dict[str, list[Centerline]] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
+    patch: np.ndarray | None = None  # int8 per filled vertex, 1 inside a hole (None: by index)
 
 
 class _Tube:
@@ -101,7 +103,7 @@ def _fill_hole(points: np.ndarray, loop: np.ndarray, tube: _Tube, n_rings: int |
     rings = [np.asarray(loop)] + [base + (k - 1) * m + np.arange(m) for k in range(1, n_rings)]
     centre_id = base + (n_rings - 1) * m
     tris = []
-    for a, b in zip(rings[:-1], rings[1:], strict=True):
+    for a, b in itertools.pairwise(rings):
         for j in range(m):
             j2 = (j + 1) % m
             tris += [[a[j], a[j2], b[j2]], [a[j], b[j2], b[j]]]
@@ -203,9 +205,141 @@ def _filled(cut, loops: list[OstiumLoop], tube: _Tube):
 
     fpts = np.asarray(cut.points, float)
     faces = [faces_array(cut)]
+    directed = {(int(a), int(b)) for f in faces[0] for a, b in ((f[0], f[1]), (f[1], f[2]),
+                                                                 (f[2], f[0]))}
     for lp in loops:  # each patch's new points are numbered after all the points so far
         new, tris = _fill_hole(fpts, lp.point_ids, tube)
+        # The patch must run each loop edge against the wall's direction (one orientation).
+        if (int(lp.point_ids[0]), int(lp.point_ids[1])) in directed:
+            tris = tris[:, ::-1]
         fpts = np.vstack([fpts, new])
         faces.append(tris)
     f = np.vstack(faces)
     return pv.PolyData(fpts, np.column_stack([np.full(len(f), 3), f]).ravel())
+
+
+# ------------------------------------------------------------------------- stage 01
+PARAMETERS = {  # the stage's parameters with defaults (the notebook's parameters cell agrees)
+    "user_parents": "",  # a folder of <sample>_parent.vtp and <sample>_parent_with_holes.vtp
+}
+
+#: a user's parent vertex farther than this from their parent-with-holes is inside a hole (mm)
+PATCH_TOLERANCE_MM = 0.05
+
+
+def user_parent(sample: str, filled, with_holes, centerline: Centerline,
+                branches: list[str]) -> Parent:
+    """A parent given by the user (the thesis's manual route): check it and record it.
+
+    ``filled`` must be a cylinder (two open ends), ``with_holes`` the same wall with one hole
+    per ostium; the holes are named in order along the centerline (``branches`` are the cohort
+    stage's names, used when the counts agree)."""
+    from ssm_lib.mesh import validate_surface
+
+    filled = validate_surface(filled, sample, min_points=100)
+    with_holes = validate_surface(with_holes, sample, min_points=100)
+    ends = [lp for lp in boundary_loops(filled)]
+    if len(ends) != 2:
+        raise SampleError(sample, STAGE, f"the user's parent has {len(ends)} open boundaries, "
+                          "not 2", "give a parent with its ostia filled and both ends open")
+    loops = boundary_loops(with_holes)
+    holes = [lp for lp in loops if min(np.linalg.norm(lp.center - e.center) for e in ends) > 1.0]
+    if not holes:
+        raise SampleError(sample, STAGE, "the user's parent with holes has no hole",
+                          "give the parent with the branch ostia cut out")
+    _, at = cKDTree(centerline.points).query(np.array([lp.center for lp in holes]))
+    holes = [holes[k] for k in np.argsort(centerline.abscissa[at], kind="stable")]
+    names = list(branches) if len(branches) == len(holes) else arch_branch_names(len(holes))
+    d, _ = cKDTree(np.asarray(with_holes.points)).query(np.asarray(filled.points))
+    far = np.asarray(filled.points)[d > 5.0]
+    if len(far) > 0.2 * filled.n_points:
+        raise SampleError(sample, STAGE, "the user's parent and parent with holes do not overlap",
+                          "give the two meshes of the same vessel, in the same frame")
+    return Parent(with_holes, filled, [OstiumLoop(n, lp.point_ids)
+                                       for n, lp in zip(names, holes, strict=True)],
+                  centerline, {}, [f"user-given parent with {len(holes)} holes"],
+                  patch=(d > PATCH_TOLERANCE_MM).astype(np.int8))
+
+
+def patch_field(parent: Parent) -> np.ndarray:
+    """int8 per vertex of the filled parent: 1 where it patches a hole, 0 on the wall."""
+    if parent.patch is not None:
+        return parent.patch
+    patch = np.zeros(parent.filled.n_points, np.int8)
+    patch[parent.with_holes.n_points:] = 1
+    return patch
+
+
+def parent_job(job):
+    """One sample of stage 01: (sample, OpenedAorta, user folder) -> (Parent, outlet centre)."""
+    import warnings
+
+    from ssm_lib.errors import SampleError as _E
+
+    sid, aorta, user_dir = job
+    outlet = next((e for e in aorta.ends if e.role == "outlet"), None)
+    if outlet is None:
+        raise _E(sid, STAGE, "no descending outlet", "check the cohort stage's ends")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        if user_dir:
+            from pathlib import Path
+
+            from ssm_lib.mesh_io import read_mesh
+
+            folder = Path(user_dir)
+            f, h = folder / f"{sid}_parent.vtp", folder / f"{sid}_parent_with_holes.vtp"
+            if not (f.exists() and h.exists()):
+                raise _E(sid, STAGE, f"no user parent meshes {f.name} and {h.name} in {folder}",
+                         "give both meshes, or leave user_parents empty for automatic cutting")
+            cl = parent_centerline(aorta)
+            return user_parent(sid, read_mesh(f), read_mesh(h), cl, aorta.branches), \
+                outlet.center
+        return extract_parent(aorta, sid), outlet.center
+
+
+def parent_datasets(done: dict, parameters: dict) -> dict:
+    """The stage's datasets from ``{sample: (Parent, outlet centre)}``:
+
+    - ``data``: the filled parents (ragged meshes) with the point field ``patch``;
+    - ``holes``: the parents with holes;
+    - ``loops``: each hole's ordered boundary loop (vertex ids into ``holes``, points in mm);
+    - ``centerlines``: each parent centerline with radii, and the outlet centre.
+    """
+    import xarray as xr
+
+    from ssm_lib.centerline import centerlines_to_dataset
+    from ssm_lib.dataset import OstiumLoop as LoopRow
+    from ssm_lib.dataset import (
+        meshes_to_dataset,
+        ostium_loops_to_dataset,
+        set_provenance,
+    )
+
+    filled, holes, rows = {}, {}, []
+    for sid, (par, _) in done.items():
+        f = par.filled.copy()
+        f.clear_data()
+        f.point_data["patch"] = patch_field(par)
+        filled[sid] = f
+        h = par.with_holes.copy()
+        h.clear_data()
+        holes[sid] = h
+        pts = np.asarray(h.points)
+        rows += [LoopRow(sid, lp.branch, np.asarray(lp.point_ids), pts[lp.point_ids])
+                 for lp in par.loops]
+    data = meshes_to_dataset(filled)
+    data.attrs["title"] = "parent vessels, ostium holes filled (stage 01)"
+    set_provenance(data, "parameters", parameters)
+    set_provenance(data, "notes", {sid: par.notes for sid, (par, _) in done.items()})
+    hds = meshes_to_dataset(holes)
+    hds.attrs["title"] = "parent vessels with the ostium holes (stage 01)"
+    loops = ostium_loops_to_dataset(rows)
+    loops.attrs["title"] = "ostium loops: ordered boundary of each hole (stage 01)"
+    cls = centerlines_to_dataset({sid: par.centerline for sid, (par, _) in done.items()})
+    cls["outlet_center"] = (("sample", "xyz"),
+                            np.array([o for _, o in done.values()], float).reshape(-1, 3),
+                            {"units": "mm", "long_name": "centre of the descending outlet"})
+    return {"data": data, "holes": hds, "loops": loops,
+            "centerlines": xr.Dataset(cls.data_vars, coords=cls.coords,
+                                      attrs={"title": "parent centerlines (stage 01)"})}

@@ -7,7 +7,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ssm_lib import cohort
+from ssm_lib import branches, cohort, parameterize, parent, scale
 
 NOTEBOOKS = Path(__file__).resolve().parent.parent / "notebooks"
 
@@ -53,6 +53,15 @@ STAGES: dict[str, Stage] = {
         Stage("cohort", "00_cohort.ipynb", (), dict(cohort.PARAMETERS),
               "data: opened meshes (ragged); ends: vessel ends; truth: synthetic ground truth",
               fingerprint=lambda p: cohort.source_fingerprint(p["source"])),
+        Stage("parent", "01_parent.ipynb", ("cohort",), dict(parent.PARAMETERS),
+              "data: filled parents; holes: parents with holes; loops: ostium loops; "
+              "centerlines: parent centerlines"),
+        Stage("parameterize", "02_parameterize.ipynb", ("parent",), dict(parameterize.PARAMETERS),
+              "data: filled parents with xi, eta and the folded-triangle counts"),
+        Stage("branches", "03_branches.ipynb", ("parent", "parameterize"),
+              dict(branches.PARAMETERS), "loops: ostium loops on the filled parent with xi, eta"),
+        Stage("scale", "04_scale.ipynb", ("parent", "parameterize", "branches"),
+              dict(scale.PARAMETERS), "data: scaled parents; loops; centerlines (scaled)"),
     ]
 }
 assert all(n in STAGE_NAMES for n in STAGES), "stage names must come from STAGE_NAMES"

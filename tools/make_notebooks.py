@@ -1,0 +1,212 @@
+"""Write the stage notebooks 01 to 04 (run once after editing; notebooks are committed without
+outputs). Kept so a notebook's cells can be reviewed and regenerated as code."""
+
+from pathlib import Path
+
+import nbformat as nbf
+
+NB = Path(__file__).resolve().parent.parent / "notebooks"
+md = nbf.v4.new_markdown_cell
+code = nbf.v4.new_code_cell
+
+RUN = """# Run settings, set by `ssm run` (not part of the entry id)
+registry_dir: str = ""  # the registry folder (empty: $SSM_REGISTRY or ./registry)
+output_dir: str = ""  # the temporary folder of the entry (empty: a scratch folder, nothing is registered)
+input_ids: str = "{}"  # JSON {input stage: entry id} (empty: the latest entry of each input)
+workers: int = 2  # local dask workers for the per-sample work (0: in this process)
+scheduler: str = ""  # address of an existing dask scheduler (empty: start a local cluster)
+max_failures: int = -1  # stop when more samples than this fail (-1: no limit)"""
+
+HEAD = """import warnings
+
+warnings.filterwarnings("ignore", category=DeprecationWarning)
+
+import numpy as np
+import pandas as pd
+from IPython.display import Image, display
+
+from ssm_lib.notebook import StageContext
+from ssm_lib.parallel import map_samples
+
+run = dict(workers=workers, scheduler=scheduler or None,
+           max_failures=None if max_failures < 0 else max_failures)"""
+
+
+def params(own: str) -> nbf.NotebookNode:
+    text = "# Parameters (papermill injects a cell after this one)\n" + (own + "\n" if own else "") + RUN
+    return code(text, metadata={"tags": ["parameters"]})
+
+
+def write(name, cells):
+    nb = nbf.v4.new_notebook()
+    nb.cells = cells
+    nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
+    nbf.write(nb, NB / name)
+
+
+write("01_parent.ipynb", [
+    md("""# Stage 01 · parent
+
+Cuts each arch branch off at its ostium (the curve where the surface is as near the branch's tube
+as the parent's), keeps the **parent with holes** and each hole's ordered boundary loop, and makes
+the **parent**: every hole filled with a patch that continues the parent wall. With `user_parents`
+set, the stage instead checks and records the user's own `<sample>_parent.vtp` and
+`<sample>_parent_with_holes.vtp`. Writes `data` (filled parents), `holes`, `loops`, `centerlines`."""),
+    params('user_parents: str = ""  # a folder of the user own parent meshes (empty: cut automatically)'),
+    code(HEAD + """
+from ssm_lib.cohort import opened_aortas
+from ssm_lib.parent import parent_datasets, parent_job
+from ssm_lib.plotting import render_parents
+
+ctx = StageContext("parent", registry_dir, output_dir, input_ids)
+parameters = dict(user_parents=user_parents)
+aortas = opened_aortas(ctx.load("cohort"), ctx.load("cohort", "ends"))"""),
+    md("## Cut every sample (in parallel; a sample that cannot be cut fails alone)"),
+    code("""done, failed = map_samples(parent_job, {s: (s, a, user_parents) for s, a in aortas.items()},
+                           desc="parent", stage="parent", **run)
+pd.DataFrame([{"sample": s, "ostia": " ".join(lp.branch for lp in p.loops),
+               "loop vertices": " ".join(str(len(lp.point_ids)) for lp in p.loops),
+               "filled points": p.filled.n_points - p.with_holes.n_points,
+               "centerline mm": round(float(p.centerline.abscissa[-1]), 1),
+               "notes": "; ".join(p.notes)} for s, (p, _) in done.items()]).set_index("sample")"""),
+    code("""pd.DataFrame({"error": failed}) if failed else print("no sample failed")"""),
+    md("""## Against the synthetic ground truth
+Centerline: mean distance to the true parent centerline; each ostium loop: mean distance to the
+true ostium curve; the patch: distance to the true parent wall (all mm)."""),
+    code("""from ssm_lib.truth import parent_errors
+
+if "truth" in ctx.entry("cohort").datasets():
+    truth = ctx.load("cohort", "truth")
+    errors = parent_errors({s: p for s, (p, _) in done.items()}, truth)
+    display(errors.describe().T[["mean", "max"]])
+    display(errors)
+else:
+    print("no ground truth: a cohort of real meshes")"""),
+    md("## The parents with holes, the patches (gold) and the ostium loops (the thesis's Figure 3.9)"),
+    code("""picture = render_parents({s: p for s, (p, _) in done.items()}, ctx.out / "parents.png")
+display(Image(filename=str(picture)))"""),
+    md("## Write the entry"),
+    code("""datasets = parent_datasets(done, parameters)
+ctx.write(datasets, samples=list(done), failed=failed)
+print(datasets["data"])"""),
+])
+
+write("02_parameterize.ipynb", [
+    md("""# Stage 02 · parameterize
+
+(xi, eta) for every vertex of each filled parent: eta the abscissa along the centerline from the
+root (0 to 1), xi in [-pi, pi) the angle around it in a rotation-minimising frame (-pi towards
+the descending aorta at the root, clockwise looking downstream). Both are weighted harmonic
+functions with data on the two end loops only, so the map cannot fold where a projection would
+(the inner arch, the ends); the folded triangles are counted and must be 0."""),
+    params(""),
+    code(HEAD + """
+from ssm_lib.centerline import dataset_to_centerlines
+from ssm_lib.dataset import dataset_to_meshes
+from ssm_lib.parameterize import parameterize_job, parameterized_datasets
+from ssm_lib.plotting import plot_parameter_plane, render_field
+
+ctx = StageContext("parameterize", registry_dir, output_dir, input_ids)
+parameters = {}
+parents = dataset_to_meshes(ctx.load("parent"))
+cls = ctx.load("parent", "centerlines")
+centerlines = dataset_to_centerlines(cls)
+outlets = dict(zip(map(str, cls["sample"].values), cls["outlet_center"].values))"""),
+    md("## Parameterize every sample"),
+    code("""done, failed = map_samples(parameterize_job,
+                           {s: (s, m, centerlines[s], outlets[s]) for s, m in parents.items()},
+                           desc="parameterize", stage="parameterize", **run)
+pd.DataFrame([{"sample": s, **p.summary()} for s, (_, p) in done.items()]).set_index("sample")"""),
+    code("""pd.DataFrame({"error": failed}) if failed else print("no sample failed")"""),
+    md("## xi and eta on the surface (the thesis's Figure 3.4)"),
+    code("""meshes = {s: m for s, (m, _) in done.items()}
+display(Image(filename=str(render_field(meshes, "xi", ctx.out / "xi.png", cmap="hsv",
+                                        clim=(-np.pi, np.pi)))))
+display(Image(filename=str(render_field(meshes, "eta", ctx.out / "eta.png", cmap="viridis",
+                                        clim=(0, 1)))))"""),
+    md("## The triangles in the (xi, eta) plane (the thesis's Figure 3.5): none folds"),
+    code("""display(Image(filename=str(plot_parameter_plane(meshes, {}, ctx.out / "plane.png"))))"""),
+    md("## Write the entry"),
+    code("""datasets = parameterized_datasets(done, parameters)
+ctx.write(datasets, samples=list(done), failed=failed)
+print(datasets["data"])"""),
+])
+
+write("03_branches.ipynb", [
+    md("""# Stage 03 · branches
+
+Maps each ostium loop onto the filled parent by nearest vertex, in loop order, labelled, oriented
+counter-clockwise in the (xi, eta) plane, with the (xi, eta) of its vertices."""),
+    params(""),
+    code(HEAD + """
+from ssm_lib.branches import branches_datasets, branches_job, unwrap_loop_xi
+from ssm_lib.dataset import dataset_to_meshes, dataset_to_ostium_loops
+from ssm_lib.plotting import plot_parameter_plane
+
+ctx = StageContext("branches", registry_dir, output_dir, input_ids)
+parameters = {}
+meshes = dataset_to_meshes(ctx.load("parameterize"))
+loops = {}
+for lp in dataset_to_ostium_loops(ctx.load("parent", "loops")):
+    if lp.sample in meshes:
+        loops.setdefault(lp.sample, []).append((lp.branch, lp.points))"""),
+    md("## Map every loop"),
+    code("""done, failed = map_samples(branches_job, {s: (s, meshes[s], loops.get(s, [])) for s in meshes},
+                           desc="branches", stage="branches", **run)
+pd.DataFrame([{"sample": s, "branch": b, "vertices": len(ids), "max distance mm": d.max(),
+               "eta": np.asarray(meshes[s]["eta"])[ids].mean().round(3)}
+              for s, rows in done.items() for b, ids, d in rows])"""),
+    code("""pd.DataFrame({"error": failed}) if failed else print("no sample failed")"""),
+    md("## The loops in the (xi, eta) plane"),
+    code("""plane = {s: [(b, (unwrap_loop_xi(np.asarray(meshes[s]["xi"])[ids]), np.asarray(meshes[s]["eta"])[ids]))
+             for b, ids, _ in rows] for s, rows in done.items()}
+display(Image(filename=str(plot_parameter_plane({s: meshes[s] for s in done}, plane,
+                                                ctx.out / "loops_plane.png"))))"""),
+    md("## Write the entry"),
+    code("""datasets = branches_datasets(done, meshes, parameters)
+ctx.write(datasets, samples=list(done), failed=failed)
+print(datasets["loops"])"""),
+])
+
+write("04_scale.ipynb", [
+    md("""# Stage 04 · scale
+
+Scales each sample isotropically so its centerline length is the cohort mean (or `length_mm`),
+about its centerline's centroid. (xi, eta) are unchanged."""),
+    params('length_mm: float = 0.0  # target centerline length in mm (0: the cohort mean)'),
+    code(HEAD + """
+from ssm_lib.centerline import dataset_to_centerlines
+from ssm_lib.dataset import dataset_to_meshes
+from ssm_lib.scale import scale_factors, scaled_datasets
+
+ctx = StageContext("scale", registry_dir, output_dir, input_ids)
+parameters = dict(length_mm=length_mm)
+param = ctx.load("parameterize")
+meshes = dataset_to_meshes(param)
+loops = ctx.load("branches", "loops")
+with_loops = set(map(str, loops["loop_sample"].values))
+meshes = {s: m for s, m in meshes.items() if s in with_loops}
+centerlines = dataset_to_centerlines(ctx.load("parent", "centerlines"))
+lengths = dict(zip(map(str, param["sample"].values), param["centerline_length"].values.tolist()))
+lengths = {s: lengths[s] for s in meshes}
+failed = {}"""),
+    code("""factors, target = scale_factors(lengths, length_mm)
+print(f"target length {target:.1f} mm")
+pd.DataFrame({"length mm": lengths, "factor": factors})"""),
+    md("## Centerline lengths before and after (the thesis's Figure 3.10)"),
+    code("""import matplotlib.pyplot as plt
+
+fig, ax = plt.subplots(figsize=(7, 3))
+x = np.arange(len(lengths))
+ax.bar(x - 0.2, list(lengths.values()), 0.4, label="before")
+ax.bar(x + 0.2, [lengths[s] * factors[s] for s in lengths], 0.4, label="after")
+ax.set_xticks(x, list(lengths), rotation=90, fontsize=6)
+ax.set_ylabel("centerline length (mm)")
+ax.legend()
+fig.tight_layout()
+fig.savefig(ctx.out / "scaling.png", dpi=110)"""),
+    md("## Write the entry"),
+    code("""datasets = scaled_datasets(meshes, loops, centerlines, lengths, factors, target, parameters)
+ctx.write(datasets, samples=list(meshes), failed=failed)
+print(datasets["data"])"""),
+])
