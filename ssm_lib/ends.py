@@ -401,7 +401,11 @@ def open_ends(surface, sample: str, *, spacing: float = 1.0, distal_cut="auto",
         else:
             g.append(i)
     names = arch_branch_names(len(groups))
-    if len(groups) == 2:
+    if len(groups) == 2 and len(groups[0]) >= 2:
+        # Two ostia, the first one's trunk dividing: BCA and LCCA from one ostium (bovine).
+        names[0] = "BCA+LCCA"
+        notes.append("two arch ostia, the first dividing: a bovine arch (BCA+LCCA)")
+    elif len(groups) == 2:
         notes.append("two arch branches: BCA and LCCA taken to share an ostium (bovine arch)")
     elif len(groups) > 3:
         notes.append(f"{len(groups)} arch branches: the extra ones are named "
@@ -492,7 +496,11 @@ def open_ends(surface, sample: str, *, spacing: float = 1.0, distal_cut="auto",
         take(i_dist, "outlet", "outlet", junction=s_main[-1])
     for name, g in zip(names, groups):
         for k, i in enumerate(g):
-            take(i, name if len(g) == 1 else f"{name}_{k + 1}", "branch", name, info[i])
+            if name == "BCA+LCCA" and len(g) == 2:  # the two vessels of a bovine trunk
+                end_name = ("BCA", "LCCA")[k]
+            else:
+                end_name = name if len(g) == 1 else f"{name}_{k + 1}"
+            take(i, end_name, "branch", name, info[i])
     for k, i in enumerate(sorted(distal, key=lambda i: info[i])):
         take(i, f"other_{k + 1}", "other", None, info[i])
     if len(final) != len(ends):

@@ -38,6 +38,7 @@ from ssm_lib.mesh import boundary_loops, faces_array
 
 STAGE = "parameterize"
 TWO_PI = 2.0 * np.pi
+BLENDS = (1.0, 0.5, 0.0)  # weight blends tried in turn (see parameterize)
 
 
 @dataclass
@@ -55,10 +56,12 @@ class Parameterization:
     flipped_fraction: float
     length: float
     seam_edges: int
+    blend: float = 1.0  # 1: canal-surface weights (closed forms exact); 0: one common weight
 
     def summary(self) -> dict:
         return {"flipped": self.flipped, "flipped_fraction": self.flipped_fraction,
-                "length_mm": round(self.length, 3), "seam_edges": self.seam_edges}
+                "length_mm": round(self.length, 3), "seam_edges": self.seam_edges,
+                "blend": self.blend}
 
 
 # ------------------------------------------------------------------------- frames
@@ -182,6 +185,22 @@ def flipped_triangles(faces: np.ndarray, xi: np.ndarray, eta: np.ndarray) -> np.
 
 
 # ------------------------------------------------------------------------- the map
+def _loop_angles(pts: np.ndarray, ids: np.ndarray, theta: np.ndarray, sample: str) -> np.ndarray:
+    """xi data on an end loop: its arc length around the loop as an angle (so the data is
+    monotone even where noise makes the projected angle step back), turned to agree with the
+    projected RMF angle ``theta`` on average, and given on the branch of each vertex's own
+    ``theta`` (the seam's jumps were taken from ``theta``)."""
+    steps = np.angle(np.exp(1j * np.diff(theta[np.append(ids, ids[0])])))
+    wind = steps.sum() / TWO_PI
+    if abs(abs(wind) - 1.0) > 1e-6:
+        raise SampleError(sample, STAGE, f"an end loop winds {wind:.2f} times around the "
+                          "centerline", "check the parent centerline reaches both ends")
+    seg = np.linalg.norm(np.diff(pts[np.append(ids, ids[0])], axis=0), axis=1)
+    u = np.sign(wind) * TWO_PI * np.concatenate([[0.0], np.cumsum(seg[:-1])]) / seg.sum()
+    u += np.angle(np.mean(np.exp(1j * (theta[ids] - u))))
+    return theta[ids] + np.angle(np.exp(1j * (u - theta[ids])))
+
+
 def parameterize(mesh, centerline: Centerline, outlet_center: np.ndarray | None = None,
                  sample: str = "", reference: np.ndarray | None = None) -> Parameterization:
     """The (xi, eta) map of a parent surface (a topological cylinder, holes filled) in mm.
@@ -217,27 +236,33 @@ def parameterize(mesh, centerline: Centerline, outlet_center: np.ndarray | None 
 
     ids_in, ids_out = np.asarray(inlet.point_ids), np.asarray(outlet.point_ids)
     fixed = np.concatenate([ids_in, ids_out])
-    edges, w_eta = _cotan_weights(pts, faces, h / r)
-    eta = _solve_dirichlet(len(pts), edges, w_eta, fixed,
-                           np.concatenate([np.zeros(len(ids_in)), np.ones(len(ids_out))]))
 
     # xi: the projected RMF angle gives the seam (edges across which it wraps) and the data on
     # the end loops; the interior is harmonic with a 2 pi jump across the seam.
     _, theta, _, _ = proj.project(pts)
+    edges, _ = _cotan_weights(pts, faces, np.ones(len(faces)))
     dtheta = theta[edges[:, 1]] - theta[edges[:, 0]]
     jump = TWO_PI * np.round((dtheta - np.angle(np.exp(1j * dtheta))) / TWO_PI)
-    for lp in (inlet, outlet):  # the data must wind once around each end
-        ids = np.asarray(lp.point_ids)
-        wind = np.sum(np.angle(np.exp(1j * np.diff(theta[np.append(ids, ids[0])])))) / TWO_PI
-        if abs(abs(wind) - 1.0) > 1e-6:
-            raise SampleError(sample, STAGE, f"an end loop winds {wind:.2f} times around the "
-                              "centerline", "check the parent centerline reaches both ends")
-    _, w_xi = _cotan_weights(pts, faces, r / h)
-    xi_lift = _solve_dirichlet(len(pts), edges, w_xi, fixed, theta[fixed], jump=jump)
-    xi = np.mod(xi_lift, TWO_PI) - np.pi  # theta = 0 (the reference) is xi = -pi
-    flips = flipped_triangles(faces, xi, eta)
+    xi_data = np.concatenate([_loop_angles(pts, np.asarray(lp.point_ids), theta, sample)
+                              for lp in (inlet, outlet)])
+    eta_data = np.concatenate([np.zeros(len(ids_in)), np.ones(len(ids_out))])
+    # The canal-surface conductivities make the closed forms exact, but eta and xi then solve
+    # different problems, which can fold a triangle where the wall is far from a tube (a tight
+    # bend, noise). Blending both towards one common weight restores the guarantee of a
+    # harmonic map with positive weights (it cannot fold); the first blend with no fold wins.
+    for blend in BLENDS:
+        _, w_eta = _cotan_weights(pts, faces, (h / r) ** blend)
+        _, w_xi = _cotan_weights(pts, faces, (r / h) ** blend)
+        eta = _solve_dirichlet(len(pts), edges, w_eta, fixed, eta_data)
+        xi_lift = _solve_dirichlet(len(pts), edges, w_xi, fixed, xi_data, jump=jump)
+        xi = np.mod(xi_lift, TWO_PI) - np.pi  # theta = 0 (the reference) is xi = -pi
+        xi[xi >= np.pi] -= TWO_PI  # np.mod may round up to 2 pi
+        flips = flipped_triangles(faces, xi, eta)
+        if not flips.any():
+            break
     return Parameterization(xi, np.clip(eta, 0.0, 1.0), int(flips.sum()),
-                            float(flips.mean()), proj.length, int(np.count_nonzero(jump)))
+                            float(flips.mean()), proj.length, int(np.count_nonzero(jump)),
+                            blend)
 
 
 def centerline_length(cl: Centerline) -> float:

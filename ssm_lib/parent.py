@@ -193,9 +193,10 @@ def extract_parent(aorta, sample: str = "") -> Parent:
     if not all(members):
         raise SampleError(sample, STAGE, "a hole matches no arch branch",
                           "check the branch ends found by the cohort stage")
-    named = [OstiumLoop("+".join(m), lp.point_ids) for m, lp in zip(members, holes, strict=True)]
+    named = [(names.index(m[0]), OstiumLoop("+".join(m), lp.point_ids))
+             for m, lp in zip(members, holes, strict=True)]
     notes += [f"the {' and '.join(m)} ostia touch: one hole" for m in members if len(m) > 1]
-    order = sorted(named, key=lambda lp: names.index(lp.branch.split("+")[0]))
+    order = [lp for _, lp in sorted(named, key=lambda t: t[0])]
     return Parent(cut, _filled(cut, order, ptube), order, pcl, bcls, notes)
 
 
@@ -221,7 +222,27 @@ def _filled(cut, loops: list[OstiumLoop], tube: _Tube):
 # ------------------------------------------------------------------------- stage 01
 PARAMETERS = {  # the stage's parameters with defaults (the notebook's parameters cell agrees)
     "user_parents": "",  # a folder of <sample>_parent.vtp and <sample>_parent_with_holes.vtp
+    "centerlines": "native",  # "native" (medial paths refined) or "vmtk" (vmtkCenterlines)
 }
+
+
+def with_vmtk_paths(aorta, sample: str = ""):
+    """The opened aorta with its medial paths replaced by VMTK centerlines (run in a child
+    process: a VMTK crash fails this sample only)."""
+    import dataclasses
+
+    from ssm_lib.vmtk_route import run_isolated, vmtk_centerlines
+
+    inlet = next(e for e in aorta.ends if e.role == "inlet")
+    targets = [e for e in aorta.ends if e.role != "inlet"]
+    lines, _, _ = run_isolated(vmtk_centerlines, aorta.mesh, inlet.center,
+                               [e.center for e in targets], sample, sample=sample)
+    paths = {id(e): ln for e, ln in zip(targets, lines, strict=True)}
+    ends = [dataclasses.replace(e, path=paths[id(e)][::-1]) if id(e) in paths else e
+            for e in aorta.ends]
+    main = next(ln for e, ln in zip(targets, lines, strict=True) if e.role == "outlet")
+    return dataclasses.replace(aorta, ends=ends, main_path=main,
+                               notes=[*aorta.notes, "centerlines from VMTK"])
 
 #: a user's parent vertex farther than this from their parent-with-holes is inside a hole (mm)
 PATCH_TOLERANCE_MM = 0.05
@@ -271,12 +292,17 @@ def patch_field(parent: Parent) -> np.ndarray:
 
 
 def parent_job(job):
-    """One sample of stage 01: (sample, OpenedAorta, user folder) -> (Parent, outlet centre)."""
+    """One sample of stage 01: (sample, OpenedAorta, user folder, centerline method) ->
+    (Parent, outlet centre)."""
     import warnings
 
     from ssm_lib.errors import SampleError as _E
 
-    sid, aorta, user_dir = job
+    sid, aorta, user_dir, method = job
+    if method not in ("native", "vmtk"):
+        raise _E(sid, STAGE, f"unknown centerline method {method!r}", "use native or vmtk")
+    if method == "vmtk":
+        aorta = with_vmtk_paths(aorta, sid)
     outlet = next((e for e in aorta.ends if e.role == "outlet"), None)
     if outlet is None:
         raise _E(sid, STAGE, "no descending outlet", "check the cohort stage's ends")

@@ -22,7 +22,7 @@ CASES = {
 # Which ingest branch each ground-truth branch must land in, per variant.
 EXPECTED = {
     "normal": {"BCA": "BCA", "LCCA": "LCCA", "LSA": "LSA"},
-    "bovine": {"BCA": "BCA", "LCCA": "BCA", "LSA": "LSA"},
+    "bovine": {"BCA": "BCA+LCCA", "LCCA": "BCA+LCCA", "LSA": "LSA"},
     "four_branch": {"BCA": "BCA", "LCCA": "LCCA", "LVA": "ARCH3", "LSA": "LSA"},
 }
 
@@ -50,6 +50,8 @@ def test_synthetic_ends_named_as_the_ground_truth(ingested, case):
         else:
             assert found.role == "branch"
             assert found.branch == EXPECTED[truth.params.variant][gt.name]
+            if truth.params.variant == "bovine":  # the trunk's two vessels keep their names
+                assert found.name == gt.name
     assert len(boundary_loops(res.mesh)) == len(ends)
     assert edge_face_counts(faces_array(res.mesh))[1].max() == 2
 

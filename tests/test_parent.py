@@ -15,7 +15,7 @@ from ssm_lib.parent import extract_parent
 CASES = {"normal_open": S.AortaParams(), "bovine_closed": S.AortaParams(variant="bovine",
                                                                          ends="closed"),
          "four_branch_open": S.AortaParams(variant="four_branch")}
-EXPECTED = {"normal_open": ["BCA", "LCCA", "LSA"], "bovine_closed": ["BCA", "LSA"],
+EXPECTED = {"normal_open": ["BCA", "LCCA", "LSA"], "bovine_closed": ["BCA+LCCA", "LSA"],
             "four_branch_open": ["BCA", "LCCA", "ARCH3", "LSA"]}
 
 
@@ -79,3 +79,19 @@ def test_real_prepared_mesh_gets_a_parent(real_data):
     assert len(boundary_loops(par.filled)) == 2
     assert edge_face_counts(faces_array(par.filled))[1].max() == 2
     assert len(component_sizes(par.filled)) == 1
+
+
+def test_parameterization_of_the_synthetic_parents_does_not_fold(extracted):
+    """The filled parent of every variant (normal, bovine, four branches) gets an (xi, eta) map
+    with no folded triangle; the ostia sit in order along eta on the outer side of the arch,
+    away from the seam (xi = -pi runs along the inner curvature)."""
+    from ssm_lib.parameterize import parameterize
+
+    case, truth, par = extracted
+    outlet = next(e for e in truth.ends if e.name == "outlet")
+    p = parameterize(par.filled, par.centerline, outlet.center, case)
+    assert p.flipped == 0
+    eta = [p.eta[lp.point_ids].mean() for lp in par.loops]
+    assert eta == sorted(eta)
+    for lp in par.loops:
+        assert np.abs(p.xi[lp.point_ids]).max() < np.pi / 2

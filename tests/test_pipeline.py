@@ -65,7 +65,8 @@ def cohort_run(tmp_path_factory):
     reg = Registry(root / "registry")
     params = resolve_parameters({"cohort": {"n_synthetic": 2}})
     log: list[str] = []
-    result = run(params, registry=reg, workers=2, reports=root / "reports", log=log.append)
+    result = run(params, registry=reg, until="cohort", workers=2, reports=root / "reports",
+                 log=log.append)
     return reg, params, result, log, root
 
 
@@ -104,7 +105,8 @@ def test_second_run_runs_nothing_and_same_id(cohort_run):
     """Nothing changed: the second run executes no notebook, says so, and plans the same id."""
     reg, params, result, log, root = cohort_run
     log2: list[str] = []
-    again = run(params, registry=reg, workers=2, reports=root / "reports", log=log2.append)
+    again = run(params, registry=reg, until="cohort", workers=2, reports=root / "reports",
+                log=log2.append)
     assert [state for _, _, state in again] == ["fresh"]
     assert again[0][1] == result[0][1] == plan(params)[0].id
     assert "nothing changed: no stage ran" in log2
@@ -179,7 +181,8 @@ def test_changing_a_parameter_reruns_exactly_the_stages_after_it(tmp_path, toy_s
 def _ssm(*args, registry: Path, **kw):
     env = dict(os.environ, PYTHONWARNINGS="ignore")
     return subprocess.Popen([sys.executable, "-m", "ssm_lib.cli", "run", "--synthetic", "2",
-                             "--workers", "0", "--registry", str(registry), "--reports",
+                             "--workers", "0", "--until", "cohort", "--registry", str(registry),
+                             "--reports",
                              str(registry.parent / "reports"), *args], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             start_new_session=True, **kw)
@@ -228,7 +231,8 @@ def test_a_bad_mesh_is_recorded_and_left_out(tmp_path):
     synthetic.make_aorta(synthetic.AortaParams(), "good").to_polydata().save(folder / "good.vtp")
     (folder / "broken.stl").write_text("solid x\nendsolid x\n")
     reg = Registry(tmp_path / "registry")
-    run(resolve_parameters({"cohort": {"source": str(folder)}}), registry=reg, workers=0,
+    run(resolve_parameters({"cohort": {"source": str(folder)}}), registry=reg, until="cohort",
+        workers=0,
         reports=None, log=lambda *_: None)
     meta = reg.entry("cohort", "latest").meta
     assert meta["samples"] == ["good"]
@@ -242,7 +246,8 @@ def test_same_run_twice_gives_byte_identical_meta_apart_from_times(tmp_path, coh
     identical byte for byte except its start_time and end_time lines."""
     reg, params, result, log, root = cohort_run
     other = Registry(tmp_path / "registry")
-    (_, eid, _), = run(params, registry=other, workers=2, reports=None, log=lambda *_: None)
+    (_, eid, _), = run(params, registry=other, until="cohort", workers=2, reports=None,
+                       log=lambda *_: None)
     assert eid == result[0][1]
 
     def lines(r):

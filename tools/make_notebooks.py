@@ -52,17 +52,19 @@ as the parent's), keeps the **parent with holes** and each hole's ordered bounda
 the **parent**: every hole filled with a patch that continues the parent wall. With `user_parents`
 set, the stage instead checks and records the user's own `<sample>_parent.vtp` and
 `<sample>_parent_with_holes.vtp`. Writes `data` (filled parents), `holes`, `loops`, `centerlines`."""),
-    params('user_parents: str = ""  # a folder of the user own parent meshes (empty: cut automatically)'),
+    params('user_parents: str = ""  # a folder of the user own parent meshes (empty: cut automatically)\n'
+           'centerlines: str = "native"  # centerline method: native (refined medial paths) or vmtk'),
     code(HEAD + """
 from ssm_lib.cohort import opened_aortas
 from ssm_lib.parent import parent_datasets, parent_job
 from ssm_lib.plotting import render_parents
 
 ctx = StageContext("parent", registry_dir, output_dir, input_ids)
-parameters = dict(user_parents=user_parents)
+parameters = dict(user_parents=user_parents, centerlines=centerlines)
 aortas = opened_aortas(ctx.load("cohort"), ctx.load("cohort", "ends"))"""),
     md("## Cut every sample (in parallel; a sample that cannot be cut fails alone)"),
-    code("""done, failed = map_samples(parent_job, {s: (s, a, user_parents) for s, a in aortas.items()},
+    code("""done, failed = map_samples(parent_job, {s: (s, a, user_parents, centerlines)
+                                        for s, a in aortas.items()},
                            desc="parent", stage="parent", **run)
 pd.DataFrame([{"sample": s, "ostia": " ".join(lp.branch for lp in p.loops),
                "loop vertices": " ".join(str(len(lp.point_ids)) for lp in p.loops),
