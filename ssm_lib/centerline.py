@@ -53,8 +53,9 @@ def refine_centerline(mesh, path: np.ndarray, *, start=None, end=None, step: flo
     is ``(center, outward normal, radius)`` of the end's loop, and anchors the centerline on the
     end's axis. Sections are taken every 2 mm; the result is resampled every ``step`` mm.
     """
-    from ssm_lib.ends import Section, cross_section
+    from ssm_lib.ends import Section, SectionCutter
 
+    cross_section = SectionCutter(mesh)
     pts = resample(np.asarray(path, float), 2.0)
     # At an open end: drop what lies behind the end's plane, and put the stretch within half a
     # radius of it on the end's axis (a section there would cross the open boundary; over half a
@@ -90,7 +91,7 @@ def refine_centerline(mesh, path: np.ndarray, *, start=None, end=None, step: flo
                 c, n, r = anchor
                 near = np.linalg.norm(smooth - c, axis=1) < 2.0 * r + 2.0
                 tangent[near] = sign * np.asarray(n, float)
-        sections = [cross_section(mesh, c, n) if not f else Section(0.0, c, 0.0)
+        sections = [cross_section(c, n) if not f else Section(0.0, c, 0.0)
                     for c, n, f in zip(smooth, tangent, fixed)]
         r = np.array([s.radius for s in sections])
         med = np.array([np.median(r[max(0, i - 5):i + 6][r[max(0, i - 5):i + 6] > 0])

@@ -104,8 +104,33 @@ def component_sizes(mesh) -> np.ndarray:
 
 
 def keep_component_containing(mesh, point):
-    """The connected component of ``mesh`` closest to ``point`` (mm), cleaned."""
-    return mesh.connectivity("closest", closest_point=np.asarray(point, float)).clean()
+    """The component of ``mesh`` closest to ``point`` (mm), cleaned. Triangles count as
+    connected through shared edges, not single vertices: a piece that touches the rest at one
+    vertex (a pinch a cut can leave) is a component of its own and is dropped."""
+    import pyvista as pv
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    mesh = mesh.connectivity("closest", closest_point=np.asarray(point, float)).clean()
+    f = faces_array(mesh)
+    e = np.sort(np.vstack([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    _, inv = np.unique(e, axis=0, return_inverse=True)
+    inv = inv.ravel()
+    owner = np.tile(np.arange(len(f)), 3)
+    order = np.argsort(inv, kind="stable")
+    same = inv[order][1:] == inv[order][:-1]
+    a, b = owner[order][:-1][same], owner[order][1:][same]
+    n, label = connected_components(coo_matrix((np.ones(len(a)), (a, b)),
+                                               shape=(len(f), len(f))), directed=False)
+    if n == 1:
+        return mesh
+    near = mesh.find_closest_cell(np.asarray(point, float))
+    keep = f[label == label[near]]
+    out = pv.PolyData(np.asarray(mesh.points), np.column_stack([np.full(len(keep), 3),
+                                                                keep]).ravel())
+    for name in mesh.point_data:
+        out.point_data[name] = np.asarray(mesh.point_data[name])
+    return out.clean()
 
 
 def clean_surface(mesh, sample: str):
@@ -200,3 +225,62 @@ def validate_surface(mesh, sample: str, *, units: str | None = None, keep_larges
                       f"({sizes[0]} of {sizes.sum()} points)", stacklevel=2)
         surf = surf.connectivity("largest").clean()
     return surf
+
+
+def split_boundary_ears(mesh):
+    """A copy of ``mesh`` where no triangle has all three vertices on the boundary: each such
+    "ear" has its interior edge split at the midpoint (the ear and its neighbour across that
+    edge become four triangles). New points are appended, so point ids stay valid. A map that
+    fixes every boundary vertex (the (xi, eta) map fixes eta on the end loops) would flatten an
+    ear to zero area."""
+    import pyvista as pv
+
+    f = faces_array(mesh).copy()
+    pts = np.asarray(mesh.points, float)
+    edges, counts = edge_face_counts(f)
+    on_boundary = np.zeros(len(pts), bool)
+    on_boundary[edges[counts == 1].ravel()] = True
+    boundary_edge = {tuple(e) for e in edges[counts == 1]}
+    ears = np.flatnonzero(on_boundary[f].all(axis=1))
+    if len(ears) == 0:
+        return mesh.copy()
+    new_pts, out, dead = [], [], set()
+    edge_faces: dict[tuple, list[int]] = {}
+    for k, t in enumerate(f):
+        for a, b in ((t[0], t[1]), (t[1], t[2]), (t[2], t[0])):
+            edge_faces.setdefault((min(a, b), max(a, b)), []).append(k)
+    for k in ears:
+        if k in dead:
+            continue
+        t = f[k]
+        inner = [(a, b) for a, b in ((t[0], t[1]), (t[1], t[2]), (t[2], t[0]))
+                 if (min(a, b), max(a, b)) not in boundary_edge]
+        if len(inner) != 1:
+            continue  # an isolated triangle or one with three interior edges: leave it
+        a, b = inner[0]
+        other = [j for j in edge_faces[(min(a, b), max(a, b))] if j != k]
+        if not other or other[0] in dead:
+            continue
+        j = other[0]
+        m_id = len(pts) + len(new_pts)
+        new_pts.append(0.5 * (pts[a] + pts[b]))
+        for tri in (f[k], f[j]):
+            u, v = int(a), int(b)
+            i = list(tri)
+            # the triangle's own direction along the split edge keeps its orientation
+            ia, ib = i.index(u), i.index(v)
+            if (ib - ia) % 3 != 1:
+                u, v = v, u
+                ia, ib = ib, ia
+            c = i[(ib + 1) % 3]
+            out += [[u, m_id, c], [m_id, v, c]]
+        dead.update((k, j))
+    keep = np.array([k for k in range(len(f)) if k not in dead], dtype=np.int64)
+    faces = np.vstack([f[keep], np.asarray(out, dtype=np.int64).reshape(-1, 3)])
+    result = pv.PolyData(np.vstack([pts, np.asarray(new_pts).reshape(-1, 3)]),
+                         np.column_stack([np.full(len(faces), 3), faces]).ravel())
+    for name in mesh.point_data:
+        v = np.asarray(mesh.point_data[name])
+        extra = np.zeros((len(new_pts),) + v.shape[1:], dtype=v.dtype)
+        result.point_data[name] = np.concatenate([v, extra])
+    return result

@@ -38,7 +38,7 @@ from ssm_lib.mesh import boundary_loops, faces_array
 
 STAGE = "parameterize"
 TWO_PI = 2.0 * np.pi
-BLENDS = (1.0, 0.5, 0.0)  # weight blends tried in turn (see parameterize)
+REPAIR_RINGS = (3, 6, 12, 24)  # sizes of the local repairs tried in turn (see parameterize)
 
 
 @dataclass
@@ -56,12 +56,12 @@ class Parameterization:
     flipped_fraction: float
     length: float
     seam_edges: int
-    blend: float = 1.0  # 1: canal-surface weights (closed forms exact); 0: one common weight
+    repaired: int = 0  # vertices solved again with one common weight to undo folds
 
     def summary(self) -> dict:
         return {"flipped": self.flipped, "flipped_fraction": self.flipped_fraction,
                 "length_mm": round(self.length, 3), "seam_edges": self.seam_edges,
-                "blend": self.blend}
+                "repaired": self.repaired}
 
 
 # ------------------------------------------------------------------------- frames
@@ -247,22 +247,52 @@ def parameterize(mesh, centerline: Centerline, outlet_center: np.ndarray | None 
                               for lp in (inlet, outlet)])
     eta_data = np.concatenate([np.zeros(len(ids_in)), np.ones(len(ids_out))])
     # The canal-surface conductivities make the closed forms exact, but eta and xi then solve
-    # different problems, which can fold a triangle where the wall is far from a tube (a tight
-    # bend, noise). Blending both towards one common weight restores the guarantee of a
-    # harmonic map with positive weights (it cannot fold); the first blend with no fold wins.
-    for blend in BLENDS:
-        _, w_eta = _cotan_weights(pts, faces, (h / r) ** blend)
-        _, w_xi = _cotan_weights(pts, faces, (r / h) ** blend)
-        eta = _solve_dirichlet(len(pts), edges, w_eta, fixed, eta_data)
-        xi_lift = _solve_dirichlet(len(pts), edges, w_xi, fixed, xi_data, jump=jump)
-        xi = np.mod(xi_lift, TWO_PI) - np.pi  # theta = 0 (the reference) is xi = -pi
-        xi[xi >= np.pi] -= TWO_PI  # np.mod may round up to 2 pi
-        flips = flipped_triangles(faces, xi, eta)
-        if not flips.any():
-            break
+    # different problems, which can fold a few triangles where the wall is far from a tube (a
+    # filled hole's patch, a tight bend, needle triangles). There the map is repaired locally:
+    # the triangles around the folds are solved again with Tutte's uniform weights for both
+    # coordinates (a convex-combination map, which does not fold), the rest held fixed; the
+    # region grows until no fold is left. Only if that fails is the whole map made so.
+    _, w_eta = _cotan_weights(pts, faces, h / r)
+    _, w_xi = _cotan_weights(pts, faces, r / h)
+    eta = _solve_dirichlet(len(pts), edges, w_eta, fixed, eta_data)
+    xi_lift = _solve_dirichlet(len(pts), edges, w_xi, fixed, xi_data, jump=jump)
+    flips = flipped_triangles(faces, xi_lift, eta)
+    repaired = 0
+    if flips.any():
+        w_one = np.ones(len(edges))  # Tutte's uniform weights: positive, never huge
+        for rings in REPAIR_RINGS:
+            region = _rings(len(pts), faces, faces[flips].ravel(), rings)
+            region[fixed] = False
+            held = np.flatnonzero(~region)
+            eta_r = _solve_dirichlet(len(pts), edges, w_one, held, eta[held])
+            xi_r = _solve_dirichlet(len(pts), edges, w_one, held, xi_lift[held], jump=jump)
+            if not flipped_triangles(faces, xi_r, eta_r).any():
+                eta, xi_lift, repaired = eta_r, xi_r, int(region.sum())
+                break
+        else:  # no local repair worked: one common weight everywhere
+            eta = _solve_dirichlet(len(pts), edges, w_one, fixed, eta_data)
+            xi_lift = _solve_dirichlet(len(pts), edges, w_one, fixed, xi_data, jump=jump)
+            repaired = len(pts)
+        flips = flipped_triangles(faces, xi_lift, eta)
+    xi = np.mod(xi_lift, TWO_PI) - np.pi  # theta = 0 (the reference) is xi = -pi
+    xi[xi >= np.pi] -= TWO_PI  # np.mod may round up to 2 pi
     return Parameterization(xi, np.clip(eta, 0.0, 1.0), int(flips.sum()),
                             float(flips.mean()), proj.length, int(np.count_nonzero(jump)),
-                            blend)
+                            repaired)
+
+
+def _rings(n: int, faces: np.ndarray, seeds: np.ndarray, rings: int) -> np.ndarray:
+    """Boolean (n,): the vertices within ``rings`` edges of ``seeds``."""
+    from scipy.sparse import coo_matrix
+
+    e = np.vstack([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    adj = coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])),
+                     shape=(n, n)).tocsr()
+    mask = np.zeros(n, bool)
+    mask[seeds] = True
+    for _ in range(rings):
+        mask |= (adj @ mask.astype(float)) > 0
+    return mask
 
 
 def centerline_length(cl: Centerline) -> float:

@@ -128,11 +128,75 @@ def _fill_hole(points: np.ndarray, loop: np.ndarray, tube: _Tube, n_rings: int |
     return allp[m:], np.asarray(tris)
 
 
+def _behind_piece(mesh, sp: np.ndarray, near: np.ndarray) -> np.ndarray:
+    """Boolean per point: the edge-connected set of points with ``sp <= 0`` nearest ``near``."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    f = faces_array(mesh)
+    e = np.vstack([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    behind = sp <= 0
+    e = e[behind[e[:, 0]] & behind[e[:, 1]]]
+    n = len(sp)
+    _, label = connected_components(coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])),
+                                               shape=(n, n)), directed=False)
+    cand = np.flatnonzero(behind)
+    if len(cand) == 0:
+        return behind
+    start = cand[np.argmin(np.linalg.norm(np.asarray(mesh.points)[cand] - near, axis=1))]
+    return behind & (label == label[start])
+
+
+def _trim_ends(mesh, cl: Centerline, sample: str, margin: float = 0.5):
+    """The surface cut by a plane perpendicular to the centerline at each end, ``margin`` mm
+    inside the end loop's innermost point, so both ends are clean planar loops (a ragged or
+    oblique end, or a flap left by a cap cut, is removed), with the centerline trimmed to the
+    planes. Returns (mesh, centerline, [(origin, inward axis)] for the inlet and outlet)."""
+    from ssm_lib.centerline import arc_length
+
+    pts = np.asarray(mesh.points, float)
+    loops = boundary_loops(mesh)
+    planes, m = [], mesh
+    keep = np.ones(len(cl.points), bool)
+    for end, inward in ((0, 1.0), (-1, -1.0)):
+        c0 = cl.points[end]
+        k = 3 if end == 0 else -4
+        t = inward * (cl.points[k] - c0) if end == 0 else (cl.points[k] - c0)
+        t /= np.linalg.norm(t)
+        lp = min(loops, key=lambda lp: np.linalg.norm(lp.center - c0))
+        depth = float(((pts[lp.point_ids] - c0) @ t).max()) + margin
+        origin = c0 + depth * t
+        planes.append((origin, t))
+        behind = (cl.points - origin) @ t <= 0  # only the run at this end (not elsewhere)
+        run = np.argmin(behind) if end == 0 else np.argmin(behind[::-1])
+        if end == 0:
+            keep[:run] = False
+        else:
+            keep[len(keep) - run:] = False
+        side = m.copy()
+        side.point_data.clear()
+        # Only the piece behind the plane that holds this end's loop: an infinite plane would
+        # also cut the descending aorta, which passes beside the root.
+        sp = (np.asarray(side.points) - origin) @ t
+        side.point_data["_s"] = np.where(_behind_piece(side, sp, lp.center), sp,
+                                         np.maximum(np.abs(sp), 1e-9))
+        m = side.clip_scalar(scalars="_s", value=0.0, invert=False)
+        m = m.extract_surface(algorithm="dataset_surface").triangulate().clean(tolerance=0.0)
+    middle = cl.points[len(cl.points) // 2]
+    m = keep_component_containing(m, middle)
+    m.point_data.clear()
+    if keep.sum() < 3:
+        raise SampleError(sample, STAGE, "the parent centerline is too short after trimming its "
+                          "ends", "check the inlet and outlet found by the cohort stage")
+    p = np.vstack([planes[0][0], cl.points[keep], planes[1][0]])
+    r = np.concatenate([[cl.radius[keep][0]], cl.radius[keep], [cl.radius[keep][-1]]])
+    return m, Centerline(p, r, arc_length(p)), planes
+
+
 def extract_parent(aorta, sample: str = "") -> Parent:
     """Cut the arch branches of an opened aorta (:class:`ssm_lib.ends.OpenedAorta`) off at their
     ostia and fill the holes. Raises :class:`SampleError` when a branch cannot be cut cleanly."""
-    mesh = aorta.mesh
-    pcl = parent_centerline(aorta)
+    mesh, pcl, planes = _trim_ends(aorta.mesh, parent_centerline(aorta), sample)
     ptube = _Tube(pcl)
     groups: dict[str, list] = {}
     for e in aorta.ends:
@@ -157,13 +221,14 @@ def extract_parent(aorta, sample: str = "") -> Parent:
     m.point_data["_h"] = f_parent - f_branch  # > 0 on the branches
     cut = m.clip_scalar(scalars="_h", value=0.0, invert=True)
     cut = cut.extract_surface(algorithm="dataset_surface").triangulate().clean(tolerance=0.0)
-    inlet = next(e for e in aorta.ends if e.role == "inlet")
-    cut = keep_component_containing(cut, inlet.center)
+    cut = keep_component_containing(cut, planes[0][0])
     cut.point_data.clear()
     loops = boundary_loops(cut)
-    open_ends = [e for e in aorta.ends if e.role in ("inlet", "outlet", "other")]
+    cpts = np.asarray(cut.points)
+    others = [e.center for e in aorta.ends if e.role == "other"]
     holes = [lp for lp in loops
-             if min(np.linalg.norm(lp.center - e.center) for e in open_ends) > 1.0]
+             if not any(np.abs((cpts[lp.point_ids] - o) @ t).max() < 1e-3 for o, t in planes)
+             and all(np.linalg.norm(lp.center - c) > 1.0 for c in others)]
     if not holes:
         raise SampleError(sample, STAGE, f"cutting the {len(names)} arch branches left no hole",
                           "check the branch ends found by the cohort stage")
@@ -319,9 +384,23 @@ def parent_job(job):
                 raise _E(sid, STAGE, f"no user parent meshes {f.name} and {h.name} in {folder}",
                          "give both meshes, or leave user_parents empty for automatic cutting")
             cl = parent_centerline(aorta)
-            return user_parent(sid, read_mesh(f), read_mesh(h), cl, aorta.branches), \
-                outlet.center
-        return extract_parent(aorta, sid), outlet.center
+            return _without_ears(user_parent(sid, read_mesh(f), read_mesh(h), cl,
+                                             aorta.branches)), outlet.center
+        return _without_ears(extract_parent(aorta, sid)), outlet.center
+
+
+def _without_ears(par: Parent) -> Parent:
+    """The parent with its boundary ears split (see :func:`ssm_lib.mesh.split_boundary_ears`),
+    the patch flags carried over (the new points lie on the wall)."""
+    import dataclasses
+
+    from ssm_lib.mesh import split_boundary_ears
+
+    filled = par.filled.copy()
+    filled.point_data["patch"] = patch_field(par)
+    filled = split_boundary_ears(filled)
+    patch = np.asarray(filled.point_data.pop("patch"), dtype=np.int8)
+    return dataclasses.replace(par, filled=filled, patch=patch)
 
 
 def parent_datasets(done: dict, parameters: dict) -> dict:
