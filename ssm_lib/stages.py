@@ -7,7 +7,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ssm_lib import branches, cohort, parameterize, parent, scale
+from ssm_lib import branches, cohort, gsdf, parameterize, parent, scale
 
 NOTEBOOKS = Path(__file__).resolve().parent.parent / "notebooks"
 
@@ -62,6 +62,8 @@ STAGES: dict[str, Stage] = {
               dict(branches.PARAMETERS), "loops: ostium loops on the filled parent with xi, eta"),
         Stage("scale", "04_scale.ipynb", ("parent", "parameterize", "branches"),
               dict(scale.PARAMETERS), "data: scaled parents; loops; centerlines (scaled)"),
+        Stage("gsdf", "05_gsdf.ipynb", ("scale",), dict(gsdf.PARAMETERS),
+              "data: scaled parents with gdf, membership and gsdf"),
     ]
 }
 assert all(n in STAGE_NAMES for n in STAGES), "stage names must come from STAGE_NAMES"

@@ -1,4 +1,4 @@
-"""Write the stage notebooks 01 to 04 (run once after editing; notebooks are committed without
+"""Write the stage notebooks 01 to 12 (run once after editing; notebooks are committed without
 outputs). Kept so a notebook's cells can be reviewed and regenerated as code."""
 
 from pathlib import Path
@@ -211,4 +211,55 @@ fig.savefig(ctx.out / "scaling.png", dpi=110)"""),
     code("""datasets = scaled_datasets(meshes, loops, centerlines, lengths, factors, target, parameters)
 ctx.write(datasets, samples=list(meshes), failed=failed)
 print(datasets["data"])"""),
+])
+
+
+FIGS = """from ssm_lib.figures import write_figures
+
+def show_figures(inputs, ids, folder="figures"):
+    records = write_figures(inputs, ctx.out / folder, figures=ids, html=False)
+    for r in records:
+        if r.get("skipped"):
+            print(r["id"], "skipped:", r["skipped"])
+        else:
+            print(r["id"], r["title"])
+            display(Image(filename=str(ctx.out / folder / r["files"][0])))
+    return records"""
+
+write("05_gsdf.ipynb", [
+    md("""# Stage 05 · gsdf
+
+The geodesic distance on each scaled parent from its ostium loops (`gdf`, mm; pygeodesic's exact
+method by default, the heat method or a hybrid as options), the membership from point-in-polygon
+in the (xi, eta) plane, seam-safe (-1 inside an ostium, 0 on its loop, +1 outside), cross-checked
+with the patch flags of stage 01, and the **GSDF** = membership x GDF. Every sample must have as
+many negative regions as ostia."""),
+    params('method: str = "exact"  # geodesic method: exact (pygeodesic), heat (potpourri3d) or hybrid\n'
+           'edge_samples: int = 3  # extra sources on each loop edge (0: loop vertices only)'),
+    code(HEAD + """
+from ssm_lib.dataset import dataset_to_meshes, dataset_to_ostium_loops
+from ssm_lib.gsdf import gsdf_datasets, gsdf_job
+
+ctx = StageContext("gsdf", registry_dir, output_dir, input_ids)
+parameters = dict(method=method, edge_samples=edge_samples)
+meshes = dataset_to_meshes(ctx.load("scale"))
+loops = {}
+for lp in dataset_to_ostium_loops(ctx.load("scale", "loops")):
+    loops.setdefault(lp.sample, []).append(lp)"""),
+    md("## GDF, membership and GSDF of every sample"),
+    code("""done, failed = map_samples(gsdf_job, {s: (s, m, loops.get(s, []), method, edge_samples)
+                                       for s, m in meshes.items()},
+                           desc="gsdf", stage="gsdf", **run)
+pd.DataFrame([{"sample": s, "ostia": i["n_loops"], "negative regions": i["negative_regions"],
+               "sources": i["n_sources"], "disagreements": i["disagreements"]["count"],
+               "seconds": round(i["seconds_total"], 2)} for s, (_, i) in done.items()]).set_index("sample")"""),
+    code("""pd.DataFrame({"error": failed}) if failed else print("no sample failed")"""),
+    md("## Write the entry"),
+    code("""datasets = gsdf_datasets(done, parameters)
+ctx.write(datasets, samples=list(done), failed=failed)
+print(datasets["data"])"""),
+    md("## GDF, membership and GSDF on the surface and in (xi, eta), with the zero level set (the thesis's Figures 3.14 to 3.20)"),
+    code(FIGS + """
+
+_ = show_figures({"gsdf": datasets["data"]}, ["fig3_14", "fig3_15", "fig3_17", "fig3_18", "fig3_19", "fig3_20"])"""),
 ])

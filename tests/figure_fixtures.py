@@ -1,0 +1,253 @@
+"""Test support for the figures and explorers: a small cohort of bent tubes built in code, with
+every upstream dataset (stages 02 to 09) in the layouts of the data contracts.
+
+Each sample is a tube of radius ``r`` (mm) around a planar arch (a straight ascending part, a
+half-circle of radius ``R``, a straight descending part); its (xi, eta) map is exact (eta = arc
+length / length, xi = angle in a parallel-transported frame). Three circular "ostia" of radius
+``rho`` (mm) sit on the top of the arch; the GSDF is the flat-map distance to their centres minus
+``rho`` (negative inside), which is what a geodesic distance is on a developable tube. The model is
+PCA by numpy SVD over (x, y, z, w * gsdf), in the model convention of the contract.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import xarray as xr
+
+from ssm_lib.dataset import (
+    OstiumLoop,
+    dense_to_dataset,
+    meshes_to_dataset,
+    ostium_loops_to_dataset,
+)
+
+BRANCHES = ("BCA", "LCCA", "LSA")
+GSDF_WEIGHT = 0.5
+
+
+def tube_params(n_samples: int = 8, seed: int = 0) -> list[dict]:
+    """Per-sample geometry: arch radius R, tube radius r, straight lengths, ostium radii (mm)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n_samples):
+        out.append({
+            "sample": f"tube_{i:02d}",
+            "R": 30.0 + 6.0 * rng.standard_normal(),
+            "r": 12.0 + 1.5 * rng.standard_normal(),
+            "asc": 40.0 + 8.0 * rng.standard_normal(),
+            "desc": 80.0 + 10.0 * rng.standard_normal(),
+            "rho": 6.5 + 1.5 * rng.random(3),
+            "eta_c": np.array([0.34, 0.46, 0.58]) + 0.02 * rng.standard_normal(3),
+            "xi_c": 0.9 + 0.15 * rng.standard_normal(3),
+        })
+    return out
+
+
+def centerline(p: dict, eta: np.ndarray):
+    """Centerline points (n, 3), tangents and the in-plane normal of the arch at ``eta`` in
+    [0, 1]; total length L (mm). The arch lies in the x-z plane (normal +y)."""
+    asc, R, desc = p["asc"], p["R"], p["desc"]
+    L = asc + np.pi * R + desc
+    s = np.asarray(eta, float) * L
+    c = np.zeros((len(s), 3))
+    t = np.zeros((len(s), 3))
+    a = s < asc
+    c[a] = np.c_[np.zeros(a.sum()), np.zeros(a.sum()), s[a]]
+    t[a] = (0, 0, 1)
+    b = (s >= asc) & (s < asc + np.pi * R)
+    th = (s[b] - asc) / R
+    c[b] = np.c_[R * (1 - np.cos(th)), np.zeros(b.sum()), asc + R * np.sin(th)]
+    t[b] = np.c_[np.sin(th), np.zeros(b.sum()), np.cos(th)]
+    d = s >= asc + np.pi * R
+    c[d] = np.c_[np.full(d.sum(), 2 * R), np.zeros(d.sum()), asc - (s[d] - asc - np.pi * R)]
+    t[d] = (0, 0, -1)
+    return c, t, L
+
+
+def surface_points(p: dict, xi: np.ndarray, eta: np.ndarray) -> np.ndarray:
+    """Points (n, 3) mm at parameters (xi, eta); the frame is (binormal +y, t x +y)."""
+    c, t, _ = centerline(p, eta)
+    b = np.array([0.0, 1.0, 0.0])
+    n = np.cross(t, b)
+    return c + p["r"] * (np.cos(xi)[:, None] * n + np.sin(xi)[:, None] * b)
+
+
+def gsdf_values(p: dict, xi: np.ndarray, eta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(gsdf mm, index of the nearest ostium) at (xi, eta)."""
+    _, _, L = centerline(p, np.zeros(1))
+    d = []
+    for k in range(len(BRANCHES)):
+        dxi = np.angle(np.exp(1j * (xi - p["xi_c"][k])))
+        d.append(np.hypot(p["r"] * dxi, L * (eta - p["eta_c"][k])) - p["rho"][k])
+    d = np.asarray(d)
+    return d.min(axis=0), d.argmin(axis=0)
+
+
+def grid(n_xi: int, n_eta: int):
+    """(xi, eta, faces) of the periodic grid: vertex j * n_xi + i; faces (2 n_xi (n_eta-1), 3)."""
+    xi = -np.pi + 2 * np.pi * np.arange(n_xi) / n_xi
+    eta = np.linspace(0.0, 1.0, n_eta)
+    XI, ETA = np.meshgrid(xi, eta)
+    faces = []
+    for j in range(n_eta - 1):
+        for i in range(n_xi):
+            a, b = j * n_xi + i, j * n_xi + (i + 1) % n_xi
+            faces += [[a, b, b + n_xi], [a, b + n_xi, a + n_xi]]
+    return XI.ravel(), ETA.ravel(), np.asarray(faces, dtype=np.int64)
+
+
+def sample_mesh(p: dict, n_xi: int, n_eta: int):
+    """A stage-05 mesh: xi, eta, patch, gdf, membership, gsdf point fields."""
+    import pyvista as pv
+
+    xi, eta, faces = grid(n_xi, n_eta)
+    mesh = pv.PolyData.from_regular_faces(surface_points(p, xi, eta), faces)
+    g, k = gsdf_values(p, xi, eta)
+    mesh.point_data["xi"] = xi
+    mesh.point_data["eta"] = eta
+    mesh.point_data["patch"] = np.where(g < 0, k + 1, 0).astype(np.int8)
+    mesh.point_data["gdf"] = np.abs(g)
+    mesh.point_data["membership"] = np.sign(g).astype(np.int8)
+    mesh.point_data["gsdf"] = g
+    return mesh
+
+
+def sample_loops(p: dict, mesh) -> list[OstiumLoop]:
+    """Per ostium: the inside vertices with an outside neighbour, in angle order (a vertex loop
+    of the mesh, as stage 03 maps them)."""
+    xi, eta = mesh.point_data["xi"], mesh.point_data["eta"]
+    _, _, L = centerline(p, np.zeros(1))
+    f = np.asarray(mesh.faces).reshape(-1, 4)[:, 1:]
+    edges = np.vstack([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    loops = []
+    for k, name in enumerate(BRANCHES):
+        dxi = np.angle(np.exp(1j * (xi - p["xi_c"][k])))
+        u, v = p["r"] * dxi, L * (eta - p["eta_c"][k])
+        inside = np.hypot(u, v) < p["rho"][k]
+        cut = edges[inside[edges[:, 0]] != inside[edges[:, 1]]]
+        verts = np.unique(cut[inside[cut]])
+        verts = verts[np.argsort(np.arctan2(v[verts], u[verts]))]
+        loops.append(OstiumLoop(p["sample"], name, verts.astype(np.int64),
+                                np.asarray(mesh.points[verts])))
+    return loops
+
+
+def cohort_inputs(n_samples: int = 8, n_xi: int = 32, n_eta: int = 40, seed: int = 0) -> dict:
+    """Every upstream dataset, keyed by stage name: parameterize, branches, scale, gsdf, remesh,
+    align, pca (the model), evaluation, reconstruct."""
+    params = tube_params(n_samples, seed)
+    lengths = np.array([centerline(p, np.zeros(1))[2] for p in params])
+    target = lengths.mean()
+    # per-sample meshes: finer than the grid, and vertex counts that differ between samples
+    meshes = {p["sample"]: sample_mesh(p, 64, 90 + i % 3) for i, p in enumerate(params)}
+    loops = [lp for p in params for lp in sample_loops(p, meshes[p["sample"]])]
+    param_fields = ("xi", "eta", "patch")
+    param_meshes = {}
+    for sid, m in meshes.items():
+        c = m.copy()
+        for n in list(c.point_data):
+            if n not in param_fields:
+                del c.point_data[n]
+        param_meshes[sid] = c
+    parameterize = meshes_to_dataset(param_meshes)
+    branches = xr.merge([parameterize, ostium_loops_to_dataset(loops)])
+    scaled = {}
+    for p, (sid, m) in zip(params, param_meshes.items()):
+        c = m.copy()
+        c.points = c.points * (target / centerline(p, np.zeros(1))[2])
+        scaled[sid] = c
+    scale = xr.merge([meshes_to_dataset(scaled), ostium_loops_to_dataset(loops)])
+    gs = {}
+    for p, (sid, m) in zip(params, meshes.items()):
+        c = m.copy()
+        c.points = c.points * (target / centerline(p, np.zeros(1))[2])
+        gs[sid] = c
+    gsdf = xr.merge([meshes_to_dataset(gs), ostium_loops_to_dataset(loops)])
+
+    xi, eta, faces = grid(n_xi, n_eta)
+    shape = np.zeros((n_samples, n_xi * n_eta, 4))
+    for i, p in enumerate(params):
+        s = target / centerline(p, np.zeros(1))[2]
+        shape[i, :, :3] = surface_points(p, xi, eta) * s
+        shape[i, :, 3] = gsdf_values(p, xi, eta)[0] * s
+    ids = [p["sample"] for p in params]
+    attrs = {"n_xi": n_xi, "n_eta": n_eta}
+    remesh = dense_to_dataset(shape, ids, coords={"xi": xi, "eta": eta}, grid_faces=faces,
+                              attrs=attrs)
+    aligned = shape.copy()
+    aligned[:, :, :3] -= aligned[:, :, :3].mean(axis=1, keepdims=True)
+    align = dense_to_dataset(aligned, ids, coords={"xi": xi, "eta": eta}, grid_faces=faces,
+                             attrs=attrs)
+    model = fit_model(aligned, ids, xi, eta, faces, GSDF_WEIGHT)
+    return {
+        "parameterize": parameterize, "branches": branches, "scale": scale, "gsdf": gsdf,
+        "remesh": remesh, "align": align, "pca": model,
+        "evaluation": evaluation(model), "reconstruct": reconstruction(model, aligned),
+    }
+
+
+def fit_model(shape, ids, xi, eta, faces, gsdf_weight) -> xr.Dataset:
+    """PCA by SVD in the contract's layout (k = n_samples - 1 modes)."""
+    n, V, F = shape.shape
+    w = np.array([1.0, 1.0, 1.0, gsdf_weight])
+    X = (shape * w).reshape(n, -1)
+    mu = X.mean(axis=0)
+    U, S, Vt = np.linalg.svd(X - mu, full_matrices=False)
+    k = n - 1
+    var = S[:k] ** 2 / (n - 1)
+    return xr.Dataset(
+        {
+            "mean": (("vertex", "feature"), (mu.reshape(V, F) / w), {"units": "mm"}),
+            "components": (("mode", "vertex", "feature"), Vt[:k].reshape(k, V, F)),
+            "explained_variance": (("mode",), var, {"units": "mm2"}),
+            "explained_variance_ratio": (("mode",), var / (S ** 2 / (n - 1)).sum()),
+            "singular_values": (("mode",), S[:k]),
+            "scores": (("sample", "mode"), U[:, :k] * S[:k]),
+            "feature_weight": (("feature",), w),
+            "grid_faces": (("face", "corner"), faces.astype(np.int32)),
+        },
+        coords={"mode": np.arange(1, k + 1), "sample": np.array(ids, dtype=object),
+                "feature": np.array(["x", "y", "z", "gsdf"], dtype=object),
+                "xi": ("vertex", xi), "eta": ("vertex", eta)},
+        attrs={"gsdf_weight": gsdf_weight, "n_samples": n})
+
+
+def model_reconstruct(model: xr.Dataset, n_modes: int) -> np.ndarray:
+    """Every training sample from its first n modes: (n_sample, n_vertex, 4), unweighted mm."""
+    w = model["feature_weight"].values
+    comp = model["components"].values[:n_modes]
+    sc = model["scores"].values[:, :n_modes]
+    return (model["mean"].values * w + np.einsum("sk,kvf->svf", sc, comp)) / w
+
+
+def reconstruction(model: xr.Dataset, shape: np.ndarray, keep=(1, 3, 7)) -> xr.Dataset:
+    ns = model.sizes["mode"]
+    n_modes = np.arange(1, ns + 1)
+    recs = np.stack([model_reconstruct(model, n) for n in n_modes], axis=1)
+    d = np.linalg.norm(recs[..., :3] - shape[:, None, :, :3], axis=-1)
+    dg = np.abs(recs[..., 3] - shape[:, None, :, 3])
+    near = np.abs(shape[:, None, :, 3]) < 2.0
+    keep = [n for n in keep if n <= ns]
+    return xr.Dataset(
+        {
+            "error_mean": (("sample", "n_modes"), d.mean(-1), {"units": "mm"}),
+            "error_max": (("sample", "n_modes"), d.max(-1), {"units": "mm"}),
+            "gsdf_error": (("sample", "n_modes"), dg.mean(-1), {"units": "mm"}),
+            "ostium_error": (("sample", "n_modes"), np.where(near, dg, 0).max(-1),
+                             {"units": "mm"}),
+            "reconstruction": (("sample", "n_recon", "vertex", "feature"),
+                               recs[:, [n - 1 for n in keep]], {"units": "mm"}),
+        },
+        coords={"sample": model["sample"].values, "n_modes": n_modes, "n_recon": keep,
+                "feature": model["feature"].values})
+
+
+def evaluation(model: xr.Dataset) -> xr.Dataset:
+    k = model.sizes["mode"]
+    n = np.arange(1, k + 1)
+    ratio = model["explained_variance_ratio"].values
+    return xr.Dataset({
+        "compactness": (("n_modes",), np.cumsum(ratio)),
+        "generalization": (("n_modes",), 5.0 / n, {"units": "mm"}),
+        "specificity": (("n_modes",), 2.0 + 0.3 * n, {"units": "mm"}),
+    }, coords={"n_modes": n})

@@ -1,0 +1,342 @@
+"""Stage 12 explorers: the standalone HTML page (plotly, file://) and the trame app, driven in
+headless Chromium (Debian's /usr/bin/chromium through playwright), plus their pure parts.
+
+The browser tests skip when chromium or playwright is missing, unless SSM_REQUIRE_BROWSER=1
+(CI), which makes that a failure.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+from figure_fixtures import cohort_inputs
+
+from ssm_lib.explore_app import NO_SAMPLE, current_shape
+from ssm_lib.explorer import (
+    explorer_data,
+    explorer_html,
+    model_arrays,
+    model_shape,
+    write_explorer,
+)
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
+                 "--no-first-run", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync"]
+HERE = Path(__file__).resolve().parent
+
+
+@pytest.fixture(scope="module")
+def inputs():
+    return cohort_inputs()
+
+
+# --------------------------------------------------------------------------- pure parts
+def test_embedded_basis_gives_the_model_shape(inputs):
+    """The page's data: mean + sum_k c_k basis_k equals model_shape(c) within the rounding
+    (1e-3 mm per number), and a sample's first n sd scores give its n-mode reconstruction."""
+    model = inputs["pca"]
+    d = explorer_data(model, n_modes=3)
+    mean = np.asarray(d["mean"]).reshape(-1, 4)
+    basis = np.asarray(d["basis"]).reshape(len(d["basis"]), -1, 4)
+    c = np.array([1.0, -2.0, 0.5])
+    np.testing.assert_allclose(mean + np.tensordot(c, basis[:3], axes=1),
+                               model_shape(model, c), atol=5e-3)
+    a = model_arrays(model)
+    sd = np.asarray(d["scores_sd"])
+    np.testing.assert_allclose(mean + np.tensordot(sd[2, :4], basis[:4], axes=1),
+                               model_shape(a, scores=a["scores"][2, :4]), atol=5e-3)
+    assert d["n_sliders"] == 3 and len(d["basis"]) == model.sizes["mode"]
+
+
+def test_page_is_self_contained(inputs):
+    """No external script or stylesheet: plotly.js and the data are inlined."""
+    html = explorer_html(inputs["pca"])
+    import re
+
+    assert not re.search(r"<script[^>]*\ssrc=", html) and "<link " not in html
+    assert len(html) > 3_000_000  # plotly.js itself is ~4.6 MB
+    assert html.count('id="ssm-data"') == 1
+
+
+def test_current_shape_of_the_app(inputs):
+    """The trame app's shape: sliders give model_shape(weights); a sample gives its
+    reconstruction with n modes; the description says which."""
+    a = model_arrays(inputs["pca"])
+    s, text = current_shape(a, [0.0, 2.0])
+    np.testing.assert_allclose(s, model_shape(a, [0.0, 2.0]))
+    assert text == "PC2 +2.00 sd"
+    s, text = current_shape(a, [1.0], "tube_02", 3)
+    np.testing.assert_allclose(s, model_shape(a, scores=a["scores"][2, :3]))
+    assert text == "sample tube_02: reconstruction with 3 modes"
+    assert current_shape(a, [0.0], NO_SAMPLE, 3)[1] == "mean shape"
+
+
+# --------------------------------------------------------------------------- browser
+def _browser_or_skip():
+    missing = []
+    if not Path(CHROMIUM).exists():
+        missing.append(f"{CHROMIUM} (apt-get install -y chromium)")
+    try:
+        import playwright.sync_api  # noqa: F401
+    except ImportError:
+        missing.append("the playwright Python package (pip install playwright)")
+    if missing:
+        reason = "browser tests need " + " and ".join(missing)
+        if os.environ.get("SSM_REQUIRE_BROWSER") == "1":
+            pytest.fail(reason + " (SSM_REQUIRE_BROWSER=1)")
+        pytest.skip(reason)
+
+
+@pytest.fixture(scope="module")
+def browser():
+    _browser_or_skip()
+    from playwright.sync_api import sync_playwright
+
+    profile = tempfile.mkdtemp(prefix="ssm-chromium-")
+    with sync_playwright() as p:
+        ctx = p.chromium.launch_persistent_context(
+            profile, executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True,
+            viewport={"width": 1200, "height": 800})
+        try:
+            yield ctx
+        finally:
+            ctx.close()
+            shutil.rmtree(profile, ignore_errors=True)
+
+
+def _pixels(png: bytes) -> np.ndarray:
+    from PIL import Image
+
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB")).astype(int)
+
+
+def _changed(a: bytes, b: bytes) -> float:
+    """Fraction of pixels whose colour changed by more than 30 (sum over RGB)."""
+    pa, pb = _pixels(a), _pixels(b)
+    assert pa.shape == pb.shape
+    return float((np.abs(pa - pb).sum(axis=-1) > 30).mean())
+
+
+@pytest.fixture(scope="module")
+def explorer_page(browser, inputs, tmp_path_factory):
+    path = write_explorer(inputs["pca"], tmp_path_factory.mktemp("explorer") / "explorer.html",
+                          n_modes=3, reconstructions=inputs["reconstruct"],
+                          training=inputs["align"])
+    page = browser.new_page()
+    messages = []
+    page.on("console", lambda m: messages.append((m.type, m.text)))
+    page.on("pageerror", lambda e: messages.append(("pageerror", str(e))))
+    page.on("requestfailed", lambda r: messages.append(("requestfailed", r.url)))
+    page.goto(path.as_uri())
+    page.wait_for_function("window.ssmReady === true", timeout=30000)
+    yield page, messages
+    page.close()
+
+
+def _render(page, action):
+    """Do ``action`` and wait for the page to draw the new shape once more."""
+    n = page.evaluate("window.ssmRenderCount")
+    action()
+    page.wait_for_function(f"window.ssmRenderCount > {n}", timeout=10000)
+    page.wait_for_timeout(300)
+
+
+def _reset(page):
+    _render(page, lambda: page.get_by_role("button", name="mean", exact=True).click())
+
+
+def test_html_explorer_loads_from_file_without_errors(explorer_page, inputs):
+    """From file:// the page renders the mean with no console error, no JS exception and no
+    failed request; its marching-triangles contour has the same segments as VTK's contour of
+    the same (rounded) mean shape."""
+    import pyvista as pv
+
+    page, messages = explorer_page
+    _reset(page)
+    bad = [m for m in messages if m[0] in ("error", "pageerror", "requestfailed")]
+    assert bad == []
+    assert page.inner_text("#ssm-status").startswith("mean shape")
+    d = explorer_data(inputs["pca"])
+    mean = np.asarray(d["mean"]).reshape(-1, 4)
+    mesh = pv.PolyData.from_regular_faces(mean[:, :3], np.asarray(d["faces"]).reshape(-1, 3))
+    mesh.point_data["gsdf"] = mean[:, 3]
+    vtk_lines = mesh.contour([0.0], scalars="gsdf")
+    c = page.evaluate("window.ssmContour")
+    assert c["segments"] == vtk_lines.n_cells > 20
+    js = np.c_[c["x"], c["y"], c["z"]].astype(float)
+    js = js[np.isfinite(js).all(axis=1)]
+    from scipy.spatial import cKDTree
+
+    dist, _ = cKDTree(np.asarray(vtk_lines.points)).query(js)
+    assert dist.max() < 1e-3
+
+
+def test_html_slider_changes_the_surface(explorer_page, inputs):
+    """Moving PC1's slider to +3 sd (keyboard End) redraws the surface (pixels differ) and the
+    drawn shape is the model's at +3 sd."""
+    page, _ = explorer_page
+    _reset(page)
+    plot = page.locator("#ssm-plot")
+    before = plot.screenshot()
+
+    def move():
+        page.focus("#ssm-w0")
+        page.keyboard.press("End")
+
+    _render(page, move)
+    after = plot.screenshot()
+    assert page.inner_text("#ssm-status").startswith("PC1 +3.00 sd")
+    assert _changed(before, after) > 0.01
+    shape = np.asarray(page.evaluate("Array.from(window.ssmShape)")).reshape(-1, 4)
+    np.testing.assert_allclose(shape, model_shape(inputs["pca"], [3.0]), atol=1e-2)
+
+
+def test_html_sample_picker_shows_reconstructions(explorer_page, inputs):
+    """Picking a sample and n shows its n-mode reconstruction (view changes, errors from the
+    reconstruction entry in the status) and 'training shape' shows the aligned sample."""
+    page, _ = explorer_page
+    _reset(page)
+    plot = page.locator("#ssm-plot")
+    before = plot.screenshot()
+    _render(page, lambda: page.select_option("#ssm-sample", "tube_05"))
+    _render(page, lambda: page.select_option("#ssm-n", "2"))
+    after = plot.screenshot()
+    status = page.inner_text("#ssm-status")
+    err = float(inputs["reconstruct"]["error_mean"].sel(sample="tube_05", n_modes=2))
+    assert status.startswith(f"sample tube_05: reconstruction with 2 modes (mean error "
+                             f"{err:.2f} mm")
+    assert _changed(before, after) > 0.01
+    a = model_arrays(inputs["pca"])
+    shape = np.asarray(page.evaluate("Array.from(window.ssmShape)")).reshape(-1, 4)
+    np.testing.assert_allclose(shape, model_shape(a, scores=a["scores"][5, :2]), atol=1e-2)
+    _render(page, lambda: page.select_option("#ssm-what", "training"))
+    shape = np.asarray(page.evaluate("Array.from(window.ssmShape)")).reshape(-1, 4)
+    want = inputs["align"]["shape"].sel(sample="tube_05").transpose("vertex", "feature").values
+    np.testing.assert_allclose(shape, want, atol=1e-3)
+    page.select_option("#ssm-what", "reconstruction")
+
+
+# --------------------------------------------------------------------------- trame app
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def trame_server(inputs, tmp_path_factory):
+    _browser_or_skip()
+    folder = tmp_path_factory.mktemp("trame")
+    model_path = folder / "model.nc"
+    inputs["pca"].to_netcdf(model_path)
+    export = folder / "exported.vtp"
+    port = _free_port()
+    log = open(folder / "server.log", "w")  # noqa: SIM115  (open while the server runs)
+    proc = subprocess.Popen([sys.executable, str(HERE / "explore_app_server.py"),
+                             str(model_path), str(port), str(export)],
+                            stdout=log, stderr=subprocess.STDOUT, cwd=folder)
+    url = f"http://127.0.0.1:{port}/"
+    deadline = time.monotonic() + 45
+    try:
+        while True:
+            if proc.poll() is not None:
+                raise RuntimeError("the trame server exited: "
+                                   + (folder / "server.log").read_text()[-2000:])
+            try:
+                with urllib.request.urlopen(url, timeout=2) as r:
+                    if r.status == 200:
+                        break
+            except OSError:
+                pass
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"the trame server did not answer at {url} in 45 s")
+            time.sleep(0.3)
+        yield url, export
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        log.close()
+
+
+def _status(page) -> str:
+    return page.inner_text("#ssm-status")
+
+
+def _wait_status(page, text: str):
+    page.wait_for_function(
+        f"(e => !!e && e.textContent.includes({text!r}))(document.querySelector('#ssm-status'))",
+        timeout=15000)
+
+
+def _view_shot(page) -> bytes:
+    return page.locator(".v-main").screenshot()
+
+
+def _wait_view_change(page, before: bytes, timeout: float = 10.0) -> bytes:
+    """The remote view's image arrives after the state: poll until it differs."""
+    deadline = time.monotonic() + timeout
+    while True:
+        shot = _view_shot(page)
+        if _changed(before, shot) > 0.01 or time.monotonic() > deadline:
+            return shot
+        page.wait_for_timeout(250)
+
+
+def test_trame_app_slider_reaches_server_and_changes_view(browser, trame_server, inputs):
+    """The app serves its page on 127.0.0.1; a slider moved in the browser reaches the server
+    (the server-written status says PC1 +3.00 sd and counts one more update) and the rendered
+    image changes; a preset and the sample picker do too; 'export VTP' writes the shown shape
+    with its gsdf field."""
+    import pyvista as pv
+
+    url, export = trame_server
+    page = browser.new_page()
+    errors = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(url)
+    _wait_status(page, "mean shape")
+    page.wait_for_selector(".v-main img, .v-main canvas", timeout=15000)
+    page.wait_for_timeout(1500)
+    before = _view_shot(page)
+    n_before = int(_status(page).rsplit("updates", 1)[1])
+
+    page.locator(".ssm-slider-0 [role=slider]").focus()
+    page.keyboard.press("End")
+    _wait_status(page, "PC1 +3.00 sd")
+    assert int(_status(page).rsplit("updates", 1)[1]) > n_before
+    after = _wait_view_change(page, before)
+    assert _changed(before, after) > 0.01
+
+    page.get_by_role("button", name="PC2 -2 sd").click()
+    _wait_status(page, "PC2 -2.00 sd")
+    assert "PC1" not in _status(page)
+
+    page.locator(".ssm-sample").click()
+    page.get_by_role("option", name="tube_04").click()
+    _wait_status(page, "sample tube_04: reconstruction with 7 modes")
+
+    page.get_by_role("button", name="export VTP").click()
+    _wait_status(page, "wrote")
+    mesh = pv.read(export)
+    a = model_arrays(inputs["pca"])
+    want = model_shape(a, scores=a["scores"][4])
+    np.testing.assert_allclose(mesh.points, want[:, :3], atol=1e-4)
+    np.testing.assert_allclose(mesh.point_data["gsdf"], want[:, 3], atol=1e-6)
+    assert errors == []
+    page.close()

@@ -1,0 +1,191 @@
+"""Stage 11 figures: every thesis figure from the fixture datasets (a cohort of 8 bent tubes),
+its declared size, non-empty content, the index page and the skip notes; plus the geometric
+helpers with closed-form answers."""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import pytest
+from figure_fixtures import centerline, cohort_inputs, grid, surface_points
+
+from ssm_lib import figures
+from ssm_lib.explorer import model_arrays, model_shape
+
+ENTRY_IDS = {"parameterize": "p0a1", "branches": "b0a2", "scale": "s0a3", "gsdf": "g0a4",
+             "remesh": "r0a5", "align": "a0a6", "pca": "m0a7", "evaluation": "m0a7",
+             "reconstruct": "c0a8"}
+
+
+@pytest.fixture(scope="module")
+def inputs():
+    return cohort_inputs()
+
+
+@pytest.fixture(scope="module")
+def written(inputs, tmp_path_factory):
+    out = tmp_path_factory.mktemp("figures")
+    records = figures.write_figures(inputs, out, ENTRY_IDS)
+    index = figures.write_index(records, out)
+    return out, records, index
+
+
+def _png(path):
+    from PIL import Image
+
+    with Image.open(path) as im:
+        return np.asarray(im.convert("RGB"))
+
+
+def test_every_figure_is_made_with_its_declared_size(written):
+    """Each figure of the thesis list is written as a PNG of exactly its declared pixel size,
+    and is not blank: several colours, and at least 3 % of pixels differ from the background."""
+    out, records, _ = written
+    by_id = {r["id"]: r for r in records}
+    expected = ["fig3_4", "fig3_5", "fig3_9", "fig3_10", "fig3_14", "fig3_15", "fig3_17",
+                "fig3_18", "fig3_19", "fig3_20", "fig3_21", "fig3_22", "fig3_23", "fig3_26",
+                "fig3_27", "fig3_28", "fig3_29", "fig3_30", "fig3_31", "fig3_32", "fig3_33",
+                "fig3_34", "fig3_35"]
+    assert set(expected) <= set(by_id)
+    for fid, rec in by_id.items():
+        assert rec["skipped"] == "", (fid, rec["skipped"])
+        png = out / f"{fid}.png"
+        assert png.name in rec["files"]
+        img = _png(png)
+        assert (img.shape[1], img.shape[0]) == tuple(rec["size"]), fid
+        assert "size_written" not in rec
+        rgb = img.astype(np.int32)
+        packed = (rgb[..., 0] << 16) | (rgb[..., 1] << 8) | rgb[..., 2]
+        assert len(np.unique(packed)) > 20, f"{fid} has too few colours"
+        background = np.all(img == img[0, 0], axis=-1)
+        assert 1 - background.mean() > 0.03, f"{fid} is almost empty"
+
+
+def test_records_name_inputs_and_entry_ids(written):
+    """Each record lists the inputs it was made from and their registry entry ids."""
+    _, records, _ = written
+    by_id = {r["id"]: r for r in records}
+    assert by_id["fig3_19"]["inputs"] == ["gsdf"]
+    assert by_id["fig3_19"]["entries"] == {"gsdf": "g0a4"}
+    assert by_id["fig3_10"]["inputs"] == ["branches", "scale"]
+    assert by_id["fig3_32"]["inputs"] == ["reconstruct", "pca", "align"]
+    assert by_id["fig3_32"]["entries"]["reconstruct"] == "c0a8"
+    for r in records:
+        assert set(r["entries"]) == set(r["inputs"])
+
+
+def test_interactive_versions_are_plotly_pages(written):
+    """The HTML figures reference the plotly.min.js written once beside them (works offline)."""
+    out, records, _ = written
+    htmls = [f for r in records for f in r["files"] if f.endswith(".html")]
+    assert {"fig3_4.html", "fig3_19.html", "fig3_26.html", "fig3_34.html"} <= set(htmls)
+    assert (out / "plotly.min.js").stat().st_size > 1_000_000
+    for f in htmls:
+        text = (out / f).read_text()
+        assert 'src="plotly.min.js"' in text and "Plotly.newPlot" in text, f
+
+
+def test_index_links_every_file_and_entry(written):
+    """index.html links every written file (images and HTML) and names the entry ids."""
+    out, records, index = written
+    text = index.read_text()
+    links = set(re.findall(r"(?:src|href)='([^']+)'", text))
+    files = {f for r in records for f in r["files"]}
+    assert files <= links
+    for f in links:
+        assert (out / f).is_file(), f
+    for r in records:
+        assert f"id='{r['id']}'" in text
+        for eid in r["entries"].values():
+            assert eid in text
+
+
+def test_missing_inputs_skip_with_a_note(inputs, tmp_path):
+    """Without the reconstruction and gsdf datasets those figures are skipped, each with the
+    reason in its record and in the index; the others are still made."""
+    some = {k: v for k, v in inputs.items() if k not in ("reconstruct", "gsdf")}
+    recs = figures.write_figures(some, tmp_path, figures=["fig3_19", "fig3_32", "fig3_26"])
+    by_id = {r["id"]: r for r in recs}
+    assert "reconstruct" in by_id["fig3_32"]["skipped"] and not by_id["fig3_32"]["files"]
+    assert "gsdf" in by_id["fig3_19"]["skipped"]
+    assert by_id["fig3_26"]["skipped"] == "" and (tmp_path / "fig3_26.png").is_file()
+    text = figures.write_index(recs, tmp_path).read_text()
+    assert "Skipped" in text and "fig3_32" in text and "no &#x27;reconstruct&#x27;" in text
+
+
+def test_a_stage_without_the_field_is_skipped(inputs, tmp_path):
+    """A mesh dataset lacking the GDF field skips the GDF figures rather than crashing."""
+    no_gdf = dict(inputs, gsdf=inputs["gsdf"].drop_vars("gdf"))
+    recs = figures.write_figures(no_gdf, tmp_path, figures=["fig3_14", "fig3_19"])
+    by_id = {r["id"]: r for r in recs}
+    assert "gdf" in by_id["fig3_14"]["skipped"]
+    assert by_id["fig3_19"]["skipped"] == ""
+
+
+# --------------------------------------------------------------------------- helpers
+def test_model_shape_convention(inputs):
+    """c sd on mode k is mean + c sqrt(var_k) comp_k / w; all of a sample's scores give back the
+    aligned sample exactly (the fixture keeps n-1 modes of n samples: a full basis)."""
+    model = inputs["pca"]
+    a = model_arrays(model)
+    got = model_shape(model, [0.0, 1.5])
+    want = a["mean"] + 1.5 * np.sqrt(a["variance"][1]) * a["components"][1] / a["weight"]
+    np.testing.assert_allclose(got, want, atol=1e-9)
+    aligned = inputs["align"]["shape"].transpose("sample", "vertex", "feature").values
+    for i in range(aligned.shape[0]):
+        np.testing.assert_allclose(model_shape(a, scores=a["scores"][i]), aligned[i], atol=1e-8)
+
+
+def test_centerline_length_of_a_bent_tube():
+    """The eta-binned centroid estimate of a tube's centerline length matches the arch's
+    closed-form length (straight 40 + half circle pi * 30 + straight 80 mm) within 0.5 %."""
+    import pyvista as pv
+
+    p = {"R": 30.0, "r": 10.0, "asc": 40.0, "desc": 80.0}
+    xi, eta, faces = grid(48, 200)
+    mesh = pv.PolyData.from_regular_faces(surface_points(p, xi, eta), faces)
+    mesh.point_data["eta"] = eta
+    length, cen = figures.centerline_length(mesh)
+    exact = centerline(p, np.zeros(1))[2]
+    assert exact == pytest.approx(120 + 30 * np.pi)
+    assert length == pytest.approx(exact, rel=5e-3)
+    assert cen.shape[1] == 3
+
+
+def test_cohort_camera_frames_every_sample(inputs):
+    """Every vertex of every sample lies inside the shared camera's 30-degree view cone."""
+    d = inputs["remesh"]["shape"].values
+    pts = [d[i, :, :3] for i in range(d.shape[0])]
+    pos, focal, up = (np.asarray(v) for v in figures.cohort_camera(pts))
+    axis = (focal - pos) / np.linalg.norm(focal - pos)
+    allp = np.concatenate(pts)
+    cos = (allp - pos) @ axis / np.linalg.norm(allp - pos, axis=1)
+    assert np.degrees(np.arccos(cos.min())) < 15.0
+    assert abs(up @ axis) < 0.5  # the up vector is not along the view direction
+
+
+def test_grid_index_recovers_rows_in_any_vertex_order():
+    """grid_index sorts a shuffled tensor grid back into rows of constant eta and increasing xi,
+    and refuses vertices that are not a tensor grid."""
+    xi, eta, _ = grid(7, 5)
+    perm = np.random.default_rng(1).permutation(len(xi))
+    g = figures.grid_index(xi[perm], eta[perm], 7, 5)
+    assert g.shape == (5, 7)
+    assert np.all(np.ptp(eta[perm][g], axis=1) == 0)
+    assert np.all(np.diff(xi[perm][g], axis=1) > 0)
+    with pytest.raises(ValueError):
+        figures.grid_index(xi[:-1], eta[:-1], 7, 5)
+
+
+def test_plane_triangulation_covers_the_periodic_domain():
+    """With the seam triangles moved across xi = pi, the (xi, eta) triangles tile the whole
+    domain: their areas add up to 2 pi x 1, and no triangle is wider than pi."""
+    xi, eta, faces = grid(16, 9)
+    tri, src = figures._plane_triangles(xi, eta, faces)
+    x, y = tri.x[tri.triangles], tri.y[tri.triangles]
+    area = 0.5 * np.abs((x[:, 1] - x[:, 0]) * (y[:, 2] - y[:, 0])
+                        - (x[:, 2] - x[:, 0]) * (y[:, 1] - y[:, 0]))
+    assert area.sum() == pytest.approx(2 * np.pi)
+    assert np.ptp(x, axis=1).max() < np.pi
+    np.testing.assert_array_equal(tri.y, eta[src])
