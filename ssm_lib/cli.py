@@ -166,6 +166,47 @@ def cmd_synth(args) -> int:
     return 0
 
 
+def cmd_figures(args) -> int:
+    """Regenerate the thesis's figures from the latest registry entries (PNG, HTML and an
+    index page that says which entries each came from)."""
+    from ssm_lib.figures import figures_from_registry
+    from ssm_lib.registry import Registry
+
+    records, index = figures_from_registry(Registry(args.registry), args.out)
+    made = [r for r in records if not r.get("skipped")]
+    for r in records:
+        print(f"{r['id']:12s} {'skipped: ' + r['skipped'] if r.get('skipped') else r['title']}")
+    print(f"{len(made)} figures in {args.out}; index: {index}")
+    return 0 if made else 1
+
+
+def _model_dataset(target: str, registry):
+    """A model dataset from a netCDF file (an `ssm registry export`, a model.nc) or a
+    registry target (pca/latest, an id)."""
+    import xarray as xr
+
+    from ssm_lib.registry import Registry
+
+    path = Path(target)
+    if path.is_file():
+        return xr.load_dataset(path, engine="netcdf4")
+    reg = Registry(registry)
+    stage, _, ref = target.partition("/") if "/" in target else ("pca", "", target)
+    return reg.entry(stage, ref or "latest").open_dataset("data")
+
+
+def cmd_explore(args) -> int:
+    """Serve the principal-component explorer (a trame app) for a shape model: sliders per mode
+    in standard deviations, presets, a sample picker, and export of the shape as VTP."""
+    from ssm_lib.explore_app import serve
+
+    model = _model_dataset(args.model, args.registry)
+    print(f"ssm explore: serving on http://{args.host}:{args.port or '<free port>'}/ "
+          "(Ctrl-C stops)")
+    serve(model, args.host, args.port, n_modes=args.modes, export_path=args.export)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="ssm", description="Statistical shape models of the thoracic aorta with its head "
@@ -232,6 +273,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("paths", nargs="+", type=Path, help="mesh files or folders of meshes")
     _add_ingest_options(p)
     p.set_defaults(func=cmd_ingest)
+
+    p = sub.add_parser("figures", help="the thesis's figures from the registry",
+                       description=cmd_figures.__doc__)
+    registry_option(p)
+    p.add_argument("--out", type=Path, default=Path("reports") / "figures",
+                   help="output folder (default reports/figures)")
+    p.set_defaults(func=cmd_figures)
+
+    p = sub.add_parser("explore", help="serve the interactive PC explorer (trame)",
+                       description=cmd_explore.__doc__)
+    p.add_argument("model", nargs="?", default="pca/latest",
+                   help="a model netCDF file, or a registry target (default pca/latest)")
+    registry_option(p)
+    p.add_argument("--host", default="127.0.0.1",
+                   help="address to listen on (default 127.0.0.1; 0.0.0.0 for every interface)")
+    p.add_argument("--port", type=int, default=8080, help="port (default 8080; 0: any free)")
+    p.add_argument("--modes", type=int, default=5, help="modes with a slider (default 5)")
+    p.add_argument("--export", default="explorer_shape.vtp",
+                   help="where 'export VTP' writes the current shape")
+    p.set_defaults(func=cmd_explore)
 
     p = sub.add_parser("synth", help="write the synthetic cohort with its ground truth",
                        description=cmd_synth.__doc__)

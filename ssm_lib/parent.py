@@ -249,12 +249,23 @@ def extract_parent(aorta, sample: str = "") -> Parent:
         return Parent(cut, _filled(cut, order, ptube), order, pcl, bcls, notes)
     # Each branch goes to the hole whose loop lies on its tube. Two branches in one hole share
     # an ostium (a bovine arch, or ostia so close that no parent wall is left between them).
+    # Every hole gets one branch first (the assignment with the least total distance: two
+    # branches whose tubes both come near one loop must not leave another hole without one),
+    # then any branch left over joins the hole nearest its tube.
+    from scipy.optimize import linear_sum_assignment
+
     cpts_all = np.asarray(cut.points, float)
+    cost = np.array([[np.median(np.min([np.abs(t.distance(cpts_all[lp.point_ids]))
+                                        for t in tubes[name]], axis=0)) for lp in holes]
+                     for name in names])  # (branch, hole) mm
     members: list[list[str]] = [[] for _ in holes]
-    for name in names:
-        on_loop = [np.median(np.min([np.abs(t.distance(cpts_all[lp.point_ids]))
-                                     for t in tubes[name]], axis=0)) for lp in holes]
-        members[int(np.argmin(on_loop))].append(name)
+    rows, cols = linear_sum_assignment(cost)
+    for r, c in zip(rows, cols, strict=True):
+        members[c].append(names[r])
+    for r, name in enumerate(names):
+        if r not in rows:
+            members[int(np.argmin(cost[r]))].append(name)
+    members = [sorted(m, key=names.index) for m in members]
     if not all(members):
         raise SampleError(sample, STAGE, "a hole matches no arch branch",
                           "check the branch ends found by the cohort stage")

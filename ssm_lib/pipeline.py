@@ -185,6 +185,8 @@ def run(params: dict[str, dict], *, registry: Registry, until: str | None = None
         name = p.stage.name
         if registry.exists(name, p.id):
             registry.set_ref(name, "latest", p.id)
+            if reports is not None:
+                _publish(registry.entry(name, p.id).path, reports, p.stage.publish)
             log(f"{name}: fresh ({p.id}), not run")
             done.append((name, p.id, "fresh"))
             continue
@@ -229,6 +231,7 @@ def run(params: dict[str, dict], *, registry: Registry, until: str | None = None
             w.samples, w.failed = status["samples"], status["failed"]
         if reports is not None:
             _export_html(w.entry.path / "notebook.ipynb", reports / f"{p.stage.path.stem}.html")
+            _publish(w.entry.path, reports, p.stage.publish)
         registry.set_ref(name, "latest", p.id)
         failed = f", {len(w.failed)} failed" if w.failed else ""
         log(f"{name}: done in {time.perf_counter() - t0:.1f} s ({len(w.samples)} samples"
@@ -237,6 +240,22 @@ def run(params: dict[str, dict], *, registry: Registry, until: str | None = None
     if done and all(state == "fresh" for _, _, state in done):
         log("nothing changed: no stage ran")
     return done
+
+
+def _publish(entry_path: Path, reports: Path, names) -> None:
+    """Copy a stage's published files or folders from its entry into ``reports/`` (replacing
+    what an earlier run put there)."""
+    for name in names:
+        src, dst = entry_path / name, reports / name
+        if not src.exists():
+            continue
+        if dst.is_dir():
+            shutil.rmtree(dst)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        if src.is_dir():
+            shutil.copytree(src, dst)
+        else:
+            shutil.copyfile(src, dst)
 
 
 def status(params: dict[str, dict], *, registry: Registry, stages: dict[str, Stage] = STAGES

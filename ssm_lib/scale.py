@@ -44,6 +44,7 @@ def scaled_datasets(meshes: dict, loops, centerlines: dict, lengths: dict, facto
                              {"units": "mm", "long_name": "centerline length before scaling"})
     data["length_after"] = ("sample", np.array([lengths[s] * factors[s] for s in samples]),
                             {"units": "mm", "long_name": "centerline length after scaling"})
+    data["centerline_length"] = data["length_after"]
     data.attrs["title"] = "parents scaled to one centerline length (stage 04)"
     data.attrs["target_length_mm"] = float(target)
     data.attrs["eta_max"] = 1.0

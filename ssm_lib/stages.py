@@ -40,6 +40,7 @@ class Stage:
     parameters: dict
     output: str
     fingerprint: Callable[[dict], dict] | None = field(default=None, compare=False)
+    publish: tuple[str, ...] = ()  # files or folders of the entry that `ssm run` copies to reports/
 
     @property
     def path(self) -> Path:

@@ -9,7 +9,7 @@ import pytest
 
 from ssm_lib.cli import build_parser, main
 
-VERBS = ["run", "status", "registry", "ingest", "synth"]
+VERBS = ["run", "status", "registry", "ingest", "synth", "figures", "explore"]
 
 
 def test_every_verb_has_help(capsys):
