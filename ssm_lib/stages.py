@@ -7,7 +7,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ssm_lib import branches, cohort, gsdf, parameterize, parent, scale
+from ssm_lib import branches, cohort, generate, gsdf, parameterize, parent, remesh, scale
 
 NOTEBOOKS = Path(__file__).resolve().parent.parent / "notebooks"
 
@@ -48,6 +48,18 @@ class Stage:
         return p if p.is_absolute() else NOTEBOOKS / p
 
 
+def _model_parameters() -> dict:
+    from ssm_lib.model import PARAMETERS  # sklearn is imported only when the table is built
+
+    return PARAMETERS
+
+
+def _reconstruct_parameters() -> dict:
+    from ssm_lib.model import RECONSTRUCT_PARAMETERS
+
+    return RECONSTRUCT_PARAMETERS
+
+
 STAGES: dict[str, Stage] = {
     s.name: s
     for s in [
@@ -65,6 +77,21 @@ STAGES: dict[str, Stage] = {
               dict(scale.PARAMETERS), "data: scaled parents; loops; centerlines (scaled)"),
         Stage("gsdf", "05_gsdf.ipynb", ("scale",), dict(gsdf.PARAMETERS),
               "data: scaled parents with gdf, membership and gsdf"),
+        Stage("remesh", "06_remesh.ipynb", ("gsdf",), dict(remesh.PARAMETERS),
+              "data: shape(sample, vertex, feature) on the common (xi, eta) grid"),
+        Stage("align", "07_align.ipynb", ("remesh",), {"tol": 1e-5, "seed": 0, "max_iter": 100},
+              "data: the remeshed cohort after GPA (rotation, translation)"),
+        Stage("pca", "08_pca.ipynb", ("align",), dict(_model_parameters()),
+              "data: the shape model; evaluation: compactness, generalization, specificity"),
+        Stage("reconstruct", "09_reconstruct.ipynb", ("pca", "align"),
+              dict(_reconstruct_parameters()), "data: errors with n modes, some shapes"),
+        Stage("generate", "10_generate.ipynb", ("pca",), dict(generate.PARAMETERS),
+              "data: generated shapes (their VTP files under shapes/)", publish=()),
+        Stage("figures", "11_figures.ipynb", ("parameterize", "branches", "scale", "gsdf",
+                                              "remesh", "align", "pca", "reconstruct"), {},
+              "figures/: the thesis figures (PNG, HTML) and index.html", publish=("figures",)),
+        Stage("explorer", "12_explorer.ipynb", ("pca", "reconstruct", "align"), {"n_modes": 5},
+              "explorer.html: the PC explorer as one HTML file", publish=("explorer.html",)),
     ]
 }
 assert all(n in STAGE_NAMES for n in STAGES), "stage names must come from STAGE_NAMES"

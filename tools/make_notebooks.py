@@ -263,3 +263,215 @@ print(datasets["data"])"""),
 
 _ = show_figures({"gsdf": datasets["data"]}, ["fig3_14", "fig3_15", "fig3_17", "fig3_18", "fig3_19", "fig3_20"])"""),
 ])
+
+
+write("06_remesh.ipynb", [
+    md("""# Stage 06 · remesh
+
+Every sample on the same regular (xi, eta) grid (default 100 x 100): each grid node is located
+in the parent's own triangles in the (xi, eta) plane (the seam periodic) and x, y, z and the GSDF
+are interpolated barycentrically, so the remeshed points lie on the parent surface. Writes
+`data`: `shape(sample, vertex, feature)` with the grid's triangulation."""),
+    params('n_xi: int = 100  # grid points around the vessel\n'
+           'n_eta: int = 100  # grid points along the vessel (both ends included)'),
+    code(HEAD + """
+from ssm_lib.dataset import dataset_to_meshes
+from ssm_lib.remesh import remesh_job, remeshed_dataset
+
+ctx = StageContext("remesh", registry_dir, output_dir, input_ids)
+parameters = dict(n_xi=n_xi, n_eta=n_eta)
+meshes = dataset_to_meshes(ctx.load("gsdf"))"""),
+    md("## Remesh every sample"),
+    code("""done, failed = map_samples(remesh_job, {s: (s, m, n_xi, n_eta) for s, m in meshes.items()},
+                           desc="remesh", stage="remesh", **run)
+pd.DataFrame({"max distance to the parent (mm)": {s: r.max_distance for s, r in done.items()}})"""),
+    code("""pd.DataFrame({"error": failed}) if failed else print("no sample failed")"""),
+    md("## Write the entry"),
+    code("""datasets = {"data": remeshed_dataset({s: r.values for s, r in done.items()}, n_xi, n_eta,
+                                     max_distance={s: r.max_distance for s, r in done.items()},
+                                     attrs={"parameters": parameters})}
+ctx.write(datasets, samples=list(done), failed=failed)
+print(datasets["data"])"""),
+    md("## The grid, the GSDF contours in (xi, eta) and the remeshed rings (the thesis's Figures 3.21 to 3.23)"),
+    code(FIGS + """
+
+_ = show_figures({"remesh": datasets["data"]}, ["fig3_21", "fig3_22", "fig3_23"])"""),
+])
+
+write("07_align.ipynb", [
+    md("""# Stage 07 · align
+
+Generalized Procrustes analysis of the remeshed cohort: rotation and translation only (the scale
+was set by stage 04), until the Procrustes distance between successive means changes by less
+than `tol`; the reference shape is chosen by `seed`. The GSDF rides along unrotated."""),
+    params('tol: float = 1e-5  # tolerance on the Procrustes distance between successive means\n'
+           'seed: int = 0  # chooses the initial reference shape\n'
+           'max_iter: int = 100  # iterations at most'),
+    code(HEAD + """
+from ssm_lib.align import align_dataset
+
+ctx = StageContext("align", registry_dir, output_dir, input_ids)
+parameters = dict(tol=tol, seed=seed, max_iter=max_iter)
+remeshed = ctx.load("remesh")"""),
+    code("""aligned = align_dataset(remeshed, tol=tol, max_iter=max_iter, random_state=seed)
+print(f"reference {aligned.attrs['gpa_reference']}, {aligned.attrs['gpa_n_iter']} iterations, "
+      f"converged: {aligned.attrs['gpa_converged']}")
+print("Procrustes distance between successive means:", aligned.attrs["gpa_distances"])"""),
+    md("## Write the entry"),
+    code("""aligned.attrs["parameters"] = __import__("json").dumps(parameters, sort_keys=True)
+samples = [str(s) for s in aligned["sample"].values]
+ctx.write({"data": aligned}, samples=samples, failed={})
+print(aligned)"""),
+])
+
+write("08_pca.ipynb", [
+    md("""# Stage 08 · pca
+
+The shape model: PCA over (x, y, z, GSDF) per grid point (GSDF weighted by `gsdf_weight`; both
+are mm), a randomized solver when the matrix is large. The variance table (the thesis's Figure
+3.26 as numbers), and the model's evaluation as ShapeWorks defines it: compactness,
+generalization (leave-one-out) and specificity, in mm. For the synthetic cohort, each known
+factor against the first modes' scores."""),
+    params('gsdf_weight: float = 1.0  # weight of the GSDF against the coordinates (both mm)\n'
+           'n_components: int = 0  # modes kept (0: all)\n'
+           'svd_solver: str = "auto"  # auto, full or randomized\n'
+           'specificity_samples: int = 200  # random shapes per mode count for the specificity\n'
+           'seed: int = 0  # random state of the solver and of the specificity'),
+    code(HEAD + """
+from ssm_lib.dataset import dataset_to_dense
+from ssm_lib.model import ShapeModel, evaluation_dataset, factor_correlations, variance_table
+
+ctx = StageContext("pca", registry_dir, output_dir, input_ids)
+parameters = dict(gsdf_weight=gsdf_weight, n_components=n_components, svd_solver=svd_solver,
+                  specificity_samples=specificity_samples, seed=seed)
+aligned = ctx.load("align")
+dense = dataset_to_dense(aligned)
+model = ShapeModel(n_components=n_components or None, gsdf_weight=gsdf_weight,
+                   svd_solver=svd_solver, random_state=seed).fit(dense.shape)"""),
+    md("## Variance per mode and cumulative (the thesis's Figure 3.26 as numbers)"),
+    code("""table = variance_table(model)
+table.head(15)"""),
+    md("## Evaluation: compactness, generalization (leave-one-out) and specificity"),
+    code("""evaluation = evaluation_dataset(model, dense.shape, n_samples=specificity_samples, random_state=seed)
+evaluation.to_dataframe().head(15)"""),
+    md("## Known factors of the synthetic cohort against the first modes"),
+    code("""if "truth" in ctx.registry.entry("cohort", "latest").datasets():
+    display(factor_correlations(model, dense.sample_ids, ctx.registry.entry("cohort", "latest")
+                                .open_dataset("truth")))
+else:
+    print("a cohort of real meshes: no known factors")"""),
+    md("## Write the entry"),
+    code("""model_ds = model.to_dataset(dense.sample_ids, xi=dense.coords.get("xi"), eta=dense.coords.get("eta"),
+                            grid_faces=dense.grid_faces,
+                            attrs={"n_xi": aligned.attrs["n_xi"], "n_eta": aligned.attrs["n_eta"],
+                                   "parameters": parameters})
+ctx.write({"data": model_ds, "evaluation": evaluation}, samples=dense.sample_ids, failed={})
+print(model_ds)"""),
+    md("## Variance, modes and scores (the thesis's Figures 3.26 to 3.31, 3.34, 3.35)"),
+    code(FIGS + """
+
+_ = show_figures({"pca": model_ds, "evaluation": evaluation},
+                 ["fig3_26", "evaluation", "fig3_27", "fig3_28", "fig3_29", "fig3_30", "fig3_34", "fig3_35"])"""),
+])
+
+write("09_reconstruct.ipynb", [
+    md("""# Stage 09 · reconstruct
+
+Every sample rebuilt from its first n modes, n = 0 (the mean) to all: mean and largest point
+distance, GSDF error, and the ostium boundary error (the Hausdorff distance between the GSDF zero
+level sets of the original and of the reconstruction), all in mm."""),
+    params('keep_shapes: str = "1,2,3,5,10"  # mode counts whose reconstructed shapes are stored (and all)'),
+    code(HEAD + """
+from ssm_lib.dataset import dataset_to_dense
+from ssm_lib.model import ShapeModel, reconstruction_dataset
+
+ctx = StageContext("reconstruct", registry_dir, output_dir, input_ids)
+parameters = dict(keep_shapes=keep_shapes)
+model_ds = ctx.load("pca")
+model = ShapeModel.from_dataset(model_ds)
+dense = dataset_to_dense(ctx.load("align"))
+keep = sorted({int(k) for k in keep_shapes.split(",") if k.strip()} | {model.n_components_})"""),
+    code("""recon = reconstruction_dataset(model, dense, keep)
+summary = recon[["error_mean", "error_max", "gsdf_error", "ostium_error"]].mean("sample").to_dataframe()
+summary"""),
+    md("## Write the entry"),
+    code("""ctx.write({"data": recon}, samples=dense.sample_ids, failed={})
+print(recon)"""),
+    md("## Reconstruction with n modes, geometry and GSDF (the thesis's Figures 3.32 and 3.33)"),
+    code(FIGS + """
+
+_ = show_figures({"reconstruct": recon, "pca": model_ds}, ["fig3_32", "fig3_33"])"""),
+])
+
+write("10_generate.ipynb", [
+    md("""# Stage 10 · generate
+
+New shapes from mode weights in standard deviations (a warning past 3): by default each of the
+first `modes` modes at each of `sd_values`. Each is written as a mesh (VTP) carrying its GSDF,
+with the ostium contours (the GSDF zero level set) as polylines, and checked for plausibility
+(no self-intersection, a positive radius everywhere)."""),
+    params('modes: int = 3  # the first modes to walk along\n'
+           'sd_values: str = "-2,-1,0,1,2"  # weights in standard deviations'),
+    code(HEAD + """
+from ssm_lib.generate import generated_dataset, generate_along_modes
+from ssm_lib.model import ShapeModel
+
+ctx = StageContext("generate", registry_dir, output_dir, input_ids)
+parameters = dict(modes=modes, sd_values=sd_values)
+model_ds = ctx.load("pca")
+model = ShapeModel.from_dataset(model_ds)
+sds = [float(v) for v in sd_values.split(",") if v.strip()]"""),
+    code("""shapes = generate_along_modes(model, model_ds, min(modes, model.n_components_), sds, ctx.out)
+pd.DataFrame([{k: v for k, v in s.items() if k != "mesh"} for s in shapes]).set_index("name")"""),
+    md("## Write the entry"),
+    code("""ds = generated_dataset(shapes, parameters)
+ctx.write({"data": ds}, samples=[s["name"] for s in shapes], failed={})
+print(ds)"""),
+])
+
+write("11_figures.ipynb", [
+    md("""# Stage 11 · figures
+
+The thesis's figures regenerated from the registry entries of this run (never recomputed): each a
+PNG for a paper and, where it helps, an interactive HTML, with an index page that says which
+entries each came from. `ssm run` copies them to `reports/figures/`; `ssm figures` does the same
+from the latest entries."""),
+    params(""),
+    code(HEAD + """
+from ssm_lib.figures import figures_from_entries
+
+ctx = StageContext("figures", registry_dir, output_dir, input_ids)
+parameters = {}"""),
+    code("""records, index = figures_from_entries({s: ctx.entry(s) for s in
+                                       ("parameterize", "branches", "scale", "gsdf", "remesh",
+                                        "align", "pca", "reconstruct")}, ctx.out / "figures")
+pd.DataFrame([{"id": r["id"], "title": r["title"], "files": " ".join(r["files"]),
+               "skipped": r.get("skipped") or ""} for r in records]).set_index("id")"""),
+    code("""for r in records:
+    if not r.get("skipped"):
+        display(Image(filename=str(ctx.out / "figures" / r["files"][0]), width=700))"""),
+    code("""ctx.write({}, samples=[], failed={})"""),
+])
+
+write("12_explorer.ipynb", [
+    md("""# Stage 12 · explorer
+
+The interactive principal-component explorer as one HTML file with no server and no network
+(`explorer.html`; `ssm run` copies it to `reports/explorer.html`): a slider per mode, the
+surface coloured by GSDF with the ostium contours, presets, and a sample picker showing any
+training sample and its reconstruction with n modes. `ssm explore` serves the same model in a
+trame app."""),
+    params('n_modes: int = 5  # modes with a slider'),
+    code(HEAD + """
+from ssm_lib.explorer import write_explorer
+
+ctx = StageContext("explorer", registry_dir, output_dir, input_ids)
+parameters = dict(n_modes=n_modes)
+model_ds = ctx.load("pca")
+recon = ctx.load("reconstruct")
+aligned = ctx.load("align")"""),
+    code("""path = write_explorer(model_ds, ctx.out / "explorer.html", n_modes=n_modes,
+                      reconstructions=recon, training=aligned)
+print(f"{path.name}: {path.stat().st_size / 1e6:.1f} MB")"""),
+    code("""ctx.write({}, samples=[str(s) for s in model_ds["sample"].values], failed={})"""),
+])
