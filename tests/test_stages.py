@@ -1,7 +1,9 @@
-"""The stage notebooks after the cohort, run by papermill into a temporary registry on a small
+"""The whole pipeline, stage notebooks run by papermill into a temporary registry on a small
 synthetic cohort (one run for the module), each entry checked against what the stage promises."""
 
 from __future__ import annotations
+
+import re
 
 import numpy as np
 import pytest
@@ -12,7 +14,7 @@ from ssm_lib.mesh import boundary_loops, faces_array
 from ssm_lib.parameterize import flipped_triangles
 from ssm_lib.pipeline import resolve_parameters, run
 from ssm_lib.registry import Registry
-from ssm_lib.stages import STAGES
+from ssm_lib.stages import STAGE_NAMES, STAGES
 
 N = 3  # synth_000..002: normal arches, three ostia each
 
@@ -22,23 +24,23 @@ def pipeline(tmp_path_factory):
     root = tmp_path_factory.mktemp("stages")
     reg = Registry(root / "registry")
     params = resolve_parameters({"cohort": {"n_synthetic": N}})
-    result = run(params, registry=reg, until="scale", workers=2, reports=root / "reports",
+    result = run(params, registry=reg, workers=2, reports=root / "reports",
                  log=lambda *_: None, progress=False)
     return reg, result, root
 
 
 def test_every_stage_ran_and_registered(pipeline):
-    """Each stage up to scale ran once, took its inputs from this run, lost no sample, and
-    left its executed notebook as HTML in reports/."""
+    """Every stage ran once, took its inputs from this run, lost no sample, and left its
+    executed notebook as HTML in reports/."""
     reg, result, root = pipeline
-    assert [(s, state) for s, _, state in result] == [
-        (s, "ran") for s in ("cohort", "parent", "parameterize", "branches", "scale")]
+    assert [(s, state) for s, _, state in result] == [(s, "ran") for s in STAGE_NAMES]
     ids = {s: i for s, i, _ in result}
     assert reg.entry("scale", "latest").inputs == {k: ids[k] for k in
                                                    ("parent", "parameterize", "branches")}
     for s in ids:
         meta = reg.entry(s, ids[s]).meta
-        assert len(meta["samples"]) == N and meta["failed"] == {}, (s, meta["failed"])
+        if s not in ("generate", "figures"):  # these hold shapes and figures, not samples
+            assert len(meta["samples"]) == N and meta["failed"] == {}, (s, meta["failed"])
         html = root / "reports" / STAGES[s].notebook.replace(".ipynb", ".html")
         assert html.stat().st_size > 10_000, html
 
@@ -112,3 +114,72 @@ def test_scaling_gives_every_sample_the_mean_length(pipeline):
         assert np.array_equal(m["xi"], param[sid]["xi"])
         ratio = np.ptp(m.points, axis=0) / np.ptp(param[sid].points, axis=0)
         assert np.allclose(ratio, ds["scale_factor"].values[k])
+
+
+def test_gsdf_has_one_negative_region_per_ostium(pipeline):
+    """gsdf: gsdf = membership x gdf, with as many negative regions as ostia in every sample,
+    negative on the filled patches and positive far from the ostia."""
+    reg, _, _ = pipeline
+    ds = reg.entry("gsdf", "latest").open_dataset("data")
+    assert ds["negative_regions"].values.tolist() == ds["ostia"].values.tolist() == [3] * N
+    for m in dataset_to_meshes(ds).values():
+        g, mem, gdf = (np.asarray(m[k]) for k in ("gsdf", "membership", "gdf"))
+        assert np.allclose(g, mem * gdf)
+        assert (g[np.asarray(m["patch"]) > 0] < 0).all()
+        assert (g[np.asarray(m["eta"]) < 0.1] > 0).all()
+
+
+def test_remeshed_points_lie_on_their_parents_and_rings_close(pipeline):
+    """remesh: every sample on the same 100 x 100 grid, every node found (no NaN), within 1e-6
+    mm of its parent surface; the first ring is the inlet loop (eta = 0), closed."""
+    reg, _, _ = pipeline
+    ds = reg.entry("remesh", "latest").open_dataset("data")
+    assert ds["shape"].shape == (N, 100 * 100, 4) and np.isfinite(ds["shape"].values).all()
+    assert float(ds["max_surface_distance"].max()) < 1e-6
+    assert np.allclose(ds["eta"].values[:100], 0.0)
+
+
+def test_model_is_orthonormal_sorted_and_reconstructs_exactly(pipeline):
+    """align/pca/reconstruct: GPA converged; explained variance ratios sorted, summing to at
+    most 1; with all modes every aligned sample comes back (error below 1e-6 mm)."""
+    reg, _, _ = pipeline
+    aligned = reg.entry("align", "latest").open_dataset("data")
+    assert bool(aligned.attrs["gpa_converged"])
+    model = reg.entry("pca", "latest").open_dataset("data")
+    r = model["explained_variance_ratio"].values
+    assert np.all(np.diff(r) <= 1e-12) and r.sum() <= 1 + 1e-9
+    recon = reg.entry("reconstruct", "latest").open_dataset("data")
+    assert float(recon["error_max"].isel(n_modes=-1).max()) < 1e-6
+    assert float(recon["error_mean"].isel(n_modes=0).mean()) > \
+        float(recon["error_mean"].isel(n_modes=1).mean())
+
+
+def test_generated_shapes_are_meshes_with_ostia(pipeline):
+    """generate: every shape along the first modes is a VTP with its gsdf, its ostium contours
+    a VTP of polylines; the mean shape is plausible."""
+    import pyvista as pv
+
+    reg, _, _ = pipeline
+    e = reg.entry("generate", "latest")
+    ds = e.open_dataset("data")
+    for files in ds["files"].values:
+        mesh_file, contour_file = (e.path / f for f in str(files).split())
+        mesh = pv.read(mesh_file)
+        assert mesh.n_points == 100 * 100 and "gsdf" in mesh.point_data
+        assert pv.read(contour_file).n_lines > 0
+    mean = ds.sel(shape=[s for s in ds["shape"].values if "+0p0" in str(s)][0])
+    assert int(mean["plausible"]) == 1
+
+
+def test_figures_and_explorer_are_published(pipeline):
+    """figures/explorer: the figures' index in reports/figures links every PNG made there; the
+    explorer is one HTML file in reports/ with plotly inlined (no network)."""
+    _, _, root = pipeline
+    folder = root / "reports" / "figures"
+    index = (folder / "index.html").read_text()
+    pngs = sorted(p.name for p in folder.glob("*.png"))
+    assert len(pngs) >= 20
+    assert all(name in index for name in pngs)
+    html = (root / "reports" / "explorer.html").read_text()
+    assert "Plotly" in html and len(html) > 3_000_000  # plotly.js itself is in the file
+    assert not re.search(r"<script[^>]+src=[\"']https?:", html)  # and nothing is fetched
