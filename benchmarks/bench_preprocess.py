@@ -93,7 +93,15 @@ def main(path: Path):
     cases.append(("synth_000", truth.mesh, truth))
     for sid, surface, tr in cases:
         res, par, p, tn = native(surface, sid)
-        route, vline = vmtk(surface, res, sid)
+        try:
+            route, vline = vmtk(surface, res, sid)
+        except Exception as exc:  # VMTK fails on some meshes: that is a result too
+            rows.append({"sample": sid, "vertices": surface.n_points, "native": tn,
+                         "vmtk_error": str(exc), "flipped": p.flipped})
+            if tr is not None:
+                rows[-1]["native_vs_truth_mm"] = dist(par.centerline.points[5:-5],
+                                                      tr.centerlines["parent"][0])
+            continue
         tv = route["times"]
         cl = par.centerline.points
         inner = cl[5:-5]  # the ends are anchored differently (VMTK appends the barycentres)
@@ -108,6 +116,12 @@ def main(path: Path):
     for r in rows:
         print(f"\n== {r['sample']} ({r['vertices']} vertices) ==")
         print("native (s): " + ", ".join(f"{k} {v:.2f}" for k, v in r["native"].items()))
+        if "vmtk_error" in r:
+            print(f"VMTK failed: {r['vmtk_error']}")
+            if "native_vs_truth_mm" in r:
+                print("native against the truth: mean {:.3f} / max {:.2f} mm".format(
+                    *r["native_vs_truth_mm"]))
+            continue
         print("VMTK   (s): " + ", ".join(f"{k} {v:.2f}" for k, v in r["vmtk"].items()))
         print(f"speed-up (VMTK route total / native total): "
               f"{r['vmtk']['total'] / r['native']['total']:.1f}x; VMTK centerlines alone / "

@@ -19,3 +19,6 @@ class SampleError(ValueError):
         if hint:
             text += f". {hint}"
         super().__init__(text)
+
+    def __reduce__(self):  # picklable with its fields (sent back from worker processes)
+        return (type(self), (self.sample, self.stage, self.problem, self.hint))

@@ -95,3 +95,38 @@ def test_parameterization_of_the_synthetic_parents_does_not_fold(extracted):
     assert eta == sorted(eta)
     for lp in par.loops:
         assert np.abs(p.xi[lp.point_ids]).max() < np.pi / 2
+
+
+def test_a_users_own_parent_is_checked_and_recorded(tmp_path):
+    """The manual route: a user's parent and parent-with-holes meshes (here written from an
+    automatic extraction) are read, checked and recorded: the holes become named loops in order
+    along the arch and the patch flags the filled part; a missing file is a clear error."""
+    from ssm_lib.errors import SampleError
+    from ssm_lib.parent import parent_job
+
+    truth = S.make_aorta(S.AortaParams(), "u1")
+    aorta = ingest_surface(truth.mesh, "u1").aorta
+    par = extract_parent(aorta, "u1")
+    par.filled.save(tmp_path / "u1_parent.vtp")
+    par.with_holes.save(tmp_path / "u1_parent_with_holes.vtp")
+    mine, _ = parent_job(("u1", aorta, str(tmp_path), "native"))
+    assert [lp.branch for lp in mine.loops] == ["BCA", "LCCA", "LSA"]
+    assert "user-given" in mine.notes[0]
+    assert int(mine.patch.sum()) == par.filled.n_points - par.with_holes.n_points  # the fill
+    with pytest.raises(SampleError, match=r"\[parent\] u2: no user parent meshes"):
+        parent_job(("u2", aorta, str(tmp_path), "native"))
+
+
+def test_vmtk_centerlines_option_gives_the_same_parent(real_data):
+    """With `centerlines=vmtk` the medial paths come from vmtkCenterlines (profile-id seeding,
+    run in a child process so a crash or a VMTK error fails one sample): on the author's
+    prepared mesh the same ostia come off and the parent centerline lies within 1.5 mm (mean)
+    of the native one."""
+    from ssm_lib.parent import with_vmtk_paths
+
+    res = ingest_file(real_data / "saitta_vmp" / "saitta_0001_prepped_open_ras.vtp")
+    native = extract_parent(res.aorta, res.sample)
+    par = extract_parent(with_vmtk_paths(res.aorta, res.sample), res.sample)
+    assert [lp.branch for lp in par.loops] == [lp.branch for lp in native.loops]
+    d, _ = cKDTree(resample(native.centerline.points, 0.1)).query(par.centerline.points[5:-5])
+    assert d.mean() < 1.5
