@@ -390,11 +390,48 @@ def remeshed_dataset(values: Mapping[str, np.ndarray], n_xi: int, n_eta: int,
 
 
 # ------------------------------------------------------------------------- stage 06
-PARAMETERS = {"n_xi": 100, "n_eta": 100}  # the grid (the notebook's parameters cell agrees)
+PARAMETERS = {"n_xi": 100, "n_eta": 100,  # the grid (the notebook's parameters cell agrees)
+              "landmarks": "ostia"}  # "ostia": the ostia moved to the cohort's mean place
 
 
 def remesh_job(job):
-    """One sample of stage 06: (sample, parent with xi, eta, gsdf, n_xi, n_eta) ->
-    RemeshResult."""
-    sid, mesh, n_xi, n_eta = job
+    """One sample of stage 06: (sample, parent with xi, eta, gsdf, n_xi, n_eta, target
+    landmarks or None) -> RemeshResult."""
+    sid, mesh, n_xi, n_eta, target = job
+    if target is not None:
+        mesh = warp_to_landmarks(mesh, ostium_landmarks(mesh, sid), target)
     return remesh(mesh, n_xi, n_eta, sample=sid)
+
+
+# ------------------------------------------------------------------------- ostium landmarks
+def ostium_landmarks(mesh, sample: str = "") -> tuple[float, float, float]:
+    """(xi centre, lowest eta, highest eta) of the ostia of a parent with a ``membership`` field:
+    the circular mean xi and the eta range of the vertices inside or on an ostium."""
+    mem = np.asarray(mesh.point_data["membership"]) if "membership" in mesh.point_data else None
+    if mem is None or not np.any(mem <= 0):
+        raise SampleError(sample, STAGE, "no ostium to take landmarks from",
+                          "run the gsdf stage first, or set remesh.landmarks none")
+    inside = mem <= 0
+    xi, eta = np.asarray(mesh["xi"])[inside], np.asarray(mesh["eta"])[inside]
+    return float(np.angle(np.mean(np.exp(1j * xi)))), float(eta.min()), float(eta.max())
+
+
+def warp_to_landmarks(mesh, own: tuple[float, float, float], target: tuple[float, float, float]):
+    """A copy of ``mesh`` whose (xi, eta) are moved so its ostium landmarks land on ``target``:
+    xi turned by the difference of the xi centres, eta mapped piecewise linearly through
+    (0, 0), (lo, target lo), (hi, target hi), (1, 1). Both maps are monotone, so a bijective
+    (xi, eta) map stays bijective; the ends stay at eta 0 and 1."""
+    out = mesh.copy()
+    xi = np.asarray(mesh["xi"]) + (target[0] - own[0])
+    out.point_data["xi"] = np.mod(xi + np.pi, 2 * np.pi) - np.pi
+    out.point_data["eta"] = np.interp(np.asarray(mesh["eta"]), [0.0, own[1], own[2], 1.0],
+                                      [0.0, target[1], target[2], 1.0])
+    return out
+
+
+def cohort_landmarks(landmarks: Mapping[str, tuple[float, float, float]]
+                     ) -> tuple[float, float, float]:
+    """The cohort's mean landmarks (circular mean for xi)."""
+    v = np.array(list(landmarks.values()), float)
+    return float(np.angle(np.mean(np.exp(1j * v[:, 0])))), float(v[:, 1].mean()), \
+        float(v[:, 2].mean())

@@ -273,17 +273,35 @@ in the parent's own triangles in the (xi, eta) plane (the seam periodic) and x, 
 are interpolated barycentrically, so the remeshed points lie on the parent surface. Writes
 `data`: `shape(sample, vertex, feature)` with the grid's triangulation."""),
     params('n_xi: int = 100  # grid points around the vessel\n'
-           'n_eta: int = 100  # grid points along the vessel (both ends included)'),
+           'n_eta: int = 100  # grid points along the vessel (both ends included)\n'
+           'landmarks: str = "ostia"  # ostia: move each sample ostia to the cohort mean place in (xi, eta); none: the thesis map'),
     code(HEAD + """
 from ssm_lib.dataset import dataset_to_meshes
-from ssm_lib.remesh import remesh_job, remeshed_dataset
+from ssm_lib.remesh import cohort_landmarks, ostium_landmarks, remesh_job, remeshed_dataset
 
 ctx = StageContext("remesh", registry_dir, output_dir, input_ids)
-parameters = dict(n_xi=n_xi, n_eta=n_eta)
+parameters = dict(n_xi=n_xi, n_eta=n_eta, landmarks=landmarks)
 meshes = dataset_to_meshes(ctx.load("gsdf"))"""),
+    md("""## Ostium landmarks
+With `landmarks = "ostia"`, each sample's (xi, eta) is moved (a turn in xi, a piecewise-linear
+map of eta, both monotone) so that its ostia (their xi centre and eta range) land where the
+cohort's are on average: the ostia then correspond across samples, and the mean shape has them."""),
+    code("""if landmarks not in ("ostia", "none"):
+    raise ValueError(f"landmarks must be ostia or none, not {landmarks!r}")
+own, no_landmarks = {}, {}
+for s, m in meshes.items() if landmarks == "ostia" else []:
+    try:
+        own[s] = ostium_landmarks(m, s)
+    except ValueError as exc:  # a SampleError: this sample fails, the others go on
+        no_landmarks[s] = str(exc)
+meshes = {s: m for s, m in meshes.items() if s not in no_landmarks}
+target = cohort_landmarks(own) if own else None
+pd.DataFrame(own, index=["xi centre", "eta lowest", "eta highest"]).T.assign(
+    **{"cohort xi": target[0], "cohort lo": target[1], "cohort hi": target[2]}) if own else print("no landmarks")"""),
     md("## Remesh every sample"),
-    code("""done, failed = map_samples(remesh_job, {s: (s, m, n_xi, n_eta) for s, m in meshes.items()},
+    code("""done, failed = map_samples(remesh_job, {s: (s, m, n_xi, n_eta, target) for s, m in meshes.items()},
                            desc="remesh", stage="remesh", **run)
+failed.update(no_landmarks)
 pd.DataFrame({"max distance to the parent (mm)": {s: r.max_distance for s, r in done.items()}})"""),
     code("""pd.DataFrame({"error": failed}) if failed else print("no sample failed")"""),
     md("## Write the entry"),
