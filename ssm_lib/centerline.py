@@ -46,16 +46,17 @@ def inscribed_radius(mesh, points: np.ndarray) -> np.ndarray:
 
 
 def refine_centerline(mesh, path: np.ndarray, *, start=None, end=None, step: float = 1.0,
-                      iterations: int = 3) -> Centerline:
+                      iterations: int = 3, cutter=None) -> Centerline:
     """Refine a medial path through ``mesh`` into a smooth, centred centerline.
 
     ``path`` (n, 3) runs from ``start`` to ``end``; each of these, when the vessel is open there,
     is ``(center, outward normal, radius)`` of the end's loop, and anchors the centerline on the
     end's axis. Sections are taken every 2 mm; the result is resampled every ``step`` mm.
+    ``cutter`` is a :class:`ssm_lib.ends.SectionCutter` of ``mesh`` to reuse (built if None).
     """
     from ssm_lib.ends import Section, SectionCutter
 
-    cross_section = SectionCutter(mesh)
+    cross_section = cutter if cutter is not None else SectionCutter(mesh)
     pts = resample(np.asarray(path, float), 2.0)
     # At an open end: drop what lies behind the end's plane, and put the stretch within half a
     # radius of it on the end's axis (a section there would cross the open boundary; over half a
@@ -123,13 +124,13 @@ def refine_centerline(mesh, path: np.ndarray, *, start=None, end=None, step: flo
     return Centerline(out, inscribed_radius(mesh, out), arc_length(out))
 
 
-def parent_centerline(aorta) -> Centerline:
+def parent_centerline(aorta, cutter=None) -> Centerline:
     """The refined centerline of an opened aorta's main path, from the root inlet to the outlet
     (``aorta`` is an :class:`ssm_lib.ends.OpenedAorta`)."""
     ends = {e.role: e for e in aorta.ends if e.role in ("inlet", "outlet")}
     anchor = {k: (e.center, e.normal, e.radius) for k, e in ends.items()}
     return refine_centerline(aorta.mesh, aorta.main_path, start=anchor.get("inlet"),
-                             end=anchor.get("outlet"))
+                             end=anchor.get("outlet"), cutter=cutter)
 
 
 def centerlines_to_dataset(centerlines: dict):

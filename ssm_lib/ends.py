@@ -150,7 +150,9 @@ class SectionCutter:
         self.points = np.asarray(mesh.points, float)
         f = faces_array(mesh)
         e = np.sort(np.vstack([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-        self.edges, inv = np.unique(e, axis=0, return_inverse=True)
+        n = np.int64(len(self.points))
+        keys, inv = np.unique(e[:, 0].astype(np.int64) * n + e[:, 1], return_inverse=True)
+        self.edges = np.column_stack([keys // n, keys % n])
         inv = inv.ravel()
         self.face_edges = inv.reshape(3, -1).T  # (n_faces, 3) edge ids
         self.faces = f
@@ -179,8 +181,10 @@ class SectionCutter:
             return none
         ce = np.flatnonzero(crossing)
         fe = self.face_edges
-        faces = np.unique(self.edge_faces[ce])
-        faces = faces[faces >= 0]
+        mark = np.zeros(len(self.faces), bool)
+        ef = self.edge_faces[ce].ravel()
+        mark[ef[ef >= 0]] = True
+        faces = np.flatnonzero(mark)
         hit = crossing[fe[faces]]
         faces = faces[hit.sum(axis=1) == 2]
         if len(faces) < 3:

@@ -46,8 +46,9 @@ def edge_face_counts(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Unique undirected edges (n_edges, 2) and how many triangles share each."""
     e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
     e.sort(axis=1)
-    edges, counts = np.unique(e, axis=0, return_counts=True)
-    return edges, counts
+    n = np.int64(e.max()) + 1 if len(e) else np.int64(1)
+    keys, counts = np.unique(e[:, 0].astype(np.int64) * n + e[:, 1], return_counts=True)
+    return np.column_stack([keys // n, keys % n]), counts
 
 
 def boundary_loops(mesh) -> list[BoundaryLoop]:
@@ -114,7 +115,7 @@ def keep_component_containing(mesh, point):
     mesh = mesh.connectivity("closest", closest_point=np.asarray(point, float)).clean()
     f = faces_array(mesh)
     e = np.sort(np.vstack([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-    _, inv = np.unique(e, axis=0, return_inverse=True)
+    _, inv = np.unique(e[:, 0].astype(np.int64) * mesh.n_points + e[:, 1], return_inverse=True)
     inv = inv.ravel()
     owner = np.tile(np.arange(len(f)), 3)
     order = np.argsort(inv, kind="stable")

@@ -75,7 +75,7 @@ class _Tube:
         return c + v / np.linalg.norm(v, axis=1)[:, None] * self.radius[i][:, None]
 
 
-def _branch_centerline(mesh, end, parent: _Tube) -> Centerline:
+def _branch_centerline(mesh, end, parent: _Tube, cutter=None) -> Centerline:
     """The branch's refined centerline from its end to where it leaves the parent's inscribed
     spheres (the ostium's first approximation). Its radii are capped at 1.2 times the branch's
     own (the median over the outer half): near the parent the inscribed sphere grows into the
@@ -84,7 +84,8 @@ def _branch_centerline(mesh, end, parent: _Tube) -> Centerline:
     path = np.asarray(end.path, float)
     outside = parent.distance(path) > 0.0  # outside the parent's tube: in the branch
     k = int(np.argmin(outside)) if not outside.all() else len(path)
-    cl = refine_centerline(mesh, path[: max(k, 3)], start=(end.center, end.normal, end.radius))
+    cl = refine_centerline(mesh, path[: max(k, 3)], start=(end.center, end.normal, end.radius),
+                           cutter=cutter)
     own = float(np.median(cl.radius[: max(1, len(cl.radius) // 2)]))
     return Centerline(cl.points, np.minimum(cl.radius, 1.2 * own), cl.abscissa)
 
@@ -112,18 +113,22 @@ def _fill_hole(points: np.ndarray, loop: np.ndarray, tube: _Tube, n_rings: int |
         tris.append([last[j], last[(j + 1) % m], centre_id])
     new_pts = np.vstack(new + [c[None]])
     # Onto the parent wall, then smooth with the hole's boundary fixed, a few times.
+    from scipy.sparse import coo_matrix
+
     allp = np.vstack([points[loop], new_pts])
-    local = {int(v): i for i, v in enumerate(loop)}
-    local.update({base + i: m + i for i in range(len(new_pts))})
-    tl = np.array([[local[int(v)] for v in t] for t in tris])
-    nbr = [set() for _ in range(len(allp))]
-    for t in tl:
-        for x in range(3):
-            nbr[t[x]].update((t[(x + 1) % 3], t[(x + 2) % 3]))
+    local = np.full(base + len(new_pts), -1)
+    local[np.asarray(loop)] = np.arange(m)
+    local[base:] = m + np.arange(len(new_pts))
+    tl = local[np.asarray(tris)]
+    e = np.vstack([tl[:, [0, 1]], tl[:, [1, 2]], tl[:, [2, 0]]])
+    adj = coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])),
+                     shape=(len(allp), len(allp))).tocsr()
+    adj.data[:] = 1.0  # duplicate edges count once
+    mean = (adj.multiply(1.0 / np.asarray(adj.sum(axis=1)))).tocsr()
     inner = np.arange(m, len(allp))
     for _ in range(10):
         allp[inner] = tube.project(allp[inner])
-        allp[inner] = np.array([allp[list(nbr[i])].mean(axis=0) for i in inner])
+        allp[inner] = (mean @ allp)[inner]
     allp[inner] = tube.project(allp[inner])
     return allp[m:], np.asarray(tris)
 
@@ -196,7 +201,10 @@ def _trim_ends(mesh, cl: Centerline, sample: str, margin: float = 0.5):
 def extract_parent(aorta, sample: str = "") -> Parent:
     """Cut the arch branches of an opened aorta (:class:`ssm_lib.ends.OpenedAorta`) off at their
     ostia and fill the holes. Raises :class:`SampleError` when a branch cannot be cut cleanly."""
-    mesh, pcl, planes = _trim_ends(aorta.mesh, parent_centerline(aorta), sample)
+    from ssm_lib.ends import SectionCutter
+
+    cutter = SectionCutter(aorta.mesh)  # one for every centerline refined on this mesh
+    mesh, pcl, planes = _trim_ends(aorta.mesh, parent_centerline(aorta, cutter), sample)
     ptube = _Tube(pcl)
     groups: dict[str, list] = {}
     for e in aorta.ends:
@@ -213,7 +221,7 @@ def extract_parent(aorta, sample: str = "") -> Parent:
     tubes: dict[str, list[_Tube]] = {}
     for name in names:
         for e in groups[name]:
-            cl = _branch_centerline(mesh, e, ptube)
+            cl = _branch_centerline(aorta.mesh, e, ptube, cutter)
             bcls.setdefault(name, []).append(cl)
             tubes.setdefault(name, []).append(_Tube(cl))
             f_branch = np.minimum(f_branch, tubes[name][-1].distance(pts))
