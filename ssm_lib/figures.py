@@ -404,10 +404,16 @@ def fig_ostium_loops(meshes_ds: xr.Dataset, samples: Sequence[str] | None = None
     ids = [str(s) for s in meshes_ds["sample"].values]
     chosen = list(samples) if samples is not None else ids[:max_samples]
     meshes = _meshes(meshes_ds, chosen)
+    # Each sample centred on itself (real meshes come in their scanner frames, far apart); the
+    # camera's direction and scale stay the same for all.
+    shift = {sid: np.asarray(m.center, float) for sid, m in meshes.items()}
+    loops_of = {sid: [(b, p - shift[sid]) for b, p in _loops_of(meshes_ds, sid, meshes[sid])]
+                for sid in chosen}
+    meshes = {sid: m.translate(-shift[sid], inplace=False) for sid, m in meshes.items()}
     cam = cohort_camera([m.points for m in meshes.values()], FRONT)
     panels, html = [], None
     for sid in chosen:
-        loops = _loops_of(meshes_ds, sid, meshes[sid])
+        loops = loops_of[sid]
         items = [(meshes[sid], {"color": "lightgray", "smooth_shading": True})]
         for k, (_, pts) in enumerate(loops):
             items.append((_polyline(pts, radius=0.004 * meshes[sid].length),
