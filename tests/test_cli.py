@@ -36,7 +36,8 @@ def test_console_script_is_installed():
 def test_main_job_prints_cohort_summary(capsys, tmp_path):
     """`ssm run --synthetic 2` runs the cohort notebook into the registry and prints one row per
     aorta (5 ends, BCA+LCCA+LSA) and the totals; a second run runs nothing and says so."""
-    args = ["run", "--synthetic", "2", "--workers", "0", "--registry", str(tmp_path / "reg"),
+    args = ["run", "--synthetic", "2", "--until", "cohort", "--workers", "0", "--registry",
+            str(tmp_path / "reg"),
             "--reports", str(tmp_path / "reports")]
     assert main(args) == 0
     out = capsys.readouterr().out
@@ -52,7 +53,8 @@ def test_registry_verbs(capsys, tmp_path):
     """list, show, log, tag, verify and export work on a run's entry; verify exits 1 after one
     byte of data.nc is flipped and names the entry."""
     reg = str(tmp_path / "reg")
-    assert main(["run", "--synthetic", "1", "--workers", "0", "--registry", reg,
+    assert main(["run", "--synthetic", "1", "--until", "cohort", "--workers", "0",
+                 "--registry", reg,
                  "--reports", str(tmp_path / "reports")]) == 0
     capsys.readouterr()
     assert main(["registry", "list", "--registry", reg]) == 0

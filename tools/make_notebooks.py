@@ -364,14 +364,23 @@ parameters = dict(gsdf_weight=gsdf_weight, n_components=n_components, svd_solver
                   specificity_samples=specificity_samples, seed=seed)
 aligned = ctx.load("align")
 dense = dataset_to_dense(aligned)
+if len(dense.sample_ids) < 2:
+    raise ValueError(f"a shape model needs at least 2 samples; this cohort has "
+                     f"{len(dense.sample_ids)} after the earlier stages")
 model = ShapeModel(n_components=n_components or None, gsdf_weight=gsdf_weight,
                    svd_solver=svd_solver, random_state=seed).fit(dense.shape)"""),
     md("## Variance per mode and cumulative (the thesis's Figure 3.26 as numbers)"),
     code("""table = variance_table(model)
 table.head(15)"""),
     md("## Evaluation: compactness, generalization (leave-one-out) and specificity"),
-    code("""evaluation = evaluation_dataset(model, dense.shape, n_samples=specificity_samples, random_state=seed)
-evaluation.to_dataframe().head(15)"""),
+    code("""import xarray as xr
+
+if len(dense.sample_ids) >= 3:  # leave-one-out needs a model of at least 2 others
+    evaluation = evaluation_dataset(model, dense.shape, n_samples=specificity_samples, random_state=seed)
+    display(evaluation.to_dataframe().head(15))
+else:
+    evaluation = xr.Dataset(attrs={"note": "fewer than 3 samples: no leave-one-out evaluation"})
+    print(evaluation.attrs["note"])"""),
     md("## Known factors of the synthetic cohort against the first modes"),
     code("""if "truth" in ctx.registry.entry("cohort", "latest").datasets():
     display(factor_correlations(model, dense.sample_ids, ctx.registry.entry("cohort", "latest")
