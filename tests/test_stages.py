@@ -183,3 +183,23 @@ def test_figures_and_explorer_are_published(pipeline):
     html = (root / "reports" / "explorer.html").read_text()
     assert "Plotly" in html and len(html) > 3_000_000  # plotly.js itself is in the file
     assert not re.search(r"<script[^>]+src=[\"']https?:", html)  # and nothing is fetched
+
+
+def test_gsdf_sign_agrees_with_the_true_branch_labels(pipeline):
+    """gsdf against the synthetic truth: a wall vertex of the parent takes the true label of
+    the nearest vertex of the original aorta (parent or a branch), a patch vertex lies in a
+    true ostium; of the vertices further than one edge length (2 mm here) from an ostium
+    loop, at least 99.5 % have the sign the truth gives (+ on the parent, - in an ostium)."""
+    from scipy.spatial import cKDTree
+
+    reg, _, _ = pipeline
+    cohort = dataset_to_meshes(reg.entry("cohort", "latest").open_dataset("data"))
+    param = dataset_to_meshes(reg.entry("parameterize", "latest").open_dataset("data"))
+    gsdf = dataset_to_meshes(reg.entry("gsdf", "latest").open_dataset("data"))
+    for sid, m in gsdf.items():
+        orig = cohort[sid]
+        _, k = cKDTree(np.asarray(orig.points)).query(np.asarray(param[sid].points))
+        true_inside = (np.asarray(orig["label"])[k] != 0) | (np.asarray(m["patch"]) > 0)
+        far = np.asarray(m["gdf"]) > 2.0
+        right = (np.asarray(m["gsdf"]) < 0) == true_inside
+        assert right[far].mean() >= 0.995, (sid, right[far].mean())
