@@ -168,7 +168,9 @@ def explorer_data(model_ds: xr.Dataset, n_modes: int = 5, reconstructions: xr.Da
         for name in ("error_mean", "error_max", "gsdf_error", "ostium_error"):
             if name in reconstructions:
                 e = reconstructions[name].transpose("sample", "n_modes").values
-                errs[name] = {s: np.round(e[i], 4).tolist() for i, s in enumerate(ids)}
+                # JSON has no inf (an ostium lost or invented) nor NaN: they become null
+                errs[name] = {s: [float(v) if np.isfinite(v) else None
+                                  for v in np.round(e[i], 4)] for i, s in enumerate(ids)}
         data["errors"] = {"n_modes": [int(n) for n in reconstructions["n_modes"].values],
                           "values": errs}
     data["ranges"] = _bounds(extremes)
@@ -405,7 +407,7 @@ def explorer_html(model_ds: xr.Dataset, n_modes: int = 5, reconstructions: xr.Da
                "camera": {"eye": {"x": 0.55, "y": 1.6, "z": 0.45}, "up": {"x": 0, "y": 0, "z": 1}}})
     plot = fig.to_html(full_html=False, include_plotlyjs=True, div_id="ssm-plot",
                        default_height="100vh", config={"displaylogo": False})
-    text = json.dumps(data, separators=(",", ":")).replace("</", "<\\/")
+    text = json.dumps(data, separators=(",", ":"), allow_nan=False).replace("</", "<\\/")
     esc = title.replace("&", "&amp;").replace("<", "&lt;")
     return (_PAGE.replace("%%CSS%%", _CSS).replace("%%TITLE%%", esc)
             .replace("%%DATA%%", text).replace("%%JS%%", _JS).replace("%%PLOT%%", plot))

@@ -71,6 +71,21 @@ def test_page_is_self_contained(inputs):
     assert html.count('id="ssm-data"') == 1
 
 
+def test_page_data_is_valid_json_when_an_ostium_error_is_infinite(inputs):
+    """A reconstruction that loses an ostium has an infinite ostium error: the page's data
+    must still be JSON (no Infinity), the value null; found by loading a real run's page."""
+    import json
+    import re
+
+    recon = inputs["reconstruct"].copy(deep=True)
+    recon["ostium_error"][0, 0] = np.inf
+    html = explorer_html(inputs["pca"], reconstructions=recon)
+    text = re.search(r'id="ssm-data"[^>]*>(.*?)</script>', html, re.S).group(1)
+    data = json.loads(text.replace("<\\/", "</"))
+    sid = str(recon["sample"].values[0])
+    assert data["errors"]["values"]["ostium_error"][sid][0] is None
+
+
 def test_current_shape_of_the_app(inputs):
     """The trame app's shape: sliders give model_shape(weights); a sample gives its
     reconstruction with n modes; the description says which."""
