@@ -558,7 +558,17 @@ def open_ends(surface, sample: str, *, spacing: float = 1.0, distal_cut="auto",
              point=main[int(np.searchsorted(s_main, cut_s))])
     else:
         take(i_dist, "outlet", "outlet", junction=s_main[-1])
+    # The BCA runs to the patient's right, the side of the root (the ascending aorta lies to the
+    # right of the descending one): across the body, from the outlet towards the root.
+    across = main[0] - main[-1]
+    across = across - (across @ up) * up
+
+    def rightward(i):
+        return -float(sk.coords[tips[i]] @ across)
+
     for name, g in zip(names, groups):
+        if name == "BCA+LCCA" and len(g) == 2:
+            g = sorted(g, key=rightward)
         for k, i in enumerate(g):
             if name == "BCA+LCCA" and len(g) == 2:  # the two vessels of a bovine trunk
                 end_name = ("BCA", "LCCA")[k]
