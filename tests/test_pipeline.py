@@ -46,8 +46,10 @@ def test_parameters_are_checked():
     """Unknown stages or parameters and values of the wrong type are errors, not warnings."""
     with pytest.raises(PipelineError, match="unknown parameter cohort.sed"):
         resolve_parameters({"cohort": {"sed": 1}})
-    with pytest.raises(PipelineError, match="unknown stage 'pca' \\(not built yet\\)"):
+    with pytest.raises(PipelineError, match="unknown parameter pca.n; pca takes gsdf_weight"):
         resolve_parameters({"pca": {"n": 1}})
+    with pytest.raises(PipelineError, match="unknown stage 'pcaa'"):
+        resolve_parameters({"pcaa": {"n": 1}})
     with pytest.raises(PipelineError, match="expected int"):
         resolve_parameters({"cohort": {"seed": "three"}})
     with pytest.raises(PipelineError, match="write stage.name=value"):
@@ -113,10 +115,14 @@ def test_second_run_runs_nothing_and_same_id(cohort_run):
 
 
 def test_status_names_the_changed_parameter(cohort_run):
+    """status: the cohort ran (fresh), the later stages never did; a changed seed makes the
+    cohort stale and says which parameter changed."""
     reg, params, result, log, root = cohort_run
-    assert status(params, registry=reg) == [("cohort", "fresh", result[0][1])]
+    states = status(params, registry=reg)
+    assert states[0] == ("cohort", "fresh", result[0][1])
+    assert all(state == "stale" and why == "never run" for _, state, why in states[1:])
     changed = resolve_parameters({"cohort": {"n_synthetic": 2, "seed": 5}})
-    (name, state, why), = status(changed, registry=reg)
+    name, state, why = status(changed, registry=reg)[0]
     assert state == "stale" and "parameter seed changed (0 -> 5)" in why
 
 
