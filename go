@@ -46,7 +46,10 @@ cmd=${1:-}
 shift || true
 case "$cmd" in
   demo) ensure_venv; exec "$VENV/bin/ssm" run "$@" ;;
-  test) ensure_venv; exec "$VENV/bin/python" -m pytest -q "$@" ;;
+  test) ensure_venv
+        # small matrices and 2 worker processes: one BLAS thread each is faster than two
+        export OPENBLAS_NUM_THREADS=${OPENBLAS_NUM_THREADS:-1} OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
+        exec "$VENV/bin/python" -m pytest -q --durations=15 "$@" ;;
   env)  ensure_venv; echo "$VENV" ;;
   *) echo "usage: ./go demo [ssm run options] | ./go test [pytest options] | ./go env" >&2; exit 2 ;;
 esac
