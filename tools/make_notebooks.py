@@ -39,6 +39,8 @@ def params(own: str) -> nbf.NotebookNode:
 
 def write(name, cells):
     nb = nbf.v4.new_notebook()
+    for k, c in enumerate(cells):  # stable ids: regenerating changes nothing
+        c.id = f"{name.split('_')[0]}-{k:02d}"
     nb.cells = cells
     nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
     nbf.write(nb, NB / name)
