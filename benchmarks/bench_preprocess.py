@@ -44,7 +44,7 @@ def native(surface, sid):
     from ssm_lib.branches import branches_job
     from ssm_lib.ingest import ingest_surface
     from ssm_lib.parameterize import parameterize_job
-    from ssm_lib.parent import extract_parent, patch_field
+    from ssm_lib.parent import parent_job, patch_field
     from ssm_lib.scale import scale_mesh
 
     t = {}
@@ -52,13 +52,12 @@ def native(surface, sid):
     res = ingest_surface(surface, sid)
     t["ingest"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    par = extract_parent(res.aorta, sid)
+    par, outlet_center = parent_job((sid, res.aorta, "", "native"))  # the stage's own path
     t["parent"] = time.perf_counter() - t0
-    outlet = next(e for e in res.aorta.ends if e.role == "outlet")
     t0 = time.perf_counter()
     filled = par.filled.copy()
     filled.point_data["patch"] = patch_field(par)
-    mesh, p = parameterize_job((sid, filled, par.centerline, outlet.center))
+    mesh, p = parameterize_job((sid, filled, par.centerline, outlet_center))
     t["parameterize"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     pts = np.asarray(par.with_holes.points)

@@ -100,17 +100,38 @@ def _fill_hole(points: np.ndarray, loop: np.ndarray, tube: _Tube, n_rings: int |
     n_rings = n_rings or max(2, int(np.ceil(radius / max(edge, 1e-6))))
     m = len(loop)
     base = len(points)
-    new = [c + (1.0 - k / n_rings) * (ring0 - c) for k in range(1, n_rings)]
-    rings = [np.asarray(loop)] + [base + (k - 1) * m + np.arange(m) for k in range(1, n_rings)]
-    centre_id = base + (n_rings - 1) * m
+    # Inner rings with fewer points as they shrink (resampled by arc length from the scaled
+    # loop), so the patch's triangles stay well shaped instead of narrowing into slivers.
+    closed = np.vstack([ring0, ring0[:1]])
+    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(closed, axis=0), axis=1))])
+    new, rings, u = [], [np.asarray(loop)], [cum[:-1] / cum[-1]]
+    count = base
+    for k in range(1, n_rings):
+        f = 1.0 - k / n_rings
+        mk = max(6, int(round(m * f)))
+        t = np.arange(mk) / mk
+        ring = np.column_stack([np.interp(t * cum[-1], cum, closed[:, d]) for d in range(3)])
+        new.append(c + f * (ring - c))
+        rings.append(count + np.arange(mk))
+        u.append(t)
+        count += mk
+    centre_id = count
     tris = []
-    for a, b in itertools.pairwise(rings):
-        for j in range(m):
-            j2 = (j + 1) % m
-            tris += [[a[j], a[j2], b[j2]], [a[j], b[j2], b[j]]]
+    for (a, ua), (b, ub) in itertools.pairwise(zip(rings, u, strict=True)):
+        i = j = 0  # zip the two rings by their arc-length parameters
+        na, nb = len(a), len(b)
+        while i < na or j < nb:
+            next_a = ua[i + 1] if i + 1 < na else 1.0
+            next_b = ub[j + 1] if j + 1 < nb else 1.0
+            if i < na and (j >= nb or next_a <= next_b):
+                tris.append([a[i % na], a[(i + 1) % na], b[j % nb]])
+                i += 1
+            else:
+                tris.append([a[i % na], b[(j + 1) % nb], b[j % nb]])
+                j += 1
     last = rings[-1]
-    for j in range(m):
-        tris.append([last[j], last[(j + 1) % m], centre_id])
+    for j in range(len(last)):
+        tris.append([last[j], last[(j + 1) % len(last)], centre_id])
     new_pts = np.vstack(new + [c[None]])
     # Onto the parent wall, then smooth with the hole's boundary fixed, a few times.
     from scipy.sparse import coo_matrix
