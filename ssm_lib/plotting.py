@@ -8,20 +8,12 @@ ROLE_COLORS = {"inlet": "royalblue", "outlet": "seagreen", "branch": "crimson",
                "other": "orange"}
 
 
-def render_cohort(results: dict, path, *, max_samples: int = 12, cols: int = 6,
-                  panel=(300, 420)) -> Path:
+def render_cohort(results: dict, path, **kw) -> Path:
     """A contact sheet of ingested samples ({sample: IngestedSample}): each surface seen from the
     front (looking along +y) with its ends as spheres coloured by role and labelled by name."""
     import pyvista as pv
 
-    names = list(results)[:max_samples]
-    cols = max(1, min(cols, len(names)))
-    rows = max(1, (len(names) + cols - 1) // cols)
-    pl = pv.Plotter(off_screen=True, shape=(rows, cols), border=False,
-                    window_size=(panel[0] * cols, panel[1] * rows))
-    for k, sid in enumerate(names):
-        res = results[sid]
-        pl.subplot(k // cols, k % cols)
+    def draw(pl, sid, res):
         pl.add_mesh(res.mesh, color="lightgray", smooth_shading=True)
         for e in res.aorta.ends:
             pl.add_mesh(pv.Sphere(radius=max(2.5, 0.5 * e.radius), center=e.center),
@@ -29,13 +21,8 @@ def render_cohort(results: dict, path, *, max_samples: int = 12, cols: int = 6,
         pl.add_point_labels([e.center for e in res.aorta.ends],
                             [e.name for e in res.aorta.ends], font_size=10,
                             shape_opacity=0.4, always_visible=True, show_points=False)
-        pl.add_text(sid, font_size=8)
-        pl.view_xz()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    pl.screenshot(str(path))
-    pl.close()
-    return path
+
+    return _sheet(results, path, draw, **kw)
 
 
 def _sheet(meshes: dict, path, draw, *, max_samples=12, cols=6, panel=(300, 420)) -> Path:
