@@ -259,20 +259,27 @@ def parameterize(mesh, centerline: Centerline, outlet_center: np.ndarray | None 
     flips = flipped_triangles(faces, xi_lift, eta)
     repaired = 0
     if flips.any():
-        w_one = np.ones(len(edges))  # Tutte's uniform weights: positive, never huge
-        for rings in REPAIR_RINGS:
-            region = _rings(len(pts), faces, faces[flips].ravel(), rings)
-            region[fixed] = False
-            held = np.flatnonzero(~region)
-            eta_r = _solve_dirichlet(len(pts), edges, w_one, held, eta[held])
-            xi_r = _solve_dirichlet(len(pts), edges, w_one, held, xi_lift[held], jump=jump)
-            if not flipped_triangles(faces, xi_r, eta_r).any():
-                eta, xi_lift, repaired = eta_r, xi_r, int(region.sum())
-                break
-        else:  # no local repair worked: one common weight everywhere
-            eta = _solve_dirichlet(len(pts), edges, w_one, fixed, eta_data)
-            xi_lift = _solve_dirichlet(len(pts), edges, w_one, fixed, xi_data, jump=jump)
-            repaired = len(pts)
+        # One positive weight for both coordinates: the (clamped) cotangent weights first,
+        # which follow the geometry, then Tutte's uniform ones, which never get huge.
+        _, w_cot = _cotan_weights(pts, faces, np.ones(len(faces)))
+        for w_one in (w_cot, np.ones(len(edges))):
+            for rings in REPAIR_RINGS:
+                region = _rings(len(pts), faces, faces[flips].ravel(), rings)
+                region[fixed] = False
+                held = np.flatnonzero(~region)
+                eta_r = _solve_dirichlet(len(pts), edges, w_one, held, eta[held])
+                xi_r = _solve_dirichlet(len(pts), edges, w_one, held, xi_lift[held], jump=jump)
+                if not flipped_triangles(faces, xi_r, eta_r).any():
+                    eta, xi_lift, repaired = eta_r, xi_r, int(region.sum())
+                    break
+            else:  # no local repair worked: this weight everywhere
+                eta_g = _solve_dirichlet(len(pts), edges, w_one, fixed, eta_data)
+                xi_g = _solve_dirichlet(len(pts), edges, w_one, fixed, xi_data, jump=jump)
+                if not flipped_triangles(faces, xi_g, eta_g).any():
+                    eta, xi_lift, repaired = eta_g, xi_g, len(pts)
+                    break
+                continue
+            break
         flips = flipped_triangles(faces, xi_lift, eta)
     xi = np.mod(xi_lift, TWO_PI) - np.pi  # theta = 0 (the reference) is xi = -pi
     xi[xi >= np.pi] -= TWO_PI  # np.mod may round up to 2 pi
