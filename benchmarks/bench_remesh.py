@@ -46,11 +46,7 @@ def parameterized_tube(n_around: int = 250, n_ring: int = 200, radius: float = 1
     nrm = np.c_[-np.cos(phi), 0 * eta, np.sin(phi)]
     b = np.c_[0 * eta, np.ones_like(eta), 0 * eta]
     pts = c + r[:, None] * (np.cos(xi)[:, None] * nrm + np.sin(xi)[:, None] * b)
-    jj, kk = np.meshgrid(j[:-1], k, indexing="ij")
-    a = (jj * n_around + kk).ravel()
-    bb = (jj * n_around + (kk + 1) % n_around).ravel()
-    faces = np.stack([np.c_[a, bb, bb + n_around], np.c_[a, bb + n_around, a + n_around]],
-                     axis=1).reshape(-1, 3)
+    faces = grid(n_around, n_ring).faces  # the same eta-major, xi-periodic triangulation
     mesh = pv.PolyData.from_regular_faces(pts, faces)
     mesh.point_data["xi"] = xi
     mesh.point_data["eta"] = eta

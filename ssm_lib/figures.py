@@ -371,12 +371,17 @@ def fig_parametric_plane(meshes_ds: xr.Dataset, sample: str | None = None,
         ax.plot(*uv.T, "-", color=BRANCH_COLORS[k % 5], lw=2, label=branch)
     if ax.get_legend_handles_labels()[0]:
         ax.legend(loc="upper right")
+    _plane_axes(ax, f"{sid}: the parent mesh in the (xi, eta) plane")
+    return FigureOutput(fig)
+
+
+def _plane_axes(ax, title: str) -> None:
+    """The (xi, eta) strip's limits, labels and title."""
     ax.set_xlim(-np.pi, np.pi)
     ax.set_ylim(0, 1)
     ax.set_xlabel("xi (rad)")
     ax.set_ylabel("eta")
-    ax.set_title(f"{sid}: the parent mesh in the (xi, eta) plane")
-    return FigureOutput(fig)
+    ax.set_title(title)
 
 
 def _loop_params(ds, sid, mesh):
@@ -576,11 +581,7 @@ def fig_field_plane(meshes_ds: xr.Dataset, field_name: str, sample: str | None =
     for branch, uv in _loop_params(meshes_ds, sid, mesh):
         ax.plot(*uv.T, "--", color="white", lw=1)
         ax.text(uv[:, 0].mean(), uv[:, 1].max() + 0.01, branch, ha="center", fontsize=8)
-    ax.set_xlim(-np.pi, np.pi)
-    ax.set_ylim(0, 1)
-    ax.set_xlabel("xi (rad)")
-    ax.set_ylabel("eta")
-    ax.set_title(f"{sid}: {field_name} in the (xi, eta) plane (black: GSDF = 0)")
+    _plane_axes(ax, f"{sid}: {field_name} in the (xi, eta) plane (black: GSDF = 0)")
     return FigureOutput(fig)
 
 

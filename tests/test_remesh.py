@@ -66,11 +66,7 @@ def param_tube(n_around=73, n_ring=41, radius=10.0, bend=1.0, length=200.0, seed
     eta = (j[:, None] / (n_ring - 1) + de).ravel()
     pts = tube_xyz(xi, eta, radius, bend, length)
     pts = pts + noise * rng.standard_normal(pts.shape)
-    jj, kk = np.meshgrid(j[:-1], k, indexing="ij")
-    a = (jj * n_around + kk).ravel()
-    b = (jj * n_around + (kk + 1) % n_around).ravel()
-    faces = np.stack([np.c_[a, b, b + n_around], np.c_[a, b + n_around, a + n_around]],
-                     axis=1).reshape(-1, 3)
+    faces = grid(n_around, n_ring).faces  # the same eta-major, xi-periodic triangulation
     mesh = pv.PolyData.from_regular_faces(pts, faces)
     mesh.point_data["xi"] = xi
     mesh.point_data["eta"] = eta
