@@ -56,7 +56,10 @@ def _run_parameters(args) -> dict:
     overrides = parse_overrides(args.p or [], args.params)
     if getattr(args, "cohort", None):
         overrides.setdefault("cohort", {})["source"] = str(args.cohort.resolve())
-    elif getattr(args, "synthetic", None):
+    elif getattr(args, "synthetic", None) is not None:
+        if args.synthetic < 1:
+            raise ValueError(f"--synthetic {args.synthetic}: N must be at least 1 (at least 3 "
+                             "for a shape model)")
         overrides.setdefault("cohort", {}).update(source="synthetic", n_synthetic=args.synthetic)
     return resolve_parameters(overrides)
 
@@ -69,9 +72,11 @@ def cmd_run(args) -> int:
     from ssm_lib.pipeline import run
 
     reg = _registry(args)
-    run(_run_parameters(args), registry=reg, until=args.until, workers=args.workers,
-        scheduler=args.scheduler or "", max_failures=args.max_failures, reports=args.reports)
-    entry = reg.entry("cohort", "latest")
+    done = run(_run_parameters(args), registry=reg, until=args.until, workers=args.workers,
+               scheduler=args.scheduler or "", max_failures=args.max_failures,
+               reports=args.reports)
+    cohort_id = next(eid for stage, eid, _ in done if stage == "cohort")
+    entry = reg.entry("cohort", cohort_id)
     print(summarize(entry.open_dataset("data"), entry.open_dataset("ends"), entry.failed))
     return 0
 
@@ -130,6 +135,16 @@ def cmd_registry(args) -> int:
             print(prob)
         n = len(reg.list_entries())
         print(f"{n} entries checked, {len(problems)} problem(s)")
+        if problems and args.repair:
+            moved, refs = reg.repair(problems)
+            for path in moved:
+                print(f"moved aside: {path}")
+            for ref in refs:
+                print(f"removed ref {ref} (its entry is gone)")
+            left = reg.verify()
+            print(f"repaired: {len(moved)} entries moved to {reg.root / '.corrupt'} (the next "
+                  f"run recomputes them), {len(refs)} refs removed; {len(left)} problem(s) left")
+            return 1 if left else 0
         return 1 if problems else 0
     elif args.action == "tag":
         stage, eid = _stage_ref(args.target, reg)
@@ -257,6 +272,8 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("target", help="STAGE/ID, STAGE/NAME or an id (prefix)")
         registry_option(q)
     q = rsub.add_parser("verify", help="re-hash every file; exit 1 on any change")
+    q.add_argument("--repair", action="store_true",
+                   help="move corrupt entries aside (to .corrupt/) so the next run recomputes them")
     registry_option(q)
     q = rsub.add_parser("tag", help="name an entry: refs/<stage>/NAME")
     q.add_argument("name")
@@ -310,7 +327,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (FileNotFoundError, ValueError, RuntimeError, RegistryError) as exc:
+    except (OSError, ValueError, RuntimeError, RegistryError) as exc:
         print(f"ssm {args.verb}: error: {exc}", file=sys.stderr)
         return 2
 

@@ -18,7 +18,7 @@ import numpy as np
 import xarray as xr
 
 from ssm_lib.dataset import meshes_to_dataset, set_provenance
-from ssm_lib.mesh_io import MESH_SUFFIXES, list_meshes
+from ssm_lib.mesh_io import MESH_SUFFIXES, list_meshes, path_problem, samples_by_id
 
 PARAMETERS = {  # the stage's parameters with defaults (the notebook's parameters cell agrees)
     "source": "synthetic",
@@ -36,12 +36,26 @@ def source_fingerprint(source: str) -> dict:
     when a mesh changes; ``{}`` for the synthetic cohort (its parameters say it all)."""
     if source == "synthetic":
         return {}
+    list_meshes(source)  # a missing folder or one with no mesh is named as the cohort folder
     folder = Path(source)
     h = hashlib.sha256()
     files = sorted(p for p in folder.iterdir()
                    if p.suffix.lower() in MESH_SUFFIXES + (".json", ".yaml", ".yml"))
     for p in files:
-        h.update(p.name.encode() + b"\0" + p.read_bytes() + b"\0")
+        h.update(p.name.encode() + b"\0")
+        # An unreadable path (a broken link, a folder named x.vtp) is hashed by its reason: it
+        # is one refused sample of the stage, not the end of the run, and fixing it changes the id.
+        problem = path_problem(p)
+        if problem is None:
+            try:
+                with open(p, "rb") as f:
+                    for chunk in iter(lambda: f.read(1 << 20), b""):
+                        h.update(chunk)
+            except OSError as exc:
+                problem = f"{p.name} cannot be read ({exc.strerror})"
+        if problem is not None:
+            h.update(b"unreadable\0" + problem.encode())
+        h.update(b"\0")
     return {"source_sha256": h.hexdigest(), "source_files": len(files)}
 
 
@@ -72,20 +86,28 @@ def build_cohort(source: str = "synthetic", n_synthetic: int = 24, seed: int = 0
     """Ingest the cohort: ({sample: (IngestedSample, truth json or None)}, {sample: error})."""
     from ssm_lib import synthetic
     from ssm_lib.ingest import ingest_options
-    from ssm_lib.mesh_io import sample_id
-    from ssm_lib.parallel import map_samples
+    from ssm_lib.parallel import check_failures, map_samples, require_samples
 
     kw = ingest_options(units, keep_largest, distal_cut)
+    refused: dict[str, str] = {}
     if source == "synthetic":
+        if int(n_synthetic) < 1:
+            raise ValueError(f"[cohort] n_synthetic={n_synthetic}: the synthetic cohort needs at "
+                             "least 1 aorta (at least 3 for a shape model)")
         params = synthetic.cohort_params(n_synthetic, seed=seed, ends=ends)
         items = {sid: (p, sid, kw) for p, sid in zip(params, synthetic.sample_ids(n_synthetic))}
         func = ingest_synthetic_sample
     else:
-        items = {sample_id(p): (p, kw) for p in list_meshes(source)}
+        paths, refused = samples_by_id(list_meshes(source))
+        items = {sid: (p, kw) for sid, p in paths.items()}
         func = ingest_file_sample
-    return map_samples(func, items, workers=workers, scheduler=scheduler,
-                       max_failures=max_failures, desc="cohort", progress=progress,
-                       stage="cohort")
+    done, failed = map_samples(func, items, workers=workers, scheduler=scheduler,
+                               desc="cohort", progress=progress, stage="cohort",
+                               require_one=False)
+    failed = dict(sorted({**refused, **failed}.items()))
+    check_failures("cohort", done, failed, max_failures)
+    require_samples("cohort", done, failed)
+    return done, failed
 
 
 def cohort_datasets(done: dict, parameters: dict) -> dict[str, xr.Dataset]:

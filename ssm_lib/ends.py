@@ -308,6 +308,23 @@ def _end_radius(sk: VoxelSkeleton, path: np.ndarray, branch_length: float) -> fl
     return float(np.percentile(seg, 75))
 
 
+#: a vessel's length along its main axis over the cube root of its volume: a sphere 1.2, a cube
+#: at most 1.7, a tube 100 mm long and 10 mm in radius 3.2; the real aortas here 4.3 to 10.6 and
+#: the synthetic ones about 4.6
+MIN_ELONGATION = 2.0
+
+
+def elongation(surface) -> float:
+    """Extent of a closed surface along its principal axis (of its vertices) over the cube root
+    of its enclosed volume; scale-free, frame-free."""
+    pts = np.asarray(surface.points, float)
+    centred = pts - pts.mean(axis=0)
+    axis = np.linalg.svd(centred.T @ centred)[0][:, 0]
+    extent = float(np.ptp(centred @ axis))
+    volume = abs(float(surface.volume))
+    return extent / volume ** (1.0 / 3.0) if volume > 0 else float("inf")
+
+
 def open_ends(surface, sample: str, *, spacing: float = 1.0, distal_cut="auto",
               abdominal_margin_mm: float = 20.0, thoracic_descending_mm: float = 200.0,
               min_end_radius: float = 1.5, require_branches: bool = True,
@@ -324,6 +341,14 @@ def open_ends(surface, sample: str, *, spacing: float = 1.0, distal_cut="auto",
     notes: list[str] = []
     loops = boundary_loops(surface)
     closed = surface.fill_holes(1e9) if loops else surface
+    # Cheap evidence first: a blob (a sphere, a lump) is refused before the voxel skeleton,
+    # whose cost grows with the enclosed volume.
+    ratio = elongation(closed)
+    if ratio < MIN_ELONGATION:
+        raise SampleError(sample, STAGE, f"the surface is not shaped like a vessel: its length "
+                          f"along its main axis is {ratio:.1f} times the cube root of its volume "
+                          f"(at least {MIN_ELONGATION:g} for a vessel; about 5 for a thoracic "
+                          "aorta)", "give the aorta's surface (a tube with its branches)")
     try:
         sk = find_ends(build_skeleton(closed, spacing))
     except ValueError as exc:
@@ -333,6 +358,11 @@ def open_ends(surface, sample: str, *, spacing: float = 1.0, distal_cut="auto",
     if len(tips) < 2:
         raise SampleError(sample, STAGE, f"found {len(tips)} vessel end(s); an aorta has at least "
                           "an inlet and an outlet", "name the ends in a sidecar <sample>.json")
+    if require_branches and len(tips) < 3 and not ov.get("branches"):
+        # Inlet and outlet only: no arch branch can be found, so the caps are not cut first.
+        raise SampleError(sample, STAGE, f"no arch branches found ({len(tips)} vessel ends in "
+                          "all: an inlet and an outlet only): this pipeline models the aorta "
+                          "with its head vessels", "check the mesh includes the arch branches")
     first = _Tree(sk, int(np.argmax(sk.radius)))  # rooted at the widest point: no path is empty
     paths = [first.path(t) for t in tips]
     radii = [_end_radius(sk, p, L) for p, L in zip(paths, sk.branch_length)]

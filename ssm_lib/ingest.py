@@ -11,7 +11,7 @@ import numpy as np
 
 from ssm_lib.ends import OpenedAorta, open_ends
 from ssm_lib.mesh import validate_surface
-from ssm_lib.mesh_io import list_meshes, read_mesh, read_sidecar, sample_id
+from ssm_lib.mesh_io import list_meshes, read_mesh, read_sidecar, sample_id, samples_by_id
 
 STAGE = "cohort"
 
@@ -92,8 +92,11 @@ def ingest_paths(paths, *, workers: int | None = None, progress: bool = False, *
     files = []
     for path in map(Path, paths):
         files += list_meshes(path) if path.is_dir() else [path]
-    return map_samples(partial(ingest_file, **kwargs), {sample_id(f): f for f in files},
-                       workers=workers, progress=progress, desc="ingest", stage=STAGE)
+    items, refused = samples_by_id(files)
+    done, failed = map_samples(partial(ingest_file, **kwargs), items, workers=workers,
+                               progress=progress, desc="ingest", stage=STAGE,
+                               require_one=False)
+    return done, dict(sorted({**refused, **failed}.items()))
 
 
 def ingest_folder(folder, **kwargs) -> tuple[dict[str, IngestedSample], dict[str, str]]:

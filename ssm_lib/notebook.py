@@ -3,9 +3,23 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 STATUS_FILE = "_status.json"  # samples and failures, handed from the notebook to the runner
+
+
+def find_registry(start: str | os.PathLike | None = None) -> Path:
+    """The registry a notebook run by hand uses: ``$SSM_REGISTRY``, else the ``registry/``
+    folder of the working folder or of its nearest parent that has one (a notebook opened from
+    ``notebooks/`` finds the project's registry), else ``./registry``."""
+    if os.environ.get("SSM_REGISTRY"):
+        return Path(os.environ["SSM_REGISTRY"])
+    here = Path(start or Path.cwd()).resolve()
+    for folder in (here, *here.parents):
+        if (folder / "registry").is_dir():
+            return folder / "registry"
+    return here / "registry"
 
 
 class StageContext:
@@ -28,7 +42,7 @@ class StageContext:
     def registry(self):
         from ssm_lib.registry import Registry
 
-        return Registry(self.registry_dir or None)
+        return Registry(self.registry_dir or find_registry())
 
     def entry(self, stage: str):
         return self.registry.entry(stage, self.input_ids.get(stage, "latest"))
@@ -39,7 +53,8 @@ class StageContext:
 
     @property
     def out(self) -> Path:
-        path = Path(self.output_dir) if self.output_dir else Path("reports") / "scratch" / self.stage
+        path = (Path(self.output_dir) if self.output_dir
+                else self.registry.root.parent / "reports" / "scratch" / self.stage)
         path.mkdir(parents=True, exist_ok=True)
         return path
 

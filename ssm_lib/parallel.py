@@ -32,7 +32,7 @@ from contextlib import ExitStack
 
 from tqdm import tqdm  # plain text bars: they stream to the console through papermill
 
-__all__ = ["TooManyFailures", "map_samples"]
+__all__ = ["NoSampleLeft", "TooManyFailures", "check_failures", "map_samples", "require_samples"]
 
 #: How often (s) the feeding loop wakes up while samples wait, to notice replaced workers.
 _POLL_SECONDS = 0.5
@@ -54,10 +54,16 @@ class TooManyFailures(RuntimeError):
         self.failed = failed
 
 
+class NoSampleLeft(RuntimeError):
+    """Every sample of a stage failed: there is nothing to go on with. The message lists each
+    refused sample with its reason."""
+
+
 def map_samples(func: Callable[[object], object], items: dict[str, object], *,
                 workers: int | None = None, scheduler: str | None = None,
                 max_failures: int | None = None, desc: str = "", progress: bool = True,
-                stage: str = "") -> tuple[dict[str, object], dict[str, str]]:
+                stage: str = "", require_one: bool = True
+                ) -> tuple[dict[str, object], dict[str, str]]:
     """Run ``func(items[sample])`` for every sample; return ``({sample: result}, {sample: error})``.
 
     Parameters
@@ -75,6 +81,8 @@ def map_samples(func: Callable[[object], object], items: dict[str, object], *,
         this many samples failed. ``None``: never raise.
     desc, progress : label of the tqdm bar over completed samples; ``progress=False`` hides it.
     stage : the ``[stage]`` prefix of error messages (default: the function's name).
+    require_one : raise :class:`NoSampleLeft` (with every sample's reason) when samples were
+        given and every one failed; ``False`` returns the failures instead.
 
     Error messages read ``[stage] sample: ExcType: message``; an exception whose message already
     starts with ``[`` (a :class:`ssm_lib.errors.SampleError`) is kept verbatim. A sample whose
@@ -98,14 +106,30 @@ def map_samples(func: Callable[[object], object], items: dict[str, object], *,
         bar.close()
     results = {s: results[s] for s in order if s in results}
     failed = {s: failed[s] for s in order if s in failed}
+    check_failures(stage, results, failed, max_failures)
+    if require_one:
+        require_samples(stage, results, failed)
+    return results, failed
+
+
+def require_samples(stage: str, results: dict[str, object], failed: dict[str, str]) -> None:
+    """Raise :class:`NoSampleLeft` when samples were given and none came through."""
+    if failed and not results:
+        listing = "\n".join(f"  {msg}" for msg in failed.values())
+        raise NoSampleLeft(f"[{stage}] no sample left: nothing to model. All {len(failed)} "
+                           f"samples were refused:\n{listing}")
+
+
+def check_failures(stage: str, results: dict[str, object], failed: dict[str, str],
+                   max_failures: int | None) -> None:
+    """Raise :class:`TooManyFailures` when more than ``max_failures`` samples failed (None: never)."""
     if max_failures is not None and len(failed) > max_failures:
         listing = "\n".join(f"  {s}: {msg}" for s, msg in failed.items())
         raise TooManyFailures(
-            f"[{stage}] {len(failed)} of {len(order)} samples failed, more than the "
-            f"{max_failures} allowed:\n{listing}\n"
+            f"[{stage}] {len(failed)} of {len(results) + len(failed)} samples failed, more than "
+            f"the {max_failures} allowed:\n{listing}\n"
             f"Fix or remove these samples, or allow up to K failures with --max-failures K.",
             results, failed)
-    return results, failed
 
 
 # ------------------------------------------------------------------------------------------------

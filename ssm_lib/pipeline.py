@@ -15,10 +15,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ssm_lib.notebook import STATUS_FILE
-from ssm_lib.registry import Registry, RegistryError, code_hash, entry_id
+from ssm_lib.registry import CorruptEntryError, Registry, RegistryError, code_hash, entry_id
 from ssm_lib.stages import RUN_SETTINGS, STAGE_NAMES, STAGES, Stage
 
 PACKAGE_DIR = Path(__file__).resolve().parent
+#: exceptions raised in a notebook whose message already says what failed and what to do
+USER_ERRORS = {"SampleError", "NoSampleLeft", "TooManyFailures", "RegistryError",
+               "CorruptEntryError", "PipelineError"}
 
 
 class PipelineError(RuntimeError):
@@ -181,15 +184,29 @@ def run(params: dict[str, dict], *, registry: Registry, until: str | None = None
     import papermill as pm
 
     done = []
+    writable = registry.writable()
     for p in plan(params, until, stages):
         name = p.stage.name
         if registry.exists(name, p.id):
-            registry.set_ref(name, "latest", p.id)
+            try:  # reused only when whole: a changed byte must not spread downstream
+                entry = registry.checked_entry(name, p.id)
+            except CorruptEntryError as exc:
+                raise PipelineError(str(exc)) from None
+            if writable:
+                registry.set_ref(name, "latest", p.id)
             if reports is not None:
-                _publish(registry.entry(name, p.id).path, reports, p.stage.publish)
+                _publish(entry.path, reports, p.stage.publish)
             log(f"{name}: fresh ({p.id}), not run")
             done.append((name, p.id, "fresh"))
             continue
+        if registry.incomplete(name, p.id):
+            raise PipelineError(
+                f"[{name}] entry {p.id} is corrupt (its folder {registry.entry_path(name, p.id)} "
+                "has no meta.json): delete it or run ssm registry verify --repair")
+        if not writable:
+            raise PipelineError(f"[{name}] the registry {registry.root} is read-only: stage "
+                                f"{name} must run ({p.id} is not in it) and cannot be written; "
+                                "use a writable registry (--registry DIR)")
         declared = set(pm.inspect_notebook(str(p.stage.path)))
         unknown = (set(p.run_parameters) | set(RUN_SETTINGS)) - declared
         if unknown:
@@ -215,11 +232,12 @@ def run(params: dict[str, dict], *, registry: Registry, until: str | None = None
                     failed_copy = reports / f"{p.stage.path.stem}.failed.ipynb"
                     failed_copy.parent.mkdir(parents=True, exist_ok=True)
                     shutil.copyfile(executed, failed_copy)
-                    where = f"; the executed notebook is {failed_copy}"
+                    where = f"\nthe executed notebook is {failed_copy}"
                 else:
                     where = ""
-                raise PipelineError(f"stage {name} failed: {exc.ename}: {exc.evalue}{where}"
-                                    ) from None
+                # Our own errors already say what failed and what to do; others keep their type.
+                what = exc.evalue if exc.ename in USER_ERRORS else f"{exc.ename}: {exc.evalue}"
+                raise PipelineError(f"stage {name} failed: {what}{where}") from None
             canonical_notebook(executed, {str(w.path): f"$REGISTRY/{name}/{p.id}",
                                           str(registry.root): "$REGISTRY"})
             status_path = w.path / STATUS_FILE
@@ -234,8 +252,10 @@ def run(params: dict[str, dict], *, registry: Registry, until: str | None = None
             _publish(w.entry.path, reports, p.stage.publish)
         registry.set_ref(name, "latest", p.id)
         failed = f", {len(w.failed)} failed" if w.failed else ""
+        kept = ("; another run wrote the identical entry first: that one was kept and this "
+                "run's copy discarded") if w.reused else ""
         log(f"{name}: done in {time.perf_counter() - t0:.1f} s ({len(w.samples)} samples"
-            f"{failed})")
+            f"{failed}){kept}")
         done.append((name, p.id, "ran"))
     if done and all(state == "fresh" for _, _, state in done):
         log("nothing changed: no stage ran")

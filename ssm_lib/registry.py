@@ -40,6 +40,7 @@ __all__ = [
     "PACKAGES",
     "RegistryError",
     "EntryExistsError",
+    "CorruptEntryError",
     "canonical_json",
     "entry_id",
     "code_hash",
@@ -74,6 +75,45 @@ class RegistryError(Exception):
 
 class EntryExistsError(RegistryError):
     """The entry being written exists already (entries are never overwritten)."""
+
+
+class CorruptEntryError(RegistryError):
+    """An entry's files do not match the sha256 and sizes its meta.json recorded (or it has no
+    readable meta.json): it must not be reused or read."""
+
+    def __init__(self, stage: str, id: str, file: str, why: str = ""):
+        self.stage, self.id, self.file, self.why = stage, id, file, why
+        super().__init__(f"[{stage}] entry {id} is corrupt ({file}{': ' + why if why else ''}): "
+                         "delete it or run ssm registry verify --repair")
+
+    def __reduce__(self):
+        return (type(self), (self.stage, self.id, self.file, self.why))
+
+
+#: Files already checked in this process: path -> (size, mtime_ns, inode, sha256), so a file
+#: read many times (an input opened by several cells) is hashed once while it is unchanged.
+_CHECKED: dict[str, tuple[int, int, int, str]] = {}
+
+
+def check_file(stage: str, id: str, folder: Path, rel: str, record: Mapping[str, Any]) -> None:
+    """Check one file of an entry against its meta.json record (size first, then sha256);
+    raise :class:`CorruptEntryError` naming it on any difference."""
+    path = folder / rel
+    try:
+        st = path.stat()
+    except OSError:
+        raise CorruptEntryError(stage, id, rel, "missing") from None
+    if st.st_size != record.get("size"):
+        raise CorruptEntryError(stage, id, rel, f"{st.st_size} bytes, "
+                                f"{record.get('size')} recorded")
+    key = (st.st_size, st.st_mtime_ns, st.st_ino)
+    seen = _CHECKED.get(str(path))
+    if seen is not None and seen[:3] == key and seen[3] == record.get("sha256"):
+        return
+    digest, _ = _sha256_file(path)
+    if digest != record.get("sha256"):
+        raise CorruptEntryError(stage, id, rel, "sha256 differs from meta.json")
+    _CHECKED[str(path)] = (*key, digest)
 
 
 # --------------------------------------------------------------------------- canonical JSON
@@ -295,14 +335,24 @@ class Entry:
         """Names of the entry's netCDF datasets (``<name>.nc`` files)."""
         return sorted(f[:-3] for f in self.files if f.endswith(".nc") and "/" not in f)
 
+    def check(self, names: list[str] | None = None) -> None:
+        """Check the entry's files (or only ``names``) against the sizes and sha256 in its
+        meta.json; raise :class:`CorruptEntryError` naming the first that differs."""
+        files = self.files
+        for rel in sorted(files) if names is None else names:
+            if rel not in files:
+                raise CorruptEntryError(self.stage, self.id, rel, "not listed in meta.json")
+            check_file(self.stage, self.id, self.path, rel, files[rel])
+
     def open_dataset(self, name: str = "data"):
         """Load ``<name>.nc`` fully into memory (engine netcdf4) and close the file."""
         import xarray as xr
 
         path = self.path / f"{name}.nc"
-        if not path.is_file():
+        if f"{name}.nc" not in self.files and not path.is_file():
             raise RegistryError(f"entry {self.stage}/{self.id} has no dataset {name!r} "
                                 f"(it has {self.datasets()}); pass one of those names")
+        self.check([f"{name}.nc"])  # hash on read: a changed byte is never read as data
         try:
             with xr.open_dataset(path, engine="netcdf4") as ds:
                 return ds.load()
@@ -671,11 +721,47 @@ class Registry:
         eid = self.resolve(stage, ref)
         return Entry(stage, eid, self.entry_path(stage, eid), self._read_meta(stage, eid))
 
+    def checked_entry(self, stage: str, id: str) -> Entry:
+        """The entry ``stage/id`` after checking that it is whole: its meta.json is readable and
+        describes it, its id is the hash of what meta.json records, and every file it lists has
+        the recorded size and sha256. Raises :class:`CorruptEntryError` otherwise; use it before
+        an entry is reused instead of recomputed."""
+        try:
+            meta = self._read_meta(stage, id)
+        except RegistryError as exc:
+            raise CorruptEntryError(stage, id, META, str(exc).split(";")[0]) from None
+        try:
+            recomputed = entry_id(stage, meta["parameters"], meta["inputs"], meta["code_hash"])
+        except (KeyError, TypeError, ValueError):
+            recomputed = None
+        if recomputed != id:
+            raise CorruptEntryError(stage, id, META, "its id is not the hash of its parameters, "
+                                    "inputs and code")
+        entry = Entry(stage, id, self.entry_path(stage, id), meta)
+        entry.check()
+        return entry
+
+    def incomplete(self, stage: str, id: str) -> bool:
+        """True if ``<root>/<stage>/<id>/`` exists without a meta.json (not a committed entry,
+        e.g. a folder copied in part): it blocks the commit of that entry."""
+        path = self.entry_path(stage, id)
+        return path.is_dir() and not (path / META).exists()
+
+    def writable(self) -> bool:
+        """Whether this process may create files in the registry (False on a read-only mount
+        or without write permission)."""
+        probe = self.root
+        while not probe.exists():
+            probe = probe.parent
+        return os.access(probe, os.W_OK)
+
     # ---- refs
     def set_ref(self, stage: str, name: str, id: str) -> None:
         """Point ``refs/<stage>/<name>`` at entry ``id`` (atomic: temp file + rename)."""
         eid = self.resolve(stage, id)
         path = self._ref_path(stage, name)
+        if self.get_ref(stage, name) == eid:
+            return  # nothing to write (and a read-only registry stays usable)
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{name}.{secrets.token_hex(6)}.tmp")
         with open(tmp, "w", encoding="utf-8") as f:
@@ -780,6 +866,35 @@ class Registry:
                     problems.append(Problem(str(self.root / "refs" / s / name), None,
                                             "ref points at a missing entry", None, rid))
         return problems
+
+    def repair(self, problems: list[Problem] | None = None) -> tuple[list[Path], list[str]]:
+        """Move every entry folder :meth:`verify` finds a problem with aside, into
+        ``<root>/.corrupt/`` (nothing is deleted), and remove the refs that then point at no
+        entry, so the next run recomputes those entries. Returns (moved folders, removed refs).
+        """
+        problems = self.verify() if problems is None else problems
+        bad = sorted({Path(p.entry) for p in problems
+                      if Path(p.entry).parent.parent == self.root
+                      and Path(p.entry).parent.name != "refs"})
+        moved: list[Path] = []
+        removed: list[str] = []
+        with self.lock():
+            for folder in bad:
+                if not folder.exists():
+                    continue
+                dest = self.root / ".corrupt" / (
+                    f"{folder.parent.name}-{folder.name}-"
+                    f"{_dt.datetime.now(_dt.timezone.utc).strftime('%Y%m%dT%H%M%S')}-"
+                    f"{secrets.token_hex(3)}")
+                dest.parent.mkdir(parents=True, exist_ok=True)
+                os.rename(folder, dest)
+                moved.append(dest)
+            for s, names in self.refs().items():
+                for name, rid in names.items():
+                    if not (_STAGE_RE.match(s) and self.exists(s, rid)):
+                        (self.root / "refs" / s / name).unlink(missing_ok=True)
+                        removed.append(f"{s}/{name}")
+        return moved, removed
 
     def export(self, stage: str, ref: str, out_file: str | os.PathLike, name: str = "data"
                ) -> Path:
