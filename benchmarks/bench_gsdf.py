@@ -5,7 +5,7 @@
 Mesh: the 52k-vertex CFD-prepared open mesh of saitta case 0001 (its branches still attached).
 Sources: the vertices of its four branch-end boundary loops (every open boundary except the two
 largest, the root inlet and the descending outlet): 223 vertices. Each method is timed cold (a new
-:class:`ssm_lib.gsdf.GeodesicDistance`, so solver set-up included, as the stage pays it once per
+:class:`ssm_lib.geometry.gsdf.GeodesicDistance`, so solver set-up included, as the stage pays it once per
 sample; best wall and best CPU seconds of ``--repeat``; the solvers are single-threaded, so CPU
 seconds are what an unshared core would take) and warm (a second query on the same object), and its
 error against the exact method is given in mm: median, 99th percentile and max over all
@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ssm_lib.gsdf import GeodesicDistance
-from ssm_lib.mesh import boundary_loops, faces_array
+from ssm_lib.geometry.geodesics import GeodesicDistance
+from ssm_lib.geometry.mesh import boundary_loops, faces_array
 
 DEFAULT_MESH = (Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "saitta_vmp"
                 / "saitta_0001_prepped_open_ras.vtp")

@@ -14,8 +14,8 @@ import warnings
 from pathlib import Path
 
 from ssm_lib import synthetic
-from ssm_lib.ingest import ingest_file, ingest_surface
-from ssm_lib.mesh_io import list_meshes
+from ssm_lib.pipeline.steps.ingest import ingest_file, ingest_surface
+from ssm_lib.io.mesh_files import list_meshes
 
 
 def main() -> None:

@@ -16,9 +16,9 @@ import sys
 import time
 from pathlib import Path
 
-from ssm_lib import registry as registry_module
-from ssm_lib.pipeline import plan, resolve_parameters
-from ssm_lib.registry import Registry
+from ssm_lib.pipeline import registry as registry_module
+from ssm_lib.pipeline.runner import plan, resolve_parameters
+from ssm_lib.pipeline.registry import Registry
 
 
 def main() -> None:

@@ -13,10 +13,10 @@ import time
 import warnings
 from pathlib import Path
 
-from ssm_lib.ingest import ingest_file
-from ssm_lib.mesh import boundary_loops, component_sizes, edge_face_counts, faces_array
-from ssm_lib.mesh_io import list_meshes
-from ssm_lib.parent import extract_parent
+from ssm_lib.pipeline.steps.ingest import ingest_file
+from ssm_lib.geometry.mesh import boundary_loops, component_sizes, edge_face_counts, faces_array
+from ssm_lib.io.mesh_files import list_meshes
+from ssm_lib.geometry.parent import extract_parent
 
 
 def main() -> None:

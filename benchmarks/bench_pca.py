@@ -22,7 +22,7 @@ import tracemalloc
 import numpy as np
 from sklearn.decomposition import PCA
 
-from ssm_lib.model import ShapeModel
+from ssm_lib.shape.model import ShapeModel
 
 
 def low_rank_data(n: int, v: int, rank: int, seed: int = 0) -> tuple[np.ndarray, float]:

@@ -34,18 +34,19 @@ DEFAULT = REAL / "saitta_vmp" / "saitta_0001_prepped_open_ras.vtp"
 
 def dist(a, b):
     """Mean and max distance (mm) from the points of polyline a to polyline b (0.1 mm)."""
-    from ssm_lib.centerline import resample
+    from ssm_lib.geometry.centerline import resample
 
     d, _ = cKDTree(resample(np.asarray(b, float), 0.1)).query(a)
     return float(d.mean()), float(d.max())
 
 
 def native(surface, sid):
-    from ssm_lib.branches import branches_job
-    from ssm_lib.ingest import ingest_surface
-    from ssm_lib.parameterize import parameterize_job
-    from ssm_lib.parent import parent_job, patch_field
-    from ssm_lib.scale import scale_mesh
+    from ssm_lib.pipeline.steps.branches import branches_job
+    from ssm_lib.pipeline.steps.ingest import ingest_surface
+    from ssm_lib.pipeline.steps.parameterize import parameterize_job
+    from ssm_lib.geometry.parent import patch_field
+    from ssm_lib.pipeline.steps.parent import parent_job
+    from ssm_lib.geometry.scale import scale_mesh
 
     t = {}
     t0 = time.perf_counter()
@@ -71,7 +72,7 @@ def native(surface, sid):
 
 
 def vmtk(surface, res, sid):
-    from ssm_lib.vmtk_route import vmtk_branch_route
+    from ssm_lib.geometry.vmtk_route import vmtk_branch_route
 
     ends = res.aorta.ends
     inlet = next(e for e in ends if e.role == "inlet")

@@ -20,7 +20,7 @@ import numpy as np
 import pyvista as pv
 from scipy.interpolate import griddata
 
-from ssm_lib.remesh import grid, remesh, surface_distance
+from ssm_lib.geometry.remesh import grid, remesh, surface_distance
 
 DEFAULT_SAMPLE = Path("/tmp/parent_sample.vtp")
 

@@ -24,14 +24,14 @@ def _add_ingest_options(p: argparse.ArgumentParser) -> None:
 
 
 def _ingest_kwargs(args) -> dict:
-    from ssm_lib.ingest import ingest_options
+    from ssm_lib.pipeline.steps.ingest import ingest_options
 
     return ingest_options(args.units or "", args.keep_largest, args.distal_cut)
 
 
 def _report(done, failed, out: Path | None) -> int:
-    from ssm_lib.ingest import summary_table
-    from ssm_lib.mesh_io import write_mesh
+    from ssm_lib.io.mesh_files import write_mesh
+    from ssm_lib.pipeline.steps.ingest import summary_table
 
     print(summary_table(done, failed))
     if out is not None:
@@ -45,13 +45,13 @@ def _report(done, failed, out: Path | None) -> int:
 
 
 def _registry(args):
-    from ssm_lib.registry import Registry
+    from ssm_lib.pipeline.registry import Registry
 
     return Registry(args.registry)
 
 
 def _run_parameters(args) -> dict:
-    from ssm_lib.pipeline import parse_overrides, resolve_parameters
+    from ssm_lib.pipeline.runner import parse_overrides, resolve_parameters
 
     overrides = parse_overrides(args.p or [], args.params)
     if getattr(args, "cohort", None):
@@ -68,8 +68,8 @@ def cmd_run(args) -> int:
     """Run the pipeline's stage notebooks in order (papermill), each into its registry entry;
     a stage whose entry exists (same parameters, inputs and code) is not run again. Then print
     the cohort's summary."""
-    from ssm_lib.cohort import summarize
-    from ssm_lib.pipeline import run
+    from ssm_lib.pipeline.runner import run
+    from ssm_lib.pipeline.steps.cohort import summarize
 
     reg = _registry(args)
     done = run(_run_parameters(args), registry=reg, until=args.until, workers=args.workers,
@@ -84,7 +84,7 @@ def cmd_run(args) -> int:
 def cmd_status(args) -> int:
     """Say for each stage whether it is fresh or stale, and which parameter, input or code change
     made it stale."""
-    from ssm_lib.pipeline import status
+    from ssm_lib.pipeline.runner import status
 
     rows = status(_run_parameters(args), registry=_registry(args))
     for stage, state, why in rows:
@@ -105,7 +105,7 @@ def _stage_ref(text: str, reg) -> tuple[str, str]:
 
 def cmd_registry(args) -> int:
     """Inspect and manage the registry."""
-    from ssm_lib.registry import canonical_json
+    from ssm_lib.io.canonical import canonical_json
 
     reg = _registry(args)
     if args.action == "list":
@@ -159,7 +159,7 @@ def cmd_registry(args) -> int:
 
 def cmd_ingest(args) -> int:
     """Ingest mesh files or folders (no registry) and print what was found in each."""
-    from ssm_lib.ingest import ingest_paths
+    from ssm_lib.pipeline.steps.ingest import ingest_paths
 
     done, failed = ingest_paths(args.paths, workers=args.workers, progress=True,
                                 **_ingest_kwargs(args))
@@ -169,7 +169,7 @@ def cmd_ingest(args) -> int:
 def cmd_synth(args) -> int:
     """Write the synthetic cohort (meshes with their ground truth) to a folder."""
     from ssm_lib import synthetic
-    from ssm_lib.mesh_io import write_mesh
+    from ssm_lib.io.mesh_files import write_mesh
 
     params = synthetic.cohort_params(args.n, seed=args.seed, ends=args.ends)
     for p, sid in zip(params, synthetic.sample_ids(args.n)):
@@ -184,8 +184,8 @@ def cmd_synth(args) -> int:
 def cmd_figures(args) -> int:
     """Regenerate the thesis's figures from the latest registry entries (PNG, HTML and an
     index page that says which entries each came from)."""
-    from ssm_lib.figures import figures_from_registry
-    from ssm_lib.registry import Registry
+    from ssm_lib.pipeline.figures import figures_from_registry
+    from ssm_lib.pipeline.registry import Registry
 
     records, index = figures_from_registry(Registry(args.registry), args.out)
     made = [r for r in records if not r.get("skipped")]
@@ -200,7 +200,7 @@ def _model_dataset(target: str, registry):
     registry target (pca/latest, an id)."""
     import xarray as xr
 
-    from ssm_lib.registry import Registry
+    from ssm_lib.pipeline.registry import Registry
 
     path = Path(target)
     if path.is_file():
@@ -213,7 +213,7 @@ def _model_dataset(target: str, registry):
 def cmd_explore(args) -> int:
     """Serve the principal-component explorer (a trame app) for a shape model: sliders per mode
     in standard deviations, presets, a sample picker, and export of the shape as VTP."""
-    from ssm_lib.explore_app import serve
+    from ssm_lib.viz.explore_app import serve
 
     model = _model_dataset(args.model, args.registry)
     print(f"ssm explore: serving on http://{args.host}:{args.port or '<free port>'}/ "
@@ -322,7 +322,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from ssm_lib.registry import RegistryError
+    from ssm_lib.pipeline.registry import RegistryError
 
     args = build_parser().parse_args(argv)
     try:

@@ -7,7 +7,7 @@ import sys
 
 import xarray as xr
 
-from ssm_lib.explore_app import serve
+from ssm_lib.viz.explore_app import serve
 
 if __name__ == "__main__":
     model_path, port = sys.argv[1], int(sys.argv[2])

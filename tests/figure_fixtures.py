@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 import xarray as xr
 
-from ssm_lib.dataset import (
+from ssm_lib.io.dataset import (
     OstiumLoop,
     dense_to_dataset,
     meshes_to_dataset,

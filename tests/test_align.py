@@ -8,15 +8,16 @@ from scipy.linalg import orthogonal_procrustes
 from scipy.spatial.transform import Rotation
 from test_remesh import gsdf_circle, tube_xyz
 
-from ssm_lib.align import (
-    align_dataset,
+from ssm_lib.geometry.remesh import grid
+from ssm_lib.pipeline.steps.align import align_dataset
+from ssm_lib.pipeline.steps.remesh import remeshed_dataset
+from ssm_lib.shape.align import (
     align_dense,
     apply_alignment,
     generalized_procrustes,
     procrustes_distance,
     proper_rotation,
 )
-from ssm_lib.remesh import grid, remeshed_dataset
 
 
 def tube_cohort(n=8, seed=0, n_xi=20, n_eta=12):

@@ -6,12 +6,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import pyvista as pv
+from conftest import open_cylinder
 from scipy.spatial import cKDTree
 
-from conftest import open_cylinder
 from ssm_lib import synthetic as S
-from ssm_lib.centerline import parent_centerline, refine_centerline, resample
-from ssm_lib.ingest import ingest_surface
+from ssm_lib.geometry.centerline import parent_centerline, refine_centerline, resample
+from ssm_lib.pipeline.steps.ingest import ingest_surface
 
 
 def torus_section(major=50.0, minor=10.0, angle=np.pi, n_phi=240, n_theta=72):

@@ -1,11 +1,11 @@
-"""Tests of ssm_lib.dataset: meshes, ostium loops and dense arrays <-> xarray Datasets."""
+"""Tests of ssm_lib.io.dataset: meshes, ostium loops and dense arrays <-> xarray Datasets."""
 
 import numpy as np
 import pytest
 import pyvista as pv
 import xarray as xr
 
-from ssm_lib.dataset import (
+from ssm_lib.io.dataset import (
     OstiumLoop,
     dataset_to_dense,
     dataset_to_meshes,

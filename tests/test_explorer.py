@@ -22,8 +22,8 @@ import numpy as np
 import pytest
 from figure_fixtures import cohort_inputs
 
-from ssm_lib.explore_app import NO_SAMPLE, current_shape
-from ssm_lib.explorer import (
+from ssm_lib.viz.explore_app import NO_SAMPLE, current_shape
+from ssm_lib.viz.explorer import (
     explorer_data,
     explorer_html,
     model_arrays,

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 from figure_fixtures import centerline, cohort_inputs, grid, surface_points
 
-from ssm_lib import figures
-from ssm_lib.explorer import model_arrays, model_shape
+from ssm_lib.geometry.centerline import mesh_centerline_length
+from ssm_lib.viz import figures, render
+from ssm_lib.viz.explorer import model_arrays, model_shape
 
 ENTRY_IDS = {"parameterize": "p0a1", "branches": "b0a2", "scale": "s0a3", "gsdf": "g0a4",
              "remesh": "r0a5", "align": "a0a6", "pca": "m0a7", "evaluation": "m0a7",
@@ -146,7 +147,7 @@ def test_centerline_length_of_a_bent_tube():
     xi, eta, faces = grid(48, 200)
     mesh = pv.PolyData.from_regular_faces(surface_points(p, xi, eta), faces)
     mesh.point_data["eta"] = eta
-    length, cen = figures.centerline_length(mesh)
+    length, cen = mesh_centerline_length(mesh)
     exact = centerline(p, np.zeros(1))[2]
     assert exact == pytest.approx(120 + 30 * np.pi)
     assert length == pytest.approx(exact, rel=5e-3)
@@ -157,7 +158,7 @@ def test_cohort_camera_frames_every_sample(inputs):
     """Every vertex of every sample lies inside the shared camera's 30-degree view cone."""
     d = inputs["remesh"]["shape"].values
     pts = [d[i, :, :3] for i in range(d.shape[0])]
-    pos, focal, up = (np.asarray(v) for v in figures.cohort_camera(pts))
+    pos, focal, up = (np.asarray(v) for v in render.cohort_camera(pts))
     axis = (focal - pos) / np.linalg.norm(focal - pos)
     allp = np.concatenate(pts)
     cos = (allp - pos) @ axis / np.linalg.norm(allp - pos, axis=1)
@@ -170,19 +171,19 @@ def test_grid_index_recovers_rows_in_any_vertex_order():
     and refuses vertices that are not a tensor grid."""
     xi, eta, _ = grid(7, 5)
     perm = np.random.default_rng(1).permutation(len(xi))
-    g = figures.grid_index(xi[perm], eta[perm], 7, 5)
+    g = render.grid_index(xi[perm], eta[perm], 7, 5)
     assert g.shape == (5, 7)
     assert np.all(np.ptp(eta[perm][g], axis=1) == 0)
     assert np.all(np.diff(xi[perm][g], axis=1) > 0)
     with pytest.raises(ValueError):
-        figures.grid_index(xi[:-1], eta[:-1], 7, 5)
+        render.grid_index(xi[:-1], eta[:-1], 7, 5)
 
 
 def test_plane_triangulation_covers_the_periodic_domain():
     """With the seam triangles moved across xi = pi, the (xi, eta) triangles tile the whole
     domain: their areas add up to 2 pi x 1, and no triangle is wider than pi."""
     xi, eta, faces = grid(16, 9)
-    tri, src = figures._plane_triangles(xi, eta, faces)
+    tri, src = render._plane_triangles(xi, eta, faces)
     x, y = tri.x[tri.triangles], tri.y[tri.triangles]
     area = 0.5 * np.abs((x[:, 1] - x[:, 0]) * (y[:, 2] - y[:, 0])
                         - (x[:, 2] - x[:, 0]) * (y[:, 1] - y[:, 0]))

@@ -8,7 +8,8 @@ import pytest
 from test_model import factor_cohort
 from test_remesh import gsdf_circle, tube_xyz, wrap
 
-from ssm_lib.generate import (
+from ssm_lib.geometry.remesh import grid
+from ssm_lib.shape.generate import (
     check_plausible,
     contour_hausdorff,
     generate_shapes,
@@ -16,8 +17,7 @@ from ssm_lib.generate import (
     shape_mesh,
     zero_level_set,
 )
-from ssm_lib.model import ShapeModel
-from ssm_lib.remesh import grid
+from ssm_lib.shape.model import ShapeModel
 
 N_XI, N_ETA = 64, 40
 

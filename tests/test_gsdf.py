@@ -1,4 +1,4 @@
-"""Stage 05 library (ssm_lib.gsdf): geodesic distance, (xi, eta) membership and GSDF.
+"""Stage 05 library (ssm_lib.geometry.gsdf): geodesic distance, (xi, eta) membership and GSDF.
 
 The analytic cases use the structured open cylinder of conftest.open_cylinder. Its quads are
 planar rectangles (chord c = 2 R sin(pi / n_theta) by dz), so the triangulated cylinder develops
@@ -16,18 +16,20 @@ import pytest
 from conftest import open_cylinder
 from matplotlib.path import Path
 
-from ssm_lib.dataset import OstiumLoop
 from ssm_lib.errors import SampleError
-from ssm_lib.gsdf import (
+from ssm_lib.geometry.geodesics import (
     GeodesicDistance,
     _split_loop_edges,
     _subdivide,
     geodesic_distance,
+)
+from ssm_lib.geometry.gsdf import (
     gsdf_fields,
     membership,
     negative_regions,
     with_gsdf,
 )
+from ssm_lib.geometry.ostium import OstiumLoop
 
 R, LENGTH, NT, NZ = 10.0, 60.0, 128, 101          # 12,928 vertices
 CHORD = 2 * R * np.sin(np.pi / NT)                 # 0.491 mm

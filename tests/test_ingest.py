@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from ssm_lib import synthetic as S
-from ssm_lib.ingest import ingest_folder, ingest_surface, summary_table
-from ssm_lib.mesh import boundary_loops, edge_face_counts, faces_array
+from ssm_lib.geometry.mesh import boundary_loops, edge_face_counts, faces_array
+from ssm_lib.pipeline.steps.ingest import ingest_folder, ingest_surface, summary_table
 
 CASES = {
     "normal_open": S.AortaParams(),
@@ -140,7 +140,7 @@ def test_sidecar_overrides_what_the_heuristics_decide(tmp_path):
     """A sidecar `<stem>.json` beside the mesh names ends by point: the inlet and outlet given
     the other way round are taken as given, and a branch named at its end gets that name; the
     same override as YAML works the same."""
-    from ssm_lib.ingest import ingest_file
+    from ssm_lib.pipeline.steps.ingest import ingest_file
 
     truth = S.make_aorta(S.AortaParams(), "sc")
     ends = {e.name: e.center.tolist() for e in truth.ends}

@@ -17,10 +17,10 @@ import numpy as np
 import pytest
 
 from ssm_lib.cli import main
-from ssm_lib.notebook import StageContext, find_registry
-from ssm_lib.pipeline import PipelineError, plan, resolve_parameters, run
-from ssm_lib.registry import CorruptEntryError, Registry, Writer
-from ssm_lib.stages import RUN_SETTINGS, Stage
+from ssm_lib.pipeline.context import StageContext, find_registry
+from ssm_lib.pipeline.registry import CorruptEntryError, Registry, Writer
+from ssm_lib.pipeline.runner import PipelineError, plan, resolve_parameters, run
+from ssm_lib.pipeline.stages import RUN_SETTINGS, Stage
 
 
 # --------------------------------------------------------------------------- toy stages
@@ -31,7 +31,7 @@ def _toy_notebook(path: Path, body: str, params: str) -> None:
     nb.cells = [nbformat.v4.new_code_cell(params + "\n" + settings,
                                           metadata={"tags": ["parameters"]}),
                 nbformat.v4.new_code_cell(
-                    "import numpy as np, xarray as xr\nfrom ssm_lib.notebook import StageContext\n"
+                    "import numpy as np, xarray as xr\nfrom ssm_lib.pipeline.context import StageContext\n"
                     + body)]
     nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3",
                                  "language": "python"}
@@ -259,7 +259,7 @@ def test_the_cohort_fingerprint_survives_unreadable_paths_and_follows_them(tmp_p
     """Before: the cohort folder's content hash read every file first, so a broken link ended
     the run (exit 2, raw errno) and a folder named x.vtp gave a traceback. Now each is hashed by
     its reason, and repairing the link changes the fingerprint (the stage re-runs)."""
-    from ssm_lib.cohort import source_fingerprint
+    from ssm_lib.pipeline.steps.cohort import source_fingerprint
 
     (tmp_path / "good.vtp").write_text("<VTKFile/>")
     (tmp_path / "broken.vtp").symlink_to(tmp_path / "missing.vtp")
@@ -330,7 +330,7 @@ def test_synthetic_zero_is_an_error(tmp_path, capsys):
     assert capsys.readouterr().err.strip() == ("ssm run: error: --synthetic 0: N must be at "
                                                "least 1 (at least 3 for a shape model)")
     assert not (tmp_path / "r").exists()
-    from ssm_lib.cohort import build_cohort
+    from ssm_lib.pipeline.steps.cohort import build_cohort
 
     with pytest.raises(ValueError, match="at least 1 aorta"):
         build_cohort(n_synthetic=0, workers=0)
@@ -358,7 +358,7 @@ def test_unreadable_files_get_messages_a_user_can_act_on(tmp_path, name, content
     """Before: VTK internals with a memory address, or "FORWARD_DIRECTION: 0". Now the file's
     problem in words, with no address or VTK class in it."""
     from ssm_lib.errors import SampleError
-    from ssm_lib.mesh_io import read_mesh
+    from ssm_lib.io.mesh_files import read_mesh
 
     path = tmp_path / name
     path.write_bytes(np.random.default_rng(1).bytes(5000) if content is None else content)
@@ -374,8 +374,8 @@ def test_a_sphere_is_refused_before_the_skeleton(monkeypatch):
     from its shape alone: the voxel skeleton is never built."""
     import pyvista as pv
 
-    from ssm_lib import ends
     from ssm_lib.errors import SampleError
+    from ssm_lib.geometry import ends
 
     def no_skeleton(*_, **__):
         raise AssertionError("the skeleton was built")
@@ -391,8 +391,8 @@ def test_a_tube_with_two_ends_is_refused_before_its_caps_are_cut(monkeypatch):
     shows two ends: no cap is cut first."""
     import pyvista as pv
 
-    from ssm_lib import ends
     from ssm_lib.errors import SampleError
+    from ssm_lib.geometry import ends
 
     def no_cut(*_, **__):
         raise AssertionError("a cap was cut")

@@ -7,12 +7,17 @@ import warnings
 import numpy as np
 import pytest
 import pyvista as pv
-
 from conftest import open_cylinder
+
 from ssm_lib.errors import SampleError
-from ssm_lib.ingest import ingest_file
-from ssm_lib.mesh import boundary_loops, edge_face_counts, faces_array, validate_surface
-from ssm_lib.mesh_io import read_mesh, read_sidecar
+from ssm_lib.geometry.mesh import (
+    boundary_loops,
+    edge_face_counts,
+    faces_array,
+    validate_surface,
+)
+from ssm_lib.io.mesh_files import read_mesh, read_sidecar
+from ssm_lib.pipeline.steps.ingest import ingest_file
 
 
 def test_cylinder_boundary_loops_are_its_two_ends(cylinder):

@@ -10,17 +10,16 @@ import pytest
 import xarray as xr
 from test_remesh import gsdf_circle, tube_xyz
 
-from ssm_lib.align import align_dense
-from ssm_lib.model import (
-    CONVENTION,
-    ShapeModel,
+from ssm_lib.geometry.remesh import grid
+from ssm_lib.pipeline.steps.pca import evaluation_dataset
+from ssm_lib.shape.align import align_dense
+from ssm_lib.shape.evaluation import (
     compactness,
-    evaluation_dataset,
     generalization,
     reconstruction_errors,
     specificity,
 )
-from ssm_lib.remesh import grid
+from ssm_lib.shape.model import CONVENTION, ShapeModel
 
 N_XI, N_ETA, LENGTH = 24, 16, 150.0
 

@@ -10,7 +10,7 @@ import dask
 import pytest
 
 from ssm_lib.errors import SampleError
-from ssm_lib.parallel import TooManyFailures, map_samples
+from ssm_lib.pipeline.parallel import TooManyFailures, map_samples
 
 # ------------------------------------------------------------------------------------------------
 # What the workers run: top-level functions of this module. The LocalCluster's worker processes

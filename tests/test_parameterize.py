@@ -5,12 +5,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ssm_lib.branches import map_loop, unwrap_loop_xi
-from ssm_lib.centerline import Centerline, arc_length
 from ssm_lib.errors import SampleError
-from ssm_lib.mesh import faces_array
-from ssm_lib.parameterize import flipped_triangles, parameterize, rotation_minimizing_frames
-from ssm_lib.scale import scale_factors, scale_mesh
+from ssm_lib.geometry.branches import map_loop, unwrap_loop_xi
+from ssm_lib.geometry.centerline import Centerline, arc_length
+from ssm_lib.geometry.mesh import faces_array
+from ssm_lib.geometry.parameterize import (
+    flipped_triangles,
+    parameterize,
+    rotation_minimizing_frames,
+)
+from ssm_lib.geometry.scale import scale_factors, scale_mesh
 
 
 def tube(bend_radius, radius, extent, n_along=120, n_around=96, noise=0.0):
@@ -81,7 +85,7 @@ def test_projection_folds_where_the_harmonic_map_does_not():
     """A wall that bulges towards the centre of the bend (a tight inner arch, tube radius 0.8 of
     the bend radius, with noise) misleads a nearest-centerline projection; the harmonic map
     still has no folded triangle."""
-    from ssm_lib.parameterize import _Projector, reference_direction
+    from ssm_lib.geometry.parameterize import _Projector, reference_direction
 
     mesh, cl, _, _ = tube(15.0, 12.0, 0.9 * np.pi, noise=0.3)
     proj = _Projector(cl, reference_direction(cl, cl.points[-1]))

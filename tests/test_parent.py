@@ -7,10 +7,15 @@ import pytest
 from scipy.spatial import cKDTree
 
 from ssm_lib import synthetic as S
-from ssm_lib.centerline import resample
-from ssm_lib.ingest import ingest_file, ingest_surface
-from ssm_lib.mesh import boundary_loops, component_sizes, edge_face_counts, faces_array
-from ssm_lib.parent import extract_parent
+from ssm_lib.geometry.centerline import resample
+from ssm_lib.geometry.mesh import (
+    boundary_loops,
+    component_sizes,
+    edge_face_counts,
+    faces_array,
+)
+from ssm_lib.geometry.parent import extract_parent
+from ssm_lib.pipeline.steps.ingest import ingest_file, ingest_surface
 
 CASES = {"normal_open": S.AortaParams(), "bovine_closed": S.AortaParams(variant="bovine",
                                                                          ends="closed"),
@@ -53,7 +58,7 @@ def test_ostium_loops_lie_on_the_true_ostia(extracted):
     centerlines and radii)."""
     case, truth, par = extracted
     for lp in par.loops:
-        pts = par.with_holes.points[lp.point_ids]
+        pts = par.with_holes.points[lp.vertices]
         gt = min(truth.ostia, key=lambda o: np.linalg.norm(o.points.mean(0) - pts.mean(0)))
         d, _ = cKDTree(resample(np.vstack([gt.points, gt.points[:1]]), 0.1)).query(pts)
         assert d.mean() < 1.5, (lp.branch, d.mean())
@@ -85,16 +90,16 @@ def test_parameterization_of_the_synthetic_parents_does_not_fold(extracted):
     """The filled parent of every variant (normal, bovine, four branches) gets an (xi, eta) map
     with no folded triangle; the ostia sit in order along eta on the outer side of the arch,
     away from the seam (xi = -pi runs along the inner curvature)."""
-    from ssm_lib.parameterize import parameterize
+    from ssm_lib.geometry.parameterize import parameterize
 
     case, truth, par = extracted
     outlet = next(e for e in truth.ends if e.name == "outlet")
     p = parameterize(par.filled, par.centerline, outlet.center, case)
     assert p.flipped == 0
-    eta = [p.eta[lp.point_ids].mean() for lp in par.loops]
+    eta = [p.eta[lp.vertices].mean() for lp in par.loops]
     assert eta == sorted(eta)
     for lp in par.loops:
-        assert np.abs(p.xi[lp.point_ids]).max() < np.pi / 2
+        assert np.abs(p.xi[lp.vertices]).max() < np.pi / 2
 
 
 def test_a_users_own_parent_is_checked_and_recorded(tmp_path):
@@ -102,7 +107,7 @@ def test_a_users_own_parent_is_checked_and_recorded(tmp_path):
     automatic extraction) are read, checked and recorded: the holes become named loops in order
     along the arch and the patch flags the filled part; a missing file is a clear error."""
     from ssm_lib.errors import SampleError
-    from ssm_lib.parent import parent_job
+    from ssm_lib.pipeline.steps.parent import parent_job
 
     truth = S.make_aorta(S.AortaParams(), "u1")
     aorta = ingest_surface(truth.mesh, "u1").aorta
@@ -122,7 +127,7 @@ def test_vmtk_centerlines_option_gives_the_same_parent(real_data):
     run in a child process so a crash or a VMTK error fails one sample): on the author's
     prepared mesh the same ostia come off and the parent centerline lies within 1.5 mm (mean)
     of the native one."""
-    from ssm_lib.parent import with_vmtk_paths
+    from ssm_lib.geometry.parent import with_vmtk_paths
 
     res = ingest_file(real_data / "saitta_vmp" / "saitta_0001_prepped_open_ras.vtp")
     native = extract_parent(res.aorta, res.sample)

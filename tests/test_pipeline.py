@@ -16,9 +16,16 @@ import nbformat
 import papermill as pm
 import pytest
 
-from ssm_lib.pipeline import PipelineError, parse_overrides, plan, resolve_parameters, run, status
-from ssm_lib.registry import Registry
-from ssm_lib.stages import RUN_SETTINGS, STAGE_NAMES, STAGES, Stage
+from ssm_lib.pipeline.registry import Registry
+from ssm_lib.pipeline.runner import (
+    PipelineError,
+    parse_overrides,
+    plan,
+    resolve_parameters,
+    run,
+    status,
+)
+from ssm_lib.pipeline.stages import RUN_SETTINGS, STAGE_NAMES, STAGES, Stage
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -136,7 +143,7 @@ def _toy_notebook(path: Path, body: str, params: str) -> None:
     nb.cells = [nbformat.v4.new_code_cell(params + "\n" + settings,
                                           metadata={"tags": ["parameters"]}),
                 nbformat.v4.new_code_cell(
-                    "import numpy as np, xarray as xr\nfrom ssm_lib.notebook import StageContext\n"
+                    "import numpy as np, xarray as xr\nfrom ssm_lib.pipeline.context import StageContext\n"
                     + body)]
     nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3",
                                  "language": "python"}

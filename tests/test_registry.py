@@ -1,4 +1,4 @@
-"""Tests of ssm_lib.registry: ids, atomic writes, locking, refs, lineage, verify and export."""
+"""Tests of ssm_lib.pipeline.registry: ids, atomic writes, locking, refs, lineage, verify and export."""
 
 import json
 import os
@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from ssm_lib.registry import (
+from ssm_lib.io.canonical import canonical_json
+from ssm_lib.pipeline.registry import (
     EntryExistsError,
     Registry,
     RegistryError,
-    canonical_json,
     code_hash,
     entry_id,
 )
@@ -39,7 +39,7 @@ def _write(reg, stage="cohort", params=PARAMS, inputs=None, code=CODE, ds=None):
 
 def _child(root, body, *args):
     """Start a python child running ``body`` with ``reg`` = Registry(root)."""
-    src = "import sys, time\nfrom ssm_lib.registry import Registry\n" \
+    src = "import sys, time\nfrom ssm_lib.pipeline.registry import Registry\n" \
           f"reg = Registry({str(root)!r})\n" + textwrap.dedent(body)
     return subprocess.Popen([PY, "-c", src, *map(str, args)], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)

@@ -12,10 +12,11 @@ import numpy as np
 import pytest
 import pyvista as pv
 
-from ssm_lib.dataset import dataset_to_dense
 from ssm_lib.errors import SampleError
-from ssm_lib.mesh import boundary_loops
-from ssm_lib.remesh import grid, locate, remesh, remeshed_dataset, surface_distance
+from ssm_lib.geometry.mesh import boundary_loops
+from ssm_lib.geometry.remesh import grid, locate, remesh, surface_distance
+from ssm_lib.io.dataset import dataset_to_dense
+from ssm_lib.pipeline.steps.remesh import remeshed_dataset
 
 
 # --------------------------------------------------------------------------- analytic fixtures

@@ -8,13 +8,16 @@ import re
 import numpy as np
 import pytest
 
-from ssm_lib.centerline import dataset_to_centerlines
-from ssm_lib.dataset import dataset_to_meshes, dataset_to_ostium_loops
-from ssm_lib.mesh import boundary_loops, faces_array
-from ssm_lib.parameterize import flipped_triangles
-from ssm_lib.pipeline import resolve_parameters, run
-from ssm_lib.registry import Registry
-from ssm_lib.stages import STAGE_NAMES, STAGES
+from ssm_lib.geometry.mesh import boundary_loops, faces_array
+from ssm_lib.geometry.parameterize import flipped_triangles
+from ssm_lib.io.dataset import (
+    dataset_to_centerlines,
+    dataset_to_meshes,
+    dataset_to_ostium_loops,
+)
+from ssm_lib.pipeline.registry import Registry
+from ssm_lib.pipeline.runner import resolve_parameters, run
+from ssm_lib.pipeline.stages import STAGE_NAMES, STAGES
 
 N = 3  # synth_000..002: normal arches, three ostia each
 

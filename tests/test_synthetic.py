@@ -9,8 +9,15 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from ssm_lib import synthetic as S
-from ssm_lib.synthetic import COHORT_FACTORS, LABELS, AortaParams, cohort_params, make_aorta, sample_ids
+from ssm_lib.synthetic import (
+    COHORT_FACTORS,
+    LABELS,
+    AortaParams,
+    cohort_params,
+    make_aorta,
+    sample_ids,
+)
+from ssm_lib.synthetic import generator as S
 
 CASES = {
     "default": AortaParams(),

@@ -25,8 +25,8 @@ import numpy as np
 import pandas as pd
 from IPython.display import Image, display
 
-from ssm_lib.notebook import StageContext
-from ssm_lib.parallel import map_samples
+from ssm_lib.pipeline.context import StageContext
+from ssm_lib.pipeline.parallel import map_samples
 
 run = dict(workers=workers, scheduler=scheduler or None,
            max_failures=None if max_failures < 0 else max_failures)"""
@@ -57,9 +57,9 @@ set, the stage instead checks and records the user's own `<sample>_parent.vtp` a
     params('user_parents: str = ""  # a folder of the user own parent meshes (empty: cut automatically)\n'
            'centerlines: str = "native"  # centerline method: native (refined medial paths) or vmtk'),
     code(HEAD + """
-from ssm_lib.cohort import opened_aortas
-from ssm_lib.parent import parent_datasets, parent_job
-from ssm_lib.plotting import render_parents
+from ssm_lib.pipeline.steps.cohort import opened_aortas
+from ssm_lib.pipeline.steps.parent import parent_datasets, parent_job
+from ssm_lib.viz.plotting import render_parents
 
 ctx = StageContext("parent", registry_dir, output_dir, input_ids)
 parameters = dict(user_parents=user_parents, centerlines=centerlines)
@@ -77,7 +77,7 @@ pd.DataFrame([{"sample": s, "ostia": " ".join(lp.branch for lp in p.loops),
     md("""## Against the synthetic ground truth
 Centerline: mean distance to the true parent centerline; each ostium loop: mean distance to the
 true ostium curve; the patch: distance to the true parent wall (all mm)."""),
-    code("""from ssm_lib.truth import parent_errors
+    code("""from ssm_lib.synthetic.truth import parent_errors
 
 if "truth" in ctx.entry("cohort").datasets():
     truth = ctx.load("cohort", "truth")
@@ -105,10 +105,10 @@ functions with data on the two end loops only, so the map cannot fold where a pr
 (the inner arch, the ends); the folded triangles are counted and must be 0."""),
     params(""),
     code(HEAD + """
-from ssm_lib.centerline import dataset_to_centerlines
-from ssm_lib.dataset import dataset_to_meshes
-from ssm_lib.parameterize import parameterize_job, parameterized_datasets
-from ssm_lib.plotting import plot_parameter_plane, render_field
+from ssm_lib.io.dataset import dataset_to_centerlines
+from ssm_lib.io.dataset import dataset_to_meshes
+from ssm_lib.pipeline.steps.parameterize import parameterize_job, parameterized_datasets
+from ssm_lib.viz.plotting import plot_parameter_plane, render_field
 
 ctx = StageContext("parameterize", registry_dir, output_dir, input_ids)
 parameters = {}
@@ -143,9 +143,10 @@ Maps each ostium loop onto the filled parent by nearest vertex, in loop order, l
 counter-clockwise in the (xi, eta) plane, with the (xi, eta) of its vertices."""),
     params(""),
     code(HEAD + """
-from ssm_lib.branches import branches_datasets, branches_job, unwrap_loop_xi
-from ssm_lib.dataset import dataset_to_meshes, dataset_to_ostium_loops
-from ssm_lib.plotting import plot_parameter_plane
+from ssm_lib.geometry.branches import unwrap_loop_xi
+from ssm_lib.pipeline.steps.branches import branches_datasets, branches_job
+from ssm_lib.io.dataset import dataset_to_meshes, dataset_to_ostium_loops
+from ssm_lib.viz.plotting import plot_parameter_plane
 
 ctx = StageContext("branches", registry_dir, output_dir, input_ids)
 parameters = {}
@@ -179,9 +180,10 @@ Scales each sample isotropically so its centerline length is the cohort mean (or
 about its centerline's centroid. (xi, eta) are unchanged."""),
     params('length_mm: float = 0.0  # target centerline length in mm (0: the cohort mean)'),
     code(HEAD + """
-from ssm_lib.centerline import dataset_to_centerlines
-from ssm_lib.dataset import dataset_to_meshes
-from ssm_lib.scale import scale_factors, scaled_datasets
+from ssm_lib.io.dataset import dataset_to_centerlines
+from ssm_lib.io.dataset import dataset_to_meshes
+from ssm_lib.geometry.scale import scale_factors
+from ssm_lib.pipeline.steps.scale import scaled_datasets
 
 ctx = StageContext("scale", registry_dir, output_dir, input_ids)
 parameters = dict(length_mm=length_mm)
@@ -216,7 +218,7 @@ print(datasets["data"])"""),
 ])
 
 
-FIGS = """from ssm_lib.figures import write_figures
+FIGS = """from ssm_lib.viz.figures import write_figures
 
 def show_figures(inputs, ids, folder="figures"):
     records = write_figures(inputs, ctx.out / folder, figures=ids, html=False)
@@ -239,8 +241,8 @@ many negative regions as ostia."""),
     params('method: str = "exact"  # geodesic method: exact (pygeodesic), heat (potpourri3d) or hybrid\n'
            'edge_samples: int = 3  # extra sources on each loop edge (0: loop vertices only)'),
     code(HEAD + """
-from ssm_lib.dataset import dataset_to_meshes, dataset_to_ostium_loops
-from ssm_lib.gsdf import gsdf_datasets, gsdf_job
+from ssm_lib.io.dataset import dataset_to_meshes, dataset_to_ostium_loops
+from ssm_lib.pipeline.steps.gsdf import gsdf_datasets, gsdf_job
 
 ctx = StageContext("gsdf", registry_dir, output_dir, input_ids)
 parameters = dict(method=method, edge_samples=edge_samples)
@@ -278,8 +280,9 @@ are interpolated barycentrically, so the remeshed points lie on the parent surfa
            'n_eta: int = 100  # grid points along the vessel (both ends included)\n'
            'landmarks: str = "ostia"  # ostia: move each sample ostia to the cohort mean place in (xi, eta); none: the thesis map'),
     code(HEAD + """
-from ssm_lib.dataset import dataset_to_meshes
-from ssm_lib.remesh import cohort_landmarks, ostium_landmarks, remesh_job, remeshed_dataset
+from ssm_lib.io.dataset import dataset_to_meshes
+from ssm_lib.geometry.remesh import cohort_landmarks, ostium_landmarks
+from ssm_lib.pipeline.steps.remesh import remesh_job, remeshed_dataset
 
 ctx = StageContext("remesh", registry_dir, output_dir, input_ids)
 parameters = dict(n_xi=n_xi, n_eta=n_eta, landmarks=landmarks)
@@ -328,7 +331,7 @@ than `tol`; the reference shape is chosen by `seed`. The GSDF rides along unrota
            'seed: int = 0  # chooses the initial reference shape\n'
            'max_iter: int = 100  # iterations at most'),
     code(HEAD + """
-from ssm_lib.align import align_dataset
+from ssm_lib.pipeline.steps.align import align_dataset
 
 ctx = StageContext("align", registry_dir, output_dir, input_ids)
 parameters = dict(tol=tol, seed=seed, max_iter=max_iter)
@@ -358,8 +361,9 @@ factor against the first modes' scores."""),
            'specificity_samples: int = 200  # random shapes per mode count for the specificity\n'
            'seed: int = 0  # random state of the solver and of the specificity'),
     code(HEAD + """
-from ssm_lib.dataset import dataset_to_dense
-from ssm_lib.model import ShapeModel, evaluation_dataset, factor_correlations, variance_table
+from ssm_lib.io.dataset import dataset_to_dense
+from ssm_lib.shape.model import ShapeModel
+from ssm_lib.pipeline.steps.pca import evaluation_dataset, factor_correlations, variance_table
 
 ctx = StageContext("pca", registry_dir, output_dir, input_ids)
 parameters = dict(gsdf_weight=gsdf_weight, n_components=n_components, svd_solver=svd_solver,
@@ -411,8 +415,9 @@ distance, GSDF error, and the ostium boundary error (the Hausdorff distance betw
 level sets of the original and of the reconstruction), all in mm."""),
     params('keep_shapes: str = "1,2,3,5,10"  # mode counts whose reconstructed shapes are stored (and all)'),
     code(HEAD + """
-from ssm_lib.dataset import dataset_to_dense
-from ssm_lib.model import ShapeModel, reconstruction_dataset
+from ssm_lib.io.dataset import dataset_to_dense
+from ssm_lib.shape.model import ShapeModel
+from ssm_lib.pipeline.steps.reconstruct import reconstruction_dataset
 
 ctx = StageContext("reconstruct", registry_dir, output_dir, input_ids)
 parameters = dict(keep_shapes=keep_shapes)
@@ -442,8 +447,8 @@ with the ostium contours (the GSDF zero level set) as polylines, and checked for
     params('modes: int = 3  # the first modes to walk along\n'
            'sd_values: str = "-2,-1,0,1,2"  # weights in standard deviations'),
     code(HEAD + """
-from ssm_lib.generate import generated_dataset, generate_along_modes
-from ssm_lib.model import ShapeModel
+from ssm_lib.pipeline.steps.generate import generated_dataset, generate_along_modes
+from ssm_lib.shape.model import ShapeModel
 
 ctx = StageContext("generate", registry_dir, output_dir, input_ids)
 parameters = dict(modes=modes, sd_values=sd_values)
@@ -467,7 +472,7 @@ entries each came from. `ssm run` copies them to `reports/figures/`; `ssm figure
 from the latest entries."""),
     params(""),
     code(HEAD + """
-from ssm_lib.figures import figures_from_entries
+from ssm_lib.pipeline.figures import figures_from_entries
 
 ctx = StageContext("figures", registry_dir, output_dir, input_ids)
 parameters = {}"""),
@@ -492,7 +497,7 @@ training sample and its reconstruction with n modes. `ssm explore` serves the sa
 trame app."""),
     params('n_modes: int = 5  # modes with a slider'),
     code(HEAD + """
-from ssm_lib.explorer import write_explorer
+from ssm_lib.viz.explorer import write_explorer
 
 ctx = StageContext("explorer", registry_dir, output_dir, input_ids)
 parameters = dict(n_modes=n_modes)

@@ -1,0 +1,201 @@
+"""Reading and writing surface mesh files (VTP, VTK, STL, PLY, OBJ) and their per-sample sidecars."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import re
+import warnings
+from pathlib import Path
+
+from ssm_lib.errors import SampleError
+
+MESH_SUFFIXES = (".vtp", ".vtk", ".stl", ".ply", ".obj")
+
+
+def sample_id(path) -> str:
+    """Sample ids are the mesh file stems (``saitta_0001``)."""
+    return Path(path).stem
+
+
+def path_problem(path) -> str | None:
+    """Why ``path`` cannot be read as a mesh file, in words a user can act on, or None.
+
+    Cheap checks only (no parsing): a broken symbolic link, a folder, not a regular file, no read
+    permission, an empty file.
+    """
+    path = Path(path)
+    if path.is_symlink() and not path.exists():
+        return f"{path.name} is a broken symbolic link (to {os.readlink(path)})"
+    if not path.exists():
+        return f"{path} does not exist"
+    if path.is_dir():
+        return f"{path.name} is a folder, not a mesh file"
+    if not path.is_file():
+        return f"{path.name} is not a regular file"
+    if not os.access(path, os.R_OK):
+        return f"{path.name} cannot be read (permission denied)"
+    if path.stat().st_size == 0:
+        return f"{path.name} is empty (0 bytes)"
+    return None
+
+
+def _format_problem(path: Path) -> str | None:
+    """Whether the first bytes of a file look like its suffix's format (VTK's readers, given
+    random bytes, report their internals or return an empty mesh)."""
+    suffix = path.suffix.lower()
+    with open(path, "rb") as f:
+        head = f.read(512)
+    size = path.stat().st_size
+    text = head.lstrip()
+    if suffix == ".vtp":
+        if not (text.startswith(b"<?xml") or text.startswith(b"<VTKFile")):
+            return f"{path.name} is not a VTP file (no XML VTKFile header)"
+    elif suffix == ".vtk":
+        if not (head.startswith(b"# vtk DataFile") or text.startswith(b"<?xml")
+                or text.startswith(b"<VTKFile")):
+            return f"{path.name} is not a VTK file (no '# vtk DataFile' header)"
+    elif suffix == ".ply":
+        if not head.startswith(b"ply"):
+            return f"{path.name} is not a PLY file (no 'ply' header)"
+    elif suffix == ".stl":
+        # binary STL: 80-byte header, uint32 triangle count, 50 bytes per triangle
+        n = int.from_bytes(head[80:84], "little") if len(head) >= 84 else -1
+        binary = n >= 0 and size == 84 + 50 * n
+        if not binary and not text[:5].lower() == b"solid":
+            return (f"{path.name} is not an STL file (neither ASCII, starting with 'solid', nor "
+                    f"binary: {size} bytes do not match its triangle count)")
+    return None
+
+
+def _vtk_reason(text: str) -> str:
+    """The last line of a VTK message without VTK's class names and memory addresses."""
+    line = text.strip().splitlines()[-1].strip().strip('"') if text.strip() else ""
+    line = re.sub(r"\s*\(0x[0-9a-fA-F]+\)", "", line)
+    line = re.sub(r"^.*?:\s*(?=[A-Z])", "", line) if ": " in line else line
+    return line.rstrip(".")
+
+
+def _quiet_vtk(record: logging.LogRecord) -> bool:
+    """Drop pyvista's copies of VTK reader errors from the log: read_mesh turns them into the
+    sample's own error message."""
+    return not record.pathname.endswith(os.path.join("utilities", "observers.py"))
+
+
+def read_mesh(path):
+    """Read one mesh file through pyvista; a clear error names the file when it cannot be read."""
+    import pyvista as pv
+
+    path = Path(path)
+    sid = sample_id(path)
+    if path.suffix.lower() not in MESH_SUFFIXES:
+        raise SampleError(sid, f"{path.name}: unsupported file type {path.suffix!r}",
+                          f"give one of {', '.join(MESH_SUFFIXES)}")
+    hint = "check that the file is a complete, uncorrupted mesh"
+    problem = path_problem(path)
+    if problem:
+        raise SampleError(sid, problem, "fix or remove it")
+    try:
+        problem = _format_problem(path)
+    except OSError as exc:
+        raise SampleError(sid, f"{path.name} cannot be read ({exc.strerror})",
+                          "fix or remove it") from exc
+    if problem:
+        raise SampleError(sid, problem, hint)
+    root_log = logging.getLogger()
+    root_log.addFilter(_quiet_vtk)
+    try:
+        with warnings.catch_warnings(record=True) as caught, \
+                pv.VtkErrorCatcher(send_to_logging=False) as vtk_errors:
+            warnings.simplefilter("always")
+            try:
+                mesh = pv.read(path)
+            except Exception as exc:  # vtk readers raise many kinds; the user needs the reason
+                raise SampleError(sid, f"{path.name} could not be read "
+                                  f"({_vtk_reason(str(exc))})", hint) from exc
+    finally:
+        root_log.removeFilter(_quiet_vtk)
+    # VTK's readers report a corrupt file through an error event or a warning and return an
+    # empty mesh.
+    errors = [e.alert for e in vtk_errors.error_events]
+    errors += [str(w.message) for w in caught if "error" in str(w.message).lower()]
+    if errors or mesh.n_points == 0:
+        why = _vtk_reason(errors[0]) if errors else "no points in it"
+        raise SampleError(sid, f"{path.name} could not be read ({why})", hint)
+    return mesh
+
+
+def read_sidecar(path) -> dict:
+    """The per-sample override beside a mesh (``<stem>.json`` or ``<stem>.yaml``), or ``{}``.
+
+    Keys (all optional): ``inlet``, ``outlet`` ([x, y, z] near that vessel end, mm), ``branches``
+    ({name: [x, y, z]} near each branch end), ``superior`` ([x, y, z] direction), ``units``,
+    ``distal_cut_mm`` (crop length along the centerline from the root), ``keep_largest``.
+    """
+    path = Path(path)
+    for suffix in (".json", ".yaml", ".yml"):
+        side = path.with_suffix(suffix)
+        if side.is_file():
+            try:
+                text = side.read_text()
+            except (OSError, UnicodeDecodeError) as exc:
+                raise SampleError(sample_id(path), f"the override {side.name} cannot be "
+                                  f"read ({exc})", "fix or remove it") from exc
+            try:
+                if suffix == ".json":
+                    return json.loads(text)
+                import yaml
+
+                return yaml.safe_load(text) or {}
+            except Exception as exc:
+                raise SampleError(sample_id(path), f"the override {side.name} is not valid "
+                                  f"{suffix[1:].upper()} ({exc})", "fix or remove it") from exc
+    return {}
+
+
+def list_meshes(folder) -> list[Path]:
+    """Everything in a cohort folder with a mesh suffix, sorted by name; an error if there is
+    none. Broken links and folders named like meshes are listed too, so that each becomes one
+    refused sample with its reason (:func:`read_mesh`) instead of stopping the cohort."""
+    folder = Path(folder)
+    if not folder.exists():
+        raise FileNotFoundError(f"cohort folder {folder} does not exist; give an existing folder "
+                                "of meshes (--cohort DIR or cohort.source)")
+    if not folder.is_dir():
+        raise NotADirectoryError(f"cohort folder {folder} is a file, not a folder; give the "
+                                 "folder that holds the meshes (--cohort DIR or cohort.source)")
+    try:
+        files = sorted(p for p in folder.iterdir() if p.suffix.lower() in MESH_SUFFIXES)
+    except PermissionError:
+        raise PermissionError(f"cohort folder {folder} cannot be listed (permission denied)"
+                              ) from None
+    if not files:
+        raise FileNotFoundError(f"no meshes ({', '.join(MESH_SUFFIXES)}) in cohort folder "
+                                f"{folder}")
+    return files
+
+
+def samples_by_id(paths) -> tuple[dict[str, Path], dict[str, SampleError]]:
+    """Sample id -> mesh path, and the refused ids: two files with one stem (``a.vtp`` and
+    ``a.stl``) would be one sample, so neither is taken and both are named in the error."""
+    groups: dict[str, list[Path]] = {}
+    for p in map(Path, paths):
+        groups.setdefault(sample_id(p), []).append(p)
+    ok, refused = {}, {}
+    for sid, group in groups.items():
+        if len(group) == 1:
+            ok[sid] = group[0]
+        else:
+            names = ", ".join(str(p) if len({q.name for q in group}) < len(group) else p.name
+                              for p in group)
+            refused[sid] = SampleError(sid, f"two files for sample {sid}: {names}", "keep one")
+    return ok, refused
+
+
+def write_mesh(mesh, path) -> Path:
+    """Write a mesh (format from the suffix, VTP recommended: it keeps every field)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    mesh.save(path)
+    return path

@@ -1,0 +1,251 @@
+"""Per-sample work in parallel through dask.distributed: one result or one error message per sample.
+
+:func:`map_samples` runs ``func(items[sample])`` for every sample on a dask cluster (a fresh
+``LocalCluster`` of worker *processes*, or an existing scheduler), and returns the results and the
+per-sample errors, both keyed in the input order. A sample whose function raises is recorded with
+its message; a sample whose worker process dies (``os._exit``, a segfault in VTK, the OOM killer)
+is recorded as such, the dead worker is replaced by its nanny and the other samples still run.
+
+Functions passed to :func:`map_samples` must be importable top-level functions (``module.name``,
+not lambdas, closures or functions defined in ``__main__``): the workers import them by reference.
+Their argument and result travel between our own processes with pickle; nothing read from user
+files is unpickled here.
+
+Why tasks are fed one per free worker thread (and not all submitted at once): when a worker
+process dies, the dask scheduler counts *every* task assigned to that worker as a suspect, also
+those still waiting behind the one that crashed, and with ``allowed-failures = 0`` all of them
+fail with ``KilledWorker``. Keeping at most one of our tasks per worker thread makes a
+``KilledWorker`` name exactly the sample that was running when the process died.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import logging
+import os
+import time
+import uuid
+from collections import Counter, deque
+from collections.abc import Callable
+from contextlib import ExitStack
+
+from tqdm import tqdm  # plain text bars: they stream to the console through papermill
+
+__all__ = ["NoSampleLeft", "TooManyFailures", "check_failures", "map_samples", "require_samples"]
+
+#: How often (s) the feeding loop wakes up while samples wait, to notice replaced workers.
+_POLL_SECONDS = 0.5
+#: How long (s) samples may wait with no worker at all before they are recorded as not run.
+_NO_WORKER_TIMEOUT = 60.0
+
+_CANCELLED = (asyncio.CancelledError, concurrent.futures.CancelledError)
+
+
+class TooManyFailures(RuntimeError):
+    """More samples failed than ``max_failures`` allows; raised after every sample finished.
+
+    ``.results`` ({sample: result}) and ``.failed`` ({sample: error message}) hold the full record.
+    """
+
+    def __init__(self, message: str, results: dict[str, object], failed: dict[str, str]):
+        super().__init__(message)
+        self.results = results
+        self.failed = failed
+
+
+class NoSampleLeft(RuntimeError):
+    """Every sample of a stage failed: there is nothing to go on with. The message lists each
+    refused sample with its reason."""
+
+
+def map_samples(func: Callable[[object], object], items: dict[str, object], *,
+                workers: int | None = None, scheduler: str | None = None,
+                max_failures: int | None = None, desc: str = "", progress: bool = True,
+                stage: str = "", require_one: bool = True
+                ) -> tuple[dict[str, object], dict[str, str]]:
+    """Run ``func(items[sample])`` for every sample; return ``({sample: result}, {sample: error})``.
+
+    Parameters
+    ----------
+    func : an importable top-level function (workers import it by reference).
+    items : sample id -> the argument for that sample. Both returned dicts follow this order.
+    workers : number of worker processes of the LocalCluster started here (one thread each);
+        default ``min(len(items), os.cpu_count())``, never more than ``len(items)``.
+        ``0`` runs serially in this process without dask (for debugging); errors are still
+        caught per sample.
+    scheduler : address of an existing dask scheduler to use instead of a LocalCluster; only
+        our client is closed at the end, never the cluster. Its ``allowed-failures`` setting is
+        the cluster's own: there a crashing sample may be retried before it is recorded.
+    max_failures : raise :class:`TooManyFailures` (after all samples finished) when more than
+        this many samples failed. ``None``: never raise.
+    desc, progress : label of the tqdm bar over completed samples; ``progress=False`` hides it.
+    stage : the ``[stage]`` prefix of error messages (default: the function's name).
+    require_one : raise :class:`NoSampleLeft` (with every sample's reason) when samples were
+        given and every one failed; ``False`` returns the failures instead.
+
+    Error messages read ``[stage] sample: ExcType: message``; an exception whose message already
+    starts with ``[`` (a :class:`ssm_lib.errors.SampleError`) is kept verbatim. A sample whose
+    worker process died reads ``[stage] sample: the worker process running it died ...``.
+    """
+    if workers is not None and workers < 0:
+        raise ValueError(f"workers must be >= 0 (0 = serial, no dask), got {workers}")
+    stage = stage or getattr(func, "__name__", "map_samples")
+    order = list(items)
+    results: dict[str, object] = {}
+    failed: dict[str, str] = {}
+    bar = tqdm(total=len(order), desc=desc or None, unit="sample", disable=not progress)
+    try:
+        if not order:
+            pass
+        elif workers == 0 and scheduler is None:
+            _run_serial(func, items, stage, results, failed, bar)
+        else:
+            _run_dask(func, items, stage, workers, scheduler, results, failed, bar)
+    finally:
+        bar.close()
+    results = {s: results[s] for s in order if s in results}
+    failed = {s: failed[s] for s in order if s in failed}
+    check_failures(stage, results, failed, max_failures)
+    if require_one:
+        require_samples(stage, results, failed)
+    return results, failed
+
+
+def require_samples(stage: str, results: dict[str, object], failed: dict[str, str]) -> None:
+    """Raise :class:`NoSampleLeft` when samples were given and none came through."""
+    if failed and not results:
+        listing = "\n".join(f"  {msg}" for msg in failed.values())
+        raise NoSampleLeft(f"[{stage}] no sample left: nothing to model. All {len(failed)} "
+                           f"samples were refused:\n{listing}")
+
+
+def check_failures(stage: str, results: dict[str, object], failed: dict[str, str],
+                   max_failures: int | None) -> None:
+    """Raise :class:`TooManyFailures` when more than ``max_failures`` samples failed (None: never)."""
+    if max_failures is not None and len(failed) > max_failures:
+        listing = "\n".join(f"  {s}: {msg}" for s, msg in failed.items())
+        raise TooManyFailures(
+            f"[{stage}] {len(failed)} of {len(results) + len(failed)} samples failed, more than "
+            f"the {max_failures} allowed:\n{listing}\n"
+            f"Fix or remove these samples, or allow up to K failures with --max-failures K.",
+            results, failed)
+
+
+# ------------------------------------------------------------------------------------------------
+# Running
+
+
+def _run_serial(func, items, stage, results, failed, bar) -> None:
+    for sample, arg in items.items():
+        try:
+            results[sample] = func(arg)
+        except Exception as exc:  # noqa: BLE001 -- recorded per sample, by design
+            failed[sample] = _error_message(stage, sample, exc)
+        bar.update(1)
+        bar.set_postfix(failed=len(failed), refresh=False)
+
+
+def _run_dask(func, items, stage, workers, scheduler, results, failed, bar) -> None:
+    import dask
+    import distributed
+
+    with ExitStack() as stack:
+        # Read by the Scheduler when it is created: a task whose worker died is not retried.
+        stack.enter_context(dask.config.set({"distributed.scheduler.allowed-failures": 0}))
+        if scheduler is not None:
+            client = stack.enter_context(distributed.Client(scheduler, set_as_default=False))
+        else:
+            n = min(workers or (os.cpu_count() or 1), len(items))
+            cluster = stack.enter_context(distributed.LocalCluster(
+                n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
+                silence_logs=logging.ERROR))
+            client = stack.enter_context(distributed.Client(cluster, set_as_default=False))
+        # Not the global default client (dask.compute elsewhere keeps its scheduler), but the
+        # current one here, which distributed.wait looks up.
+        stack.enter_context(client.as_current())
+        _feed(client, func, items, stage, results, failed, bar)
+
+
+def _feed(client, func, items, stage, results, failed, bar) -> None:
+    """Submit samples one per free worker thread, pinned to it; collect them as they complete."""
+    import distributed
+
+    pending = deque(items)
+    running: dict[object, tuple[str, str]] = {}  # future -> (sample, worker address)
+    no_worker_since: float | None = None
+    try:
+        while pending or running:
+            if pending:
+                for address in _free_slots(client, running):
+                    if not pending:
+                        break
+                    sample = pending.popleft()
+                    # allow_other_workers: if that worker just died, any other one will do.
+                    # The key names the sample, so the scheduler's own log lines do too.
+                    future = client.submit(func, items[sample], key=f"{stage}-{sample}-"
+                                           f"{uuid.uuid4().hex}", workers=[address],
+                                           allow_other_workers=True)
+                    running[future] = (sample, address)
+            if not running:  # no worker at all (yet): wait for one, but not forever
+                no_worker_since = no_worker_since or time.monotonic()
+                if time.monotonic() - no_worker_since > _NO_WORKER_TIMEOUT:
+                    for sample in pending:
+                        failed[sample] = (f"[{stage}] {sample}: not run: no dask worker was "
+                                          f"available for {_NO_WORKER_TIMEOUT:.0f} s")
+                    bar.update(len(pending))
+                    return
+                time.sleep(_POLL_SECONDS)
+                continue
+            no_worker_since = None
+            try:
+                done, _ = distributed.wait(list(running), return_when="FIRST_COMPLETED",
+                                           timeout=_POLL_SECONDS if pending else None)
+            except TimeoutError:
+                continue  # look again for free (e.g. replaced) workers
+            for future in done:
+                sample, _ = running.pop(future)
+                ok, value = _outcome(future, stage, sample)
+                if ok:
+                    results[sample] = value
+                else:
+                    failed[sample] = value
+                future.release()
+                bar.update(1)
+                bar.set_postfix(failed=len(failed), refresh=False)
+    finally:
+        if running:  # interrupted: do not leave our tasks running on a shared cluster
+            client.cancel(list(running))
+
+
+def _free_slots(client, running) -> list[str]:
+    """One worker address per worker thread not busy with one of our tasks."""
+    busy = Counter(address for _, address in running.values())
+    return [address for address, nthreads in sorted(client.nthreads().items())
+            for _ in range(max(0, nthreads - busy[address]))]
+
+
+def _outcome(future, stage: str, sample: str) -> tuple[bool, object]:
+    from distributed import KilledWorker
+
+    try:
+        return True, future.result()
+    except KilledWorker:
+        return False, (f"[{stage}] {sample}: the worker process running it died "
+                       f"(crashed or was killed)")
+    except _CANCELLED:
+        return False, (f"[{stage}] {sample}: its task was cancelled (the dask cluster lost it "
+                       f"or shut down)")
+    except Exception as exc:  # noqa: BLE001 -- recorded per sample, by design
+        return False, _error_message(stage, sample, exc)
+
+
+def _error_message(stage: str, sample: str, exc: BaseException) -> str:
+    from ssm_lib.errors import SampleError
+
+    if isinstance(exc, SampleError):  # "sample: problem. hint", labelled with the stage
+        return str(exc.in_stage(stage))
+    text = str(exc).strip()
+    if text.startswith("["):  # already "[stage] sample: ..."
+        return text
+    return f"[{stage}] {sample}: {type(exc).__name__}" + (f": {text}" if text else "")

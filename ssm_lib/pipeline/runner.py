@@ -1,0 +1,318 @@
+"""The runner: executes the stage notebooks in order with papermill, each into its registry entry.
+
+A stage's entry id is the hash of {stage, parameters (with the fingerprint of external inputs),
+input entry ids, code hash}. When that entry exists the stage is fresh and does not run; a changed
+parameter therefore re-runs that stage and, through the changed input id, every stage after it.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from ssm_lib.pipeline.context import STATUS_FILE
+from ssm_lib.pipeline.registry import (
+    CorruptEntryError,
+    Registry,
+    RegistryError,
+    code_hash,
+    entry_id,
+)
+from ssm_lib.pipeline.stages import RUN_SETTINGS, STAGE_NAMES, STAGES, Stage
+
+PACKAGE_DIR = Path(__file__).resolve().parents[1]  # the ssm_lib folder
+#: exceptions raised in a notebook whose message already says what failed and what to do
+USER_ERRORS = {"SampleError", "NoSampleLeft", "TooManyFailures", "RegistryError",
+               "CorruptEntryError", "PipelineError"}
+
+
+class PipelineError(RuntimeError):
+    """A stage failed or was asked for wrongly; the message says which and what to do."""
+
+
+def _coerce(stage: str, name: str, value, default):
+    """A parameter value given as text (``-p``) or YAML, converted to the default's type."""
+    kind = type(default)
+    if isinstance(value, kind) and not (kind is int and isinstance(value, bool)):
+        return value
+    if isinstance(value, str):
+        text = value.strip()
+        try:
+            if kind is bool:
+                if text.lower() in ("true", "1", "yes"):
+                    return True
+                if text.lower() in ("false", "0", "no"):
+                    return False
+                raise ValueError
+            if kind is int:
+                return int(text)
+            if kind is float:
+                return float(text)
+            return text
+        except ValueError:
+            pass
+    elif kind is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    elif kind is str and isinstance(value, (int, float)):
+        return str(value)
+    raise PipelineError(f"parameter {stage}.{name}={value!r}: expected {kind.__name__} "
+                        f"(default {default!r})")
+
+
+def resolve_parameters(overrides: dict[str, dict] | None = None,
+                       stages: dict[str, Stage] = STAGES) -> dict[str, dict]:
+    """Each stage's parameters: its defaults with ``overrides`` ({stage: {name: value}}) applied.
+    An unknown stage or parameter is an error (a typo must not pass silently)."""
+    out = {name: dict(s.parameters) for name, s in stages.items()}
+    for stage, values in (overrides or {}).items():
+        if stage not in stages:
+            known = ", ".join(stages)
+            hint = " (not built yet)" if stage in STAGE_NAMES else ""
+            raise PipelineError(f"unknown stage {stage!r}{hint} in the parameters; stages: {known}")
+        for name, value in (values or {}).items():
+            if name not in stages[stage].parameters:
+                raise PipelineError(f"unknown parameter {stage}.{name}; {stage} takes "
+                                    f"{', '.join(sorted(stages[stage].parameters))}")
+            out[stage][name] = _coerce(stage, name, value, stages[stage].parameters[name])
+    return out
+
+
+def parse_overrides(pairs: list[str], params_file: str | Path | None = None) -> dict[str, dict]:
+    """``--params FILE.yaml`` ({stage: {name: value}}) then ``-p stage.name=value`` pairs."""
+    out: dict[str, dict] = {}
+    if params_file:
+        import yaml
+
+        try:
+            data = yaml.safe_load(Path(params_file).read_text()) or {}
+        except (OSError, yaml.YAMLError) as exc:
+            raise PipelineError(f"cannot read parameters file {params_file}: {exc}") from exc
+        if not isinstance(data, dict) or not all(isinstance(v, dict) for v in data.values()):
+            raise PipelineError(f"{params_file}: expected a mapping {{stage: {{name: value}}}}")
+        for stage, values in data.items():
+            out.setdefault(str(stage), {}).update(values)
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        stage, dot, name = key.partition(".")
+        if not sep or not dot or not stage or not name:
+            raise PipelineError(f"-p {pair!r}: write stage.name=value, e.g. -p cohort.seed=3")
+        out.setdefault(stage, {})[name] = value
+    return out
+
+
+@dataclass
+class Planned:
+    """A stage as this run would execute it."""
+
+    stage: Stage
+    id: str
+    parameters: dict  # the entry's parameters: the stage's own plus the input fingerprint
+    run_parameters: dict  # what the notebook receives (without the fingerprint)
+    inputs: dict[str, str]
+    code_hash: str
+
+
+def plan(params: dict[str, dict], until: str | None = None,
+         stages: dict[str, Stage] = STAGES) -> list[Planned]:
+    """The stages up to ``until`` with the ids their entries will have."""
+    names = list(stages)
+    if until is not None:
+        if until not in stages:
+            hint = " (not built yet)" if until in STAGE_NAMES else ""
+            raise PipelineError(f"--until {until!r}{hint}: stages are {', '.join(names)}")
+        names = names[: names.index(until) + 1]
+    ids: dict[str, str] = {}
+    out = []
+    for name in names:
+        s = stages[name]
+        missing = [i for i in s.inputs if i not in ids]
+        if missing:
+            raise PipelineError(f"stage {name} reads {missing}, which come after it in the table")
+        p = dict(params[name])
+        entry_params = dict(p, **(s.fingerprint(p) if s.fingerprint else {}))
+        inputs = {i: ids[i] for i in s.inputs}
+        chash = code_hash(s.path, PACKAGE_DIR)
+        eid = entry_id(name, entry_params, inputs, chash)
+        ids[name] = eid
+        out.append(Planned(s, eid, entry_params, p, inputs, chash))
+    return out
+
+
+def canonical_notebook(path: Path, replace: dict[str, str] | None = None) -> None:
+    """Make an executed notebook reproducible byte for byte: drop papermill's and Jupyter's
+    timings and the progress bars (stderr streams, whose rates vary), give the injected cell a
+    fixed id, and write run-specific paths through ``replace`` ({text: placeholder}); keep code,
+    results and papermill's record of the parameters and of any exception."""
+    import nbformat
+
+    def sub(text: str) -> str:
+        for old, new in (replace or {}).items():
+            text = text.replace(old, new)
+        return text
+
+    nb = nbformat.read(path, as_version=4)
+    pm_meta = nb.metadata.get("papermill", {})
+    for key in ("start_time", "end_time", "duration", "input_path", "output_path"):
+        pm_meta.pop(key, None)
+    pm_meta["parameters"] = {k: sub(v) if isinstance(v, str) else v
+                             for k, v in pm_meta.get("parameters", {}).items()}
+    for cell in nb.cells:
+        cell.metadata.pop("execution", None)
+        for key in ("start_time", "end_time", "duration"):
+            cell.metadata.get("papermill", {}).pop(key, None)
+        if "injected-parameters" in cell.metadata.get("tags", []):
+            cell.id = "injected-parameters"
+            cell.source = sub(cell.source)
+        if cell.cell_type == "code":
+            cell.outputs = [o for o in cell.outputs
+                            if not (o.get("output_type") == "stream" and o.get("name") == "stderr")]
+    nbformat.write(nb, path)
+
+
+def _export_html(notebook: Path, target: Path) -> None:
+    from nbconvert import HTMLExporter
+
+    body, _ = HTMLExporter().from_filename(str(notebook))
+    target.parent.mkdir(parents=True, exist_ok=True)
+    target.write_text(body, encoding="utf-8")
+
+
+def run(params: dict[str, dict], *, registry: Registry, until: str | None = None,
+        workers: int = 2, scheduler: str = "", max_failures: int = -1,
+        reports: Path | None = Path("reports"), stages: dict[str, Stage] = STAGES,
+        log=print, progress: bool = True) -> list[tuple[str, str, str]]:
+    """Run the pipeline; returns (stage, id, "ran" | "fresh") per stage. A stage whose entry
+    exists is not run; ``<stage>/latest`` points at this run's entry afterwards."""
+    import papermill as pm
+
+    done = []
+    writable = registry.writable()
+    for p in plan(params, until, stages):
+        name = p.stage.name
+        if registry.exists(name, p.id):
+            try:  # reused only when whole: a changed byte must not spread downstream
+                entry = registry.checked_entry(name, p.id)
+            except CorruptEntryError as exc:
+                raise PipelineError(str(exc)) from None
+            if writable:
+                registry.set_ref(name, "latest", p.id)
+            if reports is not None:
+                _publish(entry.path, reports, p.stage.publish)
+            log(f"{name}: fresh ({p.id}), not run")
+            done.append((name, p.id, "fresh"))
+            continue
+        if registry.incomplete(name, p.id):
+            raise PipelineError(
+                f"[{name}] entry {p.id} is corrupt (its folder {registry.entry_path(name, p.id)} "
+                "has no meta.json): delete it or run ssm registry verify --repair")
+        if not writable:
+            raise PipelineError(f"[{name}] the registry {registry.root} is read-only: stage "
+                                f"{name} must run ({p.id} is not in it) and cannot be written; "
+                                "use a writable registry (--registry DIR)")
+        declared = set(pm.inspect_notebook(str(p.stage.path)))
+        unknown = (set(p.run_parameters) | set(RUN_SETTINGS)) - declared
+        if unknown:
+            raise PipelineError(f"notebook {p.stage.notebook} has no parameter(s) "
+                                f"{sorted(unknown)}: its parameters cell and the stage table "
+                                "must agree")
+        log(f"{name}: running {p.stage.notebook} -> {name}/{p.id}")
+        t0 = time.perf_counter()
+        with registry.writer(name, p.id, parameters=p.parameters, inputs=p.inputs,
+                             code_hash=p.code_hash) as w:
+            executed = w.path / "notebook.ipynb"
+            settings = {"registry_dir": str(registry.root), "output_dir": str(w.path),
+                        "input_ids": json.dumps(p.inputs), "workers": int(workers),
+                        "scheduler": scheduler or "", "max_failures": int(max_failures)}
+            try:
+                # The notebook's stderr (its per-sample tqdm bars) streams to ours as it runs.
+                pm.execute_notebook(str(p.stage.path), str(executed),
+                                    parameters={**p.run_parameters, **settings},
+                                    progress_bar=False, cwd=str(w.path),
+                                    stderr_file=sys.stderr if progress else None)
+            except pm.PapermillExecutionError as exc:
+                if reports is not None:
+                    failed_copy = reports / f"{p.stage.path.stem}.failed.ipynb"
+                    failed_copy.parent.mkdir(parents=True, exist_ok=True)
+                    shutil.copyfile(executed, failed_copy)
+                    where = f"\nthe executed notebook is {failed_copy}"
+                else:
+                    where = ""
+                # Our own errors already say what failed and what to do; others keep their type.
+                what = exc.evalue if exc.ename in USER_ERRORS else f"{exc.ename}: {exc.evalue}"
+                raise PipelineError(f"stage {name} failed: {what}{where}") from None
+            canonical_notebook(executed, {str(w.path): f"$REGISTRY/{name}/{p.id}",
+                                          str(registry.root): "$REGISTRY"})
+            status_path = w.path / STATUS_FILE
+            if not status_path.is_file():
+                raise PipelineError(f"stage {name}: its notebook wrote no output (no "
+                                    f"{STATUS_FILE}); it must end with StageContext.write")
+            status = json.loads(status_path.read_text())
+            status_path.unlink()
+            w.samples, w.failed = status["samples"], status["failed"]
+        if reports is not None:
+            _export_html(w.entry.path / "notebook.ipynb", reports / f"{p.stage.path.stem}.html")
+            _publish(w.entry.path, reports, p.stage.publish)
+        registry.set_ref(name, "latest", p.id)
+        failed = f", {len(w.failed)} failed" if w.failed else ""
+        kept = ("; another run wrote the identical entry first: that one was kept and this "
+                "run's copy discarded") if w.reused else ""
+        log(f"{name}: done in {time.perf_counter() - t0:.1f} s ({len(w.samples)} samples"
+            f"{failed}){kept}")
+        done.append((name, p.id, "ran"))
+    if done and all(state == "fresh" for _, _, state in done):
+        log("nothing changed: no stage ran")
+    return done
+
+
+def _publish(entry_path: Path, reports: Path, names) -> None:
+    """Copy a stage's published files or folders from its entry into ``reports/`` (replacing
+    what an earlier run put there)."""
+    for name in names:
+        src, dst = entry_path / name, reports / name
+        if not src.exists():
+            continue
+        if dst.is_dir():
+            shutil.rmtree(dst)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        if src.is_dir():
+            shutil.copytree(src, dst)
+        else:
+            shutil.copyfile(src, dst)
+
+
+def status(params: dict[str, dict], *, registry: Registry, stages: dict[str, Stage] = STAGES
+           ) -> list[tuple[str, str, str]]:
+    """(stage, "fresh" | "stale", why) for each stage, comparing what this configuration would
+    produce with ``<stage>/latest``: which parameter, input or code change made it stale."""
+    out = []
+    for p in plan(params, None, stages):
+        name = p.stage.name
+        if registry.exists(name, p.id):
+            out.append((name, "fresh", p.id))
+            continue
+        latest = registry.get_ref(name, "latest")
+        if latest is None or not registry.exists(name, latest):
+            out.append((name, "stale", "never run"))
+            continue
+        try:
+            meta = registry.entry(name, latest).meta
+        except RegistryError as exc:
+            out.append((name, "stale", f"its latest entry is unreadable ({exc})"))
+            continue
+        why = []
+        old = meta.get("parameters", {})
+        for k in sorted(set(old) | set(p.parameters)):
+            if old.get(k) != p.parameters.get(k):
+                why.append(f"parameter {k} changed ({old.get(k)!r} -> {p.parameters.get(k)!r})")
+        for k in sorted(set(meta.get("inputs", {})) | set(p.inputs)):
+            if meta.get("inputs", {}).get(k) != p.inputs.get(k):
+                why.append(f"input {k} changed ({meta.get('inputs', {}).get(k)} -> "
+                           f"{p.inputs.get(k)})")
+        if meta.get("code_hash") != p.code_hash:
+            why.append("code changed (the notebook or ssm_lib)")
+        out.append((name, "stale", "; ".join(why) or "differs from latest"))
+    return out

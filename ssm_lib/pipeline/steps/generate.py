@@ -1,0 +1,62 @@
+"""Stage 10, generate: shapes along the first modes written as VTP files (:mod:`ssm_lib.shape.generate`), as the stage's dataset."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ssm_lib.shape.generate import generate_shapes
+
+# ------------------------------------------------------------------------- stage 10
+PARAMETERS = {"modes": 3, "sd_values": "-2,-1,0,1,2"}  # (the notebook's parameters cell agrees)
+
+
+def generate_along_modes(model, model_ds, n_modes: int, sds, out_dir) -> list[dict]:
+    """Shapes along each of the first ``n_modes`` modes at each weight in ``sds`` (standard
+    deviations; all other weights 0), written to ``out_dir/shapes/<name>.vtp`` (with the point
+    field ``gsdf``) and ``<name>_ostia.vtp`` (the GSDF zero level set as polylines). Returns one
+    record per shape: name, mode, sd, files, the number of contour lines and the problems found
+    by :func:`check_plausible`."""
+    from pathlib import Path
+
+    n_xi, n_eta = int(model_ds.attrs["n_xi"]), int(model_ds.attrs["n_eta"])
+    faces = model_ds["grid_faces"].values if "grid_faces" in model_ds else None
+    folder = Path(out_dir) / "shapes"
+    folder.mkdir(parents=True, exist_ok=True)
+    weights, names = [], []
+    for m in range(n_modes):
+        for sd in sds:
+            w = np.zeros(n_modes)
+            w[m] = sd
+            weights.append(w)
+            names.append(f"pc{m + 1}_{sd:+.1f}sd".replace(".", "p"))
+    out = []
+    made = generate_shapes(model, np.array(weights), n_xi, n_eta, grid_faces=faces)
+    for name, w, (mesh, contours, problems) in zip(names, weights, made, strict=True):
+        mesh.save(folder / f"{name}.vtp")
+        contours.save(folder / f"{name}_ostia.vtp")
+        mode = int(np.flatnonzero(w)[0]) + 1 if np.any(w) else 0
+        out.append({"name": name, "mode": mode, "sd": float(w.sum()), "mesh": mesh,
+                    "files": f"shapes/{name}.vtp shapes/{name}_ostia.vtp",
+                    "contour_lines": int(contours.n_lines), "plausible": not problems,
+                    "problems": "; ".join(problems)})
+    return out
+
+
+def generated_dataset(shapes: list[dict], parameters: dict):
+    """The stage's dataset: per generated shape its mode, weight (sd), files, contour count and
+    plausibility."""
+    import json
+
+    import xarray as xr
+
+    ds = xr.Dataset(
+        {"mode": ("shape", np.array([s["mode"] for s in shapes], dtype=np.int64)),
+         "sd": ("shape", np.array([s["sd"] for s in shapes]), {"units": "standard deviations"}),
+         "files": ("shape", np.array([s["files"] for s in shapes], dtype=object)),
+         "contour_lines": ("shape", np.array([s["contour_lines"] for s in shapes], dtype=np.int64)),
+         "plausible": ("shape", np.array([s["plausible"] for s in shapes], dtype=np.int8)),
+         "problems": ("shape", np.array([s["problems"] for s in shapes], dtype=object))},
+        coords={"shape": np.array([s["name"] for s in shapes], dtype=object)})
+    ds.attrs["title"] = "shapes generated from mode weights (stage 10)"
+    ds.attrs["parameters"] = json.dumps(parameters, sort_keys=True)
+    return ds

@@ -1,0 +1,103 @@
+"""Stage 08, pca: the shape model (:mod:`ssm_lib.shape.model`) and its evaluation (:mod:`ssm_lib.shape.evaluation`), as tables and datasets."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import xarray as xr
+from sklearn.utils.validation import check_is_fitted
+
+from ssm_lib.shape.evaluation import compactness, generalization, specificity
+from ssm_lib.shape.model import ShapeModel
+
+
+def evaluation_dataset(model: ShapeModel, X, max_modes: int | None = None,
+                       n_samples: int = 200, random_state=0,
+                       generalization_samples: Sequence[int] | None = None) -> xr.Dataset:
+    """The three ShapeWorks curves on a common ``n_modes`` = 1..M axis, as a Dataset.
+
+    Parameters
+    ----------
+    model : fitted ShapeModel
+        Its parameters are also used for the leave-one-out fits.
+    X : ndarray of shape (n_samples, n_vertices, 4)
+        The training shapes (aligned, mm).
+    max_modes : int, optional
+        M, default (and at most) ``min(n_components_, n_samples - 2)``.
+    n_samples, random_state :
+        Random shapes per mode count for :func:`specificity`, and their seed.
+    generalization_samples : sequence of int, optional
+        Shapes left out in :func:`generalization` (default all).
+
+    Returns
+    -------
+    xarray.Dataset
+        over ``n_modes``: ``compactness`` (cumulative explained variance ratio),
+        ``generalization`` and ``generalization_std`` (mm), ``specificity`` and
+        ``specificity_std`` (mm).
+    """
+    check_is_fitted(model, "components_")
+    m = min(model.n_components_, len(X) - 2)
+    m = m if max_modes is None else min(int(max_modes), m)
+    if m < 1:
+        raise ValueError(f"the evaluation needs at least 3 shapes and 1 mode (M = {m})")
+    gen = generalization(X, m, model=model, samples=generalization_samples)
+    spec = specificity(model, X, range(1, m + 1), n_samples=n_samples,
+                       random_state=random_state)
+    ds = xr.Dataset(
+        {"compactness": ("n_modes", compactness(model)[:m],
+                         {"long_name": "cumulative explained variance ratio", "units": "1"}),
+         "generalization": ("n_modes", gen.mean,
+                            {"long_name": "leave-one-out reconstruction error (mean point "
+                                          "distance)", "units": "mm"}),
+         "generalization_std": ("n_modes", gen.std, {"units": "mm"}),
+         "specificity": ("n_modes", spec.mean,
+                         {"long_name": "random shapes' mean point distance to the nearest "
+                                       "training shape", "units": "mm"}),
+         "specificity_std": ("n_modes", spec.std, {"units": "mm"})},
+        coords={"n_modes": ("n_modes", np.arange(1, m + 1),
+                            {"long_name": "number of modes"})})
+    ds.attrs["specificity_samples"] = int(n_samples)
+    return ds
+
+
+# ------------------------------------------------------------------------- stages 08 and 09
+PARAMETERS = {  # stage 08 (the notebook's parameters cell agrees)
+    "gsdf_weight": 1.0, "n_components": 0, "svd_solver": "auto", "specificity_samples": 200,
+    "seed": 0,
+}
+
+
+def variance_table(model: ShapeModel):
+    """Per mode: variance (mm^2), explained variance ratio and its cumulative sum (%), the
+    thesis's Figure 3.26 as numbers."""
+    import pandas as pd
+
+    ratio = 100.0 * np.asarray(model.explained_variance_ratio_)
+    return pd.DataFrame({"variance_mm2": np.asarray(model.explained_variance_),
+                         "explained_%": ratio, "cumulative_%": np.cumsum(ratio)},
+                        index=pd.Index(np.arange(1, len(ratio) + 1), name="mode"))
+
+
+def factor_correlations(model: ShapeModel, sample_ids: Sequence[str], truth_ds, n_modes: int = 5):
+    """Pearson r between each known factor of the synthetic cohort (its ground truth) and the
+    scores of the first ``n_modes`` modes; the column ``best`` is the largest |r|."""
+    import json
+
+    import pandas as pd
+
+    truth = {str(s): json.loads(str(j)) for s, j in
+             zip(truth_ds["sample"].values, truth_ds["ground_truth"].values, strict=True)}
+    ids = [s for s in sample_ids if s in truth]
+    rows = [i for i, s in enumerate(sample_ids) if s in truth]
+    scores = np.asarray(model.scores_)[rows, :n_modes]
+    factors = sorted(truth[ids[0]]["factors"])
+    out = {}
+    for f in factors:
+        v = np.array([truth[s]["factors"][f] for s in ids], float)
+        out[f] = [float(np.corrcoef(v, scores[:, k])[0, 1]) if np.std(v) > 0 else np.nan
+                  for k in range(scores.shape[1])]
+    table = pd.DataFrame(out, index=[f"PC{k + 1}" for k in range(scores.shape[1])]).T
+    table["best"] = table.abs().max(axis=1)
+    return table

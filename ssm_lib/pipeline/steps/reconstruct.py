@@ -1,0 +1,31 @@
+"""Stage 09, reconstruct: every sample from its first n modes, with its errors (:mod:`ssm_lib.shape.evaluation`), as the stage's dataset."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import xarray as xr
+
+from ssm_lib.shape.evaluation import reconstruction_errors
+from ssm_lib.shape.model import ShapeModel
+
+PARAMETERS = {"keep_shapes": "1,2,3,5,10"}  # stage 09
+
+
+def reconstruction_dataset(model: ShapeModel, dense, keep: Sequence[int]) -> xr.Dataset:
+    """Stage 09: :func:`reconstruction_errors` for n = 0 .. all modes, and the reconstructed
+    shapes for the mode counts in ``keep`` as ``reconstruction(sample, kept_modes, vertex,
+    feature)`` (mm). ``dense`` is :class:`ssm_lib.io.dataset.Dense` (the aligned cohort)."""
+    X = dense.shape
+    errors = reconstruction_errors(model, X, dense.grid_faces,
+                                   list(range(model.n_components_ + 1)), dense.sample_ids)
+    keep = [k for k in keep if 0 <= k <= model.n_components_]
+    shapes = np.stack([model.reconstruct(X, k) for k in keep], axis=1)
+    errors["reconstruction"] = (("sample", "kept_modes", "vertex", "feature"), shapes,
+                                {"units": "mm", "long_name": "shape rebuilt from its first "
+                                 "kept_modes modes"})
+    errors = errors.assign_coords(kept_modes=("kept_modes", np.asarray(keep, dtype=np.int64)),
+                                  feature=("feature", list(dense.features)))
+    errors.attrs["title"] = "reconstruction of every sample from its first n modes (stage 09)"
+    return errors

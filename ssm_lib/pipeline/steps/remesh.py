@@ -1,0 +1,84 @@
+"""Stage 06, remesh: every sample on the common (xi, eta) grid (:mod:`ssm_lib.geometry.remesh`), as the dense dataset."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+import xarray as xr
+
+from ssm_lib.geometry.remesh import (
+    DEFAULT_FIELDS,
+    grid,
+    ostium_landmarks,
+    remesh,
+    warp_to_landmarks,
+)
+from ssm_lib.io.dataset import dense_to_dataset
+
+
+def remeshed_dataset(values: Mapping[str, np.ndarray], n_xi: int, n_eta: int,
+                     fields: Sequence[str] = DEFAULT_FIELDS,
+                     max_distance: Mapping[str, float] | None = None,
+                     attrs: Mapping[str, Any] | None = None) -> xr.Dataset:
+    """The remeshed cohort as ``shape(sample, vertex, feature)`` (via
+    :func:`ssm_lib.io.dataset.dense_to_dataset`).
+
+    Parameters
+    ----------
+    values : dict of sample id -> ndarray of shape (n_xi * n_eta, n_fields)
+        Each sample's :attr:`RemeshResult.values` (x, y, z, gsdf in mm); dict order is the
+        sample order.
+    n_xi, n_eta : int
+        The grid they were remeshed on.
+    fields : sequence of str
+        Feature names, default x, y, z, gsdf.
+    max_distance : dict of sample id -> float, optional
+        Each sample's largest distance (mm) to its parent surface, stored as
+        ``max_surface_distance(sample)``.
+    attrs : dict, optional
+        More attributes (provenance); non-scalars become JSON strings.
+
+    Returns
+    -------
+    xarray.Dataset
+        ``shape(sample, vertex, feature)``, coords ``xi(vertex)``, ``eta(vertex)``,
+        ``grid_faces(face, corner)``, attrs ``n_xi``, ``n_eta`` and ``vertex_order``.
+    """
+    g = grid(n_xi, n_eta)
+    ids = [str(s) for s in values]
+    arrays = [np.asarray(values[s], dtype=np.float64) for s in values]
+    for sid, a in zip(ids, arrays):
+        if a.shape != (len(g.xi), len(fields)):
+            raise ValueError(f"sample {sid!r}: values have shape {a.shape}, expected "
+                             f"({len(g.xi)}, {len(fields)}) for a {n_xi} x {n_eta} grid and "
+                             f"fields {list(fields)}")
+    shape = (np.stack(arrays) if arrays
+             else np.zeros((0, len(g.xi), len(fields))))
+    all_attrs = {"n_xi": g.n_xi, "n_eta": g.n_eta,
+                 "vertex_order": "eta-major: vertex = j * n_xi + k, xi = -pi + 2 pi k / n_xi, "
+                                 "eta = j / (n_eta - 1)"}
+    all_attrs.update(attrs or {})
+    ds = dense_to_dataset(shape, ids, fields, coords={"xi": g.xi, "eta": g.eta},
+                          grid_faces=g.faces, attrs=all_attrs)
+    if max_distance is not None:
+        ds["max_surface_distance"] = (
+            ("sample",), np.array([float(max_distance[s]) for s in ids]),
+            {"long_name": "largest distance of a remeshed point to its parent surface",
+             "units": "mm"})
+    return ds
+
+
+# ------------------------------------------------------------------------- stage 06
+PARAMETERS = {"n_xi": 100, "n_eta": 100,  # the grid (the notebook's parameters cell agrees)
+              "landmarks": "ostia"}  # "ostia": the ostia moved to the cohort's mean place
+
+
+def remesh_job(job):
+    """One sample of stage 06: (sample, parent with xi, eta, gsdf, n_xi, n_eta, target
+    landmarks or None) -> RemeshResult."""
+    sid, mesh, n_xi, n_eta, target = job
+    if target is not None:
+        mesh = warp_to_landmarks(mesh, ostium_landmarks(mesh, sid), target)
+    return remesh(mesh, n_xi, n_eta, sample=sid)

@@ -1,0 +1,58 @@
+"""Stage 04, scale: every sample scaled to one centerline length (:mod:`ssm_lib.geometry.scale`), as the stage's datasets."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ssm_lib.geometry.scale import scale_mesh
+
+PARAMETERS = {"length_mm": 0.0}  # target centerline length (0: the cohort mean)
+
+
+def scaled_datasets(meshes: dict, loops, centerlines: dict, lengths: dict, factors: dict,
+                    target: float, parameters: dict) -> dict:
+    """``data`` (scaled meshes with xi, eta, patch, and the factor per sample), ``loops``
+    (points scaled) and ``centerlines`` (scaled)."""
+    from ssm_lib.geometry.centerline import Centerline, centerlines_to_dataset
+    from ssm_lib.io.dataset import meshes_to_dataset, set_provenance
+
+    samples = list(meshes)
+    origins = {s: centerlines[s].points.mean(axis=0) for s in samples}
+    data = meshes_to_dataset({s: scale_mesh(meshes[s], factors[s], origins[s]) for s in samples})
+    data["scale_factor"] = ("sample", np.array([factors[s] for s in samples]),
+                            {"units": "1", "long_name": "isotropic scale factor"})
+    data["length_before"] = ("sample", np.array([lengths[s] for s in samples]),
+                             {"units": "mm", "long_name": "centerline length before scaling"})
+    data["length_after"] = ("sample", np.array([lengths[s] * factors[s] for s in samples]),
+                            {"units": "mm", "long_name": "centerline length after scaling"})
+    data["centerline_length"] = data["length_after"]
+    data.attrs["title"] = "parents scaled to one centerline length (stage 04)"
+    data.attrs["target_length_mm"] = float(target)
+    data.attrs["eta_max"] = 1.0
+    set_provenance(data, "parameters", parameters)
+
+    lp = loops.copy()
+    ls = np.asarray(lp["loop_sample"].values, dtype=str)
+    counts = lp["loop_count"].values
+    per_point = np.repeat(ls, counts)
+    pts = lp["loop_points"].values.copy()
+    for s in samples:
+        sel = per_point == s
+        pts[sel] = origins[s] + factors[s] * (pts[sel] - origins[s])
+    lp["loop_points"] = (lp["loop_points"].dims, pts, lp["loop_points"].attrs)
+    keep = np.isin(ls, samples)
+    if not keep.all():  # drop loops of samples that failed here
+        from ssm_lib.io.dataset import dataset_to_ostium_loops, ostium_loops_to_dataset
+        rows = [r for r in dataset_to_ostium_loops(lp) if r.sample in samples]
+        extra = {v: np.concatenate([lp[v].values[np.repeat(keep, counts)]])
+                 for v in ("loop_xi", "loop_eta", "loop_distance") if v in lp}
+        attrs = dict(lp.attrs)
+        lp = ostium_loops_to_dataset(rows)
+        for v, val in extra.items():
+            lp[v] = ("loop_point", val)
+        lp.attrs.update(attrs)
+    cls = centerlines_to_dataset({
+        s: Centerline(origins[s] + factors[s] * (centerlines[s].points - origins[s]),
+                      factors[s] * centerlines[s].radius, factors[s] * centerlines[s].abscissa)
+        for s in samples})
+    return {"data": data, "loops": lp, "centerlines": cls}

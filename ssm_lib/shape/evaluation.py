@@ -1,0 +1,195 @@
+"""The shape model's evaluation as ShapeWorks defines it, in mm: compactness (cumulative explained
+variance ratio), generalization (leave-one-out reconstruction error against the number of modes),
+specificity (distance of random model shapes to the nearest training shape), and the errors of
+reconstructions with n modes (point, GSDF and ostium boundary)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import numpy as np
+import xarray as xr
+from sklearn.base import clone
+from sklearn.utils import check_random_state
+from sklearn.utils.validation import check_is_fitted
+
+from ssm_lib.shape.model import ShapeModel, _as_shapes, _generate_quiet, point_distance
+
+
+class Curve(NamedTuple):
+    """An evaluation curve against the number of modes: ``n_modes`` (m,), ``mean`` (m,) mm,
+    ``std`` (m,) mm over the evaluated shapes, ``values`` (n_eval, m) mm per evaluated shape."""
+
+    n_modes: np.ndarray
+    mean: np.ndarray
+    std: np.ndarray
+    values: np.ndarray
+
+
+# --------------------------------------------------------------------------- evaluation
+def compactness(model: ShapeModel) -> np.ndarray:
+    """Cumulative explained variance ratio: element m - 1 is the fraction of the total variance
+    the first m modes explain, shape (n_components,)."""
+    check_is_fitted(model, "components_")
+    return np.cumsum(model.explained_variance_ratio_)
+
+
+def generalization(X, max_modes: int | None = None, model: ShapeModel | None = None,
+                   samples: Sequence[int] | None = None) -> Curve:
+    """Leave-one-out generalization (ShapeWorks): how well a model of the others describes an
+    unseen shape.
+
+    For each left-out shape, a model with the parameters of ``model`` is fitted on the others,
+    the left-out shape is reconstructed from its first m scores, and the error is the mean
+    point distance (x, y, z, mm) to it, for m = 1..max_modes.
+
+    Parameters
+    ----------
+    X : ndarray of shape (n_samples, n_vertices, 4)
+        Aligned shapes (mm).
+    max_modes : int, optional
+        Largest number of modes (default and at most n_samples - 2, all modes of n - 1 shapes).
+    model : ShapeModel, optional
+        Whose parameters (gsdf_weight, svd_solver, random_state) to use; default ShapeModel().
+    samples : sequence of int, optional
+        Only leave these out (default all), to bound the cost on large cohorts.
+
+    Returns
+    -------
+    Curve
+        ``values`` of shape (n_left_out, max_modes).
+    """
+    x = _as_shapes(X)
+    n = len(x)
+    if n < 3:
+        raise ValueError(f"leave-one-out needs at least 3 shapes, got {n}")
+    most = n - 2
+    m_max = most if max_modes is None else min(int(max_modes), most)
+    if m_max < 1:
+        raise ValueError(f"max_modes={max_modes} must be at least 1")
+    base = ShapeModel() if model is None else model
+    left = range(n) if samples is None else [int(i) for i in samples]
+    values = np.empty((len(left), m_max))
+    for row, i in enumerate(left):
+        keep = np.r_[0:i, i + 1:n]
+        est = clone(base).set_params(n_components=m_max).fit(x[keep])
+        s = est.transform(x[i:i + 1])[0]
+        recon = (est.mean_ * est.feature_weight_).ravel()
+        c = est.components_.reshape(est.n_components_, -1)
+        for m in range(m_max):
+            recon = recon + s[m] * c[m]
+            shape = recon.reshape(est.n_vertices_, -1) / est.feature_weight_
+            values[row, m] = point_distance(shape, x[i]).mean()
+    return Curve(np.arange(1, m_max + 1), values.mean(axis=0), values.std(axis=0), values)
+
+
+def specificity(model: ShapeModel, X_train, n_modes: Sequence[int] | None = None,
+                n_samples: int = 200, random_state=0) -> Curve:
+    """Specificity (ShapeWorks): do the model's random shapes look like real ones?
+
+    For each m, ``n_samples`` shapes are drawn from a normal distribution in the first m modes
+    (scores ``N(0, explained_variance_)``; the same draws for every m, nested), and each one's
+    mean point distance (x, y, z, mm) to its nearest training shape is measured.
+
+    Parameters
+    ----------
+    model : fitted ShapeModel
+    X_train : ndarray of shape (n_train, n_vertices, 4)
+        The training shapes (aligned, mm).
+    n_modes : sequence of int, optional
+        Mode counts to evaluate (default 1..n_components).
+    n_samples : int
+        Random shapes per mode count.
+    random_state : int, RandomState or None
+
+    Returns
+    -------
+    Curve
+        ``values`` of shape (n_samples, len(n_modes)): each random shape's distance.
+    """
+    check_is_fitted(model, "components_")
+    xt = model._check(X_train, "X_train")[..., :3]
+    ms = (np.arange(1, model.n_components_ + 1) if n_modes is None
+          else np.asarray([int(m) for m in n_modes]))
+    if ms.size == 0 or ms.min() < 1 or ms.max() > model.n_components_:
+        raise ValueError(f"n_modes must lie in 1..{model.n_components_}, got {ms.tolist()}")
+    rng = check_random_state(random_state)
+    z = rng.standard_normal((int(n_samples), int(ms.max())))
+    values = np.empty((int(n_samples), len(ms)))
+    v = xt.shape[1]
+    chunk = max(1, int(2**23 // max(1, len(xt) * v * 3)))  # ~64 MB of differences
+    for col, m in enumerate(ms):
+        shapes = _generate_quiet(model, z[:, :m])[..., :3]  # normal draws pass 3 sd
+        for i in range(0, len(shapes), chunk):
+            g = shapes[i:i + chunk]
+            d = np.linalg.norm(g[:, None] - xt[None], axis=-1).mean(axis=-1)  # (c, n_train)
+            values[i:i + chunk, col] = d.min(axis=1)
+    return Curve(ms, values.mean(axis=0), values.std(axis=0), values)
+
+
+def reconstruction_errors(model: ShapeModel, X, faces, n_modes_list: Sequence[int],
+                          sample_ids: Sequence[str] | None = None,
+                          hausdorff_step: float = 0.05) -> xr.Dataset:
+    """Errors of each shape rebuilt from its first n modes (stage 09).
+
+    Parameters
+    ----------
+    model : fitted ShapeModel
+    X : ndarray of shape (n_samples, n_vertices, 4)
+        The aligned shapes (mm).
+    faces : int ndarray of shape (n_face, 3)
+        The grid's triangulation (the ostium contours are GSDF zero level sets on it).
+    n_modes_list : sequence of int
+        Mode counts, each in 0..n_components (0 is the mean shape).
+    sample_ids : sequence of str, optional
+        Ids of the rows of X (default "0", "1", ...).
+    hausdorff_step : float
+        The contours are resampled every ``hausdorff_step`` mm for the Hausdorff distance, which
+        is then exact within ``hausdorff_step / 2`` mm.
+
+    Returns
+    -------
+    xarray.Dataset
+        dims ``sample`` and ``n_modes``; ``error_mean`` and ``error_max``: mean and largest point
+        distance (x, y, z, mm) to the original; ``gsdf_error``: mean absolute GSDF error (mm);
+        ``ostium_error``: Hausdorff distance (mm) between the GSDF zero level sets (ostium
+        contours) of the original and the reconstruction: 0 when neither has a contour, **inf**
+        when only one has (an ostium lost or invented).
+    """
+    from ssm_lib.shape.generate import contour_hausdorff, shape_mesh, zero_level_set
+
+    x = model._check(X)
+    ns = [int(m) for m in n_modes_list]
+    if any(not 0 <= m <= model.n_components_ for m in ns):
+        raise ValueError(f"n_modes_list must lie in 0..{model.n_components_}, got {ns}")
+    ids = [str(i) for i in range(len(x))] if sample_ids is None else [str(s) for s in
+                                                                       sample_ids]
+    if len(ids) != len(x):
+        raise ValueError(f"{len(ids)} sample ids for {len(x)} shapes")
+    faces = np.asarray(faces)
+    scores = model.transform(x)
+    out = {name: np.empty((len(x), len(ns))) for name in
+           ("error_mean", "error_max", "gsdf_error", "ostium_error")}
+    for i in range(len(x)):
+        ref = zero_level_set(shape_mesh(x[i], faces))
+        for col, m in enumerate(ns):
+            rec = model.inverse_transform(scores[i, :m])
+            d = point_distance(rec, x[i])
+            out["error_mean"][i, col] = d.mean()
+            out["error_max"][i, col] = d.max()
+            out["gsdf_error"][i, col] = np.abs(rec[:, 3] - x[i, :, 3]).mean()
+            out["ostium_error"][i, col] = contour_hausdorff(
+                ref, zero_level_set(shape_mesh(rec, faces)), step=hausdorff_step)
+    long = {"error_mean": "mean point distance to the original",
+            "error_max": "largest point distance to the original",
+            "gsdf_error": "mean absolute GSDF error",
+            "ostium_error": "Hausdorff distance between the original's and the "
+                            "reconstruction's ostium contours (GSDF = 0); inf when only one "
+                            "has a contour"}
+    return xr.Dataset(
+        {k: (("sample", "n_modes"), v, {"long_name": long[k], "units": "mm"})
+         for k, v in out.items()},
+        coords={"sample": ("sample", np.array(ids, dtype=object)),
+                "n_modes": ("n_modes", np.asarray(ns, dtype=np.int64),
+                            {"long_name": "number of modes used"})})

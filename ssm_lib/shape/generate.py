@@ -1,0 +1,358 @@
+"""Shapes as meshes: grid shapes to PolyData, their ostium contours (GSDF zero level sets) and a
+plausibility check; generation of new shapes from mode weights (stage 10).
+
+Plausibility (:func:`check_plausible`) is checked on the grid's structure (rings of constant eta,
+eta-major vertex order as in :func:`ssm_lib.geometry.remesh.grid`) plus one global test:
+
+- finite coordinates and GSDF;
+- **positive radius**: every ring point is farther than ``min_radius`` from its ring's centroid;
+- **consistent winding**: each ring, projected on its best-fit plane (normal oriented along the
+  tube, from the previous ring's centroid to the next one's), turns the same way as the others;
+- **no sign change of the radius between rings**: the radial vectors (point minus ring centroid)
+  of the same xi on consecutive rings point to the same side (a ring pushed through the axis,
+  i.e. a negative radius, or a twist of more than 90 degrees between rings, fails this);
+- **simple rings**: each projected ring is a simple polygon (no two of its edges cross);
+- **rings do not cross**: along every xi line the step to the next ring goes forward along the
+  tube (positive along the ring's oriented plane normal), so consecutive rings do not fold over
+  each other, as on the inner side of a bend tighter than the tube's radius;
+- **no self-intersection** (global): no two triangles that share no vertex intersect, tested
+  with a sphere-tree broad phase (a KD-tree of triangle centroids) and an exact edge-triangle
+  test; it catches parts of the tube far apart along it that touch (coplanar overlaps are not
+  tested: they have measure zero for generated shapes).
+
+The ring checks are local, cheap and name the rings (eta) at fault; they assume consecutive
+rings are close (the tube turns by much less than 90 degrees from one ring to the next, true for
+any usable grid). The triangle test is the only one that sees distant parts touching. About
+0.2 s for a 100 x 100 grid.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ssm_lib.geometry.mesh import faces_array
+
+__all__ = [
+    "check_plausible",
+    "contour_hausdorff",
+    "generate_shapes",
+    "self_intersections",
+    "shape_mesh",
+    "zero_level_set",
+]
+
+
+
+def shape_mesh(values: np.ndarray, grid_faces: np.ndarray,
+               fields: Sequence[str] = ("x", "y", "z", "gsdf")):
+    """A grid shape as a mesh.
+
+    Parameters
+    ----------
+    values : ndarray of shape (n_vertices, n_fields)
+        x, y, z (mm) then point fields (default gsdf, mm).
+    grid_faces : int ndarray of shape (n_face, 3)
+    fields : sequence of str
+        Names of the columns; the first three are the coordinates.
+
+    Returns
+    -------
+    pyvista.PolyData with the columns after the third as point fields (e.g. ``gsdf``).
+    """
+    import pyvista as pv
+
+    values = np.asarray(values, dtype=np.float64)
+    if values.ndim != 2 or values.shape[1] != len(fields) or values.shape[1] < 3:
+        raise ValueError(f"values must have shape (n_vertices, {len(fields)}) for fields "
+                         f"{list(fields)}, got {values.shape}")
+    faces = np.asarray(grid_faces, dtype=np.int64)
+    mesh = pv.PolyData.from_regular_faces(np.ascontiguousarray(values[:, :3]), faces)
+    for i, name in enumerate(fields[3:], start=3):
+        mesh.point_data[name] = values[:, i].copy()
+    return mesh
+
+
+def zero_level_set(mesh, field: str = "gsdf"):
+    """The ostium contours: the zero level set of ``field`` as closed polylines.
+
+    Linear interpolation along the mesh edges (``vtkContourFilter``), the segments joined into
+    polylines (``vtkStripper``). On the periodic grid mesh a contour that crosses the seam stays
+    one closed polyline. Returns an empty PolyData when the field does not change sign.
+    """
+    import pyvista as pv
+
+    if field not in mesh.point_data:
+        raise ValueError(f"the mesh has no point field {field!r}")
+    s = np.asarray(mesh.point_data[field])
+    if mesh.n_points == 0 or not (s.min() <= 0.0 <= s.max()) or np.all(s == 0):
+        return pv.PolyData()
+    con = mesh.contour([0.0], scalars=field)
+    if con.n_points == 0:
+        return pv.PolyData()
+    return con.strip(join=True, max_length=10**7)
+
+
+def _segments(poly) -> np.ndarray:
+    """All line segments (n, 2, 3) of a PolyData of lines/polylines."""
+    if poly.n_points == 0 or poly.n_lines == 0:
+        return np.zeros((0, 2, 3))
+    lines = np.asarray(poly.lines)
+    pts = np.asarray(poly.points)
+    segs, i = [], 0
+    while i < len(lines):
+        n = int(lines[i])
+        ids = lines[i + 1:i + 1 + n]
+        if n >= 2:
+            segs.append(np.stack([pts[ids[:-1]], pts[ids[1:]]], axis=1))
+        i += n + 1
+    return np.concatenate(segs) if segs else np.zeros((0, 2, 3))
+
+
+def _densify(segs: np.ndarray, step: float) -> np.ndarray:
+    length = np.linalg.norm(segs[:, 1] - segs[:, 0], axis=1)
+    n = np.maximum(np.ceil(length / step).astype(np.int64), 1)
+    seg = np.repeat(np.arange(len(segs)), n)
+    t = (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)) / n[seg]
+    pts = segs[seg, 0] + t[:, None] * (segs[seg, 1] - segs[seg, 0])
+    return np.concatenate([pts, segs[:, 1]])
+
+
+def contour_hausdorff(a, b, step: float = 0.05) -> float:
+    """Hausdorff distance (mm) between two sets of polylines (e.g. :func:`zero_level_set`).
+
+    Both are resampled every ``step`` mm or finer, so the result is within ``step / 2`` of the
+    continuous Hausdorff distance. 0 when both are empty, inf when exactly one is.
+    """
+    sa, sb = _segments(a), _segments(b)
+    if len(sa) == 0 and len(sb) == 0:
+        return 0.0
+    if len(sa) == 0 or len(sb) == 0:
+        return float("inf")
+    pa, pb = _densify(sa, step), _densify(sb, step)
+    dab = cKDTree(pb).query(pa)[0].max()
+    dba = cKDTree(pa).query(pb)[0].max()
+    return float(max(dab, dba))
+
+
+# --------------------------------------------------------------------------- self-intersection
+def _dot(a, b):
+    return np.einsum("ij,ij->i", a, b)
+
+
+def _segment_crosses(p: np.ndarray, q: np.ndarray, t: np.ndarray, eps: float = 1e-10
+                     ) -> np.ndarray:
+    """Whether segment p-q (n, 3) crosses the interior of triangle t (n, 3, 3)
+    (Moller-Trumbore restricted to the segment, strict inequalities)."""
+    d = q - p
+    e1 = t[:, 1] - t[:, 0]
+    e2 = t[:, 2] - t[:, 0]
+    h = np.cross(d, e2)
+    a = _dot(e1, h)
+    scale = np.linalg.norm(d, axis=1) * np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1)
+    ok = np.abs(a) > 1e-12 * scale
+    with np.errstate(divide="ignore", invalid="ignore"):
+        f = np.where(ok, 1.0 / np.where(ok, a, 1.0), 0.0)
+        s = p - t[:, 0]
+        u = f * _dot(s, h)
+        qv = np.cross(s, e1)
+        v = f * _dot(d, qv)
+        tt = f * _dot(e2, qv)
+    return ok & (u > eps) & (v > eps) & (u + v < 1 - eps) & (tt > eps) & (tt < 1 - eps)
+
+
+def self_intersections(points: np.ndarray, faces: np.ndarray, chunk: int = 200_000
+                       ) -> np.ndarray:
+    """Pairs of triangles that share no vertex and intersect, int64 array (n_pairs, 2).
+
+    Broad phase: a KD-tree of the triangle centroids (pairs closer than twice the largest
+    bounding-sphere radius), then overlapping bounding boxes, then each triangle straddling the
+    other's plane; narrow phase: each of the six edges of a pair against the other triangle.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
+    if len(faces) < 2:
+        return np.zeros((0, 2), dtype=np.int64)
+    tri = points[faces]
+    c = tri.mean(axis=1)
+    rad = np.linalg.norm(tri - c[:, None], axis=2).max(axis=1)
+    pairs = cKDTree(c).query_pairs(2.0 * rad.max(), output_type="ndarray")
+    if len(pairs) == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    lo, hi = tri.min(axis=1), tri.max(axis=1)
+    i, j = pairs[:, 0], pairs[:, 1]
+    near = np.all((lo[i] <= hi[j]) & (lo[j] <= hi[i]), axis=1)  # bounding boxes overlap
+    pairs = pairs[near]
+    i, j = pairs[:, 0], pairs[:, 1]
+    share = (faces[i][:, :, None] == faces[j][:, None, :]).any(axis=(1, 2))
+    pairs = pairs[~share]
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    hits = []
+    for k in range(0, len(pairs), chunk):
+        pi, pj = pairs[k:k + chunk, 0], pairs[k:k + chunk, 1]
+        a, b = tri[pi], tri[pj]
+        # a triangle entirely on one side of the other's plane cannot touch it
+        db = np.einsum("pvd,pd->pv", b - a[:, :1], normal[pi])
+        da = np.einsum("pvd,pd->pv", a - b[:, :1], normal[pj])
+        straddle = ~((db > 0).all(1) | (db < 0).all(1) | (da > 0).all(1) | (da < 0).all(1))
+        pi, pj, a, b = pi[straddle], pj[straddle], a[straddle], b[straddle]
+        hit = np.zeros(len(pi), dtype=bool)
+        for s, e in ((0, 1), (1, 2), (2, 0)):
+            hit |= _segment_crosses(a[:, s], a[:, e], b)
+            hit |= _segment_crosses(b[:, s], b[:, e], a)
+        hits.append(np.c_[pi, pj][hit])
+    return np.concatenate(hits).astype(np.int64) if hits else np.zeros((0, 2), np.int64)
+
+
+# --------------------------------------------------------------------------- plausibility
+def _ring_list(js: np.ndarray, n_eta: int) -> str:
+    js = np.unique(js)
+    shown = ", ".join(str(int(j)) for j in js[:8]) + (f", ... ({len(js)} rings)"
+                                                        if len(js) > 8 else "")
+    lo, hi = js.min() / (n_eta - 1), js.max() / (n_eta - 1)
+    where = f"eta {lo:.3f}" if lo == hi else f"eta {lo:.3f}-{hi:.3f}"
+    return f"ring{'s' if len(js) > 1 else ''} {shown} ({where})"
+
+
+def _polygons_self_intersect(uv: np.ndarray) -> np.ndarray:
+    """For closed polygons uv (n_rings, n, 2): whether two non-adjacent edges cross properly."""
+    n = uv.shape[1]
+    i, j = np.triu_indices(n, 2)
+    keep = ~((i == 0) & (j == n - 1))
+    i, j = i[keep], j[keep]
+    a, b = uv[:, i], uv[:, (i + 1) % n]
+    c, d = uv[:, j], uv[:, (j + 1) % n]
+
+    def orient(p, q, r):
+        return ((q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1])
+                - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0]))
+
+    o1, o2 = orient(a, b, c), orient(a, b, d)
+    o3, o4 = orient(c, d, a), orient(c, d, b)
+    return ((o1 * o2 < 0) & (o3 * o4 < 0)).any(axis=1)
+
+
+def check_plausible(mesh, n_xi: int, n_eta: int, *, min_radius: float | None = None,
+                    triangle_test: bool = True) -> list[str]:
+    """Problems that make a grid shape implausible (an empty list when there are none).
+
+    Parameters
+    ----------
+    mesh : pyvista.PolyData
+        A shape on the grid (:func:`shape_mesh`), vertices in the grid's eta-major order.
+    n_xi, n_eta : int
+        The grid size.
+    min_radius : float, optional
+        A ring point closer than this (mm) to its ring's centroid is a zero radius (default 1 %
+        of the median ring radius).
+    triangle_test : bool
+        Also run the global triangle-triangle test (:func:`self_intersections`).
+
+    Returns
+    -------
+    list of str
+        One sentence per kind of problem, naming the rings (and eta) at fault. The checks are
+        listed in the module docstring.
+    """
+    pts = np.asarray(mesh.points, dtype=np.float64)
+    if len(pts) != n_xi * n_eta:
+        raise ValueError(f"the mesh has {len(pts)} points, not n_xi * n_eta = {n_xi * n_eta}")
+    problems: list[str] = []
+    if not np.isfinite(pts).all():
+        return ["non-finite coordinates"]
+    if "gsdf" in mesh.point_data and not np.isfinite(mesh.point_data["gsdf"]).all():
+        problems.append("non-finite GSDF values")
+
+    rings = pts.reshape(n_eta, n_xi, 3)
+    centre = rings.mean(axis=1)
+    radial = rings - centre[:, None]
+    radius = np.linalg.norm(radial, axis=2)
+    med = float(np.median(radius))
+    lim = 0.01 * med if min_radius is None else float(min_radius)
+    bad = np.flatnonzero(radius.min(axis=1) <= lim)
+    if len(bad):
+        problems.append(f"zero radius at {_ring_list(bad, n_eta)}: points within {lim:.3g} mm "
+                        "of their ring's centroid")
+
+    # best-fit planes, normals oriented along the tube
+    _, _, vt = np.linalg.svd(radial, full_matrices=False)
+    normal = vt[:, 2]
+    axis = np.gradient(centre, axis=0) if n_eta > 1 else normal
+    flip = np.einsum("ij,ij->i", normal, axis) < 0
+    normal[flip] *= -1
+    e1 = vt[:, 0]
+    e2 = np.cross(normal, e1)
+    uv = np.stack([np.einsum("rkd,rd->rk", radial, e1), np.einsum("rkd,rd->rk", radial, e2)],
+                  axis=-1)
+    area = 0.5 * np.sum(uv[:, :, 0] * np.roll(uv[:, :, 1], -1, axis=1)
+                        - np.roll(uv[:, :, 0], -1, axis=1) * uv[:, :, 1], axis=1)
+    ref = np.sign(np.median(area)) or 1.0
+    bad = np.flatnonzero(np.sign(area) != ref)
+    if len(bad):
+        problems.append(f"inconsistent winding at {_ring_list(bad, n_eta)}: the ring turns the "
+                        "other way around the tube (or has no area)")
+    if n_eta > 1:
+        cosang = np.einsum("rkd,rkd->rk", radial[:-1], radial[1:])
+        bad = np.flatnonzero((cosang <= 0).any(axis=1))
+        if len(bad):
+            problems.append(f"negative radius between {_ring_list(bad, n_eta)} and the next "
+                            "ring: the radial direction reverses at some xi (a ring passes "
+                            "through the axis, or the tube twists)")
+    bad = np.flatnonzero(_polygons_self_intersect(uv))
+    if len(bad):
+        problems.append(f"self-intersection at {_ring_list(bad, n_eta)}: the ring crosses itself")
+    if n_eta > 1:
+        step = np.einsum("rkd,rd->rk", rings[1:] - rings[:-1], normal[:-1])
+        bad = np.flatnonzero((step <= 0).any(axis=1))
+        if len(bad):
+            problems.append(f"self-intersection between {_ring_list(bad, n_eta)} and the next "
+                            "ring: they cross (the wall folds back along the tube)")
+    if triangle_test:
+        faces = faces_array(mesh)
+        hits = self_intersections(pts, faces)
+        if len(hits):
+            js = np.unique(faces[hits.ravel()].ravel() // n_xi)
+            problems.append(f"self-intersection: {len(hits)} pairs of triangles intersect, "
+                            f"at {_ring_list(js, n_eta)}")
+    return problems
+
+
+def generate_shapes(model, weights_sd, n_xi: int, n_eta: int, grid_faces=None,
+                    check: bool = True) -> list[tuple]:
+    """New shapes from mode weights, as meshes with their ostium contours and problems.
+
+    Parameters
+    ----------
+    model : fitted ssm_lib.shape.model.ShapeModel
+    weights_sd : array of shape (m, j) or (j,), j <= n_components
+        Weights in standard deviations per mode (a warning past 3 sd, see
+        :meth:`ShapeModel.generate`).
+    n_xi, n_eta : int
+        The model's grid.
+    grid_faces : int ndarray of shape (n_face, 3), optional
+        Default: :func:`ssm_lib.geometry.remesh.grid` ``(n_xi, n_eta).faces``.
+    check : bool
+        Run :func:`check_plausible` (else the problem lists are empty).
+
+    Returns
+    -------
+    list of (mesh, contours, problems), one per row of weights
+        ``mesh``: PolyData (mm) with point field ``gsdf``; ``contours``: the GSDF zero level set
+        as polylines (:func:`zero_level_set`); ``problems``: list of str (empty if plausible).
+    """
+    from ssm_lib.geometry.remesh import grid
+
+    if grid_faces is None:
+        grid_faces = grid(n_xi, n_eta).faces
+    w = np.atleast_2d(np.asarray(weights_sd, dtype=np.float64))
+    shapes = model.generate(w)
+    out = []
+    for values in shapes:
+        mesh = shape_mesh(values, grid_faces)
+        problems = check_plausible(mesh, n_xi, n_eta) if check else []
+        out.append((mesh, zero_level_set(mesh), problems))
+    return out
+
+

@@ -1,0 +1,119 @@
+"""Off-screen 3-D pictures for the notebooks and reports (pyvista; the same camera per sample)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+ROLE_COLORS = {"inlet": "royalblue", "outlet": "seagreen", "branch": "crimson",
+               "other": "orange"}
+
+
+def render_cohort(results: dict, path, **kw) -> Path:
+    """A contact sheet of ingested samples ({sample: IngestedSample}): each surface seen from the
+    front (looking along +y) with its ends as spheres coloured by role and labelled by name."""
+    import pyvista as pv
+
+    def draw(pl, sid, res):
+        pl.add_mesh(res.mesh, color="lightgray", smooth_shading=True)
+        for e in res.aorta.ends:
+            pl.add_mesh(pv.Sphere(radius=max(2.5, 0.5 * e.radius), center=e.center),
+                        color=ROLE_COLORS.get(e.role, "black"))
+        pl.add_point_labels([e.center for e in res.aorta.ends],
+                            [e.name for e in res.aorta.ends], font_size=10,
+                            shape_opacity=0.4, always_visible=True, show_points=False)
+
+    return _sheet(results, path, draw, **kw)
+
+
+def _sheet(meshes: dict, path, draw, *, max_samples=12, cols=6, panel=(300, 420)) -> Path:
+    """A contact sheet: ``draw(plotter, sample, mesh)`` in one panel per sample, seen from the
+    front (looking along +y, superior up), the same camera for every panel."""
+    import pyvista as pv
+
+    names = list(meshes)[:max_samples]
+    cols = max(1, min(cols, len(names)))
+    rows = max(1, (len(names) + cols - 1) // cols)
+    pl = pv.Plotter(off_screen=True, shape=(rows, cols), border=False,
+                    window_size=(panel[0] * cols, panel[1] * rows))
+    for k, sid in enumerate(names):
+        pl.subplot(k // cols, k % cols)
+        draw(pl, sid, meshes[sid])
+        pl.add_text(sid, font_size=8)
+        pl.view_xz()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pl.screenshot(str(path))
+    pl.close()
+    return path
+
+
+def render_parents(parents: dict, path, **kw) -> Path:
+    """Each parent with holes (grey), its filled patches (gold) and its ostium loops (red,
+    labelled), ``parents`` being ``{sample: ssm_lib.geometry.parent.Parent}``: the thesis's Figure 3.9."""
+    import numpy as np
+    import pyvista as pv
+
+    from ssm_lib.geometry.parent import patch_field
+
+    def draw(pl, sid, par):
+        pl.add_mesh(par.with_holes, color="lightgray", smooth_shading=True)
+        patch = patch_field(par) > 0
+        if patch.any():
+            pl.add_mesh(par.filled.extract_points(patch, adjacent_cells=True), color="gold",
+                        smooth_shading=True)
+        pts = np.asarray(par.with_holes.points)
+        for lp in par.loops:
+            ring = pts[lp.vertices]
+            pl.add_mesh(pv.lines_from_points(np.vstack([ring, ring[:1]])), color="crimson",
+                        line_width=4)
+        if par.loops:
+            pl.add_point_labels([pts[lp.vertices].mean(axis=0) for lp in par.loops],
+                                [lp.branch for lp in par.loops], font_size=9, shape_opacity=0.3,
+                                always_visible=True, show_points=False)
+
+    return _sheet(parents, path, draw, **kw)
+
+
+def render_field(meshes: dict, field: str, path, *, cmap="twilight", clim=None, **kw) -> Path:
+    """Each surface coloured by a point field (the same colour range for all)."""
+    def draw(pl, sid, mesh):
+        pl.add_mesh(mesh, scalars=field, cmap=cmap, clim=clim, smooth_shading=True,
+                    show_scalar_bar=False)
+
+    return _sheet(meshes, path, draw, **kw)
+
+
+def plot_parameter_plane(meshes: dict, loops: dict, path, *, max_samples=6) -> Path:
+    """The (xi, eta) plane of each sample: its triangles (edges), with the ostium loops -
+    the thesis's Figure 3.5 (a folded map would show overlapping triangles)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    from matplotlib.collections import LineCollection
+
+    from ssm_lib.geometry.mesh import faces_array
+
+    names = list(meshes)[:max_samples]
+    fig, axes = plt.subplots(1, len(names), figsize=(3.2 * len(names), 4.2), squeeze=False)
+    for ax, sid in zip(axes[0], names):
+        m = meshes[sid]
+        xi, eta = np.asarray(m["xi"]), np.asarray(m["eta"])
+        f = faces_array(m)
+        e = np.vstack([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+        e = e[np.abs(xi[e[:, 0]] - xi[e[:, 1]]) < np.pi]  # seam edges would span the plane
+        segs = np.stack([np.column_stack([xi[e[:, k]], eta[e[:, k]]]) for k in (0, 1)], axis=1)
+        ax.add_collection(LineCollection(segs, linewidths=0.1, colors="0.55"))
+        for branch, (lx, le) in loops.get(sid, []):
+            ax.fill(lx, le, color="crimson", alpha=0.5)
+            ax.text(np.mean(lx), np.mean(le), branch, fontsize=7, ha="center")
+        ax.set(xlim=(-np.pi, np.pi), ylim=(0, 1), xlabel="xi (rad)", title=sid)
+        ax.title.set_fontsize(8)
+    axes[0][0].set_ylabel("eta")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
