@@ -3,12 +3,17 @@ mode, presets, a training-sample picker and an "export VTP" button; VTK renders 
 
 trame and vtk are imported inside the functions, so importing this module is cheap. The shape
 convention is :func:`ssm_lib.explorer.model_shape` (x, y, z, gsdf in mm).
+
+Exports go only into one folder (:func:`safe_export_path`, :func:`write_export`): the name typed
+in the page is a bare file name, never a path, and an existing file is never overwritten.
 """
 
 from __future__ import annotations
 
 import itertools
 import os
+import shutil
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -18,11 +23,112 @@ import xarray as xr
 
 from ssm_lib.explorer import gsdf_limit, model_arrays, model_shape
 
-__all__ = ["NO_SAMPLE", "ExploreApp", "build_app", "current_shape", "serve"]
+__all__ = ["DEFAULT_EXPORT_DIR", "DEFAULT_EXPORT_NAME", "EXPORT_SUFFIXES", "NO_SAMPLE",
+           "ExploreApp", "build_app", "current_shape", "safe_export_path", "serve",
+           "write_export"]
 
 #: the picker's entry for "no sample: show the sliders' shape"
 NO_SAMPLE = "(none: the sliders)"
+#: where "export VTP" writes unless told otherwise (relative to the working folder)
+DEFAULT_EXPORT_DIR = Path("reports") / "exports"
+DEFAULT_EXPORT_NAME = "explorer_shape.vtp"
+#: the mesh formats an export may have (pyvista picks the writer from the suffix)
+EXPORT_SUFFIXES = (".vtp", ".stl", ".ply")
+_MAX_NUMBERED = 10_000
 _names = itertools.count()
+
+
+def safe_export_path(export_dir: str | os.PathLike, name: str) -> Path:
+    """``export_dir / name`` for a name typed in the page, or ValueError with a one-line reason
+    (pure: nothing on disk is looked at).
+
+    The name must be a bare file name: no folder separator of any system (so no ``..`` and no
+    absolute path), not hidden (no leading dot), no control character or ``:`` (a Windows drive
+    or stream), a suffix from :data:`EXPORT_SUFFIXES` and at most 255 bytes. Surrounding
+    blanks are dropped.
+    """
+    text = str(name or "").strip()
+    shown = text if len(text) <= 60 else text[:57] + "..."
+    suffixes = ", ".join(EXPORT_SUFFIXES)
+    if not text:
+        raise ValueError(f"no file name given (e.g. shape.vtp; it goes into {export_dir})")
+    # both separators whatever the OS: a Windows path typed on Linux is still a path
+    if "/" in text or "\\" in text or (os.altsep and os.altsep in text):
+        raise ValueError(f"{shown!r} is a path: give a bare file name such as shape.vtp "
+                         f"(exports go into {export_dir})")
+    if text in (".", ".."):
+        raise ValueError(f"{shown!r} is a folder, not a file name")
+    if text.startswith("."):
+        raise ValueError(f"{shown!r} is a hidden name: start it with a letter or digit")
+    if ":" in text or any(ord(c) < 32 or ord(c) == 127 for c in text):
+        raise ValueError(f"{shown!r} has a ':' or a control character")
+    if Path(text).suffix.lower() not in EXPORT_SUFFIXES or Path(text).stem == "":
+        raise ValueError(f"{shown!r} must end in {suffixes}")
+    if len(text.encode("utf-8", "surrogatepass")) > 255:
+        raise ValueError("the file name is longer than 255 bytes")
+    return Path(export_dir) / text
+
+
+def _numbered(name: str):
+    """``name``, then ``stem-1.ext``, ``stem-2.ext`` ... (the candidates for a new file)."""
+    stem, suffix = os.path.splitext(name)
+    yield name
+    for i in range(1, _MAX_NUMBERED):
+        yield f"{stem}-{i}{suffix}"
+
+
+def write_export(export_dir: str | os.PathLike, name: str, data: bytes) -> Path:
+    """Write ``data`` as a new file ``name`` (checked by :func:`safe_export_path`) in
+    ``export_dir`` (created if missing) and return its path.
+
+    An existing entry of that name (file, folder or symlink, even a dangling one) is left alone
+    and the next free numbered name is used: ``shape.vtp`` -> ``shape-1.vtp`` -> ``shape-2.vtp``.
+    Each candidate is created with O_CREAT | O_EXCL | O_NOFOLLOW relative to a descriptor of the
+    resolved folder, so two exports never race for one name and a symlink planted in the folder
+    cannot send the bytes elsewhere.
+    """
+    first = safe_export_path(export_dir, name).name
+    folder = Path(export_dir)
+    folder.mkdir(parents=True, exist_ok=True)
+    folder = folder.resolve()
+    flags = (os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0)
+             | getattr(os, "O_BINARY", 0))
+    dir_fd = None
+    if os.open in os.supports_dir_fd:  # POSIX; Windows has no dir_fd (and no symlink race)
+        dir_fd = os.open(folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+    try:
+        for candidate in _numbered(first):
+            target = folder / candidate
+            if target.parent != folder:  # cannot happen for a checked name; never write outside
+                raise ValueError(f"{candidate!r} is not inside {folder}")
+            try:
+                fd = os.open(candidate if dir_fd is not None else target, flags, 0o644,
+                             dir_fd=dir_fd)
+            except FileExistsError:
+                continue
+            try:
+                with os.fdopen(fd, "wb") as f:
+                    f.write(data)
+            except BaseException:
+                os.unlink(candidate if dir_fd is not None else target, dir_fd=dir_fd)
+                raise
+            return target
+        raise ValueError(f"{folder} already has {first} and {_MAX_NUMBERED - 1} numbered copies")
+    finally:
+        if dir_fd is not None:
+            os.close(dir_fd)
+
+
+def _mesh_bytes(mesh, suffix: str) -> bytes:
+    """The mesh as a file of this suffix, in memory: VTK's writers only take a file name, so
+    write it in a private temporary folder (0700, ours alone) and read it back."""
+    tmp = tempfile.mkdtemp(prefix="ssm-export-")
+    try:
+        path = Path(tmp) / f"shape{suffix.lower()}"
+        mesh.save(str(path))
+        return path.read_bytes()
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def current_shape(arrays: dict, weights, sample: str | None = None, n_modes: int | None = None
@@ -134,8 +240,8 @@ def _pipeline(mesh, lim: float):
 
 
 def build_app(model_ds: xr.Dataset, host: str = "127.0.0.1", port: int = 0, *,
-              n_modes: int = 5, export_path: str | os.PathLike = "explorer_shape.vtp",
-              name: str | None = None) -> ExploreApp:
+              n_modes: int = 5, export_dir: str | os.PathLike = DEFAULT_EXPORT_DIR,
+              export_name: str = DEFAULT_EXPORT_NAME, name: str | None = None) -> ExploreApp:
     """Build the trame explorer for a stage-08 model (nothing is served until ``start``).
 
     Parameters
@@ -146,14 +252,17 @@ def build_app(model_ds: xr.Dataset, host: str = "127.0.0.1", port: int = 0, *,
     host, port : where :meth:`ExploreApp.start` listens (default 127.0.0.1; port 0: any free).
     n_modes : int
         Modes with a slider (-3 to +3 sd) and presets (+-2 sd).
-    export_path : path
-        Default file of the "export VTP" button (state ``export_path``; relative paths are
-        relative to the working folder when the button is pressed).
+    export_dir : path
+        The only folder "export VTP" writes into (created on the first export; a relative one
+        is taken from the working folder now).
+    export_name : str
+        The default file name in the page (state ``export_name``): a bare name ending in
+        .vtp, .stl or .ply (:func:`safe_export_path`); a refused one is said in ``status``.
     name : str, optional
         The trame server's name (default: a new one per call, so apps do not share state).
 
     State (``app.state``): ``w0`` .. ``w{n-1}`` (sd), ``sample`` (an id or :data:`NO_SAMPLE`),
-    ``n_recon`` (modes of the reconstruction), ``export_path``, ``status`` (what is shown, and
+    ``n_recon`` (modes of the reconstruction), ``export_name``, ``status`` (what is shown, and
     ``updates``, the number of shape updates the server made).
     """
     import pyvista as pv
@@ -165,6 +274,8 @@ def build_app(model_ds: xr.Dataset, host: str = "127.0.0.1", port: int = 0, *,
 
     from ssm_lib.figures import FRONT, cohort_camera
 
+    safe_export_path(export_dir, export_name)  # a bad default fails here, not on the button
+    export_dir = Path(export_dir).resolve()
     a = model_arrays(model_ds)
     k = len(a["variance"])
     n_sl = max(0, min(int(n_modes), k))
@@ -184,7 +295,8 @@ def build_app(model_ds: xr.Dataset, host: str = "127.0.0.1", port: int = 0, *,
     wkeys = [f"w{i}" for i in range(n_sl)]
     state.update({key: 0.0 for key in wkeys})
     state.update({"sample": NO_SAMPLE, "samples": [NO_SAMPLE] + a["samples"], "n_recon": k,
-                  "export_path": str(export_path), "status": "mean shape", "updates": 0})
+                  "export_name": str(export_name), "export_dir": str(export_dir),
+                  "status": "mean shape", "updates": 0})
 
     def show(shape: np.ndarray, text: str) -> None:
         mesh.points = np.ascontiguousarray(shape[:, :3])
@@ -209,12 +321,20 @@ def build_app(model_ds: xr.Dataset, host: str = "127.0.0.1", port: int = 0, *,
             state.sample = NO_SAMPLE
 
     def export_vtp() -> None:
-        path = Path(state.export_path or "explorer_shape.vtp")
-        path.parent.mkdir(parents=True, exist_ok=True)
+        # the name comes from the browser: check it before anything touches the disk
+        try:
+            suffix = safe_export_path(export_dir, state.export_name).suffix
+        except ValueError as exc:
+            state.status = f"export refused: {exc} | updates {state.updates}"
+            return
         out = pv.PolyData.from_regular_faces(np.asarray(mesh.points).copy(), a["faces"])
         out.point_data["gsdf"] = np.asarray(mesh.point_data["gsdf"]).copy()
-        out.save(str(path))
-        state.status = f"wrote {path.resolve()} | updates {state.updates}"
+        try:
+            path = write_export(export_dir, state.export_name, _mesh_bytes(out, suffix))
+        except (OSError, ValueError) as exc:
+            state.status = f"export failed: {exc} | updates {state.updates}"
+            return
+        state.status = f"wrote {path} | updates {state.updates}"
 
     with SinglePageWithDrawerLayout(server) as layout:
         layout.title.set_text("Aorta SSM explorer")
@@ -238,8 +358,10 @@ def build_app(model_ds: xr.Dataset, host: str = "127.0.0.1", port: int = 0, *,
                        thumb_label=True, hide_details=True, density="compact",
                        classes="ssm-n")
             html.Div("Export", classes="text-subtitle-2 mt-2")
-            v3.VTextField(v_model=("export_path", str(export_path)), density="compact",
-                          hide_details=True, label="VTP file")
+            v3.VTextField(v_model=("export_name", str(export_name)), density="compact",
+                          hide_details=True, label="file name (.vtp, .stl, .ply)",
+                          classes="ssm-export-name")
+            html.Div("into {{ export_dir }}", classes="text-caption")
             v3.VBtn("export VTP", click=export_vtp, size="small", classes="ma-1 ssm-export")
             html.Div("{{ status }}", id="ssm-status", classes="text-caption mt-2")
         with layout.content, v3.VContainer(fluid=True, classes="pa-0 fill-height"):

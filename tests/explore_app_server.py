@@ -1,5 +1,5 @@
 """Test support: serve the trame explorer for a model netCDF file (run as a subprocess by
-tests/test_explorer.py): ``python explore_app_server.py MODEL.nc PORT [EXPORT_PATH]``."""
+tests/test_explorer.py): ``python explore_app_server.py MODEL.nc PORT [EXPORT_DIR]``."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from ssm_lib.explore_app import serve
 
 if __name__ == "__main__":
     model_path, port = sys.argv[1], int(sys.argv[2])
-    kw = {"export_path": sys.argv[3]} if len(sys.argv) > 3 else {}
+    kw = {"export_dir": sys.argv[3]} if len(sys.argv) > 3 else {}
     sys.argv = sys.argv[:1]  # trame parses the command line too
     with xr.open_dataset(model_path) as ds:
         model = ds.load()

@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 from figure_fixtures import cohort_inputs
 
-from ssm_lib.explore_app import NO_SAMPLE, current_shape
+from ssm_lib.explore_app import NO_SAMPLE, current_shape, safe_export_path, write_export
 from ssm_lib.explorer import (
     explorer_data,
     explorer_html,
@@ -97,6 +97,56 @@ def test_current_shape_of_the_app(inputs):
     np.testing.assert_allclose(s, model_shape(a, scores=a["scores"][2, :3]))
     assert text == "sample tube_02: reconstruction with 3 modes"
     assert current_shape(a, [0.0], NO_SAMPLE, 3)[1] == "mean shape"
+
+
+@pytest.mark.parametrize("name", ["../x.vtp", "/tmp/x.vtp", "sub/x.vtp", "sub\\x.vtp",
+                                  "..\\x.vtp", "C:x.vtp", "..", ".", "x.exe", "x", ".vtp",
+                                  ".hidden.vtp", "", "   ", "x\x00.vtp", "a" * 300 + ".vtp"])
+def test_export_name_refuses_anything_but_a_bare_mesh_file_name(tmp_path, name):
+    """A path (either separator), '..', an absolute path, a drive, a hidden name, another
+    suffix or an empty name is refused with a one-line reason."""
+    with pytest.raises(ValueError) as info:
+        safe_export_path(tmp_path, name)
+    assert "\n" not in str(info.value) and str(info.value)
+
+
+def test_export_name_accepts_a_bare_name(tmp_path):
+    assert safe_export_path(tmp_path, "shape.vtp") == tmp_path / "shape.vtp"
+    assert safe_export_path(tmp_path, " PC1 +2sd.STL ") == tmp_path / "PC1 +2sd.STL"
+    assert safe_export_path(tmp_path, "a.b.ply") == tmp_path / "a.b.ply"
+    assert not any(tmp_path.iterdir())  # pure: nothing created
+
+
+def test_export_never_overwrites_and_numbers_the_name(tmp_path):
+    """The folder is created; an existing name gets the next free number; a refused name
+    writes nothing."""
+    out = tmp_path / "exports"
+    assert write_export(out, "shape.vtp", b"one") == out.resolve() / "shape.vtp"
+    assert write_export(out, "shape.vtp", b"two") == out.resolve() / "shape-1.vtp"
+    assert write_export(out, "shape.vtp", b"three") == out.resolve() / "shape-2.vtp"
+    assert (out / "shape.vtp").read_bytes() == b"one"
+    assert (out / "shape-2.vtp").read_bytes() == b"three"
+    with pytest.raises(ValueError):
+        write_export(out, "../shape.vtp", b"x")
+    assert sorted(p.name for p in tmp_path.rglob("*")) == [
+        "exports", "shape-1.vtp", "shape-2.vtp", "shape.vtp"]
+
+
+def test_export_does_not_follow_a_symlink_planted_in_the_folder(tmp_path):
+    """A symlink named like the export (to an existing file or dangling) is left alone: the
+    bytes go into a new numbered file in the folder, the link's target is untouched."""
+    out, outside = tmp_path / "exports", tmp_path / "outside"
+    out.mkdir()
+    outside.mkdir()
+    victim = outside / "mesh.vtp"
+    victim.write_bytes(b"precious")
+    (out / "shape.vtp").symlink_to(victim)
+    (out / "shape-1.vtp").symlink_to(outside / "new.vtp")  # dangling
+    path = write_export(out, "shape.vtp", b"export")
+    assert path == out.resolve() / "shape-2.vtp" and not path.is_symlink()
+    assert path.read_bytes() == b"export"
+    assert victim.read_bytes() == b"precious"
+    assert sorted(p.name for p in outside.iterdir()) == ["mesh.vtp"]
 
 
 # --------------------------------------------------------------------------- browser
@@ -257,11 +307,11 @@ def trame_server(inputs, tmp_path_factory):
     folder = tmp_path_factory.mktemp("trame")
     model_path = folder / "model.nc"
     inputs["pca"].to_netcdf(model_path)
-    export = folder / "exported.vtp"
+    export_dir = folder / "exports"
     port = _free_port()
     log = open(folder / "server.log", "w")  # noqa: SIM115  (open while the server runs)
     proc = subprocess.Popen([sys.executable, str(HERE / "explore_app_server.py"),
-                             str(model_path), str(port), str(export)],
+                             str(model_path), str(port), str(export_dir)],
                             stdout=log, stderr=subprocess.STDOUT, cwd=folder)
     url = f"http://127.0.0.1:{port}/"
     deadline = time.monotonic() + 45
@@ -279,7 +329,7 @@ def trame_server(inputs, tmp_path_factory):
             if time.monotonic() > deadline:
                 raise RuntimeError(f"the trame server did not answer at {url} in 45 s")
             time.sleep(0.3)
-        yield url, export
+        yield url, export_dir
     finally:
         proc.terminate()
         try:
@@ -294,9 +344,15 @@ def _status(page) -> str:
 
 
 def _wait_status(page, text: str):
-    page.wait_for_function(
-        f"(e => !!e && e.textContent.includes({text!r}))(document.querySelector('#ssm-status'))",
-        timeout=15000)
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
+    try:
+        page.wait_for_function(
+            f"(e => !!e && e.textContent.includes({text!r}))"
+            "(document.querySelector('#ssm-status'))", timeout=15000)
+    except PlaywrightTimeout:  # say what the page shows instead
+        shown = page.evaluate("document.querySelector('#ssm-status')?.textContent")
+        raise AssertionError(f"status never showed {text!r}; it shows {shown!r}") from None
 
 
 def _view_shot(page) -> bytes:
@@ -320,7 +376,7 @@ def test_trame_app_slider_reaches_server_and_changes_view(browser, trame_server,
     with its gsdf field."""
     import pyvista as pv
 
-    url, export = trame_server
+    url, export_dir = trame_server
     page = browser.new_page()
     errors = []
     page.on("pageerror", lambda e: errors.append(str(e)))
@@ -348,10 +404,40 @@ def test_trame_app_slider_reaches_server_and_changes_view(browser, trame_server,
 
     page.get_by_role("button", name="export VTP").click()
     _wait_status(page, "wrote")
+    export = Path(_status(page).split("wrote ", 1)[1].split(" | ")[0])
+    assert export.parent == export_dir.resolve() and export.name.startswith("explorer_shape")
     mesh = pv.read(export)
     a = model_arrays(inputs["pca"])
     want = model_shape(a, scores=a["scores"][4])
     np.testing.assert_allclose(mesh.points, want[:, :3], atol=1e-4)
     np.testing.assert_allclose(mesh.point_data["gsdf"], want[:, 3], atol=1e-6)
     assert errors == []
+    page.close()
+
+
+def test_trame_export_refuses_paths_and_writes_only_into_the_export_folder(
+        browser, trame_server, tmp_path):
+    """Names typed in the page that are paths ('..', absolute) are refused in the status and
+    nothing is written; a bare name lands in the export folder, a second time numbered."""
+    url, export_dir = trame_server
+    page = browser.new_page()
+    page.goto(url)
+    _wait_status(page, "updates")
+    field = page.locator(".ssm-export-name input")
+    button = page.get_by_role("button", name="export VTP")
+    outside = tmp_path / "abs.vtp"
+    up = export_dir.parent / "escaped.vtp"
+    for name in ["../escaped.vtp", str(outside), "sub/x.vtp", "x.exe"]:
+        field.fill(name)
+        button.click()
+        _wait_status(page, f"export refused: '{name[:40]}")  # names (the start of) the name
+        assert not outside.exists() and not up.exists()
+        assert not (export_dir / "sub").exists()
+    field.fill("bare.vtp")
+    button.click()
+    _wait_status(page, "bare.vtp |")
+    assert (export_dir / "bare.vtp").is_file()
+    button.click()
+    _wait_status(page, "bare-1.vtp |")
+    assert (export_dir / "bare-1.vtp").is_file()
     page.close()
