@@ -6,17 +6,26 @@ convention is :func:`ssm_lib.explorer.model_shape` (x, y, z, gsdf in mm).
 
 Exports go only into one folder (:func:`safe_export_path`, :func:`write_export`): the name typed
 in the page is a bare file name, never a path, and an existing file is never overwritten.
+The websocket that drives the app takes only this page's own origin (:func:`origin_allowed`, an
+aiohttp middleware) and a secret made for each launch (in :attr:`ExploreApp.url`), so another
+web site open in the same browser cannot drive it.
 """
 
 from __future__ import annotations
 
+import ipaddress
 import itertools
+import logging
 import os
+import secrets
 import shutil
+import socket
 import tempfile
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlsplit
 
 import numpy as np
 import xarray as xr
@@ -24,8 +33,10 @@ import xarray as xr
 from ssm_lib.explorer import gsdf_limit, model_arrays, model_shape
 
 __all__ = ["DEFAULT_EXPORT_DIR", "DEFAULT_EXPORT_NAME", "EXPORT_SUFFIXES", "NO_SAMPLE",
-           "ExploreApp", "build_app", "current_shape", "safe_export_path", "serve",
-           "write_export"]
+           "ExploreApp", "build_app", "current_shape", "host_warning", "origin_allowed",
+           "safe_export_path", "serve", "write_export"]
+
+log = logging.getLogger(__name__)
 
 #: the picker's entry for "no sample: show the sliders' shape"
 NO_SAMPLE = "(none: the sliders)"
@@ -35,7 +46,94 @@ DEFAULT_EXPORT_NAME = "explorer_shape.vtp"
 #: the mesh formats an export may have (pyvista picks the writer from the suffix)
 EXPORT_SUFFIXES = (".vtp", ".stl", ".ply")
 _MAX_NUMBERED = 10_000
+#: bind addresses that listen on every interface: the page's host name is not known in advance
+_WILDCARD_HOSTS = {"", "0.0.0.0", "::", "*"}
+_DEFAULT_PORTS = {"http": 80, "https": 443}
 _names = itertools.count()
+
+
+def _is_loopback(host: str) -> bool:
+    host = host.strip("[]").lower()
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def host_warning(host: str) -> str | None:
+    """The one-line warning for a listening address other than this machine's loopback
+    (127.0.0.1, localhost, ::1), or None."""
+    if _is_loopback(host):
+        return None
+    return (f"ssm explore: warning: --host {host} listens beyond this machine and the explorer "
+            "has no authentication (only the secret in its link, sent unencrypted): anyone who "
+            "can reach the port can drive it and write into the export folder")
+
+
+def _host_port(netloc: str, scheme: str) -> tuple[str, int | None] | None:
+    """(lower-case host, port with the scheme's default) of ``host[:port]``, None if malformed."""
+    if not netloc or "@" in netloc:
+        return None
+    try:
+        split = urlsplit(f"//{netloc}")
+        host, port = split.hostname, split.port
+    except ValueError:
+        return None
+    return (host, port or _DEFAULT_PORTS.get(scheme)) if host else None
+
+
+def origin_allowed(origin: str | None, host_header: str | None, scheme: str, served_host: str,
+                   served_port: int) -> bool:
+    """Whether a websocket handshake comes from the explorer's own page (pure).
+
+    The browser's ``Origin`` must be exactly ``scheme://`` + the ``Host`` it addressed (same
+    scheme, host and port), and that host must be the one the server listens on: a server on
+    127.0.0.1 takes ``http://127.0.0.1:PORT`` only (not ``localhost``, which a DNS-rebinding
+    page could pose as), one on ``localhost`` only ``http://localhost:PORT``. A server on every
+    interface (0.0.0.0, ::) cannot know the names it is reached by, so there the port must
+    match and Origin must match Host. A missing or ``null`` Origin is refused: browsers always
+    send it, and other clients still need the launch secret.
+    """
+    if not origin or not host_header:
+        return False
+    try:
+        split = urlsplit(origin)
+    except ValueError:
+        return False
+    if split.scheme != scheme or split.path or split.query or split.fragment:
+        return False
+    page = _host_port(host_header, scheme)
+    if page is None or _host_port(split.netloc, scheme) != page:
+        return False
+    bound = served_host.strip("[]").lower()
+    if bound in _WILDCARD_HOSTS:
+        return page[1] == served_port
+    return page == (bound, served_port)
+
+
+def _origin_guard(wslink_server):
+    """An aiohttp middleware for wslink's web server: refuse (HTTP 403) a websocket handshake
+    whose Origin is not the page's (:func:`origin_allowed`) before wslink sees it."""
+    from aiohttp import web
+
+    ws_paths = {"/" + route.lstrip("/") for route in wslink_server.config.get("ws", {})}
+
+    @web.middleware
+    async def guard(request, handler):
+        # any upgrade request, and anything on the websocket route, upgrade header or not
+        upgrade = "websocket" in request.headers.get("Upgrade", "").lower()
+        if upgrade or request.path in ws_paths:
+            origin = request.headers.get("Origin")
+            if not origin_allowed(origin, request.headers.get("Host"), request.scheme,
+                                  wslink_server.host, wslink_server.get_port()):
+                log.warning("ssm explore: refused a websocket from origin %r (host %r)",
+                            origin, request.headers.get("Host"))
+                raise web.HTTPForbidden(text="ssm explore: this page's origin is not allowed")
+        return await handler(request)
+
+    return guard
 
 
 def safe_export_path(export_dir: str | os.PathLike, name: str) -> Path:
@@ -162,15 +260,38 @@ class ExploreApp:
     host: str
     port: int
     mesh: Any
+    #: this launch's websocket secret (the page learns it from :attr:`url`)
+    secret: str = field(default="", repr=False)
 
     @property
     def state(self):
         return self.server.state
 
-    def start(self, **kw):
+    @property
+    def url(self) -> str:
+        """The page's address with the launch secret: trame's client reads ``?secret=`` from
+        its URL (and then drops it from the address bar). The bound port once serving."""
+        host = self.host
+        if self.server.running:
+            host = self.server.server_options.host
+        if host.strip("[]") in _WILDCARD_HOSTS:
+            host = socket.gethostname()  # what other machines would type
+        elif ":" in host and not host.startswith("["):
+            host = f"[{host}]"
+        port = self.server.port if self.server.running else self.port
+        return f"http://{host}:{port}/?secret={self.secret}"
+
+    def start(self, on_ready: Callable[[str], None] | None = None, **kw):
         """Serve (blocking unless ``exec_mode``/``thread`` say otherwise) on host:port; port 0
-        picks a free one. No browser is opened."""
+        picks a free one. No browser is opened; ``on_ready(url)`` is called once it listens,
+        with :attr:`url`."""
         kw.setdefault("open_browser", False)
+        # trame's banner shows the address without the secret, which cannot connect
+        kw.setdefault("show_connection_info", False)
+        if on_ready is not None:
+            self.server.controller.on_server_ready.add(lambda **_: on_ready(self.url))
+        # the origin check is an aiohttp middleware: no other wslink backend
+        kw["backend"] = "aiohttp"
         return self.server.start(host=self.host, port=self.port, **kw)
 
 
@@ -292,6 +413,17 @@ def build_app(model_ds: xr.Dataset, host: str = "127.0.0.1", port: int = 0, *,
 
     server = get_server(name or f"ssm-explore-{next(_names)}", client_type="vue3")
     state, ctrl = server.state, server.controller
+    secret = secrets.token_urlsafe(32)
+
+    def on_bind(wslink_server) -> None:
+        # trame's start() hands the protocol --authKey from the command line (default
+        # "wslink-secret", the same for every trame app) before calling this hook; replace it
+        # with this launch's secret, before the server listens
+        server.protocol.updateSecret(secret)
+        # the app is not frozen until the server starts, so a middleware can still be added
+        wslink_server.app.middlewares.append(_origin_guard(wslink_server))
+
+    ctrl.on_server_bind.add(on_bind)
     wkeys = [f"w{i}" for i in range(n_sl)]
     state.update({key: 0.0 for key in wkeys})
     state.update({"sample": NO_SAMPLE, "samples": [NO_SAMPLE] + a["samples"], "n_recon": k,
@@ -368,9 +500,11 @@ def build_app(model_ds: xr.Dataset, host: str = "127.0.0.1", port: int = 0, *,
             view = vtk_widgets.VtkRemoteView(window, interactive_ratio=1)
             ctrl.view_update = view.update
 
-    return ExploreApp(server=server, host=host, port=int(port), mesh=mesh)
+    return ExploreApp(server=server, host=host, port=int(port), mesh=mesh, secret=secret)
 
 
-def serve(model_ds: xr.Dataset, host: str = "127.0.0.1", port: int = 0, **kw) -> None:
-    """Build the explorer (:func:`build_app`, ``**kw`` passed on) and serve it until stopped."""
-    build_app(model_ds, host, port, **kw).start()
+def serve(model_ds: xr.Dataset, host: str = "127.0.0.1", port: int = 0, *,
+          on_ready: Callable[[str], None] | None = None, **kw) -> None:
+    """Build the explorer (:func:`build_app`, ``**kw`` passed on) and serve it until stopped;
+    ``on_ready(url)`` gets the page's address with its secret once it listens."""
+    build_app(model_ds, host, port, **kw).start(on_ready=on_ready)

@@ -1,5 +1,6 @@
 """Test support: serve the trame explorer for a model netCDF file (run as a subprocess by
-tests/test_explorer.py): ``python explore_app_server.py MODEL.nc PORT [EXPORT_DIR]``."""
+tests/test_explorer.py): ``python explore_app_server.py MODEL.nc PORT [EXPORT_DIR]``. Once it
+listens it prints ``ready URL`` (the page's address with the launch secret)."""
 
 from __future__ import annotations
 
@@ -15,4 +16,5 @@ if __name__ == "__main__":
     sys.argv = sys.argv[:1]  # trame parses the command line too
     with xr.open_dataset(model_path) as ds:
         model = ds.load()
-    serve(model, "127.0.0.1", port, **kw)
+    serve(model, "127.0.0.1", port, on_ready=lambda url: print(f"ready {url}", flush=True),
+          **kw)

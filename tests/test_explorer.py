@@ -7,6 +7,7 @@ The browser tests skip when chromium or playwright is missing, unless SSM_REQUIR
 
 from __future__ import annotations
 
+import concurrent.futures
 import io
 import os
 import shutil
@@ -15,6 +16,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import urllib.parse
 import urllib.request
 from pathlib import Path
 
@@ -313,21 +315,25 @@ def trame_server(inputs, tmp_path_factory):
     proc = subprocess.Popen([sys.executable, str(HERE / "explore_app_server.py"),
                              str(model_path), str(port), str(export_dir)],
                             stdout=log, stderr=subprocess.STDOUT, cwd=folder)
-    url = f"http://127.0.0.1:{port}/"
+    url = None
     deadline = time.monotonic() + 45
     try:
         while True:
             if proc.poll() is not None:
                 raise RuntimeError("the trame server exited: "
                                    + (folder / "server.log").read_text()[-2000:])
+            ready = [line for line in (folder / "server.log").read_text().splitlines()
+                     if line.startswith("ready ")]
             try:
-                with urllib.request.urlopen(url, timeout=2) as r:
-                    if r.status == 200:
-                        break
+                if ready:
+                    url = ready[0].split()[1]  # with ?secret=
+                    with urllib.request.urlopen(url, timeout=2) as r:
+                        if r.status == 200:
+                            break
             except OSError:
                 pass
             if time.monotonic() > deadline:
-                raise RuntimeError(f"the trame server did not answer at {url} in 45 s")
+                raise RuntimeError(f"the trame server did not answer on port {port} in 45 s")
             time.sleep(0.3)
         yield url, export_dir
     finally:
@@ -370,7 +376,7 @@ def _wait_view_change(page, before: bytes, timeout: float = 10.0) -> bytes:
 
 
 def test_trame_app_slider_reaches_server_and_changes_view(browser, trame_server, inputs):
-    """The app serves its page on 127.0.0.1; a slider moved in the browser reaches the server
+    """The app serves its page on 127.0.0.1 (its URL carries the launch secret); a slider moved in the browser reaches the server
     (the server-written status says PC1 +3.00 sd and counts one more update) and the rendered
     image changes; a preset and the sample picker do too; 'export VTP' writes the shown shape
     with its gsdf field."""
@@ -441,3 +447,78 @@ def test_trame_export_refuses_paths_and_writes_only_into_the_export_folder(
     _wait_status(page, "bare-1.vtp |")
     assert (export_dir / "bare-1.vtp").is_file()
     page.close()
+
+
+def _wslink_hello(page_url: str, origin: str | None, secret: str | None = None,
+                  host: str | None = None) -> tuple[int, dict | None]:
+    """Open the app's websocket as a raw client sending this ``Origin`` (and ``Host``): the
+    refused handshake's HTTP status and None, or 101 and the server's reply to wslink's login
+    (``wslink.hello`` with ``secret``; no login without one)."""
+    import asyncio
+
+    import aiohttp
+    import msgpack
+    from wslink.chunking import UnChunker, generate_chunks
+
+    split = urllib.parse.urlsplit(page_url)
+    ws_url = f"ws://{split.netloc}/ws"
+    headers = {"Host": host} if host else {}
+
+    async def go():
+        async with aiohttp.ClientSession() as session:
+            try:
+                ws = await session.ws_connect(ws_url, origin=origin, headers=headers,
+                                              timeout=aiohttp.ClientWSTimeout(ws_close=5))
+            except aiohttp.WSServerHandshakeError as exc:
+                return exc.status, None
+            async with ws:
+                if secret is None:
+                    return 101, None
+                hello = msgpack.packb({"wslink": "1.0", "id": "system:c0:0",
+                                       "method": "wslink.hello", "args": [{"secret": secret}],
+                                       "kwargs": {}})
+                for chunk in generate_chunks(hello, 0):
+                    await ws.send_bytes(chunk)
+                unchunk = UnChunker()
+                unchunk.set_max_message_size(1 << 24)
+                while True:
+                    msg = await ws.receive(timeout=10)
+                    assert msg.type == aiohttp.WSMsgType.BINARY, msg
+                    reply = unchunk.process_chunk(msg.data)
+                    if reply is not None and reply.get("id") == "system:c0:0":
+                        return 101, reply
+
+    # in a thread of its own: playwright's sync API keeps an event loop running in this one
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        return pool.submit(asyncio.run, go()).result()
+
+
+def test_trame_websocket_refuses_other_origins(trame_server):
+    """The handshake is refused (HTTP 403) for another site's Origin, for another name, port or
+    scheme of this server, for a missing Origin and for a DNS-rebinding page (Host and Origin
+    both evil.example); the page's own origin is accepted."""
+    url, _ = trame_server
+    split = urllib.parse.urlsplit(url)
+    own = f"http://{split.netloc}"
+    port = split.port
+    for origin, host in [("http://evil.example", None), ("null", None), (None, None),
+                         (f"http://localhost:{port}", None), (f"http://127.0.0.1:{port + 1}", None),
+                         (f"https://127.0.0.1:{port}", None),
+                         (f"http://evil.example:{port}", f"evil.example:{port}")]:
+        assert _wslink_hello(url, origin, host=host) == (403, None), (origin, host)
+    assert _wslink_hello(url, own) == (101, None)
+
+
+def test_trame_websocket_login_needs_the_launch_secret(trame_server):
+    """From the page's own origin, wslink's login with trame's default secret or none is
+    refused; the secret of this launch (in the page's URL) logs in."""
+    url, _ = trame_server
+    own = "http://" + urllib.parse.urlsplit(url).netloc
+    secret = urllib.parse.parse_qs(urllib.parse.urlsplit(url).query)["secret"][0]
+    assert len(secret) >= 32 and secret != "wslink-secret"
+    for wrong in ["wslink-secret", ""]:
+        status, reply = _wslink_hello(url, own, wrong)
+        assert status == 101 and "result" not in reply
+        assert "Authentication failed" in reply["error"]["message"]
+    status, reply = _wslink_hello(url, own, secret)
+    assert status == 101 and reply["result"]["clientID"]
