@@ -197,13 +197,18 @@ def _model_dataset(target: str, registry):
 
 def cmd_explore(args) -> int:
     """Serve the principal-component explorer (a trame app) for a shape model: sliders per mode
-    in standard deviations, presets, a sample picker, and export of the shape as VTP."""
-    from ssm_lib.explore_app import serve
+    in standard deviations, presets, a sample picker, and export of the shape (VTP, STL or PLY)
+    into one folder. Open the printed address: it carries this launch's secret, and only that
+    page (same origin) can drive the app."""
+    from ssm_lib.explore_app import host_warning, serve
 
+    warning = host_warning(args.host)
+    if warning:
+        print(warning, file=sys.stderr)
     model = _model_dataset(args.model, args.registry)
-    print(f"ssm explore: serving on http://{args.host}:{args.port or '<free port>'}/ "
-          "(Ctrl-C stops)")
-    serve(model, args.host, args.port, n_modes=args.modes, export_path=args.export)
+    serve(model, args.host, args.port, n_modes=args.modes, export_dir=args.export_dir,
+          on_ready=lambda url: print(f"ssm explore: open {url} (exports go into "
+                                     f"{args.export_dir}/; Ctrl-C stops)", flush=True))
     return 0
 
 
@@ -281,17 +286,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="output folder (default reports/figures)")
     p.set_defaults(func=cmd_figures)
 
+    # no abbreviations: the old `--export FILE` must fail, not become --export-dir FILE
     p = sub.add_parser("explore", help="serve the interactive PC explorer (trame)",
-                       description=cmd_explore.__doc__)
+                       description=cmd_explore.__doc__, allow_abbrev=False)
     p.add_argument("model", nargs="?", default="pca/latest",
                    help="a model netCDF file, or a registry target (default pca/latest)")
     registry_option(p)
     p.add_argument("--host", default="127.0.0.1",
-                   help="address to listen on (default 127.0.0.1; 0.0.0.0 for every interface)")
+                   help="address to listen on (default 127.0.0.1; 0.0.0.0 for every interface, "
+                        "with a warning: the app has no authentication)")
     p.add_argument("--port", type=int, default=8080, help="port (default 8080; 0: any free)")
     p.add_argument("--modes", type=int, default=5, help="modes with a slider (default 5)")
-    p.add_argument("--export", default="explorer_shape.vtp",
-                   help="where 'export VTP' writes the current shape")
+    p.add_argument("--export-dir", type=Path, default=Path("reports") / "exports",
+                   help="the only folder 'export VTP' writes into; the page takes a bare file "
+                        "name and never overwrites (default reports/exports)")
     p.set_defaults(func=cmd_explore)
 
     p = sub.add_parser("synth", help="write the synthetic cohort with its ground truth",

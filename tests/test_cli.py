@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -93,3 +94,53 @@ def test_ingest_reports_a_bad_file_and_goes_on(capsys, tmp_path):
 def test_parser_knows_its_verbs():
     parser = build_parser()
     assert parser.parse_args(["run"]).until is None
+
+
+@pytest.fixture
+def explore_calls(monkeypatch):
+    """`ssm explore` with the model loading and the server replaced by recorders."""
+    import ssm_lib.cli
+    import ssm_lib.explore_app
+
+    calls = []
+    monkeypatch.setattr(ssm_lib.cli, "_model_dataset", lambda target, registry: "MODEL")
+    monkeypatch.setattr(ssm_lib.explore_app, "serve",
+                        lambda *a, **kw: calls.append((a, kw)))
+    return calls
+
+
+@pytest.mark.parametrize("host", ["0.0.0.0", "::", "192.168.1.20", "myhost.example"])
+def test_explore_warns_when_listening_beyond_this_machine(capsys, explore_calls, host):
+    """--host other than loopback: one line on stderr saying the app has no authentication
+    and anyone who can reach the port can drive it; the server is still started."""
+    from ssm_lib.explore_app import host_warning
+
+    assert main(["explore", "--host", host, "--port", "0"]) == 0
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err == host_warning(host) + "\n"
+    assert "warning" in err and host in err and "no authentication" in err
+    assert "anyone who can reach the port can drive it" in err
+    assert explore_calls[0][0] == ("MODEL", host, 0)
+
+
+@pytest.mark.parametrize("host", ["127.0.0.1", "localhost", "::1", "[::1]"])
+def test_explore_is_quiet_on_loopback(capsys, explore_calls, host):
+    from ssm_lib.explore_app import host_warning
+
+    assert host_warning(host) is None
+    assert main(["explore", "--host", host]) == 0
+    assert capsys.readouterr().err == ""
+
+
+def test_explore_exports_into_one_folder(capsys, explore_calls, tmp_path):
+    """--export-dir (default reports/exports) reaches the app; --export (a file path) is gone;
+    the address printed once the server listens is the one with the secret."""
+    assert main(["explore"]) == 0
+    assert main(["explore", "--export-dir", str(tmp_path)]) == 0
+    (_, first), (_, second) = explore_calls
+    assert first["export_dir"] == Path("reports") / "exports"
+    assert second["export_dir"] == tmp_path
+    second["on_ready"]("http://127.0.0.1:8080/?secret=abc")
+    assert "open http://127.0.0.1:8080/?secret=abc" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["explore", "--export", "x.vtp"])
