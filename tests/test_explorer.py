@@ -24,7 +24,13 @@ import numpy as np
 import pytest
 from figure_fixtures import cohort_inputs
 
-from ssm_lib.explore_app import NO_SAMPLE, current_shape, safe_export_path, write_export
+from ssm_lib.explore_app import (
+    NO_SAMPLE,
+    current_shape,
+    origin_allowed,
+    safe_export_path,
+    write_export,
+)
 from ssm_lib.explorer import (
     explorer_data,
     explorer_html,
@@ -149,6 +155,29 @@ def test_export_does_not_follow_a_symlink_planted_in_the_folder(tmp_path):
     assert path.read_bytes() == b"export"
     assert victim.read_bytes() == b"precious"
     assert sorted(p.name for p in outside.iterdir()) == ["mesh.vtp"]
+
+
+def test_origin_rule():
+    """Origin must be the page's own scheme://host:port, and that host the one served: a
+    127.0.0.1 server does not take localhost (nor the reverse); a server on every interface
+    takes any host name on its port whose Origin matches Host."""
+    ok = "http://127.0.0.1:8080"
+    assert origin_allowed(ok, "127.0.0.1:8080", "http", "127.0.0.1", 8080)
+    for origin, host in [("http://evil.example", "127.0.0.1:8080"), (None, "127.0.0.1:8080"),
+                         ("null", "127.0.0.1:8080"), (ok, None), (ok + "/x", "127.0.0.1:8080"),
+                         ("https://127.0.0.1:8080", "127.0.0.1:8080"),
+                         ("http://127.0.0.1:8081", "127.0.0.1:8080"),
+                         ("http://localhost:8080", "localhost:8080"),
+                         ("http://evil.example:8080", "evil.example:8080"),
+                         ("http://u@127.0.0.1:8080", "127.0.0.1:8080")]:
+        assert not origin_allowed(origin, host, "http", "127.0.0.1", 8080), (origin, host)
+    assert origin_allowed("http://localhost:8080", "localhost:8080", "http", "localhost", 8080)
+    assert not origin_allowed(ok, "127.0.0.1:8080", "http", "localhost", 8080)
+    assert origin_allowed("http://[::1]:8080", "[::1]:8080", "http", "::1", 8080)
+    assert origin_allowed("http://lab-pc:8080", "lab-pc:8080", "http", "0.0.0.0", 8080)
+    assert not origin_allowed("http://evil.example", "lab-pc:8080", "http", "0.0.0.0", 8080)
+    assert not origin_allowed("http://lab-pc:9", "lab-pc:9", "http", "0.0.0.0", 8080)
+    assert origin_allowed("https://lab-pc", "lab-pc", "https", "::", 443)
 
 
 # --------------------------------------------------------------------------- browser
