@@ -24,14 +24,14 @@ def _add_ingest_options(p: argparse.ArgumentParser) -> None:
 
 
 def _ingest_kwargs(args) -> dict:
-    from ssm_lib.pipeline.steps.ingest import ingest_options
+    from ssm_lib.pipeline.runner.steps.ingest import ingest_options
 
     return ingest_options(args.units or "", args.keep_largest, args.distal_cut)
 
 
 def _report(done, failed, out: Path | None) -> int:
     from ssm_lib.io.mesh_files import write_mesh
-    from ssm_lib.pipeline.steps.ingest import summary_table
+    from ssm_lib.pipeline.runner.steps.ingest import summary_table
 
     print(summary_table(done, failed))
     if out is not None:
@@ -69,7 +69,7 @@ def cmd_run(args) -> int:
     a stage whose entry exists (same parameters, inputs and code) is not run again. Then print
     the cohort's summary."""
     from ssm_lib.pipeline.runner import run
-    from ssm_lib.pipeline.steps.cohort import summarize
+    from ssm_lib.pipeline.runner.steps.cohort import summarize
 
     reg = _registry(args)
     done = run(_run_parameters(args), registry=reg, until=args.until, workers=args.workers,
@@ -159,7 +159,7 @@ def cmd_registry(args) -> int:
 
 def cmd_ingest(args) -> int:
     """Ingest mesh files or folders (no registry) and print what was found in each."""
-    from ssm_lib.pipeline.steps.ingest import ingest_paths
+    from ssm_lib.pipeline.runner.steps.ingest import ingest_paths
 
     done, failed = ingest_paths(args.paths, workers=args.workers, progress=True,
                                 **_ingest_kwargs(args))
@@ -184,7 +184,7 @@ def cmd_synth(args) -> int:
 def cmd_figures(args) -> int:
     """Regenerate the thesis's figures from the latest registry entries (PNG, HTML and an
     index page that says which entries each came from)."""
-    from ssm_lib.pipeline.figures import figures_from_registry
+    from ssm_lib.pipeline.runner.figures import figures_from_registry
     from ssm_lib.pipeline.registry import Registry
 
     records, index = figures_from_registry(Registry(args.registry), args.out)
@@ -212,13 +212,18 @@ def _model_dataset(target: str, registry):
 
 def cmd_explore(args) -> int:
     """Serve the principal-component explorer (a trame app) for a shape model: sliders per mode
-    in standard deviations, presets, a sample picker, and export of the shape as VTP."""
-    from ssm_lib.viz.explore_app import serve
+    in standard deviations, presets, a sample picker, and export of the shape (VTP, STL or PLY)
+    into one folder. Open the printed address: it carries this launch's secret, and only that
+    page (same origin) can drive the app."""
+    from ssm_lib.viz.explore_app import host_warning, serve
 
+    warning = host_warning(args.host)
+    if warning:
+        print(warning, file=sys.stderr)
     model = _model_dataset(args.model, args.registry)
-    print(f"ssm explore: serving on http://{args.host}:{args.port or '<free port>'}/ "
-          "(Ctrl-C stops)")
-    serve(model, args.host, args.port, n_modes=args.modes, export_path=args.export)
+    serve(model, args.host, args.port, n_modes=args.modes, export_dir=args.export_dir,
+          on_ready=lambda url: print(f"ssm explore: open {url} (exports go into "
+                                     f"{args.export_dir}/; Ctrl-C stops)", flush=True))
     return 0
 
 
@@ -298,17 +303,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help="output folder (default reports/figures)")
     p.set_defaults(func=cmd_figures)
 
+    # no abbreviations: the old `--export FILE` must fail, not become --export-dir FILE
     p = sub.add_parser("explore", help="serve the interactive PC explorer (trame)",
-                       description=cmd_explore.__doc__)
+                       description=cmd_explore.__doc__, allow_abbrev=False)
     p.add_argument("model", nargs="?", default="pca/latest",
                    help="a model netCDF file, or a registry target (default pca/latest)")
     registry_option(p)
     p.add_argument("--host", default="127.0.0.1",
-                   help="address to listen on (default 127.0.0.1; 0.0.0.0 for every interface)")
+                   help="address to listen on (default 127.0.0.1; 0.0.0.0 for every interface, "
+                        "with a warning: the app has no authentication)")
     p.add_argument("--port", type=int, default=8080, help="port (default 8080; 0: any free)")
     p.add_argument("--modes", type=int, default=5, help="modes with a slider (default 5)")
-    p.add_argument("--export", default="explorer_shape.vtp",
-                   help="where 'export VTP' writes the current shape")
+    p.add_argument("--export-dir", type=Path, default=Path("reports") / "exports",
+                   help="the only folder 'export VTP' writes into; the page takes a bare file "
+                        "name and never overwrites (default reports/exports)")
     p.set_defaults(func=cmd_explore)
 
     p = sub.add_parser("synth", help="write the synthetic cohort with its ground truth",

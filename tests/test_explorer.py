@@ -7,6 +7,7 @@ The browser tests skip when chromium or playwright is missing, unless SSM_REQUIR
 
 from __future__ import annotations
 
+import concurrent.futures
 import io
 import os
 import shutil
@@ -15,6 +16,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import urllib.parse
 import urllib.request
 from pathlib import Path
 
@@ -22,7 +24,13 @@ import numpy as np
 import pytest
 from figure_fixtures import cohort_inputs
 
-from ssm_lib.viz.explore_app import NO_SAMPLE, current_shape
+from ssm_lib.viz.explore_app import (
+    NO_SAMPLE,
+    current_shape,
+    origin_allowed,
+    safe_export_path,
+    write_export,
+)
 from ssm_lib.viz.explorer import (
     explorer_data,
     explorer_html,
@@ -97,6 +105,79 @@ def test_current_shape_of_the_app(inputs):
     np.testing.assert_allclose(s, model_shape(a, scores=a["scores"][2, :3]))
     assert text == "sample tube_02: reconstruction with 3 modes"
     assert current_shape(a, [0.0], NO_SAMPLE, 3)[1] == "mean shape"
+
+
+@pytest.mark.parametrize("name", ["../x.vtp", "/tmp/x.vtp", "sub/x.vtp", "sub\\x.vtp",
+                                  "..\\x.vtp", "C:x.vtp", "..", ".", "x.exe", "x", ".vtp",
+                                  ".hidden.vtp", "", "   ", "x\x00.vtp", "a" * 300 + ".vtp"])
+def test_export_name_refuses_anything_but_a_bare_mesh_file_name(tmp_path, name):
+    """A path (either separator), '..', an absolute path, a drive, a hidden name, another
+    suffix or an empty name is refused with a one-line reason."""
+    with pytest.raises(ValueError) as info:
+        safe_export_path(tmp_path, name)
+    assert "\n" not in str(info.value) and str(info.value)
+
+
+def test_export_name_accepts_a_bare_name(tmp_path):
+    assert safe_export_path(tmp_path, "shape.vtp") == tmp_path / "shape.vtp"
+    assert safe_export_path(tmp_path, " PC1 +2sd.STL ") == tmp_path / "PC1 +2sd.STL"
+    assert safe_export_path(tmp_path, "a.b.ply") == tmp_path / "a.b.ply"
+    assert not any(tmp_path.iterdir())  # pure: nothing created
+
+
+def test_export_never_overwrites_and_numbers_the_name(tmp_path):
+    """The folder is created; an existing name gets the next free number; a refused name
+    writes nothing."""
+    out = tmp_path / "exports"
+    assert write_export(out, "shape.vtp", b"one") == out.resolve() / "shape.vtp"
+    assert write_export(out, "shape.vtp", b"two") == out.resolve() / "shape-1.vtp"
+    assert write_export(out, "shape.vtp", b"three") == out.resolve() / "shape-2.vtp"
+    assert (out / "shape.vtp").read_bytes() == b"one"
+    assert (out / "shape-2.vtp").read_bytes() == b"three"
+    with pytest.raises(ValueError):
+        write_export(out, "../shape.vtp", b"x")
+    assert sorted(p.name for p in tmp_path.rglob("*")) == [
+        "exports", "shape-1.vtp", "shape-2.vtp", "shape.vtp"]
+
+
+def test_export_does_not_follow_a_symlink_planted_in_the_folder(tmp_path):
+    """A symlink named like the export (to an existing file or dangling) is left alone: the
+    bytes go into a new numbered file in the folder, the link's target is untouched."""
+    out, outside = tmp_path / "exports", tmp_path / "outside"
+    out.mkdir()
+    outside.mkdir()
+    victim = outside / "mesh.vtp"
+    victim.write_bytes(b"precious")
+    (out / "shape.vtp").symlink_to(victim)
+    (out / "shape-1.vtp").symlink_to(outside / "new.vtp")  # dangling
+    path = write_export(out, "shape.vtp", b"export")
+    assert path == out.resolve() / "shape-2.vtp" and not path.is_symlink()
+    assert path.read_bytes() == b"export"
+    assert victim.read_bytes() == b"precious"
+    assert sorted(p.name for p in outside.iterdir()) == ["mesh.vtp"]
+
+
+def test_origin_rule():
+    """Origin must be the page's own scheme://host:port, and that host the one served: a
+    127.0.0.1 server does not take localhost (nor the reverse); a server on every interface
+    takes any host name on its port whose Origin matches Host."""
+    ok = "http://127.0.0.1:8080"
+    assert origin_allowed(ok, "127.0.0.1:8080", "http", "127.0.0.1", 8080)
+    for origin, host in [("http://evil.example", "127.0.0.1:8080"), (None, "127.0.0.1:8080"),
+                         ("null", "127.0.0.1:8080"), (ok, None), (ok + "/x", "127.0.0.1:8080"),
+                         ("https://127.0.0.1:8080", "127.0.0.1:8080"),
+                         ("http://127.0.0.1:8081", "127.0.0.1:8080"),
+                         ("http://localhost:8080", "localhost:8080"),
+                         ("http://evil.example:8080", "evil.example:8080"),
+                         ("http://u@127.0.0.1:8080", "127.0.0.1:8080")]:
+        assert not origin_allowed(origin, host, "http", "127.0.0.1", 8080), (origin, host)
+    assert origin_allowed("http://localhost:8080", "localhost:8080", "http", "localhost", 8080)
+    assert not origin_allowed(ok, "127.0.0.1:8080", "http", "localhost", 8080)
+    assert origin_allowed("http://[::1]:8080", "[::1]:8080", "http", "::1", 8080)
+    assert origin_allowed("http://lab-pc:8080", "lab-pc:8080", "http", "0.0.0.0", 8080)
+    assert not origin_allowed("http://evil.example", "lab-pc:8080", "http", "0.0.0.0", 8080)
+    assert not origin_allowed("http://lab-pc:9", "lab-pc:9", "http", "0.0.0.0", 8080)
+    assert origin_allowed("https://lab-pc", "lab-pc", "https", "::", 443)
 
 
 # --------------------------------------------------------------------------- browser
@@ -257,29 +338,33 @@ def trame_server(inputs, tmp_path_factory):
     folder = tmp_path_factory.mktemp("trame")
     model_path = folder / "model.nc"
     inputs["pca"].to_netcdf(model_path)
-    export = folder / "exported.vtp"
+    export_dir = folder / "exports"
     port = _free_port()
     log = open(folder / "server.log", "w")  # noqa: SIM115  (open while the server runs)
     proc = subprocess.Popen([sys.executable, str(HERE / "explore_app_server.py"),
-                             str(model_path), str(port), str(export)],
+                             str(model_path), str(port), str(export_dir)],
                             stdout=log, stderr=subprocess.STDOUT, cwd=folder)
-    url = f"http://127.0.0.1:{port}/"
+    url = None
     deadline = time.monotonic() + 45
     try:
         while True:
             if proc.poll() is not None:
                 raise RuntimeError("the trame server exited: "
                                    + (folder / "server.log").read_text()[-2000:])
+            ready = [line for line in (folder / "server.log").read_text().splitlines()
+                     if line.startswith("ready ")]
             try:
-                with urllib.request.urlopen(url, timeout=2) as r:
-                    if r.status == 200:
-                        break
+                if ready:
+                    url = ready[0].split()[1]  # with ?secret=
+                    with urllib.request.urlopen(url, timeout=2) as r:
+                        if r.status == 200:
+                            break
             except OSError:
                 pass
             if time.monotonic() > deadline:
-                raise RuntimeError(f"the trame server did not answer at {url} in 45 s")
+                raise RuntimeError(f"the trame server did not answer on port {port} in 45 s")
             time.sleep(0.3)
-        yield url, export
+        yield url, export_dir
     finally:
         proc.terminate()
         try:
@@ -294,9 +379,15 @@ def _status(page) -> str:
 
 
 def _wait_status(page, text: str):
-    page.wait_for_function(
-        f"(e => !!e && e.textContent.includes({text!r}))(document.querySelector('#ssm-status'))",
-        timeout=15000)
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
+    try:
+        page.wait_for_function(
+            f"(e => !!e && e.textContent.includes({text!r}))"
+            "(document.querySelector('#ssm-status'))", timeout=15000)
+    except PlaywrightTimeout:  # say what the page shows instead
+        shown = page.evaluate("document.querySelector('#ssm-status')?.textContent")
+        raise AssertionError(f"status never showed {text!r}; it shows {shown!r}") from None
 
 
 def _view_shot(page) -> bytes:
@@ -314,13 +405,13 @@ def _wait_view_change(page, before: bytes, timeout: float = 10.0) -> bytes:
 
 
 def test_trame_app_slider_reaches_server_and_changes_view(browser, trame_server, inputs):
-    """The app serves its page on 127.0.0.1; a slider moved in the browser reaches the server
+    """The app serves its page on 127.0.0.1 (its URL carries the launch secret); a slider moved in the browser reaches the server
     (the server-written status says PC1 +3.00 sd and counts one more update) and the rendered
     image changes; a preset and the sample picker do too; 'export VTP' writes the shown shape
     with its gsdf field."""
     import pyvista as pv
 
-    url, export = trame_server
+    url, export_dir = trame_server
     page = browser.new_page()
     errors = []
     page.on("pageerror", lambda e: errors.append(str(e)))
@@ -348,6 +439,8 @@ def test_trame_app_slider_reaches_server_and_changes_view(browser, trame_server,
 
     page.get_by_role("button", name="export VTP").click()
     _wait_status(page, "wrote")
+    export = Path(_status(page).split("wrote ", 1)[1].split(" | ")[0])
+    assert export.parent == export_dir.resolve() and export.name.startswith("explorer_shape")
     mesh = pv.read(export)
     a = model_arrays(inputs["pca"])
     want = model_shape(a, scores=a["scores"][4])
@@ -355,3 +448,106 @@ def test_trame_app_slider_reaches_server_and_changes_view(browser, trame_server,
     np.testing.assert_allclose(mesh.point_data["gsdf"], want[:, 3], atol=1e-6)
     assert errors == []
     page.close()
+
+
+def test_trame_export_refuses_paths_and_writes_only_into_the_export_folder(
+        browser, trame_server, tmp_path):
+    """Names typed in the page that are paths ('..', absolute) are refused in the status and
+    nothing is written; a bare name lands in the export folder, a second time numbered."""
+    url, export_dir = trame_server
+    page = browser.new_page()
+    page.goto(url)
+    _wait_status(page, "updates")
+    field = page.locator(".ssm-export-name input")
+    button = page.get_by_role("button", name="export VTP")
+    outside = tmp_path / "abs.vtp"
+    up = export_dir.parent / "escaped.vtp"
+    for name in ["../escaped.vtp", str(outside), "sub/x.vtp", "x.exe"]:
+        field.fill(name)
+        button.click()
+        _wait_status(page, f"export refused: '{name[:40]}")  # names (the start of) the name
+        assert not outside.exists() and not up.exists()
+        assert not (export_dir / "sub").exists()
+    field.fill("bare.vtp")
+    button.click()
+    _wait_status(page, "bare.vtp |")
+    assert (export_dir / "bare.vtp").is_file()
+    button.click()
+    _wait_status(page, "bare-1.vtp |")
+    assert (export_dir / "bare-1.vtp").is_file()
+    page.close()
+
+
+def _wslink_hello(page_url: str, origin: str | None, secret: str | None = None,
+                  host: str | None = None) -> tuple[int, dict | None]:
+    """Open the app's websocket as a raw client sending this ``Origin`` (and ``Host``): the
+    refused handshake's HTTP status and None, or 101 and the server's reply to wslink's login
+    (``wslink.hello`` with ``secret``; no login without one)."""
+    import asyncio
+
+    import aiohttp
+    import msgpack
+    from wslink.chunking import UnChunker, generate_chunks
+
+    split = urllib.parse.urlsplit(page_url)
+    ws_url = f"ws://{split.netloc}/ws"
+    headers = {"Host": host} if host else {}
+
+    async def go():
+        async with aiohttp.ClientSession() as session:
+            try:
+                ws = await session.ws_connect(ws_url, origin=origin, headers=headers,
+                                              timeout=aiohttp.ClientWSTimeout(ws_close=5))
+            except aiohttp.WSServerHandshakeError as exc:
+                return exc.status, None
+            async with ws:
+                if secret is None:
+                    return 101, None
+                hello = msgpack.packb({"wslink": "1.0", "id": "system:c0:0",
+                                       "method": "wslink.hello", "args": [{"secret": secret}],
+                                       "kwargs": {}})
+                for chunk in generate_chunks(hello, 0):
+                    await ws.send_bytes(chunk)
+                unchunk = UnChunker()
+                unchunk.set_max_message_size(1 << 24)
+                while True:
+                    msg = await ws.receive(timeout=10)
+                    assert msg.type == aiohttp.WSMsgType.BINARY, msg
+                    reply = unchunk.process_chunk(msg.data)
+                    if reply is not None and reply.get("id") == "system:c0:0":
+                        return 101, reply
+
+    # in a thread of its own: playwright's sync API keeps an event loop running in this one
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        return pool.submit(asyncio.run, go()).result()
+
+
+def test_trame_websocket_refuses_other_origins(trame_server):
+    """The handshake is refused (HTTP 403) for another site's Origin, for another name, port or
+    scheme of this server, for a missing Origin and for a DNS-rebinding page (Host and Origin
+    both evil.example); the page's own origin is accepted."""
+    url, _ = trame_server
+    split = urllib.parse.urlsplit(url)
+    own = f"http://{split.netloc}"
+    port = split.port
+    for origin, host in [("http://evil.example", None), ("null", None), (None, None),
+                         (f"http://localhost:{port}", None), (f"http://127.0.0.1:{port + 1}", None),
+                         (f"https://127.0.0.1:{port}", None),
+                         (f"http://evil.example:{port}", f"evil.example:{port}")]:
+        assert _wslink_hello(url, origin, host=host) == (403, None), (origin, host)
+    assert _wslink_hello(url, own) == (101, None)
+
+
+def test_trame_websocket_login_needs_the_launch_secret(trame_server):
+    """From the page's own origin, wslink's login with trame's default secret or none is
+    refused; the secret of this launch (in the page's URL) logs in."""
+    url, _ = trame_server
+    own = "http://" + urllib.parse.urlsplit(url).netloc
+    secret = urllib.parse.parse_qs(urllib.parse.urlsplit(url).query)["secret"][0]
+    assert len(secret) >= 32 and secret != "wslink-secret"
+    for wrong in ["wslink-secret", ""]:
+        status, reply = _wslink_hello(url, own, wrong)
+        assert status == 101 and "result" not in reply
+        assert "Authentication failed" in reply["error"]["message"]
+    status, reply = _wslink_hello(url, own, secret)
+    assert status == 101 and reply["result"]["clientID"]
