@@ -13,6 +13,7 @@ centerline from the root.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -220,24 +221,33 @@ def elongation(surface) -> float:
     return extent / volume ** (1.0 / 3.0) if volume > 0 else float("inf")
 
 
-def open_ends(surface, sample: str, *, spacing: float = 1.0, distal_cut="auto",
-              abdominal_margin_mm: float = 20.0, thoracic_descending_mm: float = 200.0,
-              min_end_radius: float = 1.5, require_branches: bool = True,
-              overrides: dict | None = None) -> OpenedAorta:
-    """Find, open, name and (for whole aortas) crop the ends of a validated aorta surface.
+class _MainPath(NamedTuple):
+    """The skeleton's path from the root to the distal end, with what the phases read off it."""
 
-    ``distal_cut``: ``"auto"`` crops above the first branch that joins the aorta below the arch
-    (``abdominal_margin_mm`` above it), ``None`` never crops, a number crops at that abscissa (mm)
-    along the centerline from the root. ``overrides`` (from the per-sample sidecar) may give
-    ``inlet``, ``outlet`` and ``branches`` ({name: point}) near the ends, ``superior`` (a direction)
-    and ``distal_cut_mm``.
-    """
-    ov = overrides or {}
-    notes: list[str] = []
-    loops = boundary_loops(surface)
-    closed = surface.fill_holes(1e9) if loops else surface
-    # Cheap evidence first: a blob (a sphere, a lump) is refused before the voxel skeleton,
-    # whose cost grows with the enclosed volume.
+    tree: _Tree  # shortest-path tree of the skeleton rooted at the root's tip
+    ids: np.ndarray  # skeleton voxels, root -> distal
+    points: np.ndarray  # (n, 3) mm
+    radius: np.ndarray  # (n,) inscribed radius, mm
+    s: np.ndarray  # (n,) arc length from the root, mm
+    height: np.ndarray  # (n,) along the superior direction, mm
+    apex: int  # index of the arch's top
+    s_down: float  # where the descending aorta passes below the root's height, mm
+
+
+class _Junctions(NamedTuple):
+    """Where each end other than the root and the distal end joins the main path."""
+
+    info: dict  # end index -> junction abscissa (mm) along the main path, for ends to open
+    trunk_probe: dict  # end index -> (point, radius) on its path just outside the main lumen
+    ignored: dict  # thin ends (not opened) -> junction abscissa: they still mark the abdomen
+    arch: list  # the arch branches' ends, in order along the arch
+    distal: list  # the other ends (coronary stubs, intercostal, abdominal branches)
+
+
+def _skeleton_and_tips(surface, closed, sample, spacing, require_branches, ov):
+    """Phase 1: the interior skeleton and its tips, refusing early where the evidence is cheap."""
+    # A blob (a sphere, a lump) is refused before the voxel skeleton, whose cost grows with the
+    # enclosed volume.
     ratio = elongation(closed)
     if ratio < MIN_ELONGATION:
         raise SampleError(sample, f"the surface is not shaped like a vessel: its length "
@@ -258,10 +268,11 @@ def open_ends(surface, sample: str, *, spacing: float = 1.0, distal_cut="auto",
         raise SampleError(sample, f"no arch branches found ({len(tips)} vessel ends in "
                           "all: an inlet and an outlet only): this pipeline models the aorta "
                           "with its head vessels", "check the mesh includes the arch branches")
-    first = _Tree(sk, int(np.argmax(sk.radius)))  # rooted at the widest point: no path is empty
-    paths = [first.path(t) for t in tips]
-    radii = [_end_radius(sk, p, L) for p, L in zip(paths, sk.branch_length)]
+    return sk, tips
 
+
+def _root_and_distal(sk, tips, radii, ov, sample, notes):
+    """Phase 2: which tips are the root and the distal end, and the superior direction."""
     # The main path joins the root to the descending aorta: of the two widest ends, the one whose
     # farthest end (inside the vessel) is the other. A whole aorta has one wide end (the root);
     # its main path runs to the end farthest from it (an iliac or femoral artery).
@@ -291,43 +302,47 @@ def open_ends(surface, sample: str, *, spacing: float = 1.0, distal_cut="auto",
             up = np.array([0.0, 0.0, 1.0])
             notes.append("no arch found above both main ends; superior taken as +z")
 
-    def nearest_tip(point):
-        return int(np.argmin([np.linalg.norm(sk.coords[t] - np.asarray(point, float))
-                              for t in tips]))
-
     i_root, i_dist = pair
     if sk.coords[tips[i_dist]] @ up > sk.coords[tips[i_root]] @ up:
         i_root, i_dist = i_dist, i_root
     if "inlet" in ov:
-        i_root = nearest_tip(ov["inlet"])
+        i_root = _nearest_tip(sk, tips, ov["inlet"])
     if "outlet" in ov:
-        i_dist = nearest_tip(ov["outlet"])
+        i_dist = _nearest_tip(sk, tips, ov["outlet"])
     if i_root == i_dist:
         raise SampleError(sample, "the inlet and the outlet are the same end",
                           "check the inlet/outlet points in the sidecar")
+    return i_root, i_dist, up
 
+
+def _nearest_tip(sk, tips, point) -> int:
+    return int(np.argmin([np.linalg.norm(sk.coords[t] - np.asarray(point, float)) for t in tips]))
+
+
+def _main_path(sk, tips, i_root, i_dist, up) -> _MainPath:
+    """Phase 3: the main path from the root to the distal end, its heights and the arch."""
     tree = _Tree(sk, tips[i_root])
-    main_ids = tree.path(tips[i_dist])[::-1]  # root -> distal
-    main = sk.coords[main_ids]
-    main_r = sk.radius[main_ids]
-    s_main = arc_length(main)
-    height = main @ up
+    ids = tree.path(tips[i_dist])[::-1]  # root -> distal
+    points = sk.coords[ids]
+    s = arc_length(points)
+    height = points @ up
     apex = int(np.argmax(height))
     below = np.nonzero(height[apex:] < height[0])[0]
-    s_down = s_main[apex + below[0]] if len(below) else s_main[-1]
+    s_down = s[apex + below[0]] if len(below) else s[-1]
+    return _MainPath(tree, ids, points, sk.radius[ids], s, height, apex, s_down)
 
-    h_root, h_apex = height[0], height[apex]
-    main_tree = cKDTree(main)
-    info = {}  # tip index -> junction abscissa (mm), where its path enters the main lumen
-    trunk_probe = {}  # tip index -> (point, radius) on its path just outside the main lumen
-    ignored = {}  # thin ends: not opened, but they still mark where abdominal branches are
+
+def _junctions(sk, tips, radii, i_root, i_dist, m: _MainPath, min_end_radius, up) -> _Junctions:
+    """Phase 4: where every other end joins the main path, and which ends are arch branches."""
+    main_tree = cKDTree(m.points)
+    info, trunk_probe, ignored = {}, {}, {}
     for i, t in enumerate(tips):
         if i in (i_root, i_dist):
             continue
-        p = sk.coords[tree.path(t)]
+        p = sk.coords[m.tree.path(t)]
         dist, near = main_tree.query(p)
-        inside = np.nonzero(dist < main_r[near])[0]
-        s_j = float(s_main[near[inside[0] if len(inside) else -1]])
+        inside = np.nonzero(dist < m.radius[near])[0]
+        s_j = float(m.s[near[inside[0] if len(inside) else -1]])
         if radii[i] < min_end_radius:
             ignored[i] = s_j
             continue
@@ -336,55 +351,65 @@ def open_ends(surface, sample: str, *, spacing: float = 1.0, distal_cut="auto",
         e = inside[0] if len(inside) else len(p) - 1
         arc_p = arc_length(p)
         k_out = int(np.searchsorted(arc_p, max(arc_p[e] - 8.0, 0.0)))
-        trunk_probe[i] = (p[k_out], float(sk.radius[tree.path(t)][k_out]))
+        trunk_probe[i] = (p[k_out], float(sk.radius[m.tree.path(t)][k_out]))
     # Arch branches join the upper half of the arch and run upwards from there; the rest (e.g.
     # coronary stubs at the root, intercostal or abdominal branches) are "other" ends.
+    h_root, h_apex = m.height[0], m.height[m.apex]
     arch = []
     for i, s_j in info.items():
-        k = min(int(np.searchsorted(s_main, s_j)), len(main) - 1)
-        if (s_j < s_down and height[k] >= h_root + 0.5 * (h_apex - h_root)
-                and sk.coords[tips[i]] @ up > height[k]):
+        k = min(int(np.searchsorted(m.s, s_j)), len(m.points) - 1)
+        if (s_j < m.s_down and m.height[k] >= h_root + 0.5 * (h_apex - h_root)
+                and sk.coords[tips[i]] @ up > m.height[k]):
             arch.append(i)
     arch.sort(key=lambda i: info[i])
     distal = [i for i in info if i not in arch]
-    if ignored:
-        notes.append(f"{len(ignored)} thin end(s) (radius < {min_end_radius} mm) left closed")
-    # Crop a whole aorta to its thoracic part.
-    cut = ov.get("distal_cut_mm", distal_cut)
+    return _Junctions(info, trunk_probe, ignored, arch, distal)
+
+
+def _distal_cut(cut, j: _Junctions, m: _MainPath, radii, i_dist, abdominal_margin_mm,
+                thoracic_descending_mm, sample, notes):
+    """Phase 5: where a whole aorta is cropped to its thoracic part (mm along the main path, or
+    None), and the distal ends that stay."""
     cut_s = None
     if cut == "auto":
-        abdominal = [s_j for i, s_j in list(info.items()) + list(ignored.items())
-                     if s_j > s_down and i not in arch]
+        abdominal = [s_j for i, s_j in list(j.info.items()) + list(j.ignored.items())
+                     if s_j > m.s_down and i not in j.arch]
         if abdominal:
             cut_s = min(abdominal) - abdominal_margin_mm
-        k_down = min(int(np.searchsorted(s_main, s_down)), len(main) - 1)
-        if cut_s is None and radii[i_dist] < 0.5 * main_r[k_down]:
+        k_down = min(int(np.searchsorted(m.s, m.s_down)), len(m.points) - 1)
+        if cut_s is None and radii[i_dist] < 0.5 * m.radius[k_down]:
             # No abdominal branch was segmented, but the main path narrows to an iliac or
             # femoral artery: keep a typical thoracic descending aorta below the arch.
-            cut_s = s_down + thoracic_descending_mm
+            cut_s = m.s_down + thoracic_descending_mm
             notes.append(f"no abdominal branch found; the main path narrows distally, so it was "
                          f"cut {thoracic_descending_mm:.0f} mm below the arch")
     elif cut is not None:
         cut_s = float(cut)
-    if cut_s is not None and cut_s >= s_main[-1] - 5.0:
+    if cut_s is not None and cut_s >= m.s[-1] - 5.0:
         cut_s = None
+    distal = j.distal
     if cut_s is not None:
-        last_arch = max([info[i] for i in arch], default=s_main[apex])
+        last_arch = max([j.info[i] for i in j.arch], default=m.s[m.apex])
         if cut_s < last_arch + 30.0:
             raise SampleError(sample, f"the distal cut at {cut_s:.0f} mm along the "
                               f"centerline is within 30 mm of the last arch branch "
                               f"({last_arch:.0f} mm)", "give distal_cut_mm further down")
-        distal = [i for i in distal if info[i] < cut_s]
+        distal = [i for i in distal if j.info[i] < cut_s]
+    return cut_s, distal
 
-    # Group arch ends into branches: ends whose paths run in one vessel just before the main
-    # lumen share a trunk (the brachiocephalic trunk, or a bovine BCA-LCCA origin).
+
+def _arch_branches(j: _Junctions, sk, tips, n_tips, require_branches, ov, sample, notes):
+    """Phase 6: the arch ends grouped into branches, and their names (BCA, LCCA, LSA, ...)."""
+    # Ends whose paths run in one vessel just before the main lumen share a trunk (the
+    # brachiocephalic trunk, or a bovine BCA-LCCA origin).
     def same_trunk(a: int, b: int) -> bool:
-        (pa, ra), (pb, rb) = trunk_probe[a], trunk_probe[b]
-        return abs(info[a] - info[b]) <= 15.0 and np.linalg.norm(pa - pb) <= 0.5 * max(ra, rb) + 1.0
+        (pa, ra), (pb, rb) = j.trunk_probe[a], j.trunk_probe[b]
+        return (abs(j.info[a] - j.info[b]) <= 15.0
+                and np.linalg.norm(pa - pb) <= 0.5 * max(ra, rb) + 1.0)
 
     groups: list[list[int]] = []
-    for i in arch:
-        g = next((g for g in groups if any(same_trunk(i, j) for j in g)), None)
+    for i in j.arch:
+        g = next((g for g in groups if any(same_trunk(i, k) for k in g)), None)
         if g is None:
             groups.append([i])
         else:
@@ -401,26 +426,33 @@ def open_ends(surface, sample: str, *, spacing: float = 1.0, distal_cut="auto",
                      f"{', '.join(names[2:-1])}")
     if not groups:
         if require_branches:
-            raise SampleError(sample, f"no arch branches found ({len(tips)} vessel ends in "
+            raise SampleError(sample, f"no arch branches found ({n_tips} vessel ends in "
                               "all): this pipeline models the aorta with its head vessels",
                               "check the mesh includes the arch branches, or name them in a "
                               "sidecar")
         notes.append("no arch branches found")
     for name, point in (ov.get("branches") or {}).items():
-        gi = next((g for g, members in enumerate(groups) if nearest_tip(point) in members), None)
+        gi = next((g for g, members in enumerate(groups)
+                   if _nearest_tip(sk, tips, point) in members), None)
         if gi is None:
             raise SampleError(sample, f"the sidecar's branch {name} is not near an arch "
                               "branch end", "check its point")
         names[gi] = name
+    return groups, names
 
-    # Open the mesh: crop, then cut each capped end a little inside its cap.
+
+def _open_mesh(surface, loops, sk, tips, radii, m: _MainPath, cut_s, i_root, i_dist, groups,
+               distal, sample, notes):
+    """Phase 7: crop the mesh, then cut each capped end a little inside its cap. Returns the
+    opened mesh, {end: loop index} for ends that were open already, and the groups and distal
+    ends that were opened."""
     mesh = surface
-    keep = main[len(main) // 2]
+    keep = m.points[len(m.points) // 2]
     if cut_s is not None:
-        k = int(np.searchsorted(s_main, cut_s))
-        a, b = main[max(k - 3, 0)], main[min(k + 3, len(main) - 1)]
+        k = int(np.searchsorted(m.s, cut_s))
+        a, b = m.points[max(k - 3, 0)], m.points[min(k + 3, len(m.points) - 1)]
         n = (b - a) / np.linalg.norm(b - a)
-        mesh, _ = _cut_end(mesh, main[k], n, main[-1], keep)
+        mesh, _ = _cut_end(mesh, m.points[k], n, m.points[-1], keep)
         notes.append(f"cropped to the thorax at {cut_s:.0f} mm along the centerline")
 
     # On an open mesh each loop is the end whose tip lies nearest its centre.
@@ -440,7 +472,7 @@ def open_ends(surface, sample: str, *, spacing: float = 1.0, distal_cut="auto",
         tip = sk.coords[tips[i]]
         if i in loop_of:
             continue
-        p = main_ids if i == i_root else tree.path(tips[i])  # the root's path runs away from it
+        p = m.ids if i == i_root else m.tree.path(tips[i])  # the root's path runs away from it
         limit = 0.5 * sk.branch_length[i] if np.isfinite(sk.branch_length[i]) else 40.0
         try:
             mesh = _open_cap(mesh, sk.coords[p], tip, radii[i], limit, keep)
@@ -455,8 +487,12 @@ def open_ends(surface, sample: str, *, spacing: float = 1.0, distal_cut="auto",
     if not all(groups):
         raise SampleError(sample, "an arch branch could not be opened at any of its ends",
                           "open the ends yourself or name them in a sidecar")
-    distal = [i for i in distal if i not in left_closed]
+    return mesh, loop_of, groups, [i for i in distal if i not in left_closed]
 
+
+def _name_ends(mesh, sk, tips, m: _MainPath, up, cut_s, i_root, i_dist, j: _Junctions, groups,
+               names, distal, loop_of, sample, notes) -> list[VesselEnd]:
+    """Phase 8: each opening of the mesh matched to its end, named and described."""
     final = boundary_loops(mesh)
     used: set[int] = set()
     ends: list[VesselEnd] = []
@@ -473,19 +509,19 @@ def open_ends(surface, sample: str, *, spacing: float = 1.0, distal_cut="auto",
         lp = final[k]
         opened = "crop" if role == "outlet" and cut_s is not None else (
             "loop" if i in loop_of else "cut")
-        path = sk.coords[tree.path(tips[i])] if role in ("branch", "other") else None
+        path = sk.coords[m.tree.path(tips[i])] if role in ("branch", "other") else None
         ends.append(VesselEnd(name, role, lp.center, lp.normal, lp.radius, branch,
                               float(junction), opened, path))
 
     take(i_root, "inlet", "inlet")
     if cut_s is not None:
         take(i_dist, "outlet", "outlet", junction=cut_s,
-             point=main[int(np.searchsorted(s_main, cut_s))])
+             point=m.points[int(np.searchsorted(m.s, cut_s))])
     else:
-        take(i_dist, "outlet", "outlet", junction=s_main[-1])
+        take(i_dist, "outlet", "outlet", junction=m.s[-1])
     # The BCA runs to the patient's right, the side of the root (the ascending aorta lies to the
     # right of the descending one): across the body, from the outlet towards the root.
-    across = main[0] - main[-1]
+    across = m.points[0] - m.points[-1]
     across = across - (across @ up) * up
 
     def rightward(i):
@@ -499,12 +535,48 @@ def open_ends(surface, sample: str, *, spacing: float = 1.0, distal_cut="auto",
                 end_name = ("BCA", "LCCA")[k]
             else:
                 end_name = name if len(g) == 1 else f"{name}_{k + 1}"
-            take(i, end_name, "branch", name, info[i])
-    for k, i in enumerate(sorted(distal, key=lambda i: info[i])):
-        take(i, f"other_{k + 1}", "other", None, info[i])
+            take(i, end_name, "branch", name, j.info[i])
+    for k, i in enumerate(sorted(distal, key=lambda i: j.info[i])):
+        take(i, f"other_{k + 1}", "other", None, j.info[i])
     if len(final) != len(ends):
         notes.append(f"{len(final) - len(ends)} openings of the mesh match no vessel end")
-    if cut_s is not None:
-        keep_s = s_main <= cut_s
-        main = main[keep_s]
+    return ends
+
+
+def open_ends(surface, sample: str, *, spacing: float = 1.0, distal_cut="auto",
+              abdominal_margin_mm: float = 20.0, thoracic_descending_mm: float = 200.0,
+              min_end_radius: float = 1.5, require_branches: bool = True,
+              overrides: dict | None = None) -> OpenedAorta:
+    """Find, open, name and (for whole aortas) crop the ends of a validated aorta surface.
+
+    ``distal_cut``: ``"auto"`` crops above the first branch that joins the aorta below the arch
+    (``abdominal_margin_mm`` above it), ``None`` never crops, a number crops at that abscissa (mm)
+    along the centerline from the root. ``overrides`` (from the per-sample sidecar) may give
+    ``inlet``, ``outlet`` and ``branches`` ({name: point}) near the ends, ``superior`` (a direction)
+    and ``distal_cut_mm``.
+
+    The phases, in order: the skeleton's tips (1), the root and the distal end (2), the main path
+    (3), the junctions of the other ends (4), the distal cut of a whole aorta (5), the arch
+    branches and their names (6), the opened mesh (7), the named ends (8).
+    """
+    ov = overrides or {}
+    notes: list[str] = []
+    loops = boundary_loops(surface)
+    closed = surface.fill_holes(1e9) if loops else surface
+    sk, tips = _skeleton_and_tips(surface, closed, sample, spacing, require_branches, ov)
+    first = _Tree(sk, int(np.argmax(sk.radius)))  # rooted at the widest point: no path is empty
+    radii = [_end_radius(sk, first.path(t), L) for t, L in zip(tips, sk.branch_length)]
+    i_root, i_dist, up = _root_and_distal(sk, tips, radii, ov, sample, notes)
+    m = _main_path(sk, tips, i_root, i_dist, up)
+    j = _junctions(sk, tips, radii, i_root, i_dist, m, min_end_radius, up)
+    if j.ignored:
+        notes.append(f"{len(j.ignored)} thin end(s) (radius < {min_end_radius} mm) left closed")
+    cut_s, distal = _distal_cut(ov.get("distal_cut_mm", distal_cut), j, m, radii, i_dist,
+                                abdominal_margin_mm, thoracic_descending_mm, sample, notes)
+    groups, names = _arch_branches(j, sk, tips, len(tips), require_branches, ov, sample, notes)
+    mesh, loop_of, groups, distal = _open_mesh(surface, loops, sk, tips, radii, m, cut_s,
+                                               i_root, i_dist, groups, distal, sample, notes)
+    ends = _name_ends(mesh, sk, tips, m, up, cut_s, i_root, i_dist, j, groups, names, distal,
+                      loop_of, sample, notes)
+    main = m.points if cut_s is None else m.points[m.s <= cut_s]
     return OpenedAorta(mesh, ends, up, main, cut_s, notes)
