@@ -54,7 +54,7 @@ def _error(call, *args, **kwargs) -> str:
     with pytest.raises(SampleError) as info:
         call(*args, **kwargs)
     msg = str(info.value)
-    assert msg.startswith("[cohort] "), msg
+    assert not msg.startswith("[") and ": " in msg, msg  # the sample, not the stage
     return msg
 
 

@@ -28,7 +28,7 @@ def work(arg):
     if kind == "raise":
         raise ValueError(arg[1])
     if kind == "sample_error":
-        raise SampleError("s3", "skeleton", "no centerline found", "check the mesh is closed")
+        raise SampleError("s3", "no centerline found", "check the mesh is closed")
     if kind == "die":
         time.sleep(0.2)
         os._exit(1)
@@ -66,14 +66,15 @@ def test_serial_workers_zero_same_results_in_process():
 
 def test_raising_sample_recorded_others_succeed():
     """A sample whose function raises is recorded as "[stage] sample: Type: message"; the other
-    samples still return their results; a message starting with "[" (SampleError) is verbatim."""
+    samples still return their results; a SampleError (raised in a worker process, which knows
+    the sample but not the stage) is labelled with the stage: "[stage] sample: problem. hint"."""
     items = {"s1": ("ok", 0.0, 1), "s2": ("raise", "bad mesh"), "s3": ("sample_error",),
              "s4": ("ok", 0.0, 4)}
     results, failed = map_samples(work, items, workers=2, progress=False, stage="ingest")
     assert results == {"s1": 1, "s4": 4}
     assert list(failed) == ["s2", "s3"]
     assert failed["s2"] == "[ingest] s2: ValueError: bad mesh"
-    assert failed["s3"] == "[skeleton] s3: no centerline found. check the mesh is closed"
+    assert failed["s3"] == "[ingest] s3: no centerline found. check the mesh is closed"
 
 
 def test_dead_worker_recorded_others_succeed():
