@@ -345,7 +345,7 @@ def trame_server(inputs, tmp_path_factory):
                              str(model_path), str(port), str(export_dir)],
                             stdout=log, stderr=subprocess.STDOUT, cwd=folder)
     url = None
-    deadline = time.monotonic() + 45
+    deadline = time.monotonic() + 180  # start-up (VTK, trame) is slow on a loaded shared machine
     try:
         while True:
             if proc.poll() is not None:
@@ -362,7 +362,7 @@ def trame_server(inputs, tmp_path_factory):
             except OSError:
                 pass
             if time.monotonic() > deadline:
-                raise RuntimeError(f"the trame server did not answer on port {port} in 45 s")
+                raise RuntimeError(f"the trame server did not answer on port {port} in 180 s")
             time.sleep(0.3)
         yield url, export_dir
     finally:
