@@ -18,3 +18,10 @@ class OstiumLoop(NamedTuple):
     branch: str
     vertices: np.ndarray
     points: np.ndarray | None = None
+
+    @property
+    def point_ids(self) -> np.ndarray:
+        """``vertices`` under the name the parent stage's OstiumLoop had before the two were
+        merged; notebooks/01_parent still reads it (its jupytext conversion can move to
+        ``vertices``, then this alias goes)."""
+        return self.vertices
