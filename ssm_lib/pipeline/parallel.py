@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
-import logging
 import os
 import time
 import uuid
@@ -31,6 +30,8 @@ from collections.abc import Callable
 from contextlib import ExitStack
 
 from tqdm import tqdm  # plain text bars: they stream to the console through papermill
+
+from ssm_lib.pipeline.console import dask_log_level
 
 __all__ = ["NoSampleLeft", "TooManyFailures", "check_failures", "map_samples", "require_samples"]
 
@@ -157,9 +158,16 @@ def _run_dask(func, items, stage, workers, scheduler, results, failed, bar) -> N
             client = stack.enter_context(distributed.Client(scheduler, set_as_default=False))
         else:
             n = min(workers or (os.cpu_count() or 1), len(items))
+            # silence_logs sets the distributed loggers' level here (the scheduler) and in each
+            # worker process: a sample's failure is in `failed` with its reason, and dask's own
+            # "Compute Failed" block (and its shutdown races) would repeat it with a traceback.
+            # The scheduler serves HTTP (health, metrics) even without a dashboard, by default on
+            # 8787: a second run at the same time warned "Port 8787 is already in use". Any free
+            # port on the loopback will do.
             cluster = stack.enter_context(distributed.LocalCluster(
                 n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
-                silence_logs=logging.ERROR))
+                scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
+                silence_logs=dask_log_level()))
             client = stack.enter_context(distributed.Client(cluster, set_as_default=False))
         # Not the global default client (dask.compute elsewhere keeps its scheduler), but the
         # current one here, which distributed.wait looks up.
