@@ -66,18 +66,17 @@ def _run_parameters(args) -> dict:
 
 def cmd_run(args) -> int:
     """Run the pipeline's stage notebooks in order (papermill), each into its registry entry;
-    a stage whose entry exists (same parameters, inputs and code) is not run again. Then print
-    the cohort's summary."""
+    a stage whose entry exists (same parameters, inputs and code) is not run again. Each refused
+    sample is named in one line with its reason; the run ends with what it made (per stage the
+    samples in and refused, the model's first variances, the reports)."""
     from ssm_lib.pipeline.runner import run
-    from ssm_lib.pipeline.steps.cohort import summarize
+    from ssm_lib.pipeline.summary import run_summary
 
     reg = _registry(args)
     done = run(_run_parameters(args), registry=reg, until=args.until, workers=args.workers,
                scheduler=args.scheduler or "", max_failures=args.max_failures,
-               reports=args.reports)
-    cohort_id = next(eid for stage, eid, _ in done if stage == "cohort")
-    entry = reg.entry("cohort", cohort_id)
-    print(summarize(entry.open_dataset("data"), entry.open_dataset("ends"), entry.failed))
+               reports=args.reports, verbose=args.verbose)
+    print(run_summary(reg, done, args.reports))
     return 0
 
 
@@ -258,6 +257,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stop when more than K samples fail (default: no limit)")
     p.add_argument("--reports", type=Path, default=Path("reports"),
                    help="where HTML copies of the executed notebooks go (default reports/)")
+    p.add_argument("-v", "--verbose", action="store_true",
+                   help="show everything the notebooks' kernels and dask print (library "
+                        "warnings, dask's logs of failed tasks), not only progress and errors")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("status", help="which stages are fresh or stale, and why",
@@ -338,6 +340,9 @@ def main(argv: list[str] | None = None) -> int:
     except (OSError, ValueError, RuntimeError, RegistryError) as exc:
         print(f"ssm {args.verb}: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt as exc:  # Ctrl-C: one line (what was running says why), as a shell
+        print(f"ssm {args.verb}: interrupted" + (f" {exc}" if str(exc) else ""), file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -1,7 +1,8 @@
-"""The ssm command line: help for every verb, and the main job's summary on a small cohort."""
+"""The ssm command line: help for every verb, and the main job's run summary on a small cohort."""
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -34,20 +35,23 @@ def test_console_script_is_installed():
     assert "run" in out and "ingest" in out
 
 
-def test_main_job_prints_cohort_summary(capsys, tmp_path):
-    """`ssm run --synthetic 2` runs the cohort notebook into the registry and prints one row per
-    aorta (5 ends, BCA+LCCA+LSA) and the totals; a second run runs nothing and says so."""
+def test_main_job_prints_run_summary(capsys, tmp_path):
+    """`ssm run --synthetic 2` runs the cohort notebook into the registry and ends on what it
+    made: the cohort's entry with its 2 samples, none refused, and its report; a second run runs
+    nothing, says so, and reports the same entry as fresh."""
+    reports = tmp_path / "reports"
     args = ["run", "--synthetic", "2", "--until", "cohort", "--workers", "0", "--registry",
             str(tmp_path / "reg"),
-            "--reports", str(tmp_path / "reports")]
+            "--reports", str(reports)]
     assert main(args) == 0
     out = capsys.readouterr().out
     assert "cohort: running 00_cohort.ipynb" in out
-    rows = [line for line in out.splitlines() if line.startswith("synth_")]
-    assert len(rows) == 2 and all("    5  BCA+LCCA+LSA" in r for r in rows)
-    assert "2 samples: 2 in the cohort, 0 refused" in out
+    row = re.search(r"^cohort +ran +([0-9a-f]{16}) +2 +0 +(\S+)$", out, re.MULTILINE)
+    assert row and Path(row[2]) == reports / "00_cohort.html" and Path(row[2]).is_file()
     assert main(args) == 0
-    assert "nothing changed: no stage ran" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "nothing changed: no stage ran" in out
+    assert re.search(rf"^cohort +fresh +{row[1]} +2 +0 ", out, re.MULTILINE)
 
 
 def test_registry_verbs(capsys, tmp_path):

@@ -237,7 +237,10 @@ def test_a_read_only_registry_serves_a_run_with_nothing_to_do(tmp_path):
 
     fresh = ssm("--synthetic", "1")
     assert fresh.returncode == 0, fresh.stderr
-    assert "cohort: fresh" in fresh.stdout and "1 samples: 1 in the cohort" in fresh.stdout
+    assert "cohort: fresh" in fresh.stdout
+    # the run summary reports the entry that is there: 1 sample, none refused
+    assert re.search(r"^cohort +fresh +[0-9a-f]{16} +1 +0 ", fresh.stdout,
+                     re.MULTILINE), fresh.stdout
     must_write = ssm("--synthetic", "1", "-p", "cohort.seed=4")
     eid = plan(resolve_parameters({"cohort": {"n_synthetic": 1, "seed": 4}}), "cohort")[0].id
     assert must_write.returncode == 2, must_write.stderr

@@ -6,6 +6,7 @@ from __future__ import annotations
 import ast
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -217,7 +218,8 @@ def test_sigkill_mid_run_leaves_no_entry_and_next_run_completes(tmp_path):
     proc.wait()
     assert not (registry / "cohort").exists() or not any((registry / "cohort").iterdir())
     out, _ = _ssm(registry=registry).communicate(timeout=300)
-    assert "cohort: running" in out and "2 samples: 2 in the cohort" in out
+    assert "cohort: running" in out
+    assert re.search(r"^cohort +ran +\S+ +2 +0 ", out, re.MULTILINE), out
     assert len(list((registry / "cohort").iterdir())) == 1
     assert not [p for p in (registry / ".tmp").iterdir() if p.is_dir()]
 

@@ -184,10 +184,14 @@ def _export_html(notebook: Path, target: Path) -> None:
 def run(params: dict[str, dict], *, registry: Registry, until: str | None = None,
         workers: int = 2, scheduler: str = "", max_failures: int = -1,
         reports: Path | None = Path("reports"), stages: dict[str, Stage] = STAGES,
-        log=print, progress: bool = True) -> list[tuple[str, str, str]]:
+        log=print, progress: bool = True, verbose: bool = False) -> list[tuple[str, str, str]]:
     """Run the pipeline; returns (stage, id, "ran" | "fresh") per stage. A stage whose entry
-    exists is not run; ``<stage>/latest`` points at this run's entry afterwards."""
+    exists is not run; ``<stage>/latest`` points at this run's entry afterwards. Each sample a
+    stage refused is logged in one line with its reason. ``verbose`` shows all the kernels and
+    dask print, library warnings included (:mod:`ssm_lib.pipeline.console`)."""
     import papermill as pm
+
+    from ssm_lib.pipeline.kernel import execute_notebook
 
     done = []
     writable = registry.writable()
@@ -203,6 +207,8 @@ def run(params: dict[str, dict], *, registry: Registry, until: str | None = None
             if reports is not None:
                 _publish(entry.path, reports, p.stage.publish)
             log(f"{name}: fresh ({p.id}), not run")
+            for line in refusal_lines(name, entry.failed):
+                log(line)
             done.append((name, p.id, "fresh"))
             continue
         if registry.incomplete(name, p.id):
@@ -228,11 +234,12 @@ def run(params: dict[str, dict], *, registry: Registry, until: str | None = None
                         "input_ids": json.dumps(p.inputs), "workers": int(workers),
                         "scheduler": scheduler or "", "max_failures": int(max_failures)}
             try:
-                # The notebook's stderr (its per-sample tqdm bars) streams to ours as it runs.
-                pm.execute_notebook(str(p.stage.path), str(executed),
-                                    parameters={**p.run_parameters, **settings},
-                                    progress_bar=False, cwd=str(w.path),
-                                    stderr_file=sys.stderr if progress else None)
+                # The notebook's stderr (its per-sample tqdm bars) streams to ours as it runs;
+                # Ctrl-C stops the kernel and its workers and raises StageInterrupted.
+                execute_notebook(str(p.stage.path), str(executed),
+                                 parameters={**p.run_parameters, **settings}, cwd=str(w.path),
+                                 stage=name, stderr=sys.stderr if progress else None,
+                                 verbose=verbose)
             except pm.PapermillExecutionError as exc:
                 if reports is not None:
                     failed_copy = reports / f"{p.stage.path.stem}.failed.ipynb"
@@ -262,10 +269,19 @@ def run(params: dict[str, dict], *, registry: Registry, until: str | None = None
                 "run's copy discarded") if w.reused else ""
         log(f"{name}: done in {time.perf_counter() - t0:.1f} s ({len(w.samples)} samples"
             f"{failed}){kept}")
+        for line in refusal_lines(name, w.failed):
+            log(line)
         done.append((name, p.id, "ran"))
     if done and all(state == "fresh" for _, _, state in done):
         log("nothing changed: no stage ran")
     return done
+
+
+def refusal_lines(stage: str, failed: dict[str, str]) -> list[str]:
+    """One line per refused sample: ``parent: refused synth_002: <reason>``. The reason drops
+    the ``[parent] synth_002: `` that map_samples put in front (the line starts with both)."""
+    return [f"{stage}: refused {sample}: {message.removeprefix(f'[{stage}] {sample}: ')}"
+            for sample, message in failed.items()]
 
 
 def _publish(entry_path: Path, reports: Path, names) -> None:

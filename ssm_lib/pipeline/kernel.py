@@ -1,0 +1,185 @@
+"""How ``ssm run`` executes one stage notebook: papermill with a kernel manager of ours, in a
+helper thread, so that the main thread owns Ctrl-C.
+
+Why a thread: nbclient, in the main thread, turns SIGINT into a kernel shutdown behind the
+running cell, which then fails with a dead-kernel error and a stack of tracebacks from several
+processes. Here the main thread catches the KeyboardInterrupt and stops the stage in order:
+
+1. SIGINT to the kernel process alone (not its process group, which holds the dask workers):
+   the running cell raises KeyboardInterrupt, and ``map_samples`` cancels its tasks and closes
+   its cluster on the way out; a cell not started yet is refused by the ``on_cell_execute`` hook.
+2. Wait for the notebook to end (at most :data:`GRACE_SECONDS`; a second Ctrl-C skips it).
+3. SIGKILL to the kernel's process group: whatever is left of the kernel and its workers (the
+   kernel runs in a session of its own, so that group holds only them).
+
+Then :class:`StageInterrupted` propagates: the registry writer removes the entry's temporary
+folder, and ``ssm run`` says in one line that it was interrupted.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+
+from ssm_lib.pipeline.console import kernel_env
+
+#: how long (s) an interrupted notebook may take to close its dask cluster before it is killed
+GRACE_SECONDS = 30.0
+
+
+class StageInterrupted(KeyboardInterrupt):
+    """Ctrl-C while a stage notebook ran; the message names the stage. Its entry was not
+    written (the registry writer discards the temporary folder)."""
+
+
+class _Stopping(RuntimeError):
+    """Raised by the cell hook in the papermill thread: the stage is being stopped."""
+
+
+class _Kernel:
+    """The running kernel's process, as the main thread needs it to stop the stage."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self.pid: int | None = None
+        self.pgid: int | None = None
+        self.stopping = False
+
+    def started(self, pid: int, pgid: int | None) -> None:
+        with self._lock:
+            self.pid, self.pgid = pid, pgid
+            late = self.stopping
+        if late:  # Ctrl-C came while it started: nothing of it is wanted
+            self.kill()
+
+    def refuse_cell(self, **_) -> None:
+        if self.stopping:
+            raise _Stopping("interrupted")
+
+    def interrupt(self) -> None:
+        with self._lock:
+            self.stopping = True
+            pid = self.pid
+        if pid is not None:
+            _signal(os.kill, pid, signal.SIGINT)
+
+    def kill(self) -> None:
+        with self._lock:
+            pgid, pid = self.pgid, self.pid
+        if pgid is not None:
+            _signal(os.killpg, pgid, signal.SIGKILL)
+        elif pid is not None:
+            _signal(os.kill, pid, signal.SIGKILL)
+
+
+def _signal(send, target: int, signum: int) -> None:
+    try:
+        send(target, signum)
+    except (ProcessLookupError, PermissionError):
+        pass  # gone already
+
+
+class _Stream:
+    """``stderr`` as papermill writes the kernel's stream into it, remembering whether the last
+    text ended a line (a progress bar cut short by Ctrl-C does not)."""
+
+    def __init__(self, stream):
+        self.stream = stream
+        self.at_line_start = True
+
+    def write(self, text: str) -> int:
+        if text:
+            self.at_line_start = text.endswith("\n")
+        return self.stream.write(text)
+
+    def flush(self) -> None:
+        self.stream.flush()
+
+    def end_line(self) -> None:
+        if not self.at_line_start:
+            self.write("\n")
+            self.flush()
+
+
+def kernel_manager_class(verbose: bool = False, kernel: _Kernel | None = None):
+    """The kernel manager papermill starts a stage kernel with (``kernel_manager_class=``):
+
+    - CurveZMQ-encrypted channels (``transport_encryption="auto"``: when the kernelspec declares
+      support, as ipykernel's does), so ipykernel has no reason to warn about plain TCP;
+    - :func:`ssm_lib.pipeline.console.kernel_env` added to the kernel's environment;
+    - no SIGINT to the kernel as part of shutting it down: jupyter_client sends one to stop
+      running code, but after a finished notebook nothing runs, and the signal only races with
+      the kernel's last message handler ("KeyboardInterrupt caught in kernel."); Ctrl-C
+      interrupts explicitly (:func:`execute_notebook`);
+    - the kernel's process reported to ``kernel`` once started.
+    """
+    from jupyter_client import AsyncKernelManager
+    from traitlets import default
+
+    class StageKernelManager(AsyncKernelManager):
+        _shutting_down_quietly = False
+
+        @default("transport_encryption")
+        def _encrypted(self):
+            return "auto"
+
+        async def start_kernel(self, **kw):
+            base = dict(kw.pop("env", None) or os.environ)
+            await super().start_kernel(env={**base, **kernel_env(verbose, base)}, **kw)
+            process = getattr(self.provisioner, "process", None)
+            if kernel is not None and process is not None:
+                kernel.started(process.pid, getattr(self.provisioner, "pgid", None))
+
+        async def shutdown_kernel(self, now: bool = False, restart: bool = False):
+            self._shutting_down_quietly = True
+            try:
+                await super().shutdown_kernel(now=now, restart=restart)
+            finally:
+                self._shutting_down_quietly = False
+
+        async def _async_interrupt_kernel(self):
+            if not self._shutting_down_quietly:
+                await super()._async_interrupt_kernel()
+
+    return StageKernelManager
+
+
+def execute_notebook(source: str, output: str, *, parameters: dict, cwd: str, stage: str,
+                     stderr=None, verbose: bool = False, grace: float = GRACE_SECONDS) -> None:
+    """``papermill.execute_notebook`` of ``source`` into ``output`` (the kernel's stderr, with
+    the progress bars, streams to ``stderr`` unless None); raises what papermill raises, or
+    :class:`StageInterrupted` on Ctrl-C once the kernel and its workers are gone."""
+    import papermill as pm
+
+    kernel = _Kernel()
+    outcome: dict[str, BaseException] = {}
+    stream = _Stream(stderr) if stderr is not None else None
+
+    def work() -> None:
+        try:
+            pm.execute_notebook(source, output, parameters=parameters, progress_bar=False,
+                                cwd=cwd, stderr_file=stream,
+                                kernel_manager_class=kernel_manager_class(verbose, kernel),
+                                on_cell_execute=kernel.refuse_cell)
+        except BaseException as exc:  # noqa: BLE001 -- handed to the main thread
+            outcome["error"] = exc
+
+    thread = threading.Thread(target=work, name=f"papermill-{stage}", daemon=True)
+    thread.start()
+    try:
+        while thread.is_alive():
+            thread.join(0.2)
+    except KeyboardInterrupt:
+        kernel.interrupt()
+        try:
+            thread.join(grace)
+        except KeyboardInterrupt:
+            pass  # a second Ctrl-C: do not wait for the cluster to close
+        kernel.kill()
+        thread.join(10.0)
+        if stream is not None:
+            stream.end_line()
+        raise StageInterrupted(f"during stage {stage}: its entry was not written") from None
+    if "error" in outcome:
+        raise outcome["error"]
