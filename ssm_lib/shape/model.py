@@ -252,6 +252,7 @@ class ShapeModel(BaseEstimator):
     def reconstruct(self, X, n_modes: int | None = None) -> np.ndarray:
         """Each shape of X (n, v, 4) rebuilt from its first ``n_modes`` scores (all kept modes by
         default; 0 gives the mean shape): ndarray (n, v, 4) in mm."""
+        check_is_fitted(self, "components_")
         n_modes = self.n_components_ if n_modes is None else int(n_modes)
         if not 0 <= n_modes <= self.n_components_:
             raise ValueError(f"n_modes={n_modes} must be between 0 and {self.n_components_}")
