@@ -28,10 +28,13 @@ def test_every_verb_has_help(capsys):
 
 
 def test_console_script_is_installed():
-    """The `ssm` console script runs (through the installed entry point)."""
-    out = subprocess.run([sys.executable, "-m", "ssm_lib.cli", "--help"], capture_output=True,
-                         text=True, check=True).stdout
-    assert "run" in out and "ingest" in out
+    """The `ssm` console script that pip installed (pyproject's [project.scripts]) sits next to
+    this Python and runs: `ssm --help` lists the verbs."""
+    ssm = Path(sys.executable).parent / "ssm"
+    assert ssm.is_file(), f"no console script {ssm}: install the package (pip install -e .)"
+    out = subprocess.run([str(ssm), "--help"], capture_output=True, text=True, check=True).stdout
+    for verb in VERBS:
+        assert verb in out
 
 
 def test_main_job_prints_cohort_summary(capsys, tmp_path):
