@@ -314,7 +314,7 @@ def test_two_loops_two_regions_and_patch_disagreement_reported(cyl):
     assert np.array_equal(g["membership"], f["membership"])  # reported, not overridden
     p[pa] = 0
     wrong.point_data["patch"] = p
-    with pytest.raises(SampleError, match=r"\[gsdf\] cyl: .*disagrees"):
+    with pytest.raises(SampleError, match=r"^cyl: .*disagrees"):
         gsdf_fields(wrong, loops, "heat")
 
 
@@ -379,19 +379,21 @@ def _bad_cases(cyl, loop):
     "no loops", "vertex out of range", "loop from another mesh", "too short", "missing xi",
     "missing eta", "NaN xi", "NaN eta", "NaN point", "unreachable", "loop around the vessel"])
 def test_bad_input_raises_sample_error(cyl, disk0, case):
-    """Each bad input raises SampleError naming the sample and the stage: '[gsdf] s1: ...'."""
+    """Each bad input raises SampleError naming the sample ('s1: ...'); the geometry layer knows
+    no stage names, and the pipeline labels the error with its stage ('[gsdf] s1: ...')."""
     mesh, loops, text = _bad_cases(_with_patch(cyl, disk0[1]), disk0[0])[case]
-    with pytest.raises(SampleError, match=r"^\[gsdf\] s1: ") as info:
+    with pytest.raises(SampleError, match=r"^s1: ") as info:
         gsdf_fields(mesh, loops, "heat", sample="s1")
     assert text in str(info.value)
-    assert info.value.stage == "gsdf" and info.value.sample == "s1"
+    assert info.value.sample == "s1"
+    assert str(info.value.in_stage("gsdf")).startswith("[gsdf] s1: ")
 
 
 def test_sample_name_defaults_to_the_loops(cyl):
     """Without a sample argument the error names the loops' sample."""
     m = cyl.copy()
     del m.point_data["xi"]
-    with pytest.raises(SampleError, match=r"^\[gsdf\] s9: "):
+    with pytest.raises(SampleError, match=r"^s9: "):
         gsdf_fields(m, [OstiumLoop("s9", "BCA", np.arange(3))])
 
 
