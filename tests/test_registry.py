@@ -13,13 +13,8 @@ import pytest
 import xarray as xr
 
 from ssm_lib.io.canonical import canonical_json
-from ssm_lib.pipeline.registry import (
-    EntryExistsError,
-    Registry,
-    RegistryError,
-    code_hash,
-    entry_id,
-)
+from ssm_lib.pipeline.hashing import code_hash, entry_id
+from ssm_lib.pipeline.registry import EntryExistsError, Registry, RegistryError
 
 PY = sys.executable
 PARAMS = {"n_xi": 100, "tol": 1e-5, "branches": ("bct", "lcca", "lsa")}
@@ -90,18 +85,21 @@ def _notebook(source: str, outputs: bool, injected: bool) -> dict:
 
 def test_code_hash_ignores_execution_but_not_edits(tmp_path):
     """Re-executing a notebook (outputs, counts, metadata, injected cell) keeps the code hash;
-    editing a source line or a package .py file changes it."""
+    editing a source line or a package module the notebook imports changes it (one it does not
+    import does not: tests/test_hashing.py)."""
     pkg = tmp_path / "pkg"
     pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
     (pkg / "mod.py").write_text("X = 1\n")
+    src = "from pkg.mod import X\nprint(n_xi)\n"
     nb = tmp_path / "nb.ipynb"
-    nb.write_text(json.dumps(_notebook("print(n_xi)\n", outputs=False, injected=False)))
+    nb.write_text(json.dumps(_notebook(src, outputs=False, injected=False)))
     h0 = code_hash(nb, pkg)
-    nb.write_text(json.dumps(_notebook("print(n_xi)\n", outputs=True, injected=True)))
+    nb.write_text(json.dumps(_notebook(src, outputs=True, injected=True)))
     assert code_hash(nb, pkg) == h0
-    nb.write_text(json.dumps(_notebook("print(n_xi + 1)\n", outputs=False, injected=False)))
+    nb.write_text(json.dumps(_notebook(src + "print(1)\n", outputs=False, injected=False)))
     assert code_hash(nb, pkg) != h0
-    nb.write_text(json.dumps(_notebook("print(n_xi)\n", outputs=False, injected=False)))
+    nb.write_text(json.dumps(_notebook(src, outputs=False, injected=False)))
     (pkg / "mod.py").write_text("X = 2\n")
     assert code_hash(nb, pkg) != h0
 

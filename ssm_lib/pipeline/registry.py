@@ -9,8 +9,9 @@ or an explicit path)::
     <root>/.lock                flock-ed while the registry is modified; holds the holder's pid
 
 An entry id is the shortened sha256 of the canonical JSON of {stage, parameters, inputs,
-code_hash} (:func:`entry_id`). Entries are written into a temporary folder and renamed into place
-atomically; an existing entry is never overwritten. Only JSON and netCDF are ever read back.
+code_hash} (:func:`ssm_lib.pipeline.hashing.entry_id`, where the code hashes are made). Entries
+are written into a temporary folder and renamed into place atomically; an existing entry is
+never overwritten. Only JSON and netCDF are ever read back.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from ssm_lib.io.canonical import canonical_json
+from ssm_lib.pipeline.hashing import ID_LENGTH, entry_id
 
 __all__ = [
     "SCHEMA_VERSION",
@@ -44,8 +46,6 @@ __all__ = [
     "EntryExistsError",
     "CorruptEntryError",
     "canonical_json",
-    "entry_id",
-    "code_hash",
     "default_root",
     "Registry",
     "Entry",
@@ -55,7 +55,6 @@ __all__ = [
 ]
 
 SCHEMA_VERSION = 1
-ID_LENGTH = 16
 #: distributions whose versions go into meta.json (missing -> null)
 PACKAGES = ("numpy", "xarray", "netCDF4", "pyvista", "vtk", "scipy", "scikit-learn",
             "papermill", "ssm_lib")
@@ -64,6 +63,7 @@ _STAGE_RE = re.compile(r"^[a-z][a-z0-9_]*$")
 _ID_RE = re.compile(r"^[0-9a-f]{%d}$" % ID_LENGTH)
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 _RESERVED_STAGES = {"refs"}
+_compute_id = entry_id  # Registry.writer's argument is also called entry_id
 
 # Lock depth per (registry root, thread) held by this process, so nested ``Registry.lock()``
 # calls (e.g. a runner holding the lock while a writer commits) do not deadlock on flock, whose
@@ -116,59 +116,6 @@ def check_file(stage: str, id: str, folder: Path, rel: str, record: Mapping[str,
     if digest != record.get("sha256"):
         raise CorruptEntryError(stage, id, rel, "sha256 differs from meta.json")
     _CHECKED[str(path)] = (*key, digest)
-
-
-def entry_id(stage: str, parameters: Mapping[str, Any], inputs: Mapping[str, str],
-             code_hash: str) -> str:
-    """Entry id: first 16 hex chars of the sha256 of
-    canonical_json({stage, parameters, inputs, code_hash})."""
-    payload = {"stage": stage, "parameters": dict(parameters), "inputs": dict(inputs),
-               "code_hash": code_hash}
-    return hashlib.sha256(canonical_json(payload).encode("utf-8")).hexdigest()[:ID_LENGTH]
-
-
-_compute_id = entry_id  # Registry.writer's argument is also called entry_id
-
-
-def _notebook_cells(notebook_path: Path) -> list[dict[str, str]]:
-    try:
-        nb = json.loads(Path(notebook_path).read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise RegistryError(f"cannot read notebook {notebook_path}: {e}; is it a valid .ipynb?"
-                            ) from None
-    cells = []
-    for cell in nb.get("cells", []):
-        tags = cell.get("metadata", {}).get("tags", [])
-        if "injected-parameters" in tags:
-            continue
-        src = cell.get("source", "")
-        cells.append({"cell_type": cell.get("cell_type", ""),
-                      "source": "".join(src) if isinstance(src, list) else str(src)})
-    return cells
-
-
-def code_hash(notebook_path: str | os.PathLike | None, package_dir: str | os.PathLike | None = None
-              ) -> str:
-    """sha256 hex over a notebook's code and every ``*.py`` under ``package_dir``.
-
-    The notebook contributes only its cells' types and sources: outputs, execution counts,
-    metadata and the papermill cell tagged ``injected-parameters`` are ignored, so re-executing
-    a notebook keeps the hash and editing a source line changes it. ``package_dir`` defaults to
-    the installed ``ssm_lib`` folder; files are taken in sorted relative-path order.
-    """
-    h = hashlib.sha256()
-    if notebook_path is not None:
-        h.update(b"notebook\0")
-        h.update(canonical_json(_notebook_cells(Path(notebook_path))).encode("utf-8"))
-    pkg = Path(package_dir) if package_dir is not None else Path(__file__).resolve().parents[1]
-    files = sorted((p for p in pkg.rglob("*.py") if "__pycache__" not in p.parts),
-                   key=lambda p: p.relative_to(pkg).as_posix())
-    for p in files:
-        data = p.read_bytes()
-        h.update(b"\0file\0" + p.relative_to(pkg).as_posix().encode("utf-8")
-                 + b"\0" + str(len(data)).encode() + b"\0")
-        h.update(data)
-    return h.hexdigest()
 
 
 def package_versions() -> dict[str, str | None]:
@@ -327,10 +274,13 @@ class Writer:
     Set :attr:`samples` (list of sample ids in the entry) and :attr:`failed` ({sample: error
     message}). After the ``with`` block, :attr:`entry` is the committed entry and :attr:`reused`
     tells whether an identical entry committed concurrently by another run was kept instead.
+    ``code``, if given, is what the code hash covers (per module), kept in meta.json under
+    ``code`` (not part of the id).
     """
 
     def __init__(self, registry: Registry, stage: str, entry_id: str, path: Path,
-                 parameters: dict, inputs: dict, code_hash: str) -> None:
+                 parameters: dict, inputs: dict, code_hash: str,
+                 code: Mapping[str, Any] | None = None) -> None:
         self.registry = registry
         self.stage = stage
         self.id = entry_id
@@ -338,6 +288,7 @@ class Writer:
         self.parameters = parameters
         self.inputs = inputs
         self.code_hash = code_hash
+        self.code = None if code is None else json.loads(canonical_json(dict(code)))
         self.samples: list[str] | None = None
         self.failed: dict[str, str] = {}
         self.start_time = _utcnow()
@@ -380,7 +331,7 @@ class Writer:
                 continue
             digest, size = _sha256_file(self.path / rel)
             files[rel] = {"sha256": digest, "size": size}
-        return {
+        meta = {
             "schema_version": SCHEMA_VERSION,
             "stage": self.stage,
             "id": self.id,
@@ -394,6 +345,9 @@ class Writer:
             "samples": [str(s) for s in (self.samples or [])],
             "failed": {str(k): str(v) for k, v in self.failed.items()},
         }
+        if self.code is not None:
+            meta["code"] = self.code
+        return meta
 
 
 def _meta_text(meta: Mapping[str, Any]) -> str:
@@ -518,12 +472,14 @@ class Registry:
     @contextlib.contextmanager
     def writer(self, stage: str, entry_id: str | None = None, *,
                parameters: Mapping[str, Any], inputs: Mapping[str, str],
-               code_hash: str) -> Iterator[Writer]:
+               code_hash: str, code: Mapping[str, Any] | None = None) -> Iterator[Writer]:
         """Write a new entry atomically; yields a :class:`Writer` whose ``path`` is a temp folder.
 
         ``inputs`` maps an input stage name to the id (or a role name to ``"<stage>/<id>"``) of
         an existing entry; external files belong in ``parameters``. ``entry_id``, if given, must
-        equal :func:`ssm_lib.pipeline.registry.entry_id` of the rest (it is computed if omitted).
+        equal :func:`ssm_lib.pipeline.hashing.entry_id` of the rest (it is computed if omitted).
+        ``code`` (optional) records what ``code_hash`` covers (:meth:`StageCode.record
+        <ssm_lib.pipeline.hashing.StageCode.record>`) in meta.json; it is not part of the id.
 
         On success, meta.json is written, files are fsync-ed and the folder is renamed to
         ``<root>/<stage>/<id>/``. If the entry exists when the block starts,
@@ -540,7 +496,8 @@ class Registry:
         if entry_id is not None and entry_id != expected:
             raise RegistryError(
                 f"entry id {entry_id!r} for stage {stage!r} does not match its parameters, inputs "
-                f"and code hash (expected {expected}); compute it with ssm_lib.pipeline.registry.entry_id")
+                f"and code hash (expected {expected}); compute it with "
+                "ssm_lib.pipeline.hashing.entry_id")
         eid = expected
         for role, ref in inputs.items():
             istage, iid = self._input_key(role, ref)
@@ -562,7 +519,7 @@ class Registry:
             os.pwrite(tmp_fd, f"{os.getpid()}\n".encode(), 0)
             tmp = self._tmp / token
             tmp.mkdir()
-        w = Writer(self, stage, eid, tmp, parameters, inputs, code_hash)
+        w = Writer(self, stage, eid, tmp, parameters, inputs, code_hash, code)
         try:
             try:
                 yield w
