@@ -15,16 +15,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ssm_lib.pipeline.context import STATUS_FILE
-from ssm_lib.pipeline.registry import (
-    CorruptEntryError,
-    Registry,
-    RegistryError,
-    code_hash,
-    entry_id,
-)
+from ssm_lib.pipeline.hashing import ImportGraph, StageCode, changes, entry_id, stage_code
+from ssm_lib.pipeline.registry import CorruptEntryError, Registry, RegistryError
 from ssm_lib.pipeline.stages import RUN_SETTINGS, STAGE_NAMES, STAGES, Stage
 
-PACKAGE_DIR = Path(__file__).resolve().parents[1]  # the ssm_lib folder
 #: exceptions raised in a notebook whose message already says what failed and what to do
 USER_ERRORS = {"SampleError", "NoSampleLeft", "TooManyFailures", "RegistryError",
                "CorruptEntryError", "PipelineError"}
@@ -114,11 +108,15 @@ class Planned:
     run_parameters: dict  # what the notebook receives (without the fingerprint)
     inputs: dict[str, str]
     code_hash: str
+    code: StageCode  # what code_hash covers: the notebook, the modules, the packages
 
 
 def plan(params: dict[str, dict], until: str | None = None,
-         stages: dict[str, Stage] = STAGES) -> list[Planned]:
-    """The stages up to ``until`` with the ids their entries will have."""
+         stages: dict[str, Stage] = STAGES, package_dir: Path | None = None) -> list[Planned]:
+    """The stages up to ``until`` with the ids their entries will have. A stage's code hash
+    covers its notebook, the modules of ``package_dir`` (default: this ``ssm_lib``) the notebook
+    imports and the versions of the distributions they import
+    (:func:`ssm_lib.pipeline.hashing.stage_code`)."""
     names = list(stages)
     if until is not None:
         if until not in stages:
@@ -127,6 +125,7 @@ def plan(params: dict[str, dict], until: str | None = None,
         names = names[: names.index(until) + 1]
     ids: dict[str, str] = {}
     out = []
+    graph = ImportGraph(package_dir)
     for name in names:
         s = stages[name]
         missing = [i for i in s.inputs if i not in ids]
@@ -135,10 +134,10 @@ def plan(params: dict[str, dict], until: str | None = None,
         p = dict(params[name])
         entry_params = dict(p, **(s.fingerprint(p) if s.fingerprint else {}))
         inputs = {i: ids[i] for i in s.inputs}
-        chash = code_hash(s.path, PACKAGE_DIR)
-        eid = entry_id(name, entry_params, inputs, chash)
+        code = stage_code(s.path, graph=graph)
+        eid = entry_id(name, entry_params, inputs, code.hash)
         ids[name] = eid
-        out.append(Planned(s, eid, entry_params, p, inputs, chash))
+        out.append(Planned(s, eid, entry_params, p, inputs, code.hash, code))
     return out
 
 
@@ -222,7 +221,7 @@ def run(params: dict[str, dict], *, registry: Registry, until: str | None = None
         log(f"{name}: running {p.stage.notebook} -> {name}/{p.id}")
         t0 = time.perf_counter()
         with registry.writer(name, p.id, parameters=p.parameters, inputs=p.inputs,
-                             code_hash=p.code_hash) as w:
+                             code_hash=p.code_hash, code=p.code.record()) as w:
             executed = w.path / "notebook.ipynb"
             settings = {"registry_dir": str(registry.root), "output_dir": str(w.path),
                         "input_ids": json.dumps(p.inputs), "workers": int(workers),
@@ -284,12 +283,13 @@ def _publish(entry_path: Path, reports: Path, names) -> None:
             shutil.copyfile(src, dst)
 
 
-def status(params: dict[str, dict], *, registry: Registry, stages: dict[str, Stage] = STAGES
-           ) -> list[tuple[str, str, str]]:
+def status(params: dict[str, dict], *, registry: Registry, stages: dict[str, Stage] = STAGES,
+           package_dir: Path | None = None) -> list[tuple[str, str, str]]:
     """(stage, "fresh" | "stale", why) for each stage, comparing what this configuration would
-    produce with ``<stage>/latest``: which parameter, input or code change made it stale."""
+    produce with ``<stage>/latest``: which parameter, input or code change made it stale (the
+    notebook, modules and package versions that changed, when ``latest`` recorded its code)."""
     out = []
-    for p in plan(params, None, stages):
+    for p in plan(params, None, stages, package_dir):
         name = p.stage.name
         if registry.exists(name, p.id):
             out.append((name, "fresh", p.id))
@@ -313,6 +313,8 @@ def status(params: dict[str, dict], *, registry: Registry, stages: dict[str, Sta
                 why.append(f"input {k} changed ({meta.get('inputs', {}).get(k)} -> "
                            f"{p.inputs.get(k)})")
         if meta.get("code_hash") != p.code_hash:
-            why.append("code changed (the notebook or ssm_lib)")
+            what = changes(meta.get("code"), p.code)
+            why.append("code changed (the notebook or a module it imports"
+                       + (f": {', '.join(what)})" if what else ")"))
         out.append((name, "stale", "; ".join(why) or "differs from latest"))
     return out
