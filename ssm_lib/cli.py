@@ -24,14 +24,14 @@ def _add_ingest_options(p: argparse.ArgumentParser) -> None:
 
 
 def _ingest_kwargs(args) -> dict:
-    from ssm_lib.pipeline.runner.steps.ingest import ingest_options
+    from ssm_lib.pipeline.steps.ingest import ingest_options
 
     return ingest_options(args.units or "", args.keep_largest, args.distal_cut)
 
 
 def _report(done, failed, out: Path | None) -> int:
     from ssm_lib.io.mesh_files import write_mesh
-    from ssm_lib.pipeline.runner.steps.ingest import summary_table
+    from ssm_lib.pipeline.steps.ingest import summary_table
 
     print(summary_table(done, failed))
     if out is not None:
@@ -69,7 +69,7 @@ def cmd_run(args) -> int:
     a stage whose entry exists (same parameters, inputs and code) is not run again. Then print
     the cohort's summary."""
     from ssm_lib.pipeline.runner import run
-    from ssm_lib.pipeline.runner.steps.cohort import summarize
+    from ssm_lib.pipeline.steps.cohort import summarize
 
     reg = _registry(args)
     done = run(_run_parameters(args), registry=reg, until=args.until, workers=args.workers,
@@ -159,7 +159,7 @@ def cmd_registry(args) -> int:
 
 def cmd_ingest(args) -> int:
     """Ingest mesh files or folders (no registry) and print what was found in each."""
-    from ssm_lib.pipeline.runner.steps.ingest import ingest_paths
+    from ssm_lib.pipeline.steps.ingest import ingest_paths
 
     done, failed = ingest_paths(args.paths, workers=args.workers, progress=True,
                                 **_ingest_kwargs(args))
@@ -184,7 +184,7 @@ def cmd_synth(args) -> int:
 def cmd_figures(args) -> int:
     """Regenerate the thesis's figures from the latest registry entries (PNG, HTML and an
     index page that says which entries each came from)."""
-    from ssm_lib.pipeline.runner.figures import figures_from_registry
+    from ssm_lib.pipeline.figures import figures_from_registry
     from ssm_lib.pipeline.registry import Registry
 
     records, index = figures_from_registry(Registry(args.registry), args.out)
