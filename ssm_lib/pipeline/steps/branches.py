@@ -4,7 +4,28 @@ from __future__ import annotations
 
 import numpy as np
 
-from ssm_lib.geometry.branches import map_loop
+from ssm_lib.geometry.branches import map_loop, unwrap_loop_xi
+
+
+def loops_by_sample(loops_ds, samples=None) -> dict[str, list]:
+    """The ostium loops of a loops dataset (CF ragged, :func:`ssm_lib.io.dataset.
+    dataset_to_ostium_loops`) grouped by sample, in loop order: ``{sample: [OstiumLoop]}``.
+    With ``samples``, only those samples, and each of them (an empty list when it has none)."""
+    from ssm_lib.io.dataset import dataset_to_ostium_loops
+
+    out: dict[str, list] = {} if samples is None else {str(s): [] for s in samples}
+    for lp in dataset_to_ostium_loops(loops_ds):
+        if samples is None or lp.sample in out:
+            out.setdefault(lp.sample, []).append(lp)
+    return out
+
+
+def branches_jobs(meshes: dict, loops_ds) -> dict:
+    """Stage 03's job per filled parent: ``{sample: (sample, mesh, [(branch, loop points)])}``
+    with the sample's loops from stage 01 (none: an empty list)."""
+    loops = loops_by_sample(loops_ds, meshes)
+    return {s: (s, m, [(lp.branch, lp.points) for lp in loops[s]]) for s, m in meshes.items()}
+
 
 PARAMETERS: dict = {}
 
@@ -15,6 +36,16 @@ def branches_job(job):
     sid, mesh, loops = job
     xi, eta = np.asarray(mesh["xi"]), np.asarray(mesh["eta"])
     return [(b, *map_loop(sid, b, pts, mesh, xi, eta)) for b, pts in loops]
+
+
+def loops_in_plane(done: dict, meshes: dict) -> dict:
+    """Stage 03's loops in the (xi, eta) plane, for a picture: ``{sample: [(branch, (xi,
+    eta))]}`` with each loop's xi unwrapped so a loop across the seam is drawn in one piece."""
+    out = {}
+    for s, rows in done.items():
+        xi, eta = np.asarray(meshes[s]["xi"]), np.asarray(meshes[s]["eta"])
+        out[s] = [(b, (unwrap_loop_xi(xi[ids]), eta[ids])) for b, ids, _ in rows]
+    return out
 
 
 def branches_datasets(done: dict, meshes: dict, parameters: dict) -> dict:

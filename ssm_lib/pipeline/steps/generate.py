@@ -6,6 +6,20 @@ import numpy as np
 
 from ssm_lib.shape.generate import generate_shapes
 
+
+def sd_weights(sd_values: str) -> list[float]:
+    """The mode weights of stage 10 in standard deviations, in the order given: the
+    comma-separated numbers of ``sd_values`` (``"-2,-1,0,1,2"``)."""
+    try:
+        sds = [float(v) for v in sd_values.split(",") if v.strip()]
+    except ValueError:
+        raise ValueError(f"[generate] sd_values={sd_values!r}: write weights in standard "
+                         "deviations separated by commas, e.g. -2,-1,0,1,2") from None
+    if not sds:
+        raise ValueError(f"[generate] sd_values={sd_values!r}: give at least one weight")
+    return sds
+
+
 # ------------------------------------------------------------------------- stage 10
 PARAMETERS = {"modes": 3, "sd_values": "-2,-1,0,1,2"}  # (the notebook's parameters cell agrees)
 

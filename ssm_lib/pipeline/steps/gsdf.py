@@ -7,6 +7,16 @@ import numpy as np
 from ssm_lib.errors import SampleError
 from ssm_lib.geometry.gsdf import gsdf_fields, with_gsdf
 
+
+def gsdf_jobs(meshes: dict, loops_ds, method: str, edge_samples: int) -> dict:
+    """Stage 05's job per scaled parent: ``{sample: (sample, mesh, [OstiumLoop], method,
+    edge_samples)}``, its loops taken from the scaled loops dataset."""
+    from ssm_lib.pipeline.steps.branches import loops_by_sample
+
+    loops = loops_by_sample(loops_ds, meshes)
+    return {s: (s, m, loops[s], method, edge_samples) for s, m in meshes.items()}
+
+
 # ------------------------------------------------------------------------- stage 05
 PARAMETERS = {  # the stage's parameters with defaults (the notebook's parameters cell agrees)
     "method": "exact",  # "exact" (pygeodesic), "heat" (potpourri3d) or "hybrid"

@@ -12,6 +12,35 @@ from ssm_lib.shape.evaluation import compactness, generalization, specificity
 from ssm_lib.shape.model import ShapeModel
 
 
+def fit_shape_model(dense, gsdf_weight: float = 1.0, n_components: int = 0,
+                    svd_solver: str = "auto", seed: int = 0) -> ShapeModel:
+    """Stage 08's model of the aligned cohort (``dense``: :class:`ssm_lib.io.dataset.Dense`),
+    with the stage's parameters (``n_components`` 0: all modes). Fewer than 2 samples is an
+    error that says so."""
+    if len(dense.sample_ids) < 2:
+        raise ValueError(f"[pca] a shape model needs at least 2 samples; this cohort has "
+                         f"{len(dense.sample_ids)} after the earlier stages")
+    return ShapeModel(n_components=n_components or None, gsdf_weight=gsdf_weight,
+                      svd_solver=svd_solver, random_state=seed).fit(dense.shape)
+
+
+def model_evaluation(model: ShapeModel, X, n_samples: int = 200, random_state=0) -> xr.Dataset:
+    """:func:`evaluation_dataset`, or, with fewer than 3 shapes (leave-one-out needs a model
+    of at least 2 others), an empty dataset whose ``note`` attribute says so."""
+    if len(X) < 3:
+        return xr.Dataset(attrs={"note": "fewer than 3 samples: no leave-one-out evaluation"})
+    return evaluation_dataset(model, X, n_samples=n_samples, random_state=random_state)
+
+
+def model_dataset(model: ShapeModel, dense, aligned_attrs, parameters) -> xr.Dataset:
+    """The model as stage 08's ``data`` (:meth:`ShapeModel.to_dataset`) with the grid of the
+    aligned cohort (``dense`` and its attrs ``n_xi``, ``n_eta``) and the parameters."""
+    return model.to_dataset(dense.sample_ids, xi=dense.coords.get("xi"),
+                            eta=dense.coords.get("eta"), grid_faces=dense.grid_faces,
+                            attrs={"n_xi": aligned_attrs["n_xi"], "n_eta": aligned_attrs["n_eta"],
+                                   "parameters": dict(parameters)})
+
+
 def evaluation_dataset(model: ShapeModel, X, max_modes: int | None = None,
                        n_samples: int = 200, random_state=0,
                        generalization_samples: Sequence[int] | None = None) -> xr.Dataset:

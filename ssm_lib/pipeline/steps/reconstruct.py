@@ -10,6 +10,22 @@ import xarray as xr
 from ssm_lib.shape.evaluation import reconstruction_errors
 from ssm_lib.shape.model import ShapeModel
 
+
+def kept_mode_counts(keep_shapes: str, n_components: int) -> list[int]:
+    """The mode counts whose reconstructed shapes stage 09 stores: the comma-separated counts of
+    ``keep_shapes`` (``"1,2,3,5,10"``) and ``n_components`` (all modes), sorted, without
+    repeats; a count above ``n_components`` is dropped."""
+    try:
+        counts = {int(k) for k in keep_shapes.split(",") if k.strip()}
+    except ValueError:
+        raise ValueError(f"[reconstruct] keep_shapes={keep_shapes!r}: write mode counts "
+                         "separated by commas, e.g. 1,2,3,5,10") from None
+    if any(k < 0 for k in counts):
+        raise ValueError(f"[reconstruct] keep_shapes={keep_shapes!r}: a mode count is 0 (the "
+                         "mean shape) or more")
+    return sorted({k for k in counts if k <= n_components} | {int(n_components)})
+
+
 PARAMETERS = {"keep_shapes": "1,2,3,5,10"}  # stage 09
 
 

@@ -8,14 +8,19 @@ from typing import Any
 import numpy as np
 import xarray as xr
 
+from ssm_lib.errors import SampleError
 from ssm_lib.geometry.remesh import (
     DEFAULT_FIELDS,
+    cohort_landmarks,
     grid,
     ostium_landmarks,
     remesh,
     warp_to_landmarks,
 )
 from ssm_lib.io.dataset import dense_to_dataset
+
+#: values of the remesh stage's ``landmarks`` parameter
+LANDMARKS = ("ostia", "none")
 
 
 def remeshed_dataset(values: Mapping[str, np.ndarray], n_xi: int, n_eta: int,
@@ -70,6 +75,49 @@ def remeshed_dataset(values: Mapping[str, np.ndarray], n_xi: int, n_eta: int,
     return ds
 
 
+def sample_landmarks(meshes: Mapping[str, Any], landmarks: str
+                     ) -> tuple[dict, tuple[float, float, float] | None, dict[str, str]]:
+    """Stage 06's ostium landmarks: ``(own, target, failed)``.
+
+    With ``landmarks = "ostia"``, ``own`` is each sample's (xi centre, lowest eta, highest
+    eta) of its ostia (:func:`ssm_lib.geometry.remesh.ostium_landmarks`) and ``target`` the
+    cohort's mean of them; a sample with no ostium goes into ``failed`` with its reason and the
+    others go on. With ``"none"`` (the thesis's map) there are none: ``({}, None, {})``.
+    """
+    if landmarks not in LANDMARKS:
+        raise ValueError(f"[remesh] landmarks={landmarks!r}: write ostia (each sample's ostia "
+                         "moved to the cohort's mean place) or none (the thesis's map)")
+    own, failed = {}, {}
+    if landmarks == "ostia":
+        for s, m in meshes.items():
+            try:
+                own[s] = ostium_landmarks(m, s)
+            except SampleError as exc:
+                failed[s] = str(exc)
+    return own, (cohort_landmarks(own) if own else None), failed
+
+
+def landmarks_table(own: Mapping[str, tuple[float, float, float]],
+                    target: tuple[float, float, float] | None):
+    """Each sample's landmarks beside the cohort's (a DataFrame; empty with no landmarks)."""
+    import pandas as pd
+
+    table = pd.DataFrame(own, index=["xi centre", "eta lowest", "eta highest"]).T
+    if target is not None:
+        table = table.assign(**{"cohort xi": target[0], "cohort lo": target[1],
+                                "cohort hi": target[2]})
+    return table
+
+
+def remesh_jobs(meshes: Mapping[str, Any], n_xi: int, n_eta: int,
+                target: tuple[float, float, float] | None,
+                failed: Mapping[str, str] | None = None) -> dict:
+    """Stage 06's job per sample that has not ``failed``: ``{sample: (sample, mesh, n_xi,
+    n_eta, target)}`` (:func:`remesh_job`)."""
+    return {s: (s, m, n_xi, n_eta, target) for s, m in meshes.items()
+            if s not in (failed or {})}
+
+
 # ------------------------------------------------------------------------- stage 06
 PARAMETERS = {"n_xi": 100, "n_eta": 100,  # the grid (the notebook's parameters cell agrees)
               "landmarks": "ostia"}  # "ostia": the ostia moved to the cohort's mean place
@@ -82,3 +130,11 @@ def remesh_job(job):
     if target is not None:
         mesh = warp_to_landmarks(mesh, ostium_landmarks(mesh, sid), target)
     return remesh(mesh, n_xi, n_eta, sample=sid)
+
+
+def remesh_datasets(done: Mapping[str, Any], n_xi: int, n_eta: int, parameters: Mapping) -> dict:
+    """``{"data": the remeshed cohort}`` from stage 06's results (``{sample: RemeshResult}``),
+    with each sample's largest distance to its parent and the parameters."""
+    return {"data": remeshed_dataset({s: r.values for s, r in done.items()}, n_xi, n_eta,
+                                     max_distance={s: r.max_distance for s, r in done.items()},
+                                     attrs={"parameters": dict(parameters)})}

@@ -6,6 +6,21 @@ import numpy as np
 
 from ssm_lib.geometry.scale import scale_mesh
 
+
+def scale_inputs(param_ds, loops_ds, centerlines_ds) -> tuple[dict, dict, dict]:
+    """Stage 04's inputs: the parameterized parents that have ostium loops (a sample whose
+    loops were not mapped in stage 03 has none and is left out), their centerlines and their
+    centerline lengths (mm): ``(meshes, centerlines, lengths)``, each ``{sample: ...}``."""
+    from ssm_lib.io.dataset import dataset_to_centerlines, dataset_to_meshes
+
+    with_loops = set(map(str, loops_ds["loop_sample"].values))
+    meshes = {s: m for s, m in dataset_to_meshes(param_ds).items() if s in with_loops}
+    lengths = dict(zip(map(str, param_ds["sample"].values),
+                       param_ds["centerline_length"].values.tolist(), strict=True))
+    centerlines = dataset_to_centerlines(centerlines_ds)
+    return meshes, {s: centerlines[s] for s in meshes}, {s: lengths[s] for s in meshes}
+
+
 PARAMETERS = {"length_mm": 0.0}  # target centerline length (0: the cohort mean)
 
 
