@@ -42,7 +42,7 @@ def test_main_job_prints_cohort_summary(capsys, tmp_path):
             "--reports", str(tmp_path / "reports")]
     assert main(args) == 0
     out = capsys.readouterr().out
-    assert "cohort: running 00_cohort.ipynb" in out
+    assert "cohort: running 00_cohort.py" in out
     rows = [line for line in out.splitlines() if line.startswith("synth_")]
     assert len(rows) == 2 and all("    5  BCA+LCCA+LSA" in r for r in rows)
     assert "2 samples: 2 in the cohort, 0 refused" in out

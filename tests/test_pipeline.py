@@ -16,6 +16,7 @@ import nbformat
 import papermill as pm
 import pytest
 
+from ssm_lib.pipeline.notebooks import load_notebook, notebook_parameters
 from ssm_lib.pipeline.registry import Registry
 from ssm_lib.pipeline.runner import (
     PipelineError,
@@ -25,28 +26,53 @@ from ssm_lib.pipeline.runner import (
     run,
     status,
 )
-from ssm_lib.pipeline.stages import RUN_SETTINGS, STAGE_NAMES, STAGES, Stage
+from ssm_lib.pipeline.stages import NOTEBOOKS, RUN_SETTINGS, STAGE_NAMES, STAGES, Stage
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.parametrize("name", list(STAGES))
 def test_stage_table_matches_its_notebook(name):
-    """Each notebook has exactly one `parameters` cell whose names, defaults and types are the
-    table's (plus the run settings), each with a help comment, and is committed without outputs."""
+    """Each stage's source is a jupytext percent script ``notebooks/NN_<stage>.py`` with exactly
+    one `parameters` cell; the table's parameters are that cell's (its single declaration),
+    apart from the run settings, which it declares with RUN_SETTINGS' defaults. Every line of
+    the cell is `name: type = default  # help`, and papermill, on the notebook jupytext makes
+    of the source, reads the same names, types, defaults and help."""
     stage = STAGES[name]
-    nb = nbformat.read(stage.path, as_version=4)
+    assert stage.path.suffix == ".py" and stage.path.parent == NOTEBOOKS
+    assert stage.path.name == f"{STAGE_NAMES.index(name):02d}_{name}.py"
+    nb = load_notebook(stage.path)
     tagged = [c for c in nb.cells if "parameters" in c.metadata.get("tags", [])]
-    assert len(tagged) == 1
-    assert all(not c.get("outputs") for c in nb.cells if c.cell_type == "code")
-    declared = pm.inspect_notebook(str(stage.path))
-    expected = {**stage.parameters, **RUN_SETTINGS}
-    assert set(declared) == set(expected)
-    for pname, info in declared.items():
-        assert ast.literal_eval(info["default"]) == expected[pname], pname
-        assert info["inferred_type_name"] == type(expected[pname]).__name__, pname
-        assert info["help"], f"{pname} has no help comment"
+    assert len(tagged) == 1 and tagged[0].cell_type == "code"
+    declared = notebook_parameters(stage.path)
+    own = {n: p.default for n, p in declared.items() if n not in RUN_SETTINGS}
+    assert own == stage.parameters
+    assert {n: declared[n].default for n in RUN_SETTINGS} == RUN_SETTINGS
+    assert stage.help == {n: declared[n].help for n in own} and all(stage.help.values())
+    for node in ast.parse(tagged[0].source).body:  # a type annotation on every parameter
+        assert isinstance(node, ast.AnnAssign), ast.unparse(node)
+        assert ast.unparse(node.annotation) == type(declared[node.target.id].default).__name__
+    inspected = pm.inspect_notebook(nb)
+    assert list(inspected) == list(declared)
+    for pname, info in inspected.items():
+        assert ast.literal_eval(info["default"]) == declared[pname].default, pname
+        assert info["inferred_type_name"] == declared[pname].type.__name__, pname
+        assert info["help"] == declared[pname].help, f"{pname} has no help comment"
     assert name in STAGE_NAMES
+
+
+def test_notebook_sources_are_percent_scripts_only():
+    """notebooks/ holds one .py source per stage and jupytext's config; no .ipynb is committed
+    (nothing with outputs; git ignores executed copies there) and no generator keeps cells as
+    strings."""
+    assert sorted(p.name for p in NOTEBOOKS.glob("*.py")) == \
+        sorted(s.notebook for s in STAGES.values())
+    assert (NOTEBOOKS / "jupytext.toml").is_file()
+    assert not (REPO / "tools" / "make_notebooks.py").exists()
+    if (REPO / ".git").exists():
+        tracked = subprocess.run(["git", "-C", str(REPO), "ls-files", "notebooks"],
+                                 capture_output=True, text=True, check=True).stdout.split()
+        assert tracked and not [t for t in tracked if t.endswith(".ipynb")], tracked
 
 
 def test_parameters_are_checked():

@@ -44,7 +44,7 @@ def test_every_stage_ran_and_registered(pipeline):
         meta = reg.entry(s, ids[s]).meta
         if s not in ("generate", "figures"):  # these hold shapes and figures, not samples
             assert len(meta["samples"]) == N and meta["failed"] == {}, (s, meta["failed"])
-        html = root / "reports" / STAGES[s].notebook.replace(".ipynb", ".html")
+        html = root / "reports" / STAGES[s].path.with_suffix(".html").name
         assert html.stat().st_size > 10_000, html
 
 

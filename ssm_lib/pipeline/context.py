@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 STATUS_FILE = "_status.json"  # samples and failures, handed from the notebook to the runner
 
@@ -28,15 +30,59 @@ class StageContext:
     ``load(stage)`` opens an input entry's dataset by stage name (the id this run gave it, or
     ``latest`` when the notebook runs on its own); ``write(...)`` writes the entry's datasets
     into the folder ``ssm run`` prepared (or, run by hand, a scratch folder under ``reports/``,
-    which is never registered).
+    which is never registered). A stage notebook makes it with :meth:`from_notebook`, which
+    also gives it the stage's own parameters (``parameters``) and declared inputs (``inputs``).
     """
 
     def __init__(self, stage: str, registry_dir: str = "", output_dir: str = "",
-                 input_ids: str = "{}"):
+                 input_ids: str = "{}", *, parameters: Mapping[str, Any] | None = None,
+                 inputs: Sequence[str] | None = None, workers: int = 2, scheduler: str = "",
+                 max_failures: int = -1):
         self.stage = stage
         self.registry_dir = registry_dir
         self.output_dir = output_dir
         self.input_ids = json.loads(input_ids) if isinstance(input_ids, str) else dict(input_ids)
+        self.parameters = dict(parameters or {})
+        self.inputs = tuple(inputs) if inputs is not None else None
+        self.workers = workers
+        self.scheduler = scheduler
+        self.max_failures = max_failures
+
+    @classmethod
+    def from_notebook(cls, stage: str, namespace: Mapping[str, Any]) -> StageContext:
+        """The context of ``stage``'s notebook from the variables of its parameters cell
+        (``globals()``, after papermill's injected cell): the run settings, and as
+        ``parameters`` the stage's own parameters (the names the stage table read from that
+        cell), which is what the notebook records in its datasets."""
+        from ssm_lib.pipeline.stages import RUN_SETTINGS, STAGES
+
+        if stage not in STAGES:
+            raise ValueError(f"unknown stage {stage!r}; stages: {', '.join(STAGES)}")
+        spec = STAGES[stage]
+        missing = [n for n in (*spec.parameters, *RUN_SETTINGS) if n not in namespace]
+        if missing:
+            raise NameError(f"stage {stage}: the notebook defines no {', '.join(missing)}; "
+                            f"StageContext.from_notebook({stage!r}, globals()) must come after "
+                            "the parameters cell")
+        return cls(stage, namespace["registry_dir"], namespace["output_dir"],
+                   namespace["input_ids"], parameters={n: namespace[n] for n in spec.parameters},
+                   inputs=spec.inputs, workers=int(namespace["workers"]),
+                   scheduler=namespace["scheduler"], max_failures=int(namespace["max_failures"]))
+
+    @property
+    def parallel(self) -> dict[str, Any]:
+        """The per-sample settings of this run as keyword arguments of
+        :func:`ssm_lib.pipeline.parallel.map_samples`: workers, scheduler, max_failures."""
+        return {"workers": self.workers, "scheduler": self.scheduler or None,
+                "max_failures": None if self.max_failures < 0 else self.max_failures}
+
+    def map_samples(self, func, items: Mapping[str, Any], **kw):
+        """:func:`ssm_lib.pipeline.parallel.map_samples` with this run's settings and the
+        stage's name on its progress bar and errors: ``({sample: result}, {sample: error})``."""
+        from ssm_lib.pipeline.parallel import map_samples
+
+        return map_samples(func, dict(items), **{"desc": self.stage, "stage": self.stage,
+                                                 **self.parallel, **kw})
 
     @property
     def registry(self):
@@ -45,6 +91,7 @@ class StageContext:
         return Registry(self.registry_dir or find_registry())
 
     def entry(self, stage: str):
+        """This run's entry of the input ``stage`` (the id ``ssm run`` gave, else ``latest``)."""
         return self.registry.entry(stage, self.input_ids.get(stage, "latest"))
 
     def load(self, stage: str, name: str = "data"):

@@ -151,15 +151,24 @@ def code_hash(notebook_path: str | os.PathLike | None, package_dir: str | os.Pat
               ) -> str:
     """sha256 hex over a notebook's code and every ``*.py`` under ``package_dir``.
 
-    The notebook contributes only its cells' types and sources: outputs, execution counts,
-    metadata and the papermill cell tagged ``injected-parameters`` are ignored, so re-executing
-    a notebook keeps the hash and editing a source line changes it. ``package_dir`` defaults to
-    the installed ``ssm_lib`` folder; files are taken in sorted relative-path order.
+    A ``.py`` notebook source (a jupytext percent script) contributes its bytes: it has no
+    outputs. An ``.ipynb`` contributes only its cells' types and sources: outputs, execution
+    counts, metadata and the papermill cell tagged ``injected-parameters`` are ignored, so
+    re-executing a notebook keeps the hash and editing a source line changes it.
+    ``package_dir`` defaults to the installed ``ssm_lib`` folder; files are taken in sorted
+    relative-path order.
     """
     h = hashlib.sha256()
     if notebook_path is not None:
         h.update(b"notebook\0")
-        h.update(canonical_json(_notebook_cells(Path(notebook_path))).encode("utf-8"))
+        path = Path(notebook_path)
+        if path.suffix == ".py":
+            try:
+                h.update(path.read_bytes())
+            except OSError as e:
+                raise RegistryError(f"cannot read notebook {path}: {e}") from None
+        else:
+            h.update(canonical_json(_notebook_cells(path)).encode("utf-8"))
     pkg = Path(package_dir) if package_dir is not None else Path(__file__).resolve().parents[1]
     files = sorted((p for p in pkg.rglob("*.py") if "__pycache__" not in p.parts),
                    key=lambda p: p.relative_to(pkg).as_posix())

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ssm_lib.pipeline.context import STATUS_FILE
+from ssm_lib.pipeline.notebooks import load_notebook
 from ssm_lib.pipeline.registry import (
     CorruptEntryError,
     Registry,
@@ -213,7 +214,8 @@ def run(params: dict[str, dict], *, registry: Registry, until: str | None = None
             raise PipelineError(f"[{name}] the registry {registry.root} is read-only: stage "
                                 f"{name} must run ({p.id} is not in it) and cannot be written; "
                                 "use a writable registry (--registry DIR)")
-        declared = set(pm.inspect_notebook(str(p.stage.path)))
+        source = load_notebook(p.stage.path)  # a .py percent script, as a notebook
+        declared = set(pm.inspect_notebook(source))
         unknown = (set(p.run_parameters) | set(RUN_SETTINGS)) - declared
         if unknown:
             raise PipelineError(f"notebook {p.stage.notebook} has no parameter(s) "
@@ -229,7 +231,7 @@ def run(params: dict[str, dict], *, registry: Registry, until: str | None = None
                         "scheduler": scheduler or "", "max_failures": int(max_failures)}
             try:
                 # The notebook's stderr (its per-sample tqdm bars) streams to ours as it runs.
-                pm.execute_notebook(str(p.stage.path), str(executed),
+                pm.execute_notebook(source, str(executed),
                                     parameters={**p.run_parameters, **settings},
                                     progress_bar=False, cwd=str(w.path),
                                     stderr_file=sys.stderr if progress else None)

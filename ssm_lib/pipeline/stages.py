@@ -1,5 +1,9 @@
 """The pipeline's stage table: one place that declares every stage's notebook, inputs,
-parameters (with defaults) and output. The runner (:mod:`ssm_lib.pipeline.runner`) reads only this."""
+parameters (with defaults) and output. The runner (:mod:`ssm_lib.pipeline.runner`) reads only this.
+
+Each stage's parameters are declared once, in its notebook's parameters cell
+(``notebooks/NN_stage.py``, a jupytext percent script): the table reads their names, typed
+defaults and help from there, apart from the run settings every notebook also declares."""
 
 from __future__ import annotations
 
@@ -7,19 +11,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ssm_lib.pipeline.steps import (
-    align,
-    branches,
-    cohort,
-    generate,
-    gsdf,
-    parameterize,
-    parent,
-    pca,
-    reconstruct,
-    remesh,
-    scale,
-)
+from ssm_lib.pipeline.notebooks import notebook_parameters
+from ssm_lib.pipeline.steps import cohort
 
 NOTEBOOKS = Path(__file__).resolve().parents[2] / "notebooks"
 
@@ -44,7 +37,8 @@ RUN_SETTINGS = {
 class Stage:
     """One stage: its notebook (in ``notebooks/``), the stages it reads, its parameters with
     defaults, what it writes, and an optional fingerprint of external inputs (a cohort folder's
-    content hash) that enters the entry id beside the parameters."""
+    content hash) that enters the entry id beside the parameters. ``help`` holds each
+    parameter's help comment (:func:`declared_stage` reads both from the notebook)."""
 
     name: str
     notebook: str
@@ -53,6 +47,7 @@ class Stage:
     output: str
     fingerprint: Callable[[dict], dict] | None = field(default=None, compare=False)
     publish: tuple[str, ...] = ()  # files or folders of the entry that `ssm run` copies to reports/
+    help: dict = field(default_factory=dict, compare=False)  # parameter name -> help comment
 
     @property
     def path(self) -> Path:
@@ -60,38 +55,53 @@ class Stage:
         return p if p.is_absolute() else NOTEBOOKS / p
 
 
+def declared_stage(name: str, notebook: str, inputs: tuple[str, ...], output: str,
+                   **kw) -> Stage:
+    """A stage whose parameters are those its notebook's parameters cell declares, without
+    the run settings (:data:`RUN_SETTINGS`)."""
+    path = NOTEBOOKS / notebook
+    declared = notebook_parameters(path)
+    own = {n: p for n, p in declared.items() if n not in RUN_SETTINGS}
+    return Stage(name, notebook, inputs, {n: p.default for n, p in own.items()}, output,
+                 help={n: p.help for n, p in own.items()}, **kw)
+
+
 STAGES: dict[str, Stage] = {
     s.name: s
     for s in [
-        Stage("cohort", "00_cohort.ipynb", (), dict(cohort.PARAMETERS),
-              "data: opened meshes (ragged); ends: vessel ends; truth: synthetic ground truth",
-              fingerprint=lambda p: cohort.source_fingerprint(p["source"])),
-        Stage("parent", "01_parent.ipynb", ("cohort",), dict(parent.PARAMETERS),
-              "data: filled parents; holes: parents with holes; loops: ostium loops; "
-              "centerlines: parent centerlines"),
-        Stage("parameterize", "02_parameterize.ipynb", ("parent",), dict(parameterize.PARAMETERS),
-              "data: filled parents with xi, eta and the folded-triangle counts"),
-        Stage("branches", "03_branches.ipynb", ("parent", "parameterize"),
-              dict(branches.PARAMETERS), "loops: ostium loops on the filled parent with xi, eta"),
-        Stage("scale", "04_scale.ipynb", ("parent", "parameterize", "branches"),
-              dict(scale.PARAMETERS), "data: scaled parents; loops; centerlines (scaled)"),
-        Stage("gsdf", "05_gsdf.ipynb", ("scale",), dict(gsdf.PARAMETERS),
-              "data: scaled parents with gdf, membership and gsdf"),
-        Stage("remesh", "06_remesh.ipynb", ("gsdf",), dict(remesh.PARAMETERS),
-              "data: shape(sample, vertex, feature) on the common (xi, eta) grid"),
-        Stage("align", "07_align.ipynb", ("remesh",), dict(align.PARAMETERS),
-              "data: the remeshed cohort after GPA (rotation, translation)"),
-        Stage("pca", "08_pca.ipynb", ("align",), dict(pca.PARAMETERS),
-              "data: the shape model; evaluation: compactness, generalization, specificity"),
-        Stage("reconstruct", "09_reconstruct.ipynb", ("pca", "align"),
-              dict(reconstruct.PARAMETERS), "data: errors with n modes, some shapes"),
-        Stage("generate", "10_generate.ipynb", ("pca",), dict(generate.PARAMETERS),
-              "data: generated shapes (their VTP files under shapes/)", publish=()),
-        Stage("figures", "11_figures.ipynb", ("parameterize", "branches", "scale", "gsdf",
-                                              "remesh", "align", "pca", "reconstruct"), {},
-              "figures/: the thesis figures (PNG, HTML) and index.html", publish=("figures",)),
-        Stage("explorer", "12_explorer.ipynb", ("pca", "reconstruct", "align"), {"n_modes": 5},
-              "explorer.html: the PC explorer as one HTML file", publish=("explorer.html",)),
+        declared_stage("cohort", "00_cohort.py", (),
+                       "data: opened meshes (ragged); ends: vessel ends; truth: synthetic "
+                       "ground truth",
+                       fingerprint=lambda p: cohort.source_fingerprint(p["source"])),
+        declared_stage("parent", "01_parent.py", ("cohort",),
+                       "data: filled parents; holes: parents with holes; loops: ostium loops; "
+                       "centerlines: parent centerlines"),
+        declared_stage("parameterize", "02_parameterize.py", ("parent",),
+                       "data: filled parents with xi, eta and the folded-triangle counts"),
+        declared_stage("branches", "03_branches.py", ("parent", "parameterize"),
+                       "loops: ostium loops on the filled parent with xi, eta"),
+        declared_stage("scale", "04_scale.py", ("parent", "parameterize", "branches"),
+                       "data: scaled parents; loops; centerlines (scaled)"),
+        declared_stage("gsdf", "05_gsdf.py", ("scale",),
+                       "data: scaled parents with gdf, membership and gsdf"),
+        declared_stage("remesh", "06_remesh.py", ("gsdf",),
+                       "data: shape(sample, vertex, feature) on the common (xi, eta) grid"),
+        declared_stage("align", "07_align.py", ("remesh",),
+                       "data: the remeshed cohort after GPA (rotation, translation)"),
+        declared_stage("pca", "08_pca.py", ("align",),
+                       "data: the shape model; evaluation: compactness, generalization, "
+                       "specificity"),
+        declared_stage("reconstruct", "09_reconstruct.py", ("pca", "align"),
+                       "data: errors with n modes, some shapes"),
+        declared_stage("generate", "10_generate.py", ("pca",),
+                       "data: generated shapes (their VTP files under shapes/)"),
+        declared_stage("figures", "11_figures.py", ("parameterize", "branches", "scale", "gsdf",
+                                                    "remesh", "align", "pca", "reconstruct"),
+                       "figures/: the thesis figures (PNG, HTML) and index.html",
+                       publish=("figures",)),
+        declared_stage("explorer", "12_explorer.py", ("pca", "reconstruct", "align"),
+                       "explorer.html: the PC explorer as one HTML file",
+                       publish=("explorer.html",)),
     ]
 }
 assert all(n in STAGE_NAMES for n in STAGES), "stage names must come from STAGE_NAMES"

@@ -10,8 +10,6 @@ import xarray as xr
 from ssm_lib.io.canonical import canonical_json
 from ssm_lib.shape.align import generalized_procrustes
 
-PARAMETERS = {"tol": 1e-5, "seed": 0, "max_iter": 100}
-
 
 def align_dataset(ds: xr.Dataset, tol: float = 1e-5, max_iter: int = 100, random_state=0,
                   features: Sequence[str] = ("x", "y", "z")) -> xr.Dataset:

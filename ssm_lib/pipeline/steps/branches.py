@@ -27,9 +27,6 @@ def branches_jobs(meshes: dict, loops_ds) -> dict:
     return {s: (s, m, [(lp.branch, lp.points) for lp in loops[s]]) for s, m in meshes.items()}
 
 
-PARAMETERS: dict = {}
-
-
 def branches_job(job):
     """One sample: (sample, filled parent with xi/eta, [(branch, loop points)]) ->
     [(branch, vertex ids, max distance)]."""

@@ -25,16 +25,6 @@ from ssm_lib.io.mesh_files import (
     samples_by_id,
 )
 
-PARAMETERS = {  # the stage's parameters with defaults (the notebook's parameters cell agrees)
-    "source": "synthetic",
-    "n_synthetic": 24,
-    "seed": 0,
-    "ends": "open",
-    "units": "",
-    "keep_largest": False,
-    "distal_cut": "auto",
-}
-
 
 def source_fingerprint(source: str) -> dict:
     """Content hash of a cohort folder (mesh files and their sidecars), so an entry id changes

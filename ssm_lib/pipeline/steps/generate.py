@@ -20,10 +20,6 @@ def sd_weights(sd_values: str) -> list[float]:
     return sds
 
 
-# ------------------------------------------------------------------------- stage 10
-PARAMETERS = {"modes": 3, "sd_values": "-2,-1,0,1,2"}  # (the notebook's parameters cell agrees)
-
-
 def generate_along_modes(model, model_ds, n_modes: int, sds, out_dir) -> list[dict]:
     """Shapes along each of the first ``n_modes`` modes at each weight in ``sds`` (standard
     deviations; all other weights 0), written to ``out_dir/shapes/<name>.vtp`` (with the point

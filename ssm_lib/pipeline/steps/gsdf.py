@@ -17,13 +17,6 @@ def gsdf_jobs(meshes: dict, loops_ds, method: str, edge_samples: int) -> dict:
     return {s: (s, m, loops[s], method, edge_samples) for s, m in meshes.items()}
 
 
-# ------------------------------------------------------------------------- stage 05
-PARAMETERS = {  # the stage's parameters with defaults (the notebook's parameters cell agrees)
-    "method": "exact",  # "exact" (pygeodesic), "heat" (potpourri3d) or "hybrid"
-    "edge_samples": 3,  # extra sources on each loop edge (0: the loop vertices only)
-}
-
-
 def gsdf_job(job):
     """One sample of stage 05: (sample, scaled parent, [OstiumLoop], method, edge samples) ->
     (mesh with gdf, membership, gsdf, info). A sample with fewer negative regions than ostia

@@ -7,8 +7,6 @@ import numpy as np
 from ssm_lib.errors import SampleError
 from ssm_lib.geometry.parameterize import parameterize
 
-PARAMETERS: dict = {}  # the stage has no parameters of its own: eta in [0, 1], xi as DESIGN.md says
-
 
 def parameterize_job(job):
     """One sample of stage 02: (sample, filled parent, Centerline, outlet centre) ->

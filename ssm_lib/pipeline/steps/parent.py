@@ -13,11 +13,6 @@ from ssm_lib.geometry.parent import (
     without_ears,
 )
 
-PARAMETERS = {  # the stage's parameters with defaults (the notebook's parameters cell agrees)
-    "user_parents": "",  # a folder of <sample>_parent.vtp and <sample>_parent_with_holes.vtp
-    "centerlines": "native",  # "native" (medial paths refined) or "vmtk" (vmtkCenterlines)
-}
-
 
 def parent_job(job):
     """One sample of stage 01: (sample, OpenedAorta, user folder, centerline method) ->

@@ -91,13 +91,6 @@ def evaluation_dataset(model: ShapeModel, X, max_modes: int | None = None,
     return ds
 
 
-# ------------------------------------------------------------------------- stages 08 and 09
-PARAMETERS = {  # stage 08 (the notebook's parameters cell agrees)
-    "gsdf_weight": 1.0, "n_components": 0, "svd_solver": "auto", "specificity_samples": 200,
-    "seed": 0,
-}
-
-
 def variance_table(model: ShapeModel):
     """Per mode: variance (mm^2), explained variance ratio and its cumulative sum (%), the
     thesis's Figure 3.26 as numbers."""

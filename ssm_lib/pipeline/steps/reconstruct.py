@@ -26,9 +26,6 @@ def kept_mode_counts(keep_shapes: str, n_components: int) -> list[int]:
     return sorted({k for k in counts if k <= n_components} | {int(n_components)})
 
 
-PARAMETERS = {"keep_shapes": "1,2,3,5,10"}  # stage 09
-
-
 def reconstruction_dataset(model: ShapeModel, dense, keep: Sequence[int]) -> xr.Dataset:
     """Stage 09: :func:`reconstruction_errors` for n = 0 .. all modes, and the reconstructed
     shapes for the mode counts in ``keep`` as ``reconstruction(sample, kept_modes, vertex,

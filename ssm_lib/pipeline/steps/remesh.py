@@ -118,11 +118,6 @@ def remesh_jobs(meshes: Mapping[str, Any], n_xi: int, n_eta: int,
             if s not in (failed or {})}
 
 
-# ------------------------------------------------------------------------- stage 06
-PARAMETERS = {"n_xi": 100, "n_eta": 100,  # the grid (the notebook's parameters cell agrees)
-              "landmarks": "ostia"}  # "ostia": the ostia moved to the cohort's mean place
-
-
 def remesh_job(job):
     """One sample of stage 06: (sample, parent with xi, eta, gsdf, n_xi, n_eta, target
     landmarks or None) -> RemeshResult."""

@@ -21,9 +21,6 @@ def scale_inputs(param_ds, loops_ds, centerlines_ds) -> tuple[dict, dict, dict]:
     return meshes, {s: centerlines[s] for s in meshes}, {s: lengths[s] for s in meshes}
 
 
-PARAMETERS = {"length_mm": 0.0}  # target centerline length (0: the cohort mean)
-
-
 def scaled_datasets(meshes: dict, loops, centerlines: dict, lengths: dict, factors: dict,
                     target: float, parameters: dict) -> dict:
     """``data`` (scaled meshes with xi, eta, patch, and the factor per sample), ``loops``

@@ -1,0 +1,73 @@
+# ---
+# jupyter:
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # Stage 05 · gsdf
+#
+# The geodesic distance on each scaled parent from its ostium loops (`gdf`, mm; pygeodesic's exact
+# method by default, the heat method or a hybrid as options), the membership from point-in-polygon
+# in the (xi, eta) plane, seam-safe (-1 inside an ostium, 0 on its loop, +1 outside), cross-checked
+# with the patch flags of stage 01, and the **GSDF** = membership x GDF. Every sample must have as
+# many negative regions as ostia.
+
+# %% tags=["parameters"]
+# Parameters (papermill injects a cell after this one)
+method: str = "exact"  # geodesic method: exact (pygeodesic), heat (potpourri3d) or hybrid
+edge_samples: int = 3  # extra sources on each loop edge (0: loop vertices only)
+# Run settings, set by `ssm run` (not part of the entry id)
+registry_dir: str = ""  # the registry folder (empty: $SSM_REGISTRY or ./registry)
+output_dir: str = ""  # the temporary folder of the entry (empty: scratch, nothing registered)
+input_ids: str = "{}"  # JSON {input stage: entry id} (empty: the latest entry of each input)
+workers: int = 2  # local dask workers for the per-sample work (0: in this process)
+scheduler: str = ""  # address of an existing dask scheduler (empty: start a local cluster)
+max_failures: int = -1  # stop when more samples than this fail (-1: no limit)
+
+# %%
+import warnings
+
+warnings.filterwarnings("ignore", category=DeprecationWarning)
+
+import pandas as pd
+
+from ssm_lib.io.dataset import dataset_to_meshes
+from ssm_lib.pipeline.context import StageContext
+from ssm_lib.pipeline.steps.gsdf import gsdf_datasets, gsdf_job, gsdf_jobs
+from ssm_lib.viz.notebook import show_failures, show_figures
+
+ctx = StageContext.from_notebook("gsdf", globals())
+meshes = dataset_to_meshes(ctx.load("scale"))
+
+# %% [markdown]
+# ## GDF, membership and GSDF of every sample
+
+# %%
+done, failed = ctx.map_samples(gsdf_job, gsdf_jobs(meshes, ctx.load("scale", "loops"), method,
+                                                   edge_samples))
+pd.DataFrame([{"sample": s, "ostia": i["n_loops"], "negative regions": i["negative_regions"],
+               "sources": i["n_sources"], "disagreements": i["disagreements"]["count"],
+               "seconds": round(i["seconds_total"], 2)}
+              for s, (_, i) in done.items()]).set_index("sample")
+
+# %%
+show_failures(failed)
+
+# %% [markdown]
+# ## Write the entry
+
+# %%
+datasets = gsdf_datasets(done, ctx.parameters)
+ctx.write(datasets, samples=list(done), failed=failed)
+print(datasets["data"])
+
+# %% [markdown]
+# ## GDF, membership and GSDF on the surface and in (xi, eta) (the thesis's Figures 3.14 to 3.20)
+
+# %%
+records = show_figures({"gsdf": datasets["data"]},
+                       ["fig3_14", "fig3_15", "fig3_17", "fig3_18", "fig3_19", "fig3_20"],
+                       ctx.out / "figures")

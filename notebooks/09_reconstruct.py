@@ -1,0 +1,59 @@
+# ---
+# jupyter:
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # Stage 09 · reconstruct
+#
+# Every sample rebuilt from its first n modes, n = 0 (the mean) to all: mean and largest point
+# distance, GSDF error, and the ostium boundary error (the Hausdorff distance between the GSDF zero
+# level sets of the original and of the reconstruction), all in mm.
+
+# %% tags=["parameters"]
+# Parameters (papermill injects a cell after this one)
+keep_shapes: str = "1,2,3,5,10"  # mode counts whose reconstructed shapes are stored (and all)
+# Run settings, set by `ssm run` (not part of the entry id)
+registry_dir: str = ""  # the registry folder (empty: $SSM_REGISTRY or ./registry)
+output_dir: str = ""  # the temporary folder of the entry (empty: scratch, nothing registered)
+input_ids: str = "{}"  # JSON {input stage: entry id} (empty: the latest entry of each input)
+workers: int = 2  # local dask workers for the per-sample work (0: in this process)
+scheduler: str = ""  # address of an existing dask scheduler (empty: start a local cluster)
+max_failures: int = -1  # stop when more samples than this fail (-1: no limit)
+
+# %%
+import warnings
+
+warnings.filterwarnings("ignore", category=DeprecationWarning)
+
+from ssm_lib.io.dataset import dataset_to_dense
+from ssm_lib.pipeline.context import StageContext
+from ssm_lib.pipeline.steps.reconstruct import kept_mode_counts, reconstruction_dataset
+from ssm_lib.shape.model import ShapeModel
+from ssm_lib.viz.notebook import show_figures
+
+ctx = StageContext.from_notebook("reconstruct", globals())
+model_ds = ctx.load("pca")
+model = ShapeModel.from_dataset(model_ds)
+dense = dataset_to_dense(ctx.load("align"))
+
+# %%
+recon = reconstruction_dataset(model, dense, kept_mode_counts(keep_shapes, model.n_components_))
+recon[["error_mean", "error_max", "gsdf_error", "ostium_error"]].mean("sample").to_dataframe()
+
+# %% [markdown]
+# ## Write the entry
+
+# %%
+ctx.write({"data": recon}, samples=dense.sample_ids, failed={})
+print(recon)
+
+# %% [markdown]
+# ## Reconstruction with n modes, geometry and GSDF (the thesis's Figures 3.32 and 3.33)
+
+# %%
+records = show_figures({"reconstruct": recon, "pca": model_ds}, ["fig3_32", "fig3_33"],
+                       ctx.out / "figures")

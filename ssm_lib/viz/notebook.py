@@ -1,0 +1,52 @@
+"""What a stage notebook shows inline: figures it writes into its output folder, pictures, and
+the table of samples that failed."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+
+
+def _display(obj) -> None:
+    from IPython.display import display
+
+    display(obj)
+
+
+def show_image(path: str | Path, width: int | None = None,
+               show: Callable[[object], None] = _display) -> None:
+    """Display the PNG at ``path`` in the notebook (``width`` px, default its own). Returns
+    nothing, so the run's temporary path never lands in the executed notebook as an output."""
+    from IPython.display import Image
+
+    show(Image(filename=str(path), width=width))
+
+
+def show_figures(inputs: Mapping, figure_ids: Sequence[str], folder: str | Path,
+                 show: Callable[[object], None] = _display) -> list[dict]:
+    """Write the figures ``figure_ids`` that ``inputs`` (``{input name: Dataset}``, as
+    :func:`ssm_lib.viz.figures.write_figures` takes them) allow into ``folder`` (PNG only),
+    print each one's id and title and display it; a figure that cannot be made prints why.
+    Returns the records of :func:`~ssm_lib.viz.figures.write_figures`."""
+    from ssm_lib.viz.figures import write_figures
+
+    folder = Path(folder)
+    records = write_figures(inputs, folder, figures=list(figure_ids), html=False)
+    for r in records:
+        if r.get("skipped"):
+            print(r["id"], "skipped:", r["skipped"])
+        else:
+            print(r["id"], r["title"])
+            show_image(folder / r["files"][0], show=show)
+    return records
+
+
+def show_failures(failed: Mapping[str, str]):
+    """The samples that failed with their errors, as a table (``None`` and a line saying so
+    when none did)."""
+    import pandas as pd
+
+    if not failed:
+        print("no sample failed")
+        return None
+    return pd.DataFrame({"error": dict(failed)}).rename_axis("sample")

@@ -1,0 +1,204 @@
+"""The stage notebooks as sources: a jupytext percent script read as a notebook, its parameters
+cell as the one declaration of the stage's parameters, the context a notebook makes from it
+(parameters, declared inputs, run settings) and what a notebook shows inline."""
+
+from __future__ import annotations
+
+import pytest
+from figure_fixtures import cohort_inputs
+
+from ssm_lib.pipeline.context import StageContext
+from ssm_lib.pipeline.notebooks import (
+    NotebookError,
+    Parameter,
+    load_notebook,
+    notebook_parameters,
+    parameters_cell,
+    parse_parameters,
+)
+from ssm_lib.pipeline.registry import code_hash
+from ssm_lib.pipeline.stages import RUN_SETTINGS, STAGES
+from ssm_lib.viz.notebook import show_failures, show_figures, show_image
+
+SOURCE = '''# ---
+# jupyter:
+#   kernelspec:
+#     display_name: Python 3
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # A toy stage
+
+# %% tags=["parameters"]
+# Parameters (papermill injects a cell after this one)
+n_xi: int = 100  # grid points around the vessel
+tol: float = 1e-5  # tolerance: the help may say anything but an equals sign
+name: str = "exact"  # a method
+flag: bool = False  # a switch
+
+# %%
+print(n_xi)
+'''
+
+
+def test_a_percent_script_is_a_notebook_with_its_parameters_cell(tmp_path):
+    """A .py percent source reads as a notebook: markdown and code cells, the parameters cell
+    keeps its tag, the cells have stable ids (the same on every read), the kernelspec is kept
+    and no jupytext metadata rides along into the executed copy."""
+    path = tmp_path / "00_toy.py"
+    path.write_text(SOURCE)
+    nb = load_notebook(path)
+    assert [c.cell_type for c in nb.cells] == ["markdown", "code", "code"]
+    assert nb.cells[1].metadata["tags"] == ["parameters"]
+    assert [c.id for c in nb.cells] == ["cell-00", "cell-01", "cell-02"]
+    assert [c.id for c in load_notebook(path).cells] == [c.id for c in nb.cells]
+    assert nb.metadata["kernelspec"]["name"] == "python3" and "jupytext" not in nb.metadata
+    assert parameters_cell(path) == nb.cells[1].source
+
+
+def test_parameters_are_read_with_types_defaults_and_help(tmp_path):
+    """Each line `name: type = default  # help` gives a typed Parameter, in order."""
+    path = tmp_path / "toy.py"
+    path.write_text(SOURCE)
+    assert notebook_parameters(path) == {
+        "n_xi": Parameter("n_xi", int, 100, "grid points around the vessel"),
+        "tol": Parameter("tol", float, 1e-5,
+                         "tolerance: the help may say anything but an equals sign"),
+        "name": Parameter("name", str, "exact", "a method"),
+        "flag": Parameter("flag", bool, False, "a switch"),
+    }
+
+
+@pytest.mark.parametrize("line, message", [
+    ("n_xi = 100  # grid points", "`n_xi = 100` is not a typed parameter; write it as"),
+    ("n_xi: int = 100", "parameter n_xi has no help comment"),
+    ("n_xi: list = []  # grid points", "parameter n_xi has type 'list'; a parameter is one of"),
+    ("n_xi: int = 1.5  # grid points", "the default of n_xi is 1.5, not an int"),
+    ("n_xi: float = 100  # grid points", "the default of n_xi is 100, not a float"),
+    ("n_xi: int = f(3)  # grid points", "the default of n_xi must be a literal"),
+    ("print(1)", "is not a typed parameter"),
+    ("n_xi: int = 1  # a\nn_xi: int = 2  # b", "parameter n_xi is declared twice"),
+])
+def test_a_parameters_cell_that_is_not_typed_and_helped_is_refused(line, message):
+    """Anything but `name: type = literal  # help` in a parameters cell is an error that says
+    which line and how to write it (an unknown or untyped parameter must not pass silently)."""
+    with pytest.raises(NotebookError, match=r"^nb.py, parameters cell, line [23]: ") as info:
+        parse_parameters("# Parameters\n" + line, "nb.py, parameters cell")
+    assert message in str(info.value)
+
+
+def test_a_notebook_needs_exactly_one_parameters_cell(tmp_path):
+    none = tmp_path / "none.py"
+    none.write_text("# %%\nx: int = 1  # x\n")
+    two = tmp_path / "two.py"
+    two.write_text(SOURCE + '\n# %% tags=["parameters"]\ny: int = 2  # y\n')
+    for path, n in ((none, 0), (two, 2)):
+        with pytest.raises(NotebookError, match=f"has {n} cells tagged parameters: it needs "
+                                                "exactly one"):
+            parameters_cell(path)
+
+
+def test_the_code_hash_of_a_py_source_is_its_text(tmp_path):
+    """A .py notebook source is hashed as its bytes: the same text, the same hash wherever it
+    lies; one changed character (even in a comment) changes it."""
+    pkg = tmp_path / "pkg"
+    pkg.mkdir()
+    (pkg / "m.py").write_text("x = 1\n")
+    a, b = tmp_path / "a.py", tmp_path / "other" / "b.py"
+    b.parent.mkdir()
+    a.write_text(SOURCE)
+    b.write_text(SOURCE)
+    assert code_hash(a, pkg) == code_hash(b, pkg)
+    b.write_text(SOURCE.replace("# a method", "# the method"))
+    assert code_hash(a, pkg) != code_hash(b, pkg)
+
+
+def test_jupyterlab_saves_a_stage_source_back_as_it_was(tmp_path):
+    """Opened and saved by jupytext's contents manager (what JupyterLab uses, with the settings
+    of notebooks/jupytext.toml), every stage source comes back byte for byte and no .ipynb is
+    written beside it; an edited cell is saved into the .py, which is what `ssm run` runs."""
+    import shutil
+
+    from jupytext import TextFileContentsManager
+
+    folder = tmp_path / "notebooks"
+    shutil.copytree(STAGES["cohort"].path.parent, folder)
+    cm = TextFileContentsManager(root_dir=str(folder))
+    for stage in STAGES.values():
+        before = (folder / stage.notebook).read_bytes()
+        model = cm.get(stage.notebook, content=True, type="notebook")
+        cm.save({"type": "notebook", "format": "json", "content": model["content"]},
+                 stage.notebook)
+        assert (folder / stage.notebook).read_bytes() == before, stage.notebook
+    assert not list(folder.glob("*.ipynb"))
+    nb = cm.get("07_align.py", content=True, type="notebook")["content"]
+    cell = next(c for c in nb.cells if "parameters" in c.metadata.get("tags", []))
+    cell.source = cell.source.replace("max_iter: int = 100", "max_iter: int = 7")
+    cm.save({"type": "notebook", "format": "json", "content": nb}, "07_align.py")
+    assert "max_iter: int = 7  # iterations at most" in (folder / "07_align.py").read_text()
+    assert notebook_parameters(folder / "07_align.py")["max_iter"].default == 7
+
+
+# --------------------------------------------------------------------------- the context
+def _namespace(stage, **own):
+    return {**RUN_SETTINGS, **STAGES[stage].parameters, **own}
+
+
+def test_the_context_of_a_notebook_has_its_parameters_and_run_settings():
+    """from_notebook takes the stage's own parameters from the notebook's variables (the
+    recorded parameters: no hand-written dict), its declared inputs from the stage table, and
+    the per-sample settings as map_samples' keyword arguments."""
+    ns = _namespace("remesh", n_xi=64, workers=0, max_failures=3, other=1)
+    ctx = StageContext.from_notebook("remesh", ns)
+    assert ctx.parameters == {"n_xi": 64, "n_eta": 100, "landmarks": "ostia"}
+    assert ctx.inputs == ("gsdf",)
+    assert ctx.parallel == {"workers": 0, "scheduler": None, "max_failures": 3}
+    assert StageContext.from_notebook("cohort", _namespace("cohort")).parallel == \
+        {"workers": 2, "scheduler": None, "max_failures": None}
+    with pytest.raises(NameError, match="stage remesh: the notebook defines no landmarks"):
+        StageContext.from_notebook("remesh", {k: v for k, v in ns.items() if k != "landmarks"})
+
+
+def _square(job):
+    if job < 0:
+        raise ValueError("negative")
+    return job * job
+
+
+def test_the_context_maps_samples_with_its_settings():
+    """ctx.map_samples runs a per-sample job with the run's settings, the failures named by
+    the stage."""
+    ctx = StageContext("gsdf", workers=0)
+    done, failed = ctx.map_samples(_square, {"a": 2, "b": -1}, progress=False)
+    assert done == {"a": 4} and failed == {"b": "[gsdf] b: ValueError: negative"}
+
+
+# --------------------------------------------------------------------------- inline display
+def test_show_figures_writes_displays_and_says_what_it_skipped(tmp_path, capsys):
+    """The figures that the inputs allow are written (PNG only) and displayed, each announced by
+    its id and title; one whose input is missing is announced as skipped with the reason."""
+    inputs = cohort_inputs(n_samples=3, n_xi=16, n_eta=20)
+    shown = []
+    records = show_figures({"pca": inputs["pca"]}, ["fig3_26", "fig3_32"], tmp_path / "figs",
+                           show=shown.append)
+    assert [r["id"] for r in records] == ["fig3_26", "fig3_32"]
+    assert (tmp_path / "figs" / "fig3_26.png").is_file()
+    assert not list((tmp_path / "figs").glob("*.html"))
+    assert len(shown) == 1 and shown[0].filename == str(tmp_path / "figs" / "fig3_26.png")
+    out = capsys.readouterr().out
+    assert out.startswith("fig3_26 Variance") and "fig3_32 skipped:" in out
+
+
+def test_show_image_and_show_failures(tmp_path, capsys):
+    """show_image displays the file and returns nothing (no run path lands in the executed
+    notebook); show_failures gives the error table, or says that no sample failed."""
+    shown = []
+    png = tmp_path / "a.png"
+    png.write_bytes(b"\x89PNG\r\n\x1a\n")
+    assert show_image(png, width=300, show=shown.append) is None
+    assert shown[0].filename == str(png) and shown[0].width == 300
+    table = show_failures({"s1": "[gsdf] s1: no ostium"})
+    assert table.to_dict() == {"error": {"s1": "[gsdf] s1: no ostium"}}
+    assert show_failures({}) is None and capsys.readouterr().out == "no sample failed\n"
