@@ -73,9 +73,8 @@ else:
 # ## Known factors of the synthetic cohort against the first modes
 
 # %%
-cohort = ctx.registry.entry("cohort", "latest")
-if "truth" in cohort.datasets():
-    display(factor_correlations(model, dense.sample_ids, cohort.open_dataset("truth")))
+if "truth" in ctx.entry("cohort").datasets():
+    display(factor_correlations(model, dense.sample_ids, ctx.load("cohort", "truth")))
 else:
     print("a cohort of real meshes: no known factors")
 

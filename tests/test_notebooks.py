@@ -4,10 +4,12 @@ cell as the one declaration of the stage's parameters, the context a notebook ma
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
+import xarray as xr
 from figure_fixtures import cohort_inputs
 
-from ssm_lib.pipeline.context import StageContext
+from ssm_lib.pipeline.context import StageContext, UndeclaredInputError
 from ssm_lib.pipeline.notebooks import (
     NotebookError,
     Parameter,
@@ -16,7 +18,7 @@ from ssm_lib.pipeline.notebooks import (
     parameters_cell,
     parse_parameters,
 )
-from ssm_lib.pipeline.registry import code_hash
+from ssm_lib.pipeline.registry import Registry, code_hash
 from ssm_lib.pipeline.stages import RUN_SETTINGS, STAGES
 from ssm_lib.viz.notebook import show_failures, show_figures, show_image
 
@@ -173,6 +175,38 @@ def test_the_context_maps_samples_with_its_settings():
     ctx = StageContext("gsdf", workers=0)
     done, failed = ctx.map_samples(_square, {"a": 2, "b": -1}, progress=False)
     assert done == {"a": 4} and failed == {"b": "[gsdf] b: ValueError: negative"}
+
+
+@pytest.fixture
+def registry_with_two_entries(tmp_path):
+    reg = Registry(tmp_path / "reg")
+    ids = {}
+    for stage in ("cohort", "align"):
+        with reg.writer(stage, parameters={}, inputs={}, code_hash="x") as w:
+            w.write_dataset("data", xr.Dataset({"v": ("s", np.arange(2.0))}))
+        reg.set_ref(stage, "latest", w.entry.id)
+        ids[stage] = w.entry.id
+    return reg, ids
+
+
+def test_only_declared_inputs_can_be_read(registry_with_two_entries):
+    """Under `ssm run` (input ids given) a notebook reads its inputs by the run's ids and no
+    other stage; with the stage table's inputs (from_notebook) the rule holds when run by hand
+    too; a context made by hand with nothing declared reads any latest entry."""
+    reg, ids = registry_with_two_entries
+    ctx = StageContext("pca", str(reg.root), "", f'{{"align": "{ids["align"]}"}}')
+    assert ctx.entry("align").id == ids["align"]
+    with pytest.raises(UndeclaredInputError, match="^stage pca read cohort, which is not a "
+                                                   "declared input: add it to the stage table"):
+        ctx.load("cohort")
+    explorer = StageContext.from_notebook("explorer", _namespace("explorer",
+                                                                 registry_dir=str(reg.root)))
+    assert explorer.entry("align").id == ids["align"]  # latest, by hand
+    with pytest.raises(UndeclaredInputError, match="stage explorer read cohort"):
+        explorer.entry("cohort")
+    assert StageContext("pca", str(reg.root)).entry("cohort").id == ids["cohort"]
+    pca = StageContext.from_notebook("pca", _namespace("pca", registry_dir=str(reg.root)))
+    assert pca.load("cohort")["v"].values.tolist() == [0.0, 1.0]
 
 
 # --------------------------------------------------------------------------- inline display

@@ -75,6 +75,14 @@ def test_notebook_sources_are_percent_scripts_only():
         assert tracked and not [t for t in tracked if t.endswith(".ipynb")], tracked
 
 
+def test_pca_declares_the_cohort_it_reads():
+    """pca reads the synthetic truth from the cohort: cohort is a declared input, so it is in
+    the pca entry's inputs and its id."""
+    planned = {p.stage.name: p for p in plan(resolve_parameters())}
+    assert planned["pca"].inputs == {"align": planned["align"].id,
+                                     "cohort": planned["cohort"].id}
+
+
 def test_parameters_are_checked():
     """Unknown stages or parameters and values of the wrong type are errors, not warnings."""
     with pytest.raises(PipelineError, match="unknown parameter cohort.sed"):
@@ -215,6 +223,44 @@ def test_changing_a_parameter_reruns_exactly_the_stages_after_it(tmp_path, toy_s
     assert reg.entry("parent", third[1][1]).inputs == {"cohort": third[0][1]}
     assert [s for *_, s in go({"cohort": {"scale": 3}, "parent": {"offset": 1.5}})] == \
         ["fresh", "fresh"]
+
+
+def _toy_script(path: Path, body: str, params: str = "") -> None:
+    """A toy stage notebook as a jupytext percent script, like the sources in notebooks/."""
+    settings = "\n".join(f"{k}: {type(v).__name__} = {v!r}  # run setting"
+                         for k, v in RUN_SETTINGS.items())
+    path.write_text("# %% tags=[\"parameters\"]\n" + (params + "\n" if params else "")
+                    + settings + "\n\n# %%\nimport numpy as np, xarray as xr\n"
+                    "from ssm_lib.pipeline.context import StageContext\n" + body + "\n")
+
+
+def test_a_notebook_that_reads_an_undeclared_stage_fails(tmp_path):
+    """A stage notebook (a .py source) that opens the entry of a stage it does not declare:
+    the run fails with a message naming both stages and what to do, and registers nothing of
+    that stage; with the input declared, the same notebook runs and its entry's inputs name
+    the entry it read."""
+    a, b = tmp_path / "a.py", tmp_path / "b.py"
+    _toy_script(a, "ctx = StageContext('cohort', registry_dir, output_dir, input_ids)\n"
+                   "ds = xr.Dataset({'v': ('sample', np.ones(2))}, coords={'sample': ['s0', 's1']})\n"
+                   "ctx.write({'data': ds}, ['s0', 's1'], {})")
+    _toy_script(b, "ctx = StageContext('parent', registry_dir, output_dir, input_ids)\n"
+                   "ds = ctx.load('cohort')\n"
+                   "ctx.write({'data': ds}, ['s0', 's1'], {})")
+    reg = Registry(tmp_path / "reg")
+    undeclared = {"cohort": Stage("cohort", str(a), (), {}, "toy"),
+                  "parent": Stage("parent", str(b), (), {}, "toy")}
+    with pytest.raises(PipelineError) as info:
+        run(resolve_parameters({}, undeclared), registry=reg, workers=0, reports=None,
+            stages=undeclared, log=lambda *_: None)
+    assert str(info.value) == ("stage parent failed: stage parent read cohort, which is not a "
+                               "declared input: add it to the stage table (the inputs of parent "
+                               "in ssm_lib/pipeline/stages.py)")
+    assert reg.ids("parent") == []
+    declared = dict(undeclared, parent=Stage("parent", str(b), ("cohort",), {}, "toy"))
+    (_, cid, _), (_, pid, state) = run(resolve_parameters({}, declared), registry=reg,
+                                       workers=0, reports=None, stages=declared,
+                                       log=lambda *_: None)
+    assert state == "ran" and reg.entry("parent", pid).inputs == {"cohort": cid}
 
 
 def _ssm(*args, registry: Path, **kw):

@@ -3,8 +3,10 @@ synthetic cohort (one run for the module), each entry checked against what the s
 
 from __future__ import annotations
 
+import json
 import re
 
+import nbformat
 import numpy as np
 import pytest
 
@@ -46,6 +48,20 @@ def test_every_stage_ran_and_registered(pipeline):
             assert len(meta["samples"]) == N and meta["failed"] == {}, (s, meta["failed"])
         html = root / "reports" / STAGES[s].path.with_suffix(".html").name
         assert html.stat().st_size > 10_000, html
+
+
+def test_pca_entry_reads_the_cohort_of_its_run(pipeline):
+    """pca reads the synthetic truth from the cohort: the entry's inputs are this run's align
+    and cohort entries, so its lineage reaches the cohort directly, and the known factors
+    table came from that entry."""
+    reg, result, _ = pipeline
+    ids = {s: i for s, i, _ in result}
+    e = reg.entry("pca", ids["pca"])
+    assert e.inputs == {"align": ids["align"], "cohort": ids["cohort"]}
+    assert ("cohort", ids["cohort"]) in [tuple(k) for k in reg.lineage("pca", ids["pca"])]
+    executed = nbformat.read(e.path / "notebook.ipynb", as_version=4)
+    outputs = json.dumps([c.get("outputs", []) for c in executed.cells])
+    assert "ascending_length" in outputs and "no known factors" not in outputs
 
 
 def test_parent_entry_holds_parent_holes_loops_and_centerlines(pipeline):

@@ -24,6 +24,11 @@ def find_registry(start: str | os.PathLike | None = None) -> Path:
     return here / "registry"
 
 
+class UndeclaredInputError(RuntimeError):
+    """A notebook opened the entry of a stage that is not among its declared inputs: that read
+    would be in neither the entry's id nor its lineage."""
+
+
 class StageContext:
     """A notebook's view of its run. The constructor only stores what papermill injected.
 
@@ -32,6 +37,9 @@ class StageContext:
     into the folder ``ssm run`` prepared (or, run by hand, a scratch folder under ``reports/``,
     which is never registered). A stage notebook makes it with :meth:`from_notebook`, which
     also gives it the stage's own parameters (``parameters``) and declared inputs (``inputs``).
+
+    Only declared inputs can be opened: the stages in ``inputs`` when they are known, else,
+    under ``ssm run`` (``output_dir`` or ``input_ids`` given), the stages of ``input_ids``.
     """
 
     def __init__(self, stage: str, registry_dir: str = "", output_dir: str = "",
@@ -90,8 +98,24 @@ class StageContext:
 
         return Registry(self.registry_dir or find_registry())
 
+    def _declared(self) -> Sequence[str] | None:
+        """The stages this notebook may read (``None``: any, a notebook run by hand with no
+        declaration)."""
+        if self.inputs is not None:
+            return self.inputs
+        if self.output_dir or self.input_ids:
+            return tuple(self.input_ids)
+        return None
+
     def entry(self, stage: str):
-        """This run's entry of the input ``stage`` (the id ``ssm run`` gave, else ``latest``)."""
+        """This run's entry of the input ``stage`` (the id ``ssm run`` gave, else ``latest``).
+        A stage that is not a declared input is an :class:`UndeclaredInputError`: what a
+        notebook reads must be in its entry's id and lineage."""
+        declared = self._declared()
+        if declared is not None and stage not in declared:
+            raise UndeclaredInputError(
+                f"stage {self.stage} read {stage}, which is not a declared input: add it to the "
+                f"stage table (the inputs of {self.stage} in ssm_lib/pipeline/stages.py)")
         return self.registry.entry(stage, self.input_ids.get(stage, "latest"))
 
     def load(self, stage: str, name: str = "data"):

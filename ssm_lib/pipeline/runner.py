@@ -28,7 +28,7 @@ from ssm_lib.pipeline.stages import RUN_SETTINGS, STAGE_NAMES, STAGES, Stage
 PACKAGE_DIR = Path(__file__).resolve().parents[1]  # the ssm_lib folder
 #: exceptions raised in a notebook whose message already says what failed and what to do
 USER_ERRORS = {"SampleError", "NoSampleLeft", "TooManyFailures", "RegistryError",
-               "CorruptEntryError", "PipelineError"}
+               "CorruptEntryError", "PipelineError", "UndeclaredInputError"}
 
 
 class PipelineError(RuntimeError):

@@ -88,7 +88,8 @@ STAGES: dict[str, Stage] = {
                        "data: shape(sample, vertex, feature) on the common (xi, eta) grid"),
         declared_stage("align", "07_align.py", ("remesh",),
                        "data: the remeshed cohort after GPA (rotation, translation)"),
-        declared_stage("pca", "08_pca.py", ("align",),
+        # cohort: the synthetic ground truth, against which the modes are compared
+        declared_stage("pca", "08_pca.py", ("align", "cohort"),
                        "data: the shape model; evaluation: compactness, generalization, "
                        "specificity"),
         declared_stage("reconstruct", "09_reconstruct.py", ("pca", "align"),
