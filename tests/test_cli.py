@@ -48,7 +48,7 @@ def test_main_job_prints_run_summary(capsys, tmp_path):
             "--reports", str(reports)]
     assert main(args) == 0
     out = capsys.readouterr().out
-    assert "cohort: running 00_cohort.ipynb" in out
+    assert "cohort: running 00_cohort.py" in out
     row = re.search(r"^cohort +ran +([0-9a-f]{16}) +2 +0 +(\S+)$", out, re.MULTILINE)
     assert row and Path(row[2]) == reports / "00_cohort.html" and Path(row[2]).is_file()
     assert main(args) == 0

@@ -17,6 +17,7 @@ import nbformat
 import papermill as pm
 import pytest
 
+from ssm_lib.pipeline.notebooks import load_notebook, notebook_parameters
 from ssm_lib.pipeline.registry import Registry
 from ssm_lib.pipeline.runner import (
     PipelineError,
@@ -26,28 +27,61 @@ from ssm_lib.pipeline.runner import (
     run,
     status,
 )
-from ssm_lib.pipeline.stages import RUN_SETTINGS, STAGE_NAMES, STAGES, Stage
+from ssm_lib.pipeline.stages import NOTEBOOKS, RUN_SETTINGS, STAGE_NAMES, STAGES, Stage
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.parametrize("name", list(STAGES))
 def test_stage_table_matches_its_notebook(name):
-    """Each notebook has exactly one `parameters` cell whose names, defaults and types are the
-    table's (plus the run settings), each with a help comment, and is committed without outputs."""
+    """Each stage's source is a jupytext percent script ``notebooks/NN_<stage>.py`` with exactly
+    one `parameters` cell; the table's parameters are that cell's (its single declaration),
+    apart from the run settings, which it declares with RUN_SETTINGS' defaults. Every line of
+    the cell is `name: type = default  # help`, and papermill, on the notebook jupytext makes
+    of the source, reads the same names, types, defaults and help."""
     stage = STAGES[name]
-    nb = nbformat.read(stage.path, as_version=4)
+    assert stage.path.suffix == ".py" and stage.path.parent == NOTEBOOKS
+    assert stage.path.name == f"{STAGE_NAMES.index(name):02d}_{name}.py"
+    nb = load_notebook(stage.path)
     tagged = [c for c in nb.cells if "parameters" in c.metadata.get("tags", [])]
-    assert len(tagged) == 1
-    assert all(not c.get("outputs") for c in nb.cells if c.cell_type == "code")
-    declared = pm.inspect_notebook(str(stage.path))
-    expected = {**stage.parameters, **RUN_SETTINGS}
-    assert set(declared) == set(expected)
-    for pname, info in declared.items():
-        assert ast.literal_eval(info["default"]) == expected[pname], pname
-        assert info["inferred_type_name"] == type(expected[pname]).__name__, pname
-        assert info["help"], f"{pname} has no help comment"
+    assert len(tagged) == 1 and tagged[0].cell_type == "code"
+    declared = notebook_parameters(stage.path)
+    own = {n: p.default for n, p in declared.items() if n not in RUN_SETTINGS}
+    assert own == stage.parameters
+    assert {n: declared[n].default for n in RUN_SETTINGS} == RUN_SETTINGS
+    assert stage.help == {n: declared[n].help for n in own} and all(stage.help.values())
+    for node in ast.parse(tagged[0].source).body:  # a type annotation on every parameter
+        assert isinstance(node, ast.AnnAssign), ast.unparse(node)
+        assert ast.unparse(node.annotation) == type(declared[node.target.id].default).__name__
+    inspected = pm.inspect_notebook(nb)
+    assert list(inspected) == list(declared)
+    for pname, info in inspected.items():
+        assert ast.literal_eval(info["default"]) == declared[pname].default, pname
+        assert info["inferred_type_name"] == declared[pname].type.__name__, pname
+        assert info["help"] == declared[pname].help, f"{pname} has no help comment"
     assert name in STAGE_NAMES
+
+
+def test_notebook_sources_are_percent_scripts_only():
+    """notebooks/ holds one .py source per stage and jupytext's config; no .ipynb is committed
+    (nothing with outputs; git ignores executed copies there) and no generator keeps cells as
+    strings."""
+    assert sorted(p.name for p in NOTEBOOKS.glob("*.py")) == \
+        sorted(s.notebook for s in STAGES.values())
+    assert (NOTEBOOKS / "jupytext.toml").is_file()
+    assert not (REPO / "tools" / "make_notebooks.py").exists()
+    if (REPO / ".git").exists():
+        tracked = subprocess.run(["git", "-C", str(REPO), "ls-files", "notebooks"],
+                                 capture_output=True, text=True, check=True).stdout.split()
+        assert tracked and not [t for t in tracked if t.endswith(".ipynb")], tracked
+
+
+def test_pca_declares_the_cohort_it_reads():
+    """pca reads the synthetic truth from the cohort: cohort is a declared input, so it is in
+    the pca entry's inputs and its id."""
+    planned = {p.stage.name: p for p in plan(resolve_parameters())}
+    assert planned["pca"].inputs == {"align": planned["align"].id,
+                                     "cohort": planned["cohort"].id}
 
 
 def test_parameters_are_checked():
@@ -190,6 +224,44 @@ def test_changing_a_parameter_reruns_exactly_the_stages_after_it(tmp_path, toy_s
     assert reg.entry("parent", third[1][1]).inputs == {"cohort": third[0][1]}
     assert [s for *_, s in go({"cohort": {"scale": 3}, "parent": {"offset": 1.5}})] == \
         ["fresh", "fresh"]
+
+
+def _toy_script(path: Path, body: str, params: str = "") -> None:
+    """A toy stage notebook as a jupytext percent script, like the sources in notebooks/."""
+    settings = "\n".join(f"{k}: {type(v).__name__} = {v!r}  # run setting"
+                         for k, v in RUN_SETTINGS.items())
+    path.write_text("# %% tags=[\"parameters\"]\n" + (params + "\n" if params else "")
+                    + settings + "\n\n# %%\nimport numpy as np, xarray as xr\n"
+                    "from ssm_lib.pipeline.context import StageContext\n" + body + "\n")
+
+
+def test_a_notebook_that_reads_an_undeclared_stage_fails(tmp_path):
+    """A stage notebook (a .py source) that opens the entry of a stage it does not declare:
+    the run fails with a message naming both stages and what to do, and registers nothing of
+    that stage; with the input declared, the same notebook runs and its entry's inputs name
+    the entry it read."""
+    a, b = tmp_path / "a.py", tmp_path / "b.py"
+    _toy_script(a, "ctx = StageContext('cohort', registry_dir, output_dir, input_ids)\n"
+                   "ds = xr.Dataset({'v': ('sample', np.ones(2))}, coords={'sample': ['s0', 's1']})\n"
+                   "ctx.write({'data': ds}, ['s0', 's1'], {})")
+    _toy_script(b, "ctx = StageContext('parent', registry_dir, output_dir, input_ids)\n"
+                   "ds = ctx.load('cohort')\n"
+                   "ctx.write({'data': ds}, ['s0', 's1'], {})")
+    reg = Registry(tmp_path / "reg")
+    undeclared = {"cohort": Stage("cohort", str(a), (), {}, "toy"),
+                  "parent": Stage("parent", str(b), (), {}, "toy")}
+    with pytest.raises(PipelineError) as info:
+        run(resolve_parameters({}, undeclared), registry=reg, workers=0, reports=None,
+            stages=undeclared, log=lambda *_: None)
+    assert str(info.value) == ("stage parent failed: stage parent read cohort, which is not a "
+                               "declared input: add it to the stage table (the inputs of parent "
+                               "in ssm_lib/pipeline/stages.py)")
+    assert reg.ids("parent") == []
+    declared = dict(undeclared, parent=Stage("parent", str(b), ("cohort",), {}, "toy"))
+    (_, cid, _), (_, pid, state) = run(resolve_parameters({}, declared), registry=reg,
+                                       workers=0, reports=None, stages=declared,
+                                       log=lambda *_: None)
+    assert state == "ran" and reg.entry("parent", pid).inputs == {"cohort": cid}
 
 
 def _ssm(*args, registry: Path, **kw):

@@ -145,7 +145,7 @@ def kernel_manager_class(verbose: bool = False, kernel: _Kernel | None = None):
     return StageKernelManager
 
 
-def execute_notebook(source: str, output: str, *, parameters: dict, cwd: str, stage: str,
+def execute_notebook(source, output: str, *, parameters: dict, cwd: str, stage: str,
                      stderr=None, verbose: bool = False, grace: float = GRACE_SECONDS) -> None:
     """``papermill.execute_notebook`` of ``source`` into ``output`` (the kernel's stderr, with
     the progress bars, streams to ``stderr`` unless None); raises what papermill raises, or

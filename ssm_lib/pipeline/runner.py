@@ -17,11 +17,12 @@ from pathlib import Path
 from ssm_lib.pipeline.context import STATUS_FILE
 from ssm_lib.pipeline.hashing import ImportGraph, StageCode, changes, entry_id, stage_code
 from ssm_lib.pipeline.registry import CorruptEntryError, Registry, RegistryError
+from ssm_lib.pipeline.notebooks import load_notebook
 from ssm_lib.pipeline.stages import RUN_SETTINGS, STAGE_NAMES, STAGES, Stage
 
 #: exceptions raised in a notebook whose message already says what failed and what to do
 USER_ERRORS = {"SampleError", "NoSampleLeft", "TooManyFailures", "RegistryError",
-               "CorruptEntryError", "PipelineError"}
+               "CorruptEntryError", "PipelineError", "UndeclaredInputError"}
 
 
 class PipelineError(RuntimeError):
@@ -218,7 +219,8 @@ def run(params: dict[str, dict], *, registry: Registry, until: str | None = None
             raise PipelineError(f"[{name}] the registry {registry.root} is read-only: stage "
                                 f"{name} must run ({p.id} is not in it) and cannot be written; "
                                 "use a writable registry (--registry DIR)")
-        declared = set(pm.inspect_notebook(str(p.stage.path)))
+        source = load_notebook(p.stage.path)  # a .py percent script, as a notebook
+        declared = set(pm.inspect_notebook(source))
         unknown = (set(p.run_parameters) | set(RUN_SETTINGS)) - declared
         if unknown:
             raise PipelineError(f"notebook {p.stage.notebook} has no parameter(s) "
@@ -235,7 +237,7 @@ def run(params: dict[str, dict], *, registry: Registry, until: str | None = None
             try:
                 # The notebook's stderr (its per-sample tqdm bars) streams to ours as it runs;
                 # Ctrl-C stops the kernel and its workers and raises StageInterrupted.
-                execute_notebook(str(p.stage.path), str(executed),
+                execute_notebook(source, str(executed),
                                  parameters={**p.run_parameters, **settings}, cwd=str(w.path),
                                  stage=name, stderr=sys.stderr if progress else None,
                                  verbose=verbose)
