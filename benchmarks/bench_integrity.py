@@ -17,8 +17,8 @@ import time
 from pathlib import Path
 
 from ssm_lib.pipeline import registry as registry_module
-from ssm_lib.pipeline.runner import plan, resolve_parameters
 from ssm_lib.pipeline.registry import Registry
+from ssm_lib.pipeline.runner import plan, resolve_parameters
 
 
 def main() -> None:
@@ -27,13 +27,22 @@ def main() -> None:
     planned = plan(resolve_parameters({}))
     missing = [p.stage.name for p in planned if not reg.exists(p.stage.name, p.id)]
     if missing:
-        sys.exit(f"{root}: stages {missing} are not fresh for this code; run `ssm run "
-                 f"--registry {root}` first")
-    cmd = [sys.executable, "-m", "ssm_lib.cli", "run", "--registry", str(root), "--reports",
-           str(root.parent / "reports")]
+        sys.exit(
+            f"{root}: stages {missing} are not fresh for this code; run `ssm run "
+            f"--registry {root}` first"
+        )
+    cmd = [
+        sys.executable,
+        "-m",
+        "ssm_lib.cli",
+        "run",
+        "--registry",
+        str(root),
+        "--reports",
+        str(root.parent / "reports"),
+    ]
     noop, check = [], []
-    n_bytes = sum(f["size"] for p in planned
-                  for f in reg.entry(p.stage.name, p.id).files.values())
+    n_bytes = sum(f["size"] for p in planned for f in reg.entry(p.stage.name, p.id).files.values())
     for _ in range(3):
         t = time.perf_counter()
         subprocess.run(cmd, check=True, capture_output=True)
@@ -44,11 +53,15 @@ def main() -> None:
             reg.checked_entry(p.stage.name, p.id)
         check.append(time.perf_counter() - t)
     print(f"{len(planned)} fresh entries, {n_bytes / 1e6:.1f} MB in their files")
-    print(f"no-op ssm run (with the check): {min(noop):.2f} s (best of 3; "
-          f"{', '.join(f'{s:.2f}' for s in noop)})")
-    print(f"the check alone: {min(check):.3f} s (best of 3; "
-          f"{', '.join(f'{s:.3f}' for s in check)}): {100 * min(check) / min(noop):.1f} % of the "
-          "no-op run")
+    print(
+        f"no-op ssm run (with the check): {min(noop):.2f} s (best of 3; "
+        f"{', '.join(f'{s:.2f}' for s in noop)})"
+    )
+    print(
+        f"the check alone: {min(check):.3f} s (best of 3; "
+        f"{', '.join(f'{s:.3f}' for s in check)}): {100 * min(check) / min(noop):.1f} % of the "
+        "no-op run"
+    )
 
 
 if __name__ == "__main__":

@@ -13,16 +13,19 @@ import time
 import warnings
 from pathlib import Path
 
-from ssm_lib.pipeline.steps.ingest import ingest_file
 from ssm_lib.geometry.mesh import boundary_loops, component_sizes, edge_face_counts, faces_array
-from ssm_lib.io.mesh_files import list_meshes
 from ssm_lib.geometry.parent import extract_parent
+from ssm_lib.io.mesh_files import list_meshes
+from ssm_lib.pipeline.steps.ingest import ingest_file
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--real", type=Path,
-                    default=Path(__file__).resolve().parents[2] / "shared" / "data" / "real")
+    ap.add_argument(
+        "--real",
+        type=Path,
+        default=Path(__file__).resolve().parents[2] / "shared" / "data" / "real",
+    )
     args = ap.parse_args()
     warnings.simplefilter("ignore")
     for folder in sorted(d for d in args.real.iterdir() if d.is_dir()):
@@ -40,10 +43,16 @@ def main() -> None:
                 print(f"{path.stem:32s} ingest {t1 - t0:5.1f} s  parent FAILED: {exc}")
                 continue
             t2 = time.perf_counter()
-            ok = (len(boundary_loops(par.filled)) == 2 and len(component_sizes(par.filled)) == 1
-                  and edge_face_counts(faces_array(par.filled))[1].max() == 2)
-            print(f"{path.stem:32s} ingest {t1 - t0:5.1f} s  parent {t2 - t1:5.1f} s  holes "
-                  f"{[lp.branch for lp in par.loops]}  filled ok: {ok}", flush=True)
+            ok = (
+                len(boundary_loops(par.filled)) == 2
+                and len(component_sizes(par.filled)) == 1
+                and edge_face_counts(faces_array(par.filled))[1].max() == 2
+            )
+            print(
+                f"{path.stem:32s} ingest {t1 - t0:5.1f} s  parent {t2 - t1:5.1f} s  holes "
+                f"{[lp.branch for lp in par.loops]}  filled ok: {ok}",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

@@ -51,8 +51,9 @@ def measure(fn):
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--samples", type=int, default=1000)
     ap.add_argument("--vertices", type=int, default=10000)
     ap.add_argument("--modes", type=int, default=50)
@@ -61,27 +62,36 @@ def main() -> None:
     x, floor = low_rank_data(args.samples, args.vertices, args.rank)
     n, v, f = x.shape
     k = args.modes
-    print(f"data: {n} x {v * f} ({x.nbytes / 1e6:.0f} MB), rank {args.rank} + noise, keep {k} "
-          f"modes; load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
+    print(
+        f"data: {n} x {v * f} ({x.nbytes / 1e6:.0f} MB), rank {args.rank} + noise, keep {k} "
+        f"modes; load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores"
+    )
 
     flat = x.reshape(n, v * f)
-    t_full, m_full, full = measure(
-        lambda: PCA(n_components=k, svd_solver="full").fit(flat))
+    t_full, m_full, full = measure(lambda: PCA(n_components=k, svd_solver="full").fit(flat))
     ev_full = full.explained_variance_
     t_auto, m_auto, auto = measure(lambda: ShapeModel(n_components=k).fit(x))
     ev = auto.explained_variance_
     rel = np.abs(ev / ev_full - 1)
     signal = ev_full > 2 * floor
-    print(f"{'method':32s} {'wall s':>7s} {'cpu s':>7s} {'peak MB':>8s} {'total var':>10s} "
-          f"{'signal modes':>13s} {'worst mode':>11s}")
-    print(f"{'sklearn PCA full SVD':32s} {t_full[0]:7.2f} {t_full[1]:7.2f} {m_full / 1e6:8.0f} "
-          f"{'(reference)':>10s}")
-    print(f"{'ShapeModel auto -> ' + auto.svd_solver_:32s} {t_auto[0]:7.2f} {t_auto[1]:7.2f} "
-          f"{m_auto / 1e6:8.0f} "
-          f"{abs(ev.sum() / ev_full.sum() - 1) * 100:9.4f}% "
-          f"{rel[signal].max() * 100:12.4f}% {rel.max() * 100:10.3f}%")
-    print(f"({signal.sum()} of {k} kept modes above twice the noise floor {floor:.3g} mm2; "
-          f"the others are noise, where a randomized SVD's per-mode error is largest)")
+    print(
+        f"{'method':32s} {'wall s':>7s} {'cpu s':>7s} {'peak MB':>8s} {'total var':>10s} "
+        f"{'signal modes':>13s} {'worst mode':>11s}"
+    )
+    print(
+        f"{'sklearn PCA full SVD':32s} {t_full[0]:7.2f} {t_full[1]:7.2f} {m_full / 1e6:8.0f} "
+        f"{'(reference)':>10s}"
+    )
+    print(
+        f"{'ShapeModel auto -> ' + auto.svd_solver_:32s} {t_auto[0]:7.2f} {t_auto[1]:7.2f} "
+        f"{m_auto / 1e6:8.0f} "
+        f"{abs(ev.sum() / ev_full.sum() - 1) * 100:9.4f}% "
+        f"{rel[signal].max() * 100:12.4f}% {rel.max() * 100:10.3f}%"
+    )
+    print(
+        f"({signal.sum()} of {k} kept modes above twice the noise floor {floor:.3g} mm2; "
+        f"the others are noise, where a randomized SVD's per-mode error is largest)"
+    )
 
 
 if __name__ == "__main__":

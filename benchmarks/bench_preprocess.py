@@ -41,12 +41,12 @@ def dist(a, b):
 
 
 def native(surface, sid):
+    from ssm_lib.geometry.parent import patch_field
+    from ssm_lib.geometry.scale import scale_mesh
     from ssm_lib.pipeline.steps.branches import branches_job
     from ssm_lib.pipeline.steps.ingest import ingest_surface
     from ssm_lib.pipeline.steps.parameterize import parameterize_job
-    from ssm_lib.geometry.parent import patch_field
     from ssm_lib.pipeline.steps.parent import parent_job
-    from ssm_lib.geometry.scale import scale_mesh
 
     t = {}
     t0 = time.perf_counter()
@@ -96,18 +96,32 @@ def main(path: Path):
         try:
             route, vline = vmtk(surface, res, sid)
         except Exception as exc:  # VMTK fails on some meshes: that is a result too
-            rows.append({"sample": sid, "vertices": surface.n_points, "native": tn,
-                         "vmtk_error": str(exc), "flipped": p.flipped})
+            rows.append(
+                {
+                    "sample": sid,
+                    "vertices": surface.n_points,
+                    "native": tn,
+                    "vmtk_error": str(exc),
+                    "flipped": p.flipped,
+                }
+            )
             if tr is not None:
-                rows[-1]["native_vs_truth_mm"] = dist(par.centerline.points[5:-5],
-                                                      tr.centerlines["parent"][0])
+                rows[-1]["native_vs_truth_mm"] = dist(
+                    par.centerline.points[5:-5], tr.centerlines["parent"][0]
+                )
             continue
         tv = route["times"]
         cl = par.centerline.points
         inner = cl[5:-5]  # the ends are anchored differently (VMTK appends the barycentres)
         between = dist(inner, vline)
-        row = {"sample": sid, "vertices": surface.n_points, "native": tn, "vmtk": tv,
-               "native_vs_vmtk_mm": between, "flipped": p.flipped}
+        row = {
+            "sample": sid,
+            "vertices": surface.n_points,
+            "native": tn,
+            "vmtk": tv,
+            "native_vs_vmtk_mm": between,
+            "flipped": p.flipped,
+        }
         if tr is not None:
             true = tr.centerlines["parent"][0]
             row["native_vs_truth_mm"] = dist(inner, true)
@@ -119,18 +133,26 @@ def main(path: Path):
         if "vmtk_error" in r:
             print(f"VMTK failed: {r['vmtk_error']}")
             if "native_vs_truth_mm" in r:
-                print("native against the truth: mean {:.3f} / max {:.2f} mm".format(
-                    *r["native_vs_truth_mm"]))
+                print(
+                    "native against the truth: mean {:.3f} / max {:.2f} mm".format(
+                        *r["native_vs_truth_mm"]
+                    )
+                )
             continue
         print("VMTK   (s): " + ", ".join(f"{k} {v:.2f}" for k, v in r["vmtk"].items()))
-        print(f"speed-up (VMTK route total / native total): "
-              f"{r['vmtk']['total'] / r['native']['total']:.1f}x; VMTK centerlines alone / "
-              f"native total: {r['vmtk']['centerlines'] / r['native']['total']:.1f}x")
-        print("parent centerline, native to VMTK: mean %.2f mm, max %.2f mm"
-              % r["native_vs_vmtk_mm"])
+        print(
+            f"speed-up (VMTK route total / native total): "
+            f"{r['vmtk']['total'] / r['native']['total']:.1f}x; VMTK centerlines alone / "
+            f"native total: {r['vmtk']['centerlines'] / r['native']['total']:.1f}x"
+        )
+        print(
+            "parent centerline, native to VMTK: mean %.2f mm, max %.2f mm" % r["native_vs_vmtk_mm"]
+        )
         if "native_vs_truth_mm" in r:
-            print("against the truth: native mean %.3f / max %.2f mm; VMTK mean %.3f / max %.2f mm"
-                  % (*r["native_vs_truth_mm"], *r["vmtk_vs_truth_mm"]))
+            print(
+                "against the truth: native mean %.3f / max %.2f mm; VMTK mean %.3f / max %.2f mm"
+                % (*r["native_vs_truth_mm"], *r["vmtk_vs_truth_mm"])
+            )
         print(f"folded triangles: {r['flipped']}")
 
 

@@ -22,12 +22,19 @@ def main(n: int = 24, ends: str = "open") -> None:
         times.append(dt)
         counts.append(a.mesh.n_points)
         stages = " ".join(f"{k}={v:.2f}" for k, v in a.timing.items())
-        print(f"{sid} {p.variant:7s} {dt:5.2f} s  {a.mesh.n_points:6d} points {a.mesh.n_cells:6d} faces  "
-              f"ostia={len(a.ostia)}  [{stages}]", flush=True)
+        print(
+            f"{sid} {p.variant:7s} {dt:5.2f} s  {a.mesh.n_points:6d} points {a.mesh.n_cells:6d} faces  "
+            f"ostia={len(a.ostia)}  [{stages}]",
+            flush=True,
+        )
     t, c = np.array(times), np.array(counts)
-    print(f"n={n} ends={ends}: time per aorta mean {t.mean():.2f} s, max {t.max():.2f} s; "
-          f"points min {c.min()}, median {int(np.median(c))}, max {c.max()}")
+    print(
+        f"n={n} ends={ends}: time per aorta mean {t.mean():.2f} s, max {t.max():.2f} s; "
+        f"points min {c.min()}, median {int(np.median(c))}, max {c.max()}"
+    )
 
 
 if __name__ == "__main__":
-    main(int(sys.argv[1]) if len(sys.argv) > 1 else 24, sys.argv[2] if len(sys.argv) > 2 else "open")
+    main(
+        int(sys.argv[1]) if len(sys.argv) > 1 else 24, sys.argv[2] if len(sys.argv) > 2 else "open"
+    )

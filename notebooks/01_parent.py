@@ -49,13 +49,22 @@ aortas = opened_aortas(ctx.load("cohort"), ctx.load("cohort", "ends"))
 # ## Cut every sample (in parallel; a sample that cannot be cut fails alone)
 
 # %%
-done, failed = ctx.map_samples(parent_job, {s: (s, a, user_parents, centerlines)
-                                            for s, a in aortas.items()})
-pd.DataFrame([{"sample": s, "ostia": " ".join(lp.branch for lp in p.loops),
-               "loop vertices": " ".join(str(len(lp.vertices)) for lp in p.loops),
-               "filled points": p.filled.n_points - p.with_holes.n_points,
-               "centerline mm": round(float(p.centerline.abscissa[-1]), 1),
-               "notes": "; ".join(p.notes)} for s, (p, _) in done.items()]).set_index("sample")
+done, failed = ctx.map_samples(
+    parent_job, {s: (s, a, user_parents, centerlines) for s, a in aortas.items()}
+)
+pd.DataFrame(
+    [
+        {
+            "sample": s,
+            "ostia": " ".join(lp.branch for lp in p.loops),
+            "loop vertices": " ".join(str(len(lp.vertices)) for lp in p.loops),
+            "filled points": p.filled.n_points - p.with_holes.n_points,
+            "centerline mm": round(float(p.centerline.abscissa[-1]), 1),
+            "notes": "; ".join(p.notes),
+        }
+        for s, (p, _) in done.items()
+    ]
+).set_index("sample")
 
 # %%
 show_failures(failed)

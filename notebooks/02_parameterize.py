@@ -49,8 +49,9 @@ outlets = dict(zip(map(str, cls["sample"].values), cls["outlet_center"].values))
 # ## Parameterize every sample
 
 # %%
-done, failed = ctx.map_samples(parameterize_job, {s: (s, m, centerlines[s], outlets[s])
-                                                  for s, m in parents.items()})
+done, failed = ctx.map_samples(
+    parameterize_job, {s: (s, m, centerlines[s], outlets[s]) for s, m in parents.items()}
+)
 pd.DataFrame([{"sample": s, **p.summary()} for s, (_, p) in done.items()]).set_index("sample")
 
 # %%

@@ -49,9 +49,19 @@ meshes = dataset_to_meshes(ctx.load("parameterize"))
 
 # %%
 done, failed = ctx.map_samples(branches_job, branches_jobs(meshes, ctx.load("parent", "loops")))
-pd.DataFrame([{"sample": s, "branch": b, "vertices": len(ids), "max distance mm": d.max(),
-               "eta": np.asarray(meshes[s]["eta"])[ids].mean().round(3)}
-              for s, rows in done.items() for b, ids, d in rows])
+pd.DataFrame(
+    [
+        {
+            "sample": s,
+            "branch": b,
+            "vertices": len(ids),
+            "max distance mm": d.max(),
+            "eta": np.asarray(meshes[s]["eta"])[ids].mean().round(3),
+        }
+        for s, rows in done.items()
+        for b, ids, d in rows
+    ]
+)
 
 # %%
 show_failures(failed)
@@ -60,8 +70,11 @@ show_failures(failed)
 # ## The loops in the (xi, eta) plane
 
 # %%
-show_image(plot_parameter_plane({s: meshes[s] for s in done}, loops_in_plane(done, meshes),
-                                ctx.out / "loops_plane.png"))
+show_image(
+    plot_parameter_plane(
+        {s: meshes[s] for s in done}, loops_in_plane(done, meshes), ctx.out / "loops_plane.png"
+    )
+)
 
 # %% [markdown]
 # ## Write the entry

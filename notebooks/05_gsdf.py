@@ -46,12 +46,22 @@ meshes = dataset_to_meshes(ctx.load("scale"))
 # ## GDF, membership and GSDF of every sample
 
 # %%
-done, failed = ctx.map_samples(gsdf_job, gsdf_jobs(meshes, ctx.load("scale", "loops"), method,
-                                                   edge_samples))
-pd.DataFrame([{"sample": s, "ostia": i["n_loops"], "negative regions": i["negative_regions"],
-               "sources": i["n_sources"], "disagreements": i["disagreements"]["count"],
-               "seconds": round(i["seconds_total"], 2)}
-              for s, (_, i) in done.items()]).set_index("sample")
+done, failed = ctx.map_samples(
+    gsdf_job, gsdf_jobs(meshes, ctx.load("scale", "loops"), method, edge_samples)
+)
+pd.DataFrame(
+    [
+        {
+            "sample": s,
+            "ostia": i["n_loops"],
+            "negative regions": i["negative_regions"],
+            "sources": i["n_sources"],
+            "disagreements": i["disagreements"]["count"],
+            "seconds": round(i["seconds_total"], 2),
+        }
+        for s, (_, i) in done.items()
+    ]
+).set_index("sample")
 
 # %%
 show_failures(failed)
@@ -68,6 +78,8 @@ print(datasets["data"])
 # ## GDF, membership and GSDF on the surface and in (xi, eta) (the thesis's Figures 3.14 to 3.20)
 
 # %%
-records = show_figures({"gsdf": datasets["data"]},
-                       ["fig3_14", "fig3_15", "fig3_17", "fig3_18", "fig3_19", "fig3_20"],
-                       ctx.out / "figures")
+records = show_figures(
+    {"gsdf": datasets["data"]},
+    ["fig3_14", "fig3_15", "fig3_17", "fig3_18", "fig3_19", "fig3_20"],
+    ctx.out / "figures",
+)

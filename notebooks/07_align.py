@@ -41,8 +41,10 @@ remeshed = ctx.load("remesh")
 
 # %%
 aligned = align_dataset(remeshed, tol=tol, max_iter=max_iter, random_state=seed)
-print(f"reference {aligned.attrs['gpa_reference']}, {aligned.attrs['gpa_n_iter']} iterations, "
-      f"converged: {aligned.attrs['gpa_converged']}")
+print(
+    f"reference {aligned.attrs['gpa_reference']}, {aligned.attrs['gpa_n_iter']} iterations, "
+    f"converged: {aligned.attrs['gpa_converged']}"
+)
 print("Procrustes distance between successive means:", aligned.attrs["gpa_distances"])
 
 # %% [markdown]

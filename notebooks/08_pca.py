@@ -90,6 +90,8 @@ print(model_ds)
 # ## Variance, modes and scores (the thesis's Figures 3.26 to 3.31, 3.34, 3.35)
 
 # %%
-records = show_figures({"pca": model_ds, "evaluation": evaluation},
-                       ["fig3_26", "evaluation", "fig3_27", "fig3_28", "fig3_29", "fig3_30",
-                        "fig3_34", "fig3_35"], ctx.out / "figures")
+records = show_figures(
+    {"pca": model_ds, "evaluation": evaluation},
+    ["fig3_26", "evaluation", "fig3_27", "fig3_28", "fig3_29", "fig3_30", "fig3_34", "fig3_35"],
+    ctx.out / "figures",
+)

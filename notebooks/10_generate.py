@@ -42,8 +42,9 @@ model_ds = ctx.load("pca")
 model = ShapeModel.from_dataset(model_ds)
 
 # %%
-shapes = generate_along_modes(model, model_ds, min(modes, model.n_components_),
-                              sd_weights(sd_values), ctx.out)
+shapes = generate_along_modes(
+    model, model_ds, min(modes, model.n_components_), sd_weights(sd_values), ctx.out
+)
 pd.DataFrame([{k: v for k, v in s.items() if k != "mesh"} for s in shapes]).set_index("name")
 
 # %% [markdown]

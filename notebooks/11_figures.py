@@ -39,8 +39,17 @@ ctx = StageContext.from_notebook("figures", globals())
 
 # %%
 records, index = figures_from_entries({s: ctx.entry(s) for s in ctx.inputs}, ctx.out / "figures")
-pd.DataFrame([{"id": r["id"], "title": r["title"], "files": " ".join(r["files"]),
-               "skipped": r.get("skipped") or ""} for r in records]).set_index("id")
+pd.DataFrame(
+    [
+        {
+            "id": r["id"],
+            "title": r["title"],
+            "files": " ".join(r["files"]),
+            "skipped": r.get("skipped") or "",
+        }
+        for r in records
+    ]
+).set_index("id")
 
 # %%
 for r in records:

@@ -40,8 +40,9 @@ recon = ctx.load("reconstruct")
 aligned = ctx.load("align")
 
 # %%
-path = write_explorer(model_ds, ctx.out / "explorer.html", n_modes=n_modes,
-                      reconstructions=recon, training=aligned)
+path = write_explorer(
+    model_ds, ctx.out / "explorer.html", n_modes=n_modes, reconstructions=recon, training=aligned
+)
 print(f"{path.name}: {path.stat().st_size / 1e6:.1f} MB")
 
 # %%

@@ -9,18 +9,35 @@ from pathlib import Path
 
 
 def _add_ingest_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--units", choices=["mm", "cm", "m"], default=None,
-                   help="units of the meshes (default: refuse sizes that look like m or cm)")
-    p.add_argument("--keep-largest", action="store_true",
-                   help="keep the largest component of a mesh with several (with a warning)")
-    p.add_argument("--distal-cut", default="auto",
-                   help="crop whole aortas: 'auto' (above the first abdominal branch), 'none', "
-                        "or a length in mm along the centerline from the root")
-    p.add_argument("--workers", type=int, default=None,
-                   help="parallel worker processes (default: one per core, at most one per mesh; 0 = in this process)")
-    p.add_argument("--out", type=Path, default=None,
-                   help="write each opened mesh as <out>/<sample>.vtp with its ends in "
-                        "<sample>.ends.json")
+    p.add_argument(
+        "--units",
+        choices=["mm", "cm", "m"],
+        default=None,
+        help="units of the meshes (default: refuse sizes that look like m or cm)",
+    )
+    p.add_argument(
+        "--keep-largest",
+        action="store_true",
+        help="keep the largest component of a mesh with several (with a warning)",
+    )
+    p.add_argument(
+        "--distal-cut",
+        default="auto",
+        help="crop whole aortas: 'auto' (above the first abdominal branch), 'none', "
+        "or a length in mm along the centerline from the root",
+    )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="parallel worker processes (default: one per core, at most one per mesh; 0 = in this process)",
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=None,
+        help="write each opened mesh as <out>/<sample>.vtp with its ends in <sample>.ends.json",
+    )
 
 
 def _ingest_kwargs(args) -> dict:
@@ -37,9 +54,17 @@ def _report(done, failed, out: Path | None) -> int:
     if out is not None:
         for sid, res in done.items():
             write_mesh(res.mesh, out / f"{sid}.vtp")
-            (out / f"{sid}.ends.json").write_text(json.dumps(
-                {"sample": sid, "ends": [e.to_dict() for e in res.aorta.ends],
-                 "notes": res.aorta.notes}, indent=1, sort_keys=True))
+            (out / f"{sid}.ends.json").write_text(
+                json.dumps(
+                    {
+                        "sample": sid,
+                        "ends": [e.to_dict() for e in res.aorta.ends],
+                        "notes": res.aorta.notes,
+                    },
+                    indent=1,
+                    sort_keys=True,
+                )
+            )
         print(f"wrote {len(done)} opened meshes to {out}")
     return 0 if done else 1
 
@@ -58,8 +83,9 @@ def _run_parameters(args) -> dict:
         overrides.setdefault("cohort", {})["source"] = str(args.cohort.resolve())
     elif getattr(args, "synthetic", None) is not None:
         if args.synthetic < 1:
-            raise ValueError(f"--synthetic {args.synthetic}: N must be at least 1 (at least 3 "
-                             "for a shape model)")
+            raise ValueError(
+                f"--synthetic {args.synthetic}: N must be at least 1 (at least 3 for a shape model)"
+            )
         overrides.setdefault("cohort", {}).update(source="synthetic", n_synthetic=args.synthetic)
     return resolve_parameters(overrides)
 
@@ -73,9 +99,16 @@ def cmd_run(args) -> int:
     from ssm_lib.pipeline.summary import run_summary
 
     reg = _registry(args)
-    done = run(_run_parameters(args), registry=reg, until=args.until, workers=args.workers,
-               scheduler=args.scheduler or "", max_failures=args.max_failures,
-               reports=args.reports, verbose=args.verbose)
+    done = run(
+        _run_parameters(args),
+        registry=reg,
+        until=args.until,
+        workers=args.workers,
+        scheduler=args.scheduler or "",
+        max_failures=args.max_failures,
+        reports=args.reports,
+        verbose=args.verbose,
+    )
     print(run_summary(reg, done, args.reports))
     return 0
 
@@ -113,8 +146,10 @@ def cmd_registry(args) -> int:
             names = [n for n, i in refs.get(key.stage, {}).items() if i == key.id]
             try:
                 meta = reg.entry(key.stage, key.id).meta
-                info = f"{len(meta['samples'])} samples, {len(meta['failed'])} failed, " \
-                       f"{meta['end_time']}"
+                info = (
+                    f"{len(meta['samples'])} samples, {len(meta['failed'])} failed, "
+                    f"{meta['end_time']}"
+                )
             except Exception as exc:  # a corrupt entry is listed, not fatal
                 info = f"unreadable: {exc}"
             print(f"{key.stage}/{key.id}  {info}  {' '.join(names)}")
@@ -126,8 +161,10 @@ def cmd_registry(args) -> int:
         for k in reg.lineage(stage, eid):
             meta = reg.entry(k.stage, k.id).meta
             params = ", ".join(f"{a}={b!r}" for a, b in sorted(meta["parameters"].items()))
-            print(f"{k.stage}/{k.id}  {meta['end_time']}  inputs {meta['inputs'] or '{}'}\n"
-                  f"    {params}")
+            print(
+                f"{k.stage}/{k.id}  {meta['end_time']}  inputs {meta['inputs'] or '{}'}\n"
+                f"    {params}"
+            )
     elif args.action == "verify":
         problems = reg.verify()
         for prob in problems:
@@ -141,8 +178,10 @@ def cmd_registry(args) -> int:
             for ref in refs:
                 print(f"removed ref {ref} (its entry is gone)")
             left = reg.verify()
-            print(f"repaired: {len(moved)} entries moved to {reg.root / '.corrupt'} (the next "
-                  f"run recomputes them), {len(refs)} refs removed; {len(left)} problem(s) left")
+            print(
+                f"repaired: {len(moved)} entries moved to {reg.root / '.corrupt'} (the next "
+                f"run recomputes them), {len(refs)} refs removed; {len(left)} problem(s) left"
+            )
             return 1 if left else 0
         return 1 if problems else 0
     elif args.action == "tag":
@@ -160,8 +199,9 @@ def cmd_ingest(args) -> int:
     """Ingest mesh files or folders (no registry) and print what was found in each."""
     from ssm_lib.pipeline.steps.ingest import ingest_paths
 
-    done, failed = ingest_paths(args.paths, workers=args.workers, progress=True,
-                                **_ingest_kwargs(args))
+    done, failed = ingest_paths(
+        args.paths, workers=args.workers, progress=True, **_ingest_kwargs(args)
+    )
     return _report(done, failed, args.out)
 
 
@@ -175,8 +215,7 @@ def cmd_synth(args) -> int:
         aorta = synthetic.make_aorta(p, sid)
         write_mesh(aorta.to_polydata(), args.out / f"{sid}.vtp")
         (args.out / f"{sid}.truth.json").write_text(aorta.ground_truth_json())
-        print(f"{sid}: {aorta.mesh.n_points} vertices, {p.variant}, "
-              f"{len(aorta.ostia)} ostia")
+        print(f"{sid}: {aorta.mesh.n_points} vertices, {p.variant}, {len(aorta.ostia)} ostia")
     return 0
 
 
@@ -220,67 +259,119 @@ def cmd_explore(args) -> int:
     if warning:
         print(warning, file=sys.stderr)
     model = _model_dataset(args.model, args.registry)
-    serve(model, args.host, args.port, n_modes=args.modes, export_dir=args.export_dir,
-          on_ready=lambda url: print(f"ssm explore: open {url} (exports go into "
-                                     f"{args.export_dir}/; Ctrl-C stops)", flush=True))
+    serve(
+        model,
+        args.host,
+        args.port,
+        n_modes=args.modes,
+        export_dir=args.export_dir,
+        on_ready=lambda url: print(
+            f"ssm explore: open {url} (exports go into {args.export_dir}/; Ctrl-C stops)",
+            flush=True,
+        ),
+    )
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="ssm", description="Statistical shape models of the thoracic aorta with its head "
-        "vessels (GSDF). Each verb has its own --help.")
+        prog="ssm",
+        description="Statistical shape models of the thoracic aorta with its head "
+        "vessels (GSDF). Each verb has its own --help.",
+    )
     sub = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
 
     def registry_option(p):
-        p.add_argument("--registry", type=Path, default=None,
-                       help="registry folder (default: $SSM_REGISTRY or ./registry)")
+        p.add_argument(
+            "--registry",
+            type=Path,
+            default=None,
+            help="registry folder (default: $SSM_REGISTRY or ./registry)",
+        )
 
     def parameter_options(p):
         src = p.add_mutually_exclusive_group()
         src.add_argument("--cohort", type=Path, help="a folder of meshes (VTP, VTK, STL, PLY, OBJ)")
-        src.add_argument("--synthetic", type=int, default=None, metavar="N",
-                         help="the synthetic cohort of N aortas (the default cohort: 24)")
+        src.add_argument(
+            "--synthetic",
+            type=int,
+            default=None,
+            metavar="N",
+            help="the synthetic cohort of N aortas (the default cohort: 24)",
+        )
         p.add_argument("--params", type=Path, help="YAML file {stage: {name: value}}")
-        p.add_argument("-p", action="append", metavar="STAGE.NAME=VALUE",
-                       help="set one stage parameter (repeatable), e.g. -p cohort.seed=3")
+        p.add_argument(
+            "-p",
+            action="append",
+            metavar="STAGE.NAME=VALUE",
+            help="set one stage parameter (repeatable), e.g. -p cohort.seed=3",
+        )
         registry_option(p)
 
-    p = sub.add_parser("run", help="run the pipeline (default: on the synthetic cohort)",
-                       description=cmd_run.__doc__)
+    p = sub.add_parser(
+        "run",
+        help="run the pipeline (default: on the synthetic cohort)",
+        description=cmd_run.__doc__,
+    )
     parameter_options(p)
     p.add_argument("--until", help="stop after this stage")
-    p.add_argument("--workers", type=int, default=2,
-                   help="local dask workers for per-sample work (0 = in-process)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=2,
+        help="local dask workers for per-sample work (0 = in-process)",
+    )
     p.add_argument("--scheduler", help="address of an existing dask scheduler")
-    p.add_argument("--max-failures", type=int, default=-1, metavar="K",
-                   help="stop when more than K samples fail (default: no limit)")
-    p.add_argument("--reports", type=Path, default=Path("reports"),
-                   help="where HTML copies of the executed notebooks go (default reports/)")
-    p.add_argument("-v", "--verbose", action="store_true",
-                   help="show everything the notebooks' kernels and dask print (library "
-                        "warnings, dask's logs of failed tasks), not only progress and errors")
+    p.add_argument(
+        "--max-failures",
+        type=int,
+        default=-1,
+        metavar="K",
+        help="stop when more than K samples fail (default: no limit)",
+    )
+    p.add_argument(
+        "--reports",
+        type=Path,
+        default=Path("reports"),
+        help="where HTML copies of the executed notebooks go (default reports/)",
+    )
+    p.add_argument(
+        "-v",
+        "--verbose",
+        action="store_true",
+        help="show everything the notebooks' kernels and dask print (library "
+        "warnings, dask's logs of failed tasks), not only progress and errors",
+    )
     p.set_defaults(func=cmd_run)
 
-    p = sub.add_parser("status", help="which stages are fresh or stale, and why",
-                       description=cmd_status.__doc__)
+    p = sub.add_parser(
+        "status", help="which stages are fresh or stale, and why", description=cmd_status.__doc__
+    )
     parameter_options(p)
     p.set_defaults(func=cmd_status)
 
-    p = sub.add_parser("registry", help="list, show, log, verify, tag, export entries",
-                       description=cmd_registry.__doc__)
+    p = sub.add_parser(
+        "registry",
+        help="list, show, log, verify, tag, export entries",
+        description=cmd_registry.__doc__,
+    )
     rsub = p.add_subparsers(dest="action", required=True, metavar="ACTION")
     q = rsub.add_parser("list", help="every entry with its samples and names")
     q.add_argument("stage", nargs="?", help="only this stage")
     registry_option(q)
-    for action, helptext in [("show", "an entry's meta.json"),
-                             ("log", "an entry's lineage back to the cohort")]:
+    for action, helptext in [
+        ("show", "an entry's meta.json"),
+        ("log", "an entry's lineage back to the cohort"),
+    ]:
         q = rsub.add_parser(action, help=helptext)
         q.add_argument("target", help="STAGE/ID, STAGE/NAME or an id (prefix)")
         registry_option(q)
     q = rsub.add_parser("verify", help="re-hash every file; exit 1 on any change")
-    q.add_argument("--repair", action="store_true",
-                   help="move corrupt entries aside (to .corrupt/) so the next run recomputes them")
+    q.add_argument(
+        "--repair",
+        action="store_true",
+        help="move corrupt entries aside (to .corrupt/) so the next run recomputes them",
+    )
     registry_option(q)
     q = rsub.add_parser("tag", help="name an entry: refs/<stage>/NAME")
     q.add_argument("name")
@@ -292,37 +383,61 @@ def build_parser() -> argparse.ArgumentParser:
     registry_option(q)
     p.set_defaults(func=cmd_registry)
 
-    p = sub.add_parser("ingest", help="validate and open meshes, name their ends",
-                       description=cmd_ingest.__doc__)
+    p = sub.add_parser(
+        "ingest", help="validate and open meshes, name their ends", description=cmd_ingest.__doc__
+    )
     p.add_argument("paths", nargs="+", type=Path, help="mesh files or folders of meshes")
     _add_ingest_options(p)
     p.set_defaults(func=cmd_ingest)
 
-    p = sub.add_parser("figures", help="the thesis's figures from the registry",
-                       description=cmd_figures.__doc__)
+    p = sub.add_parser(
+        "figures", help="the thesis's figures from the registry", description=cmd_figures.__doc__
+    )
     registry_option(p)
-    p.add_argument("--out", type=Path, default=Path("reports") / "figures",
-                   help="output folder (default reports/figures)")
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=Path("reports") / "figures",
+        help="output folder (default reports/figures)",
+    )
     p.set_defaults(func=cmd_figures)
 
     # no abbreviations: the old `--export FILE` must fail, not become --export-dir FILE
-    p = sub.add_parser("explore", help="serve the interactive PC explorer (trame)",
-                       description=cmd_explore.__doc__, allow_abbrev=False)
-    p.add_argument("model", nargs="?", default="pca/latest",
-                   help="a model netCDF file, or a registry target (default pca/latest)")
+    p = sub.add_parser(
+        "explore",
+        help="serve the interactive PC explorer (trame)",
+        description=cmd_explore.__doc__,
+        allow_abbrev=False,
+    )
+    p.add_argument(
+        "model",
+        nargs="?",
+        default="pca/latest",
+        help="a model netCDF file, or a registry target (default pca/latest)",
+    )
     registry_option(p)
-    p.add_argument("--host", default="127.0.0.1",
-                   help="address to listen on (default 127.0.0.1; 0.0.0.0 for every interface, "
-                        "with a warning: the app has no authentication)")
+    p.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="address to listen on (default 127.0.0.1; 0.0.0.0 for every interface, "
+        "with a warning: the app has no authentication)",
+    )
     p.add_argument("--port", type=int, default=8080, help="port (default 8080; 0: any free)")
     p.add_argument("--modes", type=int, default=5, help="modes with a slider (default 5)")
-    p.add_argument("--export-dir", type=Path, default=Path("reports") / "exports",
-                   help="the only folder 'export VTP' writes into; the page takes a bare file "
-                        "name and never overwrites (default reports/exports)")
+    p.add_argument(
+        "--export-dir",
+        type=Path,
+        default=Path("reports") / "exports",
+        help="the only folder 'export VTP' writes into; the page takes a bare file "
+        "name and never overwrites (default reports/exports)",
+    )
     p.set_defaults(func=cmd_explore)
 
-    p = sub.add_parser("synth", help="write the synthetic cohort with its ground truth",
-                       description=cmd_synth.__doc__)
+    p = sub.add_parser(
+        "synth",
+        help="write the synthetic cohort with its ground truth",
+        description=cmd_synth.__doc__,
+    )
     p.add_argument("--n", type=int, default=24, help="number of aortas (default 24)")
     p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     p.add_argument("--ends", choices=["open", "closed"], default="open")

@@ -8,8 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-REAL_DATA = Path(os.environ.get("SSM_REAL_DATA",
-                                Path(__file__).resolve().parents[2] / "shared" / "data" / "real"))
+REAL_DATA = Path(
+    os.environ.get(
+        "SSM_REAL_DATA", Path(__file__).resolve().parents[2] / "shared" / "data" / "real"
+    )
+)
 
 
 def open_cylinder(radius=10.0, length=200.0, n_theta=96, n_z=200):

@@ -16,5 +16,4 @@ if __name__ == "__main__":
     sys.argv = sys.argv[:1]  # trame parses the command line too
     with xr.open_dataset(model_path) as ds:
         model = ds.load()
-    serve(model, "127.0.0.1", port, on_ready=lambda url: print(f"ready {url}", flush=True),
-          **kw)
+    serve(model, "127.0.0.1", port, on_ready=lambda url: print(f"ready {url}", flush=True), **kw)

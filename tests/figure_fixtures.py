@@ -30,16 +30,18 @@ def tube_params(n_samples: int = 8, seed: int = 0) -> list[dict]:
     rng = np.random.default_rng(seed)
     out = []
     for i in range(n_samples):
-        out.append({
-            "sample": f"tube_{i:02d}",
-            "R": 30.0 + 6.0 * rng.standard_normal(),
-            "r": 12.0 + 1.5 * rng.standard_normal(),
-            "asc": 40.0 + 8.0 * rng.standard_normal(),
-            "desc": 80.0 + 10.0 * rng.standard_normal(),
-            "rho": 6.5 + 1.5 * rng.random(3),
-            "eta_c": np.array([0.34, 0.46, 0.58]) + 0.02 * rng.standard_normal(3),
-            "xi_c": 0.9 + 0.15 * rng.standard_normal(3),
-        })
+        out.append(
+            {
+                "sample": f"tube_{i:02d}",
+                "R": 30.0 + 6.0 * rng.standard_normal(),
+                "r": 12.0 + 1.5 * rng.standard_normal(),
+                "asc": 40.0 + 8.0 * rng.standard_normal(),
+                "desc": 80.0 + 10.0 * rng.standard_normal(),
+                "rho": 6.5 + 1.5 * rng.random(3),
+                "eta_c": np.array([0.34, 0.46, 0.58]) + 0.02 * rng.standard_normal(3),
+                "xi_c": 0.9 + 0.15 * rng.standard_normal(3),
+            }
+        )
     return out
 
 
@@ -127,8 +129,9 @@ def sample_loops(p: dict, mesh) -> list[OstiumLoop]:
         cut = edges[inside[edges[:, 0]] != inside[edges[:, 1]]]
         verts = np.unique(cut[inside[cut]])
         verts = verts[np.argsort(np.arctan2(v[verts], u[verts]))]
-        loops.append(OstiumLoop(p["sample"], name, verts.astype(np.int64),
-                                np.asarray(mesh.points[verts])))
+        loops.append(
+            OstiumLoop(p["sample"], name, verts.astype(np.int64), np.asarray(mesh.points[verts]))
+        )
     return loops
 
 
@@ -172,17 +175,25 @@ def cohort_inputs(n_samples: int = 8, n_xi: int = 32, n_eta: int = 40, seed: int
         shape[i, :, 3] = gsdf_values(p, xi, eta)[0] * s
     ids = [p["sample"] for p in params]
     attrs = {"n_xi": n_xi, "n_eta": n_eta}
-    remesh = dense_to_dataset(shape, ids, coords={"xi": xi, "eta": eta}, grid_faces=faces,
-                              attrs=attrs)
+    remesh = dense_to_dataset(
+        shape, ids, coords={"xi": xi, "eta": eta}, grid_faces=faces, attrs=attrs
+    )
     aligned = shape.copy()
     aligned[:, :, :3] -= aligned[:, :, :3].mean(axis=1, keepdims=True)
-    align = dense_to_dataset(aligned, ids, coords={"xi": xi, "eta": eta}, grid_faces=faces,
-                             attrs=attrs)
+    align = dense_to_dataset(
+        aligned, ids, coords={"xi": xi, "eta": eta}, grid_faces=faces, attrs=attrs
+    )
     model = fit_model(aligned, ids, xi, eta, faces, GSDF_WEIGHT)
     return {
-        "parameterize": parameterize, "branches": branches, "scale": scale, "gsdf": gsdf,
-        "remesh": remesh, "align": align, "pca": model,
-        "evaluation": evaluation(model), "reconstruct": reconstruction(model, aligned),
+        "parameterize": parameterize,
+        "branches": branches,
+        "scale": scale,
+        "gsdf": gsdf,
+        "remesh": remesh,
+        "align": align,
+        "pca": model,
+        "evaluation": evaluation(model),
+        "reconstruct": reconstruction(model, aligned),
     }
 
 
@@ -200,16 +211,21 @@ def fit_model(shape, ids, xi, eta, faces, gsdf_weight) -> xr.Dataset:
             "mean": (("vertex", "feature"), (mu.reshape(V, F) / w), {"units": "mm"}),
             "components": (("mode", "vertex", "feature"), Vt[:k].reshape(k, V, F)),
             "explained_variance": (("mode",), var, {"units": "mm2"}),
-            "explained_variance_ratio": (("mode",), var / (S ** 2 / (n - 1)).sum()),
+            "explained_variance_ratio": (("mode",), var / (S**2 / (n - 1)).sum()),
             "singular_values": (("mode",), S[:k]),
             "scores": (("sample", "mode"), U[:, :k] * S[:k]),
             "feature_weight": (("feature",), w),
             "grid_faces": (("face", "corner"), faces.astype(np.int32)),
         },
-        coords={"mode": np.arange(1, k + 1), "sample": np.array(ids, dtype=object),
-                "feature": np.array(["x", "y", "z", "gsdf"], dtype=object),
-                "xi": ("vertex", xi), "eta": ("vertex", eta)},
-        attrs={"gsdf_weight": gsdf_weight, "n_samples": n})
+        coords={
+            "mode": np.arange(1, k + 1),
+            "sample": np.array(ids, dtype=object),
+            "feature": np.array(["x", "y", "z", "gsdf"], dtype=object),
+            "xi": ("vertex", xi),
+            "eta": ("vertex", eta),
+        },
+        attrs={"gsdf_weight": gsdf_weight, "n_samples": n},
+    )
 
 
 def model_reconstruct(model: xr.Dataset, n_modes: int) -> np.ndarray:
@@ -233,21 +249,31 @@ def reconstruction(model: xr.Dataset, shape: np.ndarray, keep=(1, 3, 7)) -> xr.D
             "error_mean": (("sample", "n_modes"), d.mean(-1), {"units": "mm"}),
             "error_max": (("sample", "n_modes"), d.max(-1), {"units": "mm"}),
             "gsdf_error": (("sample", "n_modes"), dg.mean(-1), {"units": "mm"}),
-            "ostium_error": (("sample", "n_modes"), np.where(near, dg, 0).max(-1),
-                             {"units": "mm"}),
-            "reconstruction": (("sample", "n_recon", "vertex", "feature"),
-                               recs[:, [n - 1 for n in keep]], {"units": "mm"}),
+            "ostium_error": (("sample", "n_modes"), np.where(near, dg, 0).max(-1), {"units": "mm"}),
+            "reconstruction": (
+                ("sample", "n_recon", "vertex", "feature"),
+                recs[:, [n - 1 for n in keep]],
+                {"units": "mm"},
+            ),
         },
-        coords={"sample": model["sample"].values, "n_modes": n_modes, "n_recon": keep,
-                "feature": model["feature"].values})
+        coords={
+            "sample": model["sample"].values,
+            "n_modes": n_modes,
+            "n_recon": keep,
+            "feature": model["feature"].values,
+        },
+    )
 
 
 def evaluation(model: xr.Dataset) -> xr.Dataset:
     k = model.sizes["mode"]
     n = np.arange(1, k + 1)
     ratio = model["explained_variance_ratio"].values
-    return xr.Dataset({
-        "compactness": (("n_modes",), np.cumsum(ratio)),
-        "generalization": (("n_modes",), 5.0 / n, {"units": "mm"}),
-        "specificity": (("n_modes",), 2.0 + 0.3 * n, {"units": "mm"}),
-    }, coords={"n_modes": n})
+    return xr.Dataset(
+        {
+            "compactness": (("n_modes",), np.cumsum(ratio)),
+            "generalization": (("n_modes",), 5.0 / n, {"units": "mm"}),
+            "specificity": (("n_modes",), 2.0 + 0.3 * n, {"units": "mm"}),
+        },
+        coords={"n_modes": n},
+    )

@@ -125,8 +125,9 @@ def test_seeded_and_deterministic():
     assert np.array_equal(a.aligned, b.aligned) and a.reference == b.reference
     refs = {generalized_procrustes(x, random_state=s).reference for s in range(10)}
     assert len(refs) > 1
-    other = next(s for s in range(10)
-                 if generalized_procrustes(x, random_state=s).reference != a.reference)
+    other = next(
+        s for s in range(10) if generalized_procrustes(x, random_state=s).reference != a.reference
+    )
     c = generalized_procrustes(x, random_state=other)
     d = procrustes_distance(a.mean, c.mean)
     assert d < 1e-4
@@ -156,8 +157,10 @@ def test_align_dataset_records_the_motions():
     ds = remeshed_dataset({f"s{i}": dense[i] for i in range(4)}, 20, 12)
     out = align_dataset(ds)
     sh = out["shape"].values
-    back = np.einsum("nvi,nij->nvj", dense[..., :3], out["rotation"].values) + \
-        out["translation"].values[:, None]
+    back = (
+        np.einsum("nvi,nij->nvj", dense[..., :3], out["rotation"].values)
+        + out["translation"].values[:, None]
+    )
     assert np.abs(back - sh[..., :3]).max() < 1e-9
     assert np.array_equal(sh[..., 3], dense[..., 3])
     assert out.attrs["gpa_reference"] in {"s0", "s1", "s2", "s3"}

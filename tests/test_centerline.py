@@ -38,8 +38,12 @@ def test_cylinder_centerline_is_its_axis():
     cyl = open_cylinder()
     z = np.linspace(0, 200, 101)
     path = np.c_[3.0 * np.sign(np.sin(z)), np.zeros_like(z), z]
-    cl = refine_centerline(cyl, path, start=(np.zeros(3), np.array([0, 0, -1.0]), 10.0),
-                           end=(np.array([0, 0, 200.0]), np.array([0, 0, 1.0]), 10.0))
+    cl = refine_centerline(
+        cyl,
+        path,
+        start=(np.zeros(3), np.array([0, 0, -1.0]), 10.0),
+        end=(np.array([0, 0, 200.0]), np.array([0, 0, 1.0]), 10.0),
+    )
     assert np.abs(cl.points[:, :2]).max() < 0.05
     assert cl.abscissa[-1] == pytest.approx(200.0, abs=0.1)
     assert np.allclose(cl.radius, 10.0, rtol=0.01)
@@ -62,11 +66,15 @@ def test_torus_section_centerline_is_the_core_circle():
     assert cl.abscissa[-1] == pytest.approx(np.pi * 50.0, rel=0.005)
 
 
-@pytest.mark.parametrize("params", [S.AortaParams(),
-                                    S.AortaParams(variant="bovine", ends="closed"),
-                                    S.AortaParams(aneurysm_location=0.12, aneurysm_amplitude=8.0,
-                                                  aneurysm_extent=14.0)],
-                         ids=["normal_open", "bovine_closed", "aneurysm_open"])
+@pytest.mark.parametrize(
+    "params",
+    [
+        S.AortaParams(),
+        S.AortaParams(variant="bovine", ends="closed"),
+        S.AortaParams(aneurysm_location=0.12, aneurysm_amplitude=8.0, aneurysm_extent=14.0),
+    ],
+    ids=["normal_open", "bovine_closed", "aneurysm_open"],
+)
 def test_parent_centerline_matches_the_true_one(params):
     """On synthetic aortas the refined parent centerline is within 0.3 mm of the true one on
     average (the target for stage 01 is 1 mm; measured 0.05-0.07) and within 1.5 mm everywhere

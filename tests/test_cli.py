@@ -43,9 +43,19 @@ def test_main_job_prints_run_summary(capsys, tmp_path):
     made: the cohort's entry with its 2 samples, none refused, and its report; a second run runs
     nothing, says so, and reports the same entry as fresh."""
     reports = tmp_path / "reports"
-    args = ["run", "--synthetic", "2", "--until", "cohort", "--workers", "0", "--registry",
-            str(tmp_path / "reg"),
-            "--reports", str(reports)]
+    args = [
+        "run",
+        "--synthetic",
+        "2",
+        "--until",
+        "cohort",
+        "--workers",
+        "0",
+        "--registry",
+        str(tmp_path / "reg"),
+        "--reports",
+        str(reports),
+    ]
     assert main(args) == 0
     out = capsys.readouterr().out
     assert "cohort: running 00_cohort.py" in out
@@ -61,9 +71,24 @@ def test_registry_verbs(capsys, tmp_path):
     """list, show, log, tag, verify and export work on a run's entry; verify exits 1 after one
     byte of data.nc is flipped and names the entry."""
     reg = str(tmp_path / "reg")
-    assert main(["run", "--synthetic", "1", "--until", "cohort", "--workers", "0",
-                 "--registry", reg,
-                 "--reports", str(tmp_path / "reports")]) == 0
+    assert (
+        main(
+            [
+                "run",
+                "--synthetic",
+                "1",
+                "--until",
+                "cohort",
+                "--workers",
+                "0",
+                "--registry",
+                reg,
+                "--reports",
+                str(tmp_path / "reports"),
+            ]
+        )
+        == 0
+    )
     capsys.readouterr()
     assert main(["registry", "list", "--registry", reg]) == 0
     line = capsys.readouterr().out.strip().splitlines()[0]
@@ -74,8 +99,9 @@ def test_registry_verbs(capsys, tmp_path):
     assert main(["registry", "log", "cohort/latest", "--registry", reg]) == 0
     assert f"cohort/{eid}" in capsys.readouterr().out
     assert main(["registry", "tag", "paper", f"cohort/{eid}", "--registry", reg]) == 0
-    assert main(["registry", "export", "cohort/paper", str(tmp_path / "x.nc"),
-                 "--registry", reg]) == 0
+    assert (
+        main(["registry", "export", "cohort/paper", str(tmp_path / "x.nc"), "--registry", reg]) == 0
+    )
     assert (tmp_path / "x.nc").stat().st_size > 0
     assert main(["registry", "verify", "--registry", reg]) == 0
     data = tmp_path / "reg" / "cohort" / eid / "data.nc"
@@ -111,8 +137,7 @@ def explore_calls(monkeypatch):
 
     calls = []
     monkeypatch.setattr(ssm_lib.cli, "_model_dataset", lambda target, registry: "MODEL")
-    monkeypatch.setattr(ssm_lib.viz.explore_app, "serve",
-                        lambda *a, **kw: calls.append((a, kw)))
+    monkeypatch.setattr(ssm_lib.viz.explore_app, "serve", lambda *a, **kw: calls.append((a, kw)))
     return calls
 
 

@@ -67,7 +67,7 @@ def test_ragged_round_trip_exact(meshes):
     assert ds.sizes["point"] == sum(m.n_points for m in meshes.values())
     # indices are within each sample
     off = int(ds["face_count"][0])
-    assert int(ds["faces"][off:off + int(ds["face_count"][1])].max()) < int(ds["point_count"][1])
+    assert int(ds["faces"][off : off + int(ds["face_count"][1])].max()) < int(ds["point_count"][1])
     assert get_provenance(ds, "grid") == {"n": 3}
     _assert_meshes_equal(meshes, dataset_to_meshes(ds))
     assert list(dataset_to_meshes(ds, samples=["synth_a"])) == ["synth_a"]
@@ -76,10 +76,13 @@ def test_ragged_round_trip_exact(meshes):
 def test_netcdf_round_trip(meshes, tmp_path):
     """A mesh dataset merged with ostium loops, written with engine netcdf4 and read back,
     gives identical datasets, meshes and loops."""
-    loops = [OstiumLoop("synth_b", "bct", np.array([0, 1, 2]), np.zeros((3, 3))),
-             OstiumLoop("synth_a", "lsa", np.array([5, 6, 7, 8]), np.ones((4, 3)))]
-    ds = xr.merge([meshes_to_dataset(meshes), ostium_loops_to_dataset(loops)],
-                  combine_attrs="no_conflicts")
+    loops = [
+        OstiumLoop("synth_b", "bct", np.array([0, 1, 2]), np.zeros((3, 3))),
+        OstiumLoop("synth_a", "lsa", np.array([5, 6, 7, 8]), np.ones((4, 3))),
+    ]
+    ds = xr.merge(
+        [meshes_to_dataset(meshes), ostium_loops_to_dataset(loops)], combine_attrs="no_conflicts"
+    )
     path = tmp_path / "data.nc"
     ds.to_netcdf(path, engine="netcdf4")
     with xr.open_dataset(path, engine="netcdf4") as back:
@@ -111,8 +114,13 @@ def test_dense_round_trip(tmp_path):
     arr = rng.normal(size=(3, 12, 4))
     xi, eta = np.meshgrid(np.arange(4) / 4, np.linspace(0, 1, 3))
     faces = np.array([[0, 1, 4], [1, 5, 4]])
-    ds = dense_to_dataset(arr, ["a", "b", "c"], coords={"xi": xi.ravel(), "eta": eta.ravel()},
-                          grid_faces=faces, attrs={"n_xi": 4, "n_eta": 3})
+    ds = dense_to_dataset(
+        arr,
+        ["a", "b", "c"],
+        coords={"xi": xi.ravel(), "eta": eta.ravel()},
+        grid_faces=faces,
+        attrs={"n_xi": 4, "n_eta": 3},
+    )
     assert ds["shape"].dims == ("sample", "vertex", "feature")
     assert list(ds["feature"].values) == ["x", "y", "z", "gsdf"]
     ds.to_netcdf(tmp_path / "d.nc", engine="netcdf4")

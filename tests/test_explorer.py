@@ -40,9 +40,16 @@ from ssm_lib.viz.explorer import (
 )
 
 CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
-                 "--no-first-run", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync"]
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
 HERE = Path(__file__).resolve().parent
 
 
@@ -60,12 +67,16 @@ def test_embedded_basis_gives_the_model_shape(inputs):
     mean = np.asarray(d["mean"]).reshape(-1, 4)
     basis = np.asarray(d["basis"]).reshape(len(d["basis"]), -1, 4)
     c = np.array([1.0, -2.0, 0.5])
-    np.testing.assert_allclose(mean + np.tensordot(c, basis[:3], axes=1),
-                               model_shape(model, c), atol=5e-3)
+    np.testing.assert_allclose(
+        mean + np.tensordot(c, basis[:3], axes=1), model_shape(model, c), atol=5e-3
+    )
     a = model_arrays(model)
     sd = np.asarray(d["scores_sd"])
-    np.testing.assert_allclose(mean + np.tensordot(sd[2, :4], basis[:4], axes=1),
-                               model_shape(a, scores=a["scores"][2, :4]), atol=5e-3)
+    np.testing.assert_allclose(
+        mean + np.tensordot(sd[2, :4], basis[:4], axes=1),
+        model_shape(a, scores=a["scores"][2, :4]),
+        atol=5e-3,
+    )
     assert d["n_sliders"] == 3 and len(d["basis"]) == model.sizes["mode"]
 
 
@@ -107,9 +118,27 @@ def test_current_shape_of_the_app(inputs):
     assert current_shape(a, [0.0], NO_SAMPLE, 3)[1] == "mean shape"
 
 
-@pytest.mark.parametrize("name", ["../x.vtp", "/tmp/x.vtp", "sub/x.vtp", "sub\\x.vtp",
-                                  "..\\x.vtp", "C:x.vtp", "..", ".", "x.exe", "x", ".vtp",
-                                  ".hidden.vtp", "", "   ", "x\x00.vtp", "a" * 300 + ".vtp"])
+@pytest.mark.parametrize(
+    "name",
+    [
+        "../x.vtp",
+        "/tmp/x.vtp",
+        "sub/x.vtp",
+        "sub\\x.vtp",
+        "..\\x.vtp",
+        "C:x.vtp",
+        "..",
+        ".",
+        "x.exe",
+        "x",
+        ".vtp",
+        ".hidden.vtp",
+        "",
+        "   ",
+        "x\x00.vtp",
+        "a" * 300 + ".vtp",
+    ],
+)
 def test_export_name_refuses_anything_but_a_bare_mesh_file_name(tmp_path, name):
     """A path (either separator), '..', an absolute path, a drive, a hidden name, another
     suffix or an empty name is refused with a one-line reason."""
@@ -137,7 +166,11 @@ def test_export_never_overwrites_and_numbers_the_name(tmp_path):
     with pytest.raises(ValueError):
         write_export(out, "../shape.vtp", b"x")
     assert sorted(p.name for p in tmp_path.rglob("*")) == [
-        "exports", "shape-1.vtp", "shape-2.vtp", "shape.vtp"]
+        "exports",
+        "shape-1.vtp",
+        "shape-2.vtp",
+        "shape.vtp",
+    ]
 
 
 def test_export_does_not_follow_a_symlink_planted_in_the_folder(tmp_path):
@@ -163,13 +196,18 @@ def test_origin_rule():
     takes any host name on its port whose Origin matches Host."""
     ok = "http://127.0.0.1:8080"
     assert origin_allowed(ok, "127.0.0.1:8080", "http", "127.0.0.1", 8080)
-    for origin, host in [("http://evil.example", "127.0.0.1:8080"), (None, "127.0.0.1:8080"),
-                         ("null", "127.0.0.1:8080"), (ok, None), (ok + "/x", "127.0.0.1:8080"),
-                         ("https://127.0.0.1:8080", "127.0.0.1:8080"),
-                         ("http://127.0.0.1:8081", "127.0.0.1:8080"),
-                         ("http://localhost:8080", "localhost:8080"),
-                         ("http://evil.example:8080", "evil.example:8080"),
-                         ("http://u@127.0.0.1:8080", "127.0.0.1:8080")]:
+    for origin, host in [
+        ("http://evil.example", "127.0.0.1:8080"),
+        (None, "127.0.0.1:8080"),
+        ("null", "127.0.0.1:8080"),
+        (ok, None),
+        (ok + "/x", "127.0.0.1:8080"),
+        ("https://127.0.0.1:8080", "127.0.0.1:8080"),
+        ("http://127.0.0.1:8081", "127.0.0.1:8080"),
+        ("http://localhost:8080", "localhost:8080"),
+        ("http://evil.example:8080", "evil.example:8080"),
+        ("http://u@127.0.0.1:8080", "127.0.0.1:8080"),
+    ]:
         assert not origin_allowed(origin, host, "http", "127.0.0.1", 8080), (origin, host)
     assert origin_allowed("http://localhost:8080", "localhost:8080", "http", "localhost", 8080)
     assert not origin_allowed(ok, "127.0.0.1:8080", "http", "localhost", 8080)
@@ -204,8 +242,12 @@ def browser():
     profile = tempfile.mkdtemp(prefix="ssm-chromium-")
     with sync_playwright() as p:
         ctx = p.chromium.launch_persistent_context(
-            profile, executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True,
-            viewport={"width": 1200, "height": 800})
+            profile,
+            executable_path=CHROMIUM,
+            args=CHROMIUM_ARGS,
+            headless=True,
+            viewport={"width": 1200, "height": 800},
+        )
         try:
             yield ctx
         finally:
@@ -228,9 +270,13 @@ def _changed(a: bytes, b: bytes) -> float:
 
 @pytest.fixture(scope="module")
 def explorer_page(browser, inputs, tmp_path_factory):
-    path = write_explorer(inputs["pca"], tmp_path_factory.mktemp("explorer") / "explorer.html",
-                          n_modes=3, reconstructions=inputs["reconstruct"],
-                          training=inputs["align"])
+    path = write_explorer(
+        inputs["pca"],
+        tmp_path_factory.mktemp("explorer") / "explorer.html",
+        n_modes=3,
+        reconstructions=inputs["reconstruct"],
+        training=inputs["align"],
+    )
     page = browser.new_page()
     messages = []
     page.on("console", lambda m: messages.append((m.type, m.text)))
@@ -312,8 +358,9 @@ def test_html_sample_picker_shows_reconstructions(explorer_page, inputs):
     after = plot.screenshot()
     status = page.inner_text("#ssm-status")
     err = float(inputs["reconstruct"]["error_mean"].sel(sample="tube_05", n_modes=2))
-    assert status.startswith(f"sample tube_05: reconstruction with 2 modes (mean error "
-                             f"{err:.2f} mm")
+    assert status.startswith(
+        f"sample tube_05: reconstruction with 2 modes (mean error {err:.2f} mm"
+    )
     assert _changed(before, after) > 0.01
     a = model_arrays(inputs["pca"])
     shape = np.asarray(page.evaluate("Array.from(window.ssmShape)")).reshape(-1, 4)
@@ -341,18 +388,31 @@ def trame_server(inputs, tmp_path_factory):
     export_dir = folder / "exports"
     port = _free_port()
     log = open(folder / "server.log", "w")  # noqa: SIM115  (open while the server runs)
-    proc = subprocess.Popen([sys.executable, str(HERE / "explore_app_server.py"),
-                             str(model_path), str(port), str(export_dir)],
-                            stdout=log, stderr=subprocess.STDOUT, cwd=folder)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            str(HERE / "explore_app_server.py"),
+            str(model_path),
+            str(port),
+            str(export_dir),
+        ],
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        cwd=folder,
+    )
     url = None
     deadline = time.monotonic() + 180  # start-up (VTK, trame) is slow on a loaded shared machine
     try:
         while True:
             if proc.poll() is not None:
-                raise RuntimeError("the trame server exited: "
-                                   + (folder / "server.log").read_text()[-2000:])
-            ready = [line for line in (folder / "server.log").read_text().splitlines()
-                     if line.startswith("ready ")]
+                raise RuntimeError(
+                    "the trame server exited: " + (folder / "server.log").read_text()[-2000:]
+                )
+            ready = [
+                line
+                for line in (folder / "server.log").read_text().splitlines()
+                if line.startswith("ready ")
+            ]
             try:
                 if ready:
                     url = ready[0].split()[1]  # with ?secret=
@@ -384,7 +444,9 @@ def _wait_status(page, text: str):
     try:
         page.wait_for_function(
             f"(e => !!e && e.textContent.includes({text!r}))"
-            "(document.querySelector('#ssm-status'))", timeout=15000)
+            "(document.querySelector('#ssm-status'))",
+            timeout=15000,
+        )
     except PlaywrightTimeout:  # say what the page shows instead
         shown = page.evaluate("document.querySelector('#ssm-status')?.textContent")
         raise AssertionError(f"status never showed {text!r}; it shows {shown!r}") from None
@@ -451,7 +513,8 @@ def test_trame_app_slider_reaches_server_and_changes_view(browser, trame_server,
 
 
 def test_trame_export_refuses_paths_and_writes_only_into_the_export_folder(
-        browser, trame_server, tmp_path):
+    browser, trame_server, tmp_path
+):
     """Names typed in the page that are paths ('..', absolute) are refused in the status and
     nothing is written; a bare name lands in the export folder, a second time numbered."""
     url, export_dir = trame_server
@@ -478,8 +541,9 @@ def test_trame_export_refuses_paths_and_writes_only_into_the_export_folder(
     page.close()
 
 
-def _wslink_hello(page_url: str, origin: str | None, secret: str | None = None,
-                  host: str | None = None) -> tuple[int, dict | None]:
+def _wslink_hello(
+    page_url: str, origin: str | None, secret: str | None = None, host: str | None = None
+) -> tuple[int, dict | None]:
     """Open the app's websocket as a raw client sending this ``Origin`` (and ``Host``): the
     refused handshake's HTTP status and None, or 101 and the server's reply to wslink's login
     (``wslink.hello`` with ``secret``; no login without one)."""
@@ -496,16 +560,26 @@ def _wslink_hello(page_url: str, origin: str | None, secret: str | None = None,
     async def go():
         async with aiohttp.ClientSession() as session:
             try:
-                ws = await session.ws_connect(ws_url, origin=origin, headers=headers,
-                                              timeout=aiohttp.ClientWSTimeout(ws_close=5))
+                ws = await session.ws_connect(
+                    ws_url,
+                    origin=origin,
+                    headers=headers,
+                    timeout=aiohttp.ClientWSTimeout(ws_close=5),
+                )
             except aiohttp.WSServerHandshakeError as exc:
                 return exc.status, None
             async with ws:
                 if secret is None:
                     return 101, None
-                hello = msgpack.packb({"wslink": "1.0", "id": "system:c0:0",
-                                       "method": "wslink.hello", "args": [{"secret": secret}],
-                                       "kwargs": {}})
+                hello = msgpack.packb(
+                    {
+                        "wslink": "1.0",
+                        "id": "system:c0:0",
+                        "method": "wslink.hello",
+                        "args": [{"secret": secret}],
+                        "kwargs": {},
+                    }
+                )
                 for chunk in generate_chunks(hello, 0):
                     await ws.send_bytes(chunk)
                 unchunk = UnChunker()
@@ -530,10 +604,15 @@ def test_trame_websocket_refuses_other_origins(trame_server):
     split = urllib.parse.urlsplit(url)
     own = f"http://{split.netloc}"
     port = split.port
-    for origin, host in [("http://evil.example", None), ("null", None), (None, None),
-                         (f"http://localhost:{port}", None), (f"http://127.0.0.1:{port + 1}", None),
-                         (f"https://127.0.0.1:{port}", None),
-                         (f"http://evil.example:{port}", f"evil.example:{port}")]:
+    for origin, host in [
+        ("http://evil.example", None),
+        ("null", None),
+        (None, None),
+        (f"http://localhost:{port}", None),
+        (f"http://127.0.0.1:{port + 1}", None),
+        (f"https://127.0.0.1:{port}", None),
+        (f"http://evil.example:{port}", f"evil.example:{port}"),
+    ]:
         assert _wslink_hello(url, origin, host=host) == (403, None), (origin, host)
     assert _wslink_hello(url, own) == (101, None)
 

@@ -14,9 +14,17 @@ from ssm_lib.geometry.centerline import mesh_centerline_length
 from ssm_lib.viz import figures, render
 from ssm_lib.viz.explorer import model_arrays, model_shape
 
-ENTRY_IDS = {"parameterize": "p0a1", "branches": "b0a2", "scale": "s0a3", "gsdf": "g0a4",
-             "remesh": "r0a5", "align": "a0a6", "pca": "m0a7", "evaluation": "m0a7",
-             "reconstruct": "c0a8"}
+ENTRY_IDS = {
+    "parameterize": "p0a1",
+    "branches": "b0a2",
+    "scale": "s0a3",
+    "gsdf": "g0a4",
+    "remesh": "r0a5",
+    "align": "a0a6",
+    "pca": "m0a7",
+    "evaluation": "m0a7",
+    "reconstruct": "c0a8",
+}
 
 
 @pytest.fixture(scope="module")
@@ -44,10 +52,31 @@ def test_every_figure_is_made_with_its_declared_size(written):
     and is not blank: several colours, and at least 3 % of pixels differ from the background."""
     out, records, _ = written
     by_id = {r["id"]: r for r in records}
-    expected = ["fig3_4", "fig3_5", "fig3_9", "fig3_10", "fig3_14", "fig3_15", "fig3_17",
-                "fig3_18", "fig3_19", "fig3_20", "fig3_21", "fig3_22", "fig3_23", "fig3_26",
-                "fig3_27", "fig3_28", "fig3_29", "fig3_30", "fig3_31", "fig3_32", "fig3_33",
-                "fig3_34", "fig3_35"]
+    expected = [
+        "fig3_4",
+        "fig3_5",
+        "fig3_9",
+        "fig3_10",
+        "fig3_14",
+        "fig3_15",
+        "fig3_17",
+        "fig3_18",
+        "fig3_19",
+        "fig3_20",
+        "fig3_21",
+        "fig3_22",
+        "fig3_23",
+        "fig3_26",
+        "fig3_27",
+        "fig3_28",
+        "fig3_29",
+        "fig3_30",
+        "fig3_31",
+        "fig3_32",
+        "fig3_33",
+        "fig3_34",
+        "fig3_35",
+    ]
     assert set(expected) <= set(by_id)
     for fid, rec in by_id.items():
         assert rec["skipped"] == "", (fid, rec["skipped"])
@@ -185,8 +214,9 @@ def test_plane_triangulation_covers_the_periodic_domain():
     xi, eta, faces = grid(16, 9)
     tri, src = render._plane_triangles(xi, eta, faces)
     x, y = tri.x[tri.triangles], tri.y[tri.triangles]
-    area = 0.5 * np.abs((x[:, 1] - x[:, 0]) * (y[:, 2] - y[:, 0])
-                        - (x[:, 2] - x[:, 0]) * (y[:, 1] - y[:, 0]))
+    area = 0.5 * np.abs(
+        (x[:, 1] - x[:, 0]) * (y[:, 2] - y[:, 0]) - (x[:, 2] - x[:, 0]) * (y[:, 1] - y[:, 0])
+    )
     assert area.sum() == pytest.approx(2 * np.pi)
     assert np.ptp(x, axis=1).max() < np.pi
     np.testing.assert_array_equal(tri.y, eta[src])

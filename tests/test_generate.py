@@ -26,14 +26,15 @@ def tube_values(radius=10.0, bend=1.0, length=200.0, n_xi=N_XI, n_eta=N_ETA, **c
     """Grid values (v, 4) of an analytic tube with its GSDF circle (``gsdf_circle``)."""
     g = grid(n_xi, n_eta)
     r0 = radius if np.isscalar(radius) else 10.0
-    return np.c_[tube_xyz(g.xi, g.eta, radius, bend, length),
-                 gsdf_circle(g.xi, g.eta, r0, length, **circle)]
+    return np.c_[
+        tube_xyz(g.xi, g.eta, radius, bend, length), gsdf_circle(g.xi, g.eta, r0, length, **circle)
+    ]
 
 
 def _polylines(poly):
     lines, out, i = np.asarray(poly.lines), [], 0
     while i < len(lines):
-        out.append(lines[i + 1:i + 1 + lines[i]])
+        out.append(lines[i + 1 : i + 1 + lines[i]])
         i += lines[i] + 1
     return out
 
@@ -76,8 +77,10 @@ def test_two_ostia_two_contours_and_none():
     empty contour."""
     g = grid(N_XI, N_ETA)
     v = tube_values()
-    v[:, 3] = np.minimum(gsdf_circle(g.xi, g.eta, 10.0, 200.0, centre=(0.0, 0.3)),
-                         gsdf_circle(g.xi, g.eta, 10.0, 200.0, centre=(2.0, 0.7)))
+    v[:, 3] = np.minimum(
+        gsdf_circle(g.xi, g.eta, 10.0, 200.0, centre=(0.0, 0.3)),
+        gsdf_circle(g.xi, g.eta, 10.0, 200.0, centre=(2.0, 0.7)),
+    )
     con = zero_level_set(shape_mesh(v, g.faces))
     lines = _polylines(con)
     assert len(lines) == 2 and all(ln[0] == ln[-1] for ln in lines)
@@ -105,10 +108,23 @@ def test_contour_hausdorff():
 def test_self_intersections_of_triangle_pairs():
     """Two triangles crossing each other are found; parallel ones, and neighbours that share a
     vertex, are not."""
-    pts = np.array([[0, 0, 0], [2, 0, 0], [0, 2, 0],  # in z = 0
-                    [0.5, 0.5, -1], [0.5, 0.5, 1], [1.5, 1.5, 0.2],  # pierces the first
-                    [0, 0, 1], [2, 0, 1], [0, 2, 1],  # parallel, above
-                    [2, 0, 0], [3, 0, 0], [2, 1, 1]], dtype=float)  # shares (2, 0, 0) by value
+    pts = np.array(
+        [
+            [0, 0, 0],
+            [2, 0, 0],
+            [0, 2, 0],  # in z = 0
+            [0.5, 0.5, -1],
+            [0.5, 0.5, 1],
+            [1.5, 1.5, 0.2],  # pierces the first
+            [0, 0, 1],
+            [2, 0, 1],
+            [0, 2, 1],  # parallel, above
+            [2, 0, 0],
+            [3, 0, 0],
+            [2, 1, 1],
+        ],
+        dtype=float,
+    )  # shares (2, 0, 0) by value
     faces = np.array([[0, 1, 2], [3, 4, 5], [6, 7, 8], [1, 10, 11]])
     hits = self_intersections(pts, faces)
     assert hits.tolist() == [[0, 1]]
@@ -126,7 +142,7 @@ def test_negative_radius_is_flagged():
     """A tube whose radius goes through zero to negative over a band of eta (the rings there are
     flipped through the axis) is flagged as a negative radius at the band's edges."""
     g = grid(N_XI, N_ETA)
-    rad = 10.0 * (1 - 2 * np.exp(-((g.eta - 0.5) / 0.1) ** 2))
+    rad = 10.0 * (1 - 2 * np.exp(-(((g.eta - 0.5) / 0.1) ** 2)))
     v = tube_values(rad, 1.0, 200.0)
     problems = check_plausible(shape_mesh(v, g.faces), N_XI, N_ETA)
     assert any(p.startswith("negative radius") for p in problems), problems
@@ -138,8 +154,9 @@ def test_zero_radius_is_flagged():
     j = 20
     ring = slice(j * N_XI, (j + 1) * N_XI)
     v[ring, :3] = v[ring, :3].mean(axis=0)
-    problems = check_plausible(shape_mesh(v, grid(N_XI, N_ETA).faces), N_XI, N_ETA,
-                               triangle_test=False)
+    problems = check_plausible(
+        shape_mesh(v, grid(N_XI, N_ETA).faces), N_XI, N_ETA, triangle_test=False
+    )
     assert any(p.startswith("zero radius at ring 20 ") for p in problems), problems
 
 
@@ -161,8 +178,9 @@ def test_self_intersections_are_flagged():
     pinched = check_plausible(shape_mesh(v, faces), N_XI, N_ETA)
     assert any(p.startswith("self-intersection at ring 20 ") for p in pinched), pinched
 
-    coil = shape_mesh(tube_values(10.0, 2.3 * np.pi, 30.0 * 2.3 * np.pi, n_eta=80), grid(N_XI,
-                                                                                        80).faces)
+    coil = shape_mesh(
+        tube_values(10.0, 2.3 * np.pi, 30.0 * 2.3 * np.pi, n_eta=80), grid(N_XI, 80).faces
+    )
     problems = check_plausible(coil, N_XI, 80)
     assert len(problems) == 1 and "pairs of triangles intersect" in problems[0], problems
     assert check_plausible(coil, N_XI, 80, triangle_test=False) == []

@@ -31,16 +31,16 @@ from ssm_lib.geometry.gsdf import (
 )
 from ssm_lib.geometry.ostium import OstiumLoop
 
-R, LENGTH, NT, NZ = 10.0, 60.0, 128, 101          # 12,928 vertices
-CHORD = 2 * R * np.sin(np.pi / NT)                 # 0.491 mm
-DZ = LENGTH / (NZ - 1)                             # 0.600 mm
-PERIOD = NT * CHORD                                # developed circumference, mm
-H_MAX = float(np.hypot(CHORD, DZ))                 # longest edge (the quads' diagonal), 0.775 mm
-A = 6.0                                            # ostium radius in the developed plane, mm
-Z0 = 30.0                                          # ostium centre height, mm
-II = np.tile(np.arange(NT), NZ)                    # column of each vertex
-JJ = np.repeat(np.arange(NZ), NT)                  # row of each vertex
-X, Z = II * CHORD, JJ * DZ                         # developed coordinates, mm
+R, LENGTH, NT, NZ = 10.0, 60.0, 128, 101  # 12,928 vertices
+CHORD = 2 * R * np.sin(np.pi / NT)  # 0.491 mm
+DZ = LENGTH / (NZ - 1)  # 0.600 mm
+PERIOD = NT * CHORD  # developed circumference, mm
+H_MAX = float(np.hypot(CHORD, DZ))  # longest edge (the quads' diagonal), 0.775 mm
+A = 6.0  # ostium radius in the developed plane, mm
+Z0 = 30.0  # ostium centre height, mm
+II = np.tile(np.arange(NT), NZ)  # column of each vertex
+JJ = np.repeat(np.arange(NZ), NT)  # row of each vertex
+X, Z = II * CHORD, JJ * DZ  # developed coordinates, mm
 
 
 def _rel(x0: float) -> np.ndarray:
@@ -93,7 +93,7 @@ def _known_distance(loop: np.ndarray, i0: int, samples: int) -> np.ndarray:
     qz = (zr[:, None] + t * (np.roll(zr, -1) - zr)[:, None]).ravel()
     dx = np.abs(_rel(i0 * CHORD)[:, None] - qx[None])
     dx = np.minimum(dx, PERIOD - dx)
-    return np.sqrt(dx ** 2 + (Z[:, None] - qz[None]) ** 2).min(axis=1)
+    return np.sqrt(dx**2 + (Z[:, None] - qz[None]) ** 2).min(axis=1)
 
 
 def _with_patch(mesh, patch_ids):
@@ -159,14 +159,15 @@ def test_loop_distance_exact_matches_circle_formula(cyl, disk0):
     d = GeodesicDistance(cyl.points, _faces(cyl), "exact").distance_to_loops([loop], 3)
     r = np.hypot(_rel(0.0), Z - Z0)
     rl = r[loop]
-    seg = np.hypot(np.diff(np.r_[_rel(0.0)[loop], _rel(0.0)[loop[0]]]),
-                   np.diff(np.r_[Z[loop], Z[loop[0]]]))
+    seg = np.hypot(
+        np.diff(np.r_[_rel(0.0)[loop], _rel(0.0)[loop[0]]]), np.diff(np.r_[Z[loop], Z[loop[0]]])
+    )
     sag = seg.max() ** 2 / (8 * rl.min())
     assert A - rl.min() < H_MAX  # the loop follows the circle to within one edge
     out = r > A
     dist = r[out] - A
     base = dist + (A - rl.min()) + sag
-    gap = np.sqrt(base ** 2 + (seg.max() / 8) ** 2) - base
+    gap = np.sqrt(base**2 + (seg.max() / 8) ** 2) - base
     err = np.abs(d[out] - dist)
     assert np.all(err <= 0.01 * dist + (A - rl.min()) + sag + gap)
     # and the rigorous bracket it comes from
@@ -212,11 +213,15 @@ def test_split_and_subdivision_keep_the_surface(cyl, disk0):
     pts, tri = np.asarray(cyl.points), _faces(cyl)
 
     def area(p, t):
-        return 0.5 * np.linalg.norm(np.cross(p[t[:, 1]] - p[t[:, 0]], p[t[:, 2]] - p[t[:, 0]]),
-                                    axis=1).sum()
+        return (
+            0.5
+            * np.linalg.norm(
+                np.cross(p[t[:, 1]] - p[t[:, 0]], p[t[:, 2]] - p[t[:, 0]]), axis=1
+            ).sum()
+        )
 
     for p2, t2 in (_subdivide(pts, tri), _split_loop_edges(pts, tri, [loop], 3)[:2]):
-        assert np.array_equal(p2[:len(pts)], pts)
+        assert np.array_equal(p2[: len(pts)], pts)
         assert area(p2, t2) == pytest.approx(area(pts, tri), rel=1e-12)
     _, _, extra = _split_loop_edges(pts, tri, [loop], 3)
     assert len(extra) == 3 * len(loop)
@@ -225,8 +230,9 @@ def test_split_and_subdivision_keep_the_surface(cyl, disk0):
 # --------------------------------------------------------------------------- membership and GSDF
 def _fields(mesh, loop, patch, method="exact", **kw):
     m = _with_patch(mesh, patch)
-    return gsdf_fields(m, [OstiumLoop("cyl", "BCA", loop, np.asarray(m.points)[loop])], method,
-                       **kw)
+    return gsdf_fields(
+        m, [OstiumLoop("cyl", "BCA", loop, np.asarray(m.points)[loop])], method, **kw
+    )
 
 
 def test_sign_right_beyond_one_edge(cyl, disk0):
@@ -240,8 +246,12 @@ def test_sign_right_beyond_one_edge(cyl, disk0):
     assert np.all(np.sign(f["gsdf"][far]) == np.where(r[far] < A, -1, 1))
     assert np.all(f["membership"][loop] == 0) and np.all(f["gsdf"][loop] == 0)
     assert np.all(f["membership"][patch] == -1)
-    assert f["info"]["disagreements"] == {"count": 0, "patch_outside": 0, "wall_inside": 0,
-                                          "fraction": 0.0}
+    assert f["info"]["disagreements"] == {
+        "count": 0,
+        "patch_outside": 0,
+        "wall_inside": 0,
+        "fraction": 0.0,
+    }
     assert f["info"]["negative_regions"] == 1
     assert f["membership"].dtype == np.int8
     assert np.array_equal(f["gsdf"], f["membership"] * f["gdf"])
@@ -284,8 +294,8 @@ def test_membership_loop_wider_than_two_pi():
     for c in (-2 * np.pi, 0.0, 2 * np.pi):
         expect |= path.contains_points(np.c_[q[:, 0] + c, q[:, 1]])
     assert expect.sum() > 300  # the test has points inside
-    assert np.array_equal(m[len(poly):] == -1, expect)
-    assert np.all(m[:len(poly)] == 0)
+    assert np.array_equal(m[len(poly) :] == -1, expect)
+    assert np.all(m[: len(poly)] == 0)
 
 
 def test_membership_refuses_a_loop_around_the_vessel():
@@ -375,9 +385,22 @@ def _bad_cases(cyl, loop):
     }
 
 
-@pytest.mark.parametrize("case", [
-    "no loops", "vertex out of range", "loop from another mesh", "too short", "missing xi",
-    "missing eta", "NaN xi", "NaN eta", "NaN point", "unreachable", "loop around the vessel"])
+@pytest.mark.parametrize(
+    "case",
+    [
+        "no loops",
+        "vertex out of range",
+        "loop from another mesh",
+        "too short",
+        "missing xi",
+        "missing eta",
+        "NaN xi",
+        "NaN eta",
+        "NaN point",
+        "unreachable",
+        "loop around the vessel",
+    ],
+)
 def test_bad_input_raises_sample_error(cyl, disk0, case):
     """Each bad input raises SampleError naming the sample ('s1: ...'); the pipeline adds the
     stage when it records it ('[gsdf] s1: ...')."""

@@ -27,10 +27,13 @@ PACKAGE = Path(__file__).resolve().parents[1] / "ssm_lib"
 
 
 def _ipynb(path: Path, *sources: str) -> Path:
-    cells = [{"cell_type": "code", "metadata": {}, "execution_count": None, "outputs": [],
-              "source": src} for src in sources]
-    path.write_text(json.dumps({"cells": cells, "metadata": {}, "nbformat": 4,
-                                "nbformat_minor": 5}))
+    cells = [
+        {"cell_type": "code", "metadata": {}, "execution_count": None, "outputs": [], "source": src}
+        for src in sources
+    ]
+    path.write_text(
+        json.dumps({"cells": cells, "metadata": {}, "nbformat": 4, "nbformat_minor": 5})
+    )
     return path
 
 
@@ -101,9 +104,16 @@ def test_gsdf_stage_imports_its_algorithms_and_align_no_viz():
     package __init__ modules on the way; it also imports viz.figures (it writes its figures), not
     the trame app. The align notebook imports no viz module and not the GSDF."""
     gsdf = stage_code(STAGES["gsdf"].path).modules
-    assert {"ssm_lib", "ssm_lib.geometry", "ssm_lib.pipeline", "ssm_lib.pipeline.steps",
-            "ssm_lib.pipeline.steps.gsdf", "ssm_lib.geometry.gsdf",
-            "ssm_lib.geometry.geodesics", "ssm_lib.viz.figures"} <= set(gsdf)
+    assert {
+        "ssm_lib",
+        "ssm_lib.geometry",
+        "ssm_lib.pipeline",
+        "ssm_lib.pipeline.steps",
+        "ssm_lib.pipeline.steps.gsdf",
+        "ssm_lib.geometry.gsdf",
+        "ssm_lib.geometry.geodesics",
+        "ssm_lib.viz.figures",
+    } <= set(gsdf)
     assert "ssm_lib.viz.explore_app" not in gsdf and "ssm_lib.cli" not in gsdf
     align = stage_code(STAGES["align"].path).modules
     assert not [m for m in align if m.startswith("ssm_lib.viz")]
@@ -115,12 +125,15 @@ def test_gsdf_stage_imports_its_algorithms_and_align_no_viz():
 def copy(tmp_path):
     """ssm_lib and notebooks/ copied into tmp_path, and the stage table pointing at the copy."""
     root = Path(__file__).resolve().parents[1]
-    shutil.copytree(root / "ssm_lib", tmp_path / "ssm_lib",
-                    ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copytree(
+        root / "ssm_lib", tmp_path / "ssm_lib", ignore=shutil.ignore_patterns("__pycache__")
+    )
     nbs = STAGES["cohort"].path.parent
     shutil.copytree(nbs, tmp_path / "notebooks", ignore=shutil.ignore_patterns("__pycache__"))
-    stages = {n: dataclasses.replace(s, notebook=str(tmp_path / "notebooks" / s.path.name))
-              for n, s in STAGES.items()}
+    stages = {
+        n: dataclasses.replace(s, notebook=str(tmp_path / "notebooks" / s.path.name))
+        for n, s in STAGES.items()
+    }
     params = resolve_parameters({}, stages)
 
     def planned():
@@ -152,18 +165,27 @@ def test_a_comment_reruns_only_the_stages_that_import_it(copy):
     assert upstream[-1] == "scale" and downstream[0] == "gsdf"
     closures = {n: set(p.code.modules) for n, p in before.items()}
     assert {n for n, mods in closures.items() if "ssm_lib.viz.fig_model" in mods} == {
-        "gsdf", "remesh", "pca", "reconstruct", "figures"}
+        "gsdf",
+        "remesh",
+        "pca",
+        "reconstruct",
+        "figures",
+    }
     assert {n for n, mods in closures.items() if "ssm_lib.geometry.gsdf" in mods} == {"gsdf"}
 
     _comment(pkg / "viz" / "fig_model.py")
     after = planned()
-    assert _diff(before, after, "code_hash") == ["gsdf", "remesh", "pca", "reconstruct",
-                                                 "figures"]
+    assert _diff(before, after, "code_hash") == ["gsdf", "remesh", "pca", "reconstruct", "figures"]
     assert _diff(before, after, "id") == downstream
-    assert [n for n in after if after[n].code.modules != before[n].code.modules] == \
-        _diff(before, after, "code_hash")  # each changed by the one module's sha256
-    assert {m for n in _diff(before, after, "code_hash") for m, h in after[n].code.modules.items()
-            if before[n].code.modules[m] != h} == {"ssm_lib.viz.fig_model"}
+    assert [n for n in after if after[n].code.modules != before[n].code.modules] == _diff(
+        before, after, "code_hash"
+    )  # each changed by the one module's sha256
+    assert {
+        m
+        for n in _diff(before, after, "code_hash")
+        for m, h in after[n].code.modules.items()
+        if before[n].code.modules[m] != h
+    } == {"ssm_lib.viz.fig_model"}
 
     before = after
     _comment(pkg / "viz" / "explore_app.py")
@@ -183,13 +205,22 @@ def test_status_names_the_changed_module(copy, tmp_path):
     pkg, stages, params, planned = copy
     reg = Registry(tmp_path / "registry")
     p = planned()["cohort"]
-    with reg.writer("cohort", p.id, parameters=p.parameters, inputs=p.inputs,
-                    code_hash=p.code_hash, code=p.code.record()) as w:
+    with reg.writer(
+        "cohort",
+        p.id,
+        parameters=p.parameters,
+        inputs=p.inputs,
+        code_hash=p.code_hash,
+        code=p.code.record(),
+    ) as w:
         (w.path / "out.txt").write_text("x")
     reg.set_ref("cohort", "latest", p.id)
     assert reg.entry("cohort", p.id).meta["code"]["modules"] == p.code.modules
-    assert status(params, registry=reg, stages=stages, package_dir=pkg)[0] == \
-        ("cohort", "fresh", p.id)
+    assert status(params, registry=reg, stages=stages, package_dir=pkg)[0] == (
+        "cohort",
+        "fresh",
+        p.id,
+    )
     _comment(pkg / "errors.py")
     name, state, why = status(params, registry=reg, stages=stages, package_dir=pkg)[0]
     assert (name, state) == ("cohort", "stale")
@@ -205,7 +236,11 @@ def test_changes_names_notebook_modules_and_versions(toy_package, tmp_path):
     _ipynb(nb, "from pkg.a import b\n")
     new = stage_code(nb, toy_package)
     assert changes(old, new) == [
-        "nb.ipynb", "pkg.a.c", "pkg.d", "pkg.d.e",
+        "nb.ipynb",
+        "pkg.a.c",
+        "pkg.d",
+        "pkg.d.e",
         f"PyYAML {importlib.metadata.version('PyYAML')} -> None",
-        f"numpy 0.0.1 -> {importlib.metadata.version('numpy')}"]
+        f"numpy 0.0.1 -> {importlib.metadata.version('numpy')}",
+    ]
     assert changes(None, new) == []

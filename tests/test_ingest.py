@@ -16,8 +16,9 @@ CASES = {
     "normal_closed": S.AortaParams(ends="closed"),
     "bovine_closed": S.AortaParams(variant="bovine", ends="closed"),
     "four_branch_open": S.AortaParams(variant="four_branch"),
-    "aneurysm_closed": S.AortaParams(ends="closed", aneurysm_location=0.12,
-                                     aneurysm_amplitude=8.0, aneurysm_extent=14.0),
+    "aneurysm_closed": S.AortaParams(
+        ends="closed", aneurysm_location=0.12, aneurysm_amplitude=8.0, aneurysm_extent=14.0
+    ),
 }
 # Which ingest branch each ground-truth branch must land in, per variant.
 EXPECTED = {
@@ -148,8 +149,11 @@ def test_sidecar_overrides_what_the_heuristics_decide(tmp_path):
         folder = tmp_path / suffix[1:]
         folder.mkdir()
         truth.mesh.save(folder / "sc.vtp")
-        side = {"inlet": ends["outlet"], "outlet": ends["inlet"],
-                "branches": {"TRUNK": ends["BCA"]}}
+        side = {
+            "inlet": ends["outlet"],
+            "outlet": ends["inlet"],
+            "branches": {"TRUNK": ends["BCA"]},
+        }
         if dump:
             (folder / "sc.json").write_text(dump(side))
         else:

@@ -26,15 +26,21 @@ from ssm_lib.pipeline.stages import RUN_SETTINGS, Stage
 # --------------------------------------------------------------------------- toy stages
 def _toy_notebook(path: Path, body: str, params: str) -> None:
     nb = nbformat.v4.new_notebook()
-    settings = "\n".join(f"{k}: {type(v).__name__} = {v!r}  # run setting"
-                         for k, v in RUN_SETTINGS.items())
-    nb.cells = [nbformat.v4.new_code_cell(params + "\n" + settings,
-                                          metadata={"tags": ["parameters"]}),
-                nbformat.v4.new_code_cell(
-                    "import numpy as np, xarray as xr\nfrom ssm_lib.pipeline.context import StageContext\n"
-                    + body)]
-    nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3",
-                                 "language": "python"}
+    settings = "\n".join(
+        f"{k}: {type(v).__name__} = {v!r}  # run setting" for k, v in RUN_SETTINGS.items()
+    )
+    nb.cells = [
+        nbformat.v4.new_code_cell(params + "\n" + settings, metadata={"tags": ["parameters"]}),
+        nbformat.v4.new_code_cell(
+            "import numpy as np, xarray as xr\nfrom ssm_lib.pipeline.context import StageContext\n"
+            + body
+        ),
+    ]
+    nb.metadata["kernelspec"] = {
+        "name": "python3",
+        "display_name": "Python 3",
+        "language": "python",
+    }
     nbformat.write(nb, path)
 
 
@@ -42,22 +48,36 @@ def _toy_notebook(path: Path, body: str, params: str) -> None:
 def toy(tmp_path):
     """Two cheap stages: cohort writes samples s0, s1 (uncompressed names), parent reads them."""
     a, b = tmp_path / "a.ipynb", tmp_path / "b.ipynb"
-    _toy_notebook(a, "ctx = StageContext('cohort', registry_dir, output_dir, input_ids)\n"
-                     "ds = xr.Dataset({'v': ('sample', np.full(2, float(scale)))}, "
-                     "coords={'sample': ['sampleA', 'sampleB']})\n"
-                     "ctx.write({'data': ds}, list(ds['sample'].values), {})",
-                  "scale: int = 1  # a toy parameter")
-    _toy_notebook(b, "ctx = StageContext('parent', registry_dir, output_dir, input_ids)\n"
-                     "ds = ctx.load('cohort') + offset\n"
-                     "ctx.write({'data': ds}, list(ds['sample'].values), {})",
-                  "offset: float = 0.0  # a toy parameter")
-    stages = {"cohort": Stage("cohort", str(a), (), {"scale": 1}, "toy"),
-              "parent": Stage("parent", str(b), ("cohort",), {"offset": 0.0}, "toy")}
+    _toy_notebook(
+        a,
+        "ctx = StageContext('cohort', registry_dir, output_dir, input_ids)\n"
+        "ds = xr.Dataset({'v': ('sample', np.full(2, float(scale)))}, "
+        "coords={'sample': ['sampleA', 'sampleB']})\n"
+        "ctx.write({'data': ds}, list(ds['sample'].values), {})",
+        "scale: int = 1  # a toy parameter",
+    )
+    _toy_notebook(
+        b,
+        "ctx = StageContext('parent', registry_dir, output_dir, input_ids)\n"
+        "ds = ctx.load('cohort') + offset\n"
+        "ctx.write({'data': ds}, list(ds['sample'].values), {})",
+        "offset: float = 0.0  # a toy parameter",
+    )
+    stages = {
+        "cohort": Stage("cohort", str(a), (), {"scale": 1}, "toy"),
+        "parent": Stage("parent", str(b), ("cohort",), {"offset": 0.0}, "toy"),
+    }
     reg = Registry(tmp_path / "reg")
 
     def go(over=None, registry=reg, log=lambda *_: None):
-        return run(resolve_parameters(over or {}, stages), registry=registry, workers=0,
-                   reports=None, stages=stages, log=log)
+        return run(
+            resolve_parameters(over or {}, stages),
+            registry=registry,
+            workers=0,
+            reports=None,
+            stages=stages,
+            log=log,
+        )
 
     return reg, stages, go
 
@@ -82,8 +102,10 @@ def test_a_flipped_sample_name_in_a_reused_entry_stops_the_run(toy):
     _replace_bytes(reg.entry_path("cohort", cid) / "data.nc", b"sampleA", b"sampleX")
     with pytest.raises(PipelineError) as info:
         go()
-    assert str(info.value) == (f"[cohort] entry {cid} is corrupt (data.nc: sha256 differs from "
-                               "meta.json): delete it or run ssm registry verify --repair")
+    assert str(info.value) == (
+        f"[cohort] entry {cid} is corrupt (data.nc: sha256 differs from "
+        "meta.json): delete it or run ssm registry verify --repair"
+    )
     assert not reg.exists("parent", pid)
 
 
@@ -120,8 +142,9 @@ def test_verify_repair_moves_corrupt_entries_aside_and_the_next_run_recomputes(t
     out = capsys.readouterr().out
     assert "moved aside" in out and "0 problem(s) left" in out
     assert not reg.entry_path("parent", pid).exists()
-    assert [p.name.startswith(f"parent-{pid}-") for p in (reg.root / ".corrupt").iterdir()] \
-        == [True]
+    assert [p.name.startswith(f"parent-{pid}-") for p in (reg.root / ".corrupt").iterdir()] == [
+        True
+    ]
     assert reg.get_ref("parent", "latest") is None
     again = go()
     assert again == [("cohort", cid, "fresh"), ("parent", pid, "ran")]
@@ -152,8 +175,11 @@ def test_an_entry_folder_without_meta_stops_the_run_before_any_work(toy):
     planned = plan(resolve_parameters({}, stages), None, stages)
     reg.entry_path("cohort", planned[0].id).mkdir(parents=True)
     logged: list[str] = []
-    with pytest.raises(PipelineError, match=r"has no meta.json\): delete it or run ssm registry "
-                                            r"verify --repair"):
+    with pytest.raises(
+        PipelineError,
+        match=r"has no meta.json\): delete it or run ssm registry "
+        r"verify --repair",
+    ):
         go(log=logged.append)
     assert not any("running" in line for line in logged)
     moved, _ = reg.repair()
@@ -178,13 +204,13 @@ def test_the_loser_of_two_concurrent_runs_says_the_other_entry_was_kept(toy):
     logged: list[str] = []
     go(registry=_LosingRegistry(reg.root), log=logged.append)
     done = [line for line in logged if ": done in" in line]
-    assert len(done) == 2 and all("another run wrote the identical entry first: that one was "
-                                  "kept" in line for line in done)
+    assert len(done) == 2 and all(
+        "another run wrote the identical entry first: that one was kept" in line for line in done
+    )
     assert reg.verify() == []
 
 
-def test_a_notebook_run_by_hand_from_notebooks_finds_the_project_registry(tmp_path,
-                                                                          monkeypatch):
+def test_a_notebook_run_by_hand_from_notebooks_finds_the_project_registry(tmp_path, monkeypatch):
     """Run by hand (no registry_dir), a notebook in <project>/notebooks/ uses
     <project>/registry, not notebooks/registry, and its scratch output goes under
     <project>/reports/scratch/."""
@@ -205,8 +231,7 @@ def _read_only(folder: Path, argv: list[str]) -> list[str]:
     """``argv`` run where ``folder`` is read-only: a read-only bind mount in a private mount
     namespace (root ignores permission bits, so chmod would prove nothing), else, for a user
     without namespaces, the folder's write bits removed."""
-    mount = (f"mount --bind {folder} {folder} && mount -o remount,bind,ro {folder} && "
-             'exec "$@"')
+    mount = f'mount --bind {folder} {folder} && mount -o remount,bind,ro {folder} && exec "$@"'
     for unshare in (["unshare", "-m"], ["unshare", "-rm"]):
         probe = subprocess.run([*unshare, "sh", "-c", mount, "sh", "true"], capture_output=True)
         if probe.returncode == 0:
@@ -223,8 +248,16 @@ def test_a_read_only_registry_serves_a_run_with_nothing_to_do(tmp_path):
     refs/<stage>/latest. Now it succeeds and reports what is there; a run that must write says
     in one line that the registry is read-only."""
     reg = tmp_path / "registry"
-    common = ["--until", "cohort", "--workers", "0", "--registry", str(reg), "--reports",
-              str(tmp_path / "reports")]
+    common = [
+        "--until",
+        "cohort",
+        "--workers",
+        "0",
+        "--registry",
+        str(reg),
+        "--reports",
+        str(tmp_path / "reports"),
+    ]
     assert main(["run", "--synthetic", "1", *common]) == 0
     # the ref points elsewhere, so an all-fresh run would want to move it
     (reg / "refs" / "cohort" / "latest").write_text("0" * 16 + "\n")
@@ -232,21 +265,24 @@ def test_a_read_only_registry_serves_a_run_with_nothing_to_do(tmp_path):
 
     def ssm(*args):
         argv = [sys.executable, "-m", "ssm_lib.cli", "run", *args, *common]
-        return subprocess.run(_read_only(reg, argv), capture_output=True, text=True, env=env,
-                              timeout=300)
+        return subprocess.run(
+            _read_only(reg, argv), capture_output=True, text=True, env=env, timeout=300
+        )
 
     fresh = ssm("--synthetic", "1")
     assert fresh.returncode == 0, fresh.stderr
     assert "cohort: fresh" in fresh.stdout
     # the run summary reports the entry that is there: 1 sample, none refused
-    assert re.search(r"^cohort +fresh +[0-9a-f]{16} +1 +0 ", fresh.stdout,
-                     re.MULTILINE), fresh.stdout
+    assert re.search(r"^cohort +fresh +[0-9a-f]{16} +1 +0 ", fresh.stdout, re.MULTILINE), (
+        fresh.stdout
+    )
     must_write = ssm("--synthetic", "1", "-p", "cohort.seed=4")
     eid = plan(resolve_parameters({"cohort": {"n_synthetic": 1, "seed": 4}}), "cohort")[0].id
     assert must_write.returncode == 2, must_write.stderr
     assert must_write.stderr.strip().splitlines() == [
         f"ssm run: error: [cohort] the registry {reg} is read-only: stage cohort must run "
-        f"({eid} is not in it) and cannot be written; use a writable registry (--registry DIR)"]
+        f"({eid} is not in it) and cannot be written; use a writable registry (--registry DIR)"
+    ]
 
 
 # --------------------------------------------------------------------------- defects 3, 4, 6
@@ -286,14 +322,20 @@ def test_one_bad_path_or_a_shared_stem_is_one_refused_sample(tmp_path):
     shutil.copyfile(good, folder / "a.vtp")
     (folder / "a.stl").write_text("solid a\nendsolid a\n")
     reg = Registry(tmp_path / "registry")
-    (_, eid, _), = run(resolve_parameters({"cohort": {"source": str(folder)}}), registry=reg,
-                       until="cohort", workers=0, reports=None, log=lambda *_: None)
+    ((_, eid, _),) = run(
+        resolve_parameters({"cohort": {"source": str(folder)}}),
+        registry=reg,
+        until="cohort",
+        workers=0,
+        reports=None,
+        log=lambda *_: None,
+    )
     meta = reg.entry("cohort", eid).meta
     assert meta["samples"] == ["good"]
     assert meta["failed"] == {
         "a": "[cohort] a: two files for sample a: a.stl, a.vtp. keep one",
         "broken": f"[cohort] broken: broken.vtp is a broken symbolic link (to {folder}/"
-                  "nowhere.vtp). fix or remove it",
+        "nowhere.vtp). fix or remove it",
         "dir": "[cohort] dir: dir.vtp is a folder, not a mesh file. fix or remove it",
     }
 
@@ -303,8 +345,10 @@ def test_ingest_refuses_both_files_of_one_stem(tmp_path, capsys):
     (tmp_path / "a.vtp").write_text("<VTKFile/>")
     (tmp_path / "a.stl").write_text("solid a\nendsolid a\n")
     assert main(["ingest", str(tmp_path), "--workers", "0"]) == 1
-    assert "a  FAILED  [cohort] a: two files for sample a: a.stl, a.vtp. keep one" in \
-        capsys.readouterr().out
+    assert (
+        "a  FAILED  [cohort] a: two files for sample a: a.stl, a.vtp. keep one"
+        in capsys.readouterr().out
+    )
 
 
 def test_every_mesh_refused_ends_with_the_refused_table(tmp_path):
@@ -315,12 +359,19 @@ def test_every_mesh_refused_ends_with_the_refused_table(tmp_path):
     (folder / "empty.vtp").write_bytes(b"")
     (folder / "noise.stl").write_bytes(np.random.default_rng(0).bytes(3000))
     with pytest.raises(PipelineError) as info:
-        run(resolve_parameters({"cohort": {"source": str(folder)}}),
-            registry=Registry(tmp_path / "registry"), until="cohort", workers=0, reports=None,
-            log=lambda *_: None)
+        run(
+            resolve_parameters({"cohort": {"source": str(folder)}}),
+            registry=Registry(tmp_path / "registry"),
+            until="cohort",
+            workers=0,
+            reports=None,
+            log=lambda *_: None,
+        )
     text = str(info.value)
-    assert text.startswith("stage cohort failed: [cohort] no sample left: nothing to model. "
-                           "All 2 samples were refused:")
+    assert text.startswith(
+        "stage cohort failed: [cohort] no sample left: nothing to model. "
+        "All 2 samples were refused:"
+    )
     assert "  [cohort] empty: empty.vtp is empty (0 bytes)" in text
     assert "  [cohort] noise: noise.stl is not an STL file" in text
     assert "KeyError" not in text
@@ -330,8 +381,9 @@ def test_every_mesh_refused_ends_with_the_refused_table(tmp_path):
 def test_synthetic_zero_is_an_error(tmp_path, capsys):
     """Before: `--synthetic 0` ran the default 24-aorta cohort. Now it is an error."""
     assert main(["run", "--synthetic", "0", "--registry", str(tmp_path / "r")]) == 2
-    assert capsys.readouterr().err.strip() == ("ssm run: error: --synthetic 0: N must be at "
-                                               "least 1 (at least 3 for a shape model)")
+    assert capsys.readouterr().err.strip() == (
+        "ssm run: error: --synthetic 0: N must be at least 1 (at least 3 for a shape model)"
+    )
     assert not (tmp_path / "r").exists()
     from ssm_lib.pipeline.steps.cohort import build_cohort
 
@@ -341,22 +393,33 @@ def test_synthetic_zero_is_an_error(tmp_path, capsys):
 
 def test_a_missing_cohort_folder_is_named_as_the_cohort_folder(tmp_path, capsys):
     """The error names the cohort folder and how to give one, in one line."""
-    assert main(["run", "--cohort", str(tmp_path / "nope"), "--registry",
-                 str(tmp_path / "r")]) == 2
+    assert main(["run", "--cohort", str(tmp_path / "nope"), "--registry", str(tmp_path / "r")]) == 2
     err = capsys.readouterr().err.strip()
-    assert err == (f"ssm run: error: cohort folder {tmp_path / 'nope'} does not exist; give an "
-                   "existing folder of meshes (--cohort DIR or cohort.source)")
+    assert err == (
+        f"ssm run: error: cohort folder {tmp_path / 'nope'} does not exist; give an "
+        "existing folder of meshes (--cohort DIR or cohort.source)"
+    )
 
 
-@pytest.mark.parametrize("name, content, expected", [
-    ("empty.vtp", b"", "empty.vtp is empty (0 bytes)"),
-    ("noise.stl", None, "noise.stl is not an STL file (neither ASCII, starting with 'solid', "
-                        "nor binary: 5000 bytes do not match its triangle count)"),
-    ("noise.vtp", None, "noise.vtp is not a VTP file (no XML VTKFile header)"),
-    ("noise.ply", None, "noise.ply is not a PLY file (no 'ply' header)"),
-    ("cut.vtp", b'<?xml version="1.0"?>\n<VTKFile type="PolyData">', "cut.vtp could not be "
-                "read (Error parsing XML in stream at line 2, column 25"),
-])
+@pytest.mark.parametrize(
+    "name, content, expected",
+    [
+        ("empty.vtp", b"", "empty.vtp is empty (0 bytes)"),
+        (
+            "noise.stl",
+            None,
+            "noise.stl is not an STL file (neither ASCII, starting with 'solid', "
+            "nor binary: 5000 bytes do not match its triangle count)",
+        ),
+        ("noise.vtp", None, "noise.vtp is not a VTP file (no XML VTKFile header)"),
+        ("noise.ply", None, "noise.ply is not a PLY file (no 'ply' header)"),
+        (
+            "cut.vtp",
+            b'<?xml version="1.0"?>\n<VTKFile type="PolyData">',
+            "cut.vtp could not be read (Error parsing XML in stream at line 2, column 25",
+        ),
+    ],
+)
 def test_unreadable_files_get_messages_a_user_can_act_on(tmp_path, name, content, expected):
     """Before: VTK internals with a memory address, or "FORWARD_DIRECTION: 0". Now the file's
     problem in words, with no address or VTK class in it."""
@@ -384,8 +447,11 @@ def test_a_sphere_is_refused_before_the_skeleton(monkeypatch):
         raise AssertionError("the skeleton was built")
 
     monkeypatch.setattr(ends, "build_skeleton", no_skeleton)
-    with pytest.raises(SampleError, match=r"not shaped like a vessel: its length along its main "
-                                          r"axis is 1\.2 times"):
+    with pytest.raises(
+        SampleError,
+        match=r"not shaped like a vessel: its length along its main "
+        r"axis is 1\.2 times",
+    ):
         ends.open_ends(pv.Sphere(radius=60.0, theta_resolution=60, phi_resolution=60), "ball")
 
 
@@ -403,6 +469,9 @@ def test_a_tube_with_two_ends_is_refused_before_its_caps_are_cut(monkeypatch):
     monkeypatch.setattr(ends, "_open_cap", no_cut)
     tube = pv.Cylinder(radius=12.0, height=200.0, resolution=80, capping=True).triangulate()
     tube = tube.subdivide(2).clean()
-    with pytest.raises(SampleError, match=r"no arch branches found \(2 vessel ends in all: an "
-                                          r"inlet and an outlet only\)"):
+    with pytest.raises(
+        SampleError,
+        match=r"no arch branches found \(2 vessel ends in all: an "
+        r"inlet and an outlet only\)",
+    ):
         ends.open_ends(tube, "tube")

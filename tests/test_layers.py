@@ -32,10 +32,36 @@ ALLOWED_LAYERS = {
     "io": {"io", "geometry", "shape", "errors"},
     "viz": {"viz", "io", "geometry", "shape", "errors"},
 }
-STDLIB_OK = {"__future__", "abc", "collections", "contextlib", "dataclasses", "functools",
-             "itertools", "math", "typing", "warnings", "time", "json", "os", "sys", "re",
-             "multiprocessing", "pathlib", "tempfile", "signal", "traceback", "queue",
-             "concurrent", "logging", "subprocess", "shutil", "textwrap", "enum", "hashlib"}
+STDLIB_OK = {
+    "__future__",
+    "abc",
+    "collections",
+    "contextlib",
+    "dataclasses",
+    "functools",
+    "itertools",
+    "math",
+    "typing",
+    "warnings",
+    "time",
+    "json",
+    "os",
+    "sys",
+    "re",
+    "multiprocessing",
+    "pathlib",
+    "tempfile",
+    "signal",
+    "traceback",
+    "queue",
+    "concurrent",
+    "logging",
+    "subprocess",
+    "shutil",
+    "textwrap",
+    "enum",
+    "hashlib",
+}
 
 
 def _imports(path: Path) -> list[tuple[int, str]]:
@@ -69,23 +95,33 @@ def violations(package: Path = PACKAGE) -> list[str]:
                 parts = module.split(".")
                 target = parts[1] if len(parts) > 1 else "ssm_lib"
                 if layer in ALLOWED_LAYERS and target not in ALLOWED_LAYERS[layer]:
-                    bad.append(f"{where} ({layer} may import only "
-                               f"{', '.join(sorted(ALLOWED_LAYERS[layer]))})")
-            elif layer in ALLOWED_THIRD_PARTY and top not in ALLOWED_THIRD_PARTY[layer] \
-                    and top not in STDLIB_OK:
-                bad.append(f"{where} ({layer} may import only "
-                           f"{', '.join(sorted(ALLOWED_THIRD_PARTY[layer]))} and the stdlib)")
+                    bad.append(
+                        f"{where} ({layer} may import only "
+                        f"{', '.join(sorted(ALLOWED_LAYERS[layer]))})"
+                    )
+            elif (
+                layer in ALLOWED_THIRD_PARTY
+                and top not in ALLOWED_THIRD_PARTY[layer]
+                and top not in STDLIB_OK
+            ):
+                bad.append(
+                    f"{where} ({layer} may import only "
+                    f"{', '.join(sorted(ALLOWED_THIRD_PARTY[layer]))} and the stdlib)"
+                )
     return bad
 
 
 def _module_graph(package: Path = PACKAGE) -> dict[str, set[str]]:
     """Module -> the ssm_lib modules it imports at module level (what a cycle is made of)."""
     graph: dict[str, set[str]] = {}
-    names = {".".join(p.relative_to(package.parent).with_suffix("").parts).removesuffix(
-        ".__init__") for p in package.rglob("*.py")}
+    names = {
+        ".".join(p.relative_to(package.parent).with_suffix("").parts).removesuffix(".__init__")
+        for p in package.rglob("*.py")
+    }
     for path in package.rglob("*.py"):
         mod = ".".join(path.relative_to(package.parent).with_suffix("").parts).removesuffix(
-            ".__init__")
+            ".__init__"
+        )
         deps = set()
         for node in ast.parse(path.read_text(encoding="utf-8")).body:
             if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
@@ -108,7 +144,7 @@ def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
         stack.append(m)
         for d in sorted(graph.get(m, ())):
             if state.get(d) == "open":
-                found.append(stack[stack.index(d):] + [d])
+                found.append(stack[stack.index(d) :] + [d])
             elif d not in state:
                 visit(d)
         stack.pop()
@@ -133,7 +169,8 @@ def test_the_rule_names_a_planted_forbidden_import(tmp_path):
     (pkg / "geometry").mkdir(parents=True)
     (pkg / "viz").mkdir()
     (pkg / "geometry" / "bad.py").write_text(
-        "import numpy as np\n\n\ndef f():\n    from ssm_lib.pipeline.registry import Registry\n")
+        "import numpy as np\n\n\ndef f():\n    from ssm_lib.pipeline.registry import Registry\n"
+    )
     (pkg / "viz" / "bad.py").write_text("from ssm_lib.pipeline import runner\nimport xarray\n")
     (pkg / "geometry" / "worse.py").write_text("import xarray as xr\n")
     assert violations(pkg) == [
@@ -152,16 +189,22 @@ def test_no_import_cycles():
     assert cycles(_module_graph()) == []
 
 
-@pytest.mark.parametrize("graph, expected", [
-    ({"a": {"b"}, "b": {"a"}}, [["a", "b", "a"]]),
-    ({"a": {"b"}, "b": {"c"}, "c": set()}, []),
-])
+@pytest.mark.parametrize(
+    "graph, expected",
+    [
+        ({"a": {"b"}, "b": {"a"}}, [["a", "b", "a"]]),
+        ({"a": {"b"}, "b": {"c"}, "c": set()}, []),
+    ],
+)
 def test_the_cycle_finder_finds_cycles(graph, expected):
     assert cycles(graph) == expected
 
 
 def test_every_module_says_what_it_is_for():
     """Each module of the package opens with a docstring (its job in one line)."""
-    missing = [str(p.relative_to(PACKAGE)) for p in sorted(PACKAGE.rglob("*.py"))
-               if not ast.get_docstring(ast.parse(p.read_text(encoding="utf-8")))]
+    missing = [
+        str(p.relative_to(PACKAGE))
+        for p in sorted(PACKAGE.rglob("*.py"))
+        if not ast.get_docstring(ast.parse(p.read_text(encoding="utf-8")))
+    ]
     assert missing == []

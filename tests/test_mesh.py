@@ -40,8 +40,10 @@ def test_validation_keeps_a_good_mesh_and_merges_duplicate_points(cylinder):
     """An STL-like copy with every triangle's corners duplicated comes back with the cylinder's
     96 x 200 points and no non-manifold edge."""
     tri = faces_array(cylinder)
-    soup = pv.PolyData(cylinder.points[tri.ravel()],
-                       np.c_[np.full(len(tri), 3), np.arange(3 * len(tri)).reshape(-1, 3)].ravel())
+    soup = pv.PolyData(
+        cylinder.points[tri.ravel()],
+        np.c_[np.full(len(tri), 3), np.arange(3 * len(tri)).reshape(-1, 3)].ravel(),
+    )
     surf = validate_surface(soup, "soup")
     assert surf.n_points == 96 * 200
     assert edge_face_counts(faces_array(surf))[1].max() == 2
@@ -109,7 +111,8 @@ def test_bad_non_manifold_edge():
 
 def test_bad_several_components_or_keep_largest():
     two = open_cylinder() + open_cylinder(radius=3, length=50, n_theta=24, n_z=20).translate(
-        (100, 0, 0))
+        (100, 0, 0)
+    )
     msg = _error(validate_surface, two, "two")
     assert "2 separate components" in msg and "keep_largest" in msg
     with warnings.catch_warnings(record=True) as caught:

@@ -38,12 +38,20 @@ def factor_cohort(n=20, seed=0):
     q *= np.sign(np.sum(q * z, axis=0))
     q /= np.abs(q).max(axis=0)
     ranges = {"radius": (9.0, 13.0), "bend": (0.5, 1.5), "rho": (2.0, 10.0)}
-    f = {name: (lo + hi) / 2 + q[:, i] * (hi - lo) / 2
-         for i, (name, (lo, hi)) in enumerate(ranges.items())}
+    f = {
+        name: (lo + hi) / 2 + q[:, i] * (hi - lo) / 2
+        for i, (name, (lo, hi)) in enumerate(ranges.items())
+    }
     g = grid(N_XI, N_ETA)
-    x = np.stack([np.c_[tube_xyz(g.xi, g.eta, f["radius"][i], f["bend"][i], LENGTH),
-                        gsdf_circle(g.xi, g.eta, 10.0, LENGTH, rho=f["rho"][i])]
-                  for i in range(n)])
+    x = np.stack(
+        [
+            np.c_[
+                tube_xyz(g.xi, g.eta, f["radius"][i], f["bend"][i], LENGTH),
+                gsdf_circle(g.xi, g.eta, 10.0, LENGTH, rho=f["rho"][i]),
+            ]
+            for i in range(n)
+        ]
+    )
     return align_dense(x)[0], f
 
 
@@ -184,8 +192,7 @@ def test_project_places_a_shape_in_the_cohort(cohort):
     assert m.project(m.mean_[None]).mahalanobis[0] < 1e-8
     assert p.residual.max() < 1e-8
     g = grid(N_XI, N_ETA)
-    odd = np.c_[tube_xyz(g.xi, g.eta, 30.0, 1.0, LENGTH), gsdf_circle(g.xi, g.eta, 30.0,
-                                                                        LENGTH)]
+    odd = np.c_[tube_xyz(g.xi, g.eta, 30.0, 1.0, LENGTH), gsdf_circle(g.xi, g.eta, 30.0, LENGTH)]
     odd[:, :3] -= odd[:, :3].mean(0)
     po = m.project(odd[None])
     assert po.mahalanobis[0] > p.mahalanobis.max()
@@ -239,8 +246,13 @@ def test_evaluation_dataset(cohort):
     m = ShapeModel().fit(x)
     ds = evaluation_dataset(m, x, max_modes=4, n_samples=20, random_state=1)
     assert ds["n_modes"].values.tolist() == [1, 2, 3, 4]
-    assert set(ds.data_vars) == {"compactness", "generalization", "generalization_std",
-                                 "specificity", "specificity_std"}
+    assert set(ds.data_vars) == {
+        "compactness",
+        "generalization",
+        "generalization_std",
+        "specificity",
+        "specificity_std",
+    }
     assert np.array_equal(ds["compactness"].values, compactness(m)[:4])
     assert np.allclose(ds["generalization"].values, generalization(x, 4).mean)
     spec = specificity(m, x, [1, 2, 3, 4], n_samples=20, random_state=1)
@@ -255,8 +267,9 @@ def test_reconstruction_errors(cohort):
     x, _ = cohort
     m = ShapeModel().fit(x)
     k = m.n_components_
-    err = reconstruction_errors(m, x[:4], grid(N_XI, N_ETA).faces, [0, 1, k],
-                                sample_ids=["a", "b", "c", "d"])
+    err = reconstruction_errors(
+        m, x[:4], grid(N_XI, N_ETA).faces, [0, 1, k], sample_ids=["a", "b", "c", "d"]
+    )
     assert dict(err.sizes) == {"sample": 4, "n_modes": 3}
     assert err["error_mean"].sel(n_modes=k).max() < 1e-8
     assert err["gsdf_error"].sel(n_modes=k).max() < 1e-8

@@ -22,7 +22,7 @@ from ssm_lib.pipeline.registry import Registry, code_hash
 from ssm_lib.pipeline.stages import RUN_SETTINGS, STAGES
 from ssm_lib.viz.notebook import show_failures, show_figures, show_image
 
-SOURCE = '''# ---
+SOURCE = """# ---
 # jupyter:
 #   kernelspec:
 #     display_name: Python 3
@@ -42,7 +42,7 @@ flag: bool = False  # a switch
 
 # %%
 print(n_xi)
-'''
+"""
 
 
 def test_a_percent_script_is_a_notebook_with_its_parameters_cell(tmp_path):
@@ -66,23 +66,27 @@ def test_parameters_are_read_with_types_defaults_and_help(tmp_path):
     path.write_text(SOURCE)
     assert notebook_parameters(path) == {
         "n_xi": Parameter("n_xi", int, 100, "grid points around the vessel"),
-        "tol": Parameter("tol", float, 1e-5,
-                         "tolerance: the help may say anything but an equals sign"),
+        "tol": Parameter(
+            "tol", float, 1e-5, "tolerance: the help may say anything but an equals sign"
+        ),
         "name": Parameter("name", str, "exact", "a method"),
         "flag": Parameter("flag", bool, False, "a switch"),
     }
 
 
-@pytest.mark.parametrize("line, message", [
-    ("n_xi = 100  # grid points", "`n_xi = 100` is not a typed parameter; write it as"),
-    ("n_xi: int = 100", "parameter n_xi has no help comment"),
-    ("n_xi: list = []  # grid points", "parameter n_xi has type 'list'; a parameter is one of"),
-    ("n_xi: int = 1.5  # grid points", "the default of n_xi is 1.5, not an int"),
-    ("n_xi: float = 100  # grid points", "the default of n_xi is 100, not a float"),
-    ("n_xi: int = f(3)  # grid points", "the default of n_xi must be a literal"),
-    ("print(1)", "is not a typed parameter"),
-    ("n_xi: int = 1  # a\nn_xi: int = 2  # b", "parameter n_xi is declared twice"),
-])
+@pytest.mark.parametrize(
+    "line, message",
+    [
+        ("n_xi = 100  # grid points", "`n_xi = 100` is not a typed parameter; write it as"),
+        ("n_xi: int = 100", "parameter n_xi has no help comment"),
+        ("n_xi: list = []  # grid points", "parameter n_xi has type 'list'; a parameter is one of"),
+        ("n_xi: int = 1.5  # grid points", "the default of n_xi is 1.5, not an int"),
+        ("n_xi: float = 100  # grid points", "the default of n_xi is 100, not a float"),
+        ("n_xi: int = f(3)  # grid points", "the default of n_xi must be a literal"),
+        ("print(1)", "is not a typed parameter"),
+        ("n_xi: int = 1  # a\nn_xi: int = 2  # b", "parameter n_xi is declared twice"),
+    ],
+)
 def test_a_parameters_cell_that_is_not_typed_and_helped_is_refused(line, message):
     """Anything but `name: type = literal  # help` in a parameters cell is an error that says
     which line and how to write it (an unknown or untyped parameter must not pass silently)."""
@@ -97,8 +101,9 @@ def test_a_notebook_needs_exactly_one_parameters_cell(tmp_path):
     two = tmp_path / "two.py"
     two.write_text(SOURCE + '\n# %% tags=["parameters"]\ny: int = 2  # y\n')
     for path, n in ((none, 0), (two, 2)):
-        with pytest.raises(NotebookError, match=f"has {n} cells tagged parameters: it needs "
-                                                "exactly one"):
+        with pytest.raises(
+            NotebookError, match=f"has {n} cells tagged parameters: it needs exactly one"
+        ):
             parameters_cell(path)
 
 
@@ -131,8 +136,7 @@ def test_jupyterlab_saves_a_stage_source_back_as_it_was(tmp_path):
     for stage in STAGES.values():
         before = (folder / stage.notebook).read_bytes()
         model = cm.get(stage.notebook, content=True, type="notebook")
-        cm.save({"type": "notebook", "format": "json", "content": model["content"]},
-                 stage.notebook)
+        cm.save({"type": "notebook", "format": "json", "content": model["content"]}, stage.notebook)
         assert (folder / stage.notebook).read_bytes() == before, stage.notebook
     assert not list(folder.glob("*.ipynb"))
     nb = cm.get("07_align.py", content=True, type="notebook")["content"]
@@ -157,8 +161,11 @@ def test_the_context_of_a_notebook_has_its_parameters_and_run_settings():
     assert ctx.parameters == {"n_xi": 64, "n_eta": 100, "landmarks": "ostia"}
     assert ctx.inputs == ("gsdf",)
     assert ctx.parallel == {"workers": 0, "scheduler": None, "max_failures": 3}
-    assert StageContext.from_notebook("cohort", _namespace("cohort")).parallel == \
-        {"workers": 2, "scheduler": None, "max_failures": None}
+    assert StageContext.from_notebook("cohort", _namespace("cohort")).parallel == {
+        "workers": 2,
+        "scheduler": None,
+        "max_failures": None,
+    }
     with pytest.raises(NameError, match="stage remesh: the notebook defines no landmarks"):
         StageContext.from_notebook("remesh", {k: v for k, v in ns.items() if k != "landmarks"})
 
@@ -196,11 +203,14 @@ def test_only_declared_inputs_can_be_read(registry_with_two_entries):
     reg, ids = registry_with_two_entries
     ctx = StageContext("pca", str(reg.root), "", f'{{"align": "{ids["align"]}"}}')
     assert ctx.entry("align").id == ids["align"]
-    with pytest.raises(UndeclaredInputError, match="^stage pca read cohort, which is not a "
-                                                   "declared input: add it to the stage table"):
+    with pytest.raises(
+        UndeclaredInputError,
+        match="^stage pca read cohort, which is not a declared input: add it to the stage table",
+    ):
         ctx.load("cohort")
-    explorer = StageContext.from_notebook("explorer", _namespace("explorer",
-                                                                 registry_dir=str(reg.root)))
+    explorer = StageContext.from_notebook(
+        "explorer", _namespace("explorer", registry_dir=str(reg.root))
+    )
     assert explorer.entry("align").id == ids["align"]  # latest, by hand
     with pytest.raises(UndeclaredInputError, match="stage explorer read cohort"):
         explorer.entry("cohort")
@@ -215,8 +225,9 @@ def test_show_figures_writes_displays_and_says_what_it_skipped(tmp_path, capsys)
     its id and title; one whose input is missing is announced as skipped with the reason."""
     inputs = cohort_inputs(n_samples=3, n_xi=16, n_eta=20)
     shown = []
-    records = show_figures({"pca": inputs["pca"]}, ["fig3_26", "fig3_32"], tmp_path / "figs",
-                           show=shown.append)
+    records = show_figures(
+        {"pca": inputs["pca"]}, ["fig3_26", "fig3_32"], tmp_path / "figs", show=shown.append
+    )
     assert [r["id"] for r in records] == ["fig3_26", "fig3_32"]
     assert (tmp_path / "figs" / "fig3_26.png").is_file()
     assert not list((tmp_path / "figs").glob("*.html"))

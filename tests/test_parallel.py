@@ -68,8 +68,12 @@ def test_raising_sample_recorded_others_succeed():
     """A sample whose function raises is recorded as "[stage] sample: Type: message"; the other
     samples still return their results; a SampleError (raised in a worker process, which knows
     the sample but not the stage) is labelled with the stage: "[stage] sample: problem. hint"."""
-    items = {"s1": ("ok", 0.0, 1), "s2": ("raise", "bad mesh"), "s3": ("sample_error",),
-             "s4": ("ok", 0.0, 4)}
+    items = {
+        "s1": ("ok", 0.0, 1),
+        "s2": ("raise", "bad mesh"),
+        "s3": ("sample_error",),
+        "s4": ("ok", 0.0, 4),
+    }
     results, failed = map_samples(work, items, workers=2, progress=False, stage="ingest")
     assert results == {"s1": 1, "s4": 4}
     assert list(failed) == ["s2", "s3"]
@@ -114,13 +118,21 @@ def test_existing_scheduler_is_used_and_left_running():
     cluster still serves a second call."""
     from distributed import LocalCluster
 
-    with dask.config.set({"distributed.scheduler.allowed-failures": 0}), LocalCluster(
-            n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None,
-            silence_logs=logging.ERROR) as cluster:
+    with (
+        dask.config.set({"distributed.scheduler.allowed-failures": 0}),
+        LocalCluster(
+            n_workers=1,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=None,
+            silence_logs=logging.ERROR,
+        ) as cluster,
+    ):
         items = {"a": ("ok", 0.0, "A"), "b": ("raise", "x")}
         for _ in range(2):
-            results, failed = map_samples(work, items, scheduler=cluster.scheduler_address,
-                                          progress=False, stage="t")
+            results, failed = map_samples(
+                work, items, scheduler=cluster.scheduler_address, progress=False, stage="t"
+            )
             assert results == {"a": "A"} and failed == {"b": "[t] b: ValueError: x"}
         assert len(cluster.scheduler_info["workers"]) == 1
 

@@ -41,11 +41,19 @@ def tube(bend_radius, radius, extent, n_along=120, n_around=96, noise=0.0):
     i, j = np.meshgrid(np.arange(n_along - 1), np.arange(n_around), indexing="ij")
     p0 = (i * n_around + j).ravel()
     p1 = (i * n_around + (j + 1) % n_around).ravel()
-    f = np.vstack([np.column_stack([p0, p1, p1 + n_around]),
-                   np.column_stack([p0, p1 + n_around, p0 + n_around])])
+    f = np.vstack(
+        [
+            np.column_stack([p0, p1, p1 + n_around]),
+            np.column_stack([p0, p1 + n_around, p0 + n_around]),
+        ]
+    )
     mesh = pv.PolyData(pts, np.column_stack([np.full(len(f), 3), f]).ravel())
-    return mesh, Centerline(c, np.full(len(c), radius), arc_length(c)), (A / extent).ravel(), \
-        T.ravel()
+    return (
+        mesh,
+        Centerline(c, np.full(len(c), radius), arc_length(c)),
+        (A / extent).ravel(),
+        T.ravel(),
+    )
 
 
 def wrap(a):
@@ -119,8 +127,7 @@ def test_a_parent_with_a_hole_is_refused():
     names the sample and the stage."""
     mesh, cl, _, _ = tube(None, 12.0, 80.0)
     holed = mesh.remove_cells(np.arange(4000, 4010))
-    with pytest.raises(SampleError,
-                       match=r"^s1: the parent has \d+ open boundaries, not 2"):
+    with pytest.raises(SampleError, match=r"^s1: the parent has \d+ open boundaries, not 2"):
         parameterize(holed, cl, reference=np.array([1.0, 0.0, 0.0]), sample="s1")
 
 
@@ -133,8 +140,10 @@ def test_branch_loop_is_mapped_and_oriented():
     for centre in (0.0, np.pi - 0.05):  # away from the seam, across it
         ang = np.linspace(0, 2 * np.pi, 40, endpoint=False)
         want_xi, want_eta = centre + 0.3 * np.cos(ang), 0.5 - 0.08 * np.sin(ang)  # clockwise
-        k = [np.argmin(np.abs(wrap(p.xi - x)) + np.abs(p.eta - e)) for x, e in
-             zip(want_xi, want_eta, strict=True)]
+        k = [
+            np.argmin(np.abs(wrap(p.xi - x)) + np.abs(p.eta - e))
+            for x, e in zip(want_xi, want_eta, strict=True)
+        ]
         ids, d = map_loop("cyl", "BCA", pts[k] + 0.01, mesh, p.xi, p.eta)
         assert d.max() < 0.05
         u, v = unwrap_loop_xi(p.xi[ids]), p.eta[ids]

@@ -17,11 +17,16 @@ from ssm_lib.geometry.mesh import (
 from ssm_lib.geometry.parent import extract_parent
 from ssm_lib.pipeline.steps.ingest import ingest_file, ingest_surface
 
-CASES = {"normal_open": S.AortaParams(), "bovine_closed": S.AortaParams(variant="bovine",
-                                                                         ends="closed"),
-         "four_branch_open": S.AortaParams(variant="four_branch")}
-EXPECTED = {"normal_open": ["BCA", "LCCA", "LSA"], "bovine_closed": ["BCA+LCCA", "LSA"],
-            "four_branch_open": ["BCA", "LCCA", "ARCH3", "LSA"]}
+CASES = {
+    "normal_open": S.AortaParams(),
+    "bovine_closed": S.AortaParams(variant="bovine", ends="closed"),
+    "four_branch_open": S.AortaParams(variant="four_branch"),
+}
+EXPECTED = {
+    "normal_open": ["BCA", "LCCA", "LSA"],
+    "bovine_closed": ["BCA+LCCA", "LSA"],
+    "four_branch_open": ["BCA", "LCCA", "ARCH3", "LSA"],
+}
 
 
 @pytest.fixture(scope="module", params=list(CASES))
@@ -68,7 +73,7 @@ def test_filled_patch_continues_the_true_parent_wall(extracted):
     """Every point added to fill the holes lies within 1 mm of the true parent tube (measured:
     at most 0.65 mm), i.e. the patch continues the parent wall rather than capping it flat."""
     case, truth, par = extracted
-    new = par.filled.points[par.with_holes.n_points:]
+    new = par.filled.points[par.with_holes.n_points :]
     assert len(new) > 0
     assert _true_wall_distance(truth, new).max() < 1.0
 

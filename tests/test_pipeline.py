@@ -66,13 +66,18 @@ def test_notebook_sources_are_percent_scripts_only():
     """notebooks/ holds one .py source per stage and jupytext's config; no .ipynb is committed
     (nothing with outputs; git ignores executed copies there) and no generator keeps cells as
     strings."""
-    assert sorted(p.name for p in NOTEBOOKS.glob("*.py")) == \
-        sorted(s.notebook for s in STAGES.values())
+    assert sorted(p.name for p in NOTEBOOKS.glob("*.py")) == sorted(
+        s.notebook for s in STAGES.values()
+    )
     assert (NOTEBOOKS / "jupytext.toml").is_file()
     assert not (REPO / "tools" / "make_notebooks.py").exists()
     if (REPO / ".git").exists():
-        tracked = subprocess.run(["git", "-C", str(REPO), "ls-files", "notebooks"],
-                                 capture_output=True, text=True, check=True).stdout.split()
+        tracked = subprocess.run(
+            ["git", "-C", str(REPO), "ls-files", "notebooks"],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.split()
         assert tracked and not [t for t in tracked if t.endswith(".ipynb")], tracked
 
 
@@ -80,8 +85,7 @@ def test_pca_declares_the_cohort_it_reads():
     """pca reads the synthetic truth from the cohort: cohort is a declared input, so it is in
     the pca entry's inputs and its id."""
     planned = {p.stage.name: p for p in plan(resolve_parameters())}
-    assert planned["pca"].inputs == {"align": planned["align"].id,
-                                     "cohort": planned["cohort"].id}
+    assert planned["pca"].inputs == {"align": planned["align"].id, "cohort": planned["cohort"].id}
 
 
 def test_parameters_are_checked():
@@ -109,8 +113,9 @@ def cohort_run(tmp_path_factory):
     reg = Registry(root / "registry")
     params = resolve_parameters({"cohort": {"n_synthetic": 2}})
     log: list[str] = []
-    result = run(params, registry=reg, until="cohort", workers=2, reports=root / "reports",
-                 log=log.append)
+    result = run(
+        params, registry=reg, until="cohort", workers=2, reports=root / "reports", log=log.append
+    )
     return reg, params, result, log, root
 
 
@@ -120,14 +125,13 @@ def test_cohort_notebook_writes_its_entry(cohort_run):
     ends per aorta), truth.nc, the executed notebook, a meta.json listing every file's sha256;
     refs/cohort/latest points at it and reports/00_cohort.html exists."""
     reg, params, result, log, root = cohort_run
-    (stage, eid, state), = result
+    ((stage, eid, state),) = result
     assert (stage, state) == ("cohort", "ran")
     entry = reg.entry("cohort", "latest")
     assert entry.id == eid
     meta = entry.meta
     assert meta["samples"] == ["synth_000", "synth_001"] and meta["failed"] == {}
-    assert set(meta["files"]) >= {"data.nc", "ends.nc", "truth.nc", "notebook.ipynb",
-                                  "cohort.png"}
+    assert set(meta["files"]) >= {"data.nc", "ends.nc", "truth.nc", "notebook.ipynb", "cohort.png"}
     assert meta["parameters"]["n_synthetic"] == 2 and meta["inputs"] == {}
     data = entry.open_dataset("data")
     assert data["points"].dims == ("point", "xyz") and data["points"].attrs["units"] == "mm"
@@ -149,8 +153,9 @@ def test_second_run_runs_nothing_and_same_id(cohort_run):
     """Nothing changed: the second run executes no notebook, says so, and plans the same id."""
     reg, params, result, log, root = cohort_run
     log2: list[str] = []
-    again = run(params, registry=reg, until="cohort", workers=2, reports=root / "reports",
-                log=log2.append)
+    again = run(
+        params, registry=reg, until="cohort", workers=2, reports=root / "reports", log=log2.append
+    )
     assert [state for _, _, state in again] == ["fresh"]
     assert again[0][1] == result[0][1] == plan(params)[0].id
     assert "nothing changed: no stage ran" in log2
@@ -173,32 +178,46 @@ def test_status_names_the_changed_parameter(cohort_run):
 
 def _toy_notebook(path: Path, body: str, params: str) -> None:
     nb = nbformat.v4.new_notebook()
-    settings = "\n".join(f"{k}: {type(v).__name__} = {v!r}  # run setting"
-                         for k, v in RUN_SETTINGS.items())
-    nb.cells = [nbformat.v4.new_code_cell(params + "\n" + settings,
-                                          metadata={"tags": ["parameters"]}),
-                nbformat.v4.new_code_cell(
-                    "import numpy as np, xarray as xr\nfrom ssm_lib.pipeline.context import StageContext\n"
-                    + body)]
-    nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3",
-                                 "language": "python"}
+    settings = "\n".join(
+        f"{k}: {type(v).__name__} = {v!r}  # run setting" for k, v in RUN_SETTINGS.items()
+    )
+    nb.cells = [
+        nbformat.v4.new_code_cell(params + "\n" + settings, metadata={"tags": ["parameters"]}),
+        nbformat.v4.new_code_cell(
+            "import numpy as np, xarray as xr\nfrom ssm_lib.pipeline.context import StageContext\n"
+            + body
+        ),
+    ]
+    nb.metadata["kernelspec"] = {
+        "name": "python3",
+        "display_name": "Python 3",
+        "language": "python",
+    }
     nbformat.write(nb, path)
 
 
 @pytest.fixture
 def toy_stages(tmp_path):
     a, b = tmp_path / "a.ipynb", tmp_path / "b.ipynb"
-    _toy_notebook(a, "ctx = StageContext('cohort', registry_dir, output_dir, input_ids)\n"
-                     "ds = xr.Dataset({'v': ('sample', np.full(2, float(scale)))}, "
-                     "coords={'sample': ['s0', 's1']})\n"
-                     "ctx.write({'data': ds}, ['s0', 's1'], {})",
-                  "scale: int = 1  # a toy parameter")
-    _toy_notebook(b, "ctx = StageContext('parent', registry_dir, output_dir, input_ids)\n"
-                     "ds = ctx.load('cohort') + offset\n"
-                     "ctx.write({'data': ds}, ['s0', 's1'], {})",
-                  "offset: float = 0.0  # a toy parameter")
-    return {"cohort": Stage("cohort", str(a), (), {"scale": 1}, "toy"),
-            "parent": Stage("parent", str(b), ("cohort",), {"offset": 0.0}, "toy")}
+    _toy_notebook(
+        a,
+        "ctx = StageContext('cohort', registry_dir, output_dir, input_ids)\n"
+        "ds = xr.Dataset({'v': ('sample', np.full(2, float(scale)))}, "
+        "coords={'sample': ['s0', 's1']})\n"
+        "ctx.write({'data': ds}, ['s0', 's1'], {})",
+        "scale: int = 1  # a toy parameter",
+    )
+    _toy_notebook(
+        b,
+        "ctx = StageContext('parent', registry_dir, output_dir, input_ids)\n"
+        "ds = ctx.load('cohort') + offset\n"
+        "ctx.write({'data': ds}, ['s0', 's1'], {})",
+        "offset: float = 0.0  # a toy parameter",
+    )
+    return {
+        "cohort": Stage("cohort", str(a), (), {"scale": 1}, "toy"),
+        "parent": Stage("parent", str(b), ("cohort",), {"offset": 0.0}, "toy"),
+    }
 
 
 def test_changing_a_parameter_reruns_exactly_the_stages_after_it(tmp_path, toy_stages):
@@ -207,14 +226,21 @@ def test_changing_a_parameter_reruns_exactly_the_stages_after_it(tmp_path, toy_s
     reg = Registry(tmp_path / "reg")
 
     def go(over):
-        return run(resolve_parameters(over, toy_stages), registry=reg, workers=0, reports=None,
-                   stages=toy_stages, log=lambda *_: None)
+        return run(
+            resolve_parameters(over, toy_stages),
+            registry=reg,
+            workers=0,
+            reports=None,
+            stages=toy_stages,
+            log=lambda *_: None,
+        )
 
     first = go({})
     assert [s for *_, s in first] == ["ran", "ran"]
     assert [s for *_, s in go({"parent": {"offset": 1.5}})] == ["fresh", "ran"]
-    p_stale = status(resolve_parameters({"cohort": {"scale": 3}}, toy_stages), registry=reg,
-                     stages=toy_stages)
+    p_stale = status(
+        resolve_parameters({"cohort": {"scale": 3}}, toy_stages), registry=reg, stages=toy_stages
+    )
     assert p_stale[0][1] == "stale" and "parameter scale changed (1 -> 3)" in p_stale[0][2]
     assert p_stale[1][1] == "stale" and "input cohort changed" in p_stale[1][2]
     third = go({"cohort": {"scale": 3}, "parent": {"offset": 1.5}})
@@ -222,17 +248,24 @@ def test_changing_a_parameter_reruns_exactly_the_stages_after_it(tmp_path, toy_s
     out = reg.entry("parent", third[1][1]).open_dataset("data")
     assert out["v"].values.tolist() == [4.5, 4.5]
     assert reg.entry("parent", third[1][1]).inputs == {"cohort": third[0][1]}
-    assert [s for *_, s in go({"cohort": {"scale": 3}, "parent": {"offset": 1.5}})] == \
-        ["fresh", "fresh"]
+    assert [s for *_, s in go({"cohort": {"scale": 3}, "parent": {"offset": 1.5}})] == [
+        "fresh",
+        "fresh",
+    ]
 
 
 def _toy_script(path: Path, body: str, params: str = "") -> None:
     """A toy stage notebook as a jupytext percent script, like the sources in notebooks/."""
-    settings = "\n".join(f"{k}: {type(v).__name__} = {v!r}  # run setting"
-                         for k, v in RUN_SETTINGS.items())
-    path.write_text("# %% tags=[\"parameters\"]\n" + (params + "\n" if params else "")
-                    + settings + "\n\n# %%\nimport numpy as np, xarray as xr\n"
-                    "from ssm_lib.pipeline.context import StageContext\n" + body + "\n")
+    settings = "\n".join(
+        f"{k}: {type(v).__name__} = {v!r}  # run setting" for k, v in RUN_SETTINGS.items()
+    )
+    path.write_text(
+        '# %% tags=["parameters"]\n'
+        + (params + "\n" if params else "")
+        + settings
+        + "\n\n# %%\nimport numpy as np, xarray as xr\n"
+        "from ssm_lib.pipeline.context import StageContext\n" + body + "\n"
+    )
 
 
 def test_a_notebook_that_reads_an_undeclared_stage_fails(tmp_path):
@@ -241,37 +274,77 @@ def test_a_notebook_that_reads_an_undeclared_stage_fails(tmp_path):
     that stage; with the input declared, the same notebook runs and its entry's inputs name
     the entry it read."""
     a, b = tmp_path / "a.py", tmp_path / "b.py"
-    _toy_script(a, "ctx = StageContext('cohort', registry_dir, output_dir, input_ids)\n"
-                   "ds = xr.Dataset({'v': ('sample', np.ones(2))}, coords={'sample': ['s0', 's1']})\n"
-                   "ctx.write({'data': ds}, ['s0', 's1'], {})")
-    _toy_script(b, "ctx = StageContext('parent', registry_dir, output_dir, input_ids)\n"
-                   "ds = ctx.load('cohort')\n"
-                   "ctx.write({'data': ds}, ['s0', 's1'], {})")
+    _toy_script(
+        a,
+        "ctx = StageContext('cohort', registry_dir, output_dir, input_ids)\n"
+        "ds = xr.Dataset({'v': ('sample', np.ones(2))}, coords={'sample': ['s0', 's1']})\n"
+        "ctx.write({'data': ds}, ['s0', 's1'], {})",
+    )
+    _toy_script(
+        b,
+        "ctx = StageContext('parent', registry_dir, output_dir, input_ids)\n"
+        "ds = ctx.load('cohort')\n"
+        "ctx.write({'data': ds}, ['s0', 's1'], {})",
+    )
     reg = Registry(tmp_path / "reg")
-    undeclared = {"cohort": Stage("cohort", str(a), (), {}, "toy"),
-                  "parent": Stage("parent", str(b), (), {}, "toy")}
+    undeclared = {
+        "cohort": Stage("cohort", str(a), (), {}, "toy"),
+        "parent": Stage("parent", str(b), (), {}, "toy"),
+    }
     with pytest.raises(PipelineError) as info:
-        run(resolve_parameters({}, undeclared), registry=reg, workers=0, reports=None,
-            stages=undeclared, log=lambda *_: None)
-    assert str(info.value) == ("stage parent failed: stage parent read cohort, which is not a "
-                               "declared input: add it to the stage table (the inputs of parent "
-                               "in ssm_lib/pipeline/stages.py)")
+        run(
+            resolve_parameters({}, undeclared),
+            registry=reg,
+            workers=0,
+            reports=None,
+            stages=undeclared,
+            log=lambda *_: None,
+        )
+    assert str(info.value) == (
+        "stage parent failed: stage parent read cohort, which is not a "
+        "declared input: add it to the stage table (the inputs of parent "
+        "in ssm_lib/pipeline/stages.py)"
+    )
     assert reg.ids("parent") == []
     declared = dict(undeclared, parent=Stage("parent", str(b), ("cohort",), {}, "toy"))
-    (_, cid, _), (_, pid, state) = run(resolve_parameters({}, declared), registry=reg,
-                                       workers=0, reports=None, stages=declared,
-                                       log=lambda *_: None)
+    (_, cid, _), (_, pid, state) = run(
+        resolve_parameters({}, declared),
+        registry=reg,
+        workers=0,
+        reports=None,
+        stages=declared,
+        log=lambda *_: None,
+    )
     assert state == "ran" and reg.entry("parent", pid).inputs == {"cohort": cid}
 
 
 def _ssm(*args, registry: Path, **kw):
     env = dict(os.environ, PYTHONWARNINGS="ignore")
-    return subprocess.Popen([sys.executable, "-m", "ssm_lib.cli", "run", "--synthetic", "2",
-                             "--workers", "0", "--until", "cohort", "--registry", str(registry),
-                             "--reports",
-                             str(registry.parent / "reports"), *args], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            start_new_session=True, **kw)
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "ssm_lib.cli",
+            "run",
+            "--synthetic",
+            "2",
+            "--workers",
+            "0",
+            "--until",
+            "cohort",
+            "--registry",
+            str(registry),
+            "--reports",
+            str(registry.parent / "reports"),
+            *args,
+        ],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+        **kw,
+    )
 
 
 def test_sigkill_mid_run_leaves_no_entry_and_next_run_completes(tmp_path):
@@ -318,13 +391,20 @@ def test_a_bad_mesh_is_recorded_and_left_out(tmp_path):
     synthetic.make_aorta(synthetic.AortaParams(), "good").to_polydata().save(folder / "good.vtp")
     (folder / "broken.stl").write_text("solid x\nendsolid x\n")
     reg = Registry(tmp_path / "registry")
-    run(resolve_parameters({"cohort": {"source": str(folder)}}), registry=reg, until="cohort",
+    run(
+        resolve_parameters({"cohort": {"source": str(folder)}}),
+        registry=reg,
+        until="cohort",
         workers=0,
-        reports=None, log=lambda *_: None)
+        reports=None,
+        log=lambda *_: None,
+    )
     meta = reg.entry("cohort", "latest").meta
     assert meta["samples"] == ["good"]
     assert set(meta["failed"]) == {"broken"} and "[cohort] broken:" in meta["failed"]["broken"]
-    assert meta["parameters"]["source_files"] == 2 and len(meta["parameters"]["source_sha256"]) == 64
+    assert (
+        meta["parameters"]["source_files"] == 2 and len(meta["parameters"]["source_sha256"]) == 64
+    )
 
 
 def test_same_run_twice_gives_byte_identical_meta_apart_from_times(tmp_path, cohort_run):
@@ -333,8 +413,9 @@ def test_same_run_twice_gives_byte_identical_meta_apart_from_times(tmp_path, coh
     identical byte for byte except its start_time and end_time lines."""
     reg, params, result, log, root = cohort_run
     other = Registry(tmp_path / "registry")
-    (_, eid, _), = run(params, registry=other, until="cohort", workers=2, reports=None,
-                       log=lambda *_: None)
+    ((_, eid, _),) = run(
+        params, registry=other, until="cohort", workers=2, reports=None, log=lambda *_: None
+    )
     assert eid == result[0][1]
 
     def lines(r):

@@ -22,8 +22,10 @@ CODE = "c0de" * 16
 
 
 def _data(n: int = 3) -> xr.Dataset:
-    return xr.Dataset({"value": ("sample", np.arange(n, dtype=np.float64))},
-                      coords={"sample": [f"s{i}" for i in range(n)]})
+    return xr.Dataset(
+        {"value": ("sample", np.arange(n, dtype=np.float64))},
+        coords={"sample": [f"s{i}" for i in range(n)]},
+    )
 
 
 def _write(reg, stage="cohort", params=PARAMS, inputs=None, code=CODE, ds=None):
@@ -34,10 +36,13 @@ def _write(reg, stage="cohort", params=PARAMS, inputs=None, code=CODE, ds=None):
 
 def _child(root, body, *args):
     """Start a python child running ``body`` with ``reg`` = Registry(root)."""
-    src = "import sys, time\nfrom ssm_lib.pipeline.registry import Registry\n" \
-          f"reg = Registry({str(root)!r})\n" + textwrap.dedent(body)
-    return subprocess.Popen([PY, "-c", src, *map(str, args)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    src = (
+        "import sys, time\nfrom ssm_lib.pipeline.registry import Registry\n"
+        f"reg = Registry({str(root)!r})\n" + textwrap.dedent(body)
+    )
+    return subprocess.Popen(
+        [PY, "-c", src, *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+    )
 
 
 _CHILD_WRITE = """
@@ -51,8 +56,10 @@ _CHILD_WRITE = """
 
 def test_canonical_json_is_stable():
     """Canonical JSON sorts keys, has no whitespace, keeps short float reprs, lists tuples."""
-    assert canonical_json({"b": 0.1, "a": (1, np.int64(2)), "c": np.float64(0.5)}) == \
-        '{"a":[1,2],"b":0.1,"c":0.5}'
+    assert (
+        canonical_json({"b": 0.1, "a": (1, np.int64(2)), "c": np.float64(0.5)})
+        == '{"a":[1,2],"b":0.1,"c":0.5}'
+    )
     with pytest.raises(ValueError):
         canonical_json({"x": float("nan")})
 
@@ -70,17 +77,42 @@ def test_entry_id_depends_on_exactly_its_inputs():
 
 
 def _notebook(source: str, outputs: bool, injected: bool) -> dict:
-    cells = [{"cell_type": "code", "metadata": {"tags": ["parameters"]}, "execution_count": None,
-              "outputs": [], "source": ["n_xi: int = 100  # grid points\n"]}]
+    cells = [
+        {
+            "cell_type": "code",
+            "metadata": {"tags": ["parameters"]},
+            "execution_count": None,
+            "outputs": [],
+            "source": ["n_xi: int = 100  # grid points\n"],
+        }
+    ]
     if injected:
-        cells.append({"cell_type": "code", "metadata": {"tags": ["injected-parameters"]},
-                      "execution_count": 2, "outputs": [], "source": ["n_xi = 7\n"]})
-    cells.append({"cell_type": "code", "metadata": {"papermill": {"duration": 1.5}},
-                  "execution_count": 3 if outputs else None,
-                  "outputs": [{"output_type": "stream", "name": "stdout", "text": ["7\n"]}]
-                  if outputs else [], "source": source})
-    return {"cells": cells, "metadata": {"papermill": {"start_time": "now"}} if outputs else {},
-            "nbformat": 4, "nbformat_minor": 5}
+        cells.append(
+            {
+                "cell_type": "code",
+                "metadata": {"tags": ["injected-parameters"]},
+                "execution_count": 2,
+                "outputs": [],
+                "source": ["n_xi = 7\n"],
+            }
+        )
+    cells.append(
+        {
+            "cell_type": "code",
+            "metadata": {"papermill": {"duration": 1.5}},
+            "execution_count": 3 if outputs else None,
+            "outputs": [{"output_type": "stream", "name": "stdout", "text": ["7\n"]}]
+            if outputs
+            else [],
+            "source": source,
+        }
+    )
+    return {
+        "cells": cells,
+        "metadata": {"papermill": {"start_time": "now"}} if outputs else {},
+        "nbformat": 4,
+        "nbformat_minor": 5,
+    }
 
 
 def test_code_hash_ignores_execution_but_not_edits(tmp_path):
@@ -114,11 +146,22 @@ def test_meta_is_canonical_and_reproducible(tmp_path):
         meta = e.meta
         assert meta["files"]["data.nc"]["size"] == (e.path / "data.nc").stat().st_size
         assert meta["samples"] == ["s0", "s1", "s2"]
-        assert set(meta["packages"]) >= {"numpy", "xarray", "netCDF4", "pyvista", "vtk", "scipy",
-                                         "scikit-learn", "papermill", "ssm_lib"}
+        assert set(meta["packages"]) >= {
+            "numpy",
+            "xarray",
+            "netCDF4",
+            "pyvista",
+            "vtk",
+            "scipy",
+            "scikit-learn",
+            "papermill",
+            "ssm_lib",
+        }
         assert meta["parameters"]["branches"] == ["bct", "lcca", "lsa"]
-    strip = [[ln for ln in t.splitlines() if '"start_time"' not in ln and '"end_time"' not in ln]
-             for t in texts]
+    strip = [
+        [ln for ln in t.splitlines() if '"start_time"' not in ln and '"end_time"' not in ln]
+        for t in texts
+    ]
     assert strip[0] == strip[1]
     assert len(strip[0]) == len(texts[0].splitlines()) - 2
 
@@ -154,10 +197,12 @@ def test_verify_catches_flipped_byte(tmp_path):
 def test_exception_in_writer_leaves_nothing(tmp_path):
     """An exception inside the writer propagates and leaves no entry and no temp folder."""
     reg = Registry(tmp_path)
-    with pytest.raises(ZeroDivisionError):
-        with reg.writer("cohort", parameters=PARAMS, inputs={}, code_hash=CODE) as w:
-            w.write_dataset("data", _data())
-            1 / 0
+    with (
+        pytest.raises(ZeroDivisionError),
+        reg.writer("cohort", parameters=PARAMS, inputs={}, code_hash=CODE) as w,
+    ):
+        w.write_dataset("data", _data())
+        1 / 0  # noqa: B018  (the exception under test)
     assert reg.list_entries() == []
     assert not (tmp_path / "cohort").exists() or not list((tmp_path / "cohort").iterdir())
     assert list((tmp_path / ".tmp").iterdir()) == []
@@ -198,11 +243,14 @@ def test_concurrent_writers_wait_for_lock(tmp_path):
 
 def test_lock_timeout_names_holder(tmp_path):
     """A lock held by another process makes a writer fail after the timeout, naming the pid."""
-    holder = _child(tmp_path, """
+    holder = _child(
+        tmp_path,
+        """
         with reg.lock():
             print("locked", flush=True)
             time.sleep(60)
-    """)
+    """,
+    )
     try:
         assert holder.stdout.readline().strip() == "locked"
         reg = Registry(tmp_path, lock_timeout=0.3)
@@ -221,8 +269,7 @@ def test_refs_and_resolve(tmp_path):
     ids = [_write(reg, params={"i": i}).id for i in range(20)]
     eid = ids[0]
     assert reg.resolve("cohort", eid) == eid
-    unique = next(eid[:n] for n in range(1, 17)
-                  if sum(i.startswith(eid[:n]) for i in ids) == 1)
+    unique = next(eid[:n] for n in range(1, 17) if sum(i.startswith(eid[:n]) for i in ids) == 1)
     assert reg.resolve("cohort", unique) == eid
     reg.set_ref("cohort", "latest", eid)
     assert reg.resolve("cohort", "latest") == eid

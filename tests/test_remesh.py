@@ -46,12 +46,23 @@ def wrap(a):
 def gsdf_circle(xi, eta, radius, length, centre=(0.5, 0.5), rho=6.0):
     """Signed distance (mm) in the unrolled plane (radius * xi, length * eta) to a circle of
     radius ``rho`` mm around ``centre`` = (xi0, eta0): negative inside, periodic in xi."""
-    return np.hypot(radius * wrap(np.asarray(xi) - centre[0]),
-                    length * (np.asarray(eta) - centre[1])) - rho
+    return (
+        np.hypot(radius * wrap(np.asarray(xi) - centre[0]), length * (np.asarray(eta) - centre[1]))
+        - rho
+    )
 
 
-def param_tube(n_around=73, n_ring=41, radius=10.0, bend=1.0, length=200.0, seed=0,
-               offset=(0.05, 0.5), jitter=0.2, noise=0.0):
+def param_tube(
+    n_around=73,
+    n_ring=41,
+    radius=10.0,
+    bend=1.0,
+    length=200.0,
+    seed=0,
+    offset=(0.05, 0.5),
+    jitter=0.2,
+    noise=0.0,
+):
     """A parameterized tube: ring j of vertices at eta ~ j / (n_ring - 1) (exactly 0 and 1 on
     the end rings), vertex k of a ring at xi = -pi + 2 pi (k + o_j + u) / n_around wrapped to
     [-pi, pi) (o_j a per-ring twist in ``offset``, u in +-jitter), so every ring has triangles
@@ -78,8 +89,10 @@ def param_tube(n_around=73, n_ring=41, radius=10.0, bend=1.0, length=200.0, seed
 def _unwrapped_areas(xi, eta, faces):
     cx, ce = xi[faces], eta[faces]
     cx = np.where(cx < cx.max(axis=1, keepdims=True) - np.pi, cx + 2 * np.pi, cx)
-    return 0.5 * ((cx[:, 1] - cx[:, 0]) * (ce[:, 2] - ce[:, 0])
-                  - (cx[:, 2] - cx[:, 0]) * (ce[:, 1] - ce[:, 0]))
+    return 0.5 * (
+        (cx[:, 1] - cx[:, 0]) * (ce[:, 2] - ce[:, 0])
+        - (cx[:, 2] - cx[:, 0]) * (ce[:, 1] - ce[:, 0])
+    )
 
 
 def _faces(mesh):
@@ -108,8 +121,10 @@ def test_grid_layout_and_periodic_triangulation():
     mesh = pv.PolyData.from_regular_faces(tube_xyz(g.xi, g.eta, bend=0.0), g.faces)
     loops = boundary_loops(mesh)
     assert len(loops) == 2
-    assert sorted(sorted(lp.point_ids.tolist()) for lp in loops) == [list(range(8)),
-                                                                    list(range(32, 40))]
+    assert sorted(sorted(lp.point_ids.tolist()) for lp in loops) == [
+        list(range(8)),
+        list(range(32, 40)),
+    ]
     assert mesh.connectivity().point_data["RegionId"].max() == 0
     with pytest.raises(ValueError):
         grid(2, 5)
@@ -163,8 +178,13 @@ def test_analytic_tube_values_within_the_interpolation_bound(bend):
     dxi = wrap(xi[corner] - g.xi[:, None])
     deta = eta[corner] - g.eta[:, None]
     lam = res.weights
-    bound = 0.5 * np.sum(lam * (dxi**2 * r + 2 * np.abs(dxi * deta) * r * bend
-                                + deta**2 * (length * bend + r * bend**2)), axis=1)
+    bound = 0.5 * np.sum(
+        lam
+        * (
+            dxi**2 * r + 2 * np.abs(dxi * deta) * r * bend + deta**2 * (length * bend + r * bend**2)
+        ),
+        axis=1,
+    )
     err = np.linalg.norm(res.values[:, :3] - tube_xyz(g.xi, g.eta, r, bend, length), axis=1)
     assert np.all(err <= bound * (1 + 1e-9) + 1e-9)
     assert bound.max() < 0.2
@@ -194,7 +214,7 @@ def test_end_rings_are_the_boundary_loops():
     loops = {float(eta[lp.point_ids[0]]): lp for lp in boundary_loops(m)}
     assert set(loops) == {0.0, 1.0}
     for j, e in ((0, 0.0), (n_eta - 1, 1.0)):
-        ring = res.values[j * n_xi:(j + 1) * n_xi, :3]
+        ring = res.values[j * n_xi : (j + 1) * n_xi, :3]
         loop = pts[loops[e].point_ids]
         assert _point_polyline_distance(ring, loop).max() < 1e-9
         c = loop.mean(axis=0)

@@ -22,8 +22,10 @@ from ssm_lib.pipeline.runner import refusal_lines
 from ssm_lib.pipeline.summary import run_summary
 
 #: lines a normal run used to print that say nothing about this run (see pipeline/console.py)
-NOISE = re.compile(r"without encryption|X server|IProgress|Compute Failed|Traceback|"
-                   r"KeyboardInterrupt|already in use|Failed to communicate")
+NOISE = re.compile(
+    r"without encryption|X server|IProgress|Compute Failed|Traceback|"
+    r"KeyboardInterrupt|already in use|Failed to communicate"
+)
 #: a tqdm bar, as the stage kernels stream it (a line may hold several, split by \r)
 BAR = re.compile(r"^\w+: +\d+%\|")
 
@@ -32,9 +34,23 @@ def _ssm(args: list[str], tmp_path: Path, **kw) -> subprocess.Popen:
     env = dict(os.environ, OMP_NUM_THREADS="1")
     env.pop("PYTHONWARNINGS", None)
     return subprocess.Popen(
-        [sys.executable, "-m", "ssm_lib.cli", "run", *args, "--registry", str(tmp_path / "reg"),
-         "--reports", str(tmp_path / "reports")],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, **kw)
+        [
+            sys.executable,
+            "-m",
+            "ssm_lib.cli",
+            "run",
+            *args,
+            "--registry",
+            str(tmp_path / "reg"),
+            "--reports",
+            str(tmp_path / "reports"),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+        **kw,
+    )
 
 
 def _not_bars(stderr: str) -> list[str]:
@@ -65,10 +81,12 @@ def test_kernel_env_is_quiet_only_about_known_noise():
     assert env["PYTHONWARNINGS"] == ",".join(QUIET_WARNINGS)
     assert "VTK_DEFAULT_OPENGL_WINDOW" not in kernel_env(False, {"DISPLAY": ":0"}, "linux")
     assert "VTK_DEFAULT_OPENGL_WINDOW" not in kernel_env(
-        False, {"VTK_DEFAULT_OPENGL_WINDOW": "vtkOSOpenGLRenderWindow"}, "linux")
+        False, {"VTK_DEFAULT_OPENGL_WINDOW": "vtkOSOpenGLRenderWindow"}, "linux"
+    )
     assert "VTK_DEFAULT_OPENGL_WINDOW" not in kernel_env(False, {}, "darwin")
-    assert kernel_env(False, {"PYTHONWARNINGS": "error"}, "linux")["PYTHONWARNINGS"] == \
-        "error," + ",".join(QUIET_WARNINGS)
+    assert kernel_env(False, {"PYTHONWARNINGS": "error"}, "linux")[
+        "PYTHONWARNINGS"
+    ] == "error," + ",".join(QUIET_WARNINGS)
     loud = kernel_env(True, {}, "linux")
     assert "PYTHONWARNINGS" not in loud and loud["SSM_VERBOSE"] == "1"
     assert dask_log_level({"SSM_VERBOSE": "1"}) < dask_log_level({}) == 50  # CRITICAL
@@ -76,10 +94,14 @@ def test_kernel_env_is_quiet_only_about_known_noise():
 
 def test_refused_samples_are_one_line_each():
     """The stage's "[stage] sample: " prefix is not repeated after "stage: refused sample: "."""
-    lines = refusal_lines("parent", {"a": "[parent] a: no arch branch found. check it",
-                                     "b": "a message of another form"})
-    assert lines == ["parent: refused a: no arch branch found. check it",
-                     "parent: refused b: a message of another form"]
+    lines = refusal_lines(
+        "parent",
+        {"a": "[parent] a: no arch branch found. check it", "b": "a message of another form"},
+    )
+    assert lines == [
+        "parent: refused a: no arch branch found. check it",
+        "parent: refused b: a message of another form",
+    ]
 
 
 def test_run_summary_says_what_the_run_made(tmp_path):
@@ -88,12 +110,18 @@ def test_run_summary_says_what_the_run_made(tmp_path):
     reg = Registry(tmp_path / "reg")
     reports = tmp_path / "reports"
     ids = {}
-    for stage, samples, failed in [("cohort", ["a", "b", "c"], {"d": "[cohort] d: empty"}),
-                                   ("pca", ["a", "b", "c"], {})]:
+    for stage, samples, failed in [
+        ("cohort", ["a", "b", "c"], {"d": "[cohort] d: empty"}),
+        ("pca", ["a", "b", "c"], {}),
+    ]:
         with reg.writer(stage, parameters={"k": 1}, inputs={}, code_hash="x") as w:
             if stage == "pca":
-                w.write_dataset("data", xr.Dataset(
-                    {"explained_variance_ratio": ("mode", np.array([0.701, 0.15, 0.07, 0.079]))}))
+                w.write_dataset(
+                    "data",
+                    xr.Dataset(
+                        {"explained_variance_ratio": ("mode", np.array([0.701, 0.15, 0.07, 0.079]))}
+                    ),
+                )
             w.samples, w.failed = samples, failed
         ids[stage] = w.id
     (reports / "figures").mkdir(parents=True)
@@ -102,11 +130,18 @@ def test_run_summary_says_what_the_run_made(tmp_path):
     done = [("cohort", ids["cohort"], "fresh"), ("pca", ids["pca"], "ran")]
     text = run_summary(reg, done, reports).splitlines()
     assert text[0].split() == ["stage", "run", "entry", "samples", "refused", "report"]
-    assert text[1].split() == ["cohort", "fresh", ids["cohort"], "3", "1",
-                               str(reports / "00_cohort.html")]
+    assert text[1].split() == [
+        "cohort",
+        "fresh",
+        ids["cohort"],
+        "3",
+        "1",
+        str(reports / "00_cohort.html"),
+    ]
     assert text[2].split() == ["pca", "ran", ids["pca"], "3", "0", "-"]  # no report there
-    assert text[3] == ("model: PC1 70.1 %, PC2 15.0 %, PC3 7.0 % of the variance "
-                       "(92.1 % together, 4 modes)")
+    assert text[3] == (
+        "model: PC1 70.1 %, PC2 15.0 %, PC3 7.0 % of the variance (92.1 % together, 4 modes)"
+    )
     assert text[4:] == [f"figures: {reports / 'figures' / 'index.html'}"]  # no explorer.html
     assert "model:" not in run_summary(reg, done[:1], None)
 
@@ -133,8 +168,10 @@ def test_a_refused_sample_is_one_line_and_dask_says_nothing_more(tmp_path):
     out, err = proc.communicate(timeout=900)
     assert proc.returncode == 0, err
     both = out + err
-    refusal = ("cohort: refused bad: bad.stl could not be read (no points in it). check that "
-               "the file is a complete, uncorrupted mesh")
+    refusal = (
+        "cohort: refused bad: bad.stl could not be read (no points in it). check that "
+        "the file is a complete, uncorrupted mesh"
+    )
     assert [line for line in both.splitlines() if "bad" in line] == [refusal], both
     assert _not_bars(err) == [], err
     assert re.search(r"^cohort +ran +[0-9a-f]{16} +1 +1 ", out, re.MULTILINE), out
@@ -144,8 +181,7 @@ def test_a_refused_sample_is_one_line_and_dask_says_nothing_more(tmp_path):
 def test_verbose_shows_what_the_kernel_and_dask_say(tmp_path):
     """-v: the library warnings in the kernel and dask's log of the failed task are shown."""
     cohort = _cohort_with_a_bad_mesh(tmp_path / "meshes")
-    proc = _ssm(["--cohort", str(cohort), "--until", "cohort", "--workers", "2", "-v"],
-                tmp_path)
+    proc = _ssm(["--cohort", str(cohort), "--until", "cohort", "--workers", "2", "-v"], tmp_path)
     out, err = proc.communicate(timeout=900)
     assert proc.returncode == 0, err
     assert "IProgress not found" in err and "Compute Failed" in err, err
@@ -183,8 +219,11 @@ def test_ctrl_c_stops_in_one_line_with_nothing_left(tmp_path):
     """Before: about 190 lines of nested tracebacks. Now Ctrl-C during the cohort stage (its
     dask cluster running) prints one line, exits 130, leaves no entry and no process: not the
     kernel, not a dask worker."""
-    proc = _ssm(["--synthetic", "2", "--until", "cohort", "--workers", "2"], tmp_path,
-                start_new_session=True)  # its own group, as a terminal's foreground job
+    proc = _ssm(
+        ["--synthetic", "2", "--until", "cohort", "--workers", "2"],
+        tmp_path,
+        start_new_session=True,
+    )  # its own group, as a terminal's foreground job
     os.set_blocking(proc.stderr.fileno(), False)
     err, deadline = "", time.time() + 600
     while "cohort:" not in err and time.time() < deadline:  # the bar: map_samples has begun
@@ -207,5 +246,6 @@ def test_ctrl_c_stops_in_one_line_with_nothing_left(tmp_path):
     time.sleep(1.0)
     assert [pid for pid in below if _alive(pid)] == []
     assert not (tmp_path / "reg" / "cohort").exists() or not any(
-        (tmp_path / "reg" / "cohort").iterdir())
+        (tmp_path / "reg" / "cohort").iterdir()
+    )
     assert not [p for p in (tmp_path / "reg" / ".tmp").iterdir() if p.is_dir()]

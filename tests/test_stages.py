@@ -29,8 +29,14 @@ def pipeline(tmp_path_factory):
     root = tmp_path_factory.mktemp("stages")
     reg = Registry(root / "registry")
     params = resolve_parameters({"cohort": {"n_synthetic": N}})
-    result = run(params, registry=reg, workers=2, reports=root / "reports",
-                 log=lambda *_: None, progress=False)
+    result = run(
+        params,
+        registry=reg,
+        workers=2,
+        reports=root / "reports",
+        log=lambda *_: None,
+        progress=False,
+    )
     return reg, result, root
 
 
@@ -40,8 +46,9 @@ def test_every_stage_ran_and_registered(pipeline):
     reg, result, root = pipeline
     assert [(s, state) for s, _, state in result] == [(s, "ran") for s in STAGE_NAMES]
     ids = {s: i for s, i, _ in result}
-    assert reg.entry("scale", "latest").inputs == {k: ids[k] for k in
-                                                   ("parent", "parameterize", "branches")}
+    assert reg.entry("scale", "latest").inputs == {
+        k: ids[k] for k in ("parent", "parameterize", "branches")
+    }
     for s in ids:
         meta = reg.entry(s, ids[s]).meta
         if s not in ("generate", "figures"):  # these hold shapes and figures, not samples
@@ -112,7 +119,7 @@ def test_branch_loops_carry_xi_eta_in_order_along_the_arch(pipeline):
     by_sample: dict[str, list] = {}
     for k, lp in enumerate(dataset_to_ostium_loops(ds)):
         m = meshes[lp.sample]
-        assert np.allclose(ds["loop_xi"].values[off[k]:off[k + 1]], m["xi"][lp.vertices])
+        assert np.allclose(ds["loop_xi"].values[off[k] : off[k + 1]], m["xi"][lp.vertices])
         by_sample.setdefault(lp.sample, []).append((lp.branch, m["eta"][lp.vertices].mean()))
     for rows in by_sample.values():
         assert [b for b, _ in sorted(rows, key=lambda r: r[1])] == ["BCA", "LCCA", "LSA"]
@@ -126,7 +133,7 @@ def test_scaling_gives_every_sample_the_mean_length(pipeline):
     before = ds["length_before"].values
     assert np.allclose(ds["length_after"].values, before.mean())
     scaled = dataset_to_centerlines(reg.entry("scale", "latest").open_dataset("centerlines"))
-    for sid, cl in scaled.items():
+    for cl in scaled.values():
         assert cl.abscissa[-1] == pytest.approx(before.mean(), rel=1e-3)
     param = dataset_to_meshes(reg.entry("parameterize", "latest").open_dataset("data"))
     for k, (sid, m) in enumerate(dataset_to_meshes(ds).items()):
@@ -169,8 +176,9 @@ def test_model_is_orthonormal_sorted_and_reconstructs_exactly(pipeline):
     assert np.all(np.diff(r) <= 1e-12) and r.sum() <= 1 + 1e-9
     recon = reg.entry("reconstruct", "latest").open_dataset("data")
     assert float(recon["error_max"].isel(n_modes=-1).max()) < 1e-6
-    assert float(recon["error_mean"].isel(n_modes=0).mean()) > \
-        float(recon["error_mean"].isel(n_modes=1).mean())
+    assert float(recon["error_mean"].isel(n_modes=0).mean()) > float(
+        recon["error_mean"].isel(n_modes=1).mean()
+    )
 
 
 def test_generated_shapes_are_meshes_with_ostia(pipeline):

@@ -40,8 +40,9 @@ def tubes():
 
 
 def _loops(*rows):
-    return ostium_loops_to_dataset([OstiumLoop(s, b, np.arange(k), np.full((k, 3), float(k)))
-                                    for s, b, k in rows])
+    return ostium_loops_to_dataset(
+        [OstiumLoop(s, b, np.arange(k), np.full((k, 3), float(k))) for s, b, k in rows]
+    )
 
 
 def test_loops_are_grouped_by_sample_in_loop_order():
@@ -81,7 +82,7 @@ def test_loops_in_plane_unwraps_xi_across_the_seam():
     mesh = pv.PolyData(np.zeros((4, 3)))
     mesh.point_data["xi"] = np.array([3.0, 3.1, -3.1, -3.0])
     mesh.point_data["eta"] = np.array([0.1, 0.2, 0.3, 0.4])
-    (branch, (xi, eta)), = loops_in_plane({"s": [("BCA", np.arange(4), None)]}, {"s": mesh})["s"]
+    ((branch, (xi, eta)),) = loops_in_plane({"s": [("BCA", np.arange(4), None)]}, {"s": mesh})["s"]
     assert branch == "BCA" and np.all(np.abs(np.diff(xi)) < 0.5)
     assert eta.tolist() == [0.1, 0.2, 0.3, 0.4]
 
@@ -93,8 +94,14 @@ def test_scale_inputs_keep_the_samples_with_loops(tubes):
     ids = [str(s) for s in param["sample"].values]
     param["centerline_length"] = ("sample", np.array([300.0, 310.0, 320.0]))
     loops = _loops((ids[0], "BCA", 3), (ids[2], "BCA", 3))
-    cls = centerlines_to_dataset({s: Centerline(np.c_[np.zeros(3), np.zeros(3), np.arange(3.0)],
-                                                np.ones(3), np.arange(3.0)) for s in ids})
+    cls = centerlines_to_dataset(
+        {
+            s: Centerline(
+                np.c_[np.zeros(3), np.zeros(3), np.arange(3.0)], np.ones(3), np.arange(3.0)
+            )
+            for s in ids
+        }
+    )
     meshes, centerlines, lengths = scale_inputs(param, loops, cls)
     assert list(meshes) == list(centerlines) == list(lengths) == [ids[0], ids[2]]
     assert lengths == {ids[0]: 300.0, ids[2]: 320.0}
@@ -134,12 +141,15 @@ def test_remesh_datasets_hold_every_remeshed_sample(tubes):
     assert json.loads(ds.attrs["parameters"]) == {"n_xi": 8, "n_eta": 10, "landmarks": "none"}
 
 
-@pytest.mark.parametrize("text, n, expected", [
-    ("1,2,3,5,10", 4, [1, 2, 3, 4]),
-    (" 3, 1,,3 ", 7, [1, 3, 7]),
-    ("0", 2, [0, 2]),
-    ("", 5, [5]),
-])
+@pytest.mark.parametrize(
+    "text, n, expected",
+    [
+        ("1,2,3,5,10", 4, [1, 2, 3, 4]),
+        (" 3, 1,,3 ", 7, [1, 3, 7]),
+        ("0", 2, [0, 2]),
+        ("", 5, [5]),
+    ],
+)
 def test_kept_mode_counts(text, n, expected):
     """keep_shapes as mode counts: sorted, no repeats, all modes always, none beyond them."""
     assert kept_mode_counts(text, n) == expected

@@ -46,7 +46,9 @@ def _edge_counts(tri):
 
 
 def _digest(a):
-    return hashlib.sha256(np.asarray(a.mesh.points).tobytes() + np.asarray(a.mesh.faces).tobytes()).hexdigest()
+    return hashlib.sha256(
+        np.asarray(a.mesh.points).tobytes() + np.asarray(a.mesh.faces).tobytes()
+    ).hexdigest()
 
 
 @pytest.mark.parametrize("case", list(CASES))
@@ -139,7 +141,11 @@ def test_ostia_on_surface_and_closed(aortas, case):
         cl, _ = a.centerlines[b]
         assert cKDTree(cl).query(pts.mean(axis=0))[0] < 1.5 * r
         k = a.params.blend_radius
-        assert 2 * np.pi * r < gaps.sum() < 2 * np.pi * (r + 2 * k) * (2.0 if len(o.branches) > 1 else 1.0) + 2 * np.pi * 3
+        assert (
+            2 * np.pi * r
+            < gaps.sum()
+            < 2 * np.pi * (r + 2 * k) * (2.0 if len(o.branches) > 1 else 1.0) + 2 * np.pi * 3
+        )
 
 
 def test_ostium_count_and_names(aortas):
@@ -147,7 +153,12 @@ def test_ostium_count_and_names(aortas):
     LCCA, plus LSA; four_branch: 4 ostia (BCA, LCCA, LVA, LSA)."""
     assert [o.branches for o in aortas["default"].ostia] == [("BCA",), ("LCCA",), ("LSA",)]
     assert [o.branches for o in aortas["bovine"].ostia] == [("BCA", "LCCA"), ("LSA",)]
-    assert [o.branches for o in aortas["four_branch"].ostia] == [("BCA",), ("LCCA",), ("LVA",), ("LSA",)]
+    assert [o.branches for o in aortas["four_branch"].ostia] == [
+        ("BCA",),
+        ("LCCA",),
+        ("LVA",),
+        ("LSA",),
+    ]
 
 
 @pytest.mark.parametrize("case", list(CASES))
@@ -168,7 +179,9 @@ def test_labels(aortas, case):
             on_cap = np.zeros(sel.sum(), dtype=bool)
             for e in a.ends:
                 q = p[sel] - e.center
-                on_cap |= (np.abs(q @ e.normal) < 1e-9) & (np.linalg.norm(q, axis=1) < e.radius - 0.1)
+                on_cap |= (np.abs(q @ e.normal) < 1e-9) & (
+                    np.linalg.norm(q, axis=1) < e.radius - 0.1
+                )
             res = res[~on_cap]
         assert np.median(res) < 0.3, (name, np.median(res))
         if name == "parent":

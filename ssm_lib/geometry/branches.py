@@ -27,23 +27,30 @@ def map_loop(sample: str, branch: str, loop_points: np.ndarray, parent, xi, eta)
     """(vertex ids into ``parent`` (m,), distances (m,) mm) of one loop, ordered and oriented."""
     d, ids = cKDTree(np.asarray(parent.points)).query(loop_points)
     if d.max() > MAX_MAPPING_MM:
-        raise SampleError(sample, f"the {branch} loop lies up to {d.max():.2f} mm off the "
-                          "parent", "give a parent and parent with holes of the same wall")
+        raise SampleError(
+            sample,
+            f"the {branch} loop lies up to {d.max():.2f} mm off the parent",
+            "give a parent and parent with holes of the same wall",
+        )
     keep = np.ones(len(ids), bool)
     keep[1:] = ids[1:] != ids[:-1]
     keep[-1] &= ids[-1] != ids[0] or len(ids) == 1
     ids, d = ids[keep], d[keep]
     if len(ids) < 3:
-        raise SampleError(sample, f"the {branch} loop has fewer than 3 vertices",
-                          "check the ostium cut of stage parent")
+        raise SampleError(
+            sample,
+            f"the {branch} loop has fewer than 3 vertices",
+            "check the ostium cut of stage parent",
+        )
     u = unwrap_loop_xi(xi[ids])
     if abs(u[-1] + np.angle(np.exp(1j * (xi[ids[0]] - xi[ids[-1]]))) - u[0]) > 1e-6:
-        raise SampleError(sample, f"the {branch} loop winds around the vessel",
-                          "an ostium must not encircle the parent; check stage parent")
+        raise SampleError(
+            sample,
+            f"the {branch} loop winds around the vessel",
+            "an ostium must not encircle the parent; check stage parent",
+        )
     v = eta[ids]
     area = 0.5 * np.sum(u * np.roll(v, -1) - np.roll(u, -1) * v)
     if area < 0:
         ids, d = ids[::-1], d[::-1]
     return ids, d
-
-

@@ -45,8 +45,16 @@ def inscribed_radius(mesh, points: np.ndarray) -> np.ndarray:
     return np.linalg.norm(np.asarray(closest) - points, axis=1)
 
 
-def refine_centerline(mesh, path: np.ndarray, *, start=None, end=None, step: float = 1.0,
-                      iterations: int = 3, cutter=None) -> Centerline:
+def refine_centerline(
+    mesh,
+    path: np.ndarray,
+    *,
+    start=None,
+    end=None,
+    step: float = 1.0,
+    iterations: int = 3,
+    cutter=None,
+) -> Centerline:
     """Refine a medial path through ``mesh`` into a smooth, centred centerline.
 
     ``path`` (n, 3) runs from ``start`` to ``end``; each of these, when the vessel is open there,
@@ -92,18 +100,31 @@ def refine_centerline(mesh, path: np.ndarray, *, start=None, end=None, step: flo
                 c, n, r = anchor
                 near = np.linalg.norm(smooth - c, axis=1) < 2.0 * r + 2.0
                 tangent[near] = sign * np.asarray(n, float)
-        sections = [cross_section(c, n) if not f else Section(0.0, c, 0.0)
-                    for c, n, f in zip(smooth, tangent, fixed)]
+        sections = [
+            cross_section(c, n) if not f else Section(0.0, c, 0.0)
+            for c, n, f in zip(smooth, tangent, fixed)
+        ]
         r = np.array([s.radius for s in sections])
-        med = np.array([np.median(r[max(0, i - 5):i + 6][r[max(0, i - 5):i + 6] > 0])
-                        if np.any(r[max(0, i - 5):i + 6] > 0) else 0.0 for i in range(len(r))])
+        med = np.array(
+            [
+                np.median(r[max(0, i - 5) : i + 6][r[max(0, i - 5) : i + 6] > 0])
+                if np.any(r[max(0, i - 5) : i + 6] > 0)
+                else 0.0
+                for i in range(len(r))
+            ]
+        )
         offset = np.full(smooth.shape, np.nan)
         offset[fixed] = 0.0
         for i, (ri, cen, reach) in enumerate(sections):
             # Only the vessel's own section: about the local radius, round (not running into a
             # branch at an ostium), centred near the path.
-            if not fixed[i] and ri > 0 and 0.8 * med[i] <= ri <= 1.2 * med[i] \
-                    and reach < 1.15 * ri and np.linalg.norm(cen - smooth[i]) < 0.5 * ri:
+            if (
+                not fixed[i]
+                and ri > 0
+                and 0.8 * med[i] <= ri <= 1.2 * med[i]
+                and reach < 1.15 * ri
+                and np.linalg.norm(cen - smooth[i]) < 0.5 * ri
+            ):
                 offset[i] = cen - smooth[i]
         # Where no section could be used (an ostium), carry the neighbours' correction over.
         good = ~np.isnan(offset[:, 0])
@@ -129,8 +150,13 @@ def parent_centerline(aorta, cutter=None) -> Centerline:
     (``aorta`` is an :class:`ssm_lib.geometry.ends.OpenedAorta`)."""
     ends = {e.role: e for e in aorta.ends if e.role in ("inlet", "outlet")}
     anchor = {k: (e.center, e.normal, e.radius) for k, e in ends.items()}
-    return refine_centerline(aorta.mesh, aorta.main_path, start=anchor.get("inlet"),
-                             end=anchor.get("outlet"), cutter=cutter)
+    return refine_centerline(
+        aorta.mesh,
+        aorta.main_path,
+        start=anchor.get("inlet"),
+        end=anchor.get("outlet"),
+        cutter=cutter,
+    )
 
 
 # --------------------------------------------------------------------------- 3.10

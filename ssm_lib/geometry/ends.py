@@ -49,11 +49,16 @@ class VesselEnd:
     path: np.ndarray | None = field(default=None, repr=False)  # medial path, tip to root (mm)
 
     def to_dict(self) -> dict:
-        return {"name": self.name, "role": self.role, "branch": self.branch,
-                "center": [round(float(v), 4) for v in self.center],
-                "normal": [round(float(v), 6) for v in self.normal],
-                "radius": round(float(self.radius), 4), "junction_mm": round(self.junction_mm, 3),
-                "opened": self.opened}
+        return {
+            "name": self.name,
+            "role": self.role,
+            "branch": self.branch,
+            "center": [round(float(v), 4) for v in self.center],
+            "normal": [round(float(v), 6) for v in self.normal],
+            "radius": round(float(self.radius), 4),
+            "junction_mm": round(self.junction_mm, 3),
+            "opened": self.opened,
+        }
 
 
 @dataclass
@@ -111,7 +116,8 @@ def _cut_end(mesh, origin, normal, tip, keep_point):
     e = e[beyond[e[:, 0]] & beyond[e[:, 1]]]
     n = len(p)
     _, lab = csgraph.connected_components(
-        sparse.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)), directed=False)
+        sparse.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)), directed=False
+    )
     cand = np.nonzero(beyond)[0]
     if len(cand) == 0:
         raise ValueError("the cut plane does not cross the surface")
@@ -151,8 +157,9 @@ def _cap_plane(mesh, path: np.ndarray, tip: np.ndarray, radius: float, limit: fl
     for _ in range(2):
         if far - near < 3.0:
             break
-        (r1, c1, _), (r2, c2, _) = (cross_section(mesh, c + (t_tip - d) * n, n)
-                                    for d in (near, far))
+        (r1, c1, _), (r2, c2, _) = (
+            cross_section(mesh, c + (t_tip - d) * n, n) for d in (near, far)
+        )
         if r1 <= 0 or r2 <= 0 or np.linalg.norm(c1 - c2) < 1.0:
             break
         n_new = (c1 - c2) / np.linalg.norm(c1 - c2)
@@ -166,7 +173,7 @@ def _cap_plane(mesh, path: np.ndarray, tip: np.ndarray, radius: float, limit: fl
         raise ValueError("no cross-section found near it")
     # The cap's rounding ends where the section stops growing fast: within 3 % of the next 3 mm.
     # (Not "95 % of the largest": the vessel may widen further in, e.g. at an aneurysm.)
-    ahead = np.array([rho[k:k + 4].max() for k in range(len(rho))])
+    ahead = np.array([rho[k : k + 4].max() for k in range(len(rho))])
     full = np.nonzero((rho >= 0.97 * ahead) & (rho > 0))[0]
     depth = min(float(depths[full[0]] if len(full) else depths[-1]) + 1.0, limit)
     return c + (t_tip - depth) * n, n, depth
@@ -250,24 +257,38 @@ def _skeleton_and_tips(surface, closed, sample, spacing, require_branches, ov):
     # enclosed volume.
     ratio = elongation(closed)
     if ratio < MIN_ELONGATION:
-        raise SampleError(sample, f"the surface is not shaped like a vessel: its length "
-                          f"along its main axis is {ratio:.1f} times the cube root of its volume "
-                          f"(at least {MIN_ELONGATION:g} for a vessel; about 5 for a thoracic "
-                          "aorta)", "give the aorta's surface (a tube with its branches)")
+        raise SampleError(
+            sample,
+            f"the surface is not shaped like a vessel: its length "
+            f"along its main axis is {ratio:.1f} times the cube root of its volume "
+            f"(at least {MIN_ELONGATION:g} for a vessel; about 5 for a thoracic "
+            "aorta)",
+            "give the aorta's surface (a tube with its branches)",
+        )
     try:
         sk = find_ends(build_skeleton(closed, spacing))
     except ValueError as exc:
-        raise SampleError(sample, f"no vessel interior found ({exc})",
-                          "check the mesh is a closed or open vessel surface in mm") from exc
+        raise SampleError(
+            sample,
+            f"no vessel interior found ({exc})",
+            "check the mesh is a closed or open vessel surface in mm",
+        ) from exc
     tips = list(sk.ends)
     if len(tips) < 2:
-        raise SampleError(sample, f"found {len(tips)} vessel end(s); an aorta has at least "
-                          "an inlet and an outlet", "name the ends in a sidecar <sample>.json")
+        raise SampleError(
+            sample,
+            f"found {len(tips)} vessel end(s); an aorta has at least an inlet and an outlet",
+            "name the ends in a sidecar <sample>.json",
+        )
     if require_branches and len(tips) < 3 and not ov.get("branches"):
         # Inlet and outlet only: no arch branch can be found, so the caps are not cut first.
-        raise SampleError(sample, f"no arch branches found ({len(tips)} vessel ends in "
-                          "all: an inlet and an outlet only): this pipeline models the aorta "
-                          "with its head vessels", "check the mesh includes the arch branches")
+        raise SampleError(
+            sample,
+            f"no arch branches found ({len(tips)} vessel ends in "
+            "all: an inlet and an outlet only): this pipeline models the aorta "
+            "with its head vessels",
+            "check the mesh includes the arch branches",
+        )
     return sk, tips
 
 
@@ -296,8 +317,10 @@ def _root_and_distal(sk, tips, radii, ov, sample, notes):
             up = np.array([0.0, 0.0, 1.0])
         elif inner.min() < min(z[0], z[-1]) - 10.0:
             up = np.array([0.0, 0.0, -1.0])
-            notes.append("the arch is the lowest part of the main path: +z is inferior in this "
-                         "frame, so superior was taken as -z")
+            notes.append(
+                "the arch is the lowest part of the main path: +z is inferior in this "
+                "frame, so superior was taken as -z"
+            )
         else:
             up = np.array([0.0, 0.0, 1.0])
             notes.append("no arch found above both main ends; superior taken as +z")
@@ -310,8 +333,11 @@ def _root_and_distal(sk, tips, radii, ov, sample, notes):
     if "outlet" in ov:
         i_dist = _nearest_tip(sk, tips, ov["outlet"])
     if i_root == i_dist:
-        raise SampleError(sample, "the inlet and the outlet are the same end",
-                          "check the inlet/outlet points in the sidecar")
+        raise SampleError(
+            sample,
+            "the inlet and the outlet are the same end",
+            "check the inlet/outlet points in the sidecar",
+        )
     return i_root, i_dist, up
 
 
@@ -358,22 +384,37 @@ def _junctions(sk, tips, radii, i_root, i_dist, m: _MainPath, min_end_radius, up
     arch = []
     for i, s_j in info.items():
         k = min(int(np.searchsorted(m.s, s_j)), len(m.points) - 1)
-        if (s_j < m.s_down and m.height[k] >= h_root + 0.5 * (h_apex - h_root)
-                and sk.coords[tips[i]] @ up > m.height[k]):
+        if (
+            s_j < m.s_down
+            and m.height[k] >= h_root + 0.5 * (h_apex - h_root)
+            and sk.coords[tips[i]] @ up > m.height[k]
+        ):
             arch.append(i)
     arch.sort(key=lambda i: info[i])
     distal = [i for i in info if i not in arch]
     return _Junctions(info, trunk_probe, ignored, arch, distal)
 
 
-def _distal_cut(cut, j: _Junctions, m: _MainPath, radii, i_dist, abdominal_margin_mm,
-                thoracic_descending_mm, sample, notes):
+def _distal_cut(
+    cut,
+    j: _Junctions,
+    m: _MainPath,
+    radii,
+    i_dist,
+    abdominal_margin_mm,
+    thoracic_descending_mm,
+    sample,
+    notes,
+):
     """Phase 5: where a whole aorta is cropped to its thoracic part (mm along the main path, or
     None), and the distal ends that stay."""
     cut_s = None
     if cut == "auto":
-        abdominal = [s_j for i, s_j in list(j.info.items()) + list(j.ignored.items())
-                     if s_j > m.s_down and i not in j.arch]
+        abdominal = [
+            s_j
+            for i, s_j in list(j.info.items()) + list(j.ignored.items())
+            if s_j > m.s_down and i not in j.arch
+        ]
         if abdominal:
             cut_s = min(abdominal) - abdominal_margin_mm
         k_down = min(int(np.searchsorted(m.s, m.s_down)), len(m.points) - 1)
@@ -381,8 +422,10 @@ def _distal_cut(cut, j: _Junctions, m: _MainPath, radii, i_dist, abdominal_margi
             # No abdominal branch was segmented, but the main path narrows to an iliac or
             # femoral artery: keep a typical thoracic descending aorta below the arch.
             cut_s = m.s_down + thoracic_descending_mm
-            notes.append(f"no abdominal branch found; the main path narrows distally, so it was "
-                         f"cut {thoracic_descending_mm:.0f} mm below the arch")
+            notes.append(
+                f"no abdominal branch found; the main path narrows distally, so it was "
+                f"cut {thoracic_descending_mm:.0f} mm below the arch"
+            )
     elif cut is not None:
         cut_s = float(cut)
     if cut_s is not None and cut_s >= m.s[-1] - 5.0:
@@ -391,21 +434,28 @@ def _distal_cut(cut, j: _Junctions, m: _MainPath, radii, i_dist, abdominal_margi
     if cut_s is not None:
         last_arch = max([j.info[i] for i in j.arch], default=m.s[m.apex])
         if cut_s < last_arch + 30.0:
-            raise SampleError(sample, f"the distal cut at {cut_s:.0f} mm along the "
-                              f"centerline is within 30 mm of the last arch branch "
-                              f"({last_arch:.0f} mm)", "give distal_cut_mm further down")
+            raise SampleError(
+                sample,
+                f"the distal cut at {cut_s:.0f} mm along the "
+                f"centerline is within 30 mm of the last arch branch "
+                f"({last_arch:.0f} mm)",
+                "give distal_cut_mm further down",
+            )
         distal = [i for i in distal if j.info[i] < cut_s]
     return cut_s, distal
 
 
 def _arch_branches(j: _Junctions, sk, tips, n_tips, require_branches, ov, sample, notes):
     """Phase 6: the arch ends grouped into branches, and their names (BCA, LCCA, LSA, ...)."""
+
     # Ends whose paths run in one vessel just before the main lumen share a trunk (the
     # brachiocephalic trunk, or a bovine BCA-LCCA origin).
     def same_trunk(a: int, b: int) -> bool:
         (pa, ra), (pb, rb) = j.trunk_probe[a], j.trunk_probe[b]
-        return (abs(j.info[a] - j.info[b]) <= 15.0
-                and np.linalg.norm(pa - pb) <= 0.5 * max(ra, rb) + 1.0)
+        return (
+            abs(j.info[a] - j.info[b]) <= 15.0
+            and np.linalg.norm(pa - pb) <= 0.5 * max(ra, rb) + 1.0
+        )
 
     groups: list[list[int]] = []
     for i in j.arch:
@@ -422,27 +472,48 @@ def _arch_branches(j: _Junctions, sk, tips, n_tips, require_branches, ov, sample
     elif len(groups) == 2:
         notes.append("two arch branches: BCA and LCCA taken to share an ostium (bovine arch)")
     elif len(groups) > 3:
-        notes.append(f"{len(groups)} arch branches: the extra ones are named "
-                     f"{', '.join(names[2:-1])}")
+        notes.append(
+            f"{len(groups)} arch branches: the extra ones are named {', '.join(names[2:-1])}"
+        )
     if not groups:
         if require_branches:
-            raise SampleError(sample, f"no arch branches found ({n_tips} vessel ends in "
-                              "all): this pipeline models the aorta with its head vessels",
-                              "check the mesh includes the arch branches, or name them in a "
-                              "sidecar")
+            raise SampleError(
+                sample,
+                f"no arch branches found ({n_tips} vessel ends in "
+                "all): this pipeline models the aorta with its head vessels",
+                "check the mesh includes the arch branches, or name them in a sidecar",
+            )
         notes.append("no arch branches found")
     for name, point in (ov.get("branches") or {}).items():
-        gi = next((g for g, members in enumerate(groups)
-                   if _nearest_tip(sk, tips, point) in members), None)
+        gi = next(
+            (g for g, members in enumerate(groups) if _nearest_tip(sk, tips, point) in members),
+            None,
+        )
         if gi is None:
-            raise SampleError(sample, f"the sidecar's branch {name} is not near an arch "
-                              "branch end", "check its point")
+            raise SampleError(
+                sample,
+                f"the sidecar's branch {name} is not near an arch branch end",
+                "check its point",
+            )
         names[gi] = name
     return groups, names
 
 
-def _open_mesh(surface, loops, sk, tips, radii, m: _MainPath, cut_s, i_root, i_dist, groups,
-               distal, sample, notes):
+def _open_mesh(
+    surface,
+    loops,
+    sk,
+    tips,
+    radii,
+    m: _MainPath,
+    cut_s,
+    i_root,
+    i_dist,
+    groups,
+    distal,
+    sample,
+    notes,
+):
     """Phase 7: crop the mesh, then cut each capped end a little inside its cap. Returns the
     opened mesh, {end: loop index} for ends that were open already, and the groups and distal
     ends that were opened."""
@@ -479,19 +550,40 @@ def _open_mesh(surface, loops, sk, tips, radii, m: _MainPath, cut_s, i_root, i_d
         except ValueError as exc:
             where = f"the end near {np.round(tip, 1).tolist()}"
             if i in essential:
-                raise SampleError(sample, f"{where} could not be opened: {exc}",
-                                  "open the ends yourself or name them in a sidecar") from exc
+                raise SampleError(
+                    sample,
+                    f"{where} could not be opened: {exc}",
+                    "open the ends yourself or name them in a sidecar",
+                ) from exc
             left_closed.add(i)
             notes.append(f"{where} was left closed: {exc}")
     groups = [[i for i in g if i not in left_closed] for g in groups]
     if not all(groups):
-        raise SampleError(sample, "an arch branch could not be opened at any of its ends",
-                          "open the ends yourself or name them in a sidecar")
+        raise SampleError(
+            sample,
+            "an arch branch could not be opened at any of its ends",
+            "open the ends yourself or name them in a sidecar",
+        )
     return mesh, loop_of, groups, [i for i in distal if i not in left_closed]
 
 
-def _name_ends(mesh, sk, tips, m: _MainPath, up, cut_s, i_root, i_dist, j: _Junctions, groups,
-               names, distal, loop_of, sample, notes) -> list[VesselEnd]:
+def _name_ends(
+    mesh,
+    sk,
+    tips,
+    m: _MainPath,
+    up,
+    cut_s,
+    i_root,
+    i_dist,
+    j: _Junctions,
+    groups,
+    names,
+    distal,
+    loop_of,
+    sample,
+    notes,
+) -> list[VesselEnd]:
     """Phase 8: each opening of the mesh matched to its end, named and described."""
     final = boundary_loops(mesh)
     used: set[int] = set()
@@ -499,24 +591,38 @@ def _name_ends(mesh, sk, tips, m: _MainPath, up, cut_s, i_root, i_dist, j: _Junc
 
     def take(i, name, role, branch=None, junction=0.0, point=None):
         point = sk.coords[tips[i]] if point is None else point
-        d = [np.linalg.norm(lp.center - point) if k not in used else np.inf
-             for k, lp in enumerate(final)]
+        d = [
+            np.linalg.norm(lp.center - point) if k not in used else np.inf
+            for k, lp in enumerate(final)
+        ]
         k = int(np.argmin(d))
         if not np.isfinite(d[k]):
-            raise SampleError(sample, f"no opening found for the {name} end",
-                              "check the mesh or give a sidecar")
+            raise SampleError(
+                sample, f"no opening found for the {name} end", "check the mesh or give a sidecar"
+            )
         used.add(k)
         lp = final[k]
-        opened = "crop" if role == "outlet" and cut_s is not None else (
-            "loop" if i in loop_of else "cut")
+        opened = (
+            "crop"
+            if role == "outlet" and cut_s is not None
+            else ("loop" if i in loop_of else "cut")
+        )
         path = sk.coords[m.tree.path(tips[i])] if role in ("branch", "other") else None
-        ends.append(VesselEnd(name, role, lp.center, lp.normal, lp.radius, branch,
-                              float(junction), opened, path))
+        ends.append(
+            VesselEnd(
+                name, role, lp.center, lp.normal, lp.radius, branch, float(junction), opened, path
+            )
+        )
 
     take(i_root, "inlet", "inlet")
     if cut_s is not None:
-        take(i_dist, "outlet", "outlet", junction=cut_s,
-             point=m.points[int(np.searchsorted(m.s, cut_s))])
+        take(
+            i_dist,
+            "outlet",
+            "outlet",
+            junction=cut_s,
+            point=m.points[int(np.searchsorted(m.s, cut_s))],
+        )
     else:
         take(i_dist, "outlet", "outlet", junction=m.s[-1])
     # The BCA runs to the patient's right, the side of the root (the ascending aorta lies to the
@@ -543,10 +649,18 @@ def _name_ends(mesh, sk, tips, m: _MainPath, up, cut_s, i_root, i_dist, j: _Junc
     return ends
 
 
-def open_ends(surface, sample: str, *, spacing: float = 1.0, distal_cut="auto",
-              abdominal_margin_mm: float = 20.0, thoracic_descending_mm: float = 200.0,
-              min_end_radius: float = 1.5, require_branches: bool = True,
-              overrides: dict | None = None) -> OpenedAorta:
+def open_ends(
+    surface,
+    sample: str,
+    *,
+    spacing: float = 1.0,
+    distal_cut="auto",
+    abdominal_margin_mm: float = 20.0,
+    thoracic_descending_mm: float = 200.0,
+    min_end_radius: float = 1.5,
+    require_branches: bool = True,
+    overrides: dict | None = None,
+) -> OpenedAorta:
     """Find, open, name and (for whole aortas) crop the ends of a validated aorta surface.
 
     ``distal_cut``: ``"auto"`` crops above the first branch that joins the aorta below the arch
@@ -571,12 +685,37 @@ def open_ends(surface, sample: str, *, spacing: float = 1.0, distal_cut="auto",
     j = _junctions(sk, tips, radii, i_root, i_dist, m, min_end_radius, up)
     if j.ignored:
         notes.append(f"{len(j.ignored)} thin end(s) (radius < {min_end_radius} mm) left closed")
-    cut_s, distal = _distal_cut(ov.get("distal_cut_mm", distal_cut), j, m, radii, i_dist,
-                                abdominal_margin_mm, thoracic_descending_mm, sample, notes)
+    cut_s, distal = _distal_cut(
+        ov.get("distal_cut_mm", distal_cut),
+        j,
+        m,
+        radii,
+        i_dist,
+        abdominal_margin_mm,
+        thoracic_descending_mm,
+        sample,
+        notes,
+    )
     groups, names = _arch_branches(j, sk, tips, len(tips), require_branches, ov, sample, notes)
-    mesh, loop_of, groups, distal = _open_mesh(surface, loops, sk, tips, radii, m, cut_s,
-                                               i_root, i_dist, groups, distal, sample, notes)
-    ends = _name_ends(mesh, sk, tips, m, up, cut_s, i_root, i_dist, j, groups, names, distal,
-                      loop_of, sample, notes)
+    mesh, loop_of, groups, distal = _open_mesh(
+        surface, loops, sk, tips, radii, m, cut_s, i_root, i_dist, groups, distal, sample, notes
+    )
+    ends = _name_ends(
+        mesh,
+        sk,
+        tips,
+        m,
+        up,
+        cut_s,
+        i_root,
+        i_dist,
+        j,
+        groups,
+        names,
+        distal,
+        loop_of,
+        sample,
+        notes,
+    )
     main = m.points if cut_s is None else m.points[m.s <= cut_s]
     return OpenedAorta(mesh, ends, up, main, cut_s, notes)

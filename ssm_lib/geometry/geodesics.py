@@ -23,7 +23,6 @@ from scipy.sparse.csgraph import connected_components
 __all__ = ["METHODS", "GeodesicDistance", "geodesic_distance"]
 
 
-
 METHODS = ("exact", "heat", "hybrid")
 
 
@@ -59,8 +58,9 @@ def _subdivide(points: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.nd
     return pts, tri
 
 
-def _split_loop_edges(points: np.ndarray, faces: np.ndarray, loops: Sequence[np.ndarray],
-                      k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _split_loop_edges(
+    points: np.ndarray, faces: np.ndarray, loops: Sequence[np.ndarray], k: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Put ``k`` evenly spaced extra vertices on every loop edge that is a mesh edge.
 
     Each triangle touching such an edge is re-triangulated as a fan around its centroid, so the
@@ -147,18 +147,29 @@ class GeodesicDistance:
         invalid.
     """
 
-    def __init__(self, points, faces, method: str = "exact", *, band: float = 20.0,
-                 extrapolate: bool = True, t_coef: float = 1.0, use_robust: bool = False):
+    def __init__(
+        self,
+        points,
+        faces,
+        method: str = "exact",
+        *,
+        band: float = 20.0,
+        extrapolate: bool = True,
+        t_coef: float = 1.0,
+        use_robust: bool = False,
+    ):
         pts = np.asarray(points, dtype=np.float64)
         tri = np.asarray(faces)
         if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0:
             raise ValueError(f"points must have shape (n_points, 3), got {pts.shape}")
         if not np.isfinite(pts).all():
-            raise ValueError(f"points hold {int((~np.isfinite(pts)).any(axis=1).sum())} "
-                             "non-finite vertices")
+            raise ValueError(
+                f"points hold {int((~np.isfinite(pts)).any(axis=1).sum())} non-finite vertices"
+            )
         if tri.ndim != 2 or tri.shape[1] != 3 or len(tri) == 0 or tri.dtype.kind not in "iu":
-            raise ValueError(f"faces must be an int array of shape (n_faces, 3), got "
-                             f"{tri.shape} {tri.dtype}")
+            raise ValueError(
+                f"faces must be an int array of shape (n_faces, 3), got {tri.shape} {tri.dtype}"
+            )
         if tri.min() < 0 or tri.max() >= len(pts):
             raise ValueError(f"face indices out of range [0, {len(pts)})")
         if method not in METHODS:
@@ -214,8 +225,10 @@ class GeodesicDistance:
             try:
                 self._cache[kind, key] = build()
             except RuntimeError as exc:
-                raise ValueError(f"{kind} could not be set up on this mesh: {exc} (it needs a "
-                                 "manifold triangle surface)") from None
+                raise ValueError(
+                    f"{kind} could not be set up on this mesh: {exc} (it needs a "
+                    "manifold triangle surface)"
+                ) from None
         return self._cache[kind, key]
 
     # -- queries -----------------------------------------------------------------------------
@@ -226,8 +239,10 @@ class GeodesicDistance:
         if src.dtype.kind not in "iu":
             raise ValueError(f"source vertices must be integers, got dtype {src.dtype}")
         if src.min() < 0 or src.max() >= self.n_points:
-            raise ValueError(f"source vertex out of range [0, {self.n_points}): "
-                             f"{int(src.min())}..{int(src.max())}")
+            raise ValueError(
+                f"source vertex out of range [0, {self.n_points}): "
+                f"{int(src.min())}..{int(src.max())}"
+            )
         if (self._labels()[src] < 0).any():
             raise ValueError("a source vertex is in no triangle")
         return src.astype(np.int64)
@@ -299,13 +314,14 @@ class GeodesicDistance:
         except OverflowError:  # pygeodesic read the source of a vertex it never reached
             d = None
         if d is None:  # pygeodesic prints its error and returns None
-            raise ValueError("pygeodesic failed on this mesh (non-manifold or degenerate "
-                             "triangles?)")
+            raise ValueError(
+                "pygeodesic failed on this mesh (non-manifold or degenerate triangles?)"
+            )
         return np.asarray(d, dtype=np.float64)
 
     def _exact(self, key, pts, tri, src, loops, edge_samples):
         skey, apts, atri, asrc = self._augmented(key, pts, tri, src, loops, edge_samples)
-        return self._run_exact(skey, apts, atri, asrc, None, np.inf)[:len(pts)]
+        return self._run_exact(skey, apts, atri, asrc, None, np.inf)[: len(pts)]
 
     def _exact_band(self, key, pts, tri, src, loops, edge_samples):
         """Exact distances on a set of vertices that provably holds every vertex within
@@ -327,7 +343,7 @@ class GeodesicDistance:
         edges = _unique_edges(atri)
         w = np.linalg.norm(apts[edges[:, 0]] - apts[edges[:, 1]], axis=1)
         g = coo_matrix((w, (edges[:, 0], edges[:, 1])), shape=(len(apts),) * 2).tocsr()
-        graph = dijkstra(g, directed=False, indices=asrc, min_only=True)[:len(pts)]
+        graph = dijkstra(g, directed=False, indices=asrc, min_only=True)[: len(pts)]
         straight = cKDTree(apts[asrc]).query(pts)[0]
         e0 = _unique_edges(tri)
         h = float(np.linalg.norm(pts[e0[:, 0]] - pts[e0[:, 1]], axis=1).max())
@@ -336,15 +352,18 @@ class GeodesicDistance:
         for m in tries:
             targets = np.flatnonzero(graph <= m)
             d = np.full(len(pts), np.inf)
-            d[targets] = self._run_exact(skey, apts, atri, asrc, targets.astype(np.int32),
-                                         m * (1 + 1e-9) + 1e-9)
+            d[targets] = self._run_exact(
+                skey, apts, atri, asrc, targets.astype(np.int32), m * (1 + 1e-9) + 1e-9
+            )
             inside = np.isfinite(d)
             if inside.all():
                 return d, np.inf
             mixed = tri[inside[tri].any(axis=1) & ~inside[tri].all(axis=1)]
             corners = mixed[inside[mixed]]
-            bound = max(float(d[corners].min()) - h if len(corners) else -np.inf,
-                        float(straight[~inside].min()))
+            bound = max(
+                float(d[corners].min()) - h if len(corners) else -np.inf,
+                float(straight[~inside].min()),
+            )
             if bound >= self.band:
                 break
         return d, bound
@@ -352,8 +371,13 @@ class GeodesicDistance:
     def _heat(self, key, pts, tri, src):
         import potpourri3d as pp3d
 
-        solver = self._solver(key, "the heat method", lambda: pp3d.MeshHeatMethodDistanceSolver(
-            pts, tri, t_coef=self.t_coef, use_robust=self.use_robust))
+        solver = self._solver(
+            key,
+            "the heat method",
+            lambda: pp3d.MeshHeatMethodDistanceSolver(
+                pts, tri, t_coef=self.t_coef, use_robust=self.use_robust
+            ),
+        )
         d = np.asarray(solver.compute_distance_multisource(src.tolist()), dtype=np.float64)
         # potpourri3d shifts the result to a zero mean over the sources, so some are negative.
         return np.maximum(d.ravel(), 0.0)
@@ -369,16 +393,19 @@ class GeodesicDistance:
         seed = np.flatnonzero(known)
         curves = [[(int(i), []) for i in seed]]
         vals = [d[seed].tolist()]
-        fmm = self._solver(key, "fast marching",
-                           lambda: pp3d.MeshFastMarchingDistanceSolver(pts, tri))
+        fmm = self._solver(
+            key, "fast marching", lambda: pp3d.MeshFastMarchingDistanceSolver(pts, tri)
+        )
         far = np.asarray(fmm.compute_distance(curves, vals, False), dtype=np.float64).ravel()
         if self.extrapolate:
+
             def build_fine():
                 return pp3d.MeshFastMarchingDistanceSolver(*_subdivide(pts, tri))
 
             fine_solver = self._solver(key, "fast marching (subdivided)", build_fine)
-            fine = np.asarray(fine_solver.compute_distance(curves, vals, False),
-                              dtype=np.float64).ravel()[:len(pts)]
+            fine = np.asarray(
+                fine_solver.compute_distance(curves, vals, False), dtype=np.float64
+            ).ravel()[: len(pts)]
             far = 2.0 * fine - far
         out = d.copy()
         # Outside the proven band the exact distance is at least the bound: keep that certainty.

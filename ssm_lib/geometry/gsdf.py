@@ -63,8 +63,10 @@ def _unwrapped_polygon(xi_loop: np.ndarray) -> tuple[np.ndarray, float]:
     steps = _wrap(np.diff(np.r_[xi_loop, xi_loop[0]]))
     winding = steps.sum() / TWO_PI
     if abs(winding) > 0.5:
-        raise ValueError(f"the loop winds {winding:+.0f} times around the vessel in xi: it is not "
-                         "an ostium boundary (an ostium does not encircle the parent)")
+        raise ValueError(
+            f"the loop winds {winding:+.0f} times around the vessel in xi: it is not "
+            "an ostium boundary (an ostium does not encircle the parent)"
+        )
     u = xi_loop[0] + np.r_[0.0, np.cumsum(steps[:-1])]
     shift = 0.5 * (u.min() + u.max())
     return u - shift, float(shift)
@@ -114,8 +116,9 @@ class _LoopError(ValueError):
         super().__init__(f"loop {index}: {reason}")
 
 
-def _membership(xi: np.ndarray, eta: np.ndarray, loops: Sequence[np.ndarray]
-                ) -> tuple[np.ndarray, list[int]]:
+def _membership(
+    xi: np.ndarray, eta: np.ndarray, loops: Sequence[np.ndarray]
+) -> tuple[np.ndarray, list[int]]:
     """(membership int8 (n,), number of vertices strictly inside each loop)."""
     out = np.ones(len(xi), dtype=np.int8)
     on_loop = np.zeros(len(xi), dtype=bool)
@@ -188,8 +191,9 @@ def negative_regions(mesh, membership: np.ndarray) -> int:
     e = e[(m[e[:, 0]] == -1) & (m[e[:, 1]] == -1)]
     idx = np.full(len(m), -1, dtype=np.int64)
     idx[neg] = np.arange(len(neg))
-    g = coo_matrix((np.ones(len(e), dtype=np.int8), (idx[e[:, 0]], idx[e[:, 1]])),
-                   shape=(len(neg),) * 2)
+    g = coo_matrix(
+        (np.ones(len(e), dtype=np.int8), (idx[e[:, 0]], idx[e[:, 1]])), shape=(len(neg),) * 2
+    )
     return int(connected_components(g, directed=False)[0])
 
 
@@ -203,61 +207,95 @@ def _checked_inputs(mesh, loops, sample: str):
     if mesh is None or mesh.n_points == 0:
         raise _fail(sample, "the mesh is empty")
     if mesh.n_verts or mesh.n_lines or mesh.n_strips or not mesh.is_all_triangles:
-        raise _fail(sample, "the mesh has cells other than triangles",
-                    "triangulate it (mesh.triangulate()) before stage gsdf")
+        raise _fail(
+            sample,
+            "the mesh has cells other than triangles",
+            "triangulate it (mesh.triangulate()) before stage gsdf",
+        )
     pts = np.asarray(mesh.points, dtype=np.float64)
     faces = faces_array(mesh)
     if len(faces) == 0:
         raise _fail(sample, "the mesh has no triangles")
     if not np.isfinite(pts).all():
-        raise _fail(sample, f"{int((~np.isfinite(pts)).any(axis=1).sum())} vertices have NaN or "
-                    "infinite coordinates", "repair or re-run the earlier stages for this sample")
+        raise _fail(
+            sample,
+            f"{int((~np.isfinite(pts)).any(axis=1).sum())} vertices have NaN or "
+            "infinite coordinates",
+            "repair or re-run the earlier stages for this sample",
+        )
     fields = {}
     for name in ("xi", "eta"):
         if name not in mesh.point_data:
-            raise _fail(sample, f"the mesh has no point field {name!r}",
-                        "run stage parameterize (and scale) first: gsdf needs (xi, eta) per vertex")
+            raise _fail(
+                sample,
+                f"the mesh has no point field {name!r}",
+                "run stage parameterize (and scale) first: gsdf needs (xi, eta) per vertex",
+            )
         a = np.asarray(mesh.point_data[name], dtype=np.float64).ravel()
         if len(a) != mesh.n_points:
-            raise _fail(sample, f"point field {name!r} has {len(a)} values for {mesh.n_points} "
-                        "points")
+            raise _fail(
+                sample, f"point field {name!r} has {len(a)} values for {mesh.n_points} points"
+            )
         if not np.isfinite(a).all():
-            raise _fail(sample, f"point field {name!r} has {int((~np.isfinite(a)).sum())} NaN or "
-                        "infinite values", "the parameterization failed on those vertices")
+            raise _fail(
+                sample,
+                f"point field {name!r} has {int((~np.isfinite(a)).sum())} NaN or infinite values",
+                "the parameterization failed on those vertices",
+            )
         fields[name] = a
     patch = None
     if "patch" in mesh.point_data:
         patch = np.asarray(mesh.point_data["patch"]).ravel().astype(bool)
     if loops is None or len(loops) == 0:
-        raise _fail(sample, "no ostium loops were given",
-                    "stage gsdf measures the distance to the branch ostia; check stage branches")
+        raise _fail(
+            sample,
+            "no ostium loops were given",
+            "stage gsdf measures the distance to the branch ostia; check stage branches",
+        )
     out = []
     for lp in loops:
         branch = getattr(lp, "branch", "?")
         v = np.asarray(getattr(lp, "vertices", lp)).ravel()
         if v.size and v.dtype.kind not in "iu":
-            raise _fail(sample, f"ostium loop {branch}: vertex indices have dtype {v.dtype}, not "
-                        "integers")
+            raise _fail(
+                sample, f"ostium loop {branch}: vertex indices have dtype {v.dtype}, not integers"
+            )
         if len(v) < 3:
             raise _fail(sample, f"ostium loop {branch} has {len(v)} vertices; at least 3 needed")
         if v.min() < 0 or v.max() >= mesh.n_points:
-            raise _fail(sample, f"ostium loop {branch} has a vertex index out of range "
-                        f"[0, {mesh.n_points}): {int(v.min())}..{int(v.max())}",
-                        "the loops belong to another mesh (or an older version of it)")
+            raise _fail(
+                sample,
+                f"ostium loop {branch} has a vertex index out of range "
+                f"[0, {mesh.n_points}): {int(v.min())}..{int(v.max())}",
+                "the loops belong to another mesh (or an older version of it)",
+            )
         p = getattr(lp, "points", None)
         if p is not None:
             p = np.asarray(p, dtype=np.float64)
             if p.shape != (len(v), 3) or not np.allclose(p, pts[v], atol=1e-6, rtol=0):
-                raise _fail(sample, f"ostium loop {branch}: its points are not the mesh's points "
-                            "at its vertex indices", "the loops belong to another mesh (or an "
-                            "older version of it)")
+                raise _fail(
+                    sample,
+                    f"ostium loop {branch}: its points are not the mesh's points "
+                    "at its vertex indices",
+                    "the loops belong to another mesh (or an older version of it)",
+                )
         out.append((str(branch), v.astype(np.int64)))
     return pts, faces, fields["xi"], fields["eta"], patch, out
 
 
-def gsdf_fields(mesh, loops, method: str = "exact", sample: str = "", *, band: float = 20.0,
-                extrapolate: bool = True, edge_samples: int = 3, t_coef: float = 1.0,
-                use_robust: bool = False, max_disagreement: float = 0.02) -> dict[str, Any]:
+def gsdf_fields(
+    mesh,
+    loops,
+    method: str = "exact",
+    sample: str = "",
+    *,
+    band: float = 20.0,
+    extrapolate: bool = True,
+    edge_samples: int = 3,
+    t_coef: float = 1.0,
+    use_robust: bool = False,
+    max_disagreement: float = 0.02,
+) -> dict[str, Any]:
     """GDF, membership and GSDF of one sample's filled parent.
 
     Parameters
@@ -309,50 +347,81 @@ def gsdf_fields(mesh, loops, method: str = "exact", sample: str = "", *, band: f
     try:
         memb, n_inside = _membership(xi, eta, vloops)
     except _LoopError as exc:
-        raise _fail(sample, f"ostium loop {named[exc.index][0]}: {exc.reason}",
-                    "check the loop and the (xi, eta) parameterization near it") from None
+        raise _fail(
+            sample,
+            f"ostium loop {named[exc.index][0]}: {exc.reason}",
+            "check the loop and the (xi, eta) parameterization near it",
+        ) from None
 
-    disagreements: dict[str, Any] = {"count": None, "patch_outside": None, "wall_inside": None,
-                                     "fraction": None}
+    disagreements: dict[str, Any] = {
+        "count": None,
+        "patch_outside": None,
+        "wall_inside": None,
+        "fraction": None,
+    }
     if patch is not None:
         if len(patch) != len(pts):
-            raise _fail(sample, f"point field 'patch' has {len(patch)} values for {len(pts)} "
-                        "points")
+            raise _fail(
+                sample, f"point field 'patch' has {len(patch)} values for {len(pts)} points"
+            )
         on_loop = memb == 0
         neg = memb == -1
         p_out = int((patch & ~neg & ~on_loop).sum())
         w_in = int((~patch & neg).sum())
         union = int(((patch & ~on_loop) | neg).sum())
         frac = (p_out + w_in) / union if union else 0.0
-        disagreements = {"count": p_out + w_in, "patch_outside": p_out, "wall_inside": w_in,
-                         "fraction": frac}
+        disagreements = {
+            "count": p_out + w_in,
+            "patch_outside": p_out,
+            "wall_inside": w_in,
+            "fraction": frac,
+        }
         if frac > max_disagreement:
-            raise _fail(sample, f"ostium membership in (xi, eta) disagrees with the mesh's filled "
-                        f"patches on {p_out + w_in} vertices ({100 * frac:.1f} % of {union}; "
-                        f"{p_out} patch vertices outside every loop, {w_in} wall vertices inside "
-                        "one)", "the (xi, eta) map folds near an ostium or the loops do not match "
-                        "the holes: check stages parameterize and branches for this sample")
+            raise _fail(
+                sample,
+                f"ostium membership in (xi, eta) disagrees with the mesh's filled "
+                f"patches on {p_out + w_in} vertices ({100 * frac:.1f} % of {union}; "
+                f"{p_out} patch vertices outside every loop, {w_in} wall vertices inside "
+                "one)",
+                "the (xi, eta) map folds near an ostium or the loops do not match "
+                "the holes: check stages parameterize and branches for this sample",
+            )
 
     # Cheap before the expensive part: every connected piece must hold an ostium.
     labels = _components(len(pts), faces)
     lost = ~np.isin(labels, labels[np.concatenate(vloops)])
     if lost.any():
-        raise _fail(sample, f"{int(lost.sum())} vertices cannot be reached from any ostium loop "
-                    f"(the mesh has {int(labels.max()) + 1} connected pieces, or vertices in no "
-                    "triangle)", "keep the parent's main component only (stage parent)")
+        raise _fail(
+            sample,
+            f"{int(lost.sum())} vertices cannot be reached from any ostium loop "
+            f"(the mesh has {int(labels.max()) + 1} connected pieces, or vertices in no "
+            "triangle)",
+            "keep the parent's main component only (stage parent)",
+        )
 
     t1 = time.perf_counter()
     try:
-        solver = GeodesicDistance(pts, faces, method, band=band, extrapolate=extrapolate,
-                                  t_coef=t_coef, use_robust=use_robust)
+        solver = GeodesicDistance(
+            pts,
+            faces,
+            method,
+            band=band,
+            extrapolate=extrapolate,
+            t_coef=t_coef,
+            use_robust=use_robust,
+        )
         gdf = solver.distance_to_loops(vloops, edge_samples=edge_samples)
     except ValueError as exc:
         raise _fail(sample, f"geodesic distance failed: {exc}") from None
     t2 = time.perf_counter()
     bad = ~np.isfinite(gdf)
     if bad.any():  # the solver could not propagate there (e.g. across a non-manifold vertex)
-        raise _fail(sample, f"{int(bad.sum())} vertices cannot be reached from any ostium loop "
-                    f"by the {method} geodesic", "check the mesh for non-manifold vertices")
+        raise _fail(
+            sample,
+            f"{int(bad.sum())} vertices cannot be reached from any ostium loop "
+            f"by the {method} geodesic",
+            "check the mesh for non-manifold vertices",
+        )
     gsdf = memb.astype(np.float64) * gdf
     info = {
         "method": method,
@@ -365,9 +434,14 @@ def gsdf_fields(mesh, loops, method: str = "exact", sample: str = "", *, band: f
         "negative_regions": negative_regions(mesh, memb),
         "exact_within": (float("inf") if method == "exact" else solver.exact_within_),
         "disagreements": disagreements,
-        "options": {"band": float(band), "extrapolate": bool(extrapolate),
-                    "edge_samples": int(edge_samples), "t_coef": float(t_coef),
-                    "use_robust": bool(use_robust), "max_disagreement": float(max_disagreement)},
+        "options": {
+            "band": float(band),
+            "extrapolate": bool(extrapolate),
+            "edge_samples": int(edge_samples),
+            "t_coef": float(t_coef),
+            "use_robust": bool(use_robust),
+            "max_disagreement": float(max_disagreement),
+        },
     }
     return {"gdf": gdf, "membership": memb, "gsdf": gsdf, "info": info}
 
@@ -382,5 +456,3 @@ def with_gsdf(mesh, fields: dict[str, Any]):
             raise ValueError(f"field {name!r} has {len(a)} values for {out.n_points} points")
         out.point_data[name] = a
     return out
-
-

@@ -119,14 +119,16 @@ def keep_component_containing(mesh, point):
     order = np.argsort(inv, kind="stable")
     same = inv[order][1:] == inv[order][:-1]
     a, b = owner[order][:-1][same], owner[order][1:][same]
-    n, label = connected_components(coo_matrix((np.ones(len(a)), (a, b)),
-                                               shape=(len(f), len(f))), directed=False)
+    n, label = connected_components(
+        coo_matrix((np.ones(len(a)), (a, b)), shape=(len(f), len(f))), directed=False
+    )
     if n == 1:
         return mesh
     near = mesh.find_closest_cell(np.asarray(point, float))
     keep = f[label == label[near]]
-    out = pv.PolyData(np.asarray(mesh.points), np.column_stack([np.full(len(keep), 3),
-                                                                keep]).ravel())
+    out = pv.PolyData(
+        np.asarray(mesh.points), np.column_stack([np.full(len(keep), 3), keep]).ravel()
+    )
     for name in mesh.point_data:
         out.point_data[name] = np.asarray(mesh.point_data[name])
     return out.clean()
@@ -138,10 +140,14 @@ def clean_surface(mesh, sample: str):
 
     if not isinstance(mesh, pv.PolyData):
         kind = type(mesh).__name__
-        if hasattr(mesh, "celltypes") and len(mesh.celltypes) and np.any(
-            np.isin(np.asarray(mesh.celltypes), [10, 12, 13, 14, 24, 25])
+        if (
+            hasattr(mesh, "celltypes")
+            and len(mesh.celltypes)
+            and np.any(np.isin(np.asarray(mesh.celltypes), [10, 12, 13, 14, 24, 25]))
         ):
-            raise SampleError(sample, f"not a surface: a volume mesh ({kind}) with 3-D cells",
+            raise SampleError(
+                sample,
+                f"not a surface: a volume mesh ({kind}) with 3-D cells",
                 "export the outer surface (e.g. pyvista extract_surface) and give that",
             )
         mesh = mesh.extract_surface(algorithm="dataset_surface")
@@ -150,19 +156,25 @@ def clean_surface(mesh, sample: str):
         raise SampleError(sample, "the mesh has no points", "check the file is not empty")
     if not np.all(np.isfinite(pts)):
         bad = int(np.count_nonzero(~np.isfinite(pts).all(axis=1)))
-        raise SampleError(sample, f"{bad} points have NaN or infinite coordinates",
+        raise SampleError(
+            sample,
+            f"{bad} points have NaN or infinite coordinates",
             "repair or re-export the mesh",
         )
     if mesh.GetNumberOfPolys() + mesh.GetNumberOfStrips() == 0:
-        raise SampleError(sample, "no surface cells: the file holds no triangles or polygons "
-            f"({mesh.n_lines} lines, {mesh.n_verts} vertices)", "give a triangulated surface mesh",
+        raise SampleError(
+            sample,
+            "no surface cells: the file holds no triangles or polygons "
+            f"({mesh.n_lines} lines, {mesh.n_verts} vertices)",
+            "give a triangulated surface mesh",
         )
     surf = mesh.triangulate().clean(tolerance=0.0)
     if surf.n_lines or surf.n_verts or surf.GetNumberOfStrips():
         surf = pv.PolyData(surf.points, surf.faces).clean(tolerance=0.0)
     if surf.n_cells == 0 or not surf.is_all_triangles:
-        raise SampleError(sample, "no triangles after triangulation",
-                          "give a triangulated surface mesh")
+        raise SampleError(
+            sample, "no triangles after triangulation", "give a triangulated surface mesh"
+        )
     return surf
 
 
@@ -180,13 +192,21 @@ def check_units(mesh, sample: str, units: str | None = None):
         guess = "centimetres"
     else:
         return mesh
-    raise SampleError(sample, f"the mesh is {diag:.3g} units across, which says {guess}, not mm (an aorta is ~150-800 mm)",
+    raise SampleError(
+        sample,
+        f"the mesh is {diag:.3g} units across, which says {guess}, not mm (an aorta is ~150-800 mm)",
         f"pass units={'m' if guess == 'metres' else 'cm'} to rescale, or units='mm' to accept it",
     )
 
 
-def validate_surface(mesh, sample: str, *, units: str | None = None, keep_largest: bool = False,
-                     min_points: int = MIN_POINTS):
+def validate_surface(
+    mesh,
+    sample: str,
+    *,
+    units: str | None = None,
+    keep_largest: bool = False,
+    min_points: int = MIN_POINTS,
+):
     """Clean a surface and check it is usable: one manifold triangle surface in mm.
 
     Returns the cleaned, triangle-only ``PolyData`` in mm. Raises :class:`SampleError` naming the
@@ -197,23 +217,35 @@ def validate_surface(mesh, sample: str, *, units: str | None = None, keep_larges
     surf = clean_surface(mesh, sample)
     surf = check_units(surf, sample, units)
     if surf.n_points < min_points:
-        raise SampleError(sample, f"only {surf.n_points} vertices (at least {min_points} are needed "
-            "to resolve the head vessels)", "give a finer mesh (e.g. remesh to ~1 mm edges)",
+        raise SampleError(
+            sample,
+            f"only {surf.n_points} vertices (at least {min_points} are needed "
+            "to resolve the head vessels)",
+            "give a finer mesh (e.g. remesh to ~1 mm edges)",
         )
     _, counts = edge_face_counts(faces_array(surf))
     nonmanifold = int(np.count_nonzero(counts > 2))
     if nonmanifold:
-        raise SampleError(sample, f"{nonmanifold} non-manifold edges (shared by more than two triangles)",
+        raise SampleError(
+            sample,
+            f"{nonmanifold} non-manifold edges (shared by more than two triangles)",
             "repair the mesh (e.g. pymeshfix or Meshmixer) and give it again",
         )
     sizes = component_sizes(surf)
     if len(sizes) > 1:
         if not keep_largest:
-            raise SampleError(sample, f"{len(sizes)} separate components (sizes {sizes[:5].tolist()} "
-                "points)", "remove the extra pieces, or allow keep_largest to keep the largest",
+            raise SampleError(
+                sample,
+                f"{len(sizes)} separate components (sizes {sizes[:5].tolist()} points)",
+                "remove the extra pieces, or allow keep_largest to keep the largest",
             )
-        warnings.warn(SampleWarning(f"{sample}: kept the largest of {len(sizes)} components "
-                      f"({sizes[0]} of {sizes.sum()} points)"), stacklevel=2)
+        warnings.warn(
+            SampleWarning(
+                f"{sample}: kept the largest of {len(sizes)} components "
+                f"({sizes[0]} of {sizes.sum()} points)"
+            ),
+            stacklevel=2,
+        )
         surf = surf.connectivity("largest").clean()
     return surf
 
@@ -244,8 +276,11 @@ def split_boundary_ears(mesh):
         if k in dead:
             continue
         t = f[k]
-        inner = [(a, b) for a, b in ((t[0], t[1]), (t[1], t[2]), (t[2], t[0]))
-                 if (min(a, b), max(a, b)) not in boundary_edge]
+        inner = [
+            (a, b)
+            for a, b in ((t[0], t[1]), (t[1], t[2]), (t[2], t[0]))
+            if (min(a, b), max(a, b)) not in boundary_edge
+        ]
         if len(inner) != 1:
             continue  # an isolated triangle or one with three interior edges: leave it
         a, b = inner[0]
@@ -268,8 +303,10 @@ def split_boundary_ears(mesh):
         dead.update((k, j))
     keep = np.array([k for k in range(len(f)) if k not in dead], dtype=np.int64)
     faces = np.vstack([f[keep], np.asarray(out, dtype=np.int64).reshape(-1, 3)])
-    result = pv.PolyData(np.vstack([pts, np.asarray(new_pts).reshape(-1, 3)]),
-                         np.column_stack([np.full(len(faces), 3), faces]).ravel())
+    result = pv.PolyData(
+        np.vstack([pts, np.asarray(new_pts).reshape(-1, 3)]),
+        np.column_stack([np.full(len(faces), 3), faces]).ravel(),
+    )
     for name in mesh.point_data:
         v = np.asarray(mesh.point_data[name])
         extra = np.zeros((len(new_pts),) + v.shape[1:], dtype=v.dtype)

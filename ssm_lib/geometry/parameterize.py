@@ -58,9 +58,13 @@ class Parameterization:
     repaired: int = 0  # vertices solved again with one common weight to undo folds
 
     def summary(self) -> dict:
-        return {"flipped": self.flipped, "flipped_fraction": self.flipped_fraction,
-                "length_mm": round(self.length, 3), "seam_edges": self.seam_edges,
-                "repaired": self.repaired}
+        return {
+            "flipped": self.flipped,
+            "flipped_fraction": self.flipped_fraction,
+            "length_mm": round(self.length, 3),
+            "seam_edges": self.seam_edges,
+            "repaired": self.repaired,
+        }
 
 
 # ------------------------------------------------------------------------- frames
@@ -152,13 +156,23 @@ def _cotan_weights(points: np.ndarray, faces: np.ndarray, sigma: np.ndarray):
     return edges, np.maximum(wsum, floor)
 
 
-def _solve_dirichlet(n: int, edges: np.ndarray, w: np.ndarray, fixed: np.ndarray,
-                     values: np.ndarray, jump: np.ndarray | None = None) -> np.ndarray:
+def _solve_dirichlet(
+    n: int,
+    edges: np.ndarray,
+    w: np.ndarray,
+    fixed: np.ndarray,
+    values: np.ndarray,
+    jump: np.ndarray | None = None,
+) -> np.ndarray:
     """Minimise sum_e w_e (u_j - u_i - jump_e)^2 with u[fixed] = values (edges (i, j))."""
     i, j = edges[:, 0], edges[:, 1]
-    lap = sparse.coo_matrix((np.concatenate([-w, -w, w, w]),
-                             (np.concatenate([i, j, i, j]), np.concatenate([j, i, i, j]))),
-                            shape=(n, n)).tocsr()
+    lap = sparse.coo_matrix(
+        (
+            np.concatenate([-w, -w, w, w]),
+            (np.concatenate([i, j, i, j]), np.concatenate([j, i, i, j])),
+        ),
+        shape=(n, n),
+    ).tocsr()
     rhs = np.zeros(n)
     if jump is not None:  # the gradient of the energy's jump term
         np.add.at(rhs, i, -w * jump)
@@ -192,16 +206,24 @@ def _loop_angles(pts: np.ndarray, ids: np.ndarray, theta: np.ndarray, sample: st
     steps = np.angle(np.exp(1j * np.diff(theta[np.append(ids, ids[0])])))
     wind = steps.sum() / TWO_PI
     if abs(abs(wind) - 1.0) > 1e-6:
-        raise SampleError(sample, f"an end loop winds {wind:.2f} times around the "
-                          "centerline", "check the parent centerline reaches both ends")
+        raise SampleError(
+            sample,
+            f"an end loop winds {wind:.2f} times around the centerline",
+            "check the parent centerline reaches both ends",
+        )
     seg = np.linalg.norm(np.diff(pts[np.append(ids, ids[0])], axis=0), axis=1)
     u = np.sign(wind) * TWO_PI * np.concatenate([[0.0], np.cumsum(seg[:-1])]) / seg.sum()
     u += np.angle(np.mean(np.exp(1j * (theta[ids] - u))))
     return theta[ids] + np.angle(np.exp(1j * (u - theta[ids])))
 
 
-def parameterize(mesh, centerline: Centerline, outlet_center: np.ndarray | None = None,
-                 sample: str = "", reference: np.ndarray | None = None) -> Parameterization:
+def parameterize(
+    mesh,
+    centerline: Centerline,
+    outlet_center: np.ndarray | None = None,
+    sample: str = "",
+    reference: np.ndarray | None = None,
+) -> Parameterization:
     """The (xi, eta) map of a parent surface (a topological cylinder, holes filled) in mm.
 
     ``centerline`` runs from the root inlet to the outlet; ``outlet_center`` is the descending
@@ -213,19 +235,31 @@ def parameterize(mesh, centerline: Centerline, outlet_center: np.ndarray | None 
     faces = faces_array(mesh)
     loops = boundary_loops(mesh)
     if len(loops) != 2:
-        raise SampleError(sample, f"the parent has {len(loops)} open boundaries, not 2 "
-                          "(inlet and outlet)", "fill the ostium holes first (stage parent)")
+        raise SampleError(
+            sample,
+            f"the parent has {len(loops)} open boundaries, not 2 (inlet and outlet)",
+            "fill the ostium holes first (stage parent)",
+        )
     start, end = centerline.points[0], centerline.points[-1]
     d0 = [min(np.linalg.norm(lp.center - start), np.linalg.norm(lp.center - end)) for lp in loops]
     inlet, outlet = sorted(loops, key=lambda lp: np.linalg.norm(lp.center - start))
     if max(d0) > 0.5 * max(lp.radius for lp in loops) + 2.0:
-        raise SampleError(sample, "the parent's open ends are not at the ends of its "
-                          "centerline", "check the inlet and outlet found by the cohort stage")
-    u0 = reference if reference is not None else (
-        None if outlet_center is None else reference_direction(centerline, outlet_center))
+        raise SampleError(
+            sample,
+            "the parent's open ends are not at the ends of its centerline",
+            "check the inlet and outlet found by the cohort stage",
+        )
+    u0 = (
+        reference
+        if reference is not None
+        else (None if outlet_center is None else reference_direction(centerline, outlet_center))
+    )
     if u0 is None:
-        raise SampleError(sample, "no reference direction for xi: the outlet lies on the "
-                          "root's axis", "give the reference direction explicitly")
+        raise SampleError(
+            sample,
+            "no reference direction for xi: the outlet lies on the root's axis",
+            "give the reference direction explicitly",
+        )
     proj = _Projector(centerline, u0)
 
     # Conductivities per triangle from the projection of its centroid (weights only).
@@ -242,8 +276,9 @@ def parameterize(mesh, centerline: Centerline, outlet_center: np.ndarray | None 
     edges, _ = _cotan_weights(pts, faces, np.ones(len(faces)))
     dtheta = theta[edges[:, 1]] - theta[edges[:, 0]]
     jump = TWO_PI * np.round((dtheta - np.angle(np.exp(1j * dtheta))) / TWO_PI)
-    xi_data = np.concatenate([_loop_angles(pts, np.asarray(lp.point_ids), theta, sample)
-                              for lp in (inlet, outlet)])
+    xi_data = np.concatenate(
+        [_loop_angles(pts, np.asarray(lp.point_ids), theta, sample) for lp in (inlet, outlet)]
+    )
     eta_data = np.concatenate([np.zeros(len(ids_in)), np.ones(len(ids_out))])
     # The canal-surface conductivities make the closed forms exact, but eta and xi then solve
     # different problems, which can fold a few triangles where the wall is far from a tube (a
@@ -282,9 +317,15 @@ def parameterize(mesh, centerline: Centerline, outlet_center: np.ndarray | None 
         flips = flipped_triangles(faces, xi_lift, eta)
     xi = np.mod(xi_lift, TWO_PI) - np.pi  # theta = 0 (the reference) is xi = -pi
     xi[xi >= np.pi] -= TWO_PI  # np.mod may round up to 2 pi
-    return Parameterization(xi, np.clip(eta, 0.0, 1.0), int(flips.sum()),
-                            float(flips.mean()), proj.length, int(np.count_nonzero(jump)),
-                            repaired)
+    return Parameterization(
+        xi,
+        np.clip(eta, 0.0, 1.0),
+        int(flips.sum()),
+        float(flips.mean()),
+        proj.length,
+        int(np.count_nonzero(jump)),
+        repaired,
+    )
 
 
 def _rings(n: int, faces: np.ndarray, seeds: np.ndarray, rings: int) -> np.ndarray:
@@ -292,8 +333,9 @@ def _rings(n: int, faces: np.ndarray, seeds: np.ndarray, rings: int) -> np.ndarr
     from scipy.sparse import coo_matrix
 
     e = np.vstack([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    adj = coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])),
-                     shape=(n, n)).tocsr()
+    adj = coo_matrix(
+        (np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n)
+    ).tocsr()
     mask = np.zeros(n, bool)
     mask[seeds] = True
     for _ in range(rings):
@@ -307,5 +349,3 @@ def centerline_length(cl: Centerline) -> float:
 
 
 # ------------------------------------------------------------------------- stage 02
-
-

@@ -73,14 +73,16 @@ def _branch_centerline(mesh, end, parent: _Tube, cutter=None) -> Centerline:
     path = np.asarray(end.path, float)
     outside = parent.distance(path) > 0.0  # outside the parent's tube: in the branch
     k = int(np.argmin(outside)) if not outside.all() else len(path)
-    cl = refine_centerline(mesh, path[: max(k, 3)], start=(end.center, end.normal, end.radius),
-                           cutter=cutter)
+    cl = refine_centerline(
+        mesh, path[: max(k, 3)], start=(end.center, end.normal, end.radius), cutter=cutter
+    )
     own = float(np.median(cl.radius[: max(1, len(cl.radius) // 2)]))
     return Centerline(cl.points, np.minimum(cl.radius, 1.2 * own), cl.abscissa)
 
 
-def _fill_hole(points: np.ndarray, loop: np.ndarray, tube: _Tube, n_rings: int | None = None
-               ) -> tuple[np.ndarray, np.ndarray]:
+def _fill_hole(
+    points: np.ndarray, loop: np.ndarray, tube: _Tube, n_rings: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """A patch over one hole: (new points (k, 3), triangles (t, 3) indexing [points; new])."""
     ring0 = points[loop]
     c = ring0.mean(axis=0)
@@ -131,8 +133,10 @@ def _fill_hole(points: np.ndarray, loop: np.ndarray, tube: _Tube, n_rings: int |
     local[base:] = m + np.arange(len(new_pts))
     tl = local[np.asarray(tris)]
     e = np.vstack([tl[:, [0, 1]], tl[:, [1, 2]], tl[:, [2, 0]]])
-    adj = coo_matrix((np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])),
-                     shape=(len(allp), len(allp))).tocsr()
+    adj = coo_matrix(
+        (np.ones(2 * len(e)), (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])),
+        shape=(len(allp), len(allp)),
+    ).tocsr()
     adj.data[:] = 1.0  # duplicate edges count once
     mean = (adj.multiply(1.0 / np.asarray(adj.sum(axis=1)))).tocsr()
     inner = np.arange(m, len(allp))
@@ -153,8 +157,9 @@ def _behind_piece(mesh, sp: np.ndarray, near: np.ndarray) -> np.ndarray:
     behind = sp <= 0
     e = e[behind[e[:, 0]] & behind[e[:, 1]]]
     n = len(sp)
-    _, label = connected_components(coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])),
-                                               shape=(n, n)), directed=False)
+    _, label = connected_components(
+        coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)), directed=False
+    )
     cand = np.flatnonzero(behind)
     if len(cand) == 0:
         return behind
@@ -187,22 +192,26 @@ def _trim_ends(mesh, cl: Centerline, sample: str, margin: float = 0.5):
         if end == 0:
             keep[:run] = False
         else:
-            keep[len(keep) - run:] = False
+            keep[len(keep) - run :] = False
         side = m.copy()
         side.point_data.clear()
         # Only the piece behind the plane that holds this end's loop: an infinite plane would
         # also cut the descending aorta, which passes beside the root.
         sp = (np.asarray(side.points) - origin) @ t
-        side.point_data["_s"] = np.where(_behind_piece(side, sp, lp.center), sp,
-                                         np.maximum(np.abs(sp), 1e-9))
+        side.point_data["_s"] = np.where(
+            _behind_piece(side, sp, lp.center), sp, np.maximum(np.abs(sp), 1e-9)
+        )
         m = side.clip_scalar(scalars="_s", value=0.0, invert=False)
         m = m.extract_surface(algorithm="dataset_surface").triangulate().clean(tolerance=0.0)
     middle = cl.points[len(cl.points) // 2]
     m = keep_component_containing(m, middle)
     m.point_data.clear()
     if keep.sum() < 3:
-        raise SampleError(sample, "the parent centerline is too short after trimming its "
-                          "ends", "check the inlet and outlet found by the cohort stage")
+        raise SampleError(
+            sample,
+            "the parent centerline is too short after trimming its ends",
+            "check the inlet and outlet found by the cohort stage",
+        )
     p = np.vstack([planes[0][0], cl.points[keep], planes[1][0]])
     r = np.concatenate([[cl.radius[keep][0]], cl.radius[keep], [cl.radius[keep][-1]]])
     return m, Centerline(p, r, arc_length(p)), planes
@@ -221,8 +230,9 @@ def extract_parent(aorta, sample: str = "") -> Parent:
         if e.role == "branch":
             groups.setdefault(e.branch, []).append(e)
     if not groups:
-        raise SampleError(sample, "no arch branches to cut off",
-                          "check the cohort stage found the head vessels")
+        raise SampleError(
+            sample, "no arch branches to cut off", "check the cohort stage found the head vessels"
+        )
     pts = np.asarray(mesh.points, float)
     f_parent = ptube.distance(pts)
     f_branch = np.full(len(pts), np.inf)
@@ -244,12 +254,18 @@ def extract_parent(aorta, sample: str = "") -> Parent:
     loops = boundary_loops(cut)
     cpts = np.asarray(cut.points)
     others = [e.center for e in aorta.ends if e.role == "other"]
-    holes = [lp for lp in loops
-             if not any(np.abs((cpts[lp.point_ids] - o) @ t).max() < 1e-3 for o, t in planes)
-             and all(np.linalg.norm(lp.center - c) > 1.0 for c in others)]
+    holes = [
+        lp
+        for lp in loops
+        if not any(np.abs((cpts[lp.point_ids] - o) @ t).max() < 1e-3 for o, t in planes)
+        and all(np.linalg.norm(lp.center - c) > 1.0 for c in others)
+    ]
     if not holes:
-        raise SampleError(sample, f"cutting the {len(names)} arch branches left no hole",
-                          "check the branch ends found by the cohort stage")
+        raise SampleError(
+            sample,
+            f"cutting the {len(names)} arch branches left no hole",
+            "check the branch ends found by the cohort stage",
+        )
     notes = []
     if len(holes) > len(names):
         # The cohort stage took separate branches for one (e.g. two stubs read as a trunk): the
@@ -257,11 +273,25 @@ def extract_parent(aorta, sample: str = "") -> Parent:
         _, at = cKDTree(pcl.points).query(np.array([lp.center for lp in holes]))
         holes = [holes[k] for k in np.argsort(pcl.abscissa[at], kind="stable")]
         renamed = arch_branch_names(len(holes))
-        notes.append(f"{len(holes)} ostia for the {len(names)} arch branches of the cohort "
-                     f"stage ({', '.join(names)}): named {', '.join(renamed)} along the arch")
-        d = [[np.median(np.min([np.abs(t.distance(np.asarray(cut.points)[lp.point_ids]))
-                                for t in tubes[n]], axis=0)) for n in names]
-             for lp in holes]
+        notes.append(
+            f"{len(holes)} ostia for the {len(names)} arch branches of the cohort "
+            f"stage ({', '.join(names)}): named {', '.join(renamed)} along the arch"
+        )
+        d = [
+            [
+                np.median(
+                    np.min(
+                        [
+                            np.abs(t.distance(np.asarray(cut.points)[lp.point_ids]))
+                            for t in tubes[n]
+                        ],
+                        axis=0,
+                    )
+                )
+                for n in names
+            ]
+            for lp in holes
+        ]
         bcls = {new: bcls[names[int(np.argmin(row))]] for new, row in zip(renamed, d, strict=True)}
         order = [OstiumLoop(sample, n, lp.point_ids) for n, lp in zip(renamed, holes, strict=True)]
         return Parent(cut, _filled(cut, order, ptube), order, pcl, bcls, notes)
@@ -273,9 +303,19 @@ def extract_parent(aorta, sample: str = "") -> Parent:
     from scipy.optimize import linear_sum_assignment
 
     cpts_all = np.asarray(cut.points, float)
-    cost = np.array([[np.median(np.min([np.abs(t.distance(cpts_all[lp.point_ids]))
-                                        for t in tubes[name]], axis=0)) for lp in holes]
-                     for name in names])  # (branch, hole) mm
+    cost = np.array(
+        [
+            [
+                np.median(
+                    np.min(
+                        [np.abs(t.distance(cpts_all[lp.point_ids])) for t in tubes[name]], axis=0
+                    )
+                )
+                for lp in holes
+            ]
+            for name in names
+        ]
+    )  # (branch, hole) mm
     members: list[list[str]] = [[] for _ in holes]
     rows, cols = linear_sum_assignment(cost)
     for r, c in zip(rows, cols, strict=True):
@@ -285,10 +325,15 @@ def extract_parent(aorta, sample: str = "") -> Parent:
             members[int(np.argmin(cost[r]))].append(name)
     members = [sorted(m, key=names.index) for m in members]
     if not all(members):
-        raise SampleError(sample, "a hole matches no arch branch",
-                          "check the branch ends found by the cohort stage")
-    named = [(names.index(m[0]), OstiumLoop(sample, "+".join(m), lp.point_ids))
-             for m, lp in zip(members, holes, strict=True)]
+        raise SampleError(
+            sample,
+            "a hole matches no arch branch",
+            "check the branch ends found by the cohort stage",
+        )
+    named = [
+        (names.index(m[0]), OstiumLoop(sample, "+".join(m), lp.point_ids))
+        for m, lp in zip(members, holes, strict=True)
+    ]
     notes += [f"the {' and '.join(m)} ostia touch: one hole" for m in members if len(m) > 1]
     order = [lp for _, lp in sorted(named, key=lambda t: t[0])]
     return Parent(cut, _filled(cut, order, ptube), order, pcl, bcls, notes)
@@ -300,8 +345,9 @@ def _filled(cut, loops: list[OstiumLoop], tube: _Tube):
 
     fpts = np.asarray(cut.points, float)
     faces = [faces_array(cut)]
-    directed = {(int(a), int(b)) for f in faces[0] for a, b in ((f[0], f[1]), (f[1], f[2]),
-                                                                 (f[2], f[0]))}
+    directed = {
+        (int(a), int(b)) for f in faces[0] for a, b in ((f[0], f[1]), (f[1], f[2]), (f[2], f[0]))
+    }
     for lp in loops:  # each patch's new points are numbered after all the points so far
         new, tris = _fill_hole(fpts, lp.vertices, tube)
         # The patch must run each loop edge against the wall's direction (one orientation).
@@ -322,21 +368,31 @@ def with_vmtk_paths(aorta, sample: str = ""):
 
     inlet = next(e for e in aorta.ends if e.role == "inlet")
     targets = [e for e in aorta.ends if e.role != "inlet"]
-    lines, _, _ = run_isolated(vmtk_centerlines, aorta.mesh, inlet.center,
-                               [e.center for e in targets], sample, sample=sample)
+    lines, _, _ = run_isolated(
+        vmtk_centerlines,
+        aorta.mesh,
+        inlet.center,
+        [e.center for e in targets],
+        sample,
+        sample=sample,
+    )
     paths = {id(e): ln for e, ln in zip(targets, lines, strict=True)}
-    ends = [dataclasses.replace(e, path=paths[id(e)][::-1]) if id(e) in paths else e
-            for e in aorta.ends]
+    ends = [
+        dataclasses.replace(e, path=paths[id(e)][::-1]) if id(e) in paths else e for e in aorta.ends
+    ]
     main = next(ln for e, ln in zip(targets, lines, strict=True) if e.role == "outlet")
-    return dataclasses.replace(aorta, ends=ends, main_path=main,
-                               notes=[*aorta.notes, "centerlines from VMTK"])
+    return dataclasses.replace(
+        aorta, ends=ends, main_path=main, notes=[*aorta.notes, "centerlines from VMTK"]
+    )
+
 
 #: a user's parent vertex farther than this from their parent-with-holes is inside a hole (mm)
 PATCH_TOLERANCE_MM = 0.05
 
 
-def user_parent(sample: str, filled, with_holes, centerline: Centerline,
-                branches: list[str]) -> Parent:
+def user_parent(
+    sample: str, filled, with_holes, centerline: Centerline, branches: list[str]
+) -> Parent:
     """A parent given by the user (the thesis's manual route): check it and record it.
 
     ``filled`` must be a cylinder (two open ends), ``with_holes`` the same wall with one hole
@@ -348,25 +404,39 @@ def user_parent(sample: str, filled, with_holes, centerline: Centerline,
     with_holes = validate_surface(with_holes, sample, min_points=100)
     ends = [lp for lp in boundary_loops(filled)]
     if len(ends) != 2:
-        raise SampleError(sample, f"the user's parent has {len(ends)} open boundaries, "
-                          "not 2", "give a parent with its ostia filled and both ends open")
+        raise SampleError(
+            sample,
+            f"the user's parent has {len(ends)} open boundaries, not 2",
+            "give a parent with its ostia filled and both ends open",
+        )
     loops = boundary_loops(with_holes)
     holes = [lp for lp in loops if min(np.linalg.norm(lp.center - e.center) for e in ends) > 1.0]
     if not holes:
-        raise SampleError(sample, "the user's parent with holes has no hole",
-                          "give the parent with the branch ostia cut out")
+        raise SampleError(
+            sample,
+            "the user's parent with holes has no hole",
+            "give the parent with the branch ostia cut out",
+        )
     _, at = cKDTree(centerline.points).query(np.array([lp.center for lp in holes]))
     holes = [holes[k] for k in np.argsort(centerline.abscissa[at], kind="stable")]
     names = list(branches) if len(branches) == len(holes) else arch_branch_names(len(holes))
     d, _ = cKDTree(np.asarray(with_holes.points)).query(np.asarray(filled.points))
     far = np.asarray(filled.points)[d > 5.0]
     if len(far) > 0.2 * filled.n_points:
-        raise SampleError(sample, "the user's parent and parent with holes do not overlap",
-                          "give the two meshes of the same vessel, in the same frame")
-    return Parent(with_holes, filled, [OstiumLoop(sample, n, lp.point_ids)
-                                       for n, lp in zip(names, holes, strict=True)],
-                  centerline, {}, [f"user-given parent with {len(holes)} holes"],
-                  patch=(d > PATCH_TOLERANCE_MM).astype(np.int8))
+        raise SampleError(
+            sample,
+            "the user's parent and parent with holes do not overlap",
+            "give the two meshes of the same vessel, in the same frame",
+        )
+    return Parent(
+        with_holes,
+        filled,
+        [OstiumLoop(sample, n, lp.point_ids) for n, lp in zip(names, holes, strict=True)],
+        centerline,
+        {},
+        [f"user-given parent with {len(holes)} holes"],
+        patch=(d > PATCH_TOLERANCE_MM).astype(np.int8),
+    )
 
 
 def patch_field(parent: Parent) -> np.ndarray:
@@ -374,7 +444,7 @@ def patch_field(parent: Parent) -> np.ndarray:
     if parent.patch is not None:
         return parent.patch
     patch = np.zeros(parent.filled.n_points, np.int8)
-    patch[parent.with_holes.n_points:] = 1
+    patch[parent.with_holes.n_points :] = 1
     return patch
 
 
@@ -390,5 +460,3 @@ def without_ears(par: Parent) -> Parent:
     filled = split_boundary_ears(filled)
     patch = np.asarray(filled.point_data.pop("patch"), dtype=np.int8)
     return dataclasses.replace(par, filled=filled, patch=patch)
-
-

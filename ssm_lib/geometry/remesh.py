@@ -91,8 +91,7 @@ def grid(n_xi: int = 100, n_eta: int = 100) -> Grid:
     both ends included), eta-major; see :class:`Grid` for the vertex order and the faces."""
     n_xi, n_eta = int(n_xi), int(n_eta)
     if n_xi < 3 or n_eta < 2:
-        raise ValueError(f"the grid needs n_xi >= 3 and n_eta >= 2, got n_xi={n_xi}, "
-                         f"n_eta={n_eta}")
+        raise ValueError(f"the grid needs n_xi >= 3 and n_eta >= 2, got n_xi={n_xi}, n_eta={n_eta}")
     k = np.arange(n_xi)
     j = np.arange(n_eta)
     xi = np.tile(-np.pi + _TWO_PI * k / n_xi, n_eta)
@@ -106,8 +105,9 @@ def grid(n_xi: int = 100, n_eta: int = 100) -> Grid:
 
 
 # --------------------------------------------------------------------------- point location
-def _seam_triangles(xi: np.ndarray, eta: np.ndarray, faces: np.ndarray
-                    ) -> tuple[np.ndarray, np.ndarray]:
+def _seam_triangles(
+    xi: np.ndarray, eta: np.ndarray, faces: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Per-triangle (xi, eta) corners with the seam made periodic.
 
     A triangle whose corners' xi spread over more than pi straddles the seam: its corners with
@@ -143,8 +143,9 @@ def _barycentric(corners: np.ndarray, p: np.ndarray) -> np.ndarray:
     return lam
 
 
-def locate(xi: np.ndarray, eta: np.ndarray, faces: np.ndarray, query: np.ndarray,
-           tol: float = 1e-9) -> tuple[np.ndarray, np.ndarray]:
+def locate(
+    xi: np.ndarray, eta: np.ndarray, faces: np.ndarray, query: np.ndarray, tol: float = 1e-9
+) -> tuple[np.ndarray, np.ndarray]:
     """Find the triangle of a periodic (xi, eta) map that contains each query point.
 
     Parameters
@@ -233,14 +234,18 @@ def _field(mesh, name: str, sample: str) -> np.ndarray:
     if name in _XYZ:
         return np.asarray(mesh.points, dtype=np.float64)[:, _XYZ[name]]
     if name not in mesh.point_data:
-        raise SampleError(sample, f"the parent mesh has no point field {name!r} "
-                          f"(it has {sorted(mesh.point_data.keys())})",
-                          "stage 05 (gsdf) gives xi, eta and gsdf on every vertex; remesh the "
-                          "output of that stage or pass fields= that exist")
+        raise SampleError(
+            sample,
+            f"the parent mesh has no point field {name!r} "
+            f"(it has {sorted(mesh.point_data.keys())})",
+            "stage 05 (gsdf) gives xi, eta and gsdf on every vertex; remesh the "
+            "output of that stage or pass fields= that exist",
+        )
     arr = np.asarray(mesh.point_data[name])
     if arr.ndim != 1:
-        raise SampleError(sample, f"point field {name!r} has shape {arr.shape}; only "
-                          "scalar fields are remeshed")
+        raise SampleError(
+            sample, f"point field {name!r} has shape {arr.shape}; only scalar fields are remeshed"
+        )
     return arr.astype(np.float64)
 
 
@@ -254,8 +259,16 @@ def surface_distance(mesh, points: np.ndarray) -> np.ndarray:
     return np.linalg.norm(points - np.asarray(closest).reshape(-1, 3), axis=1)
 
 
-def remesh(mesh, n_xi: int = 100, n_eta: int = 100, fields: Sequence[str] = DEFAULT_FIELDS,
-           sample: str = "", *, tol: float = 1e-9, check_distance: bool = True) -> RemeshResult:
+def remesh(
+    mesh,
+    n_xi: int = 100,
+    n_eta: int = 100,
+    fields: Sequence[str] = DEFAULT_FIELDS,
+    sample: str = "",
+    *,
+    tol: float = 1e-9,
+    check_distance: bool = True,
+) -> RemeshResult:
     """Interpolate a parameterized parent onto the common (xi, eta) grid.
 
     Parameters
@@ -291,22 +304,32 @@ def remesh(mesh, n_xi: int = 100, n_eta: int = 100, fields: Sequence[str] = DEFA
     """
     fields = tuple(str(f) for f in fields)
     if not mesh.is_all_triangles or mesh.n_cells == 0:
-        raise SampleError(sample, "the parent is not a triangle surface",
-                          "triangulate it (mesh.triangulate()) before remeshing")
+        raise SampleError(
+            sample,
+            "the parent is not a triangle surface",
+            "triangulate it (mesh.triangulate()) before remeshing",
+        )
     faces = faces_array(mesh)
     xi = _field(mesh, "xi", sample)
     eta = _field(mesh, "eta", sample)
     if not (np.isfinite(xi).all() and np.isfinite(eta).all()):
-        raise SampleError(sample, "xi or eta is not finite on some vertices",
-                          "check stage 02 (parameterize)")
+        raise SampleError(
+            sample, "xi or eta is not finite on some vertices", "check stage 02 (parameterize)"
+        )
     if xi.min() < -np.pi - 1e-9 or xi.max() > np.pi + 1e-9:
-        raise SampleError(sample, f"xi spans [{xi.min():.4g}, {xi.max():.4g}], outside "
-                          "[-pi, pi)", "xi is an angle in radians wrapped to [-pi, pi)")
+        raise SampleError(
+            sample,
+            f"xi spans [{xi.min():.4g}, {xi.max():.4g}], outside [-pi, pi)",
+            "xi is an angle in radians wrapped to [-pi, pi)",
+        )
     values_src = np.stack([_field(mesh, f, sample) for f in fields], axis=1)
     if not np.isfinite(values_src).all():
         bad = [f for f, ok in zip(fields, np.isfinite(values_src).all(axis=0)) if not ok]
-        raise SampleError(sample, f"fields {bad} are not finite on some vertices",
-                          "check the stage that made them")
+        raise SampleError(
+            sample,
+            f"fields {bad} are not finite on some vertices",
+            "check the stage that made them",
+        )
 
     g = grid(n_xi, n_eta)
     triangle, weights = locate(xi, eta, faces, np.c_[g.xi, g.eta], tol=tol)
@@ -316,12 +339,15 @@ def remesh(mesh, n_xi: int = 100, n_eta: int = 100, fields: Sequence[str] = DEFA
         ends = int(np.sum((me == 0) | (me == 1)))
         seam = int(np.sum((me > 0) & (me < 1) & (np.abs(mx) >= np.pi - _TWO_PI / g.n_xi)))
         first = ", ".join(f"({a:.4f}, {b:.4f})" for a, b in zip(mx[:3], me[:3]))
-        raise SampleError(sample, f"{len(missing)} of {len(g.xi)} grid nodes lie in no triangle of the (xi, eta) map "
+        raise SampleError(
+            sample,
+            f"{len(missing)} of {len(g.xi)} grid nodes lie in no triangle of the (xi, eta) map "
             f"({ends} on the end rings, {seam} at the seam, {len(missing) - ends - seam} "
             f"elsewhere; first (xi, eta): {first}; eta spans [{eta.min():.4g}, "
             f"{eta.max():.4g}])",
             "the map must cover [-pi, pi) x [0, 1] without holes or folds, with eta exactly 0 "
-            "and 1 on the end loops: check stages 02 (parameterize) and 05 (gsdf)")
+            "and 1 on the end loops: check stages 02 (parameterize) and 05 (gsdf)",
+        )
     corner = faces[triangle]
     values = np.einsum("nc,ncf->nf", weights, values_src[corner])
     max_distance = float("nan")
@@ -337,8 +363,11 @@ def ostium_landmarks(mesh, sample: str = "") -> tuple[float, float, float]:
     the circular mean xi and the eta range of the vertices inside or on an ostium."""
     mem = np.asarray(mesh.point_data["membership"]) if "membership" in mesh.point_data else None
     if mem is None or not np.any(mem <= 0):
-        raise SampleError(sample, "no ostium to take landmarks from",
-                          "run the gsdf stage first, or set remesh.landmarks none")
+        raise SampleError(
+            sample,
+            "no ostium to take landmarks from",
+            "run the gsdf stage first, or set remesh.landmarks none",
+        )
     inside = mem <= 0
     xi, eta = np.asarray(mesh["xi"])[inside], np.asarray(mesh["eta"])[inside]
     return float(np.angle(np.mean(np.exp(1j * xi)))), float(eta.min()), float(eta.max())
@@ -352,14 +381,19 @@ def warp_to_landmarks(mesh, own: tuple[float, float, float], target: tuple[float
     out = mesh.copy()
     xi = np.asarray(mesh["xi"]) + (target[0] - own[0])
     out.point_data["xi"] = np.mod(xi + np.pi, 2 * np.pi) - np.pi
-    out.point_data["eta"] = np.interp(np.asarray(mesh["eta"]), [0.0, own[1], own[2], 1.0],
-                                      [0.0, target[1], target[2], 1.0])
+    out.point_data["eta"] = np.interp(
+        np.asarray(mesh["eta"]), [0.0, own[1], own[2], 1.0], [0.0, target[1], target[2], 1.0]
+    )
     return out
 
 
-def cohort_landmarks(landmarks: Mapping[str, tuple[float, float, float]]
-                     ) -> tuple[float, float, float]:
+def cohort_landmarks(
+    landmarks: Mapping[str, tuple[float, float, float]],
+) -> tuple[float, float, float]:
     """The cohort's mean landmarks (circular mean for xi)."""
     v = np.array(list(landmarks.values()), float)
-    return float(np.angle(np.mean(np.exp(1j * v[:, 0])))), float(v[:, 1].mean()), \
-        float(v[:, 2].mean())
+    return (
+        float(np.angle(np.mean(np.exp(1j * v[:, 0])))),
+        float(v[:, 1].mean()),
+        float(v[:, 2].mean()),
+    )

@@ -23,5 +23,3 @@ def scale_mesh(mesh, factor: float, origin: np.ndarray):
     out = mesh.copy()
     out.points = origin + factor * (np.asarray(mesh.points) - origin)
     return out
-
-

@@ -102,8 +102,11 @@ class SectionCutter:
         cx = np.sum((x[s0] + x[s1]) * cross) / (6 * area)
         cy = np.sum((y[s0] + y[s1]) * cross) / (6 * area)
         centroid = origin + cx * u + cy * v
-        return Section(float(np.sqrt(abs(area) / np.pi)), centroid,
-                       float(np.linalg.norm(cp[keep] - centroid, axis=1).max()))
+        return Section(
+            float(np.sqrt(abs(area) / np.pi)),
+            centroid,
+            float(np.linalg.norm(cp[keep] - centroid, axis=1).max()),
+        )
 
 
 def cross_section(mesh, origin, normal) -> Section:

@@ -18,8 +18,13 @@ from scipy import ndimage, sparse
 from scipy.sparse import csgraph
 
 _OFFSETS = np.array(
-    [(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)
-     if (dx, dy, dz) > (0, 0, 0)]
+    [
+        (dx, dy, dz)
+        for dx in (-1, 0, 1)
+        for dy in (-1, 0, 1)
+        for dz in (-1, 0, 1)
+        if (dx, dy, dz) > (0, 0, 0)
+    ]
 )  # the 13 forward neighbours of the 26-neighbourhood
 
 
@@ -53,8 +58,9 @@ class VoxelSkeleton:
         r = self.radius
         cost = 1.0 + 5000.0 * (1.0 - np.clip(r / r.max(), 0, 1)) ** 16  # TEASAR's penalty
         w = self.lengths * 0.5 * (cost[self.edges[:, 0]] + cost[self.edges[:, 1]])
-        _, pred = csgraph.dijkstra(self._graph(w), directed=False, indices=source,
-                                   return_predecessors=True)
+        _, pred = csgraph.dijkstra(
+            self._graph(w), directed=False, indices=source, return_predecessors=True
+        )
         return pred
 
     @staticmethod
@@ -80,8 +86,10 @@ def build_skeleton(surface, spacing: float = 1.0) -> VoxelSkeleton:
     """Voxelize a closed surface and build its interior graph (no ends yet)."""
     mask, origin, h = voxelize(surface, spacing)
     if mask.sum() < 50:
-        raise ValueError(f"only {int(mask.sum())} interior voxels at {h} mm: the surface is not "
-                         "closed or is too small for this spacing")
+        raise ValueError(
+            f"only {int(mask.sum())} interior voxels at {h} mm: the surface is not "
+            "closed or is too small for this spacing"
+        )
     dist = ndimage.distance_transform_edt(mask, sampling=h)
     index = -np.ones(mask.shape, dtype=np.int64)
     ijk = np.argwhere(mask)
@@ -100,7 +108,8 @@ def build_skeleton(surface, spacing: float = 1.0) -> VoxelSkeleton:
     n = len(ijk)
     _, lab = csgraph.connected_components(
         sparse.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(n, n)),
-        directed=False)
+        directed=False,
+    )
     keep = lab == np.argmax(np.bincount(lab))
     new = -np.ones(n, dtype=np.int64)
     new[keep] = np.arange(int(keep.sum()))
@@ -115,8 +124,13 @@ def build_skeleton(surface, spacing: float = 1.0) -> VoxelSkeleton:
     )
 
 
-def find_ends(sk: VoxelSkeleton, *, shell_width: float | None = None,
-              min_branch_mm: float = 5.0, min_branch_radii: float = 1.0) -> VoxelSkeleton:
+def find_ends(
+    sk: VoxelSkeleton,
+    *,
+    shell_width: float | None = None,
+    min_branch_mm: float = 5.0,
+    min_branch_radii: float = 1.0,
+) -> VoxelSkeleton:
     """Detect the vessel ends of ``sk`` (in place; returns it).
 
     The first end is the voxel farthest (inside the vessel) from the widest point; the others are
@@ -197,7 +211,7 @@ def find_ends(sk: VoxelSkeleton, *, shell_width: float | None = None,
         # coronary stub on it): keep the one that widens fastest, i.e. the vessel's own end.
         key = (round(r_tip / sk.spacing), comp_shell[leaf])
         if c not in best or key > best[c][3]:
-            members = order[starts[leaf]:starts[leaf + 1]]
+            members = order[starts[leaf] : starts[leaf + 1]]
             best[c] = (leaf, int(members[np.argmax(d[members])]), length, key)
     sk.ends = [first] + [b[1] for b in best.values()]
     sk.branch_length = [float("inf")] + [b[2] for b in best.values()]

@@ -35,8 +35,9 @@ def _cap_centers(surface_vtk):
     return np.array([pts[ids.GetId(k)] for k in range(ids.GetNumberOfIds())])
 
 
-def vmtk_centerlines(surface, inlet_center, target_centers, sample: str = "",
-                     tolerance_mm: float = 5.0):
+def vmtk_centerlines(
+    surface, inlet_center, target_centers, sample: str = "", tolerance_mm: float = 5.0
+):
     """VMTK centerlines from the inlet profile to each target profile (mm).
 
     ``surface``: an open pyvista PolyData; centres (3,) / (k, 3) of the ends' loops. Returns
@@ -49,8 +50,10 @@ def vmtk_centerlines(surface, inlet_center, target_centers, sample: str = "",
 
     vtk_surface = surface.triangulate().clean()
     centers = _cap_centers(vtk_surface)
-    pick = [int(np.argmin(np.linalg.norm(centers - np.asarray(c), axis=1)))
-            for c in [inlet_center, *target_centers]]
+    pick = [
+        int(np.argmin(np.linalg.norm(centers - np.asarray(c), axis=1)))
+        for c in [inlet_center, *target_centers]
+    ]
     t0 = time.perf_counter()
     cl = vmtkscripts.vmtkCenterlines()
     cl.Surface = vtk_surface
@@ -62,9 +65,12 @@ def vmtk_centerlines(surface, inlet_center, target_centers, sample: str = "",
     seconds = time.perf_counter() - t0
     out = pv.wrap(cl.Centerlines)
     if out is None or out.n_cells != len(target_centers):
-        raise SampleError(sample, f"VMTK gave {0 if out is None else out.n_cells} "
-                          f"centerlines for {len(target_centers)} targets",
-                          "use the native centerlines (parent.centerlines native)")
+        raise SampleError(
+            sample,
+            f"VMTK gave {0 if out is None else out.n_cells} "
+            f"centerlines for {len(target_centers)} targets",
+            "use the native centerlines (parent.centerlines native)",
+        )
     radius = np.asarray(out.point_data["MaximumInscribedSphereRadius"])
     lines, radii = [], []
     for k in range(out.n_cells):
@@ -82,11 +88,16 @@ def vmtk_centerlines(surface, inlet_center, target_centers, sample: str = "",
         k = int(np.argmin(d))
         order.append(k)
         if d[k] > tolerance_mm:
-            problems.append(f"the line to the end at {np.round(t, 1).tolist()} stops {d[k]:.1f} "
-                            "mm from it")
+            problems.append(
+                f"the line to the end at {np.round(t, 1).tolist()} stops {d[k]:.1f} mm from it"
+            )
     if problems or len(set(order)) != len(order):
-        raise SampleError(sample, "VMTK centerline check failed: " + "; ".join(
-            problems or ["two targets share one line"]), "use the native centerlines")
+        raise SampleError(
+            sample,
+            "VMTK centerline check failed: "
+            + "; ".join(problems or ["two targets share one line"]),
+            "use the native centerlines",
+        )
     return [lines[k] for k in order], [radii[k] for k in order], seconds
 
 
@@ -98,13 +109,13 @@ def vmtk_branch_route(surface, inlet_center, target_centers, sample: str = "") -
 
     times = {}
     t0 = time.perf_counter()
-    lines, radii, times["centerlines"] = vmtk_centerlines(surface, inlet_center, target_centers,
-                                                          sample)
+    lines, radii, times["centerlines"] = vmtk_centerlines(
+        surface, inlet_center, target_centers, sample
+    )
     # Rebuild the VMTK polyline set (one cell per line) for the downstream scripts.
     pts = np.vstack(lines)
     offs = np.cumsum([0] + [len(ln) for ln in lines])
-    cells = np.concatenate([[len(ln), *range(offs[k], offs[k + 1])]
-                            for k, ln in enumerate(lines)])
+    cells = np.concatenate([[len(ln), *range(offs[k], offs[k + 1])] for k, ln in enumerate(lines)])
     cl = pv.PolyData(pts, lines=cells)
     cl.point_data["MaximumInscribedSphereRadius"] = np.concatenate(radii)
     t = time.perf_counter()
@@ -141,8 +152,12 @@ def vmtk_branch_route(surface, inlet_center, target_centers, sample: str = "") -
     metrics.Execute()
     times["branch_metrics"] = time.perf_counter() - t
     times["total"] = time.perf_counter() - t0
-    return {"lines": lines, "radii": radii, "times": times,
-            "groups": int(len(np.unique(pv.wrap(clip.Surface).point_data["GroupIds"])))}
+    return {
+        "lines": lines,
+        "radii": radii,
+        "times": times,
+        "groups": int(len(np.unique(pv.wrap(clip.Surface).point_data["GroupIds"]))),
+    }
 
 
 def _isolated(conn, func, args):
@@ -176,5 +191,8 @@ def run_isolated(func, *args, sample: str = "", timeout: float = 600.0):
         return value
     if status == "error":
         raise value
-    raise SampleError(sample, f"VMTK {'timed out' if status == 'timeout' else 'crashed'}"
-                      f" (exit code {proc.exitcode})", "use the native centerlines")
+    raise SampleError(
+        sample,
+        f"VMTK {'timed out' if status == 'timeout' else 'crashed'} (exit code {proc.exitcode})",
+        "use the native centerlines",
+    )

@@ -11,7 +11,6 @@ from typing import Any
 __all__ = ["canonical_json"]
 
 
-
 # --------------------------------------------------------------------------- canonical JSON
 def _json_default(obj: Any) -> Any:
     # Lazy numpy handling so this module does not need numpy to import.
@@ -35,8 +34,10 @@ def _json_default(obj: Any) -> Any:
         return os.fspath(obj)
     if isinstance(obj, (_dt.datetime, _dt.date)):
         return obj.isoformat()
-    raise TypeError(f"cannot serialize {type(obj).__name__} {obj!r} to canonical JSON; "
-                    "use str, int, float, bool, None, lists and dicts with str keys")
+    raise TypeError(
+        f"cannot serialize {type(obj).__name__} {obj!r} to canonical JSON; "
+        "use str, int, float, bool, None, lists and dicts with str keys"
+    )
 
 
 def canonical_json(obj: Any, *, indent: int | None = None) -> str:
@@ -47,10 +48,23 @@ def canonical_json(obj: Any, *, indent: int | None = None) -> str:
     """
     try:
         if indent is None:
-            return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=False,
-                              allow_nan=False, default=_json_default)
-        return json.dumps(obj, sort_keys=True, indent=indent, ensure_ascii=False,
-                          allow_nan=False, default=_json_default)
+            return json.dumps(
+                obj,
+                sort_keys=True,
+                separators=(",", ":"),
+                ensure_ascii=False,
+                allow_nan=False,
+                default=_json_default,
+            )
+        return json.dumps(
+            obj,
+            sort_keys=True,
+            indent=indent,
+            ensure_ascii=False,
+            allow_nan=False,
+            default=_json_default,
+        )
     except ValueError as e:
-        raise ValueError(f"cannot write canonical JSON: {e} (NaN/inf are not allowed; "
-                         "use null or a string)") from None
+        raise ValueError(
+            f"cannot write canonical JSON: {e} (NaN/inf are not allowed; use null or a string)"
+        ) from None

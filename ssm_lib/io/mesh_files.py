@@ -53,8 +53,11 @@ def _format_problem(path: Path) -> str | None:
         if not (text.startswith(b"<?xml") or text.startswith(b"<VTKFile")):
             return f"{path.name} is not a VTP file (no XML VTKFile header)"
     elif suffix == ".vtk":
-        if not (head.startswith(b"# vtk DataFile") or text.startswith(b"<?xml")
-                or text.startswith(b"<VTKFile")):
+        if not (
+            head.startswith(b"# vtk DataFile")
+            or text.startswith(b"<?xml")
+            or text.startswith(b"<VTKFile")
+        ):
             return f"{path.name} is not a VTK file (no '# vtk DataFile' header)"
     elif suffix == ".ply":
         if not head.startswith(b"ply"):
@@ -63,9 +66,11 @@ def _format_problem(path: Path) -> str | None:
         # binary STL: 80-byte header, uint32 triangle count, 50 bytes per triangle
         n = int.from_bytes(head[80:84], "little") if len(head) >= 84 else -1
         binary = n >= 0 and size == 84 + 50 * n
-        if not binary and not text[:5].lower() == b"solid":
-            return (f"{path.name} is not an STL file (neither ASCII, starting with 'solid', nor "
-                    f"binary: {size} bytes do not match its triangle count)")
+        if not binary and text[:5].lower() != b"solid":
+            return (
+                f"{path.name} is not an STL file (neither ASCII, starting with 'solid', nor "
+                f"binary: {size} bytes do not match its triangle count)"
+            )
     return None
 
 
@@ -90,8 +95,11 @@ def read_mesh(path):
     path = Path(path)
     sid = sample_id(path)
     if path.suffix.lower() not in MESH_SUFFIXES:
-        raise SampleError(sid, f"{path.name}: unsupported file type {path.suffix!r}",
-                          f"give one of {', '.join(MESH_SUFFIXES)}")
+        raise SampleError(
+            sid,
+            f"{path.name}: unsupported file type {path.suffix!r}",
+            f"give one of {', '.join(MESH_SUFFIXES)}",
+        )
     hint = "check that the file is a complete, uncorrupted mesh"
     problem = path_problem(path)
     if problem:
@@ -99,21 +107,25 @@ def read_mesh(path):
     try:
         problem = _format_problem(path)
     except OSError as exc:
-        raise SampleError(sid, f"{path.name} cannot be read ({exc.strerror})",
-                          "fix or remove it") from exc
+        raise SampleError(
+            sid, f"{path.name} cannot be read ({exc.strerror})", "fix or remove it"
+        ) from exc
     if problem:
         raise SampleError(sid, problem, hint)
     root_log = logging.getLogger()
     root_log.addFilter(_quiet_vtk)
     try:
-        with warnings.catch_warnings(record=True) as caught, \
-                pv.VtkErrorCatcher(send_to_logging=False) as vtk_errors:
+        with (
+            warnings.catch_warnings(record=True) as caught,
+            pv.VtkErrorCatcher(send_to_logging=False) as vtk_errors,
+        ):
             warnings.simplefilter("always")
             try:
                 mesh = pv.read(path)
             except Exception as exc:  # vtk readers raise many kinds; the user needs the reason
-                raise SampleError(sid, f"{path.name} could not be read "
-                                  f"({_vtk_reason(str(exc))})", hint) from exc
+                raise SampleError(
+                    sid, f"{path.name} could not be read ({_vtk_reason(str(exc))})", hint
+                ) from exc
     finally:
         root_log.removeFilter(_quiet_vtk)
     # VTK's readers report a corrupt file through an error event or a warning and return an
@@ -140,8 +152,11 @@ def read_sidecar(path) -> dict:
             try:
                 text = side.read_text()
             except (OSError, UnicodeDecodeError) as exc:
-                raise SampleError(sample_id(path), f"the override {side.name} cannot be "
-                                  f"read ({exc})", "fix or remove it") from exc
+                raise SampleError(
+                    sample_id(path),
+                    f"the override {side.name} cannot be read ({exc})",
+                    "fix or remove it",
+                ) from exc
             try:
                 if suffix == ".json":
                     return json.loads(text)
@@ -149,8 +164,11 @@ def read_sidecar(path) -> dict:
 
                 return yaml.safe_load(text) or {}
             except Exception as exc:
-                raise SampleError(sample_id(path), f"the override {side.name} is not valid "
-                                  f"{suffix[1:].upper()} ({exc})", "fix or remove it") from exc
+                raise SampleError(
+                    sample_id(path),
+                    f"the override {side.name} is not valid {suffix[1:].upper()} ({exc})",
+                    "fix or remove it",
+                ) from exc
     return {}
 
 
@@ -160,19 +178,23 @@ def list_meshes(folder) -> list[Path]:
     refused sample with its reason (:func:`read_mesh`) instead of stopping the cohort."""
     folder = Path(folder)
     if not folder.exists():
-        raise FileNotFoundError(f"cohort folder {folder} does not exist; give an existing folder "
-                                "of meshes (--cohort DIR or cohort.source)")
+        raise FileNotFoundError(
+            f"cohort folder {folder} does not exist; give an existing folder "
+            "of meshes (--cohort DIR or cohort.source)"
+        )
     if not folder.is_dir():
-        raise NotADirectoryError(f"cohort folder {folder} is a file, not a folder; give the "
-                                 "folder that holds the meshes (--cohort DIR or cohort.source)")
+        raise NotADirectoryError(
+            f"cohort folder {folder} is a file, not a folder; give the "
+            "folder that holds the meshes (--cohort DIR or cohort.source)"
+        )
     try:
         files = sorted(p for p in folder.iterdir() if p.suffix.lower() in MESH_SUFFIXES)
     except PermissionError:
-        raise PermissionError(f"cohort folder {folder} cannot be listed (permission denied)"
-                              ) from None
+        raise PermissionError(
+            f"cohort folder {folder} cannot be listed (permission denied)"
+        ) from None
     if not files:
-        raise FileNotFoundError(f"no meshes ({', '.join(MESH_SUFFIXES)}) in cohort folder "
-                                f"{folder}")
+        raise FileNotFoundError(f"no meshes ({', '.join(MESH_SUFFIXES)}) in cohort folder {folder}")
     return files
 
 
@@ -187,8 +209,9 @@ def samples_by_id(paths) -> tuple[dict[str, Path], dict[str, SampleError]]:
         if len(group) == 1:
             ok[sid] = group[0]
         else:
-            names = ", ".join(str(p) if len({q.name for q in group}) < len(group) else p.name
-                              for p in group)
+            names = ", ".join(
+                str(p) if len({q.name for q in group}) < len(group) else p.name for p in group
+            )
             refused[sid] = SampleError(sid, f"two files for sample {sid}: {names}", "keep one")
     return ok, refused
 

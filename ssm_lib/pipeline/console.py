@@ -59,6 +59,7 @@ def kernel_env(verbose: bool, environ=os.environ, platform: str = sys.platform) 
         env["VTK_DEFAULT_OPENGL_WINDOW"] = "vtkEGLRenderWindow"
     if not verbose:
         # Later entries take precedence, so ours come last; -W error stays an error for all else.
-        env["PYTHONWARNINGS"] = ",".join(w for w in (environ.get("PYTHONWARNINGS", ""),
-                                                     *QUIET_WARNINGS) if w)
+        env["PYTHONWARNINGS"] = ",".join(
+            w for w in (environ.get("PYTHONWARNINGS", ""), *QUIET_WARNINGS) if w
+        )
     return env

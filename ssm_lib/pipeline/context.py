@@ -42,10 +42,19 @@ class StageContext:
     under ``ssm run`` (``output_dir`` or ``input_ids`` given), the stages of ``input_ids``.
     """
 
-    def __init__(self, stage: str, registry_dir: str = "", output_dir: str = "",
-                 input_ids: str = "{}", *, parameters: Mapping[str, Any] | None = None,
-                 inputs: Sequence[str] | None = None, workers: int = 2, scheduler: str = "",
-                 max_failures: int = -1):
+    def __init__(
+        self,
+        stage: str,
+        registry_dir: str = "",
+        output_dir: str = "",
+        input_ids: str = "{}",
+        *,
+        parameters: Mapping[str, Any] | None = None,
+        inputs: Sequence[str] | None = None,
+        workers: int = 2,
+        scheduler: str = "",
+        max_failures: int = -1,
+    ):
         self.stage = stage
         self.registry_dir = registry_dir
         self.output_dir = output_dir
@@ -69,28 +78,41 @@ class StageContext:
         spec = STAGES[stage]
         missing = [n for n in (*spec.parameters, *RUN_SETTINGS) if n not in namespace]
         if missing:
-            raise NameError(f"stage {stage}: the notebook defines no {', '.join(missing)}; "
-                            f"StageContext.from_notebook({stage!r}, globals()) must come after "
-                            "the parameters cell")
-        return cls(stage, namespace["registry_dir"], namespace["output_dir"],
-                   namespace["input_ids"], parameters={n: namespace[n] for n in spec.parameters},
-                   inputs=spec.inputs, workers=int(namespace["workers"]),
-                   scheduler=namespace["scheduler"], max_failures=int(namespace["max_failures"]))
+            raise NameError(
+                f"stage {stage}: the notebook defines no {', '.join(missing)}; "
+                f"StageContext.from_notebook({stage!r}, globals()) must come after "
+                "the parameters cell"
+            )
+        return cls(
+            stage,
+            namespace["registry_dir"],
+            namespace["output_dir"],
+            namespace["input_ids"],
+            parameters={n: namespace[n] for n in spec.parameters},
+            inputs=spec.inputs,
+            workers=int(namespace["workers"]),
+            scheduler=namespace["scheduler"],
+            max_failures=int(namespace["max_failures"]),
+        )
 
     @property
     def parallel(self) -> dict[str, Any]:
         """The per-sample settings of this run as keyword arguments of
         :func:`ssm_lib.pipeline.parallel.map_samples`: workers, scheduler, max_failures."""
-        return {"workers": self.workers, "scheduler": self.scheduler or None,
-                "max_failures": None if self.max_failures < 0 else self.max_failures}
+        return {
+            "workers": self.workers,
+            "scheduler": self.scheduler or None,
+            "max_failures": None if self.max_failures < 0 else self.max_failures,
+        }
 
     def map_samples(self, func, items: Mapping[str, Any], **kw):
         """:func:`ssm_lib.pipeline.parallel.map_samples` with this run's settings and the
         stage's name on its progress bar and errors: ``({sample: result}, {sample: error})``."""
         from ssm_lib.pipeline.parallel import map_samples
 
-        return map_samples(func, dict(items), **{"desc": self.stage, "stage": self.stage,
-                                                 **self.parallel, **kw})
+        return map_samples(
+            func, dict(items), **{"desc": self.stage, "stage": self.stage, **self.parallel, **kw}
+        )
 
     @property
     def registry(self):
@@ -115,7 +137,8 @@ class StageContext:
         if declared is not None and stage not in declared:
             raise UndeclaredInputError(
                 f"stage {self.stage} read {stage}, which is not a declared input: add it to the "
-                f"stage table (the inputs of {self.stage} in ssm_lib/pipeline/stages.py)")
+                f"stage table (the inputs of {self.stage} in ssm_lib/pipeline/stages.py)"
+            )
         return self.registry.entry(stage, self.input_ids.get(stage, "latest"))
 
     def load(self, stage: str, name: str = "data"):
@@ -124,8 +147,11 @@ class StageContext:
 
     @property
     def out(self) -> Path:
-        path = (Path(self.output_dir) if self.output_dir
-                else self.registry.root.parent / "reports" / "scratch" / self.stage)
+        path = (
+            Path(self.output_dir)
+            if self.output_dir
+            else self.registry.root.parent / "reports" / "scratch" / self.stage
+        )
         path.mkdir(parents=True, exist_ok=True)
         return path
 
@@ -133,12 +159,18 @@ class StageContext:
         """Write ``{name: Dataset}`` as ``<name>.nc`` (netCDF4) and the sample record."""
         for name, ds in datasets.items():
             # zlib on numeric variables: a 24-aorta cohort goes from 47 MB to about half.
-            enc = {v: {"zlib": True, "complevel": 4} for v in ds.variables
-                   if ds[v].dtype.kind in "biuf"}
+            enc = {
+                v: {"zlib": True, "complevel": 4}
+                for v in ds.variables
+                if ds[v].dtype.kind in "biuf"
+            }
             ds.to_netcdf(self.out / f"{name}.nc", engine="netcdf4", encoding=enc)
-        (self.out / STATUS_FILE).write_text(json.dumps(
-            {"samples": list(samples), "failed": dict(failed)}, sort_keys=True, indent=1))
+        (self.out / STATUS_FILE).write_text(
+            json.dumps({"samples": list(samples), "failed": dict(failed)}, sort_keys=True, indent=1)
+        )
         if not self.output_dir:
-            print(f"run by hand: wrote {sorted(datasets)} to {self.out} (not registered; "
-                  "`ssm run` registers entries)")
+            print(
+                f"run by hand: wrote {sorted(datasets)} to {self.out} (not registered; "
+                "`ssm run` registers entries)"
+            )
         return self.out

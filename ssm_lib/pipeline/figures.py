@@ -13,9 +13,14 @@ from ssm_lib.viz.figures import write_figures, write_index
 
 #: which datasets of which stage's entry each figure input is (input name -> (stage, dataset))
 ENTRY_INPUTS = {
-    "parameterize": ("parameterize", "data"), "branches": ("scale", "data"),
-    "scale": ("scale", "data"), "gsdf": ("gsdf", "data"), "remesh": ("remesh", "data"),
-    "align": ("align", "data"), "pca": ("pca", "data"), "evaluation": ("pca", "evaluation"),
+    "parameterize": ("parameterize", "data"),
+    "branches": ("scale", "data"),
+    "scale": ("scale", "data"),
+    "gsdf": ("gsdf", "data"),
+    "remesh": ("remesh", "data"),
+    "align": ("align", "data"),
+    "pca": ("pca", "data"),
+    "evaluation": ("pca", "evaluation"),
     "reconstruct": ("reconstruct", "data"),
 }
 

@@ -51,12 +51,17 @@ class CodeHashError(ValueError):
     """A notebook or module could not be read or parsed; the message says which and why."""
 
 
-def entry_id(stage: str, parameters: Mapping[str, Any], inputs: Mapping[str, str],
-             code_hash: str) -> str:
+def entry_id(
+    stage: str, parameters: Mapping[str, Any], inputs: Mapping[str, str], code_hash: str
+) -> str:
     """Entry id: first 16 hex chars of the sha256 of
     canonical_json({stage, parameters, inputs, code_hash})."""
-    payload = {"stage": stage, "parameters": dict(parameters), "inputs": dict(inputs),
-               "code_hash": code_hash}
+    payload = {
+        "stage": stage,
+        "parameters": dict(parameters),
+        "inputs": dict(inputs),
+        "code_hash": code_hash,
+    }
     return hashlib.sha256(canonical_json(payload).encode("utf-8")).hexdigest()[:ID_LENGTH]
 
 
@@ -66,16 +71,21 @@ def _notebook_cells(notebook_path: Path) -> list[dict[str, str]]:
     try:
         nb = json.loads(Path(notebook_path).read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise CodeHashError(f"cannot read notebook {notebook_path}: {e}; is it a valid .ipynb?"
-                            ) from None
+        raise CodeHashError(
+            f"cannot read notebook {notebook_path}: {e}; is it a valid .ipynb?"
+        ) from None
     cells = []
     for cell in nb.get("cells", []):
         tags = cell.get("metadata", {}).get("tags", [])
         if "injected-parameters" in tags:
             continue
         src = cell.get("source", "")
-        cells.append({"cell_type": cell.get("cell_type", ""),
-                      "source": "".join(src) if isinstance(src, list) else str(src)})
+        cells.append(
+            {
+                "cell_type": cell.get("cell_type", ""),
+                "source": "".join(src) if isinstance(src, list) else str(src),
+            }
+        )
     return cells
 
 
@@ -109,17 +119,21 @@ def _parse(source: str, where: str) -> ast.Module:
     lines = []
     for line in source.splitlines():
         stripped = line.lstrip()
-        lines.append(line[: len(line) - len(stripped)] + "pass"
-                     if stripped.startswith(("%", "!")) else line)
+        lines.append(
+            line[: len(line) - len(stripped)] + "pass" if stripped.startswith(("%", "!")) else line
+        )
     try:
         return ast.parse("\n".join(lines))
     except SyntaxError as e:
-        raise CodeHashError(f"cannot parse {where} (line {e.lineno}: {e.msg}): its imports "
-                            "decide its stage's code hash; fix the syntax") from None
+        raise CodeHashError(
+            f"cannot parse {where} (line {e.lineno}: {e.msg}): its imports "
+            "decide its stage's code hash; fix the syntax"
+        ) from None
 
 
-def _imports(tree: ast.AST, module: str | None, is_package: bool
-             ) -> list[tuple[str, tuple[str, ...]]]:
+def _imports(
+    tree: ast.AST, module: str | None, is_package: bool
+) -> list[tuple[str, tuple[str, ...]]]:
     """(absolute module, names imported from it) of every import in ``tree``, also inside
     functions and classes; relative imports are resolved against ``module``."""
     out = []
@@ -144,11 +158,13 @@ def _imports(tree: ast.AST, module: str | None, is_package: bool
 # --------------------------------------------------------------------------- third party
 @functools.lru_cache(maxsize=1)
 def _top_level_distributions() -> dict[str, tuple[str, ...]]:
-    return {top: tuple(sorted(set(dists)))
-            for top, dists in importlib.metadata.packages_distributions().items()}
+    return {
+        top: tuple(sorted(set(dists)))
+        for top, dists in importlib.metadata.packages_distributions().items()
+    }
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _version(distribution: str) -> str | None:
     try:
         return importlib.metadata.version(distribution)
@@ -212,8 +228,9 @@ class ImportGraph:
         loaded |= {f"{module}.{n}" for n in names}
         return {m for m in loaded if self.module_file(m) is not None}, set()
 
-    def _code_imports(self, trees: Iterable[ast.AST], module: str | None = None,
-                      is_package: bool = False) -> tuple[set[str], set[str]]:
+    def _code_imports(
+        self, trees: Iterable[ast.AST], module: str | None = None, is_package: bool = False
+    ) -> tuple[set[str], set[str]]:
         mods: set[str] = set()
         third: set[str] = set()
         for tree in trees:
@@ -237,8 +254,7 @@ class ImportGraph:
             self._direct[module] = (frozenset(mods), frozenset(third))
         return self._direct[module]
 
-    def closure(self, sources: Iterable[str], where: str = "<code>"
-                ) -> tuple[list[str], list[str]]:
+    def closure(self, sources: Iterable[str], where: str = "<code>") -> tuple[list[str], list[str]]:
         """(package modules, third-party top-level names), each sorted, that running the Python
         ``sources`` (e.g. a notebook's code cells) imports, transitively."""
         trees = [_parse(src, f"{where} (code cell {i})") for i, src in enumerate(sources)]
@@ -279,26 +295,39 @@ class StageCode:
     def hash(self) -> str:
         """sha256 hex of canonical JSON of {notebook sha256, modules, packages} (the notebook's
         file name is not part of it)."""
-        payload = {"notebook": self.notebook_sha256, "modules": self.modules,
-                   "packages": self.packages}
+        payload = {
+            "notebook": self.notebook_sha256,
+            "modules": self.modules,
+            "packages": self.packages,
+        }
         return hashlib.sha256(canonical_json(payload).encode("utf-8")).hexdigest()
 
     def record(self) -> dict[str, Any]:
         """What meta.json keeps under ``code``, so ``ssm status`` can name what changed."""
-        return {"notebook": {self.notebook: self.notebook_sha256}, "modules": dict(self.modules),
-                "packages": dict(self.packages)}
+        return {
+            "notebook": {self.notebook: self.notebook_sha256},
+            "modules": dict(self.modules),
+            "packages": dict(self.packages),
+        }
 
 
-def stage_code(notebook_path: str | Path, package_dir: str | Path | None = None,
-               graph: ImportGraph | None = None) -> StageCode:
+def stage_code(
+    notebook_path: str | Path,
+    package_dir: str | Path | None = None,
+    graph: ImportGraph | None = None,
+) -> StageCode:
     """A stage's code: its notebook, the modules of ``package_dir`` (default: this ``ssm_lib``)
     that the notebook imports transitively, and the versions of the third-party distributions
     those import. Pass ``graph`` to share parsed modules between stages."""
     graph = graph if graph is not None else ImportGraph(package_dir)
     digest, sources = notebook_code(notebook_path)
     modules, third = graph.closure(sources, str(notebook_path))
-    return StageCode(Path(notebook_path).name, digest,
-                     {m: graph.module_hash(m) for m in modules}, distribution_versions(third))
+    return StageCode(
+        Path(notebook_path).name,
+        digest,
+        {m: graph.module_hash(m) for m in modules},
+        distribution_versions(third),
+    )
 
 
 def code_hash(notebook_path: str | Path, package_dir: str | Path | None = None) -> str:
@@ -319,6 +348,9 @@ def changes(old: Mapping[str, Any] | None, new: StageCode) -> list[str]:
     om, nm = old.get("modules") or {}, rec["modules"]
     out += [m for m in sorted(set(om) | set(nm)) if om.get(m) != nm.get(m)]
     op, np_ = old.get("packages") or {}, rec["packages"]
-    out += [f"{d} {op.get(d)} -> {np_.get(d)}" for d in sorted(set(op) | set(np_))
-            if op.get(d) != np_.get(d)]
+    out += [
+        f"{d} {op.get(d)} -> {np_.get(d)}"
+        for d in sorted(set(op) | set(np_))
+        if op.get(d) != np_.get(d)
+    ]
     return out

@@ -145,8 +145,17 @@ def kernel_manager_class(verbose: bool = False, kernel: _Kernel | None = None):
     return StageKernelManager
 
 
-def execute_notebook(source, output: str, *, parameters: dict, cwd: str, stage: str,
-                     stderr=None, verbose: bool = False, grace: float = GRACE_SECONDS) -> None:
+def execute_notebook(
+    source,
+    output: str,
+    *,
+    parameters: dict,
+    cwd: str,
+    stage: str,
+    stderr=None,
+    verbose: bool = False,
+    grace: float = GRACE_SECONDS,
+) -> None:
     """``papermill.execute_notebook`` of ``source`` into ``output`` (the kernel's stderr, with
     the progress bars, streams to ``stderr`` unless None); raises what papermill raises, or
     :class:`StageInterrupted` on Ctrl-C once the kernel and its workers are gone."""
@@ -158,10 +167,16 @@ def execute_notebook(source, output: str, *, parameters: dict, cwd: str, stage: 
 
     def work() -> None:
         try:
-            pm.execute_notebook(source, output, parameters=parameters, progress_bar=False,
-                                cwd=cwd, stderr_file=stream,
-                                kernel_manager_class=kernel_manager_class(verbose, kernel),
-                                on_cell_execute=kernel.refuse_cell)
+            pm.execute_notebook(
+                source,
+                output,
+                parameters=parameters,
+                progress_bar=False,
+                cwd=cwd,
+                stderr_file=stream,
+                kernel_manager_class=kernel_manager_class(verbose, kernel),
+                on_cell_execute=kernel.refuse_cell,
+            )
         except BaseException as exc:  # noqa: BLE001 -- handed to the main thread
             outcome["error"] = exc
 

@@ -95,12 +95,17 @@ def parameters_cell(path: str | Path) -> str:
             cells = json.loads(text).get("cells", [])
         except (json.JSONDecodeError, AttributeError) as exc:
             raise NotebookError(f"cannot read the notebook {path}: {exc}") from None
-        sources = ["".join(c.get("source", "")) for c in cells
-                   if "parameters" in c.get("metadata", {}).get("tags", [])]
+        sources = [
+            "".join(c.get("source", ""))
+            for c in cells
+            if "parameters" in c.get("metadata", {}).get("tags", [])
+        ]
     if len(sources) != 1:
-        raise NotebookError(f"{path} has {len(sources)} cells tagged parameters: it needs "
-                            "exactly one (in a .py source, the cell opened by "
-                            "# %% tags=[\"parameters\"])")
+        raise NotebookError(
+            f"{path} has {len(sources)} cells tagged parameters: it needs "
+            "exactly one (in a .py source, the cell opened by "
+            '# %% tags=["parameters"])'
+        )
     return sources[0]
 
 
@@ -115,32 +120,43 @@ def parse_parameters(source: str, where: str = "the parameters cell") -> dict[st
         tree = ast.parse(source)
     except SyntaxError as exc:
         raise NotebookError(f"{where}, line {exc.lineno}: {exc.msg}") from None
-    comments = {tok.start[0]: tok.string.lstrip("#").strip()
-                for tok in tokenize.generate_tokens(io.StringIO(source).readline)
-                if tok.type == tokenize.COMMENT}
-    example = 'write it as  n_xi: int = 100  # grid points around the vessel'
+    comments = {
+        tok.start[0]: tok.string.lstrip("#").strip()
+        for tok in tokenize.generate_tokens(io.StringIO(source).readline)
+        if tok.type == tokenize.COMMENT
+    }
+    example = "write it as  n_xi: int = 100  # grid points around the vessel"
     out: dict[str, Parameter] = {}
     for node in tree.body:
         line = f"{where}, line {node.lineno}"
-        if not (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
-                and node.value is not None):
-            raise NotebookError(f"{line}: `{ast.get_source_segment(source, node)}` is not a "
-                                f"typed parameter; {example}")
+        if not (
+            isinstance(node, ast.AnnAssign)
+            and isinstance(node.target, ast.Name)
+            and node.value is not None
+        ):
+            raise NotebookError(
+                f"{line}: `{ast.get_source_segment(source, node)}` is not a "
+                f"typed parameter; {example}"
+            )
         name = node.target.id
         kind = PARAMETER_TYPES.get(ast.unparse(node.annotation))
         if kind is None:
-            raise NotebookError(f"{line}: parameter {name} has type "
-                                f"{ast.unparse(node.annotation)!r}; a parameter is one of "
-                                f"{', '.join(PARAMETER_TYPES)}")
+            raise NotebookError(
+                f"{line}: parameter {name} has type "
+                f"{ast.unparse(node.annotation)!r}; a parameter is one of "
+                f"{', '.join(PARAMETER_TYPES)}"
+            )
         try:
             default = ast.literal_eval(node.value)
         except ValueError:
-            raise NotebookError(f"{line}: the default of {name} must be a literal, not "
-                                f"`{ast.unparse(node.value)}`") from None
+            raise NotebookError(
+                f"{line}: the default of {name} must be a literal, not `{ast.unparse(node.value)}`"
+            ) from None
         if type(default) is not kind:
             article = "an" if kind is int else "a"
-            raise NotebookError(f"{line}: the default of {name} is {default!r}, not {article} "
-                                f"{kind.__name__}")
+            raise NotebookError(
+                f"{line}: the default of {name} is {default!r}, not {article} {kind.__name__}"
+            )
         help_text = comments.get(node.end_lineno, "")
         if not help_text:
             raise NotebookError(f"{line}: parameter {name} has no help comment; {example}")

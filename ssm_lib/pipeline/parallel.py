@@ -60,11 +60,18 @@ class NoSampleLeft(RuntimeError):
     refused sample with its reason."""
 
 
-def map_samples(func: Callable[[object], object], items: dict[str, object], *,
-                workers: int | None = None, scheduler: str | None = None,
-                max_failures: int | None = None, desc: str = "", progress: bool = True,
-                stage: str = "", require_one: bool = True
-                ) -> tuple[dict[str, object], dict[str, str]]:
+def map_samples(
+    func: Callable[[object], object],
+    items: dict[str, object],
+    *,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    max_failures: int | None = None,
+    desc: str = "",
+    progress: bool = True,
+    stage: str = "",
+    require_one: bool = True,
+) -> tuple[dict[str, object], dict[str, str]]:
     """Run ``func(items[sample])`` for every sample; return ``({sample: result}, {sample: error})``.
 
     Parameters
@@ -117,12 +124,15 @@ def require_samples(stage: str, results: dict[str, object], failed: dict[str, st
     """Raise :class:`NoSampleLeft` when samples were given and none came through."""
     if failed and not results:
         listing = "\n".join(f"  {msg}" for msg in failed.values())
-        raise NoSampleLeft(f"[{stage}] no sample left: nothing to model. All {len(failed)} "
-                           f"samples were refused:\n{listing}")
+        raise NoSampleLeft(
+            f"[{stage}] no sample left: nothing to model. All {len(failed)} "
+            f"samples were refused:\n{listing}"
+        )
 
 
-def check_failures(stage: str, results: dict[str, object], failed: dict[str, str],
-                   max_failures: int | None) -> None:
+def check_failures(
+    stage: str, results: dict[str, object], failed: dict[str, str], max_failures: int | None
+) -> None:
     """Raise :class:`TooManyFailures` when more than ``max_failures`` samples failed (None: never)."""
     if max_failures is not None and len(failed) > max_failures:
         listing = "\n".join(f"  {s}: {msg}" for s, msg in failed.items())
@@ -130,7 +140,9 @@ def check_failures(stage: str, results: dict[str, object], failed: dict[str, str
             f"[{stage}] {len(failed)} of {len(results) + len(failed)} samples failed, more than "
             f"the {max_failures} allowed:\n{listing}\n"
             f"Fix or remove these samples, or allow up to K failures with --max-failures K.",
-            results, failed)
+            results,
+            failed,
+        )
 
 
 # ------------------------------------------------------------------------------------------------
@@ -164,10 +176,16 @@ def _run_dask(func, items, stage, workers, scheduler, results, failed, bar) -> N
             # The scheduler serves HTTP (health, metrics) even without a dashboard, by default on
             # 8787: a second run at the same time warned "Port 8787 is already in use". Any free
             # port on the loopback will do.
-            cluster = stack.enter_context(distributed.LocalCluster(
-                n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
-                scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
-                silence_logs=dask_log_level()))
+            cluster = stack.enter_context(
+                distributed.LocalCluster(
+                    n_workers=n,
+                    threads_per_worker=1,
+                    processes=True,
+                    dashboard_address=None,
+                    scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
+                    silence_logs=dask_log_level(),
+                )
+            )
             client = stack.enter_context(distributed.Client(cluster, set_as_default=False))
         # Not the global default client (dask.compute elsewhere keeps its scheduler), but the
         # current one here, which distributed.wait looks up.
@@ -191,24 +209,33 @@ def _feed(client, func, items, stage, results, failed, bar) -> None:
                     sample = pending.popleft()
                     # allow_other_workers: if that worker just died, any other one will do.
                     # The key names the sample, so the scheduler's own log lines do too.
-                    future = client.submit(func, items[sample], key=f"{stage}-{sample}-"
-                                           f"{uuid.uuid4().hex}", workers=[address],
-                                           allow_other_workers=True)
+                    future = client.submit(
+                        func,
+                        items[sample],
+                        key=f"{stage}-{sample}-{uuid.uuid4().hex}",
+                        workers=[address],
+                        allow_other_workers=True,
+                    )
                     running[future] = (sample, address)
             if not running:  # no worker at all (yet): wait for one, but not forever
                 no_worker_since = no_worker_since or time.monotonic()
                 if time.monotonic() - no_worker_since > _NO_WORKER_TIMEOUT:
                     for sample in pending:
-                        failed[sample] = (f"[{stage}] {sample}: not run: no dask worker was "
-                                          f"available for {_NO_WORKER_TIMEOUT:.0f} s")
+                        failed[sample] = (
+                            f"[{stage}] {sample}: not run: no dask worker was "
+                            f"available for {_NO_WORKER_TIMEOUT:.0f} s"
+                        )
                     bar.update(len(pending))
                     return
                 time.sleep(_POLL_SECONDS)
                 continue
             no_worker_since = None
             try:
-                done, _ = distributed.wait(list(running), return_when="FIRST_COMPLETED",
-                                           timeout=_POLL_SECONDS if pending else None)
+                done, _ = distributed.wait(
+                    list(running),
+                    return_when="FIRST_COMPLETED",
+                    timeout=_POLL_SECONDS if pending else None,
+                )
             except TimeoutError:
                 continue  # look again for free (e.g. replaced) workers
             for future in done:
@@ -229,8 +256,11 @@ def _feed(client, func, items, stage, results, failed, bar) -> None:
 def _free_slots(client, running) -> list[str]:
     """One worker address per worker thread not busy with one of our tasks."""
     busy = Counter(address for _, address in running.values())
-    return [address for address, nthreads in sorted(client.nthreads().items())
-            for _ in range(max(0, nthreads - busy[address]))]
+    return [
+        address
+        for address, nthreads in sorted(client.nthreads().items())
+        for _ in range(max(0, nthreads - busy[address]))
+    ]
 
 
 def _outcome(future, stage: str, sample: str) -> tuple[bool, object]:
@@ -239,11 +269,13 @@ def _outcome(future, stage: str, sample: str) -> tuple[bool, object]:
     try:
         return True, future.result()
     except KilledWorker:
-        return False, (f"[{stage}] {sample}: the worker process running it died "
-                       f"(crashed or was killed)")
+        return False, (
+            f"[{stage}] {sample}: the worker process running it died (crashed or was killed)"
+        )
     except _CANCELLED:
-        return False, (f"[{stage}] {sample}: its task was cancelled (the dask cluster lost it "
-                       f"or shut down)")
+        return False, (
+            f"[{stage}] {sample}: its task was cancelled (the dask cluster lost it or shut down)"
+        )
     except Exception as exc:  # noqa: BLE001 -- recorded per sample, by design
         return False, _error_message(stage, sample, exc)
 

@@ -56,8 +56,17 @@ __all__ = [
 
 SCHEMA_VERSION = 1
 #: distributions whose versions go into meta.json (missing -> null)
-PACKAGES = ("numpy", "xarray", "netCDF4", "pyvista", "vtk", "scipy", "scikit-learn",
-            "papermill", "ssm_lib")
+PACKAGES = (
+    "numpy",
+    "xarray",
+    "netCDF4",
+    "pyvista",
+    "vtk",
+    "scipy",
+    "scikit-learn",
+    "papermill",
+    "ssm_lib",
+)
 META = "meta.json"
 _STAGE_RE = re.compile(r"^[a-z][a-z0-9_]*$")
 _ID_RE = re.compile(r"^[0-9a-f]{%d}$" % ID_LENGTH)
@@ -85,8 +94,10 @@ class CorruptEntryError(RegistryError):
 
     def __init__(self, stage: str, id: str, file: str, why: str = ""):
         self.stage, self.id, self.file, self.why = stage, id, file, why
-        super().__init__(f"[{stage}] entry {id} is corrupt ({file}{': ' + why if why else ''}): "
-                         "delete it or run ssm registry verify --repair")
+        super().__init__(
+            f"[{stage}] entry {id} is corrupt ({file}{': ' + why if why else ''}): "
+            "delete it or run ssm registry verify --repair"
+        )
 
     def __reduce__(self):
         return (type(self), (self.stage, self.id, self.file, self.why))
@@ -106,8 +117,9 @@ def check_file(stage: str, id: str, folder: Path, rel: str, record: Mapping[str,
     except OSError:
         raise CorruptEntryError(stage, id, rel, "missing") from None
     if st.st_size != record.get("size"):
-        raise CorruptEntryError(stage, id, rel, f"{st.st_size} bytes, "
-                                f"{record.get('size')} recorded")
+        raise CorruptEntryError(
+            stage, id, rel, f"{st.st_size} bytes, {record.get('size')} recorded"
+        )
     key = (st.st_size, st.st_mtime_ns, st.st_ino)
     seen = _CHECKED.get(str(path))
     if seen is not None and seen[:3] == key and seen[3] == record.get("sha256"):
@@ -139,7 +151,7 @@ def default_root() -> Path:
 
 
 def _utcnow() -> str:
-    return _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
+    return _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ")
 
 
 def _sha256_file(path: Path) -> tuple[str, int]:
@@ -166,15 +178,19 @@ def _list_files(folder: Path) -> list[str]:
 
 def _check_stage(stage: str) -> str:
     if not isinstance(stage, str) or not _STAGE_RE.match(stage) or stage in _RESERVED_STAGES:
-        raise RegistryError(f"invalid stage name {stage!r}: use lower-case letters, digits and "
-                            "'_' starting with a letter (not 'refs')")
+        raise RegistryError(
+            f"invalid stage name {stage!r}: use lower-case letters, digits and "
+            "'_' starting with a letter (not 'refs')"
+        )
     return stage
 
 
 def _check_name(name: str, what: str) -> str:
     if not isinstance(name, str) or not _NAME_RE.match(name):
-        raise RegistryError(f"invalid {what} {name!r}: use letters, digits, '.', '_' and '-' "
-                            "(no '/' and not starting with '.')")
+        raise RegistryError(
+            f"invalid {what} {name!r}: use letters, digits, '.', '_' and '-' "
+            "(no '/' and not starting with '.')"
+        )
     return name
 
 
@@ -198,8 +214,11 @@ class Problem:
 
     def __str__(self) -> str:
         where = self.entry if self.file is None else f"{self.entry}/{self.file}"
-        extra = "" if self.expected is None and self.actual is None else (
-            f" (expected {self.expected}, found {self.actual})")
+        extra = (
+            ""
+            if self.expected is None and self.actual is None
+            else (f" (expected {self.expected}, found {self.actual})")
+        )
         return f"{where}: {self.message}{extra}"
 
 
@@ -255,8 +274,10 @@ class Entry:
 
         path = self.path / f"{name}.nc"
         if f"{name}.nc" not in self.files and not path.is_file():
-            raise RegistryError(f"entry {self.stage}/{self.id} has no dataset {name!r} "
-                                f"(it has {self.datasets()}); pass one of those names")
+            raise RegistryError(
+                f"entry {self.stage}/{self.id} has no dataset {name!r} "
+                f"(it has {self.datasets()}); pass one of those names"
+            )
         self.check([f"{name}.nc"])  # hash on read: a changed byte is never read as data
         try:
             with xr.open_dataset(path, engine="netcdf4") as ds:
@@ -278,9 +299,17 @@ class Writer:
     ``code`` (not part of the id).
     """
 
-    def __init__(self, registry: Registry, stage: str, entry_id: str, path: Path,
-                 parameters: dict, inputs: dict, code_hash: str,
-                 code: Mapping[str, Any] | None = None) -> None:
+    def __init__(
+        self,
+        registry: Registry,
+        stage: str,
+        entry_id: str,
+        path: Path,
+        parameters: dict,
+        inputs: dict,
+        code_hash: str,
+        code: Mapping[str, Any] | None = None,
+    ) -> None:
         self.registry = registry
         self.stage = stage
         self.id = entry_id
@@ -299,8 +328,10 @@ class Writer:
     def _target(self, name: str) -> Path:
         parts = Path(name).parts
         if not parts or Path(name).is_absolute() or ".." in parts or name == META:
-            raise RegistryError(f"invalid file name {name!r} in entry {self.stage}/{self.id}: "
-                                f"use a relative path inside the entry, not {META!r}")
+            raise RegistryError(
+                f"invalid file name {name!r} in entry {self.stage}/{self.id}: "
+                f"use a relative path inside the entry, not {META!r}"
+            )
         target = self.path / name
         target.parent.mkdir(parents=True, exist_ok=True)
         return target
@@ -421,7 +452,8 @@ class Registry:
                         raise RegistryError(
                             f"registry {self.root} is locked by pid {holder} (waited {timeout:g} s)"
                             f"; wait for that run to finish (or stop it) and retry, or raise the "
-                            f"lock timeout") from None
+                            f"lock timeout"
+                        ) from None
                     time.sleep(0.02)
             os.ftruncate(fd, 0)
             os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
@@ -470,9 +502,16 @@ class Registry:
 
     # ---- writing
     @contextlib.contextmanager
-    def writer(self, stage: str, entry_id: str | None = None, *,
-               parameters: Mapping[str, Any], inputs: Mapping[str, str],
-               code_hash: str, code: Mapping[str, Any] | None = None) -> Iterator[Writer]:
+    def writer(
+        self,
+        stage: str,
+        entry_id: str | None = None,
+        *,
+        parameters: Mapping[str, Any],
+        inputs: Mapping[str, str],
+        code_hash: str,
+        code: Mapping[str, Any] | None = None,
+    ) -> Iterator[Writer]:
         """Write a new entry atomically; yields a :class:`Writer` whose ``path`` is a temp folder.
 
         ``inputs`` maps an input stage name to the id (or a role name to ``"<stage>/<id>"``) of
@@ -497,17 +536,21 @@ class Registry:
             raise RegistryError(
                 f"entry id {entry_id!r} for stage {stage!r} does not match its parameters, inputs "
                 f"and code hash (expected {expected}); compute it with "
-                "ssm_lib.pipeline.hashing.entry_id")
+                "ssm_lib.pipeline.hashing.entry_id"
+            )
         eid = expected
         for role, ref in inputs.items():
             istage, iid = self._input_key(role, ref)
             if not self.exists(istage, iid):
-                raise RegistryError(f"input {role}={ref!r} of stage {stage!r} is not an entry of "
-                                    f"registry {self.root}; run stage {istage!r} first")
+                raise RegistryError(
+                    f"input {role}={ref!r} of stage {stage!r} is not an entry of "
+                    f"registry {self.root}; run stage {istage!r} first"
+                )
         if self.exists(stage, eid):
             raise EntryExistsError(
                 f"entry {stage}/{eid} exists already in {self.root}; entries are never "
-                f"overwritten: reuse it with Registry.entry({stage!r}, {eid!r})")
+                f"overwritten: reuse it with Registry.entry({stage!r}, {eid!r})"
+            )
 
         self.clean_stale()
         with self.lock():
@@ -575,9 +618,14 @@ class Registry:
         """Stages that have at least one entry."""
         if not self.root.is_dir():
             return []
-        return sorted(p.name for p in self.root.iterdir()
-                      if p.is_dir() and _STAGE_RE.match(p.name) and p.name not in _RESERVED_STAGES
-                      and self.ids(p.name))
+        return sorted(
+            p.name
+            for p in self.root.iterdir()
+            if p.is_dir()
+            and _STAGE_RE.match(p.name)
+            and p.name not in _RESERVED_STAGES
+            and self.ids(p.name)
+        )
 
     def list_entries(self, stage: str | None = None) -> list[EntryKey]:
         """(stage, id) of every committed entry (of ``stage``), sorted; temp folders are ignored."""
@@ -595,40 +643,56 @@ class Registry:
             if rp.is_file():
                 rid = rp.read_text(encoding="utf-8").strip()
                 if not self.exists(stage, rid):
-                    raise RegistryError(f"ref {stage}/{ref} points at {rid!r}, which is not an "
-                                        f"entry of {self.root}; set it again with set_ref")
+                    raise RegistryError(
+                        f"ref {stage}/{ref} points at {rid!r}, which is not an "
+                        f"entry of {self.root}; set it again with set_ref"
+                    )
                 return rid
         if re.fullmatch(r"[0-9a-f]+", ref):
             matches = [i for i in self.ids(stage) if i.startswith(ref)]
             if len(matches) == 1:
                 return matches[0]
             if len(matches) > 1:
-                raise RegistryError(f"id prefix {ref!r} of stage {stage!r} is ambiguous "
-                                    f"({', '.join(matches)}); give more characters")
+                raise RegistryError(
+                    f"id prefix {ref!r} of stage {stage!r} is ambiguous "
+                    f"({', '.join(matches)}); give more characters"
+                )
         if _ID_RE.match(ref) and self.entry_path(stage, ref).is_dir():
-            raise RegistryError(f"entry folder {self.entry_path(stage, ref)} has no {META}: it is "
-                                "not a committed entry; delete the folder and rerun the stage")
-        raise RegistryError(f"no entry {ref!r} in stage {stage!r} of {self.root} (not an id, id "
-                            f"prefix or ref name); see `ssm registry list {stage}`")
+            raise RegistryError(
+                f"entry folder {self.entry_path(stage, ref)} has no {META}: it is "
+                "not a committed entry; delete the folder and rerun the stage"
+            )
+        raise RegistryError(
+            f"no entry {ref!r} in stage {stage!r} of {self.root} (not an id, id "
+            f"prefix or ref name); see `ssm registry list {stage}`"
+        )
 
     def _read_meta(self, stage: str, id: str) -> dict[str, Any]:
         path = self.entry_path(stage, id) / META
         try:
             meta = json.loads(path.read_text(encoding="utf-8"))
         except FileNotFoundError:
-            raise RegistryError(f"entry {stage}/{id} ({path.parent}) has no {META}; it is not a "
-                                "committed entry: delete the folder and rerun the stage") from None
+            raise RegistryError(
+                f"entry {stage}/{id} ({path.parent}) has no {META}; it is not a "
+                "committed entry: delete the folder and rerun the stage"
+            ) from None
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
-            raise RegistryError(f"{META} of entry {stage}/{id} ({path}) is corrupt: {e}; delete "
-                                "the entry folder and rerun the stage") from None
+            raise RegistryError(
+                f"{META} of entry {stage}/{id} ({path}) is corrupt: {e}; delete "
+                "the entry folder and rerun the stage"
+            ) from None
         if not isinstance(meta, dict) or meta.get("id") != id or meta.get("stage") != stage:
-            raise RegistryError(f"{META} of entry {stage}/{id} ({path}) does not describe this "
-                                "entry (wrong stage/id or not an object); delete the entry folder "
-                                "and rerun the stage")
+            raise RegistryError(
+                f"{META} of entry {stage}/{id} ({path}) does not describe this "
+                "entry (wrong stage/id or not an object); delete the entry folder "
+                "and rerun the stage"
+            )
         if meta.get("schema_version") != SCHEMA_VERSION:
-            raise RegistryError(f"entry {stage}/{id} has schema_version "
-                                f"{meta.get('schema_version')!r}; this ssm_lib reads "
-                                f"{SCHEMA_VERSION}: upgrade ssm_lib or rerun the stage")
+            raise RegistryError(
+                f"entry {stage}/{id} has schema_version "
+                f"{meta.get('schema_version')!r}; this ssm_lib reads "
+                f"{SCHEMA_VERSION}: upgrade ssm_lib or rerun the stage"
+            )
         return meta
 
     def entry(self, stage: str, ref: str) -> Entry:
@@ -650,8 +714,9 @@ class Registry:
         except (KeyError, TypeError, ValueError):
             recomputed = None
         if recomputed != id:
-            raise CorruptEntryError(stage, id, META, "its id is not the hash of its parameters, "
-                                    "inputs and code")
+            raise CorruptEntryError(
+                stage, id, META, "its id is not the hash of its parameters, inputs and code"
+            )
         entry = Entry(stage, id, self.entry_path(stage, id), meta)
         entry.check()
         return entry
@@ -700,9 +765,11 @@ class Registry:
         for sdir in sorted(base.iterdir()):
             if not sdir.is_dir() or (stage is not None and sdir.name != stage):
                 continue
-            names = {p.name: p.read_text(encoding="utf-8").strip()
-                     for p in sorted(sdir.iterdir())
-                     if p.is_file() and not p.name.startswith(".")}
+            names = {
+                p.name: p.read_text(encoding="utf-8").strip()
+                for p in sorted(sdir.iterdir())
+                if p.is_file() and not p.name.startswith(".")
+            }
             if names:
                 out[sdir.name] = names
         return out
@@ -717,9 +784,11 @@ class Registry:
             key = queue.pop(0)
             out.append(key)
             if not self.exists(*key):
-                raise RegistryError(f"lineage of {stage}/{start.id}: ancestor {key.stage}/"
-                                    f"{key.id} is missing from {self.root}; the registry is "
-                                    "incomplete (was an entry deleted?)")
+                raise RegistryError(
+                    f"lineage of {stage}/{start.id}: ancestor {key.stage}/"
+                    f"{key.id} is missing from {self.root}; the registry is "
+                    "incomplete (was an entry deleted?)"
+                )
             for role, iref in sorted(self._read_meta(*key).get("inputs", {}).items()):
                 parent = self._input_key(role, iref)
                 if parent not in seen:
@@ -735,9 +804,19 @@ class Registry:
         recorded size and sha256, that no unlisted file exists, and that refs point at entries.
         """
         problems: list[Problem] = []
-        stages = [_check_stage(stage)] if stage else (
-            sorted(p.name for p in self.root.iterdir() if p.is_dir() and _STAGE_RE.match(p.name)
-                   and p.name not in _RESERVED_STAGES) if self.root.is_dir() else [])
+        stages = (
+            [_check_stage(stage)]
+            if stage
+            else (
+                sorted(
+                    p.name
+                    for p in self.root.iterdir()
+                    if p.is_dir() and _STAGE_RE.match(p.name) and p.name not in _RESERVED_STAGES
+                )
+                if self.root.is_dir()
+                else []
+            )
+        )
         for s in stages:
             if not (self.root / s).is_dir():
                 continue
@@ -757,9 +836,15 @@ class Registry:
                     problems.append(Problem(ep, META, f"incomplete meta: {e}"))
                     continue
                 if recomputed != folder.name:
-                    problems.append(Problem(ep, META, "id does not match the hash of stage, "
-                                            "parameters, inputs and code_hash",
-                                            folder.name, recomputed))
+                    problems.append(
+                        Problem(
+                            ep,
+                            META,
+                            "id does not match the hash of stage, parameters, inputs and code_hash",
+                            folder.name,
+                            recomputed,
+                        )
+                    )
                 files = meta.get("files", {})
                 for rel, rec in sorted(files.items()):
                     p = folder / rel
@@ -770,16 +855,24 @@ class Registry:
                     if size != rec.get("size"):
                         problems.append(Problem(ep, rel, "size changed", rec.get("size"), size))
                     if digest != rec.get("sha256"):
-                        problems.append(Problem(ep, rel, "sha256 changed", rec.get("sha256"),
-                                                digest))
+                        problems.append(
+                            Problem(ep, rel, "sha256 changed", rec.get("sha256"), digest)
+                        )
                 for rel in _list_files(folder):
                     if rel != META and rel not in files:
                         problems.append(Problem(ep, rel, "file not listed in meta.json"))
         for s, names in self.refs().items():
             for name, rid in names.items():
                 if not (_STAGE_RE.match(s) and self.exists(s, rid)):
-                    problems.append(Problem(str(self.root / "refs" / s / name), None,
-                                            "ref points at a missing entry", None, rid))
+                    problems.append(
+                        Problem(
+                            str(self.root / "refs" / s / name),
+                            None,
+                            "ref points at a missing entry",
+                            None,
+                            rid,
+                        )
+                    )
         return problems
 
     def repair(self, problems: list[Problem] | None = None) -> tuple[list[Path], list[str]]:
@@ -788,19 +881,28 @@ class Registry:
         entry, so the next run recomputes those entries. Returns (moved folders, removed refs).
         """
         problems = self.verify() if problems is None else problems
-        bad = sorted({Path(p.entry) for p in problems
-                      if Path(p.entry).parent.parent == self.root
-                      and Path(p.entry).parent.name != "refs"})
+        bad = sorted(
+            {
+                Path(p.entry)
+                for p in problems
+                if Path(p.entry).parent.parent == self.root and Path(p.entry).parent.name != "refs"
+            }
+        )
         moved: list[Path] = []
         removed: list[str] = []
         with self.lock():
             for folder in bad:
                 if not folder.exists():
                     continue
-                dest = self.root / ".corrupt" / (
-                    f"{folder.parent.name}-{folder.name}-"
-                    f"{_dt.datetime.now(_dt.timezone.utc).strftime('%Y%m%dT%H%M%S')}-"
-                    f"{secrets.token_hex(3)}")
+                dest = (
+                    self.root
+                    / ".corrupt"
+                    / (
+                        f"{folder.parent.name}-{folder.name}-"
+                        f"{_dt.datetime.now(_dt.UTC).strftime('%Y%m%dT%H%M%S')}-"
+                        f"{secrets.token_hex(3)}"
+                    )
+                )
                 dest.parent.mkdir(parents=True, exist_ok=True)
                 os.rename(folder, dest)
                 moved.append(dest)
@@ -811,8 +913,7 @@ class Registry:
                         removed.append(f"{s}/{name}")
         return moved, removed
 
-    def export(self, stage: str, ref: str, out_file: str | os.PathLike, name: str = "data"
-               ) -> Path:
+    def export(self, stage: str, ref: str, out_file: str | os.PathLike, name: str = "data") -> Path:
         """Write one self-describing netCDF file: the entry's dataset ``name`` with attrs
         ``registry_entry`` ("stage/id"), ``registry_meta`` (its meta.json) and
         ``registry_lineage`` (JSON list of every ancestor's meta, the entry first)."""

@@ -16,13 +16,20 @@ from pathlib import Path
 
 from ssm_lib.pipeline.context import STATUS_FILE
 from ssm_lib.pipeline.hashing import ImportGraph, StageCode, changes, entry_id, stage_code
-from ssm_lib.pipeline.registry import CorruptEntryError, Registry, RegistryError
 from ssm_lib.pipeline.notebooks import load_notebook
+from ssm_lib.pipeline.registry import CorruptEntryError, Registry, RegistryError
 from ssm_lib.pipeline.stages import RUN_SETTINGS, STAGE_NAMES, STAGES, Stage
 
 #: exceptions raised in a notebook whose message already says what failed and what to do
-USER_ERRORS = {"SampleError", "NoSampleLeft", "TooManyFailures", "RegistryError",
-               "CorruptEntryError", "PipelineError", "UndeclaredInputError"}
+USER_ERRORS = {
+    "SampleError",
+    "NoSampleLeft",
+    "TooManyFailures",
+    "RegistryError",
+    "CorruptEntryError",
+    "PipelineError",
+    "UndeclaredInputError",
+}
 
 
 class PipelineError(RuntimeError):
@@ -54,12 +61,14 @@ def _coerce(stage: str, name: str, value, default):
         return float(value)
     elif kind is str and isinstance(value, (int, float)):
         return str(value)
-    raise PipelineError(f"parameter {stage}.{name}={value!r}: expected {kind.__name__} "
-                        f"(default {default!r})")
+    raise PipelineError(
+        f"parameter {stage}.{name}={value!r}: expected {kind.__name__} (default {default!r})"
+    )
 
 
-def resolve_parameters(overrides: dict[str, dict] | None = None,
-                       stages: dict[str, Stage] = STAGES) -> dict[str, dict]:
+def resolve_parameters(
+    overrides: dict[str, dict] | None = None, stages: dict[str, Stage] = STAGES
+) -> dict[str, dict]:
     """Each stage's parameters: its defaults with ``overrides`` ({stage: {name: value}}) applied.
     An unknown stage or parameter is an error (a typo must not pass silently)."""
     out = {name: dict(s.parameters) for name, s in stages.items()}
@@ -70,8 +79,10 @@ def resolve_parameters(overrides: dict[str, dict] | None = None,
             raise PipelineError(f"unknown stage {stage!r}{hint} in the parameters; stages: {known}")
         for name, value in (values or {}).items():
             if name not in stages[stage].parameters:
-                raise PipelineError(f"unknown parameter {stage}.{name}; {stage} takes "
-                                    f"{', '.join(sorted(stages[stage].parameters))}")
+                raise PipelineError(
+                    f"unknown parameter {stage}.{name}; {stage} takes "
+                    f"{', '.join(sorted(stages[stage].parameters))}"
+                )
             out[stage][name] = _coerce(stage, name, value, stages[stage].parameters[name])
     return out
 
@@ -112,8 +123,12 @@ class Planned:
     code: StageCode  # what code_hash covers: the notebook, the modules, the packages
 
 
-def plan(params: dict[str, dict], until: str | None = None,
-         stages: dict[str, Stage] = STAGES, package_dir: Path | None = None) -> list[Planned]:
+def plan(
+    params: dict[str, dict],
+    until: str | None = None,
+    stages: dict[str, Stage] = STAGES,
+    package_dir: Path | None = None,
+) -> list[Planned]:
     """The stages up to ``until`` with the ids their entries will have. A stage's code hash
     covers its notebook, the modules of ``package_dir`` (default: this ``ssm_lib``) the notebook
     imports and the versions of the distributions they import
@@ -158,8 +173,9 @@ def canonical_notebook(path: Path, replace: dict[str, str] | None = None) -> Non
     pm_meta = nb.metadata.get("papermill", {})
     for key in ("start_time", "end_time", "duration", "input_path", "output_path"):
         pm_meta.pop(key, None)
-    pm_meta["parameters"] = {k: sub(v) if isinstance(v, str) else v
-                             for k, v in pm_meta.get("parameters", {}).items()}
+    pm_meta["parameters"] = {
+        k: sub(v) if isinstance(v, str) else v for k, v in pm_meta.get("parameters", {}).items()
+    }
     for cell in nb.cells:
         cell.metadata.pop("execution", None)
         for key in ("start_time", "end_time", "duration"):
@@ -168,8 +184,11 @@ def canonical_notebook(path: Path, replace: dict[str, str] | None = None) -> Non
             cell.id = "injected-parameters"
             cell.source = sub(cell.source)
         if cell.cell_type == "code":
-            cell.outputs = [o for o in cell.outputs
-                            if not (o.get("output_type") == "stream" and o.get("name") == "stderr")]
+            cell.outputs = [
+                o
+                for o in cell.outputs
+                if not (o.get("output_type") == "stream" and o.get("name") == "stderr")
+            ]
     nbformat.write(nb, path)
 
 
@@ -181,10 +200,20 @@ def _export_html(notebook: Path, target: Path) -> None:
     target.write_text(body, encoding="utf-8")
 
 
-def run(params: dict[str, dict], *, registry: Registry, until: str | None = None,
-        workers: int = 2, scheduler: str = "", max_failures: int = -1,
-        reports: Path | None = Path("reports"), stages: dict[str, Stage] = STAGES,
-        log=print, progress: bool = True, verbose: bool = False) -> list[tuple[str, str, str]]:
+def run(
+    params: dict[str, dict],
+    *,
+    registry: Registry,
+    until: str | None = None,
+    workers: int = 2,
+    scheduler: str = "",
+    max_failures: int = -1,
+    reports: Path | None = Path("reports"),
+    stages: dict[str, Stage] = STAGES,
+    log=print,
+    progress: bool = True,
+    verbose: bool = False,
+) -> list[tuple[str, str, str]]:
     """Run the pipeline; returns (stage, id, "ran" | "fresh") per stage. A stage whose entry
     exists is not run; ``<stage>/latest`` points at this run's entry afterwards. Each sample a
     stage refused is logged in one line with its reason. ``verbose`` shows all the kernels and
@@ -214,33 +243,54 @@ def run(params: dict[str, dict], *, registry: Registry, until: str | None = None
         if registry.incomplete(name, p.id):
             raise PipelineError(
                 f"[{name}] entry {p.id} is corrupt (its folder {registry.entry_path(name, p.id)} "
-                "has no meta.json): delete it or run ssm registry verify --repair")
+                "has no meta.json): delete it or run ssm registry verify --repair"
+            )
         if not writable:
-            raise PipelineError(f"[{name}] the registry {registry.root} is read-only: stage "
-                                f"{name} must run ({p.id} is not in it) and cannot be written; "
-                                "use a writable registry (--registry DIR)")
+            raise PipelineError(
+                f"[{name}] the registry {registry.root} is read-only: stage "
+                f"{name} must run ({p.id} is not in it) and cannot be written; "
+                "use a writable registry (--registry DIR)"
+            )
         source = load_notebook(p.stage.path)  # a .py percent script, as a notebook
         declared = set(pm.inspect_notebook(source))
         unknown = (set(p.run_parameters) | set(RUN_SETTINGS)) - declared
         if unknown:
-            raise PipelineError(f"notebook {p.stage.notebook} has no parameter(s) "
-                                f"{sorted(unknown)}: its parameters cell and the stage table "
-                                "must agree")
+            raise PipelineError(
+                f"notebook {p.stage.notebook} has no parameter(s) "
+                f"{sorted(unknown)}: its parameters cell and the stage table "
+                "must agree"
+            )
         log(f"{name}: running {p.stage.notebook} -> {name}/{p.id}")
         t0 = time.perf_counter()
-        with registry.writer(name, p.id, parameters=p.parameters, inputs=p.inputs,
-                             code_hash=p.code_hash, code=p.code.record()) as w:
+        with registry.writer(
+            name,
+            p.id,
+            parameters=p.parameters,
+            inputs=p.inputs,
+            code_hash=p.code_hash,
+            code=p.code.record(),
+        ) as w:
             executed = w.path / "notebook.ipynb"
-            settings = {"registry_dir": str(registry.root), "output_dir": str(w.path),
-                        "input_ids": json.dumps(p.inputs), "workers": int(workers),
-                        "scheduler": scheduler or "", "max_failures": int(max_failures)}
+            settings = {
+                "registry_dir": str(registry.root),
+                "output_dir": str(w.path),
+                "input_ids": json.dumps(p.inputs),
+                "workers": int(workers),
+                "scheduler": scheduler or "",
+                "max_failures": int(max_failures),
+            }
             try:
                 # The notebook's stderr (its per-sample tqdm bars) streams to ours as it runs;
                 # Ctrl-C stops the kernel and its workers and raises StageInterrupted.
-                execute_notebook(source, str(executed),
-                                 parameters={**p.run_parameters, **settings}, cwd=str(w.path),
-                                 stage=name, stderr=sys.stderr if progress else None,
-                                 verbose=verbose)
+                execute_notebook(
+                    source,
+                    str(executed),
+                    parameters={**p.run_parameters, **settings},
+                    cwd=str(w.path),
+                    stage=name,
+                    stderr=sys.stderr if progress else None,
+                    verbose=verbose,
+                )
             except pm.PapermillExecutionError as exc:
                 if reports is not None:
                     failed_copy = reports / f"{p.stage.path.stem}.failed.ipynb"
@@ -252,12 +302,15 @@ def run(params: dict[str, dict], *, registry: Registry, until: str | None = None
                 # Our own errors already say what failed and what to do; others keep their type.
                 what = exc.evalue if exc.ename in USER_ERRORS else f"{exc.ename}: {exc.evalue}"
                 raise PipelineError(f"stage {name} failed: {what}{where}") from None
-            canonical_notebook(executed, {str(w.path): f"$REGISTRY/{name}/{p.id}",
-                                          str(registry.root): "$REGISTRY"})
+            canonical_notebook(
+                executed, {str(w.path): f"$REGISTRY/{name}/{p.id}", str(registry.root): "$REGISTRY"}
+            )
             status_path = w.path / STATUS_FILE
             if not status_path.is_file():
-                raise PipelineError(f"stage {name}: its notebook wrote no output (no "
-                                    f"{STATUS_FILE}); it must end with StageContext.write")
+                raise PipelineError(
+                    f"stage {name}: its notebook wrote no output (no "
+                    f"{STATUS_FILE}); it must end with StageContext.write"
+                )
             status = json.loads(status_path.read_text())
             status_path.unlink()
             w.samples, w.failed = status["samples"], status["failed"]
@@ -266,10 +319,18 @@ def run(params: dict[str, dict], *, registry: Registry, until: str | None = None
             _publish(w.entry.path, reports, p.stage.publish)
         registry.set_ref(name, "latest", p.id)
         failed = f", {len(w.failed)} failed" if w.failed else ""
-        kept = ("; another run wrote the identical entry first: that one was kept and this "
-                "run's copy discarded") if w.reused else ""
-        log(f"{name}: done in {time.perf_counter() - t0:.1f} s ({len(w.samples)} samples"
-            f"{failed}){kept}")
+        kept = (
+            (
+                "; another run wrote the identical entry first: that one was kept and this "
+                "run's copy discarded"
+            )
+            if w.reused
+            else ""
+        )
+        log(
+            f"{name}: done in {time.perf_counter() - t0:.1f} s ({len(w.samples)} samples"
+            f"{failed}){kept}"
+        )
         for line in refusal_lines(name, w.failed):
             log(line)
         done.append((name, p.id, "ran"))
@@ -281,8 +342,10 @@ def run(params: dict[str, dict], *, registry: Registry, until: str | None = None
 def refusal_lines(stage: str, failed: dict[str, str]) -> list[str]:
     """One line per refused sample: ``parent: refused synth_002: <reason>``. The reason drops
     the ``[parent] synth_002: `` that map_samples put in front (the line starts with both)."""
-    return [f"{stage}: refused {sample}: {message.removeprefix(f'[{stage}] {sample}: ')}"
-            for sample, message in failed.items()]
+    return [
+        f"{stage}: refused {sample}: {message.removeprefix(f'[{stage}] {sample}: ')}"
+        for sample, message in failed.items()
+    ]
 
 
 def _publish(entry_path: Path, reports: Path, names) -> None:
@@ -301,8 +364,13 @@ def _publish(entry_path: Path, reports: Path, names) -> None:
             shutil.copyfile(src, dst)
 
 
-def status(params: dict[str, dict], *, registry: Registry, stages: dict[str, Stage] = STAGES,
-           package_dir: Path | None = None) -> list[tuple[str, str, str]]:
+def status(
+    params: dict[str, dict],
+    *,
+    registry: Registry,
+    stages: dict[str, Stage] = STAGES,
+    package_dir: Path | None = None,
+) -> list[tuple[str, str, str]]:
     """(stage, "fresh" | "stale", why) for each stage, comparing what this configuration would
     produce with ``<stage>/latest``: which parameter, input or code change made it stale (the
     notebook, modules and package versions that changed, when ``latest`` recorded its code)."""
@@ -328,11 +396,14 @@ def status(params: dict[str, dict], *, registry: Registry, stages: dict[str, Sta
                 why.append(f"parameter {k} changed ({old.get(k)!r} -> {p.parameters.get(k)!r})")
         for k in sorted(set(meta.get("inputs", {})) | set(p.inputs)):
             if meta.get("inputs", {}).get(k) != p.inputs.get(k):
-                why.append(f"input {k} changed ({meta.get('inputs', {}).get(k)} -> "
-                           f"{p.inputs.get(k)})")
+                why.append(
+                    f"input {k} changed ({meta.get('inputs', {}).get(k)} -> {p.inputs.get(k)})"
+                )
         if meta.get("code_hash") != p.code_hash:
             what = changes(meta.get("code"), p.code)
-            why.append("code changed (the notebook or a module it imports"
-                       + (f": {', '.join(what)})" if what else ")"))
+            why.append(
+                "code changed (the notebook or a module it imports"
+                + (f": {', '.join(what)})" if what else ")")
+            )
         out.append((name, "stale", "; ".join(why) or "differs from latest"))
     return out

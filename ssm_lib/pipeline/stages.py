@@ -18,18 +18,31 @@ NOTEBOOKS = Path(__file__).resolve().parents[2] / "notebooks"
 
 #: every stage of the method in pipeline order (DESIGN.md); the names are the registry's folders,
 #: ``--until`` values and the ``stage`` of ``-p stage.name=value``.
-STAGE_NAMES = ("cohort", "parent", "parameterize", "branches", "scale", "gsdf", "remesh",
-               "align", "pca", "reconstruct", "generate", "figures", "explorer")
+STAGE_NAMES = (
+    "cohort",
+    "parent",
+    "parameterize",
+    "branches",
+    "scale",
+    "gsdf",
+    "remesh",
+    "align",
+    "pca",
+    "reconstruct",
+    "generate",
+    "figures",
+    "explorer",
+)
 
 #: parameters every notebook takes from the runner; they are not part of an entry's identity.
 #: (Help comments in a parameters cell must not contain "=": papermill cannot parse them.)
 RUN_SETTINGS = {
-    "registry_dir": "",    # the registry folder (empty: $SSM_REGISTRY or ./registry)
-    "output_dir": "",      # the temporary folder of the entry, set by `ssm run` (empty: scratch)
-    "input_ids": "{}",     # JSON {input stage: entry id}, set by `ssm run` ({}: latest)
-    "workers": 2,          # local dask workers for per-sample work (0: in this process)
-    "scheduler": "",       # address of an existing dask scheduler (empty: a local cluster)
-    "max_failures": -1,    # stop when more samples fail (-1: no limit)
+    "registry_dir": "",  # the registry folder (empty: $SSM_REGISTRY or ./registry)
+    "output_dir": "",  # the temporary folder of the entry, set by `ssm run` (empty: scratch)
+    "input_ids": "{}",  # JSON {input stage: entry id}, set by `ssm run` ({}: latest)
+    "workers": 2,  # local dask workers for per-sample work (0: in this process)
+    "scheduler": "",  # address of an existing dask scheduler (empty: a local cluster)
+    "max_failures": -1,  # stop when more samples fail (-1: no limit)
 }
 
 
@@ -55,54 +68,106 @@ class Stage:
         return p if p.is_absolute() else NOTEBOOKS / p
 
 
-def declared_stage(name: str, notebook: str, inputs: tuple[str, ...], output: str,
-                   **kw) -> Stage:
+def declared_stage(name: str, notebook: str, inputs: tuple[str, ...], output: str, **kw) -> Stage:
     """A stage whose parameters are those its notebook's parameters cell declares, without
     the run settings (:data:`RUN_SETTINGS`)."""
     path = NOTEBOOKS / notebook
     declared = notebook_parameters(path)
     own = {n: p for n, p in declared.items() if n not in RUN_SETTINGS}
-    return Stage(name, notebook, inputs, {n: p.default for n, p in own.items()}, output,
-                 help={n: p.help for n, p in own.items()}, **kw)
+    return Stage(
+        name,
+        notebook,
+        inputs,
+        {n: p.default for n, p in own.items()},
+        output,
+        help={n: p.help for n, p in own.items()},
+        **kw,
+    )
 
 
 STAGES: dict[str, Stage] = {
     s.name: s
     for s in [
-        declared_stage("cohort", "00_cohort.py", (),
-                       "data: opened meshes (ragged); ends: vessel ends; truth: synthetic "
-                       "ground truth",
-                       fingerprint=lambda p: cohort.source_fingerprint(p["source"])),
-        declared_stage("parent", "01_parent.py", ("cohort",),
-                       "data: filled parents; holes: parents with holes; loops: ostium loops; "
-                       "centerlines: parent centerlines"),
-        declared_stage("parameterize", "02_parameterize.py", ("parent",),
-                       "data: filled parents with xi, eta and the folded-triangle counts"),
-        declared_stage("branches", "03_branches.py", ("parent", "parameterize"),
-                       "loops: ostium loops on the filled parent with xi, eta"),
-        declared_stage("scale", "04_scale.py", ("parent", "parameterize", "branches"),
-                       "data: scaled parents; loops; centerlines (scaled)"),
-        declared_stage("gsdf", "05_gsdf.py", ("scale",),
-                       "data: scaled parents with gdf, membership and gsdf"),
-        declared_stage("remesh", "06_remesh.py", ("gsdf",),
-                       "data: shape(sample, vertex, feature) on the common (xi, eta) grid"),
-        declared_stage("align", "07_align.py", ("remesh",),
-                       "data: the remeshed cohort after GPA (rotation, translation)"),
+        declared_stage(
+            "cohort",
+            "00_cohort.py",
+            (),
+            "data: opened meshes (ragged); ends: vessel ends; truth: synthetic ground truth",
+            fingerprint=lambda p: cohort.source_fingerprint(p["source"]),
+        ),
+        declared_stage(
+            "parent",
+            "01_parent.py",
+            ("cohort",),
+            "data: filled parents; holes: parents with holes; loops: ostium loops; "
+            "centerlines: parent centerlines",
+        ),
+        declared_stage(
+            "parameterize",
+            "02_parameterize.py",
+            ("parent",),
+            "data: filled parents with xi, eta and the folded-triangle counts",
+        ),
+        declared_stage(
+            "branches",
+            "03_branches.py",
+            ("parent", "parameterize"),
+            "loops: ostium loops on the filled parent with xi, eta",
+        ),
+        declared_stage(
+            "scale",
+            "04_scale.py",
+            ("parent", "parameterize", "branches"),
+            "data: scaled parents; loops; centerlines (scaled)",
+        ),
+        declared_stage(
+            "gsdf", "05_gsdf.py", ("scale",), "data: scaled parents with gdf, membership and gsdf"
+        ),
+        declared_stage(
+            "remesh",
+            "06_remesh.py",
+            ("gsdf",),
+            "data: shape(sample, vertex, feature) on the common (xi, eta) grid",
+        ),
+        declared_stage(
+            "align",
+            "07_align.py",
+            ("remesh",),
+            "data: the remeshed cohort after GPA (rotation, translation)",
+        ),
         # cohort: the synthetic ground truth, against which the modes are compared
-        declared_stage("pca", "08_pca.py", ("align", "cohort"),
-                       "data: the shape model; evaluation: compactness, generalization, "
-                       "specificity"),
-        declared_stage("reconstruct", "09_reconstruct.py", ("pca", "align"),
-                       "data: errors with n modes, some shapes"),
-        declared_stage("generate", "10_generate.py", ("pca",),
-                       "data: generated shapes (their VTP files under shapes/)"),
-        declared_stage("figures", "11_figures.py", ("parameterize", "branches", "scale", "gsdf",
-                                                    "remesh", "align", "pca", "reconstruct"),
-                       "figures/: the thesis figures (PNG, HTML) and index.html",
-                       publish=("figures",)),
-        declared_stage("explorer", "12_explorer.py", ("pca", "reconstruct", "align"),
-                       "explorer.html: the PC explorer as one HTML file",
-                       publish=("explorer.html",)),
+        declared_stage(
+            "pca",
+            "08_pca.py",
+            ("align", "cohort"),
+            "data: the shape model; evaluation: compactness, generalization, specificity",
+        ),
+        declared_stage(
+            "reconstruct",
+            "09_reconstruct.py",
+            ("pca", "align"),
+            "data: errors with n modes, some shapes",
+        ),
+        declared_stage(
+            "generate",
+            "10_generate.py",
+            ("pca",),
+            "data: generated shapes (their VTP files under shapes/)",
+        ),
+        declared_stage(
+            "figures",
+            "11_figures.py",
+            ("parameterize", "branches", "scale", "gsdf", "remesh", "align", "pca", "reconstruct"),
+            "figures/: the thesis figures (PNG, HTML) and index.html",
+            publish=("figures",),
+        ),
+        declared_stage(
+            "explorer",
+            "12_explorer.py",
+            ("pca", "reconstruct", "align"),
+            "explorer.html: the PC explorer as one HTML file",
+            publish=("explorer.html",),
+        ),
     ]
 }
 assert all(n in STAGE_NAMES for n in STAGES), "stage names must come from STAGE_NAMES"

@@ -11,8 +11,12 @@ from ssm_lib.pipeline.stages import STAGES, Stage
 SUMMARY_MODES = 3
 
 
-def run_summary(registry, done: list[tuple[str, str, str]], reports: Path | None,
-                stages: dict[str, Stage] = STAGES) -> str:
+def run_summary(
+    registry,
+    done: list[tuple[str, str, str]],
+    reports: Path | None,
+    stages: dict[str, Stage] = STAGES,
+) -> str:
     """Plain text: per stage of ``done`` ((stage, id, "ran" | "fresh"), as :func:`run` returns
     it) its entry, the samples in it and those it refused, and its report when present; the
     share of the variance of the first principal components when the pca stage is among them;
@@ -24,8 +28,10 @@ def run_summary(registry, done: list[tuple[str, str, str]], reports: Path | None
         entry = registry.entry(name, eid)
         html = reports / f"{stages[name].path.stem}.html" if reports is not None else None
         shown = str(html) if html is not None and html.is_file() else "-"
-        lines.append(f"{name:13s} {state:5s}  {eid:16s}  {len(entry.samples):7d}  "
-                     f"{len(entry.failed):7d}  {shown}")
+        lines.append(
+            f"{name:13s} {state:5s}  {eid:16s}  {len(entry.samples):7d}  "
+            f"{len(entry.failed):7d}  {shown}"
+        )
     pca_id = next((eid for name, eid, _ in done if name == "pca"), None)
     if pca_id is not None:
         lines.append(variance_line(registry.entry("pca", pca_id).open_dataset("data")))
@@ -40,5 +46,7 @@ def variance_line(model) -> str:
     model dataset's ``explained_variance_ratio(mode)``."""
     ratio = [float(r) for r in model["explained_variance_ratio"].values[:SUMMARY_MODES]]
     parts = ", ".join(f"PC{i + 1} {100 * r:.1f} %" for i, r in enumerate(ratio))
-    return (f"model: {parts} of the variance ({100 * sum(ratio):.1f} % together, "
-            f"{model.sizes['mode']} modes)")
+    return (
+        f"model: {parts} of the variance ({100 * sum(ratio):.1f} % together, "
+        f"{model.sizes['mode']} modes)"
+    )

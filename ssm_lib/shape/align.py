@@ -28,7 +28,6 @@ __all__ = [
 ]
 
 
-
 @dataclass
 class GPAResult:
     """Result of :func:`generalized_procrustes`.
@@ -99,8 +98,9 @@ def procrustes_distance(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.linalg.norm(a - s * bb))
 
 
-def generalized_procrustes(shapes: np.ndarray, tol: float = 1e-5, max_iter: int = 100,
-                           random_state=0) -> GPAResult:
+def generalized_procrustes(
+    shapes: np.ndarray, tol: float = 1e-5, max_iter: int = 100, random_state=0
+) -> GPAResult:
     """Generalized Procrustes analysis with rotation and translation only.
 
     Parameters
@@ -136,7 +136,7 @@ def generalized_procrustes(shapes: np.ndarray, tol: float = 1e-5, max_iter: int 
     converged = False
     aligned = xc.copy()
     n_iter = 0
-    for n_iter in range(1, int(max_iter) + 1):
+    for n_iter in range(1, int(max_iter) + 1):  # noqa: B007  (the count is reported after)
         for i in range(n):
             rotations[i] = proper_rotation(xc[i], mean)
         aligned = np.einsum("nvi,nij->nvj", xc, rotations)
@@ -148,12 +148,14 @@ def generalized_procrustes(shapes: np.ndarray, tol: float = 1e-5, max_iter: int 
             converged = True
             break
     translations = -np.einsum("ni,nij->nj", centroid, rotations)
-    return GPAResult(aligned, rotations, translations, mean, reference, n_iter, distances,
-                     converged)
+    return GPAResult(
+        aligned, rotations, translations, mean, reference, n_iter, distances, converged
+    )
 
 
-def apply_alignment(dense: np.ndarray, rotations: np.ndarray, translations: np.ndarray
-                    ) -> np.ndarray:
+def apply_alignment(
+    dense: np.ndarray, rotations: np.ndarray, translations: np.ndarray
+) -> np.ndarray:
     """Apply per-sample rigid motions to a dense cohort; other features ride along unchanged.
 
     Parameters
@@ -169,20 +171,21 @@ def apply_alignment(dense: np.ndarray, rotations: np.ndarray, translations: np.n
     """
     dense = np.asarray(dense, dtype=np.float64)
     out = dense.copy()
-    out[..., :3] = (np.einsum("nvi,nij->nvj", dense[..., :3], rotations)
-                    + np.asarray(translations)[:, None, :])
+    out[..., :3] = (
+        np.einsum("nvi,nij->nvj", dense[..., :3], rotations) + np.asarray(translations)[:, None, :]
+    )
     return out
 
 
-def align_dense(dense: np.ndarray, tol: float = 1e-5, max_iter: int = 100, random_state=0
-                ) -> tuple[np.ndarray, GPAResult]:
+def align_dense(
+    dense: np.ndarray, tol: float = 1e-5, max_iter: int = 100, random_state=0
+) -> tuple[np.ndarray, GPAResult]:
     """GPA on the x, y, z of a dense cohort (n_samples, n_vertices, n_features >= 3); returns the
     aligned dense array (GSDF and any other feature unrotated) and the :class:`GPAResult`."""
     dense = np.asarray(dense, dtype=np.float64)
-    res = generalized_procrustes(dense[..., :3], tol=tol, max_iter=max_iter,
-                                 random_state=random_state)
+    res = generalized_procrustes(
+        dense[..., :3], tol=tol, max_iter=max_iter, random_state=random_state
+    )
     out = dense.copy()
     out[..., :3] = res.aligned
     return out, res
-
-

@@ -35,8 +35,12 @@ def compactness(model: ShapeModel) -> np.ndarray:
     return np.cumsum(model.explained_variance_ratio_)
 
 
-def generalization(X, max_modes: int | None = None, model: ShapeModel | None = None,
-                   samples: Sequence[int] | None = None) -> Curve:
+def generalization(
+    X,
+    max_modes: int | None = None,
+    model: ShapeModel | None = None,
+    samples: Sequence[int] | None = None,
+) -> Curve:
     """Leave-one-out generalization (ShapeWorks): how well a model of the others describes an
     unseen shape.
 
@@ -72,9 +76,9 @@ def generalization(X, max_modes: int | None = None, model: ShapeModel | None = N
     left = range(n) if samples is None else [int(i) for i in samples]
     values = np.empty((len(left), m_max))
     for row, i in enumerate(left):
-        keep = np.r_[0:i, i + 1:n]
+        keep = np.r_[0:i, i + 1 : n]
         est = clone(base).set_params(n_components=m_max).fit(x[keep])
-        s = est.transform(x[i:i + 1])[0]
+        s = est.transform(x[i : i + 1])[0]
         recon = (est.mean_ * est.feature_weight_).ravel()
         c = est.components_.reshape(est.n_components_, -1)
         for m in range(m_max):
@@ -84,8 +88,13 @@ def generalization(X, max_modes: int | None = None, model: ShapeModel | None = N
     return Curve(np.arange(1, m_max + 1), values.mean(axis=0), values.std(axis=0), values)
 
 
-def specificity(model: ShapeModel, X_train, n_modes: Sequence[int] | None = None,
-                n_samples: int = 200, random_state=0) -> Curve:
+def specificity(
+    model: ShapeModel,
+    X_train,
+    n_modes: Sequence[int] | None = None,
+    n_samples: int = 200,
+    random_state=0,
+) -> Curve:
     """Specificity (ShapeWorks): do the model's random shapes look like real ones?
 
     For each m, ``n_samples`` shapes are drawn from a normal distribution in the first m modes
@@ -110,8 +119,11 @@ def specificity(model: ShapeModel, X_train, n_modes: Sequence[int] | None = None
     """
     check_is_fitted(model, "components_")
     xt = model._check(X_train, "X_train")[..., :3]
-    ms = (np.arange(1, model.n_components_ + 1) if n_modes is None
-          else np.asarray([int(m) for m in n_modes]))
+    ms = (
+        np.arange(1, model.n_components_ + 1)
+        if n_modes is None
+        else np.asarray([int(m) for m in n_modes])
+    )
     if ms.size == 0 or ms.min() < 1 or ms.max() > model.n_components_:
         raise ValueError(f"n_modes must lie in 1..{model.n_components_}, got {ms.tolist()}")
     rng = check_random_state(random_state)
@@ -122,15 +134,20 @@ def specificity(model: ShapeModel, X_train, n_modes: Sequence[int] | None = None
     for col, m in enumerate(ms):
         shapes = _generate_quiet(model, z[:, :m])[..., :3]  # normal draws pass 3 sd
         for i in range(0, len(shapes), chunk):
-            g = shapes[i:i + chunk]
+            g = shapes[i : i + chunk]
             d = np.linalg.norm(g[:, None] - xt[None], axis=-1).mean(axis=-1)  # (c, n_train)
-            values[i:i + chunk, col] = d.min(axis=1)
+            values[i : i + chunk, col] = d.min(axis=1)
     return Curve(ms, values.mean(axis=0), values.std(axis=0), values)
 
 
-def reconstruction_errors(model: ShapeModel, X, faces, n_modes_list: Sequence[int],
-                          sample_ids: Sequence[str] | None = None,
-                          hausdorff_step: float = 0.05) -> xr.Dataset:
+def reconstruction_errors(
+    model: ShapeModel,
+    X,
+    faces,
+    n_modes_list: Sequence[int],
+    sample_ids: Sequence[str] | None = None,
+    hausdorff_step: float = 0.05,
+) -> xr.Dataset:
     """Errors of each shape rebuilt from its first n modes (stage 09).
 
     Parameters
@@ -163,14 +180,15 @@ def reconstruction_errors(model: ShapeModel, X, faces, n_modes_list: Sequence[in
     ns = [int(m) for m in n_modes_list]
     if any(not 0 <= m <= model.n_components_ for m in ns):
         raise ValueError(f"n_modes_list must lie in 0..{model.n_components_}, got {ns}")
-    ids = [str(i) for i in range(len(x))] if sample_ids is None else [str(s) for s in
-                                                                       sample_ids]
+    ids = [str(i) for i in range(len(x))] if sample_ids is None else [str(s) for s in sample_ids]
     if len(ids) != len(x):
         raise ValueError(f"{len(ids)} sample ids for {len(x)} shapes")
     faces = np.asarray(faces)
     scores = model.transform(x)
-    out = {name: np.empty((len(x), len(ns))) for name in
-           ("error_mean", "error_max", "gsdf_error", "ostium_error")}
+    out = {
+        name: np.empty((len(x), len(ns)))
+        for name in ("error_mean", "error_max", "gsdf_error", "ostium_error")
+    }
     for i in range(len(x)):
         ref = zero_level_set(shape_mesh(x[i], faces))
         for col, m in enumerate(ns):
@@ -180,16 +198,27 @@ def reconstruction_errors(model: ShapeModel, X, faces, n_modes_list: Sequence[in
             out["error_max"][i, col] = d.max()
             out["gsdf_error"][i, col] = np.abs(rec[:, 3] - x[i, :, 3]).mean()
             out["ostium_error"][i, col] = contour_hausdorff(
-                ref, zero_level_set(shape_mesh(rec, faces)), step=hausdorff_step)
-    long = {"error_mean": "mean point distance to the original",
-            "error_max": "largest point distance to the original",
-            "gsdf_error": "mean absolute GSDF error",
-            "ostium_error": "Hausdorff distance between the original's and the "
-                            "reconstruction's ostium contours (GSDF = 0); inf when only one "
-                            "has a contour"}
+                ref, zero_level_set(shape_mesh(rec, faces)), step=hausdorff_step
+            )
+    long = {
+        "error_mean": "mean point distance to the original",
+        "error_max": "largest point distance to the original",
+        "gsdf_error": "mean absolute GSDF error",
+        "ostium_error": "Hausdorff distance between the original's and the "
+        "reconstruction's ostium contours (GSDF = 0); inf when only one "
+        "has a contour",
+    }
     return xr.Dataset(
-        {k: (("sample", "n_modes"), v, {"long_name": long[k], "units": "mm"})
-         for k, v in out.items()},
-        coords={"sample": ("sample", np.array(ids, dtype=object)),
-                "n_modes": ("n_modes", np.asarray(ns, dtype=np.int64),
-                            {"long_name": "number of modes used"})})
+        {
+            k: (("sample", "n_modes"), v, {"long_name": long[k], "units": "mm"})
+            for k, v in out.items()
+        },
+        coords={
+            "sample": ("sample", np.array(ids, dtype=object)),
+            "n_modes": (
+                "n_modes",
+                np.asarray(ns, dtype=np.int64),
+                {"long_name": "number of modes used"},
+            ),
+        },
+    )

@@ -45,9 +45,9 @@ __all__ = [
 ]
 
 
-
-def shape_mesh(values: np.ndarray, grid_faces: np.ndarray,
-               fields: Sequence[str] = ("x", "y", "z", "gsdf")):
+def shape_mesh(
+    values: np.ndarray, grid_faces: np.ndarray, fields: Sequence[str] = ("x", "y", "z", "gsdf")
+):
     """A grid shape as a mesh.
 
     Parameters
@@ -66,8 +66,10 @@ def shape_mesh(values: np.ndarray, grid_faces: np.ndarray,
 
     values = np.asarray(values, dtype=np.float64)
     if values.ndim != 2 or values.shape[1] != len(fields) or values.shape[1] < 3:
-        raise ValueError(f"values must have shape (n_vertices, {len(fields)}) for fields "
-                         f"{list(fields)}, got {values.shape}")
+        raise ValueError(
+            f"values must have shape (n_vertices, {len(fields)}) for fields "
+            f"{list(fields)}, got {values.shape}"
+        )
     faces = np.asarray(grid_faces, dtype=np.int64)
     mesh = pv.PolyData.from_regular_faces(np.ascontiguousarray(values[:, :3]), faces)
     for i, name in enumerate(fields[3:], start=3):
@@ -104,7 +106,7 @@ def _segments(poly) -> np.ndarray:
     segs, i = [], 0
     while i < len(lines):
         n = int(lines[i])
-        ids = lines[i + 1:i + 1 + n]
+        ids = lines[i + 1 : i + 1 + n]
         if n >= 2:
             segs.append(np.stack([pts[ids[:-1]], pts[ids[1:]]], axis=1))
         i += n + 1
@@ -142,8 +144,7 @@ def _dot(a, b):
     return np.einsum("ij,ij->i", a, b)
 
 
-def _segment_crosses(p: np.ndarray, q: np.ndarray, t: np.ndarray, eps: float = 1e-10
-                     ) -> np.ndarray:
+def _segment_crosses(p: np.ndarray, q: np.ndarray, t: np.ndarray, eps: float = 1e-10) -> np.ndarray:
     """Whether segment p-q (n, 3) crosses the interior of triangle t (n, 3, 3)
     (Moller-Trumbore restricted to the segment, strict inequalities)."""
     d = q - p
@@ -163,8 +164,7 @@ def _segment_crosses(p: np.ndarray, q: np.ndarray, t: np.ndarray, eps: float = 1
     return ok & (u > eps) & (v > eps) & (u + v < 1 - eps) & (tt > eps) & (tt < 1 - eps)
 
 
-def self_intersections(points: np.ndarray, faces: np.ndarray, chunk: int = 200_000
-                       ) -> np.ndarray:
+def self_intersections(points: np.ndarray, faces: np.ndarray, chunk: int = 200_000) -> np.ndarray:
     """Pairs of triangles that share no vertex and intersect, int64 array (n_pairs, 2).
 
     Broad phase: a KD-tree of the triangle centroids (pairs closer than twice the largest
@@ -191,7 +191,7 @@ def self_intersections(points: np.ndarray, faces: np.ndarray, chunk: int = 200_0
     normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     hits = []
     for k in range(0, len(pairs), chunk):
-        pi, pj = pairs[k:k + chunk, 0], pairs[k:k + chunk, 1]
+        pi, pj = pairs[k : k + chunk, 0], pairs[k : k + chunk, 1]
         a, b = tri[pi], tri[pj]
         # a triangle entirely on one side of the other's plane cannot touch it
         db = np.einsum("pvd,pd->pv", b - a[:, :1], normal[pi])
@@ -209,8 +209,9 @@ def self_intersections(points: np.ndarray, faces: np.ndarray, chunk: int = 200_0
 # --------------------------------------------------------------------------- plausibility
 def _ring_list(js: np.ndarray, n_eta: int) -> str:
     js = np.unique(js)
-    shown = ", ".join(str(int(j)) for j in js[:8]) + (f", ... ({len(js)} rings)"
-                                                        if len(js) > 8 else "")
+    shown = ", ".join(str(int(j)) for j in js[:8]) + (
+        f", ... ({len(js)} rings)" if len(js) > 8 else ""
+    )
     lo, hi = js.min() / (n_eta - 1), js.max() / (n_eta - 1)
     where = f"eta {lo:.3f}" if lo == hi else f"eta {lo:.3f}-{hi:.3f}"
     return f"ring{'s' if len(js) > 1 else ''} {shown} ({where})"
@@ -226,16 +227,18 @@ def _polygons_self_intersect(uv: np.ndarray) -> np.ndarray:
     c, d = uv[:, j], uv[:, (j + 1) % n]
 
     def orient(p, q, r):
-        return ((q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1])
-                - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0]))
+        return (q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1]) - (q[..., 1] - p[..., 1]) * (
+            r[..., 0] - p[..., 0]
+        )
 
     o1, o2 = orient(a, b, c), orient(a, b, d)
     o3, o4 = orient(c, d, a), orient(c, d, b)
     return ((o1 * o2 < 0) & (o3 * o4 < 0)).any(axis=1)
 
 
-def check_plausible(mesh, n_xi: int, n_eta: int, *, min_radius: float | None = None,
-                    triangle_test: bool = True) -> list[str]:
+def check_plausible(
+    mesh, n_xi: int, n_eta: int, *, min_radius: float | None = None, triangle_test: bool = True
+) -> list[str]:
     """Problems that make a grid shape implausible (an empty list when there are none).
 
     Parameters
@@ -273,8 +276,10 @@ def check_plausible(mesh, n_xi: int, n_eta: int, *, min_radius: float | None = N
     lim = 0.01 * med if min_radius is None else float(min_radius)
     bad = np.flatnonzero(radius.min(axis=1) <= lim)
     if len(bad):
-        problems.append(f"zero radius at {_ring_list(bad, n_eta)}: points within {lim:.3g} mm "
-                        "of their ring's centroid")
+        problems.append(
+            f"zero radius at {_ring_list(bad, n_eta)}: points within {lim:.3g} mm "
+            "of their ring's centroid"
+        )
 
     # best-fit planes, normals oriented along the tube
     _, _, vt = np.linalg.svd(radial, full_matrices=False)
@@ -284,22 +289,30 @@ def check_plausible(mesh, n_xi: int, n_eta: int, *, min_radius: float | None = N
     normal[flip] *= -1
     e1 = vt[:, 0]
     e2 = np.cross(normal, e1)
-    uv = np.stack([np.einsum("rkd,rd->rk", radial, e1), np.einsum("rkd,rd->rk", radial, e2)],
-                  axis=-1)
-    area = 0.5 * np.sum(uv[:, :, 0] * np.roll(uv[:, :, 1], -1, axis=1)
-                        - np.roll(uv[:, :, 0], -1, axis=1) * uv[:, :, 1], axis=1)
+    uv = np.stack(
+        [np.einsum("rkd,rd->rk", radial, e1), np.einsum("rkd,rd->rk", radial, e2)], axis=-1
+    )
+    area = 0.5 * np.sum(
+        uv[:, :, 0] * np.roll(uv[:, :, 1], -1, axis=1)
+        - np.roll(uv[:, :, 0], -1, axis=1) * uv[:, :, 1],
+        axis=1,
+    )
     ref = np.sign(np.median(area)) or 1.0
     bad = np.flatnonzero(np.sign(area) != ref)
     if len(bad):
-        problems.append(f"inconsistent winding at {_ring_list(bad, n_eta)}: the ring turns the "
-                        "other way around the tube (or has no area)")
+        problems.append(
+            f"inconsistent winding at {_ring_list(bad, n_eta)}: the ring turns the "
+            "other way around the tube (or has no area)"
+        )
     if n_eta > 1:
         cosang = np.einsum("rkd,rkd->rk", radial[:-1], radial[1:])
         bad = np.flatnonzero((cosang <= 0).any(axis=1))
         if len(bad):
-            problems.append(f"negative radius between {_ring_list(bad, n_eta)} and the next "
-                            "ring: the radial direction reverses at some xi (a ring passes "
-                            "through the axis, or the tube twists)")
+            problems.append(
+                f"negative radius between {_ring_list(bad, n_eta)} and the next "
+                "ring: the radial direction reverses at some xi (a ring passes "
+                "through the axis, or the tube twists)"
+            )
     bad = np.flatnonzero(_polygons_self_intersect(uv))
     if len(bad):
         problems.append(f"self-intersection at {_ring_list(bad, n_eta)}: the ring crosses itself")
@@ -307,20 +320,25 @@ def check_plausible(mesh, n_xi: int, n_eta: int, *, min_radius: float | None = N
         step = np.einsum("rkd,rd->rk", rings[1:] - rings[:-1], normal[:-1])
         bad = np.flatnonzero((step <= 0).any(axis=1))
         if len(bad):
-            problems.append(f"self-intersection between {_ring_list(bad, n_eta)} and the next "
-                            "ring: they cross (the wall folds back along the tube)")
+            problems.append(
+                f"self-intersection between {_ring_list(bad, n_eta)} and the next "
+                "ring: they cross (the wall folds back along the tube)"
+            )
     if triangle_test:
         faces = faces_array(mesh)
         hits = self_intersections(pts, faces)
         if len(hits):
             js = np.unique(faces[hits.ravel()].ravel() // n_xi)
-            problems.append(f"self-intersection: {len(hits)} pairs of triangles intersect, "
-                            f"at {_ring_list(js, n_eta)}")
+            problems.append(
+                f"self-intersection: {len(hits)} pairs of triangles intersect, "
+                f"at {_ring_list(js, n_eta)}"
+            )
     return problems
 
 
-def generate_shapes(model, weights_sd, n_xi: int, n_eta: int, grid_faces=None,
-                    check: bool = True) -> list[tuple]:
+def generate_shapes(
+    model, weights_sd, n_xi: int, n_eta: int, grid_faces=None, check: bool = True
+) -> list[tuple]:
     """New shapes from mode weights, as meshes with their ostium contours and problems.
 
     Parameters
@@ -354,5 +372,3 @@ def generate_shapes(model, weights_sd, n_xi: int, n_eta: int, grid_faces=None,
         problems = check_plausible(mesh, n_xi, n_eta) if check else []
         out.append((mesh, zero_level_set(mesh), problems))
     return out
-
-

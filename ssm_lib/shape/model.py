@@ -36,12 +36,14 @@ __all__ = [
 ]
 
 from ssm_lib.shape import FEATURES  # noqa: E402  (re-exported: the model's feature order)
+
 CONVENTION = (
     "w = feature_weight(feature); components(mode, vertex, feature) are orthonormal (flattened "
     "over vertex then feature) in the weighted space; scores[sample, k] = sum over (vertex, "
     "feature) of (shape * w - mean * w) * components[k]; a shape is (mean * w + sum_k scores[k] * "
     "components[k]) / w per feature (mm); generating with weight c standard deviations on mode k "
-    "uses score c * sqrt(explained_variance[k])")
+    "uses score c * sqrt(explained_variance[k])"
+)
 #: "auto" switches to the randomized solver above this many samples (and features). Measured by
 #: benchmarks/bench_pca.py on 1,000 x 40,000 (2 shared cores): full SVD 16-64 s and 970 MB,
 #: randomized 3.3-7 s and 380 MB, the kept modes' total variance within 0.001 % of the full SVD's.
@@ -51,8 +53,14 @@ _SD_WARN = 3.0
 
 def _json(value: Any) -> str:
     """Sorted-key JSON for a provenance attribute (netCDF attributes cannot hold dicts)."""
-    return json.dumps(value, sort_keys=True, separators=(",", ":"), ensure_ascii=False,
-                      allow_nan=False, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
+    return json.dumps(
+        value,
+        sort_keys=True,
+        separators=(",", ":"),
+        ensure_ascii=False,
+        allow_nan=False,
+        default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o),
+    )
 
 
 class Projection(NamedTuple):
@@ -73,8 +81,10 @@ class Projection(NamedTuple):
 def _as_shapes(X, name: str = "X") -> np.ndarray:
     x = np.asarray(X, dtype=np.float64)
     if x.ndim != 3 or x.shape[2] != len(FEATURES):
-        raise ValueError(f"{name} must have shape (n_samples, n_vertices, 4) with features "
-                         f"{list(FEATURES)}, got {x.shape}")
+        raise ValueError(
+            f"{name} must have shape (n_samples, n_vertices, 4) with features "
+            f"{list(FEATURES)}, got {x.shape}"
+        )
     if not np.isfinite(x).all():
         raise ValueError(f"{name} contains NaN or infinite values")
     return x
@@ -125,8 +135,9 @@ class ShapeModel(BaseEstimator):
         The solver used ("auto" resolved).
     """
 
-    def __init__(self, n_components=None, gsdf_weight: float = 1.0, svd_solver: str = "auto",
-                 random_state=0):
+    def __init__(
+        self, n_components=None, gsdf_weight: float = 1.0, svd_solver: str = "auto", random_state=0
+    ):
         self.n_components = n_components
         self.gsdf_weight = gsdf_weight
         self.svd_solver = svd_solver
@@ -147,13 +158,18 @@ class ShapeModel(BaseEstimator):
                 raise ValueError(f"n_components={k!r}: a float must lie in (0, 1)")
             k = int(k)
             if not 1 <= k <= most:
-                raise ValueError(f"n_components={k} must be between 1 and {most} "
-                                 f"(min(n_samples - 1, n_features) for {n} samples)")
+                raise ValueError(
+                    f"n_components={k} must be between 1 and {most} "
+                    f"(min(n_samples - 1, n_features) for {n} samples)"
+                )
         solver = str(self.svd_solver)
         if solver == "auto":
             small = min(n, p)
-            solver = ("randomized" if isinstance(k, int) and small > AUTO_RANDOMIZED_MIN
-                      and k < 0.8 * small else "full")
+            solver = (
+                "randomized"
+                if isinstance(k, int) and small > AUTO_RANDOMIZED_MIN and k < 0.8 * small
+                else "full"
+            )
         return k, solver
 
     def fit(self, X, y=None) -> ShapeModel:
@@ -172,8 +188,10 @@ class ShapeModel(BaseEstimator):
         x = _as_shapes(X)
         w = float(self.gsdf_weight)
         if not (np.isfinite(w) and w > 0):
-            raise ValueError(f"gsdf_weight must be a positive number, got {self.gsdf_weight!r} "
-                             "(a weight of 0 would make the GSDF unrecoverable)")
+            raise ValueError(
+                f"gsdf_weight must be a positive number, got {self.gsdf_weight!r} "
+                "(a weight of 0 would make the GSDF unrecoverable)"
+            )
         n, v, f = x.shape
         k, solver = self._resolve(n, v * f)
         weight = np.array([1.0, 1.0, 1.0, w])
@@ -187,8 +205,9 @@ class ShapeModel(BaseEstimator):
         self.mean_ = pca.mean_.reshape(v, f) / weight
         self.components_ = np.ascontiguousarray(pca.components_[:kk].reshape(kk, v, f))
         self.explained_variance_ = np.asarray(pca.explained_variance_[:kk], dtype=np.float64)
-        self.explained_variance_ratio_ = np.asarray(pca.explained_variance_ratio_[:kk],
-                                                    dtype=np.float64)
+        self.explained_variance_ratio_ = np.asarray(
+            pca.explained_variance_ratio_[:kk], dtype=np.float64
+        )
         self.singular_values_ = np.asarray(pca.singular_values_[:kk], dtype=np.float64)
         self.n_samples_ = n
         self.n_vertices_ = v
@@ -206,8 +225,10 @@ class ShapeModel(BaseEstimator):
         check_is_fitted(self, "components_")
         x = _as_shapes(X, name)
         if x.shape[1] != self.n_vertices_:
-            raise ValueError(f"{name} has {x.shape[1]} vertices; the model has "
-                             f"{self.n_vertices_} (remesh onto the model's grid first)")
+            raise ValueError(
+                f"{name} has {x.shape[1]} vertices; the model has "
+                f"{self.n_vertices_} (remesh onto the model's grid first)"
+            )
         return x
 
     def transform(self, X) -> np.ndarray:
@@ -219,9 +240,9 @@ class ShapeModel(BaseEstimator):
         out = np.empty((len(x), self.n_components_))
         step = max(1, int(2**23 // max(1, x.shape[1] * x.shape[2])))  # ~64 MB per block
         for i in range(0, len(x), step):
-            blk = (x[i:i + step] * self.feature_weight_).reshape(len(x[i:i + step]), -1)
+            blk = (x[i : i + step] * self.feature_weight_).reshape(len(x[i : i + step]), -1)
             blk -= mean_w
-            out[i:i + step] = blk @ c.T
+            out[i : i + step] = blk @ c.T
         return out
 
     def inverse_transform(self, scores) -> np.ndarray:
@@ -241,8 +262,10 @@ class ShapeModel(BaseEstimator):
         one = s.ndim == 1
         s = np.atleast_2d(s)
         if s.ndim != 2 or s.shape[1] > self.n_components_:
-            raise ValueError(f"scores must have shape (n, j) with j <= {self.n_components_}, "
-                             f"got {np.shape(scores)}")
+            raise ValueError(
+                f"scores must have shape (n, j) with j <= {self.n_components_}, "
+                f"got {np.shape(scores)}"
+            )
         j = s.shape[1]
         c = self.components_[:j].reshape(j, self.n_vertices_ * len(FEATURES))
         shapes = (self.mean_ * self.feature_weight_).ravel() + s @ c
@@ -275,18 +298,23 @@ class ShapeModel(BaseEstimator):
         check_is_fitted(self, "components_")
         w = np.asarray(weights_sd, dtype=np.float64)
         if w.ndim not in (1, 2) or w.shape[-1] > self.n_components_:
-            raise ValueError(f"weights_sd must have shape (j,) or (m, j) with j <= "
-                             f"{self.n_components_}, got {w.shape}")
+            raise ValueError(
+                f"weights_sd must have shape (j,) or (m, j) with j <= "
+                f"{self.n_components_}, got {w.shape}"
+            )
         if not np.isfinite(w).all():
             raise ValueError("weights_sd contains NaN or infinite values")
         if w.size and np.abs(w).max() > _SD_WARN:
             flat = np.abs(np.atleast_2d(w))
             mode = int(np.unravel_index(np.argmax(flat), flat.shape)[1]) + 1
-            warnings.warn(f"mode weights beyond +-{_SD_WARN:g} standard deviations (largest "
-                          f"{flat.max():.2f} sd, mode {mode}): the shape may be implausible; "
-                          "check it with ssm_lib.shape.generate.check_plausible", UserWarning,
-                          stacklevel=2)
-        scores = w * np.sqrt(self.explained_variance_[:w.shape[-1]])
+            warnings.warn(
+                f"mode weights beyond +-{_SD_WARN:g} standard deviations (largest "
+                f"{flat.max():.2f} sd, mode {mode}): the shape may be implausible; "
+                "check it with ssm_lib.shape.generate.check_plausible",
+                UserWarning,
+                stacklevel=2,
+            )
+        scores = w * np.sqrt(self.explained_variance_[: w.shape[-1]])
         return self.inverse_transform(scores)
 
     def project(self, X) -> Projection:
@@ -301,8 +329,14 @@ class ShapeModel(BaseEstimator):
         return Projection(s, z, np.sqrt(np.sum(z**2, axis=1)), resid)
 
     # ------------------------------------------------------------------ storage
-    def to_dataset(self, sample_ids: Sequence[str], xi=None, eta=None, grid_faces=None,
-                   attrs: Mapping[str, Any] | None = None) -> xr.Dataset:
+    def to_dataset(
+        self,
+        sample_ids: Sequence[str],
+        xi=None,
+        eta=None,
+        grid_faces=None,
+        attrs: Mapping[str, Any] | None = None,
+    ) -> xr.Dataset:
         """The learned arrays as an xarray Dataset (the ``model`` registry entry).
 
         Parameters
@@ -333,8 +367,11 @@ class ShapeModel(BaseEstimator):
             raise ValueError(f"{len(ids)} sample ids for a model of {self.n_samples_} samples")
         k, v = self.n_components_, self.n_vertices_
         coords: dict[str, Any] = {
-            "mode": ("mode", np.arange(1, k + 1), {"long_name": "mode of variation (1 = most "
-                                                                "variance)"}),
+            "mode": (
+                "mode",
+                np.arange(1, k + 1),
+                {"long_name": "mode of variation (1 = most variance)"},
+            ),
             "sample": ("sample", np.array(ids, dtype=object), {"long_name": "sample id"}),
             "vertex": ("vertex", np.arange(v)),
             "feature": ("feature", np.array(FEATURES, dtype=object)),
@@ -344,45 +381,70 @@ class ShapeModel(BaseEstimator):
                 arr = np.asarray(val, dtype=np.float64)
                 if arr.shape != (v,):
                     raise ValueError(f"{name} has shape {arr.shape}, expected ({v},)")
-                coords[name] = ("vertex", arr, {"long_name": f"{name} of the grid vertex",
-                                                "units": "1"})
+                coords[name] = (
+                    "vertex",
+                    arr,
+                    {"long_name": f"{name} of the grid vertex", "units": "1"},
+                )
         data = {
-            "mean": (("vertex", "feature"), self.mean_, {"long_name": "mean shape",
-                                                          "units": "mm"}),
-            "components": (("mode", "vertex", "feature"), self.components_,
-                           {"long_name": "modes of variation (orthonormal in the weighted space; "
-                                         "see the convention attribute)", "units": "1"}),
-            "explained_variance": (("mode",), self.explained_variance_,
-                                   {"long_name": "variance of the scores along each mode",
-                                    "units": "mm2"}),
-            "explained_variance_ratio": (("mode",), self.explained_variance_ratio_,
-                                         {"long_name": "fraction of the total variance",
-                                          "units": "1"}),
-            "singular_values": (("mode",), self.singular_values_,
-                                {"long_name": "singular values of the centred weighted data",
-                                 "units": "mm"}),
-            "scores": (("sample", "mode"), self.scores_,
-                       {"long_name": "training scores", "units": "mm"}),
-            "feature_weight": (("feature",), self.feature_weight_,
-                               {"long_name": "weight of each feature in the PCA", "units": "1"}),
+            "mean": (("vertex", "feature"), self.mean_, {"long_name": "mean shape", "units": "mm"}),
+            "components": (
+                ("mode", "vertex", "feature"),
+                self.components_,
+                {
+                    "long_name": "modes of variation (orthonormal in the weighted space; "
+                    "see the convention attribute)",
+                    "units": "1",
+                },
+            ),
+            "explained_variance": (
+                ("mode",),
+                self.explained_variance_,
+                {"long_name": "variance of the scores along each mode", "units": "mm2"},
+            ),
+            "explained_variance_ratio": (
+                ("mode",),
+                self.explained_variance_ratio_,
+                {"long_name": "fraction of the total variance", "units": "1"},
+            ),
+            "singular_values": (
+                ("mode",),
+                self.singular_values_,
+                {"long_name": "singular values of the centred weighted data", "units": "mm"},
+            ),
+            "scores": (
+                ("sample", "mode"),
+                self.scores_,
+                {"long_name": "training scores", "units": "mm"},
+            ),
+            "feature_weight": (
+                ("feature",),
+                self.feature_weight_,
+                {"long_name": "weight of each feature in the PCA", "units": "1"},
+            ),
         }
         if grid_faces is not None:
             gf = np.asarray(grid_faces)
             if gf.ndim != 2 or gf.shape[1] != 3 or (gf.size and (gf.min() < 0 or gf.max() >= v)):
                 raise ValueError(f"grid_faces must be (n_face, 3) indices into {v} vertices")
-            data["grid_faces"] = (("face", "corner"), gf.astype(np.int32),
-                                  {"long_name": "triangulation of the grid (0-based vertex "
-                                                "indices)", "units": "1"})
+            data["grid_faces"] = (
+                ("face", "corner"),
+                gf.astype(np.int32),
+                {"long_name": "triangulation of the grid (0-based vertex indices)", "units": "1"},
+            )
         rs = self.random_state
         out_attrs: dict[str, Any] = {
-            "gsdf_weight": float(self.gsdf_weight), "n_samples": int(self.n_samples_),
-            "svd_solver": str(self.svd_solver), "svd_solver_used": str(self.svd_solver_),
+            "gsdf_weight": float(self.gsdf_weight),
+            "n_samples": int(self.n_samples_),
+            "svd_solver": str(self.svd_solver),
+            "svd_solver_used": str(self.svd_solver_),
             "random_state": int(rs) if isinstance(rs, (int, np.integer)) else -1,
             "convention": CONVENTION,
         }
         for key, val in (attrs or {}).items():
             if isinstance(val, (str, int, float, np.integer, np.floating)) and not isinstance(
-                    val, bool):
+                val, bool
+            ):
                 out_attrs[key] = val
             else:
                 out_attrs[key] = _json(val)
@@ -392,8 +454,15 @@ class ShapeModel(BaseEstimator):
     def from_dataset(cls, ds: xr.Dataset) -> ShapeModel:
         """A fitted model from a Dataset made by :meth:`to_dataset` (e.g. read from the
         registry): transforms, reconstructions and generation are identical."""
-        need = ["mean", "components", "explained_variance", "explained_variance_ratio",
-                "singular_values", "scores", "feature_weight"]
+        need = [
+            "mean",
+            "components",
+            "explained_variance",
+            "explained_variance_ratio",
+            "singular_values",
+            "scores",
+            "feature_weight",
+        ]
         missing = [n for n in need if n not in ds]
         if missing:
             raise ValueError(f"the dataset is not a shape model: it lacks {missing}")
@@ -402,16 +471,19 @@ class ShapeModel(BaseEstimator):
             raise ValueError(f"model features are {feats}, expected {list(FEATURES)}")
         fw = ds["feature_weight"].transpose("feature").values.astype(np.float64)
         rs = int(ds.attrs.get("random_state", 0))
-        model = cls(n_components=int(ds.sizes["mode"]), gsdf_weight=float(fw[3]),
-                    svd_solver=str(ds.attrs.get("svd_solver", "auto")),
-                    random_state=None if rs < 0 else rs)
+        model = cls(
+            n_components=int(ds.sizes["mode"]),
+            gsdf_weight=float(fw[3]),
+            svd_solver=str(ds.attrs.get("svd_solver", "auto")),
+            random_state=None if rs < 0 else rs,
+        )
         model.feature_weight_ = fw
         model.mean_ = ds["mean"].transpose("vertex", "feature").values.astype(np.float64)
         model.components_ = np.ascontiguousarray(
-            ds["components"].transpose("mode", "vertex", "feature").values.astype(np.float64))
+            ds["components"].transpose("mode", "vertex", "feature").values.astype(np.float64)
+        )
         model.explained_variance_ = ds["explained_variance"].values.astype(np.float64)
-        model.explained_variance_ratio_ = ds["explained_variance_ratio"].values.astype(
-            np.float64)
+        model.explained_variance_ratio_ = ds["explained_variance_ratio"].values.astype(np.float64)
         model.singular_values_ = ds["singular_values"].values.astype(np.float64)
         model.scores_ = ds["scores"].transpose("sample", "mode").values.astype(np.float64)
         model.n_samples_ = int(ds.sizes["sample"])
@@ -425,5 +497,3 @@ def _generate_quiet(model: ShapeModel, w: np.ndarray) -> np.ndarray:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)
         return model.generate(w)
-
-

@@ -16,5 +16,16 @@ from ssm_lib.synthetic.generator import (
     sample_ids,
 )
 
-__all__ = ["AortaParams", "SyntheticAorta", "Ostium", "VesselEnd", "COHORT_FACTORS",
-           "FACTOR_RANGES", "LABELS", "make_aorta", "cohort_params", "make_cohort", "sample_ids"]
+__all__ = [
+    "AortaParams",
+    "SyntheticAorta",
+    "Ostium",
+    "VesselEnd",
+    "COHORT_FACTORS",
+    "FACTOR_RANGES",
+    "LABELS",
+    "make_aorta",
+    "cohort_params",
+    "make_cohort",
+    "sample_ids",
+]

@@ -135,7 +135,9 @@ class AortaParams:
     ascending_length: float = 60.0  # root to the start of the arch
     arch_radius: float = 34.0  # half arch width (ascending to descending axis distance / 2)
     arch_height: float = 30.0  # arch apex above the end of the ascending aorta
-    arch_out_of_plane: float = 8.0  # displacement of the arch apex out of the asc./desc. plane (along w)
+    arch_out_of_plane: float = (
+        8.0  # displacement of the arch apex out of the asc./desc. plane (along w)
+    )
     arch_azimuth_deg: float = 45.0  # angle of u (ascending -> descending) from -x towards -y
     descending_length: float = 150.0  # top of the descending aorta down to the outlet
     root_radius: float = 15.0
@@ -178,7 +180,7 @@ class AortaParams:
         return out
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "AortaParams":
+    def from_dict(cls, d: dict[str, Any]) -> AortaParams:
         """Inverse of :meth:`to_dict`; unknown keys are an error."""
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - names
@@ -196,31 +198,54 @@ class AortaParams:
     def validate(self) -> None:
         """Raise ValueError naming the offending parameter if the geometry would be invalid."""
         if self.variant not in ("normal", "bovine", "four_branch"):
-            raise ValueError(f"AortaParams.variant={self.variant!r}: use 'normal', 'bovine' or 'four_branch'")
+            raise ValueError(
+                f"AortaParams.variant={self.variant!r}: use 'normal', 'bovine' or 'four_branch'"
+            )
         if self.ends not in ("open", "closed"):
             raise ValueError(f"AortaParams.ends={self.ends!r}: use 'open' or 'closed'")
-        for name in ("ascending_length", "arch_radius", "arch_height", "descending_length", "root_radius",
-                     "descending_radius", "aneurysm_extent", "grid_spacing", "blend_radius"):
+        for name in (
+            "ascending_length",
+            "arch_radius",
+            "arch_height",
+            "descending_length",
+            "root_radius",
+            "descending_radius",
+            "aneurysm_extent",
+            "grid_spacing",
+            "blend_radius",
+        ):
             if not getattr(self, name) > 0:
                 raise ValueError(f"AortaParams.{name}={getattr(self, name)} must be > 0 mm")
         if self.aneurysm_amplitude < 0:
-            raise ValueError(f"AortaParams.aneurysm_amplitude={self.aneurysm_amplitude} must be >= 0 mm")
+            raise ValueError(
+                f"AortaParams.aneurysm_amplitude={self.aneurysm_amplitude} must be >= 0 mm"
+            )
         if self.aneurysm_location is not None and not 0.0 <= self.aneurysm_location <= 1.0:
-            raise ValueError(f"AortaParams.aneurysm_location={self.aneurysm_location} must be in [0, 1] or None")
+            raise ValueError(
+                f"AortaParams.aneurysm_location={self.aneurysm_location} must be in [0, 1] or None"
+            )
         if self.ascending_length + self.arch_height - self.descending_length >= 0:
-            raise ValueError("AortaParams: descending_length must take the outlet below the root level "
-                             f"(needs > ascending_length + arch_height = {self.ascending_length + self.arch_height})")
+            raise ValueError(
+                "AortaParams: descending_length must take the outlet below the root level "
+                f"(needs > ascending_length + arch_height = {self.ascending_length + self.arch_height})"
+            )
         r_max = max(self.root_radius, self.descending_radius) + self.aneurysm_amplitude
         # the inner side of the arch must not fold: curvature radius of the centreline > tube radius
         rho = min(self.arch_radius**2 / self.arch_height, self.arch_height**2 / self.arch_radius)
         if rho <= 1.05 * r_max:
-            raise ValueError(f"AortaParams: arch too tight (min curvature radius {rho:.1f} mm <= tube "
-                             f"radius {r_max:.1f} mm); increase arch_radius/arch_height")
+            raise ValueError(
+                f"AortaParams: arch too tight (min curvature radius {rho:.1f} mm <= tube "
+                f"radius {r_max:.1f} mm); increase arch_radius/arch_height"
+            )
         if self.arch_radius <= r_max:
-            raise ValueError(f"AortaParams.arch_radius={self.arch_radius}: ascending and descending tubes overlap")
+            raise ValueError(
+                f"AortaParams.arch_radius={self.arch_radius}: ascending and descending tubes overlap"
+            )
         pos = [getattr(self, b.lower() + "_position") for b in self.branch_names()]
         if not all(0.0 < p < 1.0 for p in pos) or list(pos) != sorted(pos):
-            raise ValueError(f"AortaParams: branch positions {pos} must increase along the arch within (0, 1)")
+            raise ValueError(
+                f"AortaParams: branch positions {pos} must increase along the arch within (0, 1)"
+            )
 
 
 @dataclass
@@ -247,8 +272,13 @@ class VesselEnd:
     radius: float
 
     def to_dict(self) -> dict[str, Any]:
-        return {"name": self.name, "vessel": self.vessel, "center": _round(self.center),
-                "normal": _round(self.normal), "radius": round(float(self.radius), _JSON_DECIMALS)}
+        return {
+            "name": self.name,
+            "vessel": self.vessel,
+            "center": _round(self.center),
+            "normal": _round(self.normal),
+            "radius": round(float(self.radius), _JSON_DECIMALS),
+        }
 
 
 @dataclass
@@ -280,7 +310,10 @@ class SyntheticAorta:
             "params": self.params.to_dict(),
             "factors": {k: round(float(v), _JSON_DECIMALS) for k, v in self.factors.items()},
             "labels": dict(LABELS),
-            "centerlines": {k: {"points": _round(p), "radii": _round(r)} for k, (p, r) in self.centerlines.items()},
+            "centerlines": {
+                k: {"points": _round(p), "radii": _round(r)}
+                for k, (p, r) in self.centerlines.items()
+            },
             "ostia": [o.to_dict() for o in self.ostia],
             "ends": [e.to_dict() for e in self.ends],
         }
@@ -371,7 +404,9 @@ class _Tube:
             dist = np.linalg.norm(q - X, axis=1)
             better = dist < best
             best = np.where(better, dist, best)
-            best_r = np.where(better, self.radii[a] + t * (self.radii[a + 1] - self.radii[a]), best_r)
+            best_r = np.where(
+                better, self.radii[a] + t * (self.radii[a + 1] - self.radii[a]), best_r
+            )
             best_x[better] = X[better]
         f[idx] = np.minimum(best - best_r, self.far)
         if gradient:
@@ -402,7 +437,12 @@ def _parent_centerline(params: AortaParams, rng: np.random.Generator):
     Returns points (n, 3), radii (n,), arc length s (n,, 0 at the root, negative on the extension),
     total length L, and the arc lengths where the arch starts and ends.
     """
-    la, R, H, A = params.ascending_length, params.arch_radius, params.arch_height, params.arch_out_of_plane
+    la, R, H, A = (
+        params.ascending_length,
+        params.arch_radius,
+        params.arch_height,
+        params.arch_out_of_plane,
+    )
     fine = 0.05
     asc = np.column_stack([np.zeros(2), np.zeros(2), [-_EXTENSION, la]])
     asc = _densify(asc, fine)
@@ -439,7 +479,10 @@ def _parent_radius(params: AortaParams, s, L, s_arch1, rng):
         phase = rng.uniform(0, 2 * math.pi, 3)
         weight = rng.normal(size=3)
         weight = weight / np.sqrt(np.sum(weight**2))
-        mod = sum(w * np.sin(2 * math.pi * (j + 2) * s / L + ph) for j, (w, ph) in enumerate(zip(weight, phase)))
+        mod = sum(
+            w * np.sin(2 * math.pi * (j + 2) * s / L + ph)
+            for j, (w, ph) in enumerate(zip(weight, phase))
+        )
         r = r + params.noise_amplitude * mod
     return r
 
@@ -490,7 +533,11 @@ def _build(params: AortaParams, rng: np.random.Generator):
         br = np.full(n, float(radius))
         tubes.append(_Tube(name, bp, br, far))
         inside = tau <= tau_end + 1e-9
-        cl = np.vstack([bp[inside], (origin + tau_end * direction)[None]]) if tau[inside][-1] < tau_end - 1e-9 else bp[inside]
+        cl = (
+            np.vstack([bp[inside], (origin + tau_end * direction)[None]])
+            if tau[inside][-1] < tau_end - 1e-9
+            else bp[inside]
+        )
         centerlines[name] = (cl, np.full(len(cl), float(radius)))
         exits[name] = (origin + tau_exit * direction, tau_exit, host_tube.name)
         ends.append((name, name, origin + tau_end * direction, direction, float(radius)))
@@ -508,7 +555,7 @@ def _grid_field(params: AortaParams, tubes: list[_Tube], rng: np.random.Generato
     for n, t in enumerate(tubes):
         i0 = [max(0, int(math.floor((t.lo[i] - lo[i]) / h))) for i in range(3)]
         i1 = [min(dims[i], int(math.ceil((t.hi[i] - lo[i]) / h)) + 1) for i in range(3)]
-        sub = np.meshgrid(*[axes[i][i0[i]:i1[i]] for i in range(3)], indexing="ij")
+        sub = np.meshgrid(*[axes[i][i0[i] : i1[i]] for i in range(3)], indexing="ij")
         p = np.column_stack([c.ravel() for c in sub])
         f, _ = t.evaluate(p)
         f = f.reshape(sub[0].shape)
@@ -567,7 +614,9 @@ def _cut_end(mesh: pv.PolyData, center, normal, radius, h) -> pv.PolyData:
     rel = pts - center
     sd = rel @ normal
     near = np.linalg.norm(rel, axis=1) < R
-    delta = 0.2 * h  # move vertices off the plane (along the tube axis) so the cut leaves no slivers
+    delta = (
+        0.2 * h
+    )  # move vertices off the plane (along the tube axis) so the cut leaves no slivers
     close = near & (np.abs(sd) < delta)
     pts[close] += ((np.where(sd[close] >= 0, delta, -delta) - sd[close])[:, None]) * normal
     m = _polydata(pts, _faces(mesh))
@@ -618,7 +667,9 @@ def _cap(points: np.ndarray, loop: np.ndarray, center: np.ndarray, h: float, n0:
     cum = np.concatenate([[0.0], np.cumsum(seg)])
     perim = cum[-1]
     rad = float(np.linalg.norm(P - center, axis=1).mean())
-    spacing = max(ell, 0.3 * h)  # ring spacing ~ the boundary edge length keeps the triangles near-equilateral
+    spacing = max(
+        ell, 0.3 * h
+    )  # ring spacing ~ the boundary edge length keeps the triangles near-equilateral
     n_rings = max(1, int(round(rad / (0.87 * spacing))) - 1)
     new_pts, tris = [], []
     outer_idx = list(loop)
@@ -730,8 +781,12 @@ def make_aorta(params: AortaParams | None = None, sample_id: str | None = None) 
     surf = img.contour([0.0], scalars="f", method="flying_edges")
     surf = _largest_clean(surf)
     if params.smoothing_iterations > 0:
-        surf = surf.smooth_taubin(n_iter=params.smoothing_iterations, pass_band=0.1,
-                                  normalize_coordinates=True, boundary_smoothing=False)
+        surf = surf.smooth_taubin(
+            n_iter=params.smoothing_iterations,
+            pass_band=0.1,
+            normalize_coordinates=True,
+            boundary_smoothing=False,
+        )
     pts = _project(np.asarray(surf.points, dtype=np.float64), tubes, k)
     tri = _faces(surf)
     if _signed_volume(pts, tri) < 0:
@@ -747,8 +802,12 @@ def make_aorta(params: AortaParams | None = None, sample_id: str | None = None) 
         loops = _boundary_loops(tri)
         new_p, new_t = [pts], [tri]
         n0 = len(pts)
-        for _, _, c, nrm, rad in ends_local:
-            dist = [abs(float(np.mean(pts[lp] @ nrm - c @ nrm))) + float(np.linalg.norm(pts[lp].mean(0) - c)) for lp in loops]
+        for _, _, c, nrm, _rad in ends_local:
+            dist = [
+                abs(float(np.mean(pts[lp] @ nrm - c @ nrm)))
+                + float(np.linalg.norm(pts[lp].mean(0) - c))
+                for lp in loops
+            ]
             lp = loops[int(np.argmin(dist))]
             cp, ct = _cap(pts, lp, np.asarray(c, float), h, n0)
             new_p.append(cp)
@@ -760,17 +819,23 @@ def make_aorta(params: AortaParams | None = None, sample_id: str | None = None) 
     # ground truth in the local frame, then everything to world (rigid: distances are kept)
     fvals = {t.name: t.evaluate(pts)[0] for t in tubes}
     names = [t.name for t in tubes]
-    labels = np.array([LABELS[n] for n in names], dtype=np.int8)[np.argmin(np.vstack([fvals[n] for n in names]), axis=0)]
+    labels = np.array([LABELS[n] for n in names], dtype=np.int8)[
+        np.argmin(np.vstack([fvals[n] for n in names]), axis=0)
+    ]
     ostia_local = []
     if params.variant == "bovine":
-        groups = [("BCA+LCCA", ("BCA", "LCCA"))] + [(b, (b,)) for b in params.branch_names() if b not in ("BCA", "LCCA")]
+        groups = [("BCA+LCCA", ("BCA", "LCCA"))] + [
+            (b, (b,)) for b in params.branch_names() if b not in ("BCA", "LCCA")
+        ]
     else:
         groups = [(b, (b,)) for b in params.branch_names()]
     for oname, members in groups:
         g = fvals["parent"] - np.min(np.vstack([fvals[b] for b in members]), axis=0)
         loops = _zero_loops(pts, tri, g)
         if not loops:
-            raise RuntimeError(f"synthetic: no closed ostium contour for {oname} (params {params.to_dict()})")
+            raise RuntimeError(
+                f"synthetic: no closed ostium contour for {oname} (params {params.to_dict()})"
+            )
         target = exits[members[0]][0]
         best = min(loops, key=lambda lp: float(np.linalg.norm(lp.mean(axis=0) - target)))
         ostia_local.append((oname, members, best))
@@ -782,8 +847,17 @@ def make_aorta(params: AortaParams | None = None, sample_id: str | None = None) 
     ends = [VesselEnd(n, v, to_world(c), to_world(nrm), float(r)) for n, v, c, nrm, r in ends_local]
     factors = {f: float(getattr(params, f)) for f in COHORT_FACTORS}
     timing["total"] = time.perf_counter() - t0
-    return SyntheticAorta(mesh=mesh, params=params, centerlines=cls, ostia=ostia, ends=ends,
-                          labels=labels, factors=factors, sample_id=sample_id, timing=timing)
+    return SyntheticAorta(
+        mesh=mesh,
+        params=params,
+        centerlines=cls,
+        ostia=ostia,
+        ends=ends,
+        labels=labels,
+        factors=factors,
+        sample_id=sample_id,
+        timing=timing,
+    )
 
 
 def sample_ids(n: int = 24) -> list[str]:
@@ -791,7 +865,9 @@ def sample_ids(n: int = 24) -> list[str]:
     return [f"synth_{i:03d}" for i in range(n)]
 
 
-def _orthogonal_scores(rng: np.random.Generator, n: int, k: int, indicator: np.ndarray) -> np.ndarray:
+def _orthogonal_scores(
+    rng: np.random.Generator, n: int, k: int, indicator: np.ndarray
+) -> np.ndarray:
     """n x k scores with zero mean, exactly orthogonal columns, orthogonal to ``indicator`` too."""
     Z = rng.standard_normal((n, k))
     base = [np.ones(n)]
@@ -799,13 +875,19 @@ def _orthogonal_scores(rng: np.random.Generator, n: int, k: int, indicator: np.n
         base.append(indicator.astype(float))
     M = np.column_stack(base + [Z])
     Q, _ = np.linalg.qr(M)
-    S = Q[:, len(base):]
+    S = Q[:, len(base) :]
     S = S * np.sign(np.sum(S * Z, axis=0))  # keep the drawn scores' signs (QR's sign is arbitrary)
     return S / np.abs(S).max(axis=0)
 
 
-def cohort_params(n: int = 24, seed: int = 0, ends: str = "open", bovine_fraction: float = 0.125,
-                  jitter: float = 1.0, **overrides) -> list[AortaParams]:
+def cohort_params(
+    n: int = 24,
+    seed: int = 0,
+    ends: str = "open",
+    bovine_fraction: float = 0.125,
+    jitter: float = 1.0,
+    **overrides,
+) -> list[AortaParams]:
     """Parameters of a synthetic cohort of ``n`` aortas.
 
     The factors ``COHORT_FACTORS`` are ``centre + half_range * score`` (``FACTOR_RANGES``), scores in
@@ -851,8 +933,12 @@ def cohort_params(n: int = 24, seed: int = 0, ends: str = "open", bovine_fractio
         kw["lsa_length"] = base.lsa_length + 2.0 * e[10]
         kw["descending_length"] = base.descending_length + 3.0 * e[11]
         kw["arch_height"] = base.arch_height + 1.0 * e[12]
-        kw["bca_direction"] = tuple(float(x) for x in np.add(base.bca_direction, [0.04 * e[13], 0.04 * e[14], 0.0]))
-        kw["lsa_direction"] = tuple(float(x) for x in np.add(base.lsa_direction, [0.04 * e[15], 0.0, 0.0]))
+        kw["bca_direction"] = tuple(
+            float(x) for x in np.add(base.bca_direction, [0.04 * e[13], 0.04 * e[14], 0.0])
+        )
+        kw["lsa_direction"] = tuple(
+            float(x) for x in np.add(base.lsa_direction, [0.04 * e[15], 0.0, 0.0])
+        )
         kw["variant"] = "bovine" if bovine[i] else "normal"
         kw["ends"] = ends
         kw["seed"] = seed * 1000 + i
@@ -863,4 +949,7 @@ def cohort_params(n: int = 24, seed: int = 0, ends: str = "open", bovine_fractio
 
 def make_cohort(n: int = 24, seed: int = 0, ends: str = "open", **kwargs) -> list[SyntheticAorta]:
     """Generate the synthetic cohort (ids ``synth_000`` ...); ``kwargs`` go to :func:`cohort_params`."""
-    return [make_aorta(p, sample_id=sid) for p, sid in zip(cohort_params(n, seed, ends, **kwargs), sample_ids(n))]
+    return [
+        make_aorta(p, sample_id=sid)
+        for p, sid in zip(cohort_params(n, seed, ends, **kwargs), sample_ids(n))
+    ]

@@ -11,8 +11,10 @@ from ssm_lib.geometry.centerline import arc_length, resample
 
 
 def _truth(truth_ds) -> dict[str, dict]:
-    return {str(s): json.loads(str(j)) for s, j in
-            zip(truth_ds["sample"].values, truth_ds["ground_truth"].values)}
+    return {
+        str(s): json.loads(str(j))
+        for s, j in zip(truth_ds["sample"].values, truth_ds["ground_truth"].values)
+    }
 
 
 def centerline_error(points: np.ndarray, true_points: np.ndarray) -> tuple[float, float]:
@@ -65,11 +67,19 @@ def parent_errors(parents: dict, truth_ds):
             e, k = loop_error(pts[lp.vertices], curves)
             errs.append(e)
             right &= names[k] == lp.branch
-        new = np.asarray(par.filled.points)[par.with_holes.n_points:]
+        new = np.asarray(par.filled.points)[par.with_holes.n_points :]
         wall = wall_error(new, tp, tr) if len(new) else np.zeros(1)
-        rows.append({"sample": sid, "centerline_mean_mm": cl_mean, "centerline_max_mm": cl_max,
-                     "ostia": len(par.loops), "true_ostia": len(curves),
-                     "names_right": bool(right and len(par.loops) == len(curves)),
-                     "loop_mean_mm": max(errs) if errs else np.nan,
-                     "patch_mean_mm": float(wall.mean()), "patch_max_mm": float(wall.max())})
+        rows.append(
+            {
+                "sample": sid,
+                "centerline_mean_mm": cl_mean,
+                "centerline_max_mm": cl_max,
+                "ostia": len(par.loops),
+                "true_ostia": len(curves),
+                "names_right": bool(right and len(par.loops) == len(curves)),
+                "loop_mean_mm": max(errs) if errs else np.nan,
+                "patch_mean_mm": float(wall.mean()),
+                "patch_max_mm": float(wall.max()),
+            }
+        )
     return pd.DataFrame(rows).set_index("sample")

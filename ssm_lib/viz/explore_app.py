@@ -32,9 +32,20 @@ import xarray as xr
 
 from ssm_lib.viz.explorer import gsdf_limit, model_arrays, model_shape
 
-__all__ = ["DEFAULT_EXPORT_DIR", "DEFAULT_EXPORT_NAME", "EXPORT_SUFFIXES", "NO_SAMPLE",
-           "ExploreApp", "build_app", "current_shape", "host_warning", "origin_allowed",
-           "safe_export_path", "serve", "write_export"]
+__all__ = [
+    "DEFAULT_EXPORT_DIR",
+    "DEFAULT_EXPORT_NAME",
+    "EXPORT_SUFFIXES",
+    "NO_SAMPLE",
+    "ExploreApp",
+    "build_app",
+    "current_shape",
+    "host_warning",
+    "origin_allowed",
+    "safe_export_path",
+    "serve",
+    "write_export",
+]
 
 log = logging.getLogger(__name__)
 
@@ -67,9 +78,11 @@ def host_warning(host: str) -> str | None:
     (127.0.0.1, localhost, ::1), or None."""
     if _is_loopback(host):
         return None
-    return (f"ssm explore: warning: --host {host} listens beyond this machine and the explorer "
-            "has no authentication (only the secret in its link, sent unencrypted): anyone who "
-            "can reach the port can drive it and write into the export folder")
+    return (
+        f"ssm explore: warning: --host {host} listens beyond this machine and the explorer "
+        "has no authentication (only the secret in its link, sent unencrypted): anyone who "
+        "can reach the port can drive it and write into the export folder"
+    )
 
 
 def _host_port(netloc: str, scheme: str) -> tuple[str, int | None] | None:
@@ -84,8 +97,9 @@ def _host_port(netloc: str, scheme: str) -> tuple[str, int | None] | None:
     return (host, port or _DEFAULT_PORTS.get(scheme)) if host else None
 
 
-def origin_allowed(origin: str | None, host_header: str | None, scheme: str, served_host: str,
-                   served_port: int) -> bool:
+def origin_allowed(
+    origin: str | None, host_header: str | None, scheme: str, served_host: str, served_port: int
+) -> bool:
     """Whether a websocket handshake comes from the explorer's own page (pure).
 
     The browser's ``Origin`` must be exactly ``scheme://`` + the ``Host`` it addressed (same
@@ -126,10 +140,18 @@ def _origin_guard(wslink_server):
         upgrade = "websocket" in request.headers.get("Upgrade", "").lower()
         if upgrade or request.path in ws_paths:
             origin = request.headers.get("Origin")
-            if not origin_allowed(origin, request.headers.get("Host"), request.scheme,
-                                  wslink_server.host, wslink_server.get_port()):
-                log.warning("ssm explore: refused a websocket from origin %r (host %r)",
-                            origin, request.headers.get("Host"))
+            if not origin_allowed(
+                origin,
+                request.headers.get("Host"),
+                request.scheme,
+                wslink_server.host,
+                wslink_server.get_port(),
+            ):
+                log.warning(
+                    "ssm explore: refused a websocket from origin %r (host %r)",
+                    origin,
+                    request.headers.get("Host"),
+                )
                 raise web.HTTPForbidden(text="ssm explore: this page's origin is not allowed")
         return await handler(request)
 
@@ -152,8 +174,10 @@ def safe_export_path(export_dir: str | os.PathLike, name: str) -> Path:
         raise ValueError(f"no file name given (e.g. shape.vtp; it goes into {export_dir})")
     # both separators whatever the OS: a Windows path typed on Linux is still a path
     if "/" in text or "\\" in text or (os.altsep and os.altsep in text):
-        raise ValueError(f"{shown!r} is a path: give a bare file name such as shape.vtp "
-                         f"(exports go into {export_dir})")
+        raise ValueError(
+            f"{shown!r} is a path: give a bare file name such as shape.vtp "
+            f"(exports go into {export_dir})"
+        )
     if text in (".", ".."):
         raise ValueError(f"{shown!r} is a folder, not a file name")
     if text.startswith("."):
@@ -189,8 +213,13 @@ def write_export(export_dir: str | os.PathLike, name: str, data: bytes) -> Path:
     folder = Path(export_dir)
     folder.mkdir(parents=True, exist_ok=True)
     folder = folder.resolve()
-    flags = (os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0)
-             | getattr(os, "O_BINARY", 0))
+    flags = (
+        os.O_WRONLY
+        | os.O_CREAT
+        | os.O_EXCL
+        | getattr(os, "O_NOFOLLOW", 0)
+        | getattr(os, "O_BINARY", 0)
+    )
     dir_fd = None
     if os.open in os.supports_dir_fd:  # POSIX; Windows has no dir_fd (and no symlink race)
         dir_fd = os.open(folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
@@ -200,8 +229,9 @@ def write_export(export_dir: str | os.PathLike, name: str, data: bytes) -> Path:
             if target.parent != folder:  # cannot happen for a checked name; never write outside
                 raise ValueError(f"{candidate!r} is not inside {folder}")
             try:
-                fd = os.open(candidate if dir_fd is not None else target, flags, 0o644,
-                             dir_fd=dir_fd)
+                fd = os.open(
+                    candidate if dir_fd is not None else target, flags, 0o644, dir_fd=dir_fd
+                )
             except FileExistsError:
                 continue
             try:
@@ -229,8 +259,9 @@ def _mesh_bytes(mesh, suffix: str) -> bytes:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def current_shape(arrays: dict, weights, sample: str | None = None, n_modes: int | None = None
-                  ) -> tuple[np.ndarray, str]:
+def current_shape(
+    arrays: dict, weights, sample: str | None = None, n_modes: int | None = None
+) -> tuple[np.ndarray, str]:
     """The shape to show (n_vertex, 4) mm and a one-line description (pure).
 
     ``weights``: sd per mode for the first modes (the sliders); with ``sample`` (a training
@@ -360,9 +391,16 @@ def _pipeline(mesh, lim: float):
     return window, renderer, contour
 
 
-def build_app(model_ds: xr.Dataset, host: str = "127.0.0.1", port: int = 0, *,
-              n_modes: int = 5, export_dir: str | os.PathLike = DEFAULT_EXPORT_DIR,
-              export_name: str = DEFAULT_EXPORT_NAME, name: str | None = None) -> ExploreApp:
+def build_app(
+    model_ds: xr.Dataset,
+    host: str = "127.0.0.1",
+    port: int = 0,
+    *,
+    n_modes: int = 5,
+    export_dir: str | os.PathLike = DEFAULT_EXPORT_DIR,
+    export_name: str = DEFAULT_EXPORT_NAME,
+    name: str | None = None,
+) -> ExploreApp:
     """Build the trame explorer for a stage-08 model (nothing is served until ``start``).
 
     Parameters
@@ -426,9 +464,17 @@ def build_app(model_ds: xr.Dataset, host: str = "127.0.0.1", port: int = 0, *,
     ctrl.on_server_bind.add(on_bind)
     wkeys = [f"w{i}" for i in range(n_sl)]
     state.update({key: 0.0 for key in wkeys})
-    state.update({"sample": NO_SAMPLE, "samples": [NO_SAMPLE] + a["samples"], "n_recon": k,
-                  "export_name": str(export_name), "export_dir": str(export_dir),
-                  "status": "mean shape", "updates": 0})
+    state.update(
+        {
+            "sample": NO_SAMPLE,
+            "samples": [NO_SAMPLE] + a["samples"],
+            "n_recon": k,
+            "export_name": str(export_name),
+            "export_dir": str(export_dir),
+            "status": "mean shape",
+            "updates": 0,
+        }
+    )
 
     def show(shape: np.ndarray, text: str) -> None:
         mesh.points = np.ascontiguousarray(shape[:, :3])
@@ -473,26 +519,54 @@ def build_app(model_ds: xr.Dataset, host: str = "127.0.0.1", port: int = 0, *,
         with layout.drawer, v3.VContainer(classes="pa-2"):
             html.Div("Modes (standard deviations)", classes="text-subtitle-2")
             for i, key in enumerate(wkeys):
-                v3.VSlider(v_model=(key, 0.0), min=-3, max=3, step=0.1,
-                           label=f"PC{a['modes'][i]} ({100 * a['ratio'][i]:.1f} %)",
-                           thumb_label=True, hide_details=True, density="compact",
-                           classes=f"ssm-slider-{i}")
+                v3.VSlider(
+                    v_model=(key, 0.0),
+                    min=-3,
+                    max=3,
+                    step=0.1,
+                    label=f"PC{a['modes'][i]} ({100 * a['ratio'][i]:.1f} %)",
+                    thumb_label=True,
+                    hide_details=True,
+                    density="compact",
+                    classes=f"ssm-slider-{i}",
+                )
             html.Div("Presets", classes="text-subtitle-2 mt-2")
             v3.VBtn("mean", click=(preset, "[-1, 0]"), size="small", classes="ma-1")
             for i in range(n_sl):
                 for sd in (-2, 2):
-                    v3.VBtn(f"PC{a['modes'][i]} {sd:+d} sd", click=(preset, f"[{i}, {sd}]"),
-                            size="small", classes="ma-1")
+                    v3.VBtn(
+                        f"PC{a['modes'][i]} {sd:+d} sd",
+                        click=(preset, f"[{i}, {sd}]"),
+                        size="small",
+                        classes="ma-1",
+                    )
             html.Div("Training sample", classes="text-subtitle-2 mt-2")
-            v3.VSelect(v_model=("sample", NO_SAMPLE), items=("samples",), density="compact",
-                       hide_details=True, classes="ssm-sample")
-            v3.VSlider(v_model=("n_recon", k), min=1, max=k, step=1, label="modes",
-                       thumb_label=True, hide_details=True, density="compact",
-                       classes="ssm-n")
+            v3.VSelect(
+                v_model=("sample", NO_SAMPLE),
+                items=("samples",),
+                density="compact",
+                hide_details=True,
+                classes="ssm-sample",
+            )
+            v3.VSlider(
+                v_model=("n_recon", k),
+                min=1,
+                max=k,
+                step=1,
+                label="modes",
+                thumb_label=True,
+                hide_details=True,
+                density="compact",
+                classes="ssm-n",
+            )
             html.Div("Export", classes="text-subtitle-2 mt-2")
-            v3.VTextField(v_model=("export_name", str(export_name)), density="compact",
-                          hide_details=True, label="file name (.vtp, .stl, .ply)",
-                          classes="ssm-export-name")
+            v3.VTextField(
+                v_model=("export_name", str(export_name)),
+                density="compact",
+                hide_details=True,
+                label="file name (.vtp, .stl, .ply)",
+                classes="ssm-export-name",
+            )
             html.Div("into {{ export_dir }}", classes="text-caption")
             v3.VBtn("export VTP", click=export_vtp, size="small", classes="ma-1 ssm-export")
             html.Div("{{ status }}", id="ssm-status", classes="text-caption mt-2")
@@ -503,8 +577,14 @@ def build_app(model_ds: xr.Dataset, host: str = "127.0.0.1", port: int = 0, *,
     return ExploreApp(server=server, host=host, port=int(port), mesh=mesh, secret=secret)
 
 
-def serve(model_ds: xr.Dataset, host: str = "127.0.0.1", port: int = 0, *,
-          on_ready: Callable[[str], None] | None = None, **kw) -> None:
+def serve(
+    model_ds: xr.Dataset,
+    host: str = "127.0.0.1",
+    port: int = 0,
+    *,
+    on_ready: Callable[[str], None] | None = None,
+    **kw,
+) -> None:
     """Build the explorer (:func:`build_app`, ``**kw`` passed on) and serve it until stopped;
     ``on_ready(url)`` gets the page's address with its secret once it listens."""
     build_app(model_ds, host, port, **kw).start(on_ready=on_ready)

@@ -31,7 +31,6 @@ __all__ = [
 ]
 
 
-
 def model_arrays(model_ds: xr.Dataset) -> dict[str, Any]:
     """The model's arrays with features in the order x, y, z, gsdf.
 
@@ -55,21 +54,36 @@ def model_arrays(model_ds: xr.Dataset) -> dict[str, Any]:
         w = np.asarray(model_ds["feature_weight"].values, float)[order]
     else:
         w = np.array([1.0, 1.0, 1.0, float(model_ds.attrs.get("gsdf_weight", 1.0))])
-    ratio = (np.asarray(model_ds["explained_variance_ratio"].values, float)
-             if "explained_variance_ratio" in model_ds else var / var.sum())
+    ratio = (
+        np.asarray(model_ds["explained_variance_ratio"].values, float)
+        if "explained_variance_ratio" in model_ds
+        else var / var.sum()
+    )
     if "scores" in model_ds:
         scores = model_ds["scores"].transpose("sample", "mode").values.astype(float)
         samples = [str(s) for s in model_ds["sample"].values]
     else:
         scores, samples = np.zeros((0, len(var))), []
-    return {"mean": mean, "components": comp.astype(float), "variance": var, "ratio": ratio,
-            "weight": w, "scores": scores, "samples": samples,
-            "modes": [int(m) for m in model_ds["mode"].values],
-            "faces": model_ds["grid_faces"].values.astype(np.int64), "features": FEATURES}
+    return {
+        "mean": mean,
+        "components": comp.astype(float),
+        "variance": var,
+        "ratio": ratio,
+        "weight": w,
+        "scores": scores,
+        "samples": samples,
+        "modes": [int(m) for m in model_ds["mode"].values],
+        "faces": model_ds["grid_faces"].values.astype(np.int64),
+        "features": FEATURES,
+    }
 
 
-def model_shape(model_ds: xr.Dataset | dict, weights: Sequence[float] | None = None, *,
-                scores: Sequence[float] | None = None) -> np.ndarray:
+def model_shape(
+    model_ds: xr.Dataset | dict,
+    weights: Sequence[float] | None = None,
+    *,
+    scores: Sequence[float] | None = None,
+) -> np.ndarray:
     """A shape of the model, ndarray of shape (n_vertex, 4): x, y, z, gsdf in mm.
 
     Parameters
@@ -86,13 +100,13 @@ def model_shape(model_ds: xr.Dataset | dict, weights: Sequence[float] | None = N
         w = np.zeros(0) if weights is None else np.asarray(weights, float)
         if len(w) > k:
             raise ValueError(f"{len(w)} weights for a model of {k} modes")
-        sc = w * np.sqrt(np.maximum(a["variance"][:len(w)], 0.0))
+        sc = w * np.sqrt(np.maximum(a["variance"][: len(w)], 0.0))
     else:
         sc = np.asarray(scores, float)
         if len(sc) > k:
             raise ValueError(f"{len(sc)} scores for a model of {k} modes")
     wt = a["weight"]
-    return (a["mean"] * wt + np.tensordot(sc, a["components"][:len(sc)], axes=1)) / wt
+    return (a["mean"] * wt + np.tensordot(sc, a["components"][: len(sc)], axes=1)) / wt
 
 
 def gsdf_limit(values) -> float:
@@ -118,9 +132,14 @@ def _bounds(shapes: Sequence[np.ndarray], pad: float = 0.05) -> list[list[float]
     return [[float(c[i] - half), float(c[i] + half)] for i in range(3)]
 
 
-def explorer_data(model_ds: xr.Dataset, n_modes: int = 5, reconstructions: xr.Dataset | None
-                  = None, training: xr.Dataset | None = None, max_reconstruction_modes: int = 10,
-                  decimals: int = 3) -> dict[str, Any]:
+def explorer_data(
+    model_ds: xr.Dataset,
+    n_modes: int = 5,
+    reconstructions: xr.Dataset | None = None,
+    training: xr.Dataset | None = None,
+    max_reconstruction_modes: int = 10,
+    decimals: int = 3,
+) -> dict[str, Any]:
     """The JSON embedded in the page (pure).
 
     ``basis[k]`` is mode k at one standard deviation in mm, ``sqrt(var_k) components_k / w``,
@@ -137,16 +156,22 @@ def explorer_data(model_ds: xr.Dataset, n_modes: int = 5, reconstructions: xr.Da
     n_basis = min(k, max(n_sliders, int(max_reconstruction_modes)))
     sd = np.sqrt(np.maximum(a["variance"], 0.0))
     basis = [sd[i] * a["components"][i] / a["weight"] for i in range(n_basis)]
-    scores_sd = np.divide(a["scores"][:, :n_basis], sd[:n_basis],
-                          out=np.zeros_like(a["scores"][:, :n_basis]), where=sd[:n_basis] > 0)
+    scores_sd = np.divide(
+        a["scores"][:, :n_basis],
+        sd[:n_basis],
+        out=np.zeros_like(a["scores"][:, :n_basis]),
+        where=sd[:n_basis] > 0,
+    )
     extremes = [a["mean"]] + [a["mean"] + s * b for b in basis[:n_sliders] for s in (-3, 3)]
     data: dict[str, Any] = {
         "n_vertex": int(a["mean"].shape[0]),
         "mean": _flat(a["mean"], decimals),
         "basis": [_flat(b, decimals) for b in basis],
         "faces": a["faces"].ravel().tolist(),
-        "modes": [{"label": f"PC{m}", "ratio": round(float(r), 6)}
-                  for m, r in zip(a["modes"][:n_basis], a["ratio"][:n_basis])],
+        "modes": [
+            {"label": f"PC{m}", "ratio": round(float(r), 6)}
+            for m, r in zip(a["modes"][:n_basis], a["ratio"][:n_basis])
+        ],
         "n_sliders": n_sliders,
         "samples": a["samples"],
         "scores_sd": np.round(scores_sd, 5).tolist(),
@@ -157,8 +182,10 @@ def explorer_data(model_ds: xr.Dataset, n_modes: int = 5, reconstructions: xr.Da
     if training is not None:
         d = dataset_to_dense(training)
         if d.shape.shape[1] != data["n_vertex"]:
-            raise ValueError(f"the training shapes have {d.shape.shape[1]} vertices, the model "
-                             f"{data['n_vertex']}: they are not on the same grid")
+            raise ValueError(
+                f"the training shapes have {d.shape.shape[1]} vertices, the model "
+                f"{data['n_vertex']}: they are not on the same grid"
+            )
         order = [d.features.index(f) for f in FEATURES]
         shapes = {s: d.shape[i][:, order] for i, s in enumerate(d.sample_ids)}
         data["training"] = {s: _flat(v, decimals) for s, v in shapes.items()}
@@ -170,10 +197,14 @@ def explorer_data(model_ds: xr.Dataset, n_modes: int = 5, reconstructions: xr.Da
             if name in reconstructions:
                 e = reconstructions[name].transpose("sample", "n_modes").values
                 # JSON has no inf (an ostium lost or invented) nor NaN: they become null
-                errs[name] = {s: [float(v) if np.isfinite(v) else None
-                                  for v in np.round(e[i], 4)] for i, s in enumerate(ids)}
-        data["errors"] = {"n_modes": [int(n) for n in reconstructions["n_modes"].values],
-                          "values": errs}
+                errs[name] = {
+                    s: [float(v) if np.isfinite(v) else None for v in np.round(e[i], 4)]
+                    for i, s in enumerate(ids)
+                }
+        data["errors"] = {
+            "n_modes": [int(n) for n in reconstructions["n_modes"].values],
+            "values": errs,
+        }
     data["ranges"] = _bounds(extremes)
     return data
 
@@ -381,9 +412,14 @@ _PAGE = """<!DOCTYPE html>
 """
 
 
-def explorer_html(model_ds: xr.Dataset, n_modes: int = 5, reconstructions: xr.Dataset | None
-                  = None, training: xr.Dataset | None = None, title: str = "Aorta SSM explorer",
-                  **data_kw) -> str:
+def explorer_html(
+    model_ds: xr.Dataset,
+    n_modes: int = 5,
+    reconstructions: xr.Dataset | None = None,
+    training: xr.Dataset | None = None,
+    title: str = "Aorta SSM explorer",
+    **data_kw,
+) -> str:
     """The explorer page as a string (pure): see :func:`write_explorer`."""
     import plotly.graph_objects as go
 
@@ -391,32 +427,74 @@ def explorer_html(model_ds: xr.Dataset, n_modes: int = 5, reconstructions: xr.Da
     mean = np.asarray(data["mean"]).reshape(-1, 4)
     f = np.asarray(data["faces"]).reshape(-1, 3)
     lim = data["gsdf_limit"]
-    fig = go.Figure([
-        go.Mesh3d(x=mean[:, 0], y=mean[:, 1], z=mean[:, 2], i=f[:, 0], j=f[:, 1], k=f[:, 2],
-                  intensity=mean[:, 3], colorscale="RdBu", cmin=-lim, cmax=lim,
-                  colorbar={"title": {"text": "GSDF (mm)"}}, name="shape",
-                  lighting={"ambient": 0.5, "diffuse": 0.8, "specular": 0.2}),
-        go.Scatter3d(x=[], y=[], z=[], mode="lines", line={"color": "black", "width": 6},
-                     name="GSDF = 0", connectgaps=False),
-    ])
+    fig = go.Figure(
+        [
+            go.Mesh3d(
+                x=mean[:, 0],
+                y=mean[:, 1],
+                z=mean[:, 2],
+                i=f[:, 0],
+                j=f[:, 1],
+                k=f[:, 2],
+                intensity=mean[:, 3],
+                colorscale="RdBu",
+                cmin=-lim,
+                cmax=lim,
+                colorbar={"title": {"text": "GSDF (mm)"}},
+                name="shape",
+                lighting={"ambient": 0.5, "diffuse": 0.8, "specular": 0.2},
+            ),
+            go.Scatter3d(
+                x=[],
+                y=[],
+                z=[],
+                mode="lines",
+                line={"color": "black", "width": 6},
+                name="GSDF = 0",
+                connectgaps=False,
+            ),
+        ]
+    )
     r = data["ranges"]
     axis = {"visible": False}
     fig.update_layout(
-        margin={"l": 0, "r": 0, "t": 0, "b": 0}, showlegend=False, uirevision="keep",
-        scene={"xaxis": dict(axis, range=r[0]), "yaxis": dict(axis, range=r[1]),
-               "zaxis": dict(axis, range=r[2]), "aspectmode": "cube",
-               "camera": {"eye": {"x": 0.55, "y": 1.6, "z": 0.45}, "up": {"x": 0, "y": 0, "z": 1}}})
-    plot = fig.to_html(full_html=False, include_plotlyjs=True, div_id="ssm-plot",
-                       default_height="100vh", config={"displaylogo": False})
+        margin={"l": 0, "r": 0, "t": 0, "b": 0},
+        showlegend=False,
+        uirevision="keep",
+        scene={
+            "xaxis": dict(axis, range=r[0]),
+            "yaxis": dict(axis, range=r[1]),
+            "zaxis": dict(axis, range=r[2]),
+            "aspectmode": "cube",
+            "camera": {"eye": {"x": 0.55, "y": 1.6, "z": 0.45}, "up": {"x": 0, "y": 0, "z": 1}},
+        },
+    )
+    plot = fig.to_html(
+        full_html=False,
+        include_plotlyjs=True,
+        div_id="ssm-plot",
+        default_height="100vh",
+        config={"displaylogo": False},
+    )
     text = json.dumps(data, separators=(",", ":"), allow_nan=False).replace("</", "<\\/")
     esc = title.replace("&", "&amp;").replace("<", "&lt;")
-    return (_PAGE.replace("%%CSS%%", _CSS).replace("%%TITLE%%", esc)
-            .replace("%%DATA%%", text).replace("%%JS%%", _JS).replace("%%PLOT%%", plot))
+    return (
+        _PAGE.replace("%%CSS%%", _CSS)
+        .replace("%%TITLE%%", esc)
+        .replace("%%DATA%%", text)
+        .replace("%%JS%%", _JS)
+        .replace("%%PLOT%%", plot)
+    )
 
 
-def write_explorer(model_ds: xr.Dataset, path: str | os.PathLike, n_modes: int = 5,
-                   reconstructions: xr.Dataset | None = None, training: xr.Dataset | None = None,
-                   **kw) -> Path:
+def write_explorer(
+    model_ds: xr.Dataset,
+    path: str | os.PathLike,
+    n_modes: int = 5,
+    reconstructions: xr.Dataset | None = None,
+    training: xr.Dataset | None = None,
+    **kw,
+) -> Path:
     """Write the standalone explorer: one HTML file with plotly.js and the data inlined.
 
     Parameters
@@ -439,6 +517,7 @@ def write_explorer(model_ds: xr.Dataset, path: str | os.PathLike, n_modes: int =
     """
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text(explorer_html(model_ds, n_modes, reconstructions, training, **kw),
-                 encoding="utf-8")
+    p.write_text(
+        explorer_html(model_ds, n_modes, reconstructions, training, **kw), encoding="utf-8"
+    )
     return p

@@ -49,9 +49,25 @@ def fig_grid(dense_ds: xr.Dataset, sample: str | None = None, size=(1400, 650)) 
     xi, eta = d.coords["xi"], d.coords["eta"]
     g = _grid_of(d)
     mesh = _dense_mesh(d.shape[d.sample_ids.index(sid)], d.grid_faces, d.features)
-    img = render_panels([{"items": [(mesh, {"color": "white", "show_edges": True,
-                                                "edge_color": "black", "line_width": 1})]}],
-                        (size[0] // 2, size[1]), camera=cohort_camera([mesh.points]))
+    img = render_panels(
+        [
+            {
+                "items": [
+                    (
+                        mesh,
+                        {
+                            "color": "white",
+                            "show_edges": True,
+                            "edge_color": "black",
+                            "line_width": 1,
+                        },
+                    )
+                ]
+            }
+        ],
+        (size[0] // 2, size[1]),
+        camera=cohort_camera([mesh.points]),
+    )
     fig = _mpl_figure(size)
     ax = fig.add_subplot(1, 2, 1)
     ax.triplot(_plane_triangles(xi, eta, d.grid_faces)[0], color="0.3", lw=0.4)
@@ -64,8 +80,9 @@ def fig_grid(dense_ds: xr.Dataset, sample: str | None = None, size=(1400, 650)) 
     return FigureOutput(fig)
 
 
-def fig_gsdf_contours_plane(dense_ds: xr.Dataset, sample: str | None = None,
-                            size=(1400, 650)) -> FigureOutput:
+def fig_gsdf_contours_plane(
+    dense_ds: xr.Dataset, sample: str | None = None, size=(1400, 650)
+) -> FigureOutput:
     """Fig. 3.22: the remeshed GSDF of one sample in the (xi, eta) plane with its zero contour,
     and the zero contours of every sample overlaid.
 
@@ -89,7 +106,7 @@ def fig_gsdf_contours_plane(dense_ds: xr.Dataset, sample: str | None = None,
     import matplotlib
 
     cmap = matplotlib.colormaps["tab10"]
-    for i, s in enumerate(d.sample_ids):
+    for i, _s in enumerate(d.sample_ids):
         X, E, GG = _periodic(d.shape[i, :, fi][g], XI, ETA)
         ax2.contour(X, E, GG, levels=[0.0], colors=[cmap(i % 10)], linewidths=1)
     ax2.set_title(f"GSDF = 0 of all {len(d.sample_ids)} samples")
@@ -101,8 +118,9 @@ def fig_gsdf_contours_plane(dense_ds: xr.Dataset, sample: str | None = None,
     return FigureOutput(fig)
 
 
-def fig_remeshed_rings(dense_ds: xr.Dataset, sample: str | None = None,
-                       size=(1200, 650)) -> FigureOutput:
+def fig_remeshed_rings(
+    dense_ds: xr.Dataset, sample: str | None = None, size=(1200, 650)
+) -> FigureOutput:
     """Fig. 3.23: the remeshed sample as rings of constant eta, coloured by eta and by xi.
 
     Needs a dense dataset (stage 06/07) with ``xi``, ``eta`` coords.
@@ -120,11 +138,24 @@ def fig_remeshed_rings(dense_ds: xr.Dataset, sample: str | None = None,
     rings.point_data["xi"] = d.coords["xi"]
     rings.point_data["eta"] = d.coords["eta"]
     cam = cohort_camera([xyz])
-    panels = [{"items": [(rings, {"scalars": name, "cmap": cmap, "line_width": 3, "clim": clim,
-                                      "scalar_bar_args": _bar(name, fmt="%.2f")})],
-               "title": f"{sid}: rings coloured by {name}"}
-              for name, cmap, clim in (("eta", "viridis", (0, 1)),
-                                       ("xi", "twilight", (-np.pi, np.pi)))]
+    panels = [
+        {
+            "items": [
+                (
+                    rings,
+                    {
+                        "scalars": name,
+                        "cmap": cmap,
+                        "line_width": 3,
+                        "clim": clim,
+                        "scalar_bar_args": _bar(name, fmt="%.2f"),
+                    },
+                )
+            ],
+            "title": f"{sid}: rings coloured by {name}",
+        }
+        for name, cmap, clim in (("eta", "viridis", (0, 1)), ("xi", "twilight", (-np.pi, np.pi)))
+    ]
     img = render_panels(panels, (size[0] // 2, size[1]), camera=cam)
     return FigureOutput(img, _plotly_rings(xyz, g, d.coords["eta"], sid))
 
@@ -138,8 +169,14 @@ def _plotly_rings(xyz, g, eta, sid):
     col = np.full(pts.shape[:2], np.nan)
     col[:, :-1] = eta[idx]
     p = pts.reshape(-1, 3)
-    fig = go.Figure(go.Scatter3d(x=p[:, 0], y=p[:, 1], z=p[:, 2], mode="lines",
-                                 line={"color": np.nan_to_num(col.ravel()), "width": 4,
-                                       "colorscale": "Viridis"}))
+    fig = go.Figure(
+        go.Scatter3d(
+            x=p[:, 0],
+            y=p[:, 1],
+            z=p[:, 2],
+            mode="lines",
+            line={"color": np.nan_to_num(col.ravel()), "width": 4, "colorscale": "Viridis"},
+        )
+    )
     fig.update_layout(title=f"{sid}: remeshed rings (colour: eta)", scene={"aspectmode": "data"})
     return fig

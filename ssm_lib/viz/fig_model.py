@@ -36,8 +36,11 @@ def fig_variance(model_ds: xr.Dataset, size=(1400, 1000)) -> FigureOutput:
     modes = np.asarray(model_ds["mode"].values)
     var = np.asarray(model_ds["explained_variance"].values, float)
     ratio = 100 * np.asarray(model_ds["explained_variance_ratio"].values, float)
-    sv = (np.asarray(model_ds["singular_values"].values, float) if "singular_values" in model_ds
-          else np.sqrt(var * max(int(model_ds.attrs.get("n_samples", len(var) + 1)) - 1, 1)))
+    sv = (
+        np.asarray(model_ds["singular_values"].values, float)
+        if "singular_values" in model_ds
+        else np.sqrt(var * max(int(model_ds.attrs.get("n_samples", len(var) + 1)) - 1, 1))
+    )
     cum = np.cumsum(ratio)
     fig = _mpl_figure(size)
     axs = [fig.add_subplot(2, 2, i + 1) for i in range(4)]
@@ -57,8 +60,7 @@ def fig_variance(model_ds: xr.Dataset, size=(1400, 1000)) -> FigureOutput:
         axs[3].axhline(lvl, color="0.6", lw=0.8, ls="--")
         k = int(np.searchsorted(cum, lvl - 1e-9)) + 1
         if k <= len(cum):
-            axs[3].text(modes[0], lvl, f"{lvl}%: {k} modes", ha="left", va="bottom",
-                        fontsize=8)
+            axs[3].text(modes[0], lvl, f"{lvl}%: {k} modes", ha="left", va="bottom", fontsize=8)
     axs[3].set_ylim(0, 101)
     axs[3].set_ylabel("cumulative explained variance (%)")
     axs[3].set_title("cumulative")
@@ -69,8 +71,9 @@ def fig_variance(model_ds: xr.Dataset, size=(1400, 1000)) -> FigureOutput:
     import plotly.graph_objects as go
     from plotly.subplots import make_subplots
 
-    h = make_subplots(rows=1, cols=2, subplot_titles=("explained variance ratio (%)",
-                                                      "cumulative (%)"))
+    h = make_subplots(
+        rows=1, cols=2, subplot_titles=("explained variance ratio (%)", "cumulative (%)")
+    )
     h.add_trace(go.Bar(x=modes, y=ratio, name="ratio"), 1, 1)
     h.add_trace(go.Scatter(x=modes, y=cum, name="cumulative"), 1, 2)
     h.update_layout(title="variance explained per mode")
@@ -78,8 +81,9 @@ def fig_variance(model_ds: xr.Dataset, size=(1400, 1000)) -> FigureOutput:
 
 
 # --------------------------------------------------------------------------- 3.27 to 3.31
-def mode_shapes(model_ds: xr.Dataset, modes=(1, 2, 3), sds=(-2.0, 0.0, 2.0)
-                ) -> dict[tuple[int, float], np.ndarray]:
+def mode_shapes(
+    model_ds: xr.Dataset, modes=(1, 2, 3), sds=(-2.0, 0.0, 2.0)
+) -> dict[tuple[int, float], np.ndarray]:
     """{(mode, sd): shape (n_vertex, 4) unweighted mm}: the mean moved along each mode."""
     k = model_ds.sizes["mode"]
     out = {}
@@ -99,8 +103,9 @@ def mode_camera(model_ds: xr.Dataset, modes=(1, 2, 3), sds=(-2.0, 0.0, 2.0), vie
     return cohort_camera([s[:, :3] for s in shapes.values()], view)
 
 
-def fig_mode_variation(model_ds: xr.Dataset, mode: int, sds=(-2.0, 0.0, 2.0), camera=None,
-                       size=(1500, 600)) -> FigureOutput:
+def fig_mode_variation(
+    model_ds: xr.Dataset, mode: int, sds=(-2.0, 0.0, 2.0), camera=None, size=(1500, 600)
+) -> FigureOutput:
     """Figs. 3.27 to 3.29: the shape at -2, 0, +2 sd along ``mode`` (1-based), coloured by GSDF
     with its zero level set (the ostium contours) in black.
 
@@ -116,19 +121,30 @@ def fig_mode_variation(model_ds: xr.Dataset, mode: int, sds=(-2.0, 0.0, 2.0), ca
     panels = []
     for (m, sd), s in shapes.items():
         mesh = _dense_mesh(s, a["faces"], a["features"])
-        items = [(mesh, {"scalars": "gsdf", "cmap": "RdBu", "clim": (-lim, lim),
-                         "smooth_shading": True,
-                             "show_scalar_bar": sd == sds[-1],
-                             "scalar_bar_args": _bar("GSDF (mm)")}),
-                 (_zero_contour(mesh), {"color": "black"})]
-        panels.append({"items": items,
-                       "title": f"PC{m} {sd:+.0f} sd" if sd else f"PC{m}: mean (0 sd)"})
+        items = [
+            (
+                mesh,
+                {
+                    "scalars": "gsdf",
+                    "cmap": "RdBu",
+                    "clim": (-lim, lim),
+                    "smooth_shading": True,
+                    "show_scalar_bar": sd == sds[-1],
+                    "scalar_bar_args": _bar("GSDF (mm)"),
+                },
+            ),
+            (_zero_contour(mesh), {"color": "black"}),
+        ]
+        panels.append(
+            {"items": items, "title": f"PC{m} {sd:+.0f} sd" if sd else f"PC{m}: mean (0 sd)"}
+        )
     img = render_panels(panels, (size[0] // len(panels), size[1]), camera=cam)
     return FigureOutput(img)
 
 
-def fig_mode_contours_plane(model_ds: xr.Dataset, modes=(1, 2, 3), sds=(-2.0, 0.0, 2.0),
-                            grid=None, size=(1500, 550)) -> FigureOutput:
+def fig_mode_contours_plane(
+    model_ds: xr.Dataset, modes=(1, 2, 3), sds=(-2.0, 0.0, 2.0), grid=None, size=(1500, 550)
+) -> FigureOutput:
     """Fig. 3.30: the GSDF zero level set in the (xi, eta) plane at -2, 0, +2 sd along PC 1 to 3.
 
     Needs the model with ``xi(vertex)``, ``eta(vertex)`` (or ``grid`` = (xi, eta) arrays from the
@@ -160,8 +176,9 @@ def fig_mode_contours_plane(model_ds: xr.Dataset, modes=(1, 2, 3), sds=(-2.0, 0.
     return FigureOutput(fig)
 
 
-def fig_mode_displacement(model_ds: xr.Dataset, modes=(1, 2, 3), sd: float = 2.0, camera=None,
-                          size=(1500, 600)) -> FigureOutput:
+def fig_mode_displacement(
+    model_ds: xr.Dataset, modes=(1, 2, 3), sd: float = 2.0, camera=None, size=(1500, 600)
+) -> FigureOutput:
     """Fig. 3.31: on the mean shape, how far each vertex moves at ``sd`` along PC 1 to 3 (mm),
     with the mean's ostium contours.
 
@@ -183,12 +200,25 @@ def fig_mode_displacement(model_ds: xr.Dataset, modes=(1, 2, 3), sd: float = 2.0
     for m, dm in disp.items():
         mesh = base.copy()
         mesh.point_data["displacement"] = dm
-        panels.append({"items": [(mesh, {"scalars": "displacement", "cmap": "inferno",
-                                             "clim": (0, top), "smooth_shading": True,
-                                             "show_scalar_bar": m == list(disp)[-1],
-                                             "scalar_bar_args": _bar("displacement (mm)")}),
-                                 (zero, {"color": "cyan"})],
-                       "title": f"PC{m}: displacement at {sd:+.0f} sd"})
+        panels.append(
+            {
+                "items": [
+                    (
+                        mesh,
+                        {
+                            "scalars": "displacement",
+                            "cmap": "inferno",
+                            "clim": (0, top),
+                            "smooth_shading": True,
+                            "show_scalar_bar": m == list(disp)[-1],
+                            "scalar_bar_args": _bar("displacement (mm)"),
+                        },
+                    ),
+                    (zero, {"color": "cyan"}),
+                ],
+                "title": f"PC{m}: displacement at {sd:+.0f} sd",
+            }
+        )
     img = render_panels(panels, (size[0] // len(panels), size[1]), camera=cam)
     return FigureOutput(img)
 
@@ -252,9 +282,13 @@ def _original(sample, model_ds, aligned_ds):
     return model_shape(model_ds, scores=np.asarray(model_ds["scores"].values[ids.index(sample)]))
 
 
-def fig_reconstruction_geometry(recon_ds: xr.Dataset, model_ds: xr.Dataset,
-                                aligned_ds: xr.Dataset | None = None, sample: str | None = None,
-                                size=(1600, 1000)) -> FigureOutput:
+def fig_reconstruction_geometry(
+    recon_ds: xr.Dataset,
+    model_ds: xr.Dataset,
+    aligned_ds: xr.Dataset | None = None,
+    sample: str | None = None,
+    size=(1600, 1000),
+) -> FigureOutput:
     """Fig. 3.32: one sample and its reconstructions with n modes, coloured by the distance to
     the original (mm), and the geometric errors against n over the cohort (median, min-max band).
 
@@ -268,9 +302,13 @@ def fig_reconstruction_geometry(recon_ds: xr.Dataset, model_ds: xr.Dataset,
     ns = _recon_ns(recon_ds, model_ds)
     recs = _recon_shapes(recon_ds, model_ds, sid, ns)
     shapes = [("original", orig, None)] + [
-        (f"{n} mode{'s' if n > 1 else ''}", recs[n],
-         np.linalg.norm(recs[n][:, :3] - orig[:, :3], axis=1))
-        for n in ns]
+        (
+            f"{n} mode{'s' if n > 1 else ''}",
+            recs[n],
+            np.linalg.norm(recs[n][:, :3] - orig[:, :3], axis=1),
+        )
+        for n in ns
+    ]
     top = max([float(e.max()) for _, _, e in shapes if e is not None] + [1e-3])
     cam = cohort_camera([s[:, :3] for _, s, _ in shapes])
     panels = []
@@ -280,9 +318,19 @@ def fig_reconstruction_geometry(recon_ds: xr.Dataset, model_ds: xr.Dataset,
             items = [(mesh, {"color": "lightgray", "smooth_shading": True})]
         else:
             mesh.point_data["error"] = err
-            items = [(mesh, {"scalars": "error", "cmap": "viridis", "clim": (0, top),
-                                 "smooth_shading": True, "show_scalar_bar": title == shapes[-1][0],
-                                 "scalar_bar_args": _bar("distance (mm)", fmt="%.2f")})]
+            items = [
+                (
+                    mesh,
+                    {
+                        "scalars": "error",
+                        "cmap": "viridis",
+                        "clim": (0, top),
+                        "smooth_shading": True,
+                        "show_scalar_bar": title == shapes[-1][0],
+                        "scalar_bar_args": _bar("distance (mm)", fmt="%.2f"),
+                    },
+                )
+            ]
         panels.append({"items": items, "title": title})
     img = render_panels(panels, (size[0] // len(panels), size[1] * 6 // 10), camera=cam)
     fig = _mpl_figure(size)
@@ -294,9 +342,14 @@ def fig_reconstruction_geometry(recon_ds: xr.Dataset, model_ds: xr.Dataset,
     return FigureOutput(fig)
 
 
-def fig_reconstruction_gsdf(recon_ds: xr.Dataset, model_ds: xr.Dataset,
-                            aligned_ds: xr.Dataset | None = None, sample: str | None = None,
-                            grid=None, size=(1600, 1000)) -> FigureOutput:
+def fig_reconstruction_gsdf(
+    recon_ds: xr.Dataset,
+    model_ds: xr.Dataset,
+    aligned_ds: xr.Dataset | None = None,
+    sample: str | None = None,
+    grid=None,
+    size=(1600, 1000),
+) -> FigureOutput:
     """Fig. 3.33: the sample's GSDF zero level set in (xi, eta), original (black) against its
     reconstructions with n modes, and the GSDF and ostium errors against n.
 
@@ -323,8 +376,10 @@ def fig_reconstruction_gsdf(recon_ds: xr.Dataset, model_ds: xr.Dataset,
         X, E, G0 = _periodic(orig[:, 3][g], xi[g], eta[g])
         ax.contour(X, E, G0, levels=[0.0], colors="black", linewidths=1, linestyles="--")
         ax.set_xlim(-np.pi, np.pi)
-        ax.set_title(f"{sid}: {n} mode{'s' if n > 1 else ''} (orange) vs original (black, "
-                     "dashed)", fontsize=9)
+        ax.set_title(
+            f"{sid}: {n} mode{'s' if n > 1 else ''} (orange) vs original (black, dashed)",
+            fontsize=9,
+        )
         ax.set_xlabel("xi (rad)")
         ax.set_ylabel("eta")
     bottom = gs[1, :].subgridspec(1, 2)
@@ -335,8 +390,9 @@ def fig_reconstruction_gsdf(recon_ds: xr.Dataset, model_ds: xr.Dataset,
 
 
 # --------------------------------------------------------------------------- 3.34 / 3.35
-def fig_scores_heatmap(model_ds: xr.Dataset, normalised: bool = False,
-                       size=(1200, 900)) -> FigureOutput:
+def fig_scores_heatmap(
+    model_ds: xr.Dataset, normalised: bool = False, size=(1200, 900)
+) -> FigureOutput:
     """Figs. 3.34 (raw) / 3.35 (normalised: score / sqrt(explained variance), in sd): the
     scores of every training sample on every mode.
 
@@ -352,10 +408,10 @@ def fig_scores_heatmap(model_ds: xr.Dataset, normalised: bool = False,
     lim = float(np.abs(sc).max()) or 1.0
     fig = _mpl_figure(size)
     ax = fig.add_subplot(1, 1, 1)
-    im = ax.imshow(sc, cmap="RdBu_r", vmin=-lim, vmax=lim, aspect="auto",
-                   interpolation="nearest")
-    ax.set_xticks(np.arange(len(modes)), [f"PC{m}" for m in modes],
-                  fontsize=8 if len(modes) < 30 else 5)
+    im = ax.imshow(sc, cmap="RdBu_r", vmin=-lim, vmax=lim, aspect="auto", interpolation="nearest")
+    ax.set_xticks(
+        np.arange(len(modes)), [f"PC{m}" for m in modes], fontsize=8 if len(modes) < 30 else 5
+    )
     step = max(1, len(ids) // 40)
     ax.set_yticks(np.arange(0, len(ids), step), ids[::step], fontsize=7)
     fig.colorbar(im, ax=ax, label=label)
@@ -363,8 +419,17 @@ def fig_scores_heatmap(model_ds: xr.Dataset, normalised: bool = False,
     fig.tight_layout()
     import plotly.graph_objects as go
 
-    h = go.Figure(go.Heatmap(z=sc, x=[f"PC{m}" for m in modes], y=ids, colorscale="RdBu",
-                             reversescale=True, zmid=0, colorbar={"title": {"text": label}}))
+    h = go.Figure(
+        go.Heatmap(
+            z=sc,
+            x=[f"PC{m}" for m in modes],
+            y=ids,
+            colorscale="RdBu",
+            reversescale=True,
+            zmid=0,
+            colorbar={"title": {"text": label}},
+        )
+    )
     h.update_layout(title=ax.get_title())
     return FigureOutput(fig, h)
 

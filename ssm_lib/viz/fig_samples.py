@@ -33,8 +33,9 @@ from ssm_lib.viz.render import (
 
 
 # --------------------------------------------------------------------------- 3.4 / 3.5
-def fig_parametric_surface(meshes_ds: xr.Dataset, sample: str | None = None,
-                           size=(1200, 1000)) -> FigureOutput:
+def fig_parametric_surface(
+    meshes_ds: xr.Dataset, sample: str | None = None, size=(1200, 1000)
+) -> FigureOutput:
     """Fig. 3.4: xi and eta on the surface of one sample, front and back views.
 
     Needs a ragged mesh dataset with point fields ``xi``, ``eta`` (stage 02 or later).
@@ -46,17 +47,33 @@ def fig_parametric_surface(meshes_ds: xr.Dataset, sample: str | None = None,
     panels = []
     for name, cmap, clim in (("xi", "twilight", (-np.pi, np.pi)), ("eta", "viridis", (0, 1))):
         for cam, view in zip(cams, ("front", "back")):
-            panels.append({"items": [(mesh, {"scalars": name, "cmap": cmap, "clim": clim,
-                                                 "show_scalar_bar": view == "back",
-                                                 "scalar_bar_args": _bar(name, fmt="%.2f")})],
-                           "title": f"{sid}: {name} ({view})", "camera": cam})
+            panels.append(
+                {
+                    "items": [
+                        (
+                            mesh,
+                            {
+                                "scalars": name,
+                                "cmap": cmap,
+                                "clim": clim,
+                                "show_scalar_bar": view == "back",
+                                "scalar_bar_args": _bar(name, fmt="%.2f"),
+                            },
+                        )
+                    ],
+                    "title": f"{sid}: {name} ({view})",
+                    "camera": cam,
+                }
+            )
     img = render_panels(panels, (size[0] // 2, size[1] // 2), cols=2)
-    return FigureOutput(img, _plotly_surface(mesh, "xi", f"{sid}: xi on the surface",
-                                             colorscale="Twilight"))
+    return FigureOutput(
+        img, _plotly_surface(mesh, "xi", f"{sid}: xi on the surface", colorscale="Twilight")
+    )
 
 
-def fig_parametric_plane(meshes_ds: xr.Dataset, sample: str | None = None,
-                         size=(1400, 700)) -> FigureOutput:
+def fig_parametric_plane(
+    meshes_ds: xr.Dataset, sample: str | None = None, size=(1400, 700)
+) -> FigureOutput:
     """Fig. 3.5: the sample's mesh in the (xi, eta) plane (triangles coloured by ``patch`` if
     present, else by z), with its ostium loops if the dataset has them.
 
@@ -72,12 +89,14 @@ def fig_parametric_plane(meshes_ds: xr.Dataset, sample: str | None = None,
     if "patch" in mesh.point_data:
         lab = np.asarray(mesh.point_data["patch"], float)[src]
         fc = np.median(lab[tri.triangles], axis=1)
-        pc = ax.tripcolor(tri, facecolors=fc, cmap="Pastel1", edgecolors="0.35", linewidth=0.2,
-                          vmin=0, vmax=8)
+        pc = ax.tripcolor(
+            tri, facecolors=fc, cmap="Pastel1", edgecolors="0.35", linewidth=0.2, vmin=0, vmax=8
+        )
         label = "patch"
     else:
-        pc = ax.tripcolor(tri, np.asarray(mesh.points)[src, 2], cmap="viridis", edgecolors="0.35",
-                          linewidth=0.2)
+        pc = ax.tripcolor(
+            tri, np.asarray(mesh.points)[src, 2], cmap="viridis", edgecolors="0.35", linewidth=0.2
+        )
         label = "z (mm)"
     fig.colorbar(pc, ax=ax, label=label)
     for k, (branch, uv) in enumerate(_loop_params(meshes_ds, sid, mesh)):
@@ -113,8 +132,12 @@ def _loop_params(ds, sid, mesh):
 
 
 # --------------------------------------------------------------------------- 3.9
-def fig_ostium_loops(meshes_ds: xr.Dataset, samples: Sequence[str] | None = None,
-                     max_samples: int = 4, size=(1600, 600)) -> FigureOutput:
+def fig_ostium_loops(
+    meshes_ds: xr.Dataset,
+    samples: Sequence[str] | None = None,
+    max_samples: int = 4,
+    size=(1600, 600),
+) -> FigureOutput:
     """Fig. 3.9: the ostium loops on the parent of up to ``max_samples`` samples, one camera.
 
     Needs a ragged mesh dataset with ostium loops (stage 03 ``branches`` or later).
@@ -125,8 +148,10 @@ def fig_ostium_loops(meshes_ds: xr.Dataset, samples: Sequence[str] | None = None
     # Each sample centred on itself (real meshes come in their scanner frames, far apart); the
     # camera's direction and scale stay the same for all.
     shift = {sid: np.asarray(m.center, float) for sid, m in meshes.items()}
-    loops_of = {sid: [(b, p - shift[sid]) for b, p in _loops_of(meshes_ds, sid, meshes[sid])]
-                for sid in chosen}
+    loops_of = {
+        sid: [(b, p - shift[sid]) for b, p in _loops_of(meshes_ds, sid, meshes[sid])]
+        for sid in chosen
+    }
     meshes = {sid: m.translate(-shift[sid], inplace=False) for sid, m in meshes.items()}
     cam = cohort_camera([m.points for m in meshes.values()], FRONT)
     panels, html = [], None
@@ -134,15 +159,21 @@ def fig_ostium_loops(meshes_ds: xr.Dataset, samples: Sequence[str] | None = None
         loops = loops_of[sid]
         items = [(meshes[sid], {"color": "lightgray", "smooth_shading": True})]
         for k, (_, pts) in enumerate(loops):
-            items.append((_polyline(pts, radius=0.004 * meshes[sid].length),
-                          {"color": BRANCH_COLORS[k % 5]}))
+            items.append(
+                (_polyline(pts, radius=0.004 * meshes[sid].length), {"color": BRANCH_COLORS[k % 5]})
+            )
         names = ", ".join(b for b, _ in loops)
         panels.append({"items": items, "title": f"{sid}\n{names}"})
         if html is None:
             mesh = meshes[sid].copy()
             mesh.point_data["z"] = mesh.points[:, 2]
-            html = _plotly_surface(mesh, "z", f"{sid}: ostium loops on the parent",
-                                   colorscale="Greys", lines=[(p, b) for b, p in loops])
+            html = _plotly_surface(
+                mesh,
+                "z",
+                f"{sid}: ostium loops on the parent",
+                colorscale="Greys",
+                lines=[(p, b) for b, p in loops],
+            )
     img = render_panels(panels, (size[0] // len(panels), size[1]), camera=cam)
     return FigureOutput(img, html)
 
@@ -208,8 +239,9 @@ def _field_kwargs(name: str, values) -> dict:
     return {"scalars": name, "cmap": st["cmap"], "clim": (0, _sym_limit(values))}
 
 
-def fig_field_surface(meshes_ds: xr.Dataset, field_name: str, sample: str | None = None,
-                      size=(1200, 600)) -> FigureOutput:
+def fig_field_surface(
+    meshes_ds: xr.Dataset, field_name: str, sample: str | None = None, size=(1200, 600)
+) -> FigureOutput:
     """Figs. 3.14 / 3.17 / 3.19: ``gdf``, ``membership`` or ``gsdf`` on one sample's surface,
     front and back, with the GSDF zero level set (the ostium boundaries) in black.
 
@@ -225,24 +257,50 @@ def fig_field_surface(meshes_ds: xr.Dataset, field_name: str, sample: str | None
     zero = _zero_contour(mesh)
     panels = []
     for view, name in ((FRONT, "front"), (BACK, "back")):
-        items = [(mesh, dict(kw, show_scalar_bar=name == "back", smooth_shading=True,
-                             scalar_bar_args=_bar(_FIELD_STYLE[field_name]["label"])))]
+        items = [
+            (
+                mesh,
+                dict(
+                    kw,
+                    show_scalar_bar=name == "back",
+                    smooth_shading=True,
+                    scalar_bar_args=_bar(_FIELD_STYLE[field_name]["label"]),
+                ),
+            )
+        ]
         items.append((zero, {"color": "black"}))
-        panels.append({"items": items, "title": f"{sid}: {field_name} ({name})",
-                       "camera": cohort_camera([mesh.points], view)})
+        panels.append(
+            {
+                "items": items,
+                "title": f"{sid}: {field_name} ({name})",
+                "camera": cohort_camera([mesh.points], view),
+            }
+        )
     img = render_panels(panels, (size[0] // 2, size[1]))
-    scale = "RdBu" if field_name == "gsdf" else ("Magma_r" if field_name == "gdf"
-                                                 else [[0, MEMBERSHIP_COLORS[0]],
-                                                       [0.5, MEMBERSHIP_COLORS[1]],
-                                                       [1, MEMBERSHIP_COLORS[2]]])
+    scale = (
+        "RdBu"
+        if field_name == "gsdf"
+        else (
+            "Magma_r"
+            if field_name == "gdf"
+            else [[0, MEMBERSHIP_COLORS[0]], [0.5, MEMBERSHIP_COLORS[1]], [1, MEMBERSHIP_COLORS[2]]]
+        )
+    )
     clim = kw.get("clim", (None, None)) if field_name == "gsdf" else (None, None)
-    html = _plotly_surface(mesh, field_name, f"{sid}: {field_name} on the surface",
-                           colorscale=scale, cmin=clim[0], cmax=clim[1])
+    html = _plotly_surface(
+        mesh,
+        field_name,
+        f"{sid}: {field_name} on the surface",
+        colorscale=scale,
+        cmin=clim[0],
+        cmax=clim[1],
+    )
     return FigureOutput(img, html)
 
 
-def fig_field_plane(meshes_ds: xr.Dataset, field_name: str, sample: str | None = None,
-                    size=(1400, 700)) -> FigureOutput:
+def fig_field_plane(
+    meshes_ds: xr.Dataset, field_name: str, sample: str | None = None, size=(1400, 700)
+) -> FigureOutput:
     """Figs. 3.15 / 3.18 / 3.20: the same field in the (xi, eta) plane, with the GSDF zero level
     set (and the ostium loops, dashed, when the dataset has them).
 
@@ -261,17 +319,24 @@ def fig_field_plane(meshes_ds: xr.Dataset, field_name: str, sample: str | None =
         from matplotlib.colors import ListedColormap
 
         fc = np.median(vals[tri.triangles], axis=1)  # the majority of the three labels
-        pc = ax.tripcolor(tri, facecolors=fc, cmap=ListedColormap(MEMBERSHIP_COLORS),
-                          vmin=-1.5, vmax=1.5)
+        pc = ax.tripcolor(
+            tri, facecolors=fc, cmap=ListedColormap(MEMBERSHIP_COLORS), vmin=-1.5, vmax=1.5
+        )
         cb = fig.colorbar(pc, ax=ax, ticks=[-1, 0, 1])
     else:
-        pc = ax.tripcolor(tri, vals, shading="gouraud", cmap=kw["cmap"], vmin=kw["clim"][0],
-                          vmax=kw["clim"][1])
+        pc = ax.tripcolor(
+            tri, vals, shading="gouraud", cmap=kw["cmap"], vmin=kw["clim"][0], vmax=kw["clim"][1]
+        )
         cb = fig.colorbar(pc, ax=ax)
     cb.set_label(_FIELD_STYLE[field_name]["label"])
     if "gsdf" in mesh.point_data:
-        ax.tricontour(tri, np.asarray(mesh.point_data["gsdf"], float)[src], levels=[0.0],
-                      colors="black", linewidths=1.5)
+        ax.tricontour(
+            tri,
+            np.asarray(mesh.point_data["gsdf"], float)[src],
+            levels=[0.0],
+            colors="black",
+            linewidths=1.5,
+        )
     for branch, uv in _loop_params(meshes_ds, sid, mesh):
         ax.plot(*uv.T, "--", color="white", lw=1)
         ax.text(uv[:, 0].mean(), uv[:, 1].max() + 0.01, branch, ha="center", fontsize=8)

@@ -122,75 +122,179 @@ def _grid_from(ctx, model_ds):
 
 def _spec_list() -> list[FigureSpec]:
     S = FigureSpec
-    sample = lambda c: c.get("sample")
+
+    def sample(c):
+        return c.get("sample")
+
     specs = [
-        S("fig3_4", "Parametric coordinates xi and eta on the surface", (1200, 1000),
-          (MESH_STAGES,), lambda d, c: fig_parametric_surface(d[0], sample(c), (1200, 1000)),
-          (("xi", "eta"),)),
-        S("fig3_5", "The parent mesh in the (xi, eta) plane", (1400, 700), (MESH_STAGES,),
-          lambda d, c: fig_parametric_plane(d[0], sample(c), (1400, 700)), (("xi", "eta"),)),
-        S("fig3_9", "Ostium loops on the parent", (1600, 600), (LOOP_STAGES,),
-          lambda d, c: fig_ostium_loops(d[0], size=(1600, 600)), (("loop_vertex",),)),
-        S("fig3_10", "Scaling: centerline lengths before and after, centerlines overlaid",
-          (1500, 600), (("branches", "parameterize"), ("scale",)),
-          lambda d, c: fig_scaling(d[0], d[1], (1500, 600)), (("eta",), ("eta",))),
+        S(
+            "fig3_4",
+            "Parametric coordinates xi and eta on the surface",
+            (1200, 1000),
+            (MESH_STAGES,),
+            lambda d, c: fig_parametric_surface(d[0], sample(c), (1200, 1000)),
+            (("xi", "eta"),),
+        ),
+        S(
+            "fig3_5",
+            "The parent mesh in the (xi, eta) plane",
+            (1400, 700),
+            (MESH_STAGES,),
+            lambda d, c: fig_parametric_plane(d[0], sample(c), (1400, 700)),
+            (("xi", "eta"),),
+        ),
+        S(
+            "fig3_9",
+            "Ostium loops on the parent",
+            (1600, 600),
+            (LOOP_STAGES,),
+            lambda d, c: fig_ostium_loops(d[0], size=(1600, 600)),
+            (("loop_vertex",),),
+        ),
+        S(
+            "fig3_10",
+            "Scaling: centerline lengths before and after, centerlines overlaid",
+            (1500, 600),
+            (("branches", "parameterize"), ("scale",)),
+            lambda d, c: fig_scaling(d[0], d[1], (1500, 600)),
+            (("eta",), ("eta",)),
+        ),
     ]
-    for fid_s, fid_p, name, what in (("fig3_14", "fig3_15", "gdf", "GDF"),
-                                     ("fig3_17", "fig3_18", "membership", "Membership"),
-                                     ("fig3_19", "fig3_20", "gsdf", "GSDF")):
-        specs.append(S(fid_s, f"{what} on the surface", (1200, 600), (("gsdf",),),
-                       lambda d, c, n=name: fig_field_surface(d[0], n, sample(c), (1200, 600)),
-                       ((name,),)))
-        specs.append(S(fid_p, f"{what} in the (xi, eta) plane", (1400, 700), (("gsdf",),),
-                       lambda d, c, n=name: fig_field_plane(d[0], n, sample(c), (1400, 700)),
-                       ((name, "xi", "eta"),)))
+    for fid_s, fid_p, name, what in (
+        ("fig3_14", "fig3_15", "gdf", "GDF"),
+        ("fig3_17", "fig3_18", "membership", "Membership"),
+        ("fig3_19", "fig3_20", "gsdf", "GSDF"),
+    ):
+        specs.append(
+            S(
+                fid_s,
+                f"{what} on the surface",
+                (1200, 600),
+                (("gsdf",),),
+                lambda d, c, n=name: fig_field_surface(d[0], n, sample(c), (1200, 600)),
+                ((name,),),
+            )
+        )
+        specs.append(
+            S(
+                fid_p,
+                f"{what} in the (xi, eta) plane",
+                (1400, 700),
+                (("gsdf",),),
+                lambda d, c, n=name: fig_field_plane(d[0], n, sample(c), (1400, 700)),
+                ((name, "xi", "eta"),),
+            )
+        )
     specs += [
-        S("fig3_21", "The remeshing grid", (1400, 650), (DENSE_STAGES,),
-          lambda d, c: fig_grid(d[0], sample(c), (1400, 650)), (("shape", "grid_faces"),)),
-        S("fig3_22", "Remeshed GSDF contours in the (xi, eta) plane", (1400, 650),
-          (("remesh", "align"),),
-          lambda d, c: fig_gsdf_contours_plane(d[0], sample(c), (1400, 650)), (("shape",),)),
-        S("fig3_23", "Remeshed rings coloured by eta and xi", (1200, 650), (DENSE_STAGES,),
-          lambda d, c: fig_remeshed_rings(d[0], sample(c), (1200, 650)), (("shape",),)),
-        S("fig3_26", "Variance, explained variance ratio and cumulative against modes",
-          (1400, 1000), (("pca",),), lambda d, c: fig_variance(d[0], (1400, 1000)),
-          (("explained_variance", "explained_variance_ratio"),)),
+        S(
+            "fig3_21",
+            "The remeshing grid",
+            (1400, 650),
+            (DENSE_STAGES,),
+            lambda d, c: fig_grid(d[0], sample(c), (1400, 650)),
+            (("shape", "grid_faces"),),
+        ),
+        S(
+            "fig3_22",
+            "Remeshed GSDF contours in the (xi, eta) plane",
+            (1400, 650),
+            (("remesh", "align"),),
+            lambda d, c: fig_gsdf_contours_plane(d[0], sample(c), (1400, 650)),
+            (("shape",),),
+        ),
+        S(
+            "fig3_23",
+            "Remeshed rings coloured by eta and xi",
+            (1200, 650),
+            (DENSE_STAGES,),
+            lambda d, c: fig_remeshed_rings(d[0], sample(c), (1200, 650)),
+            (("shape",),),
+        ),
+        S(
+            "fig3_26",
+            "Variance, explained variance ratio and cumulative against modes",
+            (1400, 1000),
+            (("pca",),),
+            lambda d, c: fig_variance(d[0], (1400, 1000)),
+            (("explained_variance", "explained_variance_ratio"),),
+        ),
     ]
     for m, fid in ((1, "fig3_27"), (2, "fig3_28"), (3, "fig3_29")):
-        specs.append(S(fid, f"Shape along PC{m} at -2, 0, +2 sd (black: GSDF = 0)", (1500, 600),
-                       (("pca",),),
-                       lambda d, c, m=m: fig_mode_variation(d[0], m,
-                                                            camera=_mode_cam(c, d[0]),
-                                                            size=(1500, 600)),
-                       (("mean", "components", "grid_faces"),)))
+        specs.append(
+            S(
+                fid,
+                f"Shape along PC{m} at -2, 0, +2 sd (black: GSDF = 0)",
+                (1500, 600),
+                (("pca",),),
+                lambda d, c, m=m: fig_mode_variation(
+                    d[0], m, camera=_mode_cam(c, d[0]), size=(1500, 600)
+                ),
+                (("mean", "components", "grid_faces"),),
+            )
+        )
     specs += [
-        S("fig3_30", "GSDF zero level set in (xi, eta) along PC 1 to 3", (1500, 550),
-          (("pca",),),
-          lambda d, c: fig_mode_contours_plane(d[0], grid=_grid_from(c, d[0]),
-                                               size=(1500, 550)),
-          (("mean", "components"),)),
-        S("fig3_31", "Displacement along PC 1 to 3 at +2 sd on the mean shape", (1500, 600),
-          (("pca",),),
-          lambda d, c: fig_mode_displacement(d[0], camera=_mode_cam(c, d[0]), size=(1500, 600)),
-          (("mean", "components", "grid_faces"),)),
-        S("fig3_32", "Reconstruction with n modes: geometry", (1600, 1000),
-          (("reconstruct",), ("pca",)),
-          lambda d, c: fig_reconstruction_geometry(d[0], d[1], c["inputs"].get("align"),
-                                                   sample(c), (1600, 1000)),
-          (("error_mean", "error_max"), ("scores", "grid_faces")), ("align",)),
-        S("fig3_33", "Reconstruction with n modes: GSDF", (1600, 1000),
-          (("reconstruct",), ("pca",)),
-          lambda d, c: fig_reconstruction_gsdf(d[0], d[1], c["inputs"].get("align"),
-                                               sample(c), _grid_from(c, d[1]), (1600, 1000)),
-          (("gsdf_error", "ostium_error"), ("scores",)), ("align",)),
-        S("fig3_34", "Scores of every sample on every mode (raw)", (1200, 900), (("pca",),),
-          lambda d, c: fig_scores_heatmap(d[0], False, (1200, 900)), (("scores",),)),
-        S("fig3_35", "Scores normalised by each mode's standard deviation", (1200, 900),
-          (("pca",),), lambda d, c: fig_scores_heatmap(d[0], True, (1200, 900)),
-          (("scores", "explained_variance"),)),
-        S("evaluation", "Compactness, generalization and specificity", (1500, 500),
-          (("evaluation", "pca"),), lambda d, c: fig_evaluation(d[0], (1500, 500)),
-          (("compactness",),)),
+        S(
+            "fig3_30",
+            "GSDF zero level set in (xi, eta) along PC 1 to 3",
+            (1500, 550),
+            (("pca",),),
+            lambda d, c: fig_mode_contours_plane(d[0], grid=_grid_from(c, d[0]), size=(1500, 550)),
+            (("mean", "components"),),
+        ),
+        S(
+            "fig3_31",
+            "Displacement along PC 1 to 3 at +2 sd on the mean shape",
+            (1500, 600),
+            (("pca",),),
+            lambda d, c: fig_mode_displacement(d[0], camera=_mode_cam(c, d[0]), size=(1500, 600)),
+            (("mean", "components", "grid_faces"),),
+        ),
+        S(
+            "fig3_32",
+            "Reconstruction with n modes: geometry",
+            (1600, 1000),
+            (("reconstruct",), ("pca",)),
+            lambda d, c: fig_reconstruction_geometry(
+                d[0], d[1], c["inputs"].get("align"), sample(c), (1600, 1000)
+            ),
+            (("error_mean", "error_max"), ("scores", "grid_faces")),
+            ("align",),
+        ),
+        S(
+            "fig3_33",
+            "Reconstruction with n modes: GSDF",
+            (1600, 1000),
+            (("reconstruct",), ("pca",)),
+            lambda d, c: fig_reconstruction_gsdf(
+                d[0], d[1], c["inputs"].get("align"), sample(c), _grid_from(c, d[1]), (1600, 1000)
+            ),
+            (("gsdf_error", "ostium_error"), ("scores",)),
+            ("align",),
+        ),
+        S(
+            "fig3_34",
+            "Scores of every sample on every mode (raw)",
+            (1200, 900),
+            (("pca",),),
+            lambda d, c: fig_scores_heatmap(d[0], False, (1200, 900)),
+            (("scores",),),
+        ),
+        S(
+            "fig3_35",
+            "Scores normalised by each mode's standard deviation",
+            (1200, 900),
+            (("pca",),),
+            lambda d, c: fig_scores_heatmap(d[0], True, (1200, 900)),
+            (("scores", "explained_variance"),),
+        ),
+        S(
+            "evaluation",
+            "Compactness, generalization and specificity",
+            (1500, 500),
+            (("evaluation", "pca"),),
+            lambda d, c: fig_evaluation(d[0], (1500, 500)),
+            (("compactness",),),
+        ),
     ]
     return specs
 
@@ -212,8 +316,10 @@ def _resolve(spec: FigureSpec, inputs: Mapping[str, Any]):
         ok = [a for a in found if _has(inputs[a], req)]
         if not ok:
             if found:
-                return None, (f"input {found[0]!r} has no {', '.join(req)} "
-                              f"(needs one of {', '.join(alts)} with them)")
+                return None, (
+                    f"input {found[0]!r} has no {', '.join(req)} "
+                    f"(needs one of {', '.join(alts)} with them)"
+                )
             return None, f"no {' or '.join(repr(a) for a in alts)} input"
         used.append(ok[0])
         dss.append(inputs[ok[0]])
@@ -231,9 +337,15 @@ def _save_png(obj, path: Path) -> tuple[int, int]:
     return round(w), round(h)
 
 
-def write_figures(inputs: Mapping[str, xr.Dataset | None], out_dir: str | os.PathLike,
-                  entry_ids: Mapping[str, str] | None = None, *, figures: Sequence[str] | None
-                  = None, html: bool = True, sample: str | None = None) -> list[dict]:
+def write_figures(
+    inputs: Mapping[str, xr.Dataset | None],
+    out_dir: str | os.PathLike,
+    entry_ids: Mapping[str, str] | None = None,
+    *,
+    figures: Sequence[str] | None = None,
+    html: bool = True,
+    sample: str | None = None,
+) -> list[dict]:
     """Make every figure that the inputs allow; write ``<id>.png`` (+ ``<id>.html``) in out_dir.
 
     Parameters
@@ -268,8 +380,15 @@ def write_figures(inputs: Mapping[str, xr.Dataset | None], out_dir: str | os.Pat
     for spec in FIGURES:
         if wanted is not None and spec.id not in wanted:
             continue
-        rec = {"id": spec.id, "title": spec.title, "files": [], "size": list(spec.size),
-               "inputs": [], "entries": {}, "skipped": ""}
+        rec = {
+            "id": spec.id,
+            "title": spec.title,
+            "files": [],
+            "size": list(spec.size),
+            "inputs": [],
+            "entries": {},
+            "skipped": "",
+        }
         used, dss = _resolve(spec, inputs)
         if used is None:
             rec["skipped"] = dss
@@ -297,39 +416,51 @@ def write_figures(inputs: Mapping[str, xr.Dataset | None], out_dir: str | os.Pat
     return records
 
 
-def write_index(records: Sequence[Mapping[str, Any]], out_dir: str | os.PathLike,
-                title: str = "Aorta SSM: figures") -> Path:
+def write_index(
+    records: Sequence[Mapping[str, Any]],
+    out_dir: str | os.PathLike,
+    title: str = "Aorta SSM: figures",
+) -> Path:
     """Write ``index.html`` in out_dir: every figure (image + link to its HTML) with the registry
     entries it came from, and the figures that were skipped with the reason."""
     e = _html.escape
     made = [r for r in records if not r.get("skipped")]
     skipped = [r for r in records if r.get("skipped")]
-    parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{e(title)}</title>",
-             ("<style>body{font-family:sans-serif;margin:2em;max-width:1700px}"
-             "figure{margin:2em 0;border-top:1px solid #ccc;padding-top:1em}"
-             "img{max-width:100%;border:1px solid #eee}.src{color:#555;font-size:90%}"
-             "</style></head><body>"), f"<h1>{e(title)}</h1>",
-             f"<p>{len(made)} figures made, {len(skipped)} skipped.</p>"]
+    parts = [
+        f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>{e(title)}</title>",
+        (
+            "<style>body{font-family:sans-serif;margin:2em;max-width:1700px}"
+            "figure{margin:2em 0;border-top:1px solid #ccc;padding-top:1em}"
+            "img{max-width:100%;border:1px solid #eee}.src{color:#555;font-size:90%}"
+            "</style></head><body>"
+        ),
+        f"<h1>{e(title)}</h1>",
+        f"<p>{len(made)} figures made, {len(skipped)} skipped.</p>",
+    ]
     if skipped:
         parts.append("<h2>Skipped</h2><ul id='skipped'>")
-        parts += [f"<li><b>{e(r['id'])}</b> {e(r['title'])}: {e(r['skipped'])}</li>"
-                  for r in skipped]
+        parts += [
+            f"<li><b>{e(r['id'])}</b> {e(r['title'])}: {e(r['skipped'])}</li>" for r in skipped
+        ]
         parts.append("</ul>")
     for r in made:
-        src = ", ".join(f"{e(k)} <code>{e(str(r['entries'].get(k, 'no entry id')))}</code>"
-                        for k in r["inputs"])
+        src = ", ".join(
+            f"{e(k)} <code>{e(str(r['entries'].get(k, 'no entry id')))}</code>" for k in r["inputs"]
+        )
         parts.append(f"<figure id='{e(r['id'])}'><h2>{e(r['id'])}: {e(r['title'])}</h2>")
         for f in r["files"]:
             if f.endswith(".png"):
-                parts.append(f"<a href='{e(f)}'><img src='{e(f)}' alt='{e(r['title'])}' "
-                             f"width='{r['size'][0]}'></a>")
+                parts.append(
+                    f"<a href='{e(f)}'><img src='{e(f)}' alt='{e(r['title'])}' "
+                    f"width='{r['size'][0]}'></a>"
+                )
             else:
                 parts.append(f"<p><a href='{e(f)}'>interactive version ({e(f)})</a></p>")
-        parts.append(f"<figcaption class='src'>{r['size'][0]} x {r['size'][1]} px; from: "
-                     f"{src}</figcaption></figure>")
+        parts.append(
+            f"<figcaption class='src'>{r['size'][0]} x {r['size'][1]} px; from: "
+            f"{src}</figcaption></figure>"
+        )
     parts.append("</body></html>")
     path = Path(out_dir) / "index.html"
     path.write_text("\n".join(parts), encoding="utf-8")
     return path
-
-

@@ -13,8 +13,9 @@ def _display(obj) -> None:
     display(obj)
 
 
-def show_image(path: str | Path, width: int | None = None,
-               show: Callable[[object], None] = _display) -> None:
+def show_image(
+    path: str | Path, width: int | None = None, show: Callable[[object], None] = _display
+) -> None:
     """Display the PNG at ``path`` in the notebook (``width`` px, default its own). Returns
     nothing, so the run's temporary path never lands in the executed notebook as an output."""
     from IPython.display import Image
@@ -22,8 +23,12 @@ def show_image(path: str | Path, width: int | None = None,
     show(Image(filename=str(path), width=width))
 
 
-def show_figures(inputs: Mapping, figure_ids: Sequence[str], folder: str | Path,
-                 show: Callable[[object], None] = _display) -> list[dict]:
+def show_figures(
+    inputs: Mapping,
+    figure_ids: Sequence[str],
+    folder: str | Path,
+    show: Callable[[object], None] = _display,
+) -> list[dict]:
     """Write the figures ``figure_ids`` that ``inputs`` (``{input name: Dataset}``, as
     :func:`ssm_lib.viz.figures.write_figures` takes them) allow into ``folder`` (PNG only),
     print each one's id and title and display it; a figure that cannot be made prints why.

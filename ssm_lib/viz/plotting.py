@@ -4,8 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-ROLE_COLORS = {"inlet": "royalblue", "outlet": "seagreen", "branch": "crimson",
-               "other": "orange"}
+ROLE_COLORS = {"inlet": "royalblue", "outlet": "seagreen", "branch": "crimson", "other": "orange"}
 
 
 def render_cohort(results: dict, path, **kw) -> Path:
@@ -16,11 +15,18 @@ def render_cohort(results: dict, path, **kw) -> Path:
     def draw(pl, sid, res):
         pl.add_mesh(res.mesh, color="lightgray", smooth_shading=True)
         for e in res.aorta.ends:
-            pl.add_mesh(pv.Sphere(radius=max(2.5, 0.5 * e.radius), center=e.center),
-                        color=ROLE_COLORS.get(e.role, "black"))
-        pl.add_point_labels([e.center for e in res.aorta.ends],
-                            [e.name for e in res.aorta.ends], font_size=10,
-                            shape_opacity=0.4, always_visible=True, show_points=False)
+            pl.add_mesh(
+                pv.Sphere(radius=max(2.5, 0.5 * e.radius), center=e.center),
+                color=ROLE_COLORS.get(e.role, "black"),
+            )
+        pl.add_point_labels(
+            [e.center for e in res.aorta.ends],
+            [e.name for e in res.aorta.ends],
+            font_size=10,
+            shape_opacity=0.4,
+            always_visible=True,
+            show_points=False,
+        )
 
     return _sheet(results, path, draw, **kw)
 
@@ -33,8 +39,12 @@ def _sheet(meshes: dict, path, draw, *, max_samples=12, cols=6, panel=(300, 420)
     names = list(meshes)[:max_samples]
     cols = max(1, min(cols, len(names)))
     rows = max(1, (len(names) + cols - 1) // cols)
-    pl = pv.Plotter(off_screen=True, shape=(rows, cols), border=False,
-                    window_size=(panel[0] * cols, panel[1] * rows))
+    pl = pv.Plotter(
+        off_screen=True,
+        shape=(rows, cols),
+        border=False,
+        window_size=(panel[0] * cols, panel[1] * rows),
+    )
     for k, sid in enumerate(names):
         pl.subplot(k // cols, k % cols)
         draw(pl, sid, meshes[sid])
@@ -59,26 +69,37 @@ def render_parents(parents: dict, path, **kw) -> Path:
         pl.add_mesh(par.with_holes, color="lightgray", smooth_shading=True)
         patch = patch_field(par) > 0
         if patch.any():
-            pl.add_mesh(par.filled.extract_points(patch, adjacent_cells=True), color="gold",
-                        smooth_shading=True)
+            pl.add_mesh(
+                par.filled.extract_points(patch, adjacent_cells=True),
+                color="gold",
+                smooth_shading=True,
+            )
         pts = np.asarray(par.with_holes.points)
         for lp in par.loops:
             ring = pts[lp.vertices]
-            pl.add_mesh(pv.lines_from_points(np.vstack([ring, ring[:1]])), color="crimson",
-                        line_width=4)
+            pl.add_mesh(
+                pv.lines_from_points(np.vstack([ring, ring[:1]])), color="crimson", line_width=4
+            )
         if par.loops:
-            pl.add_point_labels([pts[lp.vertices].mean(axis=0) for lp in par.loops],
-                                [lp.branch for lp in par.loops], font_size=9, shape_opacity=0.3,
-                                always_visible=True, show_points=False)
+            pl.add_point_labels(
+                [pts[lp.vertices].mean(axis=0) for lp in par.loops],
+                [lp.branch for lp in par.loops],
+                font_size=9,
+                shape_opacity=0.3,
+                always_visible=True,
+                show_points=False,
+            )
 
     return _sheet(parents, path, draw, **kw)
 
 
 def render_field(meshes: dict, field: str, path, *, cmap="twilight", clim=None, **kw) -> Path:
     """Each surface coloured by a point field (the same colour range for all)."""
+
     def draw(pl, sid, mesh):
-        pl.add_mesh(mesh, scalars=field, cmap=cmap, clim=clim, smooth_shading=True,
-                    show_scalar_bar=False)
+        pl.add_mesh(
+            mesh, scalars=field, cmap=cmap, clim=clim, smooth_shading=True, show_scalar_bar=False
+        )
 
     return _sheet(meshes, path, draw, **kw)
 

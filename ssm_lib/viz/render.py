@@ -45,8 +45,9 @@ def _pick(ids: Sequence[str], sample: str | None) -> str:
     return sample
 
 
-def cohort_camera(points: Sequence[np.ndarray], view=FRONT, view_angle: float = 30.0,
-                  margin: float = 1.02) -> list[tuple]:
+def cohort_camera(
+    points: Sequence[np.ndarray], view=FRONT, view_angle: float = 30.0, margin: float = 1.02
+) -> list[tuple]:
     """One pyvista camera position ``[position, focal_point, view_up]`` that frames every sample.
 
     Parameters
@@ -71,8 +72,9 @@ def cohort_camera(points: Sequence[np.ndarray], view=FRONT, view_angle: float = 
     return [tuple(center + dist * d), tuple(center), tuple(np.asarray(view[1], float))]
 
 
-def render_panels(panels: Sequence[dict], panel_size=(500, 500), cols: int | None = None,
-                  camera=None) -> np.ndarray:
+def render_panels(
+    panels: Sequence[dict], panel_size=(500, 500), cols: int | None = None, camera=None
+) -> np.ndarray:
     """Render 3-D panels off-screen into one RGB image of shape (rows*h, cols*w, 3).
 
     ``panels``: dicts with ``items`` (list of ``(pyvista mesh, add_mesh kwargs)``), an optional
@@ -85,8 +87,12 @@ def render_panels(panels: Sequence[dict], panel_size=(500, 500), cols: int | Non
     n = len(panels)
     cols = max(1, min(cols or n, n))
     rows = (n + cols - 1) // cols
-    pl = pv.Plotter(off_screen=True, shape=(rows, cols), border=False,
-                    window_size=(panel_size[0] * cols, panel_size[1] * rows))
+    pl = pv.Plotter(
+        off_screen=True,
+        shape=(rows, cols),
+        border=False,
+        window_size=(panel_size[0] * cols, panel_size[1] * rows),
+    )
     pl.set_background("white")
     try:
         for k, panel in enumerate(panels):
@@ -110,9 +116,19 @@ def render_panels(panels: Sequence[dict], panel_size=(500, 500), cols: int | Non
 
 
 def _bar(title: str, **kw) -> dict:
-    args = {"title": title, "color": "black", "vertical": False, "position_x": 0.2,
-            "position_y": 0.03, "width": 0.6, "height": 0.06, "title_font_size": 14,
-            "label_font_size": 12, "n_labels": 5, "fmt": "%.1f"}
+    args = {
+        "title": title,
+        "color": "black",
+        "vertical": False,
+        "position_x": 0.2,
+        "position_y": 0.03,
+        "width": 0.6,
+        "height": 0.06,
+        "title_font_size": 14,
+        "label_font_size": 12,
+        "n_labels": 5,
+        "fmt": "%.1f",
+    }
     args.update(kw)
     return args
 
@@ -164,8 +180,9 @@ def _sym_limit(values, q: float = 99.0) -> float:
     return float(np.percentile(v, q)) if v.size else 1.0
 
 
-def grid_index(xi: np.ndarray, eta: np.ndarray, n_xi: int | None = None,
-               n_eta: int | None = None) -> np.ndarray:
+def grid_index(
+    xi: np.ndarray, eta: np.ndarray, n_xi: int | None = None, n_eta: int | None = None
+) -> np.ndarray:
     """Vertex indices of a tensor (xi, eta) grid as an int array of shape (n_eta, n_xi), rows
     of increasing eta, columns of increasing xi (whatever the vertex order).
 
@@ -186,8 +203,11 @@ def grid_index(xi: np.ndarray, eta: np.ndarray, n_xi: int | None = None,
 
 def _periodic(values_grid: np.ndarray, xi_grid: np.ndarray, eta_grid: np.ndarray):
     """Append the first column at xi + 2 pi so contours close across the seam."""
-    return (np.c_[xi_grid, xi_grid[:, :1] + 2 * np.pi], np.c_[eta_grid, eta_grid[:, :1]],
-            np.c_[values_grid, values_grid[:, :1]])
+    return (
+        np.c_[xi_grid, xi_grid[:, :1] + 2 * np.pi],
+        np.c_[eta_grid, eta_grid[:, :1]],
+        np.c_[values_grid, values_grid[:, :1]],
+    )
 
 
 def _dense_mesh(shape_vf: np.ndarray, faces: np.ndarray, features=FEATURES):
@@ -196,8 +216,9 @@ def _dense_mesh(shape_vf: np.ndarray, faces: np.ndarray, features=FEATURES):
 
     feats = list(features)
     xyz = shape_vf[:, [feats.index(c) for c in "xyz"]]
-    mesh = pv.PolyData.from_regular_faces(np.ascontiguousarray(xyz, dtype=float),
-                                          np.asarray(faces, dtype=np.int64))
+    mesh = pv.PolyData.from_regular_faces(
+        np.ascontiguousarray(xyz, dtype=float), np.asarray(faces, dtype=np.int64)
+    )
     if "gsdf" in feats:
         mesh.point_data["gsdf"] = np.asarray(shape_vf[:, feats.index("gsdf")], float)
     return mesh
@@ -214,22 +235,46 @@ def _zero_contour(mesh, scalars: str = "gsdf", tube: bool = True):
     return lines.tube(radius=0.003 * mesh.length, n_sides=8)
 
 
-def _plotly_surface(mesh, scalars: str, title: str, colorscale="RdBu", cmid=None,
-                    cmin=None, cmax=None, lines: Sequence[tuple[np.ndarray, str]] = ()):
+def _plotly_surface(
+    mesh,
+    scalars: str,
+    title: str,
+    colorscale="RdBu",
+    cmid=None,
+    cmin=None,
+    cmax=None,
+    lines: Sequence[tuple[np.ndarray, str]] = (),
+):
     """An interactive Mesh3d of ``mesh`` coloured by the point field ``scalars``; ``lines`` are
     (points (n, 3), name) closed polylines drawn on top."""
     import plotly.graph_objects as go
 
     p = np.asarray(mesh.points)
     f = faces_array(mesh)
-    traces = [go.Mesh3d(x=p[:, 0], y=p[:, 1], z=p[:, 2], i=f[:, 0], j=f[:, 1], k=f[:, 2],
-                        intensity=np.asarray(mesh.point_data[scalars], float),
-                        colorscale=colorscale, cmid=cmid, cmin=cmin, cmax=cmax,
-                        colorbar={"title": {"text": scalars}}, name=scalars)]
+    traces = [
+        go.Mesh3d(
+            x=p[:, 0],
+            y=p[:, 1],
+            z=p[:, 2],
+            i=f[:, 0],
+            j=f[:, 1],
+            k=f[:, 2],
+            intensity=np.asarray(mesh.point_data[scalars], float),
+            colorscale=colorscale,
+            cmid=cmid,
+            cmin=cmin,
+            cmax=cmax,
+            colorbar={"title": {"text": scalars}},
+            name=scalars,
+        )
+    ]
     for pts, name in lines:
         q = np.vstack([pts, pts[:1]])
-        traces.append(go.Scatter3d(x=q[:, 0], y=q[:, 1], z=q[:, 2], mode="lines", name=name,
-                                   line={"width": 6}))
+        traces.append(
+            go.Scatter3d(
+                x=q[:, 0], y=q[:, 1], z=q[:, 2], mode="lines", name=name, line={"width": 6}
+            )
+        )
     fig = go.Figure(traces)
     fig.update_layout(title=title, scene={"aspectmode": "data"}, margin={"l": 0, "r": 0, "b": 0})
     return fig

@@ -11,8 +11,13 @@ from ssm_lib.io.canonical import canonical_json
 from ssm_lib.shape.align import generalized_procrustes
 
 
-def align_dataset(ds: xr.Dataset, tol: float = 1e-5, max_iter: int = 100, random_state=0,
-                  features: Sequence[str] = ("x", "y", "z")) -> xr.Dataset:
+def align_dataset(
+    ds: xr.Dataset,
+    tol: float = 1e-5,
+    max_iter: int = 100,
+    random_state=0,
+    features: Sequence[str] = ("x", "y", "z"),
+) -> xr.Dataset:
     """Align a remeshed cohort Dataset (``shape(sample, vertex, feature)``, see
     :func:`ssm_lib.geometry.remesh.remeshed_dataset`).
 
@@ -27,22 +32,36 @@ def align_dataset(ds: xr.Dataset, tol: float = 1e-5, max_iter: int = 100, random
         raise ValueError(f"the dataset has no features {missing} (it has {feats})")
     idx = [feats.index(f) for f in features]
     shape = ds["shape"].transpose("sample", "vertex", "feature").values.astype(np.float64)
-    res = generalized_procrustes(shape[..., idx], tol=tol, max_iter=max_iter,
-                                 random_state=random_state)
+    res = generalized_procrustes(
+        shape[..., idx], tol=tol, max_iter=max_iter, random_state=random_state
+    )
     out_shape = shape.copy()
     out_shape[..., idx] = res.aligned
     out = ds.copy()
     out["shape"] = (("sample", "vertex", "feature"), out_shape, dict(ds["shape"].attrs))
     out = out.assign_coords(xyz=("xyz", np.array(features, dtype=object)))
-    out["rotation"] = (("sample", "row", "column"), res.rotations,
-                       {"long_name": "rotation of each sample onto the mean (row vectors: "
-                                     "aligned = original @ rotation + translation)",
-                        "units": "1"})
-    out["translation"] = (("sample", "xyz"), res.translations,
-                          {"long_name": "translation applied after the rotation",
-                           "units": "mm"})
+    out["rotation"] = (
+        ("sample", "row", "column"),
+        res.rotations,
+        {
+            "long_name": "rotation of each sample onto the mean (row vectors: "
+            "aligned = original @ rotation + translation)",
+            "units": "1",
+        },
+    )
+    out["translation"] = (
+        ("sample", "xyz"),
+        res.translations,
+        {"long_name": "translation applied after the rotation", "units": "mm"},
+    )
     ids = [str(s) for s in ds["sample"].values]
-    out.attrs.update({"gpa_reference": ids[res.reference], "gpa_n_iter": int(res.n_iter),
-                      "gpa_converged": int(res.converged), "gpa_tol": float(tol),
-                      "gpa_distances": canonical_json([float(d) for d in res.distances])})
+    out.attrs.update(
+        {
+            "gpa_reference": ids[res.reference],
+            "gpa_n_iter": int(res.n_iter),
+            "gpa_converged": int(res.converged),
+            "gpa_tol": float(tol),
+            "gpa_distances": canonical_json([float(d) for d in res.distances]),
+        }
+    )
     return out

@@ -59,12 +59,21 @@ def branches_datasets(done: dict, meshes: dict, parameters: dict) -> dict:
             eta.append(np.asarray(m["eta"])[ids])
             dist.append(d)
     ds = ostium_loops_to_dataset(rows)
-    cat = (lambda a: np.concatenate(a) if a else np.zeros(0))
+
+    def cat(a):
+        return np.concatenate(a) if a else np.zeros(0)
+
     ds["loop_xi"] = ("loop_point", cat(xi), {"units": "rad", "long_name": "xi of each loop vertex"})
-    ds["loop_eta"] = ("loop_point", cat(eta), {"units": "1", "long_name": "eta of each loop vertex"})
-    ds["loop_distance"] = ("loop_point", cat(dist),
-                           {"units": "mm", "long_name": "distance of the loop point to the vertex "
-                            "it was mapped to"})
+    ds["loop_eta"] = (
+        "loop_point",
+        cat(eta),
+        {"units": "1", "long_name": "eta of each loop vertex"},
+    )
+    ds["loop_distance"] = (
+        "loop_point",
+        cat(dist),
+        {"units": "mm", "long_name": "distance of the loop point to the vertex it was mapped to"},
+    )
     ds.attrs["title"] = "ostium loops on the filled parent with (xi, eta) (stage 03)"
     set_provenance(ds, "parameters", parameters)
     return {"loops": ds}

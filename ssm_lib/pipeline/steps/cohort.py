@@ -34,8 +34,11 @@ def source_fingerprint(source: str) -> dict:
     list_meshes(source)  # a missing folder or one with no mesh is named as the cohort folder
     folder = Path(source)
     h = hashlib.sha256()
-    files = sorted(p for p in folder.iterdir()
-                   if p.suffix.lower() in MESH_SUFFIXES + (".json", ".yaml", ".yml"))
+    files = sorted(
+        p
+        for p in folder.iterdir()
+        if p.suffix.lower() in MESH_SUFFIXES + (".json", ".yaml", ".yml")
+    )
     for p in files:
         h.update(p.name.encode() + b"\0")
         # An unreadable path (a broken link, a folder named x.vtp) is hashed by its reason: it
@@ -73,11 +76,20 @@ def ingest_file_sample(job):
     return ingest_file(path, **kwargs), None
 
 
-def build_cohort(source: str = "synthetic", n_synthetic: int = 24, seed: int = 0,
-                 ends: str = "open", units: str = "", keep_largest: bool = False,
-                 distal_cut: str = "auto", *, workers: int | None = None,
-                 scheduler: str | None = None, max_failures: int | None = None,
-                 progress: bool = True):
+def build_cohort(
+    source: str = "synthetic",
+    n_synthetic: int = 24,
+    seed: int = 0,
+    ends: str = "open",
+    units: str = "",
+    keep_largest: bool = False,
+    distal_cut: str = "auto",
+    *,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    max_failures: int | None = None,
+    progress: bool = True,
+):
     """Ingest the cohort: ({sample: (IngestedSample, truth json or None)}, {sample: error})."""
     from ssm_lib import synthetic
     from ssm_lib.pipeline.parallel import check_failures, map_samples, require_samples
@@ -87,8 +99,10 @@ def build_cohort(source: str = "synthetic", n_synthetic: int = 24, seed: int = 0
     refused: dict[str, str] = {}
     if source == "synthetic":
         if int(n_synthetic) < 1:
-            raise ValueError(f"[cohort] n_synthetic={n_synthetic}: the synthetic cohort needs at "
-                             "least 1 aorta (at least 3 for a shape model)")
+            raise ValueError(
+                f"[cohort] n_synthetic={n_synthetic}: the synthetic cohort needs at "
+                "least 1 aorta (at least 3 for a shape model)"
+            )
         params = synthetic.cohort_params(n_synthetic, seed=seed, ends=ends)
         items = {sid: (p, sid, kw) for p, sid in zip(params, synthetic.sample_ids(n_synthetic))}
         func = ingest_synthetic_sample
@@ -96,10 +110,19 @@ def build_cohort(source: str = "synthetic", n_synthetic: int = 24, seed: int = 0
         paths, refused = samples_by_id(list_meshes(source))
         items = {sid: (p, kw) for sid, p in paths.items()}
         func = ingest_file_sample
-    done, failed = map_samples(func, items, workers=workers, scheduler=scheduler,
-                               desc="cohort", progress=progress, stage="cohort",
-                               require_one=False)
-    failed = dict(sorted({**{k: str(e.in_stage("cohort")) for k, e in refused.items()}, **failed}.items()))
+    done, failed = map_samples(
+        func,
+        items,
+        workers=workers,
+        scheduler=scheduler,
+        desc="cohort",
+        progress=progress,
+        stage="cohort",
+        require_one=False,
+    )
+    failed = dict(
+        sorted({**{k: str(e.in_stage("cohort")) for k, e in refused.items()}, **failed}.items())
+    )
     check_failures("cohort", done, failed, max_failures)
     require_samples("cohort", done, failed)
     return done, failed
@@ -124,8 +147,9 @@ def cohort_datasets(done: dict, parameters: dict) -> dict[str, xr.Dataset]:
     data = meshes_to_dataset(meshes)
     data.attrs["title"] = "opened aorta surfaces of the cohort (stage 00)"
     set_provenance(data, "parameters", parameters)
-    set_provenance(data, "notes", {sid: done[sid][0].aorta.notes + done[sid][0].warnings
-                                   for sid in samples})
+    set_provenance(
+        data, "notes", {sid: done[sid][0].aorta.notes + done[sid][0].warnings for sid in samples}
+    )
 
     rows = [(sid, e) for sid in samples for e in done[sid][0].aorta.ends]
     ends = xr.Dataset(
@@ -135,44 +159,77 @@ def cohort_datasets(done: dict, parameters: dict) -> dict[str, xr.Dataset]:
             "end_role": ("end", np.array([e.role for _, e in rows], dtype=object)),
             "end_branch": ("end", np.array([e.branch or "" for _, e in rows], dtype=object)),
             "end_opened": ("end", np.array([e.opened for _, e in rows], dtype=object)),
-            "end_center": (("end", "xyz"), np.array([e.center for _, e in rows]).reshape(-1, 3),
-                           {"units": "mm", "long_name": "centre of the end's boundary loop"}),
-            "end_normal": (("end", "xyz"), np.array([e.normal for _, e in rows]).reshape(-1, 3),
-                           {"units": "1", "long_name": "outward unit normal of the end"}),
-            "end_radius": ("end", np.array([e.radius for _, e in rows], dtype=float),
-                           {"units": "mm", "long_name": "mean radius of the end's loop"}),
-            "end_junction": ("end", np.array([e.junction_mm for _, e in rows], dtype=float),
-                             {"units": "mm", "long_name": "abscissa along the main centerline "
-                              "from the root where the end's vessel joins it"}),
+            "end_center": (
+                ("end", "xyz"),
+                np.array([e.center for _, e in rows]).reshape(-1, 3),
+                {"units": "mm", "long_name": "centre of the end's boundary loop"},
+            ),
+            "end_normal": (
+                ("end", "xyz"),
+                np.array([e.normal for _, e in rows]).reshape(-1, 3),
+                {"units": "1", "long_name": "outward unit normal of the end"},
+            ),
+            "end_radius": (
+                "end",
+                np.array([e.radius for _, e in rows], dtype=float),
+                {"units": "mm", "long_name": "mean radius of the end's loop"},
+            ),
+            "end_junction": (
+                "end",
+                np.array([e.junction_mm for _, e in rows], dtype=float),
+                {
+                    "units": "mm",
+                    "long_name": "abscissa along the main centerline "
+                    "from the root where the end's vessel joins it",
+                },
+            ),
         },
         coords={"xyz": ["x", "y", "z"]},
     )
     # The medial paths (tip to root) let the next stage rebuild each opened aorta without
     # a new skeleton: one ragged path per end, and the main path per sample.
-    paths = [np.asarray(e.path if e.path is not None else np.zeros((0, 3)), float)
-             for _, e in rows]
+    paths = [np.asarray(e.path if e.path is not None else np.zeros((0, 3)), float) for _, e in rows]
     mains = [np.asarray(done[sid][0].aorta.main_path, float) for sid in samples]
-    ends["end_path_count"] = ("end", np.array([len(p) for p in paths], dtype=np.int64),
-                              {"sample_dimension": "end_path_point",
-                               "long_name": "points of each end's medial path"})
-    ends["end_path"] = (("end_path_point", "xyz"), np.vstack(paths + [np.zeros((0, 3))]),
-                        {"units": "mm", "long_name": "medial path of each end, tip to root"})
+    ends["end_path_count"] = (
+        "end",
+        np.array([len(p) for p in paths], dtype=np.int64),
+        {"sample_dimension": "end_path_point", "long_name": "points of each end's medial path"},
+    )
+    ends["end_path"] = (
+        ("end_path_point", "xyz"),
+        np.vstack(paths + [np.zeros((0, 3))]),
+        {"units": "mm", "long_name": "medial path of each end, tip to root"},
+    )
     ends["main_sample"] = ("main", np.array(samples, dtype=object))
-    ends["main_path_count"] = ("main", np.array([len(p) for p in mains], dtype=np.int64),
-                               {"sample_dimension": "main_path_point"})
-    ends["main_path"] = (("main_path_point", "xyz"), np.vstack(mains + [np.zeros((0, 3))]),
-                         {"units": "mm", "long_name": "medial path from the root to the outlet"})
-    ends["superior"] = (("main", "xyz"),
-                        np.array([done[sid][0].aorta.superior for sid in samples]).reshape(-1, 3),
-                        {"units": "1", "long_name": "superior direction of each sample"})
+    ends["main_path_count"] = (
+        "main",
+        np.array([len(p) for p in mains], dtype=np.int64),
+        {"sample_dimension": "main_path_point"},
+    )
+    ends["main_path"] = (
+        ("main_path_point", "xyz"),
+        np.vstack(mains + [np.zeros((0, 3))]),
+        {"units": "mm", "long_name": "medial path from the root to the outlet"},
+    )
+    ends["superior"] = (
+        ("main", "xyz"),
+        np.array([done[sid][0].aorta.superior for sid in samples]).reshape(-1, 3),
+        {"units": "1", "long_name": "superior direction of each sample"},
+    )
     ends.attrs["title"] = "vessel ends of each sample (stage 00)"
     out = {"data": data, "ends": ends}
     truths = {sid: done[sid][1] for sid in samples if done[sid][1] is not None}
     if truths:
         out["truth"] = xr.Dataset(
-            {"ground_truth": ("sample", np.array([truths[s] for s in truths], dtype=object),
-                              {"long_name": "synthetic ground truth as canonical JSON"})},
-            coords={"sample": list(truths)})
+            {
+                "ground_truth": (
+                    "sample",
+                    np.array([truths[s] for s in truths], dtype=object),
+                    {"long_name": "synthetic ground truth as canonical JSON"},
+                )
+            },
+            coords={"sample": list(truths)},
+        )
     return out
 
 
@@ -186,8 +243,13 @@ def summarize(data: xr.Dataset, ends: xr.Dataset, failed: dict[str, str] | None 
     for sid in samples:
         mine = es == sid
         names = []
-        for b, j in sorted(zip(np.asarray(ends["end_branch"].values, dtype=str)[mine],
-                               ends["end_junction"].values[mine]), key=lambda t: t[1]):
+        for b, _j in sorted(
+            zip(
+                np.asarray(ends["end_branch"].values, dtype=str)[mine],
+                ends["end_junction"].values[mine],
+            ),
+            key=lambda t: t[1],
+        ):
             if b and b not in names:
                 names.append(b)
         branches_total += len(names)
@@ -195,15 +257,17 @@ def summarize(data: xr.Dataset, ends: xr.Dataset, failed: dict[str, str] | None 
     for sid, err in sorted((failed or {}).items()):
         lines.append(f"{sid:32s} FAILED  {err}")
     v = list(counts.values())
-    lines.append(f"{len(samples) + len(failed or {})} samples: {len(samples)} in the cohort, "
-                 f"{len(failed or {})} refused; vertices {min(v) if v else 0}-{max(v) if v else 0}"
-                 f"; ends {len(es)}; arch branches {branches_total}")
+    lines.append(
+        f"{len(samples) + len(failed or {})} samples: {len(samples)} in the cohort, "
+        f"{len(failed or {})} refused; vertices {min(v) if v else 0}-{max(v) if v else 0}"
+        f"; ends {len(es)}; arch branches {branches_total}"
+    )
     return "\n".join(lines)
 
 
 def _ragged(values: np.ndarray, counts: np.ndarray) -> list[np.ndarray]:
     off = np.concatenate([[0], np.cumsum(counts)])
-    return [values[off[i]:off[i + 1]] for i in range(len(counts))]
+    return [values[off[i] : off[i + 1]] for i in range(len(counts))]
 
 
 def opened_aortas(data: xr.Dataset, ends: xr.Dataset, samples=None) -> dict:
@@ -214,23 +278,35 @@ def opened_aortas(data: xr.Dataset, ends: xr.Dataset, samples=None) -> dict:
 
     meshes = dataset_to_meshes(data, samples)
     if "main_path" not in ends:
-        raise ValueError("the cohort entry has no medial paths (it was written by an older "
-                         "version): run the cohort stage again")
+        raise ValueError(
+            "the cohort entry has no medial paths (it was written by an older "
+            "version): run the cohort stage again"
+        )
     end_paths = _ragged(ends["end_path"].values, ends["end_path_count"].values)
-    mains = dict(zip(np.asarray(ends["main_sample"].values, dtype=str),
-                     _ragged(ends["main_path"].values, ends["main_path_count"].values)))
+    mains = dict(
+        zip(
+            np.asarray(ends["main_sample"].values, dtype=str),
+            _ragged(ends["main_path"].values, ends["main_path_count"].values),
+        )
+    )
     sup = dict(zip(np.asarray(ends["main_sample"].values, dtype=str), ends["superior"].values))
     es = np.asarray(ends["end_sample"].values, dtype=str)
     out = {}
     for sid, mesh in meshes.items():
         rows = np.flatnonzero(es == sid)
         vessel_ends = [
-            VesselEnd(str(ends["end_name"].values[i]), str(ends["end_role"].values[i]),
-                      ends["end_center"].values[i], ends["end_normal"].values[i],
-                      float(ends["end_radius"].values[i]),
-                      str(ends["end_branch"].values[i]) or None,
-                      float(ends["end_junction"].values[i]), str(ends["end_opened"].values[i]),
-                      end_paths[i] if len(end_paths[i]) else None)
-            for i in rows]
+            VesselEnd(
+                str(ends["end_name"].values[i]),
+                str(ends["end_role"].values[i]),
+                ends["end_center"].values[i],
+                ends["end_normal"].values[i],
+                float(ends["end_radius"].values[i]),
+                str(ends["end_branch"].values[i]) or None,
+                float(ends["end_junction"].values[i]),
+                str(ends["end_opened"].values[i]),
+                end_paths[i] if len(end_paths[i]) else None,
+            )
+            for i in rows
+        ]
         out[sid] = OpenedAorta(mesh, vessel_ends, sup[sid], mains[sid])
     return out

@@ -13,8 +13,10 @@ def sd_weights(sd_values: str) -> list[float]:
     try:
         sds = [float(v) for v in sd_values.split(",") if v.strip()]
     except ValueError:
-        raise ValueError(f"[generate] sd_values={sd_values!r}: write weights in standard "
-                         "deviations separated by commas, e.g. -2,-1,0,1,2") from None
+        raise ValueError(
+            f"[generate] sd_values={sd_values!r}: write weights in standard "
+            "deviations separated by commas, e.g. -2,-1,0,1,2"
+        ) from None
     if not sds:
         raise ValueError(f"[generate] sd_values={sd_values!r}: give at least one weight")
     return sds
@@ -45,10 +47,18 @@ def generate_along_modes(model, model_ds, n_modes: int, sds, out_dir) -> list[di
         mesh.save(folder / f"{name}.vtp")
         contours.save(folder / f"{name}_ostia.vtp")
         mode = int(np.flatnonzero(w)[0]) + 1 if np.any(w) else 0
-        out.append({"name": name, "mode": mode, "sd": float(w.sum()), "mesh": mesh,
-                    "files": f"shapes/{name}.vtp shapes/{name}_ostia.vtp",
-                    "contour_lines": int(contours.n_lines), "plausible": not problems,
-                    "problems": "; ".join(problems)})
+        out.append(
+            {
+                "name": name,
+                "mode": mode,
+                "sd": float(w.sum()),
+                "mesh": mesh,
+                "files": f"shapes/{name}.vtp shapes/{name}_ostia.vtp",
+                "contour_lines": int(contours.n_lines),
+                "plausible": not problems,
+                "problems": "; ".join(problems),
+            }
+        )
     return out
 
 
@@ -60,13 +70,19 @@ def generated_dataset(shapes: list[dict], parameters: dict):
     import xarray as xr
 
     ds = xr.Dataset(
-        {"mode": ("shape", np.array([s["mode"] for s in shapes], dtype=np.int64)),
-         "sd": ("shape", np.array([s["sd"] for s in shapes]), {"units": "standard deviations"}),
-         "files": ("shape", np.array([s["files"] for s in shapes], dtype=object)),
-         "contour_lines": ("shape", np.array([s["contour_lines"] for s in shapes], dtype=np.int64)),
-         "plausible": ("shape", np.array([s["plausible"] for s in shapes], dtype=np.int8)),
-         "problems": ("shape", np.array([s["problems"] for s in shapes], dtype=object))},
-        coords={"shape": np.array([s["name"] for s in shapes], dtype=object)})
+        {
+            "mode": ("shape", np.array([s["mode"] for s in shapes], dtype=np.int64)),
+            "sd": ("shape", np.array([s["sd"] for s in shapes]), {"units": "standard deviations"}),
+            "files": ("shape", np.array([s["files"] for s in shapes], dtype=object)),
+            "contour_lines": (
+                "shape",
+                np.array([s["contour_lines"] for s in shapes], dtype=np.int64),
+            ),
+            "plausible": ("shape", np.array([s["plausible"] for s in shapes], dtype=np.int8)),
+            "problems": ("shape", np.array([s["problems"] for s in shapes], dtype=object)),
+        },
+        coords={"shape": np.array([s["name"] for s in shapes], dtype=object)},
+    )
     ds.attrs["title"] = "shapes generated from mode weights (stage 10)"
     ds.attrs["parameters"] = json.dumps(parameters, sort_keys=True)
     return ds

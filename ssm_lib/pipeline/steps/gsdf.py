@@ -25,8 +25,11 @@ def gsdf_job(job):
     fields = gsdf_fields(mesh, loops, method, sid, edge_samples=edge_samples)
     info = fields["info"]
     if info["negative_regions"] != len(loops):
-        raise SampleError(sid, f"{info['negative_regions']} negative regions for "
-                          f"{len(loops)} ostia", "check the ostium loops of stage branches")
+        raise SampleError(
+            sid,
+            f"{info['negative_regions']} negative regions for {len(loops)} ostia",
+            "check the ostium loops of stage branches",
+        )
     return with_gsdf(mesh, fields), info
 
 
@@ -37,15 +40,27 @@ def gsdf_datasets(done: dict, parameters: dict) -> dict:
 
     data = meshes_to_dataset({s: m for s, (m, _) in done.items()})
     info = [i for _, i in done.values()]
-    data["negative_regions"] = ("sample", np.array([i["negative_regions"] for i in info],
-                                                   dtype=np.int64),
-                                {"long_name": "connected regions with gsdf < 0"})
-    data["ostia"] = ("sample", np.array([i["n_loops"] for i in info], dtype=np.int64),
-                     {"long_name": "ostium loops"})
-    data["disagreements"] = ("sample", np.array([
-        -1 if i["disagreements"]["count"] is None else i["disagreements"]["count"]
-        for i in info], dtype=np.int64),
-        {"long_name": "vertices where membership and the patch flag disagree (-1: no patch)"})
+    data["negative_regions"] = (
+        "sample",
+        np.array([i["negative_regions"] for i in info], dtype=np.int64),
+        {"long_name": "connected regions with gsdf < 0"},
+    )
+    data["ostia"] = (
+        "sample",
+        np.array([i["n_loops"] for i in info], dtype=np.int64),
+        {"long_name": "ostium loops"},
+    )
+    data["disagreements"] = (
+        "sample",
+        np.array(
+            [
+                -1 if i["disagreements"]["count"] is None else i["disagreements"]["count"]
+                for i in info
+            ],
+            dtype=np.int64,
+        ),
+        {"long_name": "vertices where membership and the patch flag disagree (-1: no patch)"},
+    )
     data.attrs["title"] = "geodesic signed distance to the ostia on the scaled parents (stage 05)"
     data.attrs["gsdf_method"] = parameters["method"]
     data.attrs["gsdf_convention"] = "gsdf = membership * gdf (mm): negative inside an ostium"

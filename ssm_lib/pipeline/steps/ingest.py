@@ -46,21 +46,34 @@ class IngestedSample:
             "ends": len(ends),
             "opened": ",".join(sorted({e.opened for e in ends})),
             "branches": "+".join(self.aorta.branches) or "-",
-            "cropped_mm": None if self.aorta.cropped_at_mm is None
+            "cropped_mm": None
+            if self.aorta.cropped_at_mm is None
             else round(self.aorta.cropped_at_mm, 1),
             "notes": "; ".join(self.aorta.notes + self.warnings),
         }
 
 
-def ingest_surface(mesh, sample: str, *, source: str = "", units: str | None = None,
-                   keep_largest: bool = False, distal_cut="auto", spacing: float = 1.0,
-                   overrides: dict | None = None) -> IngestedSample:
+def ingest_surface(
+    mesh,
+    sample: str,
+    *,
+    source: str = "",
+    units: str | None = None,
+    keep_largest: bool = False,
+    distal_cut="auto",
+    spacing: float = 1.0,
+    overrides: dict | None = None,
+) -> IngestedSample:
     """Validate a surface, open and name its ends, crop it to the thorax (see :mod:`ssm_lib.geometry.ends`)."""
     ov = dict(overrides or {})
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        surf = validate_surface(mesh, sample, units=ov.pop("units", units),
-                                keep_largest=ov.pop("keep_largest", keep_largest))
+        surf = validate_surface(
+            mesh,
+            sample,
+            units=ov.pop("units", units),
+            keep_largest=ov.pop("keep_largest", keep_largest),
+        )
     notes = [f"[{STAGE}] {w.message}" for w in caught if issubclass(w.category, SampleWarning)]
     aorta = open_ends(surf, sample, spacing=spacing, distal_cut=distal_cut, overrides=ov)
     return IngestedSample(sample, source, aorta, int(surf.n_points), notes)
@@ -70,8 +83,9 @@ def ingest_file(path, **kwargs) -> IngestedSample:
     """Read a mesh file and its sidecar override (``<stem>.json``/``.yaml``) and ingest it."""
     path = Path(path)
     sid = sample_id(path)
-    return ingest_surface(read_mesh(path), sid, source=str(path),
-                          overrides=read_sidecar(path), **kwargs)
+    return ingest_surface(
+        read_mesh(path), sid, source=str(path), overrides=read_sidecar(path), **kwargs
+    )
 
 
 def ingest_options(units: str = "", keep_largest: bool = False, distal_cut="auto") -> dict:
@@ -85,13 +99,15 @@ def ingest_options(units: str = "", keep_largest: bool = False, distal_cut="auto
         try:
             cut = float(distal_cut)
         except ValueError:
-            raise ValueError(f"distal_cut={distal_cut!r}: use 'auto', 'none' or a length in mm"
-                             ) from None
+            raise ValueError(
+                f"distal_cut={distal_cut!r}: use 'auto', 'none' or a length in mm"
+            ) from None
     return {"units": units or None, "keep_largest": bool(keep_largest), "distal_cut": cut}
 
 
-def ingest_paths(paths, *, workers: int | None = None, progress: bool = False, **kwargs
-                 ) -> tuple[dict[str, IngestedSample], dict[str, str]]:
+def ingest_paths(
+    paths, *, workers: int | None = None, progress: bool = False, **kwargs
+) -> tuple[dict[str, IngestedSample], dict[str, str]]:
     """Ingest mesh files (and every mesh of the folders among ``paths``), one bad mesh failing
     alone: ({sample: result}, {sample: error}). ``workers`` as :func:`ssm_lib.pipeline.parallel.map_samples`."""
     from ssm_lib.pipeline.parallel import map_samples
@@ -100,10 +116,18 @@ def ingest_paths(paths, *, workers: int | None = None, progress: bool = False, *
     for path in map(Path, paths):
         files += list_meshes(path) if path.is_dir() else [path]
     items, refused = samples_by_id(files)
-    done, failed = map_samples(partial(ingest_file, **kwargs), items, workers=workers,
-                               progress=progress, desc="ingest", stage=STAGE,
-                               require_one=False)
-    return done, dict(sorted({**{k: str(e.in_stage(STAGE)) for k, e in refused.items()}, **failed}.items()))
+    done, failed = map_samples(
+        partial(ingest_file, **kwargs),
+        items,
+        workers=workers,
+        progress=progress,
+        desc="ingest",
+        stage=STAGE,
+        require_one=False,
+    )
+    return done, dict(
+        sorted({**{k: str(e.in_stage(STAGE)) for k, e in refused.items()}, **failed}.items())
+    )
 
 
 def ingest_folder(folder, **kwargs) -> tuple[dict[str, IngestedSample], dict[str, str]]:

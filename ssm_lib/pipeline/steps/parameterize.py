@@ -14,9 +14,12 @@ def parameterize_job(job):
     sid, mesh, cl, outlet = job
     p = parameterize(mesh, cl, outlet, sid)
     if p.flipped:
-        raise SampleError(sid, f"{p.flipped} triangles ({100 * p.flipped_fraction:.3f} %) "
-                          "fold over in the (xi, eta) plane",
-                          "check the parent mesh for folds or spikes (stage parent)")
+        raise SampleError(
+            sid,
+            f"{p.flipped} triangles ({100 * p.flipped_fraction:.3f} %) "
+            "fold over in the (xi, eta) plane",
+            "check the parent mesh for folds or spikes (stage parent)",
+        )
     out = mesh.copy()
     out.point_data["xi"] = p.xi
     out.point_data["eta"] = p.eta
@@ -28,16 +31,26 @@ def parameterized_datasets(done: dict, parameters: dict) -> dict:
     from ssm_lib.io.dataset import meshes_to_dataset, set_provenance
 
     data = meshes_to_dataset({sid: m for sid, (m, _) in done.items()})
-    data["flipped_triangles"] = ("sample", np.array([p.flipped for _, p in done.values()],
-                                                    dtype=np.int64),
-                                 {"long_name": "triangles folded over in the (xi, eta) plane"})
-    data["flipped_fraction"] = ("sample", np.array([p.flipped_fraction for _, p in done.values()]),
-                                {"long_name": "fraction of folded triangles", "units": "1"})
-    data["centerline_length"] = ("sample", np.array([p.length for _, p in done.values()]),
-                                 {"units": "mm", "long_name": "length that eta = 1 stands for"})
+    data["flipped_triangles"] = (
+        "sample",
+        np.array([p.flipped for _, p in done.values()], dtype=np.int64),
+        {"long_name": "triangles folded over in the (xi, eta) plane"},
+    )
+    data["flipped_fraction"] = (
+        "sample",
+        np.array([p.flipped_fraction for _, p in done.values()]),
+        {"long_name": "fraction of folded triangles", "units": "1"},
+    )
+    data["centerline_length"] = (
+        "sample",
+        np.array([p.length for _, p in done.values()]),
+        {"units": "mm", "long_name": "length that eta = 1 stands for"},
+    )
     data.attrs["title"] = "parent vessels with (xi, eta) (stage 02)"
     data.attrs["eta_max"] = 1.0
-    data.attrs["xi_convention"] = ("xi in [-pi, pi): -pi towards the descending aorta at the root, "
-                                   "increasing clockwise looking downstream, carried by an RMF")
+    data.attrs["xi_convention"] = (
+        "xi in [-pi, pi): -pi towards the descending aorta at the root, "
+        "increasing clockwise looking downstream, carried by an RMF"
+    )
     set_provenance(data, "parameters", parameters)
     return {"data": data}

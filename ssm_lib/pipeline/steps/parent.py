@@ -39,11 +39,15 @@ def parent_job(job):
             folder = Path(user_dir)
             f, h = folder / f"{sid}_parent.vtp", folder / f"{sid}_parent_with_holes.vtp"
             if not (f.exists() and h.exists()):
-                raise _E(sid, f"no user parent meshes {f.name} and {h.name} in {folder}",
-                         "give both meshes, or leave user_parents empty for automatic cutting")
+                raise _E(
+                    sid,
+                    f"no user parent meshes {f.name} and {h.name} in {folder}",
+                    "give both meshes, or leave user_parents empty for automatic cutting",
+                )
             cl = parent_centerline(aorta)
-            return without_ears(user_parent(sid, read_mesh(f), read_mesh(h), cl,
-                                             aorta.branches)), outlet.center
+            return without_ears(
+                user_parent(sid, read_mesh(f), read_mesh(h), cl, aorta.branches)
+            ), outlet.center
         return without_ears(extract_parent(aorta, sid)), outlet.center
 
 
@@ -74,8 +78,10 @@ def parent_datasets(done: dict, parameters: dict) -> dict:
         h.clear_data()
         holes[sid] = h
         pts = np.asarray(h.points)
-        rows += [lp._replace(vertices=np.asarray(lp.vertices), points=pts[lp.vertices])
-                 for lp in par.loops]
+        rows += [
+            lp._replace(vertices=np.asarray(lp.vertices), points=pts[lp.vertices])
+            for lp in par.loops
+        ]
     data = meshes_to_dataset(filled)
     data.attrs["title"] = "parent vessels, ostium holes filled (stage 01)"
     set_provenance(data, "parameters", parameters)
@@ -85,9 +91,16 @@ def parent_datasets(done: dict, parameters: dict) -> dict:
     loops = ostium_loops_to_dataset(rows)
     loops.attrs["title"] = "ostium loops: ordered boundary of each hole (stage 01)"
     cls = centerlines_to_dataset({sid: par.centerline for sid, (par, _) in done.items()})
-    cls["outlet_center"] = (("sample", "xyz"),
-                            np.array([o for _, o in done.values()], float).reshape(-1, 3),
-                            {"units": "mm", "long_name": "centre of the descending outlet"})
-    return {"data": data, "holes": hds, "loops": loops,
-            "centerlines": xr.Dataset(cls.data_vars, coords=cls.coords,
-                                      attrs={"title": "parent centerlines (stage 01)"})}
+    cls["outlet_center"] = (
+        ("sample", "xyz"),
+        np.array([o for _, o in done.values()], float).reshape(-1, 3),
+        {"units": "mm", "long_name": "centre of the descending outlet"},
+    )
+    return {
+        "data": data,
+        "holes": hds,
+        "loops": loops,
+        "centerlines": xr.Dataset(
+            cls.data_vars, coords=cls.coords, attrs={"title": "parent centerlines (stage 01)"}
+        ),
+    }

@@ -12,16 +12,23 @@ from ssm_lib.shape.evaluation import compactness, generalization, specificity
 from ssm_lib.shape.model import ShapeModel
 
 
-def fit_shape_model(dense, gsdf_weight: float = 1.0, n_components: int = 0,
-                    svd_solver: str = "auto", seed: int = 0) -> ShapeModel:
+def fit_shape_model(
+    dense, gsdf_weight: float = 1.0, n_components: int = 0, svd_solver: str = "auto", seed: int = 0
+) -> ShapeModel:
     """Stage 08's model of the aligned cohort (``dense``: :class:`ssm_lib.io.dataset.Dense`),
     with the stage's parameters (``n_components`` 0: all modes). Fewer than 2 samples is an
     error that says so."""
     if len(dense.sample_ids) < 2:
-        raise ValueError(f"[pca] a shape model needs at least 2 samples; this cohort has "
-                         f"{len(dense.sample_ids)} after the earlier stages")
-    return ShapeModel(n_components=n_components or None, gsdf_weight=gsdf_weight,
-                      svd_solver=svd_solver, random_state=seed).fit(dense.shape)
+        raise ValueError(
+            f"[pca] a shape model needs at least 2 samples; this cohort has "
+            f"{len(dense.sample_ids)} after the earlier stages"
+        )
+    return ShapeModel(
+        n_components=n_components or None,
+        gsdf_weight=gsdf_weight,
+        svd_solver=svd_solver,
+        random_state=seed,
+    ).fit(dense.shape)
 
 
 def model_evaluation(model: ShapeModel, X, n_samples: int = 200, random_state=0) -> xr.Dataset:
@@ -35,15 +42,27 @@ def model_evaluation(model: ShapeModel, X, n_samples: int = 200, random_state=0)
 def model_dataset(model: ShapeModel, dense, aligned_attrs, parameters) -> xr.Dataset:
     """The model as stage 08's ``data`` (:meth:`ShapeModel.to_dataset`) with the grid of the
     aligned cohort (``dense`` and its attrs ``n_xi``, ``n_eta``) and the parameters."""
-    return model.to_dataset(dense.sample_ids, xi=dense.coords.get("xi"),
-                            eta=dense.coords.get("eta"), grid_faces=dense.grid_faces,
-                            attrs={"n_xi": aligned_attrs["n_xi"], "n_eta": aligned_attrs["n_eta"],
-                                   "parameters": dict(parameters)})
+    return model.to_dataset(
+        dense.sample_ids,
+        xi=dense.coords.get("xi"),
+        eta=dense.coords.get("eta"),
+        grid_faces=dense.grid_faces,
+        attrs={
+            "n_xi": aligned_attrs["n_xi"],
+            "n_eta": aligned_attrs["n_eta"],
+            "parameters": dict(parameters),
+        },
+    )
 
 
-def evaluation_dataset(model: ShapeModel, X, max_modes: int | None = None,
-                       n_samples: int = 200, random_state=0,
-                       generalization_samples: Sequence[int] | None = None) -> xr.Dataset:
+def evaluation_dataset(
+    model: ShapeModel,
+    X,
+    max_modes: int | None = None,
+    n_samples: int = 200,
+    random_state=0,
+    generalization_samples: Sequence[int] | None = None,
+) -> xr.Dataset:
     """The three ShapeWorks curves on a common ``n_modes`` = 1..M axis, as a Dataset.
 
     Parameters
@@ -72,21 +91,35 @@ def evaluation_dataset(model: ShapeModel, X, max_modes: int | None = None,
     if m < 1:
         raise ValueError(f"the evaluation needs at least 3 shapes and 1 mode (M = {m})")
     gen = generalization(X, m, model=model, samples=generalization_samples)
-    spec = specificity(model, X, range(1, m + 1), n_samples=n_samples,
-                       random_state=random_state)
+    spec = specificity(model, X, range(1, m + 1), n_samples=n_samples, random_state=random_state)
     ds = xr.Dataset(
-        {"compactness": ("n_modes", compactness(model)[:m],
-                         {"long_name": "cumulative explained variance ratio", "units": "1"}),
-         "generalization": ("n_modes", gen.mean,
-                            {"long_name": "leave-one-out reconstruction error (mean point "
-                                          "distance)", "units": "mm"}),
-         "generalization_std": ("n_modes", gen.std, {"units": "mm"}),
-         "specificity": ("n_modes", spec.mean,
-                         {"long_name": "random shapes' mean point distance to the nearest "
-                                       "training shape", "units": "mm"}),
-         "specificity_std": ("n_modes", spec.std, {"units": "mm"})},
-        coords={"n_modes": ("n_modes", np.arange(1, m + 1),
-                            {"long_name": "number of modes"})})
+        {
+            "compactness": (
+                "n_modes",
+                compactness(model)[:m],
+                {"long_name": "cumulative explained variance ratio", "units": "1"},
+            ),
+            "generalization": (
+                "n_modes",
+                gen.mean,
+                {
+                    "long_name": "leave-one-out reconstruction error (mean point distance)",
+                    "units": "mm",
+                },
+            ),
+            "generalization_std": ("n_modes", gen.std, {"units": "mm"}),
+            "specificity": (
+                "n_modes",
+                spec.mean,
+                {
+                    "long_name": "random shapes' mean point distance to the nearest training shape",
+                    "units": "mm",
+                },
+            ),
+            "specificity_std": ("n_modes", spec.std, {"units": "mm"}),
+        },
+        coords={"n_modes": ("n_modes", np.arange(1, m + 1), {"long_name": "number of modes"})},
+    )
     ds.attrs["specificity_samples"] = int(n_samples)
     return ds
 
@@ -97,9 +130,14 @@ def variance_table(model: ShapeModel):
     import pandas as pd
 
     ratio = 100.0 * np.asarray(model.explained_variance_ratio_)
-    return pd.DataFrame({"variance_mm2": np.asarray(model.explained_variance_),
-                         "explained_%": ratio, "cumulative_%": np.cumsum(ratio)},
-                        index=pd.Index(np.arange(1, len(ratio) + 1), name="mode"))
+    return pd.DataFrame(
+        {
+            "variance_mm2": np.asarray(model.explained_variance_),
+            "explained_%": ratio,
+            "cumulative_%": np.cumsum(ratio),
+        },
+        index=pd.Index(np.arange(1, len(ratio) + 1), name="mode"),
+    )
 
 
 def factor_correlations(model: ShapeModel, sample_ids: Sequence[str], truth_ds, n_modes: int = 5):
@@ -109,8 +147,10 @@ def factor_correlations(model: ShapeModel, sample_ids: Sequence[str], truth_ds, 
 
     import pandas as pd
 
-    truth = {str(s): json.loads(str(j)) for s, j in
-             zip(truth_ds["sample"].values, truth_ds["ground_truth"].values, strict=True)}
+    truth = {
+        str(s): json.loads(str(j))
+        for s, j in zip(truth_ds["sample"].values, truth_ds["ground_truth"].values, strict=True)
+    }
     ids = [s for s in sample_ids if s in truth]
     rows = [i for i, s in enumerate(sample_ids) if s in truth]
     scores = np.asarray(model.scores_)[rows, :n_modes]
@@ -118,8 +158,10 @@ def factor_correlations(model: ShapeModel, sample_ids: Sequence[str], truth_ds, 
     out = {}
     for f in factors:
         v = np.array([truth[s]["factors"][f] for s in ids], float)
-        out[f] = [float(np.corrcoef(v, scores[:, k])[0, 1]) if np.std(v) > 0 else np.nan
-                  for k in range(scores.shape[1])]
+        out[f] = [
+            float(np.corrcoef(v, scores[:, k])[0, 1]) if np.std(v) > 0 else np.nan
+            for k in range(scores.shape[1])
+        ]
     table = pd.DataFrame(out, index=[f"PC{k + 1}" for k in range(scores.shape[1])]).T
     table["best"] = table.abs().max(axis=1)
     return table

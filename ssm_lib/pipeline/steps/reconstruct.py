@@ -18,11 +18,14 @@ def kept_mode_counts(keep_shapes: str, n_components: int) -> list[int]:
     try:
         counts = {int(k) for k in keep_shapes.split(",") if k.strip()}
     except ValueError:
-        raise ValueError(f"[reconstruct] keep_shapes={keep_shapes!r}: write mode counts "
-                         "separated by commas, e.g. 1,2,3,5,10") from None
+        raise ValueError(
+            f"[reconstruct] keep_shapes={keep_shapes!r}: write mode counts "
+            "separated by commas, e.g. 1,2,3,5,10"
+        ) from None
     if any(k < 0 for k in counts):
-        raise ValueError(f"[reconstruct] keep_shapes={keep_shapes!r}: a mode count is 0 (the "
-                         "mean shape) or more")
+        raise ValueError(
+            f"[reconstruct] keep_shapes={keep_shapes!r}: a mode count is 0 (the mean shape) or more"
+        )
     return sorted({k for k in counts if k <= n_components} | {int(n_components)})
 
 
@@ -31,14 +34,19 @@ def reconstruction_dataset(model: ShapeModel, dense, keep: Sequence[int]) -> xr.
     shapes for the mode counts in ``keep`` as ``reconstruction(sample, kept_modes, vertex,
     feature)`` (mm). ``dense`` is :class:`ssm_lib.io.dataset.Dense` (the aligned cohort)."""
     X = dense.shape
-    errors = reconstruction_errors(model, X, dense.grid_faces,
-                                   list(range(model.n_components_ + 1)), dense.sample_ids)
+    errors = reconstruction_errors(
+        model, X, dense.grid_faces, list(range(model.n_components_ + 1)), dense.sample_ids
+    )
     keep = [k for k in keep if 0 <= k <= model.n_components_]
     shapes = np.stack([model.reconstruct(X, k) for k in keep], axis=1)
-    errors["reconstruction"] = (("sample", "kept_modes", "vertex", "feature"), shapes,
-                                {"units": "mm", "long_name": "shape rebuilt from its first "
-                                 "kept_modes modes"})
-    errors = errors.assign_coords(kept_modes=("kept_modes", np.asarray(keep, dtype=np.int64)),
-                                  feature=("feature", list(dense.features)))
+    errors["reconstruction"] = (
+        ("sample", "kept_modes", "vertex", "feature"),
+        shapes,
+        {"units": "mm", "long_name": "shape rebuilt from its first kept_modes modes"},
+    )
+    errors = errors.assign_coords(
+        kept_modes=("kept_modes", np.asarray(keep, dtype=np.int64)),
+        feature=("feature", list(dense.features)),
+    )
     errors.attrs["title"] = "reconstruction of every sample from its first n modes (stage 09)"
     return errors

@@ -23,10 +23,14 @@ from ssm_lib.io.dataset import dense_to_dataset
 LANDMARKS = ("ostia", "none")
 
 
-def remeshed_dataset(values: Mapping[str, np.ndarray], n_xi: int, n_eta: int,
-                     fields: Sequence[str] = DEFAULT_FIELDS,
-                     max_distance: Mapping[str, float] | None = None,
-                     attrs: Mapping[str, Any] | None = None) -> xr.Dataset:
+def remeshed_dataset(
+    values: Mapping[str, np.ndarray],
+    n_xi: int,
+    n_eta: int,
+    fields: Sequence[str] = DEFAULT_FIELDS,
+    max_distance: Mapping[str, float] | None = None,
+    attrs: Mapping[str, Any] | None = None,
+) -> xr.Dataset:
     """The remeshed cohort as ``shape(sample, vertex, feature)`` (via
     :func:`ssm_lib.io.dataset.dense_to_dataset`).
 
@@ -56,27 +60,37 @@ def remeshed_dataset(values: Mapping[str, np.ndarray], n_xi: int, n_eta: int,
     arrays = [np.asarray(values[s], dtype=np.float64) for s in values]
     for sid, a in zip(ids, arrays):
         if a.shape != (len(g.xi), len(fields)):
-            raise ValueError(f"sample {sid!r}: values have shape {a.shape}, expected "
-                             f"({len(g.xi)}, {len(fields)}) for a {n_xi} x {n_eta} grid and "
-                             f"fields {list(fields)}")
-    shape = (np.stack(arrays) if arrays
-             else np.zeros((0, len(g.xi), len(fields))))
-    all_attrs = {"n_xi": g.n_xi, "n_eta": g.n_eta,
-                 "vertex_order": "eta-major: vertex = j * n_xi + k, xi = -pi + 2 pi k / n_xi, "
-                                 "eta = j / (n_eta - 1)"}
+            raise ValueError(
+                f"sample {sid!r}: values have shape {a.shape}, expected "
+                f"({len(g.xi)}, {len(fields)}) for a {n_xi} x {n_eta} grid and "
+                f"fields {list(fields)}"
+            )
+    shape = np.stack(arrays) if arrays else np.zeros((0, len(g.xi), len(fields)))
+    all_attrs = {
+        "n_xi": g.n_xi,
+        "n_eta": g.n_eta,
+        "vertex_order": "eta-major: vertex = j * n_xi + k, xi = -pi + 2 pi k / n_xi, "
+        "eta = j / (n_eta - 1)",
+    }
     all_attrs.update(attrs or {})
-    ds = dense_to_dataset(shape, ids, fields, coords={"xi": g.xi, "eta": g.eta},
-                          grid_faces=g.faces, attrs=all_attrs)
+    ds = dense_to_dataset(
+        shape, ids, fields, coords={"xi": g.xi, "eta": g.eta}, grid_faces=g.faces, attrs=all_attrs
+    )
     if max_distance is not None:
         ds["max_surface_distance"] = (
-            ("sample",), np.array([float(max_distance[s]) for s in ids]),
-            {"long_name": "largest distance of a remeshed point to its parent surface",
-             "units": "mm"})
+            ("sample",),
+            np.array([float(max_distance[s]) for s in ids]),
+            {
+                "long_name": "largest distance of a remeshed point to its parent surface",
+                "units": "mm",
+            },
+        )
     return ds
 
 
-def sample_landmarks(meshes: Mapping[str, Any], landmarks: str
-                     ) -> tuple[dict, tuple[float, float, float] | None, dict[str, str]]:
+def sample_landmarks(
+    meshes: Mapping[str, Any], landmarks: str
+) -> tuple[dict, tuple[float, float, float] | None, dict[str, str]]:
     """Stage 06's ostium landmarks: ``(own, target, failed)``.
 
     With ``landmarks = "ostia"``, ``own`` is each sample's (xi centre, lowest eta, highest
@@ -85,8 +99,10 @@ def sample_landmarks(meshes: Mapping[str, Any], landmarks: str
     others go on. With ``"none"`` (the thesis's map) there are none: ``({}, None, {})``.
     """
     if landmarks not in LANDMARKS:
-        raise ValueError(f"[remesh] landmarks={landmarks!r}: write ostia (each sample's ostia "
-                         "moved to the cohort's mean place) or none (the thesis's map)")
+        raise ValueError(
+            f"[remesh] landmarks={landmarks!r}: write ostia (each sample's ostia "
+            "moved to the cohort's mean place) or none (the thesis's map)"
+        )
     own, failed = {}, {}
     if landmarks == "ostia":
         for s, m in meshes.items():
@@ -97,25 +113,30 @@ def sample_landmarks(meshes: Mapping[str, Any], landmarks: str
     return own, (cohort_landmarks(own) if own else None), failed
 
 
-def landmarks_table(own: Mapping[str, tuple[float, float, float]],
-                    target: tuple[float, float, float] | None):
+def landmarks_table(
+    own: Mapping[str, tuple[float, float, float]], target: tuple[float, float, float] | None
+):
     """Each sample's landmarks beside the cohort's (a DataFrame; empty with no landmarks)."""
     import pandas as pd
 
     table = pd.DataFrame(own, index=["xi centre", "eta lowest", "eta highest"]).T
     if target is not None:
-        table = table.assign(**{"cohort xi": target[0], "cohort lo": target[1],
-                                "cohort hi": target[2]})
+        table = table.assign(
+            **{"cohort xi": target[0], "cohort lo": target[1], "cohort hi": target[2]}
+        )
     return table
 
 
-def remesh_jobs(meshes: Mapping[str, Any], n_xi: int, n_eta: int,
-                target: tuple[float, float, float] | None,
-                failed: Mapping[str, str] | None = None) -> dict:
+def remesh_jobs(
+    meshes: Mapping[str, Any],
+    n_xi: int,
+    n_eta: int,
+    target: tuple[float, float, float] | None,
+    failed: Mapping[str, str] | None = None,
+) -> dict:
     """Stage 06's job per sample that has not ``failed``: ``{sample: (sample, mesh, n_xi,
     n_eta, target)}`` (:func:`remesh_job`)."""
-    return {s: (s, m, n_xi, n_eta, target) for s, m in meshes.items()
-            if s not in (failed or {})}
+    return {s: (s, m, n_xi, n_eta, target) for s, m in meshes.items() if s not in (failed or {})}
 
 
 def remesh_job(job):
@@ -130,6 +151,12 @@ def remesh_job(job):
 def remesh_datasets(done: Mapping[str, Any], n_xi: int, n_eta: int, parameters: Mapping) -> dict:
     """``{"data": the remeshed cohort}`` from stage 06's results (``{sample: RemeshResult}``),
     with each sample's largest distance to its parent and the parameters."""
-    return {"data": remeshed_dataset({s: r.values for s, r in done.items()}, n_xi, n_eta,
-                                     max_distance={s: r.max_distance for s, r in done.items()},
-                                     attrs={"parameters": dict(parameters)})}
+    return {
+        "data": remeshed_dataset(
+            {s: r.values for s, r in done.items()},
+            n_xi,
+            n_eta,
+            max_distance={s: r.max_distance for s, r in done.items()},
+            attrs={"parameters": dict(parameters)},
+        )
+    }

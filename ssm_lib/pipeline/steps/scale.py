@@ -15,14 +15,26 @@ def scale_inputs(param_ds, loops_ds, centerlines_ds) -> tuple[dict, dict, dict]:
 
     with_loops = set(map(str, loops_ds["loop_sample"].values))
     meshes = {s: m for s, m in dataset_to_meshes(param_ds).items() if s in with_loops}
-    lengths = dict(zip(map(str, param_ds["sample"].values),
-                       param_ds["centerline_length"].values.tolist(), strict=True))
+    lengths = dict(
+        zip(
+            map(str, param_ds["sample"].values),
+            param_ds["centerline_length"].values.tolist(),
+            strict=True,
+        )
+    )
     centerlines = dataset_to_centerlines(centerlines_ds)
     return meshes, {s: centerlines[s] for s in meshes}, {s: lengths[s] for s in meshes}
 
 
-def scaled_datasets(meshes: dict, loops, centerlines: dict, lengths: dict, factors: dict,
-                    target: float, parameters: dict) -> dict:
+def scaled_datasets(
+    meshes: dict,
+    loops,
+    centerlines: dict,
+    lengths: dict,
+    factors: dict,
+    target: float,
+    parameters: dict,
+) -> dict:
     """``data`` (scaled meshes with xi, eta, patch, and the factor per sample), ``loops``
     (points scaled) and ``centerlines`` (scaled)."""
     from ssm_lib.geometry.centerline import Centerline
@@ -35,12 +47,21 @@ def scaled_datasets(meshes: dict, loops, centerlines: dict, lengths: dict, facto
     samples = list(meshes)
     origins = {s: centerlines[s].points.mean(axis=0) for s in samples}
     data = meshes_to_dataset({s: scale_mesh(meshes[s], factors[s], origins[s]) for s in samples})
-    data["scale_factor"] = ("sample", np.array([factors[s] for s in samples]),
-                            {"units": "1", "long_name": "isotropic scale factor"})
-    data["length_before"] = ("sample", np.array([lengths[s] for s in samples]),
-                             {"units": "mm", "long_name": "centerline length before scaling"})
-    data["length_after"] = ("sample", np.array([lengths[s] * factors[s] for s in samples]),
-                            {"units": "mm", "long_name": "centerline length after scaling"})
+    data["scale_factor"] = (
+        "sample",
+        np.array([factors[s] for s in samples]),
+        {"units": "1", "long_name": "isotropic scale factor"},
+    )
+    data["length_before"] = (
+        "sample",
+        np.array([lengths[s] for s in samples]),
+        {"units": "mm", "long_name": "centerline length before scaling"},
+    )
+    data["length_after"] = (
+        "sample",
+        np.array([lengths[s] * factors[s] for s in samples]),
+        {"units": "mm", "long_name": "centerline length after scaling"},
+    )
     data["centerline_length"] = data["length_after"]
     data.attrs["title"] = "parents scaled to one centerline length (stage 04)"
     data.attrs["target_length_mm"] = float(target)
@@ -59,16 +80,26 @@ def scaled_datasets(meshes: dict, loops, centerlines: dict, lengths: dict, facto
     keep = np.isin(ls, samples)
     if not keep.all():  # drop loops of samples that failed here
         from ssm_lib.io.dataset import dataset_to_ostium_loops, ostium_loops_to_dataset
+
         rows = [r for r in dataset_to_ostium_loops(lp) if r.sample in samples]
-        extra = {v: np.concatenate([lp[v].values[np.repeat(keep, counts)]])
-                 for v in ("loop_xi", "loop_eta", "loop_distance") if v in lp}
+        extra = {
+            v: np.concatenate([lp[v].values[np.repeat(keep, counts)]])
+            for v in ("loop_xi", "loop_eta", "loop_distance")
+            if v in lp
+        }
         attrs = dict(lp.attrs)
         lp = ostium_loops_to_dataset(rows)
         for v, val in extra.items():
             lp[v] = ("loop_point", val)
         lp.attrs.update(attrs)
-    cls = centerlines_to_dataset({
-        s: Centerline(origins[s] + factors[s] * (centerlines[s].points - origins[s]),
-                      factors[s] * centerlines[s].radius, factors[s] * centerlines[s].abscissa)
-        for s in samples})
+    cls = centerlines_to_dataset(
+        {
+            s: Centerline(
+                origins[s] + factors[s] * (centerlines[s].points - origins[s]),
+                factors[s] * centerlines[s].radius,
+                factors[s] * centerlines[s].abscissa,
+            )
+            for s in samples
+        }
+    )
     return {"data": data, "loops": lp, "centerlines": cls}
