@@ -18,7 +18,8 @@ from ssm_lib.pipeline.notebooks import (
     parameters_cell,
     parse_parameters,
 )
-from ssm_lib.pipeline.registry import Registry, code_hash
+from ssm_lib.pipeline.hashing import code_hash
+from ssm_lib.pipeline.registry import Registry
 from ssm_lib.pipeline.stages import RUN_SETTINGS, STAGES
 from ssm_lib.viz.notebook import show_failures, show_figures, show_image
 
