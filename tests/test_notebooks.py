@@ -10,6 +10,7 @@ import xarray as xr
 from figure_fixtures import cohort_inputs
 
 from ssm_lib.pipeline.context import StageContext, UndeclaredInputError
+from ssm_lib.pipeline.hashing import code_hash
 from ssm_lib.pipeline.notebooks import (
     NotebookError,
     Parameter,
@@ -18,7 +19,6 @@ from ssm_lib.pipeline.notebooks import (
     parameters_cell,
     parse_parameters,
 )
-from ssm_lib.pipeline.hashing import code_hash
 from ssm_lib.pipeline.registry import Registry
 from ssm_lib.pipeline.stages import RUN_SETTINGS, STAGES
 from ssm_lib.viz.notebook import show_failures, show_figures, show_image
