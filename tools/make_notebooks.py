@@ -69,7 +69,7 @@ aortas = opened_aortas(ctx.load("cohort"), ctx.load("cohort", "ends"))"""),
                                         for s, a in aortas.items()},
                            desc="parent", stage="parent", **run)
 pd.DataFrame([{"sample": s, "ostia": " ".join(lp.branch for lp in p.loops),
-               "loop vertices": " ".join(str(len(lp.point_ids)) for lp in p.loops),
+               "loop vertices": " ".join(str(len(lp.vertices)) for lp in p.loops),
                "filled points": p.filled.n_points - p.with_holes.n_points,
                "centerline mm": round(float(p.centerline.abscissa[-1]), 1),
                "notes": "; ".join(p.notes)} for s, (p, _) in done.items()]).set_index("sample")"""),

@@ -62,8 +62,8 @@ def parent_datasets(done: dict, parameters: dict) -> dict:
     """
     import xarray as xr
 
-    from ssm_lib.geometry.centerline import centerlines_to_dataset
     from ssm_lib.io.dataset import (
+        centerlines_to_dataset,
         meshes_to_dataset,
         ostium_loops_to_dataset,
         set_provenance,

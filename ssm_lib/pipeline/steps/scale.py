@@ -13,8 +13,8 @@ def scaled_datasets(meshes: dict, loops, centerlines: dict, lengths: dict, facto
                     target: float, parameters: dict) -> dict:
     """``data`` (scaled meshes with xi, eta, patch, and the factor per sample), ``loops``
     (points scaled) and ``centerlines`` (scaled)."""
-    from ssm_lib.geometry.centerline import Centerline, centerlines_to_dataset
-    from ssm_lib.io.dataset import meshes_to_dataset, set_provenance
+    from ssm_lib.geometry.centerline import Centerline
+    from ssm_lib.io.dataset import centerlines_to_dataset, meshes_to_dataset, set_provenance
 
     samples = list(meshes)
     origins = {s: centerlines[s].points.mean(axis=0) for s in samples}
