@@ -3,6 +3,7 @@ parameters (with defaults) and output. The runner (:mod:`ssm_lib.pipeline.runner
 
 from __future__ import annotations
 
+import importlib.resources
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,7 +22,20 @@ from ssm_lib.pipeline.steps import (
     scale,
 )
 
-NOTEBOOKS = Path(__file__).resolve().parents[2] / "notebooks"
+
+
+def notebooks_dir() -> Path:
+    """The folder of the stage notebooks: in an installed package the package data
+    ``ssm_lib/notebooks/`` (pyproject maps the repository's top-level ``notebooks/`` to
+    ``ssm_lib.notebooks``), in a source tree (an editable install, or ``PYTHONPATH``) the
+    ``notebooks/`` beside the ``ssm_lib`` folder in use, so code and notebooks always come from
+    the same tree."""
+    package = Path(str(importlib.resources.files("ssm_lib")))
+    installed = package / "notebooks"
+    return installed if installed.is_dir() else package.parent / "notebooks"
+
+
+NOTEBOOKS = notebooks_dir()
 
 #: every stage of the method in pipeline order (DESIGN.md); the names are the registry's folders,
 #: ``--until`` values and the ``stage`` of ``-p stage.name=value``.
