@@ -33,7 +33,7 @@ import pandas as pd
 from ssm_lib.geometry.scale import scale_factors
 from ssm_lib.pipeline.context import StageContext
 from ssm_lib.pipeline.steps.scale import scale_inputs, scaled_datasets
-from ssm_lib.viz.notebook import show_figures
+from ssm_lib.viz.figures import show_figures
 
 ctx = StageContext.from_notebook("scale", globals())
 param = ctx.load("parameterize")

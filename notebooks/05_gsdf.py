@@ -37,7 +37,8 @@ import pandas as pd
 from ssm_lib.io.dataset import dataset_to_meshes
 from ssm_lib.pipeline.context import StageContext
 from ssm_lib.pipeline.steps.gsdf import gsdf_datasets, gsdf_job, gsdf_jobs
-from ssm_lib.viz.notebook import show_failures, show_figures
+from ssm_lib.viz.figures import show_figures
+from ssm_lib.viz.notebook import show_failures
 
 ctx = StageContext.from_notebook("gsdf", globals())
 meshes = dataset_to_meshes(ctx.load("scale"))

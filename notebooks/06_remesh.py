@@ -43,7 +43,8 @@ from ssm_lib.pipeline.steps.remesh import (
     remesh_jobs,
     sample_landmarks,
 )
-from ssm_lib.viz.notebook import show_failures, show_figures
+from ssm_lib.viz.figures import show_figures
+from ssm_lib.viz.notebook import show_failures
 
 ctx = StageContext.from_notebook("remesh", globals())
 meshes = dataset_to_meshes(ctx.load("gsdf"))

@@ -46,7 +46,7 @@ from ssm_lib.pipeline.steps.pca import (
     model_evaluation,
     variance_table,
 )
-from ssm_lib.viz.notebook import show_figures
+from ssm_lib.viz.figures import show_figures
 
 ctx = StageContext.from_notebook("pca", globals())
 aligned = ctx.load("align")

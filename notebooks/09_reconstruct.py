@@ -33,7 +33,7 @@ from ssm_lib.io.dataset import dataset_to_dense
 from ssm_lib.pipeline.context import StageContext
 from ssm_lib.pipeline.steps.reconstruct import kept_mode_counts, reconstruction_dataset
 from ssm_lib.shape.model import ShapeModel
-from ssm_lib.viz.notebook import show_figures
+from ssm_lib.viz.figures import show_figures
 
 ctx = StageContext.from_notebook("reconstruct", globals())
 model_ds = ctx.load("pca")

@@ -152,11 +152,11 @@ def _diff(before, after, attr):
 
 def test_a_comment_reruns_only_the_stages_that_import_it(copy):
     """In a copy of the package: a comment in viz/fig_model.py changes the code hash of the
-    stages whose notebooks reach it: figures, and gsdf, remesh, pca and reconstruct, whose
+    stages whose notebooks reach it: figures, and scale, gsdf, remesh, pca and reconstruct, whose
     notebooks draw their figures with viz.figures (which imports fig_model); not explorer
     (viz.explorer does not import it). Ids of cohort..scale stay; gsdf and every stage after
     it change through their input ids. A comment in the trame app (no stage imports it)
-    changes nothing; one in geometry/gsdf.py changes the gsdf stage's code hash only, and the
+    changes nothing (nor any id); one in geometry/gsdf.py changes the gsdf stage's code hash only, and the
     ids of gsdf..explorer, none before."""
     pkg, stages, params, planned = copy
     before = planned()
@@ -165,6 +165,7 @@ def test_a_comment_reruns_only_the_stages_that_import_it(copy):
     assert upstream[-1] == "scale" and downstream[0] == "gsdf"
     closures = {n: set(p.code.modules) for n, p in before.items()}
     assert {n for n, mods in closures.items() if "ssm_lib.viz.fig_model" in mods} == {
+        "scale",
         "gsdf",
         "remesh",
         "pca",
@@ -175,8 +176,9 @@ def test_a_comment_reruns_only_the_stages_that_import_it(copy):
 
     _comment(pkg / "viz" / "fig_model.py")
     after = planned()
-    assert _diff(before, after, "code_hash") == ["gsdf", "remesh", "pca", "reconstruct", "figures"]
-    assert _diff(before, after, "id") == downstream
+    drawn = ["scale", "gsdf", "remesh", "pca", "reconstruct", "figures"]
+    assert _diff(before, after, "code_hash") == drawn
+    assert _diff(before, after, "id") == list(STAGE_NAMES[STAGE_NAMES.index("scale") :])
     assert [n for n in after if after[n].code.modules != before[n].code.modules] == _diff(
         before, after, "code_hash"
     )  # each changed by the one module's sha256

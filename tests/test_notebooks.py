@@ -21,7 +21,8 @@ from ssm_lib.pipeline.notebooks import (
 )
 from ssm_lib.pipeline.registry import Registry
 from ssm_lib.pipeline.stages import RUN_SETTINGS, STAGES
-from ssm_lib.viz.notebook import show_failures, show_figures, show_image
+from ssm_lib.viz.figures import show_figures
+from ssm_lib.viz.notebook import show_failures, show_image
 
 SOURCE = """# ---
 # jupyter:

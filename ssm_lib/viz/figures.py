@@ -464,3 +464,26 @@ def write_index(
     path = Path(out_dir) / "index.html"
     path.write_text("\n".join(parts), encoding="utf-8")
     return path
+
+
+def show_figures(
+    inputs: Mapping,
+    figure_ids: Sequence[str],
+    folder: str | Path,
+    show: Callable[[object], None] | None = None,
+) -> list[dict]:
+    """Write the figures ``figure_ids`` that ``inputs`` (``{input name: Dataset}``, as
+    :func:`ssm_lib.viz.figures.write_figures` takes them) allow into ``folder`` (PNG only),
+    print each one's id and title and display it; a figure that cannot be made prints why.
+    Returns the records of :func:`~ssm_lib.viz.figures.write_figures`."""
+    from ssm_lib.viz.notebook import show_image
+
+    folder = Path(folder)
+    records = write_figures(inputs, folder, figures=list(figure_ids), html=False)
+    for r in records:
+        if r.get("skipped"):
+            print(r["id"], "skipped:", r["skipped"])
+        else:
+            print(r["id"], r["title"])
+            show_image(folder / r["files"][0], **({} if show is None else {"show": show}))
+    return records

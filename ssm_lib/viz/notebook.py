@@ -3,7 +3,7 @@ the table of samples that failed."""
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 
@@ -21,29 +21,6 @@ def show_image(
     from IPython.display import Image
 
     show(Image(filename=str(path), width=width))
-
-
-def show_figures(
-    inputs: Mapping,
-    figure_ids: Sequence[str],
-    folder: str | Path,
-    show: Callable[[object], None] = _display,
-) -> list[dict]:
-    """Write the figures ``figure_ids`` that ``inputs`` (``{input name: Dataset}``, as
-    :func:`ssm_lib.viz.figures.write_figures` takes them) allow into ``folder`` (PNG only),
-    print each one's id and title and display it; a figure that cannot be made prints why.
-    Returns the records of :func:`~ssm_lib.viz.figures.write_figures`."""
-    from ssm_lib.viz.figures import write_figures
-
-    folder = Path(folder)
-    records = write_figures(inputs, folder, figures=list(figure_ids), html=False)
-    for r in records:
-        if r.get("skipped"):
-            print(r["id"], "skipped:", r["skipped"])
-        else:
-            print(r["id"], r["title"])
-            show_image(folder / r["files"][0], show=show)
-    return records
 
 
 def show_failures(failed: Mapping[str, str]):
