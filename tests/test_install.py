@@ -76,8 +76,9 @@ def test_the_installed_package_runs_from_any_folder(tmp_path):
     to scale are done, with the code and the notebooks of the venv.
 
     The venv's dependencies are this test environment's (the locked set ./go installed): a
-    ``.pth`` file adds its site-packages after the venv's own, the wheel is installed with
-    ``--no-deps`` and ``pip check`` proves its requirements are met. Installing the locked set
+    ``.pth`` file adds its site-packages after the venv's own (and JUPYTER_PATH its Jupyter data:
+    nbconvert's templates), the wheel is installed with ``--no-deps`` and ``pip check`` proves
+    its requirements are met. Installing the locked set
     again from the package index (``pip install -c constraints.txt``) took 11 minutes on 2 busy
     cores; set ``SSM_INSTALL_TEST_FULL=1`` to do that instead."""
     t0 = time.perf_counter()
@@ -106,6 +107,7 @@ def test_the_installed_package_runs_from_any_folder(tmp_path):
     else:
         ours = sorted(p for p in map(Path, sys.path) if p.name == "site-packages" and p.is_dir())
         (site / "zz_test_environment.pth").write_text("".join(f"{p}\n" for p in ours))
+        env["JUPYTER_PATH"] = str(Path(sys.prefix) / "share" / "jupyter")
         install = [py, "-m", "pip", "install", "-q", "--no-deps", "--no-index", wheel]
     installed = _run(install, env=env)
     assert installed.returncode == 0, installed.stdout[-2000:] + installed.stderr[-2000:]
