@@ -196,7 +196,7 @@ def _dense_mesh(shape_vf: np.ndarray, faces: np.ndarray, features=FEATURES):
 
     feats = list(features)
     xyz = shape_vf[:, [feats.index(c) for c in "xyz"]]
-    mesh = pv.PolyData.from_regularfaces_array(np.ascontiguousarray(xyz, dtype=float),
+    mesh = pv.PolyData.from_regular_faces(np.ascontiguousarray(xyz, dtype=float),
                                           np.asarray(faces, dtype=np.int64))
     if "gsdf" in feats:
         mesh.point_data["gsdf"] = np.asarray(shape_vf[:, feats.index("gsdf")], float)
