@@ -47,14 +47,15 @@ def test_validation_keeps_a_good_mesh_and_merges_duplicate_points(cylinder):
     assert edge_face_counts(faces_array(surf))[1].max() == 2
 
 
-# ---- bad inputs: each gives its own clear error naming the sample and the stage
+# ---- bad inputs: each gives its own clear error naming the sample (the pipeline adds the stage)
 
 
 def _error(call, *args, **kwargs) -> str:
     with pytest.raises(SampleError) as info:
         call(*args, **kwargs)
     msg = str(info.value)
-    assert msg.startswith("[cohort] "), msg
+    assert msg.startswith(f"{info.value.sample}: "), msg
+    assert str(info.value.in_stage("cohort")).startswith(f"[cohort] {info.value.sample}: ")
     return msg
 
 

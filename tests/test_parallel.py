@@ -28,7 +28,7 @@ def work(arg):
     if kind == "raise":
         raise ValueError(arg[1])
     if kind == "sample_error":
-        raise SampleError("s3", "skeleton", "no centerline found", "check the mesh is closed")
+        raise SampleError("s3", "no centerline found", "check the mesh is closed", stage="skeleton")
     if kind == "die":
         time.sleep(0.2)
         os._exit(1)

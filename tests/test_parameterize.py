@@ -116,11 +116,11 @@ def test_rmf_does_not_twist():
 
 def test_a_parent_with_a_hole_is_refused():
     """A parent that still has ostium holes (more than 2 open boundaries) fails with a message that
-    names the sample and the stage."""
+    names the sample."""
     mesh, cl, _, _ = tube(None, 12.0, 80.0)
     holed = mesh.remove_cells(np.arange(4000, 4010))
     with pytest.raises(SampleError,
-                       match=r"\[parameterize\] s1: the parent has \d+ open boundaries, not 2"):
+                       match=r"^s1: the parent has \d+ open boundaries, not 2"):
         parameterize(holed, cl, reference=np.array([1.0, 0.0, 0.0]), sample="s1")
 
 

@@ -118,7 +118,7 @@ def test_a_users_own_parent_is_checked_and_recorded(tmp_path):
     assert [lp.branch for lp in mine.loops] == ["BCA", "LCCA", "LSA"]
     assert "user-given" in mine.notes[0]
     assert int(mine.patch.sum()) == par.filled.n_points - par.with_holes.n_points  # the fill
-    with pytest.raises(SampleError, match=r"\[parent\] u2: no user parent meshes"):
+    with pytest.raises(SampleError, match=r"^u2: no user parent meshes"):
         parent_job(("u2", aorta, str(tmp_path), "native"))
 
 

@@ -269,7 +269,7 @@ def test_corrupt_files_give_registry_error_naming_entry(tmp_path):
     e = _write(reg)
     assert reg.entry("cohort", e.id).open_dataset().sizes["sample"] == 3
     (e.path / "data.nc").write_bytes(b"not netcdf")
-    with pytest.raises(RegistryError, match=f"cohort/{e.id}"):
+    with pytest.raises(RegistryError, match=rf"\[cohort\] entry {e.id} is corrupt \(data.nc"):
         reg.entry("cohort", e.id).open_dataset()
     (e.path / "meta.json").write_text('{"id": ')
     with pytest.raises(RegistryError, match=f"cohort/{e.id}.*corrupt"):

@@ -251,7 +251,7 @@ def test_hole_in_the_map_raises_a_sample_error():
         holed.point_data[name] = m.point_data[name]
     with pytest.raises(SampleError) as err:
         remesh(holed, 50, 30, sample="synth_042")
-    assert err.value.stage == "remesh" and err.value.sample == "synth_042"
+    assert err.value.sample == "synth_042"
     assert "lie in no triangle" in str(err.value)
     g = grid(50, 30)
     n_hole = np.sum((np.abs(g.xi) < 0.3) & (np.abs(g.eta - 0.5) < 0.08))
