@@ -49,7 +49,10 @@ case "$cmd" in
   test) ensure_venv
         # small matrices and 2 worker processes: one BLAS thread each is faster than two
         export OPENBLAS_NUM_THREADS=${OPENBLAS_NUM_THREADS:-1} OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
-        exec "$VENV/bin/python" -m pytest -q --durations=15 "$@" ;;
+        # two pytest processes (SSM_TEST_PROCESSES=0: one), a test file's tests in one of them: a
+        # file's module fixtures (a pipeline run, a cohort) are built once, not once per process
+        exec "$VENV/bin/python" -m pytest -q --durations=15 \
+          -n "${SSM_TEST_PROCESSES:-2}" --dist loadfile "$@" ;;
   env)  ensure_venv; echo "$VENV" ;;
   *) echo "usage: ./go demo [ssm run options] | ./go test [pytest options] | ./go env" >&2; exit 2 ;;
 esac

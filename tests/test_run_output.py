@@ -16,7 +16,13 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from ssm_lib.pipeline.console import QUIET_WARNINGS, dask_log_level, kernel_env
+from ssm_lib.pipeline.console import (
+    QUIET_KERNEL_ARGUMENTS,
+    QUIET_WARNINGS,
+    dask_log_level,
+    kernel_env,
+    quiet_kernel_logging,
+)
 from ssm_lib.pipeline.registry import Registry
 from ssm_lib.pipeline.runner import refusal_lines
 from ssm_lib.pipeline.summary import run_summary
@@ -90,6 +96,67 @@ def test_kernel_env_is_quiet_only_about_known_noise():
     loud = kernel_env(True, {}, "linux")
     assert "PYTHONWARNINGS" not in loud and loud["SSM_VERBOSE"] == "1"
     assert dask_log_level({"SSM_VERBOSE": "1"}) < dask_log_level({}) == 50  # CRITICAL
+
+
+class Kernel:  # named as ipykernel's, whose control task its own shutdown can leave pending
+    async def dispatch_control(self, future):
+        await future
+
+
+class Other:
+    async def dispatch_control(self, future):
+        await future
+
+
+def _destroyed_pending_task_records(owner) -> list[str]:
+    """What asyncio logs when a loop closes under a pending ``owner.dispatch_control`` task."""
+    import asyncio
+    import gc
+    import logging
+
+    records: list[str] = []
+    handler = logging.Handler()
+    handler.emit = lambda record: records.append(record.getMessage())
+    log = logging.getLogger("asyncio")
+    log.addHandler(handler)
+    try:
+        loop = asyncio.new_event_loop()
+        task = loop.create_task(owner.dispatch_control(loop.create_future()))
+        loop.run_until_complete(asyncio.sleep(0))  # the task starts and waits
+        loop.close()
+        del task
+        gc.collect()
+    finally:
+        log.removeHandler(handler)
+    return records
+
+
+def test_the_kernel_drops_only_ipykernels_shutdown_race(monkeypatch):
+    """ipykernel 7 can leave its control task pending at shutdown; asyncio then logs "Task was
+    destroyed but it is pending!" from the kernel's exit (seen once in CI). The stage kernel's
+    filter drops that record for ipykernel's ``Kernel.dispatch_control`` and for nothing else."""
+    import logging
+
+    monkeypatch.setattr(logging.getLogger("asyncio"), "filters", [])
+    before = _destroyed_pending_task_records(Kernel())
+    assert len(before) == 1 and "Task was destroyed but it is pending" in before[0], before
+    quiet_kernel_logging()
+    quiet_kernel_logging()  # idempotent: one filter
+    assert len(logging.getLogger("asyncio").filters) == 1
+    assert _destroyed_pending_task_records(Kernel()) == []
+    other = _destroyed_pending_task_records(Other())
+    assert len(other) == 1 and "Other.dispatch_control" in other[0], other
+
+
+def test_the_quiet_kernel_start_up_line_is_valid_python():
+    """The exec_lines argument given to a quiet stage kernel parses to code that runs here."""
+    import ast
+
+    (argument,) = QUIET_KERNEL_ARGUMENTS
+    name, value = argument.split("=", 1)
+    assert name == "--IPKernelApp.exec_lines"
+    (line,) = ast.literal_eval(value)
+    exec(compile(line, "<exec_lines>", "exec"), {})
 
 
 def test_refused_samples_are_one_line_each():

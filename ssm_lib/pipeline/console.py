@@ -22,8 +22,14 @@ kernel's stderr streams to ours unfiltered, so anything unexpected is still seen
   line. Its "Port 8787 is already in use" (two runs at once): the scheduler's HTTP server takes
   any free loopback port (:mod:`ssm_lib.pipeline.parallel`).
 
-``ssm run -v`` drops the warning filter and logs dask at WARNING: every library warning in the
-kernel and dask's own account of a failed task are shown. The encryption, the render window and
+- asyncio's "Task was destroyed but it is pending! task: <... Kernel.dispatch_control() ...>"
+  at some kernel exits: ipykernel's ``shutdown_request`` stops the control loop from inside the
+  control task that handles it, so that task can be left pending when the process ends (a race
+  in ipykernel 7, not in our code). The kernel starts with :func:`quiet_kernel_logging`, a filter
+  on the ``asyncio`` logger that drops that one record, only for ipykernel's control task.
+
+``ssm run -v`` drops the warning and logging filters and logs dask at WARNING: every library
+warning in the kernel and dask's own account of a failed task are shown. The encryption, the render window and
 the port are not filters and stay.
 """
 
@@ -63,3 +69,28 @@ def kernel_env(verbose: bool, environ=os.environ, platform: str = sys.platform) 
             w for w in (environ.get("PYTHONWARNINGS", ""), *QUIET_WARNINGS) if w
         )
     return env
+
+
+#: the asyncio record :func:`quiet_kernel_logging` drops: ipykernel's control task, left pending
+#: by its own shutdown (see the module docstring)
+_KERNEL_SHUTDOWN_RACE = ("Task was destroyed but it is pending", "Kernel.dispatch_control")
+
+#: the kernel's start-up line that installs :func:`quiet_kernel_logging` (IPython's exec_lines)
+QUIET_KERNEL_ARGUMENTS = (
+    "--IPKernelApp.exec_lines=['import ssm_lib.pipeline.console as _c; "
+    "_c.quiet_kernel_logging(); del _c']",
+)
+
+
+class _DropKernelShutdownRace(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        message = record.getMessage()
+        return not all(part in message for part in _KERNEL_SHUTDOWN_RACE)
+
+
+def quiet_kernel_logging() -> None:
+    """Run in a stage kernel at start-up (not when verbose): the ``asyncio`` logger drops the
+    record of ipykernel's own shutdown race; every other asyncio record is kept."""
+    log = logging.getLogger("asyncio")
+    if not any(isinstance(f, _DropKernelShutdownRace) for f in log.filters):
+        log.addFilter(_DropKernelShutdownRace())

@@ -22,7 +22,7 @@ import os
 import signal
 import threading
 
-from ssm_lib.pipeline.console import kernel_env
+from ssm_lib.pipeline.console import QUIET_KERNEL_ARGUMENTS, kernel_env
 
 #: how long (s) an interrupted notebook may take to close its dask cluster before it is killed
 GRACE_SECONDS = 30.0
@@ -112,6 +112,8 @@ def kernel_manager_class(verbose: bool = False, kernel: _Kernel | None = None):
       running code, but after a finished notebook nothing runs, and the signal only races with
       the kernel's last message handler ("KeyboardInterrupt caught in kernel."); Ctrl-C
       interrupts explicitly (:func:`execute_notebook`);
+    - unless verbose, :func:`ssm_lib.pipeline.console.quiet_kernel_logging` run at the kernel's
+      start (its ``exec_lines``);
     - the kernel's process reported to ``kernel`` once started.
     """
     from jupyter_client import AsyncKernelManager
@@ -126,6 +128,8 @@ def kernel_manager_class(verbose: bool = False, kernel: _Kernel | None = None):
 
         async def start_kernel(self, **kw):
             base = dict(kw.pop("env", None) or os.environ)
+            if not verbose:
+                kw["extra_arguments"] = [*kw.get("extra_arguments", []), *QUIET_KERNEL_ARGUMENTS]
             await super().start_kernel(env={**base, **kernel_env(verbose, base)}, **kw)
             process = getattr(self.provisioner, "process", None)
             if kernel is not None and process is not None:
