@@ -62,7 +62,7 @@ show_failures(failed)
 # ## What was found: the surfaces with their ends (blue inlet, green outlet, red arch branches)
 
 # %%
-show_image(render_cohort({s: r for s, (r, _) in done.items()}, ctx.out / "cohort.png"))
+show_image(render_cohort({s: r for s, (r, _) in done.items()}, ctx.views / "cohort.png"))
 
 # %% [markdown]
 # ## Write the entry

@@ -86,7 +86,7 @@ else:
 # ## The parents with holes, the patches (gold) and the ostium loops (the thesis's Figure 3.9)
 
 # %%
-show_image(render_parents({s: p for s, (p, _) in done.items()}, ctx.out / "parents.png"))
+show_image(render_parents({s: p for s, (p, _) in done.items()}, ctx.views / "parents.png"))
 
 # %% [markdown]
 # ## Write the entry

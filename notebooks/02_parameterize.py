@@ -62,14 +62,14 @@ show_failures(failed)
 
 # %%
 meshes = {s: m for s, (m, _) in done.items()}
-show_image(render_field(meshes, "xi", ctx.out / "xi.png", cmap="hsv", clim=(-np.pi, np.pi)))
-show_image(render_field(meshes, "eta", ctx.out / "eta.png", cmap="viridis", clim=(0, 1)))
+show_image(render_field(meshes, "xi", ctx.views / "xi.png", cmap="hsv", clim=(-np.pi, np.pi)))
+show_image(render_field(meshes, "eta", ctx.views / "eta.png", cmap="viridis", clim=(0, 1)))
 
 # %% [markdown]
 # ## The triangles in the (xi, eta) plane (the thesis's Figure 3.5): none folds
 
 # %%
-show_image(plot_parameter_plane(meshes, {}, ctx.out / "plane.png"))
+show_image(plot_parameter_plane(meshes, {}, ctx.views / "plane.png"))
 
 # %% [markdown]
 # ## Write the entry

@@ -72,7 +72,7 @@ show_failures(failed)
 # %%
 show_image(
     plot_parameter_plane(
-        {s: meshes[s] for s in done}, loops_in_plane(done, meshes), ctx.out / "loops_plane.png"
+        {s: meshes[s] for s in done}, loops_in_plane(done, meshes), ctx.views / "loops_plane.png"
     )
 )
 

@@ -57,6 +57,4 @@ print(datasets["data"])
 # ## Centerline lengths before and after, the centerlines overlaid (the thesis's Figure 3.10)
 
 # %%
-records = show_figures(
-    {"parameterize": param, "scale": datasets["data"]}, ["fig3_10"], ctx.out / "figures"
-)
+records = show_figures({"parameterize": param, "scale": datasets["data"]}, ["fig3_10"], ctx.views)

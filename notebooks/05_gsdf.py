@@ -82,5 +82,5 @@ print(datasets["data"])
 records = show_figures(
     {"gsdf": datasets["data"]},
     ["fig3_14", "fig3_15", "fig3_17", "fig3_18", "fig3_19", "fig3_20"],
-    ctx.out / "figures",
+    ctx.views,
 )

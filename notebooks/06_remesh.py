@@ -82,6 +82,4 @@ print(datasets["data"])
 # ## The grid, the GSDF contours in (xi, eta), the remeshed rings (the thesis's Figures 3.21-3.23)
 
 # %%
-records = show_figures(
-    {"remesh": datasets["data"]}, ["fig3_21", "fig3_22", "fig3_23"], ctx.out / "figures"
-)
+records = show_figures({"remesh": datasets["data"]}, ["fig3_21", "fig3_22", "fig3_23"], ctx.views)

@@ -93,5 +93,5 @@ print(model_ds)
 records = show_figures(
     {"pca": model_ds, "evaluation": evaluation},
     ["fig3_26", "evaluation", "fig3_27", "fig3_28", "fig3_29", "fig3_30", "fig3_34", "fig3_35"],
-    ctx.out / "figures",
+    ctx.views,
 )

@@ -55,6 +55,4 @@ print(recon)
 # ## Reconstruction with n modes, geometry and GSDF (the thesis's Figures 3.32 and 3.33)
 
 # %%
-records = show_figures(
-    {"reconstruct": recon, "pca": model_ds}, ["fig3_32", "fig3_33"], ctx.out / "figures"
-)
+records = show_figures({"reconstruct": recon, "pca": model_ds}, ["fig3_32", "fig3_33"], ctx.views)

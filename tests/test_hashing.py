@@ -151,43 +151,46 @@ def _diff(before, after, attr):
 
 
 def test_a_comment_reruns_only_the_stages_that_import_it(copy):
-    """In a copy of the package: a comment in viz/fig_model.py changes the code hash of the
-    stages whose notebooks reach it: figures, and scale, gsdf, remesh, pca and reconstruct, whose
-    notebooks draw their figures with viz.figures (which imports fig_model); not explorer
-    (viz.explorer does not import it). Ids of cohort..scale stay; gsdf and every stage after
-    it change through their input ids. A comment in the trame app (no stage imports it)
-    changes nothing (nor any id); one in geometry/gsdf.py changes the gsdf stage's code hash only, and the
-    ids of gsdf..explorer, none before."""
+    """In a copy of the package: a comment in a viz module re-runs only the stages that draw
+    (figures, explorer), whose products are pictures: viz/fig_model.py is reached by figures
+    alone, viz/explorer.py by both. The other notebooks show quick looks drawn with viz, but
+    their ids cover only the code that makes their data; what viz they reach is recorded as
+    views. A comment in the trame app (no stage imports it) changes nothing (nor any id); one in
+    geometry/gsdf.py changes the gsdf stage's code hash only, and the ids of gsdf..explorer,
+    none before."""
     pkg, stages, params, planned = copy
     before = planned()
     assert list(before) == list(STAGE_NAMES)
     upstream, downstream = list(STAGE_NAMES[:5]), list(STAGE_NAMES[5:])
     assert upstream[-1] == "scale" and downstream[0] == "gsdf"
     closures = {n: set(p.code.modules) for n, p in before.items()}
-    assert {n for n, mods in closures.items() if "ssm_lib.viz.fig_model" in mods} == {
-        "scale",
-        "gsdf",
-        "remesh",
-        "pca",
-        "reconstruct",
-        "figures",
-    }
+    drawing = [n for n, s in stages.items() if s.draws]
+    assert drawing == ["figures", "explorer"]
+    assert {
+        n for n, mods in closures.items() if any(m.startswith("ssm_lib.viz") for m in mods)
+    } == set(drawing)
+    assert {n for n, mods in closures.items() if "ssm_lib.viz.fig_model" in mods} == {"figures"}
+    shown = {n for n, p in before.items() if "ssm_lib.viz.fig_model" in p.code.views}
+    assert shown == {"scale", "gsdf", "remesh", "pca", "reconstruct"}  # they show figures
     assert {n for n, mods in closures.items() if "ssm_lib.geometry.gsdf" in mods} == {"gsdf"}
 
     _comment(pkg / "viz" / "fig_model.py")
     after = planned()
-    drawn = ["scale", "gsdf", "remesh", "pca", "reconstruct", "figures"]
-    assert _diff(before, after, "code_hash") == drawn
-    assert _diff(before, after, "id") == list(STAGE_NAMES[STAGE_NAMES.index("scale") :])
-    assert [n for n in after if after[n].code.modules != before[n].code.modules] == _diff(
-        before, after, "code_hash"
-    )  # each changed by the one module's sha256
-    assert {
+    assert _diff(before, after, "code_hash") == ["figures"]
+    assert _diff(before, after, "id") == ["figures"]  # explorer does not read figures
+    changed = {
         m
-        for n in _diff(before, after, "code_hash")
-        for m, h in after[n].code.modules.items()
-        if before[n].code.modules[m] != h
-    } == {"ssm_lib.viz.fig_model"}
+        for m, h in after["figures"].code.modules.items()
+        if before["figures"].code.modules[m] != h
+    }
+    assert changed == {"ssm_lib.viz.fig_model"}
+    assert after["pca"].code.views != before["pca"].code.views  # recorded, not hashed
+
+    before = after
+    _comment(pkg / "viz" / "explorer.py")
+    after = planned()
+    assert _diff(before, after, "code_hash") == drawing
+    assert _diff(before, after, "id") == drawing
 
     before = after
     _comment(pkg / "viz" / "explore_app.py")

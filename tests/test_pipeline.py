@@ -122,7 +122,8 @@ def cohort_run(tmp_path_factory):
 def test_cohort_notebook_writes_its_entry(cohort_run):
     """Stage 00 under papermill writes `cohort/<id>/` with data.nc (ragged meshes: points(point,
     xyz) in mm, faces(face, corner), point_count/face_count(sample), label(point)), ends.nc (5
-    ends per aorta), truth.nc, the executed notebook, a meta.json listing every file's sha256;
+    ends per aorta), truth.nc, the executed notebook (with its pictures), a meta.json listing
+    every file's sha256 and the code its id covers;
     refs/cohort/latest points at it and reports/00_cohort.html exists."""
     reg, params, result, log, root = cohort_run
     ((stage, eid, state),) = result
@@ -131,7 +132,12 @@ def test_cohort_notebook_writes_its_entry(cohort_run):
     assert entry.id == eid
     meta = entry.meta
     assert meta["samples"] == ["synth_000", "synth_001"] and meta["failed"] == {}
-    assert set(meta["files"]) >= {"data.nc", "ends.nc", "truth.nc", "notebook.ipynb", "cohort.png"}
+    assert set(meta["files"]) == {"data.nc", "ends.nc", "truth.nc", "notebook.ipynb"}
+    # the quick look of the cohort is in the executed notebook, not a file of the entry: the
+    # entry's id does not cover the drawing code (ssm_lib.viz), so neither do its files
+    assert "image/png" in (entry.path / "notebook.ipynb").read_text()
+    assert "ssm_lib.viz.plotting" in meta["code"]["views"]
+    assert not any(m.startswith("ssm_lib.viz") for m in meta["code"]["modules"])
     assert meta["parameters"]["n_synthetic"] == 2 and meta["inputs"] == {}
     data = entry.open_dataset("data")
     assert data["points"].dims == ("point", "xyz") and data["points"].attrs["units"] == "mm"

@@ -64,6 +64,7 @@ class StageContext:
         self.workers = workers
         self.scheduler = scheduler
         self.max_failures = max_failures
+        self._views: Path | None = None
 
     @classmethod
     def from_notebook(cls, stage: str, namespace: Mapping[str, Any]) -> StageContext:
@@ -154,6 +155,20 @@ class StageContext:
         )
         path.mkdir(parents=True, exist_ok=True)
         return path
+
+    @property
+    def views(self) -> Path:
+        """A folder for the pictures the notebook shows beside its data (quick looks): not part
+        of the entry (the stages that draw, ``figures`` and ``explorer``, make the pictures
+        that are kept), removed when the notebook's process ends."""
+        if self._views is None:
+            import atexit
+            import shutil
+            import tempfile
+
+            self._views = Path(tempfile.mkdtemp(prefix=f"ssm-{self.stage}-views-"))
+            atexit.register(shutil.rmtree, self._views, ignore_errors=True)
+        return self._views
 
     def write(self, datasets: dict, samples: list[str], failed: dict[str, str]) -> Path:
         """Write ``{name: Dataset}`` as ``<name>.nc`` (netCDF4) and the sample record."""

@@ -1,7 +1,7 @@
 """Code hashes per stage: a stage's notebook, the ``ssm_lib`` modules it imports and the versions
 of the third-party distributions those import, read from the sources with ``ast``.
 
-A stage's code is what its notebook runs: the notebook itself, the ``ssm_lib`` modules reached by
+A stage's code is what its notebook runs to make its entry: the notebook itself, the ``ssm_lib`` modules reached by
 following ``import ssm_lib.x`` and ``from ssm_lib.x import y`` (``y`` may be a submodule;
 relative imports too; imports inside functions count, since they run when the function does) from
 the notebook's code cells through every module they reach, with the package ``__init__`` modules
@@ -10,6 +10,12 @@ closure, mapped from top-level import names to distributions by
 :func:`importlib.metadata.packages_distributions`. A comment in a module no stage imports
 re-runs nothing; one in ``ssm_lib.geometry.gsdf`` re-runs the stages whose notebooks reach it (and,
 through their changed entry ids, the stages that read their entries).
+
+Pictures are the product of the stages that draw (``figures``, ``explorer``: ``Stage.draws``);
+the other notebooks only show quick looks with ``ssm_lib.viz`` beside the data they write, and
+write no picture into their entries. For them the drawing package is not followed: a change in a
+figure's code re-runs only the stages that draw. The pictures in such an entry's executed
+notebook are those of the code that ran it; meta.json records that code under ``code.views``.
 
 The entry id (:func:`entry_id`) is the shortened sha256 of canonical JSON of {stage, parameters,
 inputs, code_hash}, where ``code_hash`` is :attr:`StageCode.hash`.
@@ -254,15 +260,20 @@ class ImportGraph:
             self._direct[module] = (frozenset(mods), frozenset(third))
         return self._direct[module]
 
-    def closure(self, sources: Iterable[str], where: str = "<code>") -> tuple[list[str], list[str]]:
+    def closure(
+        self, sources: Iterable[str], where: str = "<code>", skip: Iterable[str] = ()
+    ) -> tuple[list[str], list[str]]:
         """(package modules, third-party top-level names), each sorted, that running the Python
-        ``sources`` (e.g. a notebook's code cells) imports, transitively."""
+        ``sources`` (e.g. a notebook's code cells) imports, transitively. Modules in the
+        packages ``skip`` (dotted names: the package and everything under it) are neither
+        included nor followed."""
+        skip = tuple(skip)
         trees = [_parse(src, f"{where} (code cell {i})") for i, src in enumerate(sources)]
         todo, third = self._code_imports(trees)
         seen: set[str] = set()
         while todo:
             m = todo.pop()
-            if m in seen:
+            if m in seen or _within(m, skip):
                 continue
             seen.add(m)
             mods, tops = self.direct(m)
@@ -276,20 +287,31 @@ class ImportGraph:
         return hashlib.sha256(self._data[module]).hexdigest()
 
 
+def _within(module: str, packages: tuple[str, ...]) -> bool:
+    return any(module == p or module.startswith(p + ".") for p in packages)
+
+
 # --------------------------------------------------------------------------- a stage's code
+#: the package that draws: a stage whose product is not a drawing only shows pictures with it
+VIEW_PACKAGES = ("ssm_lib.viz",)
+
+
 @dataclass(frozen=True)
 class StageCode:
     """What a stage's code hash covers, and the hash.
 
     ``notebook``: the notebook's file name and the sha256 of its code (:func:`notebook_code`);
     ``modules``: {package module: sha256 of its file}, the notebook's import closure;
-    ``packages``: {third-party distribution: version} imported anywhere in that closure.
+    ``packages``: {third-party distribution: version} imported anywhere in that closure;
+    ``views``: for a stage whose product is data, the modules reached only through
+    :data:`VIEW_PACKAGES` (the pictures its notebook shows), recorded but not hashed.
     """
 
     notebook: str
     notebook_sha256: str
     modules: dict[str, str] = field(default_factory=dict)
     packages: dict[str, str | None] = field(default_factory=dict)
+    views: dict[str, str] = field(default_factory=dict)
 
     @property
     def hash(self) -> str:
@@ -304,35 +326,51 @@ class StageCode:
 
     def record(self) -> dict[str, Any]:
         """What meta.json keeps under ``code``, so ``ssm status`` can name what changed."""
-        return {
+        out = {
             "notebook": {self.notebook: self.notebook_sha256},
             "modules": dict(self.modules),
             "packages": dict(self.packages),
         }
+        if self.views:
+            out["views"] = dict(self.views)
+        return out
 
 
 def stage_code(
     notebook_path: str | Path,
     package_dir: str | Path | None = None,
     graph: ImportGraph | None = None,
+    draws: bool = True,
 ) -> StageCode:
     """A stage's code: its notebook, the modules of ``package_dir`` (default: this ``ssm_lib``)
     that the notebook imports transitively, and the versions of the third-party distributions
-    those import. Pass ``graph`` to share parsed modules between stages."""
+    those import. Pass ``graph`` to share parsed modules between stages.
+
+    ``draws=False`` (a stage whose entry holds data, not pictures): the drawing package
+    (:data:`VIEW_PACKAGES`) is not followed, so a change in a figure's code does not re-run
+    the stages before the ones that draw; what it reaches is kept in ``views``."""
     graph = graph if graph is not None else ImportGraph(package_dir)
     digest, sources = notebook_code(notebook_path)
-    modules, third = graph.closure(sources, str(notebook_path))
+    skip = () if draws else VIEW_PACKAGES
+    modules, third = graph.closure(sources, str(notebook_path), skip=skip)
+    views: dict[str, str] = {}
+    if skip:
+        shown, _ = graph.closure(sources, str(notebook_path))
+        views = {m: graph.module_hash(m) for m in shown if m not in modules}
     return StageCode(
         Path(notebook_path).name,
         digest,
         {m: graph.module_hash(m) for m in modules},
         distribution_versions(third),
+        views,
     )
 
 
-def code_hash(notebook_path: str | Path, package_dir: str | Path | None = None) -> str:
+def code_hash(
+    notebook_path: str | Path, package_dir: str | Path | None = None, draws: bool = True
+) -> str:
     """The code hash of a stage (:attr:`StageCode.hash` of :func:`stage_code`)."""
-    return stage_code(notebook_path, package_dir).hash
+    return stage_code(notebook_path, package_dir, draws=draws).hash
 
 
 def changes(old: Mapping[str, Any] | None, new: StageCode) -> list[str]:

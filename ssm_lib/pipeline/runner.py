@@ -150,7 +150,7 @@ def plan(
         p = dict(params[name])
         entry_params = dict(p, **(s.fingerprint(p) if s.fingerprint else {}))
         inputs = {i: ids[i] for i in s.inputs}
-        code = stage_code(s.path, graph=graph)
+        code = stage_code(s.path, graph=graph, draws=s.draws)
         eid = entry_id(name, entry_params, inputs, code.hash)
         ids[name] = eid
         out.append(Planned(s, eid, entry_params, p, inputs, code.hash, code))

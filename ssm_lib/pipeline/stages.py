@@ -62,7 +62,7 @@ RUN_SETTINGS = {
 @dataclass(frozen=True)
 class Stage:
     """One stage: its notebook (in ``notebooks/``), the stages it reads, its parameters with
-    defaults, what it writes, and an optional fingerprint of external inputs (a cohort folder's
+    defaults, what it writes, whether its product is pictures (``draws``), and an optional fingerprint of external inputs (a cohort folder's
     content hash) that enters the entry id beside the parameters. ``help`` holds each
     parameter's help comment (:func:`declared_stage` reads both from the notebook)."""
 
@@ -73,6 +73,7 @@ class Stage:
     output: str
     fingerprint: Callable[[dict], dict] | None = field(default=None, compare=False)
     publish: tuple[str, ...] = ()  # files or folders of the entry that `ssm run` copies to reports/
+    draws: bool = False  # its product is pictures: its code hash follows ssm_lib.viz (hashing.py)
     help: dict = field(default_factory=dict, compare=False)  # parameter name -> help comment
 
     @property
@@ -173,6 +174,7 @@ STAGES: dict[str, Stage] = {
             ("parameterize", "branches", "scale", "gsdf", "remesh", "align", "pca", "reconstruct"),
             "figures/: the thesis figures (PNG, HTML) and index.html",
             publish=("figures",),
+            draws=True,
         ),
         declared_stage(
             "explorer",
@@ -180,6 +182,7 @@ STAGES: dict[str, Stage] = {
             ("pca", "reconstruct", "align"),
             "explorer.html: the PC explorer as one HTML file",
             publish=("explorer.html",),
+            draws=True,
         ),
     ]
 }
