@@ -5,7 +5,7 @@
 Both interpolate x, y, z and gsdf (4 fields, one call) from the same ~50k-vertex parameterized
 tube onto the 100 x 100 grid; printed per method: time (best of --repeat), grid nodes left empty
 (NaN), and the largest and median distance (mm) of the remeshed points to the source surface.
-A parent from stage 05 (point fields xi, eta, gsdf) is measured too when ``--sample`` is given or
+A parent from stage 06 (point fields xi, eta, gsdf) is measured too when ``--sample`` is given or
 ``/tmp/parent_sample.vtp`` exists. Targets for ours: <= 0.5 s and no empty node.
 """
 

@@ -1,5 +1,5 @@
 """Test support for the figures and explorers: a small cohort of bent tubes built in code, with
-every upstream dataset (stages 02 to 09) in the layouts of the data contracts.
+every upstream dataset (stages 02 to 10) in the layouts of the data contracts.
 
 Each sample is a tube of radius ``r`` (mm) around a planar arch (a straight ascending part, a
 half-circle of radius ``R``, a straight descending part); its (xi, eta) map is exact (eta = arc

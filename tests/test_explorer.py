@@ -1,4 +1,4 @@
-"""Stage 12 explorers: the standalone HTML page (plotly, file://) and the trame app, driven in
+"""Stage 13 explorers: the standalone HTML page (plotly, file://) and the trame app, driven in
 headless Chromium (Debian's /usr/bin/chromium through playwright), plus their pure parts.
 
 The browser tests skip when chromium or playwright is missing, unless SSM_REQUIRE_BROWSER=1

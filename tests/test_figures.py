@@ -1,4 +1,4 @@
-"""Stage 11 figures: every thesis figure from the fixture datasets (a cohort of 8 bent tubes),
+"""Stage 12 figures: every thesis figure from the fixture datasets (a cohort of 8 bent tubes),
 its declared size, non-empty content, the index page and the skip notes; plus the geometric
 helpers with closed-form answers."""
 

@@ -1,4 +1,4 @@
-"""Stage 05 library (ssm_lib.geometry.gsdf): geodesic distance, (xi, eta) membership and GSDF.
+"""Stage 06 library (ssm_lib.geometry.gsdf): geodesic distance, (xi, eta) membership and GSDF.
 
 The analytic cases use the structured open cylinder of conftest.open_cylinder. Its quads are
 planar rectangles (chord c = 2 R sin(pi / n_theta) by dz), so the triangulated cylinder develops

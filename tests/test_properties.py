@@ -1,8 +1,8 @@
 """Properties that hold for every input, checked on inputs drawn by hypothesis.
 
-- GPA (stage 07) does not depend on where each shape sits or how it is turned: moving every
+- GPA (stage 08) does not depend on where each shape sits or how it is turned: moving every
   input shape by its own rigid motion moves the result by one common rotation.
-- Ostium membership (stage 05) does not depend on where the xi seam is: turning the vessel's
+- Ostium membership (stage 06) does not depend on where the xi seam is: turning the vessel's
   angle xi by any amount (points and loops together, wrapped into [-pi, pi)) changes nothing,
   and it agrees with an independent point-in-polygon test in the loop's own unwrapped frame.
 - The ragged mesh dataset gives back the meshes it was given.

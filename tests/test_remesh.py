@@ -132,7 +132,7 @@ def test_grid_layout_and_periodic_triangulation():
 
 # --------------------------------------------------------------------------- remeshing
 def test_fixture_is_a_bijective_map_with_seam_triangles():
-    """The source mesh is what stage 05 promises: no folded triangle in (xi, eta) (all unwrapped
+    """The source mesh is what stage 06 promises: no folded triangle in (xi, eta) (all unwrapped
     areas of one sign), eta exactly 0 / 1 on the end loops, and triangles straddling the seam in
     every ring (no vertex lies at xi = -pi)."""
     m = param_tube()

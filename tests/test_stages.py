@@ -93,6 +93,35 @@ def test_parent_entry_holds_parent_holes_loops_and_centerlines(pipeline):
         assert 250 < cls[sid].abscissa[-1] < 400  # the synthetic parents are about 300 mm
 
 
+def test_vessels_follow_the_true_branches(pipeline):
+    """vessels: (sample, branch, point) = (3, BCA/LCCA/LSA, 24); every vessel runs the 40 mm
+    maximum (the synthetic branches are longer); taken back to the cohort's frame (the scale
+    stage's factor and origin undone), each centerline lies within 0.5 mm of the true branch
+    centerline on average and its radii within 0.5 mm of the true radius."""
+    from ssm_lib.pipeline.steps.vessels import dataset_to_vessels
+    from ssm_lib.synthetic.truth import vessel_errors
+
+    reg, _, _ = pipeline
+    ds = reg.entry("vessels", "latest").open_dataset("data")
+    assert dict(ds.sizes) == {"sample": N, "branch": 3, "point": 24, "xyz": 3}
+    assert ds["branch"].values.tolist() == ["BCA", "LCCA", "LSA"]
+    assert ds["present"].values.all() and (ds["stop"].values == "max_length").all()
+    scale = reg.entry("scale", "latest").open_dataset("data")
+    factor = dict(zip(map(str, scale["sample"].values), scale["scale_factor"].values))
+    origin = dict(zip(map(str, scale["sample"].values), scale["scale_origin"].values))
+    np.testing.assert_allclose(
+        ds["length"].values, 40.0 * np.array([factor[s] for s in ds["sample"].values])[:, None]
+    )
+    own = {
+        s: {b: v.scaled(1.0 / factor[s], origin[s]) for b, v in vs.items()}
+        for s, vs in dataset_to_vessels(ds).items()
+    }
+    errors = vessel_errors(own, reg.entry("cohort", "latest").open_dataset("truth"))
+    assert len(errors) == 3 * N
+    assert errors["centerline mean mm"].max() <= 0.5, errors
+    assert errors["radius error mm"].max() <= 0.5, errors
+
+
 def test_parameterization_has_no_fold_and_spans_the_strip(pipeline):
     """parameterize: 0 folded triangles recorded and recomputed; eta is 0 on the inlet loop and
     1 on the outlet loop; xi covers [-pi, pi)."""

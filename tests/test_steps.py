@@ -58,7 +58,7 @@ def test_loops_are_grouped_by_sample_in_loop_order():
 
 
 def test_branch_and_gsdf_jobs_carry_each_samples_loops(tubes):
-    """Stage 03's job per mesh: its (branch, points) pairs; stage 05's: its OstiumLoops and the
+    """Stage 03's job per mesh: its (branch, points) pairs; stage 06's: its OstiumLoops and the
     method; a mesh with no loop gets an empty list, not a missing key."""
     meshes = dataset_to_meshes(tubes["gsdf"])
     loops = _loops(*[(s, b, 4) for s in list(meshes)[:2] for b in ("BCA", "LCCA")])
@@ -131,7 +131,7 @@ def test_landmarks_of_a_cohort_and_a_sample_without_ostium(tubes):
 
 
 def test_remesh_datasets_hold_every_remeshed_sample(tubes):
-    """Stage 06's dataset from its results: shape(sample, vertex, feature) on the grid, each
+    """Stage 07's dataset from its results: shape(sample, vertex, feature) on the grid, each
     sample's distance to its parent, the parameters in the attrs."""
     meshes = dataset_to_meshes(tubes["gsdf"])
     done = {s: remesh_job((s, m, 8, 10, None)) for s, m in list(meshes.items())[:2]}
@@ -173,7 +173,7 @@ def test_sd_weights():
 
 
 def test_model_fit_evaluation_and_dataset(tubes):
-    """Stage 08: the model of the aligned cohort with the stage's parameters, its evaluation
+    """Stage 09: the model of the aligned cohort with the stage's parameters, its evaluation
     (with 2 shapes, a note instead: leave-one-out needs 3), its dataset with the grid and the
     parameters; a single sample is an error that says a model needs 2."""
     aligned = tubes["align"]

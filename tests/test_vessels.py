@@ -193,3 +193,44 @@ def test_slots_and_the_ostium_plane():
     c, n = ostium_plane(circle, [0, 0, -1])
     np.testing.assert_allclose(c, [0, 0, 5], atol=1e-12)
     np.testing.assert_allclose(n, [0, 0, -1], atol=1e-12)
+
+
+def test_the_stage_datasets_round_trip():
+    """Stage 01's branch centerlines and stage 05's vessels come back from their datasets as
+    they went in (a sample without an LCCA: NaN and present=False in that slot)."""
+    from ssm_lib.io.dataset import branch_centerlines_to_dataset, dataset_to_branch_centerlines
+    from ssm_lib.pipeline.steps.vessels import dataset_to_vessels, vessels_datasets
+
+    a = stage01(line([0, 0, 0], [1, 0, 0], 60.0), 4.0)
+    b = stage01(line([0, 0, 50], [1, 0, 0], 50.0), 3.0)
+    back = dataset_to_branch_centerlines(
+        branch_centerlines_to_dataset([("s1", "BCA", a), ("s1", "BCA", b), ("s2", "LSA", b)])
+    )
+    assert {s: {k: len(v) for k, v in d.items()} for s, d in back.items()} == {
+        "s1": {"BCA": 2},
+        "s2": {"LSA": 1},
+    }
+    np.testing.assert_allclose(back["s1"]["BCA"][1].points, b.points)
+    np.testing.assert_allclose(back["s1"]["BCA"][0].abscissa, a.abscissa)
+
+    pc = parent_centerline()
+    v1 = extract_vessels(
+        "s1",
+        {"BCA": [a], "LCCA": [b], "LSA": [b]},
+        [
+            ("BCA", ostium_loop([1, 0, 0], 4.0)),
+            ("LCCA", ostium_loop([1, 0, 0], 3.0, 50.0)),
+            ("LSA", ostium_loop([1, 0, 0], 3.0, 50.0)),
+        ],
+        pc,
+    )
+    v2 = {k: v for k, v in v1.items() if k != "LCCA"}
+    ds = vessels_datasets({"s1": v1, "s2": v2}, 24, {"k": 24})["data"]
+    assert ds["present"].values.tolist() == [[True, True, True], [True, False, True]]
+    assert np.isnan(ds["points"].values[1, 1]).all()
+    again = dataset_to_vessels(ds)
+    assert list(again["s2"]) == ["BCA", "LSA"]
+    np.testing.assert_allclose(again["s1"]["LCCA"].points, v1["LCCA"].points)
+    assert (
+        again["s1"]["BCA"].stop == v1["BCA"].stop and again["s1"]["BCA"].length == v1["BCA"].length
+    )

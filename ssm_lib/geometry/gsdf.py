@@ -1,4 +1,4 @@
-"""Geodesic signed distance (GSDF) to the ostium boundaries on the filled parent (stage 05).
+"""Geodesic signed distance (GSDF) to the ostium boundaries on the filled parent (stage 06).
 
 Two pieces, each usable alone (the geodesic solvers are :mod:`ssm_lib.geometry.geodesics`):
 

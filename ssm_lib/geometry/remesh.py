@@ -1,6 +1,6 @@
 """Remeshing onto the common (xi, eta) grid: each grid node located in the parent's own triangles.
 
-Stage 06. Every sample's parent carries a bijective map to the (xi, eta) rectangle
+Stage 07. Every sample's parent carries a bijective map to the (xi, eta) rectangle
 ``[-pi, pi) x [0, 1]`` (periodic in xi, seam at +-pi). A grid node is located in the triangle of
 that map that contains it (triangles that straddle the seam are unwrapped and kept twice, shifted
 by +-2 pi, so the seam is periodic), and x, y, z and the point fields are interpolated with the
@@ -238,7 +238,7 @@ def _field(mesh, name: str, sample: str) -> np.ndarray:
             sample,
             f"the parent mesh has no point field {name!r} "
             f"(it has {sorted(mesh.point_data.keys())})",
-            "stage 05 (gsdf) gives xi, eta and gsdf on every vertex; remesh the "
+            "stage 06 (gsdf) gives xi, eta and gsdf on every vertex; remesh the "
             "output of that stage or pass fields= that exist",
         )
     arr = np.asarray(mesh.point_data[name])

@@ -15,7 +15,7 @@ from typing import Any, NamedTuple
 import numpy as np
 import xarray as xr
 
-from ssm_lib.geometry.centerline import Centerline
+from ssm_lib.geometry.centerline import Centerline, arc_length
 from ssm_lib.geometry.mesh import faces_array
 from ssm_lib.geometry.ostium import OstiumLoop
 from ssm_lib.io.canonical import canonical_json
@@ -639,3 +639,54 @@ def dataset_to_centerlines(ds) -> dict:
         str(sid): Centerline(p[off[i] : off[i + 1]], r[off[i] : off[i + 1]], s[off[i] : off[i + 1]])
         for i, sid in enumerate(ds["sample"].values)
     }
+
+
+# --------------------------------------------------------------------------- head vessels
+def branch_centerlines_to_dataset(rows: Iterable[tuple[str, str, Centerline]]) -> xr.Dataset:
+    """Arch-branch centerlines as CF ragged arrays, one row per (sample, branch, vessel end):
+    ``bcl_points(bcl_point, xyz)`` mm, ``bcl_radius(bcl_point)`` mm, ``bcl_count(path)`` (CF
+    sample_dimension ``bcl_point``), ``bcl_sample(path)``, ``bcl_branch(path)``. Each path runs
+    as stage 01 refines it: from the vessel's end inward to where it leaves the parent."""
+    rows = list(rows)
+    cls = [c for _, _, c in rows]
+    return xr.Dataset(
+        {
+            "bcl_points": (
+                ("bcl_point", "xyz"),
+                np.vstack([c.points for c in cls] + [np.zeros((0, 3))]),
+                {"units": "mm", "long_name": "branch centerline points, vessel end to parent"},
+            ),
+            "bcl_radius": (
+                "bcl_point",
+                np.concatenate([c.radius for c in cls] + [np.zeros(0)]),
+                {"units": "mm", "long_name": "radius of the maximal inscribed sphere (capped)"},
+            ),
+            "bcl_count": (
+                "path",
+                np.array([len(c.points) for c in cls], dtype=np.int64),
+                {"sample_dimension": "bcl_point", "long_name": "points of each path"},
+            ),
+            "bcl_sample": ("path", np.array([s for s, _, _ in rows], dtype=object)),
+            "bcl_branch": ("path", np.array([b for _, b, _ in rows], dtype=object)),
+        },
+        coords={"xyz": ("xyz", _XYZ)},
+    )
+
+
+def dataset_to_branch_centerlines(ds: xr.Dataset) -> dict[str, dict[str, list[Centerline]]]:
+    """Inverse of :func:`branch_centerlines_to_dataset`: ``{sample: {branch: [Centerline]}}``."""
+    counts = ds["bcl_count"].values.astype(np.int64)
+    if counts.sum() != ds.sizes["bcl_point"]:
+        raise ValueError(
+            f"sum(bcl_count)={counts.sum()} differs from {ds.sizes['bcl_point']} "
+            "branch centerline points; the dataset is corrupt"
+        )
+    off = _offsets(counts)
+    p, r = ds["bcl_points"].transpose("bcl_point", "xyz").values, ds["bcl_radius"].values
+    out: dict[str, dict[str, list[Centerline]]] = {}
+    for i, (s, b) in enumerate(zip(ds["bcl_sample"].values, ds["bcl_branch"].values)):
+        pts = p[off[i] : off[i + 1]].copy()
+        out.setdefault(str(s), {}).setdefault(str(b), []).append(
+            Centerline(pts, r[off[i] : off[i + 1]].copy(), arc_length(pts))
+        )
+    return out

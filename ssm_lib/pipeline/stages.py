@@ -37,6 +37,7 @@ STAGE_NAMES = (
     "parameterize",
     "branches",
     "scale",
+    "vessels",
     "gsdf",
     "remesh",
     "align",
@@ -114,7 +115,7 @@ STAGES: dict[str, Stage] = {
             "01_parent.py",
             ("cohort",),
             "data: filled parents; holes: parents with holes; loops: ostium loops; "
-            "centerlines: parent centerlines",
+            "centerlines: parent centerlines; branch_centerlines: arch-branch centerlines",
         ),
         declared_stage(
             "parameterize",
@@ -135,42 +136,49 @@ STAGES: dict[str, Stage] = {
             "data: scaled parents; loops; centerlines (scaled)",
         ),
         declared_stage(
-            "gsdf", "05_gsdf.py", ("scale",), "data: scaled parents with gdf, membership and gsdf"
+            "vessels",
+            "05_vessels.py",
+            ("parent", "scale"),
+            "data: head vessels (sample, branch, point): centerline points and radii from the "
+            "ostium outward, length, takeoff; in the scaled frame",
+        ),
+        declared_stage(
+            "gsdf", "06_gsdf.py", ("scale",), "data: scaled parents with gdf, membership and gsdf"
         ),
         declared_stage(
             "remesh",
-            "06_remesh.py",
+            "07_remesh.py",
             ("gsdf",),
             "data: shape(sample, vertex, feature) on the common (xi, eta) grid",
         ),
         declared_stage(
             "align",
-            "07_align.py",
+            "08_align.py",
             ("remesh",),
             "data: the remeshed cohort after GPA (rotation, translation)",
         ),
         # cohort: the synthetic ground truth, against which the modes are compared
         declared_stage(
             "pca",
-            "08_pca.py",
+            "09_pca.py",
             ("align", "cohort"),
             "data: the shape model; evaluation: compactness, generalization, specificity",
         ),
         declared_stage(
             "reconstruct",
-            "09_reconstruct.py",
+            "10_reconstruct.py",
             ("pca", "align"),
             "data: errors with n modes, some shapes",
         ),
         declared_stage(
             "generate",
-            "10_generate.py",
+            "11_generate.py",
             ("pca",),
             "data: generated shapes (their VTP files under shapes/)",
         ),
         declared_stage(
             "figures",
-            "11_figures.py",
+            "12_figures.py",
             ("parameterize", "branches", "scale", "gsdf", "remesh", "align", "pca", "reconstruct"),
             "figures/: the thesis figures (PNG, HTML) and index.html",
             publish=("figures",),
@@ -178,7 +186,7 @@ STAGES: dict[str, Stage] = {
         ),
         declared_stage(
             "explorer",
-            "12_explorer.py",
+            "13_explorer.py",
             ("pca", "reconstruct", "align"),
             "explorer.html: the PC explorer as one HTML file",
             publish=("explorer.html",),

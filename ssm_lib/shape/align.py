@@ -1,6 +1,6 @@
 """Generalized Procrustes alignment of the remeshed cohort: rotation and translation, no scaling.
 
-Stage 07, as in the thesis: every shape is centred, then rotated onto the current mean with
+Stage 08, as in the thesis: every shape is centred, then rotated onto the current mean with
 ``scipy.linalg.orthogonal_procrustes`` (restricted to proper rotations, det = +1: a reflection would
 turn a left-sided arch into a right-sided one), the mean is recomputed, and this repeats until the
 Procrustes distance between successive means is below ``tol``. The first mean is one of the

@@ -148,7 +148,7 @@ def reconstruction_errors(
     sample_ids: Sequence[str] | None = None,
     hausdorff_step: float = 0.05,
 ) -> xr.Dataset:
-    """Errors of each shape rebuilt from its first n modes (stage 09).
+    """Errors of each shape rebuilt from its first n modes (stage 10).
 
     Parameters
     ----------

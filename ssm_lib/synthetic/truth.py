@@ -83,3 +83,34 @@ def parent_errors(parents: dict, truth_ds):
             }
         )
     return pd.DataFrame(rows).set_index("sample")
+
+
+def vessel_errors(vessels: dict, truth_ds):
+    """A table per (sample, branch): each head vessel's centerline mean/max distance to the
+    true branch centerline and its radii's mean absolute error (mm); ``vessels`` is ``{sample:
+    {branch: ssm_lib.geometry.vessels.Vessel}}`` in the frame of the cohort (not scaled)."""
+    import pandas as pd
+
+    truth = _truth(truth_ds)
+    rows = []
+    for sid, by_branch in vessels.items():
+        if sid not in truth:
+            continue
+        for b, v in by_branch.items():
+            tc = truth[sid]["centerlines"].get(b)
+            if tc is None:
+                continue
+            mean, worst = centerline_error(v.points, np.asarray(tc["points"]))
+            r = float(np.mean(tc["radii"]))
+            rows.append(
+                {
+                    "sample": sid,
+                    "branch": b,
+                    "centerline mean mm": mean,
+                    "centerline max mm": worst,
+                    "radius error mm": float(np.abs(v.radius - r).mean()),
+                    "length mm": v.length,
+                    "stop": v.stop,
+                }
+            )
+    return pd.DataFrame(rows)

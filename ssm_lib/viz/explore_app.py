@@ -1,4 +1,4 @@
-"""The interactive PC explorer server (stage 12, ``ssm explore``): a trame app with a slider per
+"""The interactive PC explorer server (stage 13, ``ssm explore``): a trame app with a slider per
 mode, presets, a training-sample picker and an "export VTP" button; VTK renders on the server.
 
 trame and vtk are imported inside the functions, so importing this module is cheap. The shape

@@ -1,4 +1,4 @@
-"""The standalone PC explorer (stage 12): one self-contained HTML file (plotly.js inlined, no
+"""The standalone PC explorer (stage 13): one self-contained HTML file (plotly.js inlined, no
 server, works from file://) with a slider per mode, presets and a sample picker.
 
 Also the model convention shared by the figures and the trame app (until ``ssm_lib.shape.model`` is
@@ -145,7 +145,7 @@ def explorer_data(
     ``basis[k]`` is mode k at one standard deviation in mm, ``sqrt(var_k) components_k / w``,
     flattened as (n_vertex, 4), so the page computes ``mean + sum_k c_k basis[k]`` for weights
     ``c`` in sd; ``scores_sd`` are the training samples' scores in sd (reconstruction with n
-    modes: the first n of them). ``training``: a dense dataset (stage 07) whose shapes are
+    modes: the first n of them). ``training``: a dense dataset (stage 08) whose shapes are
     embedded as well; ``reconstructions``: a stage-09 dataset whose errors the page shows.
     """
     from ssm_lib.io.dataset import dataset_to_dense
@@ -507,9 +507,9 @@ def write_explorer(
     n_modes : int
         How many modes get a slider (-3 to +3 sd) and presets (+-2 sd).
     reconstructions : xarray.Dataset, optional
-        Stage 09: its ``error_mean``/``error_max`` are shown for the picked sample and n.
+        Stage 10: its ``error_mean``/``error_max`` are shown for the picked sample and n.
     training : xarray.Dataset, optional
-        Stage 07 dense shapes: the picker can then show each training shape itself (embedded:
+        Stage 08 dense shapes: the picker can then show each training shape itself (embedded:
         n_sample x n_vertex x 4 numbers).
     **kw
         ``max_reconstruction_modes`` (default 10: the modes embedded, so the largest n of a

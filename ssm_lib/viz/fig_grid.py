@@ -42,7 +42,7 @@ def _grid_of(d) -> np.ndarray:
 def fig_grid(dense_ds: xr.Dataset, sample: str | None = None, size=(1400, 650)) -> FigureOutput:
     """Fig. 3.21: the common remeshing grid in the (xi, eta) plane and on one remeshed sample.
 
-    Needs a dense dataset (stage 06/07) with ``xi``, ``eta`` coords and ``grid_faces``.
+    Needs a dense dataset (stage 07/07) with ``xi``, ``eta`` coords and ``grid_faces``.
     """
     d = _dense(dense_ds)
     sid = _pick(d.sample_ids, sample)
@@ -86,7 +86,7 @@ def fig_gsdf_contours_plane(
     """Fig. 3.22: the remeshed GSDF of one sample in the (xi, eta) plane with its zero contour,
     and the zero contours of every sample overlaid.
 
-    Needs a dense dataset (stage 06) with a ``gsdf`` feature and ``xi``, ``eta`` coords.
+    Needs a dense dataset (stage 07) with a ``gsdf`` feature and ``xi``, ``eta`` coords.
     """
     d = _dense(dense_ds)
     sid = _pick(d.sample_ids, sample)
@@ -123,7 +123,7 @@ def fig_remeshed_rings(
 ) -> FigureOutput:
     """Fig. 3.23: the remeshed sample as rings of constant eta, coloured by eta and by xi.
 
-    Needs a dense dataset (stage 06/07) with ``xi``, ``eta`` coords.
+    Needs a dense dataset (stage 07/07) with ``xi``, ``eta`` coords.
     """
     import pyvista as pv
 

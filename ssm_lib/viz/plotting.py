@@ -138,3 +138,23 @@ def plot_parameter_plane(meshes: dict, loops: dict, path, *, max_samples=6) -> P
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def render_vessels(parents: dict, vessels: dict, path, **kw) -> Path:
+    """Each scaled parent (grey, translucent) with its head vessels as tubes along their
+    centerlines with their radii (one colour per slot) and a dot at each ostium centroid;
+    ``vessels`` is ``{sample: {branch: ssm_lib.geometry.vessels.Vessel}}``."""
+    import pyvista as pv
+
+    colours = {"BCA": "tab:red", "LCCA": "tab:green", "LSA": "tab:blue"}
+
+    def draw(pl, sid, mesh):
+        pl.add_mesh(mesh, color="lightgray", opacity=0.35, smooth_shading=True)
+        for b, v in vessels.get(sid, {}).items():
+            line = pv.lines_from_points(v.points)
+            line["radius"] = v.radius
+            tube = line.tube(scalars="radius", absolute=True, n_sides=16)
+            pl.add_mesh(tube, color=colours.get(b, "tab:orange"), smooth_shading=True)
+            pl.add_mesh(pv.PolyData(v.ostium_center[None]), color="black", point_size=8)
+
+    return _sheet({s: parents[s] for s in vessels if s in parents}, path, draw, **kw)

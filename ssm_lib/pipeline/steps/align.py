@@ -1,4 +1,4 @@
-"""Stage 07, align: generalized Procrustes over the remeshed cohort (:mod:`ssm_lib.shape.align`), as the stage's dataset."""
+"""Stage 08, align: generalized Procrustes over the remeshed cohort (:mod:`ssm_lib.shape.align`), as the stage's dataset."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Stage 05, gsdf: geodesic distance, membership and GSDF per sample (:mod:`ssm_lib.geometry.gsdf`), as the stage's datasets."""
+"""Stage 06, gsdf: geodesic distance, membership and GSDF per sample (:mod:`ssm_lib.geometry.gsdf`), as the stage's datasets."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from ssm_lib.geometry.gsdf import gsdf_fields, with_gsdf
 
 
 def gsdf_jobs(meshes: dict, loops_ds, method: str, edge_samples: int) -> dict:
-    """Stage 05's job per scaled parent: ``{sample: (sample, mesh, [OstiumLoop], method,
+    """Stage 06's job per scaled parent: ``{sample: (sample, mesh, [OstiumLoop], method,
     edge_samples)}``, its loops taken from the scaled loops dataset."""
     from ssm_lib.pipeline.steps.branches import loops_by_sample
 
@@ -18,7 +18,7 @@ def gsdf_jobs(meshes: dict, loops_ds, method: str, edge_samples: int) -> dict:
 
 
 def gsdf_job(job):
-    """One sample of stage 05: (sample, scaled parent, [OstiumLoop], method, edge samples) ->
+    """One sample of stage 06: (sample, scaled parent, [OstiumLoop], method, edge samples) ->
     (mesh with gdf, membership, gsdf, info). A sample with fewer negative regions than ostia
     fails: its membership does not say where the branches leave."""
     sid, mesh, loops, method, edge_samples = job
@@ -61,7 +61,7 @@ def gsdf_datasets(done: dict, parameters: dict) -> dict:
         ),
         {"long_name": "vertices where membership and the patch flag disagree (-1: no patch)"},
     )
-    data.attrs["title"] = "geodesic signed distance to the ostia on the scaled parents (stage 05)"
+    data.attrs["title"] = "geodesic signed distance to the ostia on the scaled parents (stage 06)"
     data.attrs["gsdf_method"] = parameters["method"]
     data.attrs["gsdf_convention"] = "gsdf = membership * gdf (mm): negative inside an ostium"
     set_provenance(data, "parameters", parameters)

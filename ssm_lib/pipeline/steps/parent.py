@@ -57,11 +57,14 @@ def parent_datasets(done: dict, parameters: dict) -> dict:
     - ``data``: the filled parents (ragged meshes) with the point field ``patch``;
     - ``holes``: the parents with holes;
     - ``loops``: each hole's ordered boundary loop (vertex ids into ``holes``, points in mm);
-    - ``centerlines``: each parent centerline with radii, and the outlet centre.
+    - ``centerlines``: each parent centerline with radii, and the outlet centre;
+    - ``branch_centerlines``: each arch branch's centerlines (one per vessel end), from the
+      vessel's end inward (the ``vessels`` stage takes the head vessels from them).
     """
     import xarray as xr
 
     from ssm_lib.io.dataset import (
+        branch_centerlines_to_dataset,
         centerlines_to_dataset,
         meshes_to_dataset,
         ostium_loops_to_dataset,
@@ -96,10 +99,18 @@ def parent_datasets(done: dict, parameters: dict) -> dict:
         np.array([o for _, o in done.values()], float).reshape(-1, 3),
         {"units": "mm", "long_name": "centre of the descending outlet"},
     )
+    bcls = branch_centerlines_to_dataset(
+        (sid, branch, cl)
+        for sid, (par, _) in done.items()
+        for branch, paths in par.branch_centerlines.items()
+        for cl in paths
+    )
+    bcls.attrs["title"] = "arch-branch centerlines, one per vessel end (stage 01)"
     return {
         "data": data,
         "holes": hds,
         "loops": loops,
+        "branch_centerlines": bcls,
         "centerlines": xr.Dataset(
             cls.data_vars, coords=cls.coords, attrs={"title": "parent centerlines (stage 01)"}
         ),

@@ -1,4 +1,4 @@
-"""Stage 08, pca: the shape model (:mod:`ssm_lib.shape.model`) and its evaluation (:mod:`ssm_lib.shape.evaluation`), as tables and datasets."""
+"""Stage 09, pca: the shape model (:mod:`ssm_lib.shape.model`) and its evaluation (:mod:`ssm_lib.shape.evaluation`), as tables and datasets."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ from ssm_lib.shape.model import ShapeModel
 def fit_shape_model(
     dense, gsdf_weight: float = 1.0, n_components: int = 0, svd_solver: str = "auto", seed: int = 0
 ) -> ShapeModel:
-    """Stage 08's model of the aligned cohort (``dense``: :class:`ssm_lib.io.dataset.Dense`),
+    """Stage 09's model of the aligned cohort (``dense``: :class:`ssm_lib.io.dataset.Dense`),
     with the stage's parameters (``n_components`` 0: all modes). Fewer than 2 samples is an
     error that says so."""
     if len(dense.sample_ids) < 2:
@@ -40,7 +40,7 @@ def model_evaluation(model: ShapeModel, X, n_samples: int = 200, random_state=0)
 
 
 def model_dataset(model: ShapeModel, dense, aligned_attrs, parameters) -> xr.Dataset:
-    """The model as stage 08's ``data`` (:meth:`ShapeModel.to_dataset`) with the grid of the
+    """The model as stage 09's ``data`` (:meth:`ShapeModel.to_dataset`) with the grid of the
     aligned cohort (``dense`` and its attrs ``n_xi``, ``n_eta``) and the parameters."""
     return model.to_dataset(
         dense.sample_ids,

@@ -1,4 +1,4 @@
-"""Stage 09, reconstruct: every sample from its first n modes, with its errors (:mod:`ssm_lib.shape.evaluation`), as the stage's dataset."""
+"""Stage 10, reconstruct: every sample from its first n modes, with its errors (:mod:`ssm_lib.shape.evaluation`), as the stage's dataset."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from ssm_lib.shape.model import ShapeModel
 
 
 def kept_mode_counts(keep_shapes: str, n_components: int) -> list[int]:
-    """The mode counts whose reconstructed shapes stage 09 stores: the comma-separated counts of
+    """The mode counts whose reconstructed shapes stage 10 stores: the comma-separated counts of
     ``keep_shapes`` (``"1,2,3,5,10"``) and ``n_components`` (all modes), sorted, without
     repeats; a count above ``n_components`` is dropped."""
     try:
@@ -30,7 +30,7 @@ def kept_mode_counts(keep_shapes: str, n_components: int) -> list[int]:
 
 
 def reconstruction_dataset(model: ShapeModel, dense, keep: Sequence[int]) -> xr.Dataset:
-    """Stage 09: :func:`reconstruction_errors` for n = 0 .. all modes, and the reconstructed
+    """Stage 10: :func:`reconstruction_errors` for n = 0 .. all modes, and the reconstructed
     shapes for the mode counts in ``keep`` as ``reconstruction(sample, kept_modes, vertex,
     feature)`` (mm). ``dense`` is :class:`ssm_lib.io.dataset.Dense` (the aligned cohort)."""
     X = dense.shape
@@ -48,5 +48,5 @@ def reconstruction_dataset(model: ShapeModel, dense, keep: Sequence[int]) -> xr.
         kept_modes=("kept_modes", np.asarray(keep, dtype=np.int64)),
         feature=("feature", list(dense.features)),
     )
-    errors.attrs["title"] = "reconstruction of every sample from its first n modes (stage 09)"
+    errors.attrs["title"] = "reconstruction of every sample from its first n modes (stage 10)"
     return errors

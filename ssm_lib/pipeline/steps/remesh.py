@@ -1,4 +1,4 @@
-"""Stage 06, remesh: every sample on the common (xi, eta) grid (:mod:`ssm_lib.geometry.remesh`), as the dense dataset."""
+"""Stage 07, remesh: every sample on the common (xi, eta) grid (:mod:`ssm_lib.geometry.remesh`), as the dense dataset."""
 
 from __future__ import annotations
 
@@ -91,7 +91,7 @@ def remeshed_dataset(
 def sample_landmarks(
     meshes: Mapping[str, Any], landmarks: str
 ) -> tuple[dict, tuple[float, float, float] | None, dict[str, str]]:
-    """Stage 06's ostium landmarks: ``(own, target, failed)``.
+    """Stage 07's ostium landmarks: ``(own, target, failed)``.
 
     With ``landmarks = "ostia"``, ``own`` is each sample's (xi centre, lowest eta, highest
     eta) of its ostia (:func:`ssm_lib.geometry.remesh.ostium_landmarks`) and ``target`` the
@@ -134,13 +134,13 @@ def remesh_jobs(
     target: tuple[float, float, float] | None,
     failed: Mapping[str, str] | None = None,
 ) -> dict:
-    """Stage 06's job per sample that has not ``failed``: ``{sample: (sample, mesh, n_xi,
+    """Stage 07's job per sample that has not ``failed``: ``{sample: (sample, mesh, n_xi,
     n_eta, target)}`` (:func:`remesh_job`)."""
     return {s: (s, m, n_xi, n_eta, target) for s, m in meshes.items() if s not in (failed or {})}
 
 
 def remesh_job(job):
-    """One sample of stage 06: (sample, parent with xi, eta, gsdf, n_xi, n_eta, target
+    """One sample of stage 07: (sample, parent with xi, eta, gsdf, n_xi, n_eta, target
     landmarks or None) -> RemeshResult."""
     sid, mesh, n_xi, n_eta, target = job
     if target is not None:
@@ -149,7 +149,7 @@ def remesh_job(job):
 
 
 def remesh_datasets(done: Mapping[str, Any], n_xi: int, n_eta: int, parameters: Mapping) -> dict:
-    """``{"data": the remeshed cohort}`` from stage 06's results (``{sample: RemeshResult}``),
+    """``{"data": the remeshed cohort}`` from stage 07's results (``{sample: RemeshResult}``),
     with each sample's largest distance to its parent and the parameters."""
     return {
         "data": remeshed_dataset(

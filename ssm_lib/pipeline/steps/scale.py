@@ -52,6 +52,11 @@ def scaled_datasets(
         np.array([factors[s] for s in samples]),
         {"units": "1", "long_name": "isotropic scale factor"},
     )
+    data["scale_origin"] = (
+        ("sample", "xyz"),
+        np.array([origins[s] for s in samples], float).reshape(-1, 3),
+        {"units": "mm", "long_name": "the point scaled about (the parent centerline's centroid)"},
+    )
     data["length_before"] = (
         "sample",
         np.array([lengths[s] for s in samples]),

@@ -7,7 +7,7 @@
 # ---
 
 # %% [markdown]
-# # Stage 07 · align
+# # Stage 08 · align
 #
 # Generalized Procrustes analysis of the remeshed cohort: rotation and translation only (the scale
 # was set by stage 04), until the Procrustes distance between successive means changes by less

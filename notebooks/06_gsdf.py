@@ -7,7 +7,7 @@
 # ---
 
 # %% [markdown]
-# # Stage 05 · gsdf
+# # Stage 06 · gsdf
 #
 # The geodesic distance on each scaled parent from its ostium loops (`gdf`, mm; pygeodesic's exact
 # method by default, the heat method or a hybrid as options), the membership from point-in-polygon

@@ -7,7 +7,7 @@
 # ---
 
 # %% [markdown]
-# # Stage 06 · remesh
+# # Stage 07 · remesh
 #
 # Every sample on the same regular (xi, eta) grid (default 100 x 100): each grid node is located
 # in the parent's own triangles in the (xi, eta) plane (the seam periodic) and x, y, z and the GSDF

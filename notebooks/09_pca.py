@@ -7,7 +7,7 @@
 # ---
 
 # %% [markdown]
-# # Stage 08 · pca
+# # Stage 09 · pca
 #
 # The shape model: PCA over (x, y, z, GSDF) per grid point (GSDF weighted by `gsdf_weight`; both
 # are mm), a randomized solver when the matrix is large. The variance table (the thesis's Figure
