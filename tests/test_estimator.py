@@ -16,7 +16,15 @@ from sklearn.utils.validation import check_is_fitted
 
 from ssm_lib.shape.model import ShapeModel
 
-PARAMS = {"n_components": 3, "gsdf_weight": 0.5, "svd_solver": "full", "random_state": 7}
+PARAMS = {
+    "n_components": 3,
+    "gsdf_weight": 0.5,
+    "svd_solver": "full",
+    "random_state": 7,
+    "vessel_points": 0,
+    "vessel_weight": 2.0,
+    "radius_weight": 0.5,
+}
 
 
 def small_cohort(n=8, v=10, seed=0):

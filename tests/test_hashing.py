@@ -161,8 +161,9 @@ def test_a_comment_reruns_only_the_stages_that_import_it(copy):
     pkg, stages, params, planned = copy
     before = planned()
     assert list(before) == list(STAGE_NAMES)
-    upstream, downstream = list(STAGE_NAMES[:5]), list(STAGE_NAMES[5:])
-    assert upstream[-1] == "scale" and downstream[0] == "gsdf"
+    at = STAGE_NAMES.index("gsdf")
+    upstream, downstream = list(STAGE_NAMES[:at]), list(STAGE_NAMES[at:])
+    assert upstream[-2:] == ["scale", "vessels"]
     closures = {n: set(p.code.modules) for n, p in before.items()}
     drawing = [n for n, s in stages.items() if s.draws]
     assert drawing == ["figures", "explorer"]

@@ -65,27 +65,120 @@ def generalization(
         ``values`` of shape (n_left_out, max_modes).
     """
     x = _as_shapes(X)
-    n = len(x)
+    m_max, left = _loo_plan(len(x), max_modes, samples)
+    values = np.empty((len(left), m_max))
+    for row, m, shape, truth in _loo_reconstructions(x, model, m_max, left):
+        values[row, m] = point_distance(shape, truth).mean()
+    return Curve(np.arange(1, m_max + 1), values.mean(axis=0), values.std(axis=0), values)
+
+
+def _loo_plan(n: int, max_modes, samples) -> tuple[int, list[int]]:
     if n < 3:
         raise ValueError(f"leave-one-out needs at least 3 shapes, got {n}")
     most = n - 2
     m_max = most if max_modes is None else min(int(max_modes), most)
     if m_max < 1:
         raise ValueError(f"max_modes={max_modes} must be at least 1")
+    return m_max, list(range(n)) if samples is None else [int(i) for i in samples]
+
+
+def _loo_reconstructions(x: np.ndarray, model, m_max: int, left: Sequence[int]):
+    """For each left-out shape (row, in ``left`` order) and m = 0..m_max - 1: (row, m, its
+    reconstruction from the first m + 1 modes of a model of the others, the shape itself)."""
     base = ShapeModel() if model is None else model
-    left = range(n) if samples is None else [int(i) for i in samples]
-    values = np.empty((len(left), m_max))
+    n = len(x)
     for row, i in enumerate(left):
         keep = np.r_[0:i, i + 1 : n]
         est = clone(base).set_params(n_components=m_max).fit(x[keep])
         s = est.transform(x[i : i + 1])[0]
-        recon = (est.mean_ * est.feature_weight_).ravel()
+        recon = (est.mean_ * est.weight_).ravel()
         c = est.components_.reshape(est.n_components_, -1)
         for m in range(m_max):
             recon = recon + s[m] * c[m]
-            shape = recon.reshape(est.n_vertices_, -1) / est.feature_weight_
-            values[row, m] = point_distance(shape, x[i]).mean()
-    return Curve(np.arange(1, m_max + 1), values.mean(axis=0), values.std(axis=0), values)
+            yield row, m, recon.reshape(est.n_vertices_, -1) / est.weight_, x[i]
+
+
+# --------------------------------------------------------------------------- per block
+#: the blocks of a whole-aorta model, as its evaluation reports them (all mm)
+BLOCKS = ("parent", "vessel_centerline", "vessel_radius")
+
+
+def block_errors(n_parent: int, shapes, truth) -> np.ndarray:
+    """Errors (mm) of ``shapes`` against ``truth`` (..., n_vertices, 4) per block, shape (...,
+    3): the parent rows' mean point distance, the vessel rows' mean point distance and their
+    radii's mean absolute error (NaN for the vessel blocks when there are no vessel rows)."""
+    a, b = np.asarray(shapes), np.asarray(truth)
+    parent = point_distance(a[..., :n_parent, :], b[..., :n_parent, :]).mean(axis=-1)
+    if a.shape[-2] == n_parent:
+        nan = np.full(parent.shape, np.nan)
+        return np.stack([parent, nan, nan], axis=-1)
+    va, vb = a[..., n_parent:, :], b[..., n_parent:, :]
+    return np.stack(
+        [
+            parent,
+            point_distance(va, vb).mean(axis=-1),
+            np.abs(va[..., 3] - vb[..., 3]).mean(axis=-1),
+        ],
+        axis=-1,
+    )
+
+
+def block_evaluation(
+    model: ShapeModel, X, max_modes: int | None = None, samples: Sequence[int] | None = None
+) -> xr.Dataset:
+    """A whole-aorta model's account per block (:data:`BLOCKS`) against the number of modes:
+
+    - ``variance_explained(n_modes, block)``: the fraction of the block's total variance in the
+      training shapes that their reconstructions from the first n modes keep (1 - residual sum
+      of squares / total sum of squares, unweighted mm; the parent block over x, y, z, the
+      centerline over the vessel points' x, y, z, the radius over their radii);
+    - ``reconstruction(n_modes, block)``: mean over the training shapes of :func:`block_errors`
+      of their reconstructions (mm);
+    - ``generalization(n_modes, block)``: the same for leave-one-out reconstructions (mm; n_modes
+      up to n - 2; NaN beyond, or for fewer than 3 shapes).
+    """
+    check_is_fitted(model, "components_")
+    x = model._check(X)
+    npar = model.n_parent_
+    k = model.n_components_
+    scores = model.transform(x)
+    mean = x.mean(axis=0)
+
+    def sums(d: np.ndarray) -> np.ndarray:
+        return np.array(
+            [
+                (d[:, :npar, :3] ** 2).sum(),
+                (d[:, npar:, :3] ** 2).sum(),
+                (d[:, npar:, 3] ** 2).sum(),
+            ]
+        )
+
+    total = sums(x - mean)
+    ms = np.arange(0, k + 1)
+    explained = np.empty((len(ms), 3))
+    recon = np.empty((len(ms), 3))
+    for row, m in enumerate(ms):
+        r = model.inverse_transform(scores[:, :m]) if m else np.broadcast_to(model.mean_, x.shape)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            explained[row] = 1.0 - sums(x - r) / total
+        recon[row] = block_errors(npar, r, x).mean(axis=0)
+    gen = np.full((len(ms), 3), np.nan)
+    if len(x) >= 3:
+        m_max, left = _loo_plan(len(x), max_modes, samples)
+        vals = np.empty((len(left), m_max, 3))
+        for row, m, shape, truth in _loo_reconstructions(x, model, m_max, left):
+            vals[row, m] = block_errors(npar, shape, truth)
+        gen[1 : m_max + 1] = vals.mean(axis=0)
+    coords = {"n_modes": ms, "block": np.array(BLOCKS, dtype=object)}
+    return xr.Dataset(
+        {
+            "variance_explained": (("n_modes", "block"), explained, {"units": "1"}),
+            "reconstruction": (("n_modes", "block"), recon, {"units": "mm"}),
+            "generalization": (("n_modes", "block"), gen, {"units": "mm"}),
+        },
+        coords=coords,
+        attrs={"title": "the model per block: parent, vessel centerline, vessel radius"},
+    )
 
 
 def specificity(

@@ -4,9 +4,16 @@ mm) on the common (xi, eta) grid, after alignment. The GSDF column is multiplied
 before PCA (the *weighted space*), so the weight sets how much the branch positions count against
 the vessel geometry; results come back in mm (un-weighted).
 
+The whole-aorta model appends a second block: the head vessels' centerline points, as the last
+``vessel_points`` rows of a shape, whose four features are x, y, z and the radius (mm). Their
+coordinates are weighted by ``vessel_weight`` and their radii by ``radius_weight``: the weight of
+each (row, feature) is ``weight_`` (n_vertices, 4), the parent rows' ``(1, 1, 1, gsdf_weight)``
+being ``feature_weight_``. With ``vessel_points=0`` (the default) the model is the thesis's.
+
 Conventions (also in the ``convention`` attribute of :meth:`ShapeModel.to_dataset`):
 
-- ``w = feature_weight_ = (1, 1, 1, gsdf_weight)``, one weight per feature.
+- ``w = weight_``: ``feature_weight_ = (1, 1, 1, gsdf_weight)`` on the parent rows,
+  ``(vessel_weight, vessel_weight, vessel_weight, radius_weight)`` on the vessel rows.
 - ``components_`` (k, v, 4) flattened to (k, 4 v) (C order: vertex-major, then feature) are
   orthonormal rows of the weighted space.
 - ``scores = sum over (vertex, feature) of (X * w - mean_ * w) * components_[k]`` (mm).
@@ -38,7 +45,7 @@ __all__ = [
 from ssm_lib.shape import FEATURES  # noqa: E402  (re-exported: the model's feature order)
 
 CONVENTION = (
-    "w = feature_weight(feature); components(mode, vertex, feature) are orthonormal (flattened "
+    "w = weight(vertex, feature); components(mode, vertex, feature) are orthonormal (flattened "
     "over vertex then feature) in the weighted space; scores[sample, k] = sum over (vertex, "
     "feature) of (shape * w - mean * w) * components[k]; a shape is (mean * w + sum_k scores[k] * "
     "components[k]) / w per feature (mm); generating with weight c standard deviations on mode k "
@@ -113,6 +120,12 @@ class ShapeModel(BaseEstimator):
         the full SVD's on low-rank + noise data (``benchmarks/bench_pca.py``).
     random_state : int, RandomState or None
         Seed of the randomized solver.
+    vessel_points : int >= 0
+        The last ``vessel_points`` rows of a shape are head-vessel centerline points with
+        features x, y, z, radius (0: no vessel block).
+    vessel_weight, radius_weight : float > 0
+        Weights of the vessel points' coordinates and of their radii against the parent's
+        coordinates.
 
     Attributes
     ----------
@@ -129,19 +142,56 @@ class ShapeModel(BaseEstimator):
     scores_ : ndarray of shape (n_samples, n_components)
         Training scores (mm).
     feature_weight_ : ndarray of shape (4,)
-        ``(1, 1, 1, gsdf_weight)``.
+        ``(1, 1, 1, gsdf_weight)``, the parent rows' weights.
+    weight_ : ndarray of shape (n_vertices, 4)
+        The weight of every (row, feature): ``feature_weight_`` on the parent rows, ``(vw, vw,
+        vw, rw)`` on the vessel rows.
     n_samples_, n_vertices_, n_components_ : int
     svd_solver_ : str
         The solver used ("auto" resolved).
     """
 
     def __init__(
-        self, n_components=None, gsdf_weight: float = 1.0, svd_solver: str = "auto", random_state=0
+        self,
+        n_components=None,
+        gsdf_weight: float = 1.0,
+        svd_solver: str = "auto",
+        random_state=0,
+        vessel_points: int = 0,
+        vessel_weight: float = 1.0,
+        radius_weight: float = 1.0,
     ):
         self.n_components = n_components
         self.gsdf_weight = gsdf_weight
         self.svd_solver = svd_solver
         self.random_state = random_state
+        self.vessel_points = vessel_points
+        self.vessel_weight = vessel_weight
+        self.radius_weight = radius_weight
+
+    def _weights(self, v: int) -> np.ndarray:
+        """The (v, 4) weight of every (row, feature), checked."""
+        for name in ("gsdf_weight", "vessel_weight", "radius_weight"):
+            w = float(getattr(self, name))
+            if not (np.isfinite(w) and w > 0):
+                raise ValueError(
+                    f"{name} must be a positive number, got {getattr(self, name)!r} "
+                    "(a weight of 0 would make that feature unrecoverable)"
+                )
+        vp = int(self.vessel_points)
+        if not 0 <= vp < v:
+            raise ValueError(f"vessel_points={vp} must be between 0 and {v - 1} for {v} rows")
+        weight = np.empty((v, 4))
+        weight[: v - vp] = (1.0, 1.0, 1.0, float(self.gsdf_weight))
+        vw = float(self.vessel_weight)
+        weight[v - vp :] = (vw, vw, vw, float(self.radius_weight))
+        return weight
+
+    @property
+    def n_parent_(self) -> int:
+        """Rows of the parent grid (the first rows of a shape)."""
+        check_is_fitted(self, "components_")
+        return self.n_vertices_ - int(self.vessel_points)
 
     # ------------------------------------------------------------------ fitting
     def _resolve(self, n: int, p: int) -> tuple[Any, str]:
@@ -186,22 +236,17 @@ class ShapeModel(BaseEstimator):
         self
         """
         x = _as_shapes(X)
-        w = float(self.gsdf_weight)
-        if not (np.isfinite(w) and w > 0):
-            raise ValueError(
-                f"gsdf_weight must be a positive number, got {self.gsdf_weight!r} "
-                "(a weight of 0 would make the GSDF unrecoverable)"
-            )
         n, v, f = x.shape
+        weight = self._weights(v)
         k, solver = self._resolve(n, v * f)
-        weight = np.array([1.0, 1.0, 1.0, w])
         a = (x * weight).reshape(n, v * f)  # a new array: PCA may centre it in place
         pca = PCA(n_components=k, svd_solver=solver, copy=False, random_state=self.random_state)
         pca.fit(a)
         del a
         # a float n_components can reach the null mode of the centred data
         kk = min(int(pca.n_components_), n - 1)
-        self.feature_weight_ = weight
+        self.feature_weight_ = weight[0].copy()
+        self.weight_ = weight
         self.mean_ = pca.mean_.reshape(v, f) / weight
         self.components_ = np.ascontiguousarray(pca.components_[:kk].reshape(kk, v, f))
         self.explained_variance_ = np.asarray(pca.explained_variance_[:kk], dtype=np.float64)
@@ -236,11 +281,11 @@ class ShapeModel(BaseEstimator):
         Computed in blocks of samples, so a large cohort is never copied whole."""
         x = self._check(X)
         c = self.components_.reshape(self.n_components_, -1)
-        mean_w = (self.mean_ * self.feature_weight_).ravel()
+        mean_w = (self.mean_ * self.weight_).ravel()
         out = np.empty((len(x), self.n_components_))
         step = max(1, int(2**23 // max(1, x.shape[1] * x.shape[2])))  # ~64 MB per block
         for i in range(0, len(x), step):
-            blk = (x[i : i + step] * self.feature_weight_).reshape(len(x[i : i + step]), -1)
+            blk = (x[i : i + step] * self.weight_).reshape(len(x[i : i + step]), -1)
             blk -= mean_w
             out[i : i + step] = blk @ c.T
         return out
@@ -268,8 +313,8 @@ class ShapeModel(BaseEstimator):
             )
         j = s.shape[1]
         c = self.components_[:j].reshape(j, self.n_vertices_ * len(FEATURES))
-        shapes = (self.mean_ * self.feature_weight_).ravel() + s @ c
-        shapes = shapes.reshape(len(s), self.n_vertices_, -1) / self.feature_weight_
+        shapes = (self.mean_ * self.weight_).ravel() + s @ c
+        shapes = shapes.reshape(len(s), self.n_vertices_, -1) / self.weight_
         return shapes[0] if one else shapes
 
     def reconstruct(self, X, n_modes: int | None = None) -> np.ndarray:
@@ -420,9 +465,15 @@ class ShapeModel(BaseEstimator):
             "feature_weight": (
                 ("feature",),
                 self.feature_weight_,
-                {"long_name": "weight of each feature in the PCA", "units": "1"},
+                {"long_name": "weight of each feature of the parent rows in the PCA", "units": "1"},
             ),
         }
+        if int(self.vessel_points):
+            data["weight"] = (
+                ("vertex", "feature"),
+                self.weight_,
+                {"long_name": "weight of each (row, feature) in the PCA", "units": "1"},
+            )
         if grid_faces is not None:
             gf = np.asarray(grid_faces)
             if gf.ndim != 2 or gf.shape[1] != 3 or (gf.size and (gf.min() < 0 or gf.max() >= v)):
@@ -435,6 +486,9 @@ class ShapeModel(BaseEstimator):
         rs = self.random_state
         out_attrs: dict[str, Any] = {
             "gsdf_weight": float(self.gsdf_weight),
+            "vessel_points": int(self.vessel_points),
+            "vessel_weight": float(self.vessel_weight),
+            "radius_weight": float(self.radius_weight),
             "n_samples": int(self.n_samples_),
             "svd_solver": str(self.svd_solver),
             "svd_solver_used": str(self.svd_solver_),
@@ -476,8 +530,16 @@ class ShapeModel(BaseEstimator):
             gsdf_weight=float(fw[3]),
             svd_solver=str(ds.attrs.get("svd_solver", "auto")),
             random_state=None if rs < 0 else rs,
+            vessel_points=int(ds.attrs.get("vessel_points", 0)),
+            vessel_weight=float(ds.attrs.get("vessel_weight", 1.0)),
+            radius_weight=float(ds.attrs.get("radius_weight", 1.0)),
         )
         model.feature_weight_ = fw
+        model.weight_ = (
+            ds["weight"].transpose("vertex", "feature").values.astype(np.float64)
+            if "weight" in ds
+            else np.broadcast_to(fw, (int(ds.sizes["vertex"]), 4)).copy()
+        )
         model.mean_ = ds["mean"].transpose("vertex", "feature").values.astype(np.float64)
         model.components_ = np.ascontiguousarray(
             ds["components"].transpose("mode", "vertex", "feature").values.astype(np.float64)
