@@ -11,7 +11,8 @@
 #
 # Generalized Procrustes analysis of the remeshed cohort: rotation and translation only (the scale
 # was set by stage 04), until the Procrustes distance between successive means changes by less
-# than `tol`; the reference shape is chosen by `seed`. The GSDF rides along unrotated.
+# than `tol`; the reference shape is chosen by `seed`. The GSDF rides along unrotated; the head
+# vessels (stage 05) follow their parent's rotation and translation.
 
 # %% tags=["parameters"]
 # Parameters (papermill injects a cell after this one)
@@ -34,7 +35,7 @@ warnings.filterwarnings("ignore", category=DeprecationWarning)
 import json
 
 from ssm_lib.pipeline.context import StageContext
-from ssm_lib.pipeline.steps.align import align_dataset
+from ssm_lib.pipeline.steps.align import align_dataset, align_vessels
 
 ctx = StageContext.from_notebook("align", globals())
 remeshed = ctx.load("remesh")
@@ -48,9 +49,20 @@ print(
 print("Procrustes distance between successive means:", aligned.attrs["gpa_distances"])
 
 # %% [markdown]
+# ## The head vessels follow their parents' rotation and translation
+
+# %%
+vessels = align_vessels(ctx.load("vessels"), aligned)
+print(f"{vessels.sizes['sample']} of {aligned.sizes['sample']} aligned samples have vessels")
+
+# %% [markdown]
 # ## Write the entry
 
 # %%
 aligned.attrs["parameters"] = json.dumps(ctx.parameters, sort_keys=True)
-ctx.write({"data": aligned}, samples=[str(s) for s in aligned["sample"].values], failed={})
+ctx.write(
+    {"data": aligned, "vessels": vessels},
+    samples=[str(s) for s in aligned["sample"].values],
+    failed={},
+)
 print(aligned)

@@ -14,10 +14,19 @@
 # 3.26 as numbers), and the model's evaluation as ShapeWorks defines it: compactness,
 # generalization (leave-one-out) and specificity, in mm. For the synthetic cohort, each known
 # factor against the first modes' scores.
+#
+# The whole-aorta model (`vessels="all"`, the default) appends the head vessels of stage 05,
+# aligned with their parents in stage 08: `k` points per slot with x, y, z and the radius, the
+# coordinates weighted by `vessel_weight` and the radii by `radius_weight`. Each block (parent,
+# vessel centerline, vessel radius) is then reported on its own. `vessels="none"` is the
+# thesis's model of the parent grid alone.
 
 # %% tags=["parameters"]
 # Parameters (papermill injects a cell after this one)
 gsdf_weight: float = 1.0  # weight of the GSDF against the coordinates (both mm)
+vessels: str = "all"  # head vessels in the model: all (every slot all samples have) or none
+vessel_weight: float = 1.0  # weight of the vessel centerline points against the parent's
+radius_weight: float = 1.0  # weight of the vessel radii against the parent's coordinates
 n_components: int = 0  # modes kept (0: all)
 svd_solver: str = "auto"  # auto, full or randomized
 specificity_samples: int = 200  # random shapes per mode count for the specificity
@@ -44,14 +53,25 @@ from ssm_lib.pipeline.steps.pca import (
     fit_shape_model,
     model_dataset,
     model_evaluation,
+    model_shapes,
     variance_table,
 )
+from ssm_lib.shape.evaluation import block_evaluation
 from ssm_lib.viz.figures import show_figures
+from ssm_lib.viz.notebook import show_failures
 
 ctx = StageContext.from_notebook("pca", globals())
 aligned = ctx.load("align")
 dense = dataset_to_dense(aligned)
-model = fit_shape_model(dense, gsdf_weight, n_components, svd_solver, seed)
+shapes = model_shapes(dense, ctx.load("align", "vessels"), vessels)
+print(
+    f"{len(shapes.sample_ids)} samples; the parent grid's {shapes.n_parent} rows"
+    + (f" and {shapes.k} points per vessel of {', '.join(shapes.slots)}" if shapes.slots else "")
+)
+show_failures(shapes.dropped)
+model = fit_shape_model(
+    shapes, gsdf_weight, n_components, svd_solver, seed, vessel_weight, radius_weight
+)
 
 # %% [markdown]
 # ## Variance per mode and cumulative (the thesis's Figure 3.26 as numbers)
@@ -63,18 +83,27 @@ variance_table(model).head(15)
 # ## Evaluation: compactness, generalization (leave-one-out) and specificity
 
 # %%
-evaluation = model_evaluation(model, dense.shape, n_samples=specificity_samples, random_state=seed)
+evaluation = model_evaluation(model, shapes.X, n_samples=specificity_samples, random_state=seed)
 if evaluation.data_vars:
     display(evaluation.to_dataframe().head(15))
 else:
     print(evaluation.attrs["note"])
 
 # %% [markdown]
+# ## Per block: parent, vessel centerline and vessel radius (mm)
+# Variance explained (fraction of each block's own variance), reconstruction error of the
+# training shapes and leave-one-out generalization, against the number of modes.
+
+# %%
+blocks = block_evaluation(model, shapes.X)
+display(blocks.to_dataframe().unstack("block").head(12))
+
+# %% [markdown]
 # ## Known factors of the synthetic cohort against the first modes
 
 # %%
 if "truth" in ctx.entry("cohort").datasets():
-    display(factor_correlations(model, dense.sample_ids, ctx.load("cohort", "truth")))
+    display(factor_correlations(model, shapes.sample_ids, ctx.load("cohort", "truth")))
 else:
     print("a cohort of real meshes: no known factors")
 
@@ -82,8 +111,12 @@ else:
 # ## Write the entry
 
 # %%
-model_ds = model_dataset(model, dense, aligned.attrs, ctx.parameters)
-ctx.write({"data": model_ds, "evaluation": evaluation}, samples=dense.sample_ids, failed={})
+model_ds = model_dataset(model, dense, aligned.attrs, ctx.parameters, shapes)
+ctx.write(
+    {"data": model_ds, "evaluation": evaluation, "blocks": blocks},
+    samples=shapes.sample_ids,
+    failed=shapes.dropped,
+)
 print(model_ds)
 
 # %% [markdown]

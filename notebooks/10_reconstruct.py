@@ -31,6 +31,7 @@ warnings.filterwarnings("ignore", category=DeprecationWarning)
 
 from ssm_lib.io.dataset import dataset_to_dense
 from ssm_lib.pipeline.context import StageContext
+from ssm_lib.pipeline.steps.pca import shapes_of_model
 from ssm_lib.pipeline.steps.reconstruct import kept_mode_counts, reconstruction_dataset
 from ssm_lib.shape.model import ShapeModel
 from ssm_lib.viz.figures import show_figures
@@ -39,16 +40,20 @@ ctx = StageContext.from_notebook("reconstruct", globals())
 model_ds = ctx.load("pca")
 model = ShapeModel.from_dataset(model_ds)
 dense = dataset_to_dense(ctx.load("align"))
+shapes = shapes_of_model(model_ds, dense, ctx.load("align", "vessels"))
 
 # %%
-recon = reconstruction_dataset(model, dense, kept_mode_counts(keep_shapes, model.n_components_))
-recon[["error_mean", "error_max", "gsdf_error", "ostium_error"]].mean("sample").to_dataframe()
+recon = reconstruction_dataset(
+    model, dense, kept_mode_counts(keep_shapes, model.n_components_), shapes
+)
+errors = [v for v in recon.data_vars if v.endswith("_error") or v.startswith("error_")]
+recon[errors].mean("sample").to_dataframe()
 
 # %% [markdown]
 # ## Write the entry
 
 # %%
-ctx.write({"data": recon}, samples=dense.sample_ids, failed={})
+ctx.write({"data": recon}, samples=shapes.sample_ids, failed={})
 print(recon)
 
 # %% [markdown]

@@ -228,8 +228,14 @@ def test_concurrent_writers_wait_for_lock(tmp_path):
     (different entries), or commit once and reuse (same entry); the registry verifies clean."""
     reg = Registry(tmp_path)
     with reg.lock():
-        kids = [_child(tmp_path, _CHILD_WRITE, k, 0) for k in ("one", "two", "two")]
-        time.sleep(1.0)
+        kids = [
+            _child(tmp_path, 'print("waiting", flush=True)\n' + textwrap.dedent(_CHILD_WRITE), k, 0)
+            for k in ("one", "two", "two")
+        ]
+        # each child is about to take the lock (a loaded machine may take seconds to start
+        # Python; a child that came after the release would find the entry already written)
+        assert [k.stdout.readline().strip() for k in kids] == ["waiting"] * 3
+        time.sleep(0.5)
         assert all(k.poll() is None for k in kids)  # blocked on the registry lock
         assert reg.list_entries() == []
     outs = [k.communicate(timeout=30) for k in kids]

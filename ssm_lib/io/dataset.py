@@ -690,3 +690,13 @@ def dataset_to_branch_centerlines(ds: xr.Dataset) -> dict[str, dict[str, list[Ce
             Centerline(pts, r[off[i] : off[i + 1]].copy(), arc_length(pts))
         )
     return out
+
+
+# --------------------------------------------------------------------------- models
+def parent_rows(model_ds: xr.Dataset) -> xr.Dataset:
+    """A stage 09 model dataset cut to its parent grid's rows (what the figures, the explorer
+    and the parent-only surfaces draw); the dataset itself when it has no vessel rows."""
+    if "row_block" not in model_ds.coords:
+        return model_ds
+    n = int((model_ds["row_block"].values == "parent").sum())
+    return model_ds.isel(vertex=slice(0, n))

@@ -154,15 +154,17 @@ STAGES: dict[str, Stage] = {
         declared_stage(
             "align",
             "08_align.py",
-            ("remesh",),
-            "data: the remeshed cohort after GPA (rotation, translation)",
+            ("remesh", "vessels"),
+            "data: the remeshed cohort after GPA (rotation, translation); vessels: the head "
+            "vessels moved with their parents",
         ),
         # cohort: the synthetic ground truth, against which the modes are compared
         declared_stage(
             "pca",
             "09_pca.py",
             ("align", "cohort"),
-            "data: the shape model; evaluation: compactness, generalization, specificity",
+            "data: the shape model (parent grid, then head vessels); evaluation: compactness, "
+            "generalization, specificity; blocks: the same per block",
         ),
         declared_stage(
             "reconstruct",

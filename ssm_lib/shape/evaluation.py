@@ -262,7 +262,8 @@ def reconstruction_errors(
     -------
     xarray.Dataset
         dims ``sample`` and ``n_modes``; ``error_mean`` and ``error_max``: mean and largest point
-        distance (x, y, z, mm) to the original; ``gsdf_error``: mean absolute GSDF error (mm);
+        distance (x, y, z, mm) to the original over the parent grid; for a whole-aorta model
+        also ``vessel_centerline_error`` and ``vessel_radius_error`` (mm, :func:`block_errors`); ``gsdf_error``: mean absolute GSDF error (mm);
         ``ostium_error``: Hausdorff distance (mm) between the GSDF zero level sets (ostium
         contours) of the original and the reconstruction: 0 when neither has a contour, **inf**
         when only one has (an ostium lost or invented).
@@ -278,22 +279,29 @@ def reconstruction_errors(
         raise ValueError(f"{len(ids)} sample ids for {len(x)} shapes")
     faces = np.asarray(faces)
     scores = model.transform(x)
-    out = {
-        name: np.empty((len(x), len(ns)))
-        for name in ("error_mean", "error_max", "gsdf_error", "ostium_error")
-    }
+    npar = model.n_parent_
+    names = ["error_mean", "error_max", "gsdf_error", "ostium_error"]
+    if npar < x.shape[1]:
+        names += ["vessel_centerline_error", "vessel_radius_error"]
+    out = {name: np.empty((len(x), len(ns))) for name in names}
     for i in range(len(x)):
-        ref = zero_level_set(shape_mesh(x[i], faces))
+        ref = zero_level_set(shape_mesh(x[i, :npar], faces))
         for col, m in enumerate(ns):
             rec = model.inverse_transform(scores[i, :m])
-            d = point_distance(rec, x[i])
+            d = point_distance(rec[:npar], x[i, :npar])
             out["error_mean"][i, col] = d.mean()
             out["error_max"][i, col] = d.max()
-            out["gsdf_error"][i, col] = np.abs(rec[:, 3] - x[i, :, 3]).mean()
+            out["gsdf_error"][i, col] = np.abs(rec[:npar, 3] - x[i, :npar, 3]).mean()
             out["ostium_error"][i, col] = contour_hausdorff(
-                ref, zero_level_set(shape_mesh(rec, faces)), step=hausdorff_step
+                ref, zero_level_set(shape_mesh(rec[:npar], faces)), step=hausdorff_step
             )
+            if npar < x.shape[1]:
+                _, vc, vr = block_errors(npar, rec, x[i])
+                out["vessel_centerline_error"][i, col] = vc
+                out["vessel_radius_error"][i, col] = vr
     long = {
+        "vessel_centerline_error": "mean point distance of the head vessels' centerlines",
+        "vessel_radius_error": "mean absolute error of the head vessels' radii",
         "error_mean": "mean point distance to the original",
         "error_max": "largest point distance to the original",
         "gsdf_error": "mean absolute GSDF error",

@@ -368,7 +368,7 @@ def generate_shapes(
     shapes = model.generate(w)
     out = []
     for values in shapes:
-        mesh = shape_mesh(values, grid_faces)
+        mesh = shape_mesh(values[: model.n_parent_], grid_faces)  # the parent grid's rows
         problems = check_plausible(mesh, n_xi, n_eta) if check else []
         out.append((mesh, zero_level_set(mesh), problems))
     return out

@@ -39,9 +39,12 @@ def model_arrays(model_ds: xr.Dataset) -> dict[str, Any]:
     (4,), ``scores`` (n_sample, n_mode), ``samples`` list of ids, ``modes`` (n_mode,) labels,
     ``faces`` (n_face, 3) int, ``features`` the tuple x, y, z, gsdf.
     """
+    from ssm_lib.io.dataset import parent_rows
+
     for v in ("mean", "components", "explained_variance", "grid_faces"):
         if v not in model_ds:
             raise KeyError(f"the model dataset has no {v!r} variable")
+    model_ds = parent_rows(model_ds)  # the surface: the parent grid's rows
     feats = [str(f) for f in model_ds["feature"].values]
     missing = [f for f in FEATURES if f not in feats]
     if missing:

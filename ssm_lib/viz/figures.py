@@ -371,10 +371,15 @@ def write_figures(
         [w, h] px declared, ``inputs`` (names used), ``entries`` {name: id}, ``skipped`` (the
         reason, or "" when it was made).
     """
+    from ssm_lib.io.dataset import parent_rows
+
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     ids = dict(entry_ids or {})
-    ctx: dict[str, Any] = {"inputs": dict(inputs), "sample": sample}
+    inputs = dict(inputs)
+    if inputs.get("pca") is not None:  # the thesis's figures draw the parent grid's rows
+        inputs["pca"] = parent_rows(inputs["pca"])
+    ctx: dict[str, Any] = {"inputs": inputs, "sample": sample}
     records = []
     wanted = set(figures) if figures is not None else None
     for spec in FIGURES:

@@ -65,3 +65,23 @@ def align_dataset(
         }
     )
     return out
+
+
+def align_vessels(vessels: xr.Dataset, aligned: xr.Dataset) -> xr.Dataset:
+    """The head vessels of stage 05 moved with their parents' GPA rotation and translation
+    (``aligned = original @ rotation + translation``, per sample): the samples of ``aligned``
+    that have vessels, with ``points``, ``ostium_center`` and ``ostium_normal`` (rotated only)
+    transformed; radii, lengths and angles unchanged."""
+    ids = [str(s) for s in aligned["sample"].values]
+    have = [s for s in map(str, vessels["sample"].values) if s in ids]
+    v = vessels.sel(sample=have).copy(deep=True)
+    rot = aligned["rotation"].sel(sample=have).transpose("sample", "row", "column").values
+    tr = aligned["translation"].sel(sample=have).values
+    pts = v["points"].transpose("sample", "branch", "point", "xyz").values
+    v["points"].values = np.einsum("sbpi,sij->sbpj", pts, rot) + tr[:, None, None, :]
+    c = v["ostium_center"].transpose("sample", "branch", "xyz").values
+    v["ostium_center"].values = np.einsum("sbi,sij->sbj", c, rot) + tr[:, None, :]
+    n = v["ostium_normal"].transpose("sample", "branch", "xyz").values
+    v["ostium_normal"].values = np.einsum("sbi,sij->sbj", n, rot)
+    v.attrs["title"] = "head vessels moved with their parents' alignment (stage 08)"
+    return v

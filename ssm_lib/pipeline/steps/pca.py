@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 import xarray as xr
@@ -12,23 +13,95 @@ from ssm_lib.shape.evaluation import compactness, generalization, specificity
 from ssm_lib.shape.model import ShapeModel
 
 
+class Shapes(NamedTuple):
+    """What stage 09 models: ``X`` (n, rows, 4), the parent grid's rows then, when the head
+    vessels are in the model, ``k`` points per slot of ``slots`` (x, y, z, radius); the
+    ``sample_ids`` of its rows; the aligned samples left out and why (``dropped``)."""
+
+    X: np.ndarray
+    sample_ids: list[str]
+    n_parent: int
+    slots: list[str]
+    k: int
+    dropped: dict[str, str]
+
+    @property
+    def vessel_points(self) -> int:
+        return len(self.slots) * self.k
+
+
+VESSEL_MODES = ("all", "none")
+
+
+def model_shapes(
+    dense, vessels=None, mode: str = "all", slots: Sequence[str] | None = None
+) -> Shapes:
+    """Stage 09's shapes from the aligned cohort (``dense``: :class:`ssm_lib.io.dataset.Dense`)
+    and its aligned head vessels (stage 08's ``vessels``). ``mode`` "none": the parent grid
+    alone (the thesis's model). "all": each slot every kept sample has (or ``slots``, a model's
+    own) appended as ``k`` rows of x, y, z, radius; an aligned sample without vessels (stage 05
+    refused it) is left out, with its reason in ``dropped``."""
+    if mode not in VESSEL_MODES:
+        raise ValueError(f"[pca] vessels={mode!r}: use one of {', '.join(VESSEL_MODES)}")
+    n_parent = dense.shape.shape[1]
+    if mode == "none" or vessels is None:
+        return Shapes(dense.shape, list(dense.sample_ids), n_parent, [], 0, {})
+    have = [str(s) for s in vessels["sample"].values]
+    keep = [s for s in dense.sample_ids if s in have]
+    dropped = {
+        s: f"{s}: no head vessels (stage 05 refused it); left out of the whole-aorta model"
+        for s in dense.sample_ids
+        if s not in have
+    }
+    v = vessels.sel(sample=keep)
+    present = v["present"].values.astype(bool).all(axis=0)
+    names = [str(b) for b in v["branch"].values]
+    if slots is None:
+        slots = [b for b, ok in zip(names, present, strict=True) if ok]
+    k = int(v.sizes["point"])
+    rows = [
+        np.concatenate(
+            [
+                v["points"].sel(branch=b).transpose("sample", "point", "xyz").values,
+                v["radius"].sel(branch=b).transpose("sample", "point").values[..., None],
+            ],
+            axis=-1,
+        )
+        for b in slots
+    ]
+    at = [dense.sample_ids.index(s) for s in keep]
+    X = np.concatenate([dense.shape[at], *rows], axis=1) if rows else dense.shape[at]
+    return Shapes(X, keep, n_parent, list(slots), k, dropped)
+
+
 def fit_shape_model(
-    dense, gsdf_weight: float = 1.0, n_components: int = 0, svd_solver: str = "auto", seed: int = 0
+    shapes,
+    gsdf_weight: float = 1.0,
+    n_components: int = 0,
+    svd_solver: str = "auto",
+    seed: int = 0,
+    vessel_weight: float = 1.0,
+    radius_weight: float = 1.0,
 ) -> ShapeModel:
-    """Stage 09's model of the aligned cohort (``dense``: :class:`ssm_lib.io.dataset.Dense`),
-    with the stage's parameters (``n_components`` 0: all modes). Fewer than 2 samples is an
-    error that says so."""
-    if len(dense.sample_ids) < 2:
+    """Stage 09's model of ``shapes`` (:class:`Shapes`, or a
+    :class:`ssm_lib.io.dataset.Dense` for the parent alone), with the stage's parameters
+    (``n_components`` 0: all modes). Fewer than 2 samples is an error that says so."""
+    if not isinstance(shapes, Shapes):
+        shapes = model_shapes(shapes, mode="none")
+    if len(shapes.sample_ids) < 2:
         raise ValueError(
             f"[pca] a shape model needs at least 2 samples; this cohort has "
-            f"{len(dense.sample_ids)} after the earlier stages"
+            f"{len(shapes.sample_ids)} after the earlier stages"
         )
     return ShapeModel(
         n_components=n_components or None,
         gsdf_weight=gsdf_weight,
         svd_solver=svd_solver,
         random_state=seed,
-    ).fit(dense.shape)
+        vessel_points=shapes.vessel_points,
+        vessel_weight=vessel_weight,
+        radius_weight=radius_weight,
+    ).fit(shapes.X)
 
 
 def model_evaluation(model: ShapeModel, X, n_samples: int = 200, random_state=0) -> xr.Dataset:
@@ -39,20 +112,52 @@ def model_evaluation(model: ShapeModel, X, n_samples: int = 200, random_state=0)
     return evaluation_dataset(model, X, n_samples=n_samples, random_state=random_state)
 
 
-def model_dataset(model: ShapeModel, dense, aligned_attrs, parameters) -> xr.Dataset:
+def model_dataset(model: ShapeModel, dense, aligned_attrs, parameters, shapes=None) -> xr.Dataset:
     """The model as stage 09's ``data`` (:meth:`ShapeModel.to_dataset`) with the grid of the
-    aligned cohort (``dense`` and its attrs ``n_xi``, ``n_eta``) and the parameters."""
-    return model.to_dataset(
-        dense.sample_ids,
-        xi=dense.coords.get("xi"),
-        eta=dense.coords.get("eta"),
+    aligned cohort (``dense`` and its attrs ``n_xi``, ``n_eta``) and the parameters. With head
+    vessels (``shapes``: :class:`Shapes`), the vessel rows follow the grid's: ``xi``/``eta`` are
+    NaN there, the coordinates ``row_block(vertex)`` ("parent" or the slot) and
+    ``row_point(vertex)`` (the point along the vessel, -1 on the grid) say which row is which,
+    and attrs ``vessel_slots`` (JSON) and ``vessel_k`` how to build a shape's rows again."""
+    shapes = shapes if shapes is not None else model_shapes(dense, mode="none")
+    pad = np.full(shapes.vessel_points, np.nan)
+
+    def padded(name):
+        c = dense.coords.get(name)
+        return None if c is None else np.concatenate([np.asarray(c, float), pad])
+
+    ds = model.to_dataset(
+        shapes.sample_ids,
+        xi=padded("xi"),
+        eta=padded("eta"),
         grid_faces=dense.grid_faces,
         attrs={
             "n_xi": aligned_attrs["n_xi"],
             "n_eta": aligned_attrs["n_eta"],
             "parameters": dict(parameters),
+            "vessel_slots": list(shapes.slots),
+            "vessel_k": int(shapes.k),
         },
     )
+    block = ["parent"] * shapes.n_parent + [b for b in shapes.slots for _ in range(shapes.k)]
+    point = [-1] * shapes.n_parent + [j for _ in shapes.slots for j in range(shapes.k)]
+    return ds.assign_coords(
+        row_block=("vertex", np.array(block, dtype=object)),
+        row_point=("vertex", np.array(point, dtype=np.int64)),
+    )
+
+
+def shapes_of_model(model_ds: xr.Dataset, dense, vessels=None) -> Shapes:
+    """The shapes a stage 09 model was fitted on, built again from the aligned cohort and its
+    aligned vessels: the model's own slots (none for a parent-only model)."""
+    import json
+
+    slots = json.loads(model_ds.attrs.get("vessel_slots", "[]"))
+    if not slots:
+        return model_shapes(dense, mode="none")
+    if vessels is None:
+        raise ValueError("[pca] the model has head vessels: give the aligned vessels")
+    return model_shapes(dense, vessels, "all", slots=slots)
 
 
 def evaluation_dataset(

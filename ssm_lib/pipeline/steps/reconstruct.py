@@ -29,21 +29,34 @@ def kept_mode_counts(keep_shapes: str, n_components: int) -> list[int]:
     return sorted({k for k in counts if k <= n_components} | {int(n_components)})
 
 
-def reconstruction_dataset(model: ShapeModel, dense, keep: Sequence[int]) -> xr.Dataset:
+def reconstruction_dataset(
+    model: ShapeModel, dense, keep: Sequence[int], shapes=None
+) -> xr.Dataset:
     """Stage 10: :func:`reconstruction_errors` for n = 0 .. all modes, and the reconstructed
     shapes for the mode counts in ``keep`` as ``reconstruction(sample, kept_modes, vertex,
-    feature)`` (mm). ``dense`` is :class:`ssm_lib.io.dataset.Dense` (the aligned cohort)."""
-    X = dense.shape
+    feature)`` (mm, the parent grid). ``dense`` is :class:`ssm_lib.io.dataset.Dense` (the
+    aligned cohort); for a whole-aorta model ``shapes`` are the model's
+    (:func:`ssm_lib.pipeline.steps.pca.shapes_of_model`), and the vessels' rows rebuilt go to
+    ``vessel_reconstruction(sample, kept_modes, vessel_row, feature)`` (x, y, z, radius)."""
+    X = dense.shape if shapes is None else shapes.X
+    ids = dense.sample_ids if shapes is None else shapes.sample_ids
     errors = reconstruction_errors(
-        model, X, dense.grid_faces, list(range(model.n_components_ + 1)), dense.sample_ids
+        model, X, dense.grid_faces, list(range(model.n_components_ + 1)), ids
     )
     keep = [k for k in keep if 0 <= k <= model.n_components_]
-    shapes = np.stack([model.reconstruct(X, k) for k in keep], axis=1)
+    rebuilt = np.stack([model.reconstruct(X, k) for k in keep], axis=1)
+    npar = model.n_parent_
     errors["reconstruction"] = (
         ("sample", "kept_modes", "vertex", "feature"),
-        shapes,
+        rebuilt[:, :, :npar],
         {"units": "mm", "long_name": "shape rebuilt from its first kept_modes modes"},
     )
+    if npar < X.shape[1]:
+        errors["vessel_reconstruction"] = (
+            ("sample", "kept_modes", "vessel_row", "feature"),
+            rebuilt[:, :, npar:],
+            {"units": "mm", "long_name": "head vessels rebuilt (x, y, z, radius)"},
+        )
     errors = errors.assign_coords(
         kept_modes=("kept_modes", np.asarray(keep, dtype=np.int64)),
         feature=("feature", list(dense.features)),
