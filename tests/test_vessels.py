@@ -234,3 +234,29 @@ def test_the_stage_datasets_round_trip():
     assert (
         again["s1"]["BCA"].stop == v1["BCA"].stop and again["s1"]["BCA"].length == v1["BCA"].length
     )
+
+
+def test_a_bovine_trunk_named_as_one_group_is_shared_out():
+    """The cohort stage names a bovine trunk's ends "BCA+LCCA": the path ending farthest along
+    the parent (toward the outlet, +z here) becomes the LCCA, which starts where it leaves the
+    BCA; the BCA keeps the other path."""
+    r = 4.0
+    bca = line([0, 0, 0], [1, 0, 0], 60.0)
+    lcca = np.vstack([bca[bca[:, 0] <= 15.0], line([15.0, 0, 0], [0, 0, 1], 50.0)[1:]])
+    lsa = stage01(line([0, 0, 50], [1, 0, 0], 60), 3.0)
+    out = extract_vessels(
+        "s",
+        {"BCA+LCCA": [stage01(lcca, 3.0), stage01(bca, r)], "LSA": [lsa]},
+        [("BCA+LCCA", ostium_loop([1, 0, 0], r)), ("LSA", ostium_loop([1, 0, 0], 3.0, z0=50.0))],
+        parent_centerline(),
+    )
+    assert list(out) == ["BCA", "LCCA", "LSA"]
+    assert abs(out["BCA"].points[-1, 2]) < 1e-9  # the straight one along x
+    assert out["LCCA"].points[-1, 2] > 20.0 and out["LCCA"].points[0, 0] >= 15.0
+    with pytest.raises(SampleError, match="the branch group BCA\\+LCCA has 1 vessel ends for 2"):
+        extract_vessels(
+            "s",
+            {"BCA+LCCA": [stage01(bca, r)], "LSA": [lsa]},
+            [("BCA+LCCA", ostium_loop([1, 0, 0], r))],
+            parent_centerline(),
+        )

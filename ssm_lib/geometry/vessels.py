@@ -238,6 +238,32 @@ def extract_vessel(
     return Vessel(branch, pts, rad, length, center, normal, angle, stop, shared)
 
 
+def split_shared(
+    sample: str, centerlines: Mapping[str, Sequence[Centerline]], parent: Centerline
+) -> dict[str, list[Centerline]]:
+    """Centerlines of a branch group the cohort stage named ``BCA+LCCA`` (a bovine trunk: one
+    vessel leaves the aorta, the LCCA comes off it) shared out between the two: the path whose
+    end lies farthest along the parent (toward the outlet) is the LCCA's, the others the BCA's
+    (its right subclavian and carotid). Groups of one name are kept as they are."""
+    out: dict[str, list[Centerline]] = {}
+    for name, paths in centerlines.items():
+        members = slot_order(name.split("+"))
+        if len(members) == 1:
+            out.setdefault(name, []).extend(paths)
+            continue
+        if len(members) > 2 or len(paths) < 2:
+            raise SampleError(
+                sample,
+                f"the branch group {name} has {len(paths)} vessel ends for {len(members)} vessels",
+                "name its vessel ends one by one (a sidecar file) so each vessel has its own",
+            )
+        at = [int(np.argmin(np.linalg.norm(parent.points - p.points[0], axis=1))) for p in paths]
+        order = np.argsort([parent.abscissa[i] for i in at], kind="stable")
+        out.setdefault(members[0], []).extend(paths[i] for i in order[:-1])
+        out.setdefault(members[1], []).append(paths[order[-1]])
+    return out
+
+
 def extract_vessels(
     sample: str,
     centerlines: Mapping[str, Sequence[Centerline]],
@@ -251,6 +277,7 @@ def extract_vessels(
     ``{branch: [Centerline, ...]}`` (stage 01's, end -> parent); ``loops``: (loop name, points)
     for each ostium loop, a shared ostium named ``BCA+LCCA``. A branch of ``required`` with no
     loop or no centerline fails the sample; ``kw`` go to :func:`extract_vessel`."""
+    centerlines = split_shared(sample, centerlines, parent)
     owner: dict[str, tuple[np.ndarray, list[str]]] = {}
     for name, pts in loops:
         members = slot_order(name.split("+"))
