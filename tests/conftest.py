@@ -44,3 +44,13 @@ def real_data() -> Path:
             pytest.fail(f"real meshes not found at {REAL_DATA} (SSM_REQUIRE_REAL_DATA is set)")
         pytest.skip(f"real meshes not found at {REAL_DATA} (set SSM_REAL_DATA)")
     return REAL_DATA
+
+
+def pytest_collection_modifyitems(config, items):
+    """A test that reads the real meshes is `real` and `slow` even if its marks were forgotten, so
+    `-m "not slow"` never touches ../shared/data/real and `-m real` finds every such test."""
+    for item in items:
+        if "real_data" in getattr(item, "fixturenames", ()):
+            for name in ("real", "slow"):
+                if item.get_closest_marker(name) is None:
+                    item.add_marker(name)

@@ -30,6 +30,7 @@ def torus_section(major=50.0, minor=10.0, angle=np.pi, n_phi=240, n_theta=72):
     return pv.PolyData(pts, np.asarray(faces).ravel())
 
 
+@pytest.mark.slow
 def test_cylinder_centerline_is_its_axis():
     """From a zigzag path (+-3 mm off the axis) between the two loop centres, the refined
     centerline of an R = 10 mm cylinder lies on the axis (within 0.05 mm: the polygonal section's
@@ -75,6 +76,7 @@ def test_torus_section_centerline_is_the_core_circle():
     ],
     ids=["normal_open", "bovine_closed", "aneurysm_open"],
 )
+@pytest.mark.slow
 def test_parent_centerline_matches_the_true_one(params):
     """On synthetic aortas the refined parent centerline is within 0.3 mm of the true one on
     average (the target for stage 01 is 1 mm; measured 0.05-0.07) and within 1.5 mm everywhere

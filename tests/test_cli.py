@@ -38,6 +38,7 @@ def test_console_script_is_installed():
         assert verb in out
 
 
+@pytest.mark.slow
 def test_main_job_prints_run_summary(capsys, tmp_path):
     """`ssm run --synthetic 2` runs the cohort notebook into the registry and ends on what it
     made: the cohort's entry with its 2 samples, none refused, and its report; a second run runs
@@ -67,6 +68,7 @@ def test_main_job_prints_run_summary(capsys, tmp_path):
     assert re.search(rf"^cohort +fresh +{row[1]} +2 +0 ", out, re.MULTILINE)
 
 
+@pytest.mark.slow
 def test_registry_verbs(capsys, tmp_path):
     """list, show, log, tag, verify and export work on a run's entry; verify exits 1 after one
     byte of data.nc is flipped and names the entry."""
@@ -113,6 +115,7 @@ def test_registry_verbs(capsys, tmp_path):
     assert eid in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_ingest_reports_a_bad_file_and_goes_on(capsys, tmp_path):
     """One unreadable file among good ones fails alone, with its reason in the table."""
     (tmp_path / "junk.stl").write_text("solid nothing\nendsolid nothing\n")

@@ -300,6 +300,7 @@ def _reset(page):
     _render(page, lambda: page.get_by_role("button", name="mean", exact=True).click())
 
 
+@pytest.mark.slow
 def test_html_explorer_loads_from_file_without_errors(explorer_page, inputs):
     """From file:// the page renders the mean with no console error, no JS exception and no
     failed request; its marching-triangles contour has the same segments as VTK's contour of
@@ -326,6 +327,7 @@ def test_html_explorer_loads_from_file_without_errors(explorer_page, inputs):
     assert dist.max() < 1e-3
 
 
+@pytest.mark.slow
 def test_html_slider_changes_the_surface(explorer_page, inputs):
     """Moving PC1's slider to +3 sd (keyboard End) redraws the surface (pixels differ) and the
     drawn shape is the model's at +3 sd."""
@@ -346,6 +348,7 @@ def test_html_slider_changes_the_surface(explorer_page, inputs):
     np.testing.assert_allclose(shape, model_shape(inputs["pca"], [3.0]), atol=1e-2)
 
 
+@pytest.mark.slow
 def test_html_sample_picker_shows_reconstructions(explorer_page, inputs):
     """Picking a sample and n shows its n-mode reconstruction (view changes, errors from the
     reconstruction entry in the status) and 'training shape' shows the aligned sample."""
@@ -466,6 +469,7 @@ def _wait_view_change(page, before: bytes, timeout: float = 10.0) -> bytes:
         page.wait_for_timeout(250)
 
 
+@pytest.mark.slow
 def test_trame_app_slider_reaches_server_and_changes_view(browser, trame_server, inputs):
     """The app serves its page on 127.0.0.1 (its URL carries the launch secret); a slider moved in the browser reaches the server
     (the server-written status says PC1 +3.00 sd and counts one more update) and the rendered
@@ -512,6 +516,7 @@ def test_trame_app_slider_reaches_server_and_changes_view(browser, trame_server,
     page.close()
 
 
+@pytest.mark.slow
 def test_trame_export_refuses_paths_and_writes_only_into_the_export_folder(
     browser, trame_server, tmp_path
 ):
@@ -596,6 +601,7 @@ def _wslink_hello(
         return pool.submit(asyncio.run, go()).result()
 
 
+@pytest.mark.slow
 def test_trame_websocket_refuses_other_origins(trame_server):
     """The handshake is refused (HTTP 403) for another site's Origin, for another name, port or
     scheme of this server, for a missing Origin and for a DNS-rebinding page (Host and Origin
@@ -617,6 +623,7 @@ def test_trame_websocket_refuses_other_origins(trame_server):
     assert _wslink_hello(url, own) == (101, None)
 
 
+@pytest.mark.slow
 def test_trame_websocket_login_needs_the_launch_secret(trame_server):
     """From the page's own origin, wslink's login with trame's default secret or none is
     refused; the secret of this launch (in the page's URL) logs in."""

@@ -47,6 +47,7 @@ def _png(path):
         return np.asarray(im.convert("RGB"))
 
 
+@pytest.mark.slow
 def test_every_figure_is_made_with_its_declared_size(written):
     """Each figure of the thesis list is written as a PNG of exactly its declared pixel size,
     and is not blank: several colours, and at least 3 % of pixels differ from the background."""
@@ -92,6 +93,7 @@ def test_every_figure_is_made_with_its_declared_size(written):
         assert 1 - background.mean() > 0.03, f"{fid} is almost empty"
 
 
+@pytest.mark.slow
 def test_records_name_inputs_and_entry_ids(written):
     """Each record lists the inputs it was made from and their registry entry ids."""
     _, records, _ = written
@@ -105,6 +107,7 @@ def test_records_name_inputs_and_entry_ids(written):
         assert set(r["entries"]) == set(r["inputs"])
 
 
+@pytest.mark.slow
 def test_interactive_versions_are_plotly_pages(written):
     """The HTML figures reference the plotly.min.js written once beside them (works offline)."""
     out, records, _ = written
@@ -116,6 +119,7 @@ def test_interactive_versions_are_plotly_pages(written):
         assert 'src="plotly.min.js"' in text and "Plotly.newPlot" in text, f
 
 
+@pytest.mark.slow
 def test_index_links_every_file_and_entry(written):
     """index.html links every written file (images and HTML) and names the entry ids."""
     out, records, index = written
@@ -131,6 +135,7 @@ def test_index_links_every_file_and_entry(written):
             assert eid in text
 
 
+@pytest.mark.slow
 def test_missing_inputs_skip_with_a_note(inputs, tmp_path):
     """Without the reconstruction and gsdf datasets those figures are skipped, each with the
     reason in its record and in the index; the others are still made."""
@@ -144,6 +149,7 @@ def test_missing_inputs_skip_with_a_note(inputs, tmp_path):
     assert "Skipped" in text and "fig3_32" in text and "no &#x27;reconstruct&#x27;" in text
 
 
+@pytest.mark.slow
 def test_a_stage_without_the_field_is_skipped(inputs, tmp_path):
     """A mesh dataset lacking the GDF field skips the GDF figures rather than crashing."""
     no_gdf = dict(inputs, gsdf=inputs["gsdf"].drop_vars("gdf"))

@@ -189,6 +189,7 @@ def test_loop_distance_heat_error_is_bounded(cyl, disk0):
     assert np.median(err) < 0.3
 
 
+@pytest.mark.slow
 def test_hybrid_is_exact_in_band_and_close_beyond(cyl, disk0):
     """Hybrid: bit-for-bit the exact result within the band (10 mm here; the proven band it
     reports is at least that), and beyond it the extrapolated fast marching within 0.05 mm
@@ -257,7 +258,9 @@ def test_sign_right_beyond_one_edge(cyl, disk0):
     assert np.array_equal(f["gsdf"], f["membership"] * f["gdf"])
 
 
-@pytest.mark.parametrize("method", ["exact", "heat", "hybrid"])
+@pytest.mark.parametrize(
+    "method", ["exact", "heat", pytest.param("hybrid", marks=pytest.mark.slow)]
+)
 def test_loop_across_seam_same_as_away_from_it(cyl, disk0, method):
     """The same ostium centred on the seam (theta0 = pi, straddling xi = +-pi) and at theta0 = 0:
     after rotating vertex indices by half a turn, membership is identical and the GSDF agrees to

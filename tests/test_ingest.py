@@ -12,6 +12,9 @@ from ssm_lib import synthetic as S
 from ssm_lib.geometry.mesh import boundary_loops, edge_face_counts, faces_array
 from ssm_lib.pipeline.steps.ingest import ingest_surface, summary_table
 
+# every test ingests synthetic aortas (the module's cohort) or real meshes
+pytestmark = pytest.mark.slow
+
 CASES = {
     "normal_open": S.AortaParams(),
     "normal_closed": S.AortaParams(ends="closed"),

@@ -92,6 +92,7 @@ def _replace_bytes(path: Path, old: bytes, new: bytes) -> None:
 
 
 # --------------------------------------------------------------------------- defect 2
+@pytest.mark.slow
 def test_a_flipped_sample_name_in_a_reused_entry_stops_the_run(toy):
     """Before: the cohort entry with a sample name changed in its (uncompressed) data.nc was
     reused as fresh and the change spread into a parent entry whose id was a clean run's. Now
@@ -109,6 +110,7 @@ def test_a_flipped_sample_name_in_a_reused_entry_stops_the_run(toy):
     assert not reg.exists("parent", pid)
 
 
+@pytest.mark.slow
 def test_an_input_with_a_changed_byte_is_never_read(toy):
     """A notebook's read of an input entry (StageContext.load -> Entry.open_dataset) checks the
     file's sha256 first: a changed byte raises CorruptEntryError, the data is never returned."""
@@ -121,6 +123,7 @@ def test_an_input_with_a_changed_byte_is_never_read(toy):
         ctx.load("cohort")
 
 
+@pytest.mark.slow
 def test_a_tampered_meta_is_corrupt(toy):
     """meta.json whose parameters were edited no longer hashes to its folder's id: corrupt."""
     reg, stages, go = toy
@@ -130,6 +133,7 @@ def test_a_tampered_meta_is_corrupt(toy):
         go()
 
 
+@pytest.mark.slow
 def test_verify_repair_moves_corrupt_entries_aside_and_the_next_run_recomputes(toy, capsys):
     """`ssm registry verify --repair` moves the corrupt entry into .corrupt/ (nothing deleted),
     removes the refs left pointing nowhere, exits 0 when no problem is left; the next run
@@ -151,6 +155,7 @@ def test_verify_repair_moves_corrupt_entries_aside_and_the_next_run_recomputes(t
     assert reg.verify() == []
 
 
+@pytest.mark.slow
 def test_the_check_is_cached_only_while_the_file_is_unchanged(toy):
     """Opening an input twice hashes it once (the cache key is size, mtime and inode), and a
     rewrite of the file after the first check is still caught."""
@@ -168,6 +173,7 @@ def test_the_check_is_cached_only_while_the_file_is_unchanged(toy):
 
 
 # --------------------------------------------------------------------------- defect 8 (registry)
+@pytest.mark.slow
 def test_an_entry_folder_without_meta_stops_the_run_before_any_work(toy):
     """Before: a folder <stage>/<id>/ without meta.json was recomputed, then the run failed on
     it. Now the run stops first, saying what to do, and runs no notebook."""
@@ -198,6 +204,7 @@ class _LosingRegistry(Registry):
         super()._commit(w)
 
 
+@pytest.mark.slow
 def test_the_loser_of_two_concurrent_runs_says_the_other_entry_was_kept(toy):
     """The run whose identical entry was committed first by another run says so."""
     reg, stages, go = toy
@@ -243,6 +250,7 @@ def _read_only(folder: Path, argv: list[str]) -> list[str]:
     return argv
 
 
+@pytest.mark.slow
 def test_a_read_only_registry_serves_a_run_with_nothing_to_do(tmp_path):
     """Before: a run whose entries were all fresh crashed with a PermissionError traceback on
     refs/<stage>/latest. Now it succeeds and reports what is there; a run that must write says
@@ -310,6 +318,7 @@ def test_the_cohort_fingerprint_survives_unreadable_paths_and_follows_them(tmp_p
     assert second["source_sha256"] != first["source_sha256"]
 
 
+@pytest.mark.slow
 def test_one_bad_path_or_a_shared_stem_is_one_refused_sample(tmp_path):
     """A cohort folder with a good mesh, a broken link, a folder named like a mesh, and a.vtp
     beside a.stl: the cohort stage keeps the good sample and refuses each of the others with its
@@ -351,6 +360,7 @@ def test_ingest_refuses_both_files_of_one_stem(tmp_path, capsys):
     )
 
 
+@pytest.mark.slow
 def test_every_mesh_refused_ends_with_the_refused_table(tmp_path):
     """Before: `KeyError: "None of ['sample'] are in the columns"`. Now the stage stops with
     "no sample left: nothing to model" and each refused sample with its reason."""

@@ -147,6 +147,7 @@ def test_bad_sidecar_is_reported(tmp_path):
     assert "a.json is not valid JSON" in msg
 
 
+@pytest.mark.slow
 def test_bad_tube_without_branches(tmp_path):
     """A plain tube is not an aorta with head vessels: ingest refuses it, naming the sample."""
     p = tmp_path / "tube.vtp"

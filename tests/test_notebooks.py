@@ -141,12 +141,12 @@ def test_jupyterlab_saves_a_stage_source_back_as_it_was(tmp_path):
         cm.save({"type": "notebook", "format": "json", "content": model["content"]}, stage.notebook)
         assert (folder / stage.notebook).read_bytes() == before, stage.notebook
     assert not list(folder.glob("*.ipynb"))
-    nb = cm.get("07_align.py", content=True, type="notebook")["content"]
+    nb = cm.get("08_align.py", content=True, type="notebook")["content"]
     cell = next(c for c in nb.cells if "parameters" in c.metadata.get("tags", []))
     cell.source = cell.source.replace("max_iter: int = 100", "max_iter: int = 7")
-    cm.save({"type": "notebook", "format": "json", "content": nb}, "07_align.py")
-    assert "max_iter: int = 7  # iterations at most" in (folder / "07_align.py").read_text()
-    assert notebook_parameters(folder / "07_align.py")["max_iter"].default == 7
+    cm.save({"type": "notebook", "format": "json", "content": nb}, "08_align.py")
+    assert "max_iter: int = 7  # iterations at most" in (folder / "08_align.py").read_text()
+    assert notebook_parameters(folder / "08_align.py")["max_iter"].default == 7
 
 
 # --------------------------------------------------------------------------- the context

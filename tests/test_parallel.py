@@ -42,6 +42,7 @@ def worker_pid(_arg):
 # ------------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_results_in_input_order_with_two_workers():
     """Results come back keyed in the input order although they complete in another order,
     computed in worker processes (not this one)."""
@@ -64,6 +65,7 @@ def test_serial_workers_zero_same_results_in_process():
     assert pids == {"x": os.getpid()}
 
 
+@pytest.mark.slow
 def test_raising_sample_recorded_others_succeed():
     """A sample whose function raises is recorded as "[stage] sample: Type: message"; the other
     samples still return their results; a SampleError (raised in a worker process, which knows
@@ -81,6 +83,7 @@ def test_raising_sample_recorded_others_succeed():
     assert failed["s3"] == "[ingest] s3: no centerline found. check the mesh is closed"
 
 
+@pytest.mark.slow
 def test_dead_worker_recorded_others_succeed():
     """A sample whose worker process dies (os._exit) is recorded as died, is not retried, and the
     three others (including any queued behind it) still complete on the replaced worker."""
@@ -106,6 +109,7 @@ def test_max_failures():
     assert results == {"s1": 1, "s3": 3} and list(failed) == ["bad"]
 
 
+@pytest.mark.slow
 def test_max_failures_through_dask():
     """The TooManyFailures check also applies on the distributed path."""
     items = {"s1": ("ok", 0.0, 1), "bad": ("raise", "boom")}
@@ -113,6 +117,7 @@ def test_max_failures_through_dask():
         map_samples(work, items, workers=1, max_failures=0, progress=False)
 
 
+@pytest.mark.slow
 def test_existing_scheduler_is_used_and_left_running():
     """With scheduler=address, the work runs on that cluster and only our client is closed: the
     cluster still serves a second call."""

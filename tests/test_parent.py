@@ -17,6 +17,9 @@ from ssm_lib.geometry.mesh import (
 from ssm_lib.geometry.parent import extract_parent
 from ssm_lib.pipeline.steps.ingest import ingest_file, ingest_surface
 
+# every test cuts the branches off a synthetic or real aorta (seconds to a minute each)
+pytestmark = pytest.mark.slow
+
 CASES = {
     "normal_open": S.AortaParams(),
     "bovine_closed": S.AortaParams(variant="bovine", ends="closed"),
@@ -127,6 +130,7 @@ def test_a_users_own_parent_is_checked_and_recorded(tmp_path):
         parent_job(("u2", aorta, str(tmp_path), "native"))
 
 
+@pytest.mark.real
 def test_vmtk_centerlines_option_gives_the_same_parent(real_data):
     """With `centerlines=vmtk` the medial paths come from vmtkCenterlines (profile-id seeding,
     run in a child process so a crash or a VMTK error fails one sample): on the author's

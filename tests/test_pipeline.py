@@ -119,6 +119,7 @@ def cohort_run(tmp_path_factory):
     return reg, params, result, log, root
 
 
+@pytest.mark.slow
 def test_cohort_notebook_writes_its_entry(cohort_run):
     """Stage 00 under papermill writes `cohort/<id>/` with data.nc (ragged meshes: points(point,
     xyz) in mm, faces(face, corner), point_count/face_count(sample), label(point)), ends.nc (5
@@ -155,6 +156,7 @@ def test_cohort_notebook_writes_its_entry(cohort_run):
     assert any("injected-parameters" in c.metadata.get("tags", []) for c in executed.cells)
 
 
+@pytest.mark.slow
 def test_second_run_runs_nothing_and_same_id(cohort_run):
     """Nothing changed: the second run executes no notebook, says so, and plans the same id."""
     reg, params, result, log, root = cohort_run
@@ -167,6 +169,7 @@ def test_second_run_runs_nothing_and_same_id(cohort_run):
     assert "nothing changed: no stage ran" in log2
 
 
+@pytest.mark.slow
 def test_status_names_the_changed_parameter(cohort_run):
     """status: the cohort ran (fresh), the later stages never did; a changed seed makes the
     cohort stale and says which parameter changed."""
@@ -226,6 +229,7 @@ def toy_stages(tmp_path):
     }
 
 
+@pytest.mark.slow
 def test_changing_a_parameter_reruns_exactly_the_stages_after_it(tmp_path, toy_stages):
     """Change parent's parameter: only parent runs; change cohort's: both run; the downstream
     entry reads the upstream entry of the same run (by id), and status says why it was stale."""
@@ -353,6 +357,7 @@ def _ssm(*args, registry: Path, **kw):
     )
 
 
+@pytest.mark.slow
 def test_sigkill_mid_run_leaves_no_entry_and_next_run_completes(tmp_path):
     """A run killed hard while its notebook executes leaves no cohort entry (only a stale temp
     folder, which the next writer cleans); the next run completes and registers the entry."""
@@ -375,6 +380,7 @@ def test_sigkill_mid_run_leaves_no_entry_and_next_run_completes(tmp_path):
     assert not [p for p in (registry / ".tmp").iterdir() if p.is_dir()]
 
 
+@pytest.mark.slow
 def test_two_runs_at_once_both_end_correctly(tmp_path):
     """Two runs started together on one registry both succeed; one entry results (the later
     commit keeps the existing identical entry) and latest points at it."""
@@ -387,6 +393,7 @@ def test_two_runs_at_once_both_end_correctly(tmp_path):
     assert (registry / "refs" / "cohort" / "latest").read_text().strip() == entries[0].name
 
 
+@pytest.mark.slow
 def test_a_bad_mesh_is_recorded_and_left_out(tmp_path):
     """A cohort folder with one good mesh and one broken file: the entry holds the good sample,
     meta.json records the broken one with its error, and the run goes on."""
@@ -413,6 +420,7 @@ def test_a_bad_mesh_is_recorded_and_left_out(tmp_path):
     )
 
 
+@pytest.mark.slow
 def test_same_run_twice_gives_byte_identical_meta_apart_from_times(tmp_path, cohort_run):
     """The same parameters and code in a fresh registry give the same entry id, the same file
     hashes (data.nc, ends.nc, the canonicalized executed notebook, the picture) and a meta.json

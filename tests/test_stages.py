@@ -21,6 +21,9 @@ from ssm_lib.pipeline.registry import Registry
 from ssm_lib.pipeline.runner import resolve_parameters, run
 from ssm_lib.pipeline.stages import STAGE_NAMES, STAGES
 
+# every test here reads the one run of all 13 notebooks (minutes)
+pytestmark = pytest.mark.slow
+
 N = 3  # synth_000..002: normal arches, three ostia each
 
 

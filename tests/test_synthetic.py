@@ -51,6 +51,7 @@ def _digest(a):
     ).hexdigest()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", list(CASES))
 def test_mesh_is_valid(aortas, case):
     """Triangles only; every edge in 1 or 2 triangles (manifold); exactly 1 connected component;
@@ -67,6 +68,7 @@ def test_mesh_is_valid(aortas, case):
     assert np.all((tri[:, 0] != tri[:, 1]) & (tri[:, 1] != tri[:, 2]) & (tri[:, 0] != tri[:, 2]))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", ["default", "bovine", "aneurysm", "four_branch"])
 def test_open_ends_are_planar_loops(aortas, case):
     """Open ends: exactly 2 + n_branches boundary loops, one per recorded end; every loop vertex lies
@@ -88,6 +90,7 @@ def test_open_ends_are_planar_loops(aortas, case):
     assert matched == {e.name for e in a.ends}
 
 
+@pytest.mark.slow
 def test_closed_has_no_boundary_and_positive_volume(aortas):
     """Closed ends: 0 boundary edges (watertight), signed volume > 0 (outward normals) and equal to
     VTK's |volume| within 1e-6 relative; every cap vertex is on its end plane (< 1e-6 mm)."""
@@ -106,6 +109,7 @@ def test_closed_has_no_boundary_and_positive_volume(aortas):
         assert np.abs(sd[on]).max() < 1e-6
 
 
+@pytest.mark.slow
 def test_closed_caps_are_well_shaped(aortas):
     """Cap triangles (all vertices on an end plane) are well shaped: aspect ratio (VTK, 1 for an
     equilateral triangle) 95th percentile < 1.8 and max < 4 (concentric rings, not a skinny fan whose
@@ -122,6 +126,7 @@ def test_closed_caps_are_well_shaped(aortas):
         assert np.percentile(ar[cap], 95) < 1.8 and ar[cap].max() < 4.0, (e.name, ar[cap].max())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", list(CASES))
 def test_ostia_on_surface_and_closed(aortas, case):
     """Each ostium is an ordered closed loop lying on the mesh (distance < 0.05 mm: its points are on
@@ -148,6 +153,7 @@ def test_ostia_on_surface_and_closed(aortas, case):
         )
 
 
+@pytest.mark.slow
 def test_ostium_count_and_names(aortas):
     """Normal arch: 3 ostia BCA, LCCA, LSA (in order); bovine: 2 ostia, the shared one naming BCA and
     LCCA, plus LSA; four_branch: 4 ostia (BCA, LCCA, LVA, LSA)."""
@@ -161,6 +167,7 @@ def test_ostium_count_and_names(aortas):
     ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", list(CASES))
 def test_labels(aortas, case):
     """Every expected label is present (0-3, plus 4 for four_branch) and no other; each labelled set
@@ -188,6 +195,7 @@ def test_labels(aortas, case):
             assert np.percentile(res, 95) < 1.0
 
 
+@pytest.mark.slow
 def test_bovine_lcca_labels_follow_lcca_tube(aortas):
     """Bovine: the LCCA label is on the LCCA tube (median | |p - c| - r | < 0.3 mm to the LCCA
     centerline) and the LCCA centerline starts on the BCA centerline (distance < 1e-6 mm)."""
@@ -200,6 +208,7 @@ def test_bovine_lcca_labels_follow_lcca_tube(aortas):
     assert (a.labels == LABELS["LCCA"]).sum() > 500
 
 
+@pytest.mark.slow
 def test_polydata_carries_ground_truth(aortas):
     """to_polydata(): point_data["label"] int8 and field_data["ground_truth"] is the canonical JSON of
     ground_truth(), round-tripping the params (AortaParams.from_dict) and listing every end."""
@@ -216,6 +225,7 @@ def test_polydata_carries_ground_truth(aortas):
         assert abs(np.linalg.norm(e.normal) - 1) < 1e-12
 
 
+@pytest.mark.slow
 def test_parent_geometry(aortas):
     """Parent centerline length within 250-350 mm; root radius 14-16 mm, descending 10-12 mm; the
     outlet is below the root (z_outlet < z_inlet) and +z is superior (arch apex is the highest
@@ -233,6 +243,7 @@ def test_parent_geometry(aortas):
     assert np.abs(c @ np.linalg.svd(c)[2][-1]).max() > 2.0
 
 
+@pytest.mark.slow
 def test_same_seed_same_bytes_different_seed_differs(aortas):
     """make_aorta twice with the same params gives byte-identical points and faces (sha256) and the
     same ground-truth JSON; seed=1 gives different points."""
@@ -267,6 +278,7 @@ def test_cohort_factors_uncorrelated_and_recorded():
         p.validate()
 
 
+@pytest.mark.slow
 def test_factors_recorded_on_sample(aortas):
     """SyntheticAorta.factors holds each COHORT_FACTORS value of its params (exactly)."""
     a = aortas["aneurysm"]
