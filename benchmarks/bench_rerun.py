@@ -84,10 +84,13 @@ def main() -> None:
         metavar="LABEL=PATH",
         help="a registry that tree made already (copied, not changed)",
     )
+    ap.add_argument("--work", type=Path, default=None, help="keep the copies and registries here")
     args = ap.parse_args()
     trees = args.tree or [f"after={ROOT}:ssm_lib/viz/fig_model.py"]
     registries = dict(r.split("=", 1) for r in args.registry_from)
-    with tempfile.TemporaryDirectory(prefix="bench-rerun-") as work:
+    with tempfile.TemporaryDirectory(prefix="bench-rerun-") as tmp:
+        work = args.work or Path(tmp)
+        work.mkdir(parents=True, exist_ok=True)
         for spec in trees:
             label, rest = spec.split("=", 1)
             path, module = rest.rsplit(":", 1)
