@@ -104,3 +104,28 @@ def test_block_errors_and_bad_parameters():
         ShapeModel(vessel_points=N_PARENT + K).fit(x)
     with pytest.raises(ValueError, match="radius_weight"):
         ShapeModel(vessel_points=K, radius_weight=0).fit(x)
+
+
+def test_the_explorer_page_carries_the_vessels():
+    """A whole-aorta model's page data: the surface is the parent grid's rows only, and the
+    vessels' mean and per-mode basis (1 sd, mm) are there per slot, so mean + 1 sd of mode 1
+    gives the model's own shape at +1 sd on the vessel rows."""
+    from ssm_lib.io.dataset import Dense
+    from ssm_lib.pipeline.steps.pca import Shapes, model_dataset
+    from ssm_lib.viz.explorer import explorer_data, explorer_html
+
+    x, _, _ = cohort()
+    faces = np.array([[i, (i + 1) % N_PARENT, (i + 2) % N_PARENT] for i in range(N_PARENT)])
+    dense = Dense(
+        x[:, :N_PARENT], [f"s{i}" for i in range(len(x))], ["x", "y", "z", "gsdf"], {}, faces, {}
+    )
+    shapes = Shapes(x, dense.sample_ids, N_PARENT, ["LSA"], K, {})
+    m = ShapeModel(vessel_points=K, vessel_weight=2.0).fit(x)
+    ds = model_dataset(m, dense, {"n_xi": 1, "n_eta": 1}, {}, shapes)
+    data = explorer_data(ds, n_modes=2)
+    assert data["n_vertex"] == N_PARENT
+    v = data["vessels"]
+    assert v["slots"] == ["LSA"] and v["k"] == K
+    plus = np.asarray(v["mean"]) + np.asarray(v["basis"][0])
+    np.testing.assert_allclose(plus.reshape(K, 4), m.generate([1.0])[N_PARENT:], atol=2e-3)
+    assert '"name":"LSA"' in explorer_html(ds, n_modes=2).replace(" ", "")

@@ -81,6 +81,28 @@ def model_arrays(model_ds: xr.Dataset) -> dict[str, Any]:
     }
 
 
+def vessel_arrays(model_ds: xr.Dataset) -> dict[str, Any] | None:
+    """The head-vessel rows of a whole-aorta model (None for a parent-only model): ``slots``,
+    ``k`` points each, ``mean`` (n_slot * k, 4) of x, y, z, radius (mm), ``components``
+    (n_mode, n_slot * k, 4) and ``weight`` (n_slot * k, 4), the rows in slot order."""
+    if "row_block" not in model_ds.coords or "weight" not in model_ds:
+        return None
+    block = np.asarray(model_ds["row_block"].values).astype(str)
+    rows = np.flatnonzero(block != "parent")
+    if not len(rows):
+        return None
+    slots = list(dict.fromkeys(block[rows]))
+    k = int(len(rows) // len(slots))
+    pick = model_ds.isel(vertex=rows)
+    return {
+        "slots": slots,
+        "k": k,
+        "mean": pick["mean"].transpose("vertex", "feature").values.astype(float),
+        "components": pick["components"].transpose("mode", "vertex", "feature").values,
+        "weight": pick["weight"].transpose("vertex", "feature").values.astype(float),
+    }
+
+
 def model_shape(
     model_ds: xr.Dataset | dict,
     weights: Sequence[float] | None = None,
@@ -166,6 +188,17 @@ def explorer_data(
         where=sd[:n_basis] > 0,
     )
     extremes = [a["mean"]] + [a["mean"] + s * b for b in basis[:n_sliders] for s in (-3, 3)]
+    va = vessel_arrays(model_ds)
+    vessels = None
+    if va is not None:
+        vb = [sd[i] * va["components"][i] / va["weight"] for i in range(n_basis)]
+        vessels = {
+            "slots": va["slots"],
+            "k": va["k"],
+            "mean": _flat(va["mean"], decimals),
+            "basis": [_flat(b, decimals) for b in vb],
+        }
+        extremes += [va["mean"]] + [va["mean"] + s * b for b in vb[:n_sliders] for s in (-3, 3)]
     data: dict[str, Any] = {
         "n_vertex": int(a["mean"].shape[0]),
         "mean": _flat(a["mean"], decimals),
@@ -181,6 +214,7 @@ def explorer_data(
         "gsdf_limit": gsdf_limit(a["mean"][:, 3]),
         "training": None,
         "errors": None,
+        "vessels": vessels,
     }
     if training is not None:
         d = dataset_to_dense(training)
@@ -227,8 +261,8 @@ body { font-family: sans-serif; margin: 0; display: flex; height: 100vh; }
 """
 
 # The page's script: it computes shape = mean + sum_k w_k basis_k, the GSDF zero level set by
-# marching triangles over the grid faces, and restyles the two plotly traces (0: the surface,
-# 1: the contour).
+# marching triangles over the grid faces, and restyles the plotly traces (0: the surface,
+# 1: the contour, 2...: the head vessels of a whole-aorta model, one per slot).
 _JS = r"""
 (function () {
   "use strict";
@@ -272,7 +306,34 @@ _JS = r"""
     return {x: x, y: y, z: z, segments: x.length / 3};
   }
 
-  function draw(s, text) {
+  // The head vessels (a whole-aorta model): mean + sum_k w_k basis_k over their rows, each
+  // slot one polyline of k points (x, y, z; the radius sets the line's width once).
+  function vesselsFromWeights(w) {
+    var Vd = D.vessels, v = Float64Array.from(Vd.mean);
+    for (var k = 0; k < w.length && k < Vd.basis.length; k++) {
+      if (!w[k]) continue;
+      var b = Vd.basis[k];
+      for (var i = 0; i < v.length; i++) v[i] += w[k] * b[i];
+    }
+    return v;
+  }
+
+  function drawVessels(w) {
+    if (!D.vessels) return Promise.resolve();
+    var v = vesselsFromWeights(w), n = D.vessels.k, xs = [], ys = [], zs = [], idx = [];
+    D.vessels.slots.forEach(function (slot, j) {
+      var x = [], y = [], z = [];
+      for (var p = 0; p < n; p++) {
+        var r = 4 * (j * n + p);
+        x.push(v[r]); y.push(v[r + 1]); z.push(v[r + 2]);
+      }
+      xs.push(x); ys.push(y); zs.push(z); idx.push(2 + j);
+    });
+    window.ssmVessels = v;
+    return Plotly.restyle(gd, {x: xs, y: ys, z: zs}, idx);
+  }
+
+  function draw(s, text, w) {
     var x = new Array(V), y = new Array(V), z = new Array(V), g = new Array(V);
     for (var i = 0; i < V; i++) {
       x[i] = s[4 * i]; y[i] = s[4 * i + 1]; z[i] = s[4 * i + 2]; g[i] = s[4 * i + 3];
@@ -284,6 +345,7 @@ _JS = r"""
       text + " | ostium contour: " + c.segments + " segments";
     return Plotly.restyle(gd, {x: [x], y: [y], z: [z], intensity: [g]}, [0])
       .then(function () { return Plotly.restyle(gd, {x: [c.x], y: [c.y], z: [c.z]}, [1]); })
+      .then(function () { return drawVessels(w || []); })
       .then(function () { window.ssmRenderCount += 1; });
   }
 
@@ -294,7 +356,7 @@ _JS = r"""
     for (var k = 0; k < D.n_sliders; k++) {
       if (weights[k]) parts.push(D.modes[k].label + " " + fmt(weights[k]) + " sd");
     }
-    return draw(shapeFromWeights(weights), parts.length ? parts.join(", ") : "mean shape");
+    return draw(shapeFromWeights(weights), parts.length ? parts.join(", ") : "mean shape", weights);
   }
 
   function setSliders(w) {
@@ -312,7 +374,9 @@ _JS = r"""
     var n = parseInt(document.getElementById("ssm-n").value, 10);
     var what = document.getElementById("ssm-what").value;
     if (what === "training" && D.training && D.training[sid]) {
-      return draw(Float64Array.from(D.training[sid]), "sample " + sid + ": training shape");
+      // its vessels: the reconstruction from every embedded mode
+      return draw(Float64Array.from(D.training[sid]), "sample " + sid + ": training shape",
+                  D.scores_sd[i]);
     }
     var w = D.scores_sd[i].slice(0, n);
     setSliders(w);
@@ -325,7 +389,7 @@ _JS = r"""
         text += ")";
       }
     }
-    return draw(shapeFromWeights(w), text);
+    return draw(shapeFromWeights(w), text, w);
   }
 
   function toModel() {
@@ -406,7 +470,7 @@ _PAGE = """<!DOCTYPE html>
     <option value="training">training shape</option></select></div>
   <div class="ssm-row"><label for="ssm-n">with</label><select id="ssm-n"></select></div>
   <div id="ssm-status">loading</div>
-  <p style="color:#666">Colour: GSDF (mm, negative inside an ostium); black: GSDF = 0.</p>
+  <p style="color:#666">Colour: GSDF (mm, negative inside an ostium); black: GSDF = 0; lines: the head vessels (a whole-aorta model).</p>
 </div>
 <div id="ssm-main">%%PLOT%%</div>
 <script id="ssm-data" type="application/json">%%DATA%%</script>
@@ -458,6 +522,23 @@ def explorer_html(
             ),
         ]
     )
+    colours = {"BCA": "#d62728", "LCCA": "#2ca02c", "LSA": "#1f77b4"}
+    if data["vessels"] is not None:
+        vm = np.asarray(data["vessels"]["mean"]).reshape(-1, data["vessels"]["k"], 4)
+        for slot, pts in zip(data["vessels"]["slots"], vm, strict=True):
+            fig.add_trace(
+                go.Scatter3d(
+                    x=pts[:, 0],
+                    y=pts[:, 1],
+                    z=pts[:, 2],
+                    mode="lines",
+                    line={
+                        "color": colours.get(slot, "#ff7f0e"),
+                        "width": 4 * float(pts[:, 3].mean()),
+                    },
+                    name=slot,
+                )
+            )
     r = data["ranges"]
     axis = {"visible": False}
     fig.update_layout(
