@@ -1,0 +1,300 @@
+"""Whole-aorta surfaces: the parent surface on the common grid with each head vessel as a tube
+along its centerline and radii, joined into one labelled, manifold triangle surface.
+
+The route (measured against an implicit union on a voxel grid in ``benchmarks/bench_whole.py``):
+
+1. the parent: the grid surface (n_eta rings of n_xi points, periodic in xi), closed at both
+   ends by a fan round each end ring's centroid;
+2. each vessel: a tube of ``sides`` points per ring round its centerline (rings in
+   rotation-minimising frames), started ``inset`` mm inside the parent along its first
+   direction (so the union has no gap at the ostium) and run 1 mm past its end; closed by fans;
+3. the union of the closed parent and the tubes by ``manifold3d`` (an exact, robust mesh
+   boolean: its result is manifold by construction), each triangle keeping the input it came
+   from (its label);
+4. every end cut flat, by subtracting a box beyond its plane (no wider than the end needs, so
+   a neighbouring vessel is not cut): the parent's inlet and outlet perpendicular to the
+   parent's axis at its end rings (``end_margin`` mm inside their innermost points), each
+   vessel's end perpendicular to its last centerline segment at its last point; the boxes'
+   faces left on the surface (the caps) are removed, so the ends are open loops on their
+   planes;
+5. the blend: the vertices within ``blend`` mm of a seam (where a tube's triangles meet the
+   parent's) are smoothed (Laplacian, weighted by nearness to the seam; boundary and far
+   vertices fixed), which fills the crease of the union into a fillet about ``blend`` mm wide.
+
+Labels per cell: 0 the parent wall, ``1 + j`` the j-th vessel of the call.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+#: what a whole surface's ``label`` cell field means beyond 0 (the parent): 1 + vessel index
+PARENT_LABEL = 0
+
+
+@dataclass(frozen=True)
+class Tube:
+    """A head vessel to draw: its ``name``, centerline ``points`` (k, 3) from the ostium outward
+    and ``radius`` (k,), mm."""
+
+    name: str
+    points: np.ndarray
+    radius: np.ndarray
+
+
+def _frames(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Unit tangents and two normals per point of a polyline, by parallel transport (the
+    rotation-minimising frame: the rings do not twist)."""
+    d = np.gradient(points, axis=0)
+    t = d / np.linalg.norm(d, axis=1, keepdims=True)
+    a = np.array([1.0, 0.0, 0.0]) if abs(t[0, 0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = np.empty_like(t)
+    u[0] = np.cross(t[0], a)
+    u[0] /= np.linalg.norm(u[0])
+    for i in range(1, len(t)):
+        v = u[i - 1] - np.dot(u[i - 1], t[i]) * t[i]
+        u[i] = v / np.linalg.norm(v)
+    return t, u, np.cross(t, u)
+
+
+def tube_surface(
+    points: np.ndarray, radius: np.ndarray, sides: int = 32, start: float = 0.0, end: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """A closed tube round a centerline (``points`` (k, 3), ``radius`` (k,)), extended ``start``
+    mm before its first point and ``end`` mm past its last along their directions: (vertices
+    (n, 3), triangles (m, 3)) oriented outward, fans closing both ends."""
+    p = np.asarray(points, float)
+    r = np.asarray(radius, float)
+    t0 = p[1] - p[0]
+    t0 /= np.linalg.norm(t0)
+    t1 = p[-1] - p[-2]
+    t1 /= np.linalg.norm(t1)
+    if start > 0:
+        p, r = np.vstack([p[0] - start * t0, p]), np.concatenate([[r[0]], r])
+    if end > 0:
+        p, r = np.vstack([p, p[-1] + end * t1]), np.concatenate([r, [r[-1]]])
+    t, u, w = _frames(p)
+    a = np.linspace(0.0, 2 * np.pi, sides, endpoint=False)
+    ring = np.cos(a)[None, :, None] * u[:, None] + np.sin(a)[None, :, None] * w[:, None]
+    verts = (p[:, None] + r[:, None, None] * ring).reshape(-1, 3)
+    n = len(p)
+    tris = []
+    for i in range(n - 1):
+        for j in range(sides):
+            a0, a1 = i * sides + j, i * sides + (j + 1) % sides
+            b0, b1 = a0 + sides, a1 + sides
+            tris += [[a0, a1, b1], [a0, b1, b0]]
+    c0, c1 = len(verts), len(verts) + 1
+    verts = np.vstack([verts, p[0], p[-1]])
+    for j in range(sides):
+        tris.append([c0, (j + 1) % sides, j])
+        last = (n - 1) * sides
+        tris.append([c1, last + j, last + (j + 1) % sides])
+    return _outward(verts, np.asarray(tris, np.int64))
+
+
+def _outward(verts: np.ndarray, tris: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The triangles turned so the closed surface's signed volume is positive."""
+    v = verts[tris]
+    vol = np.einsum("ij,ij->i", v[:, 0], np.cross(v[:, 1], v[:, 2])).sum() / 6.0
+    return verts, (tris if vol > 0 else tris[:, ::-1].copy())
+
+
+def closed_parent(
+    points: np.ndarray, faces: np.ndarray, n_xi: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """The parent's grid surface (``points`` (n_eta * n_xi, 3), eta-major) closed by a fan round
+    each end ring's centroid, oriented outward."""
+    p = np.asarray(points, float)
+    n = len(p) // n_xi
+    first, last = np.arange(n_xi), (n - 1) * n_xi + np.arange(n_xi)
+    c0, c1 = len(p), len(p) + 1
+    verts = np.vstack([p, p[first].mean(axis=0), p[last].mean(axis=0)])
+    fans = [[c0, first[(j + 1) % n_xi], first[j]] for j in range(n_xi)]
+    fans += [[c1, last[j], last[(j + 1) % n_xi]] for j in range(n_xi)]
+    tris = np.vstack([np.asarray(faces, np.int64), np.asarray(fans, np.int64)])
+    # the grid's own winding decides; the fans must agree with it: orient by edge pairing
+    return _consistent(verts, tris, len(faces))
+
+
+def _consistent(verts, tris, n_wall) -> tuple[np.ndarray, np.ndarray]:
+    """Turn the fans (the triangles after ``n_wall``) to the wall's winding (each interior edge
+    is walked once each way), then the whole surface outward."""
+    wall = {
+        (int(a), int(b))
+        for t in tris[:n_wall]
+        for a, b in ((t[0], t[1]), (t[1], t[2]), (t[2], t[0]))
+    }
+    fixed = tris.copy()
+    for i in range(n_wall, len(tris)):
+        a, b, c = tris[i]
+        if (int(a), int(b)) in wall or (int(b), int(c)) in wall or (int(c), int(a)) in wall:
+            fixed[i] = tris[i][::-1]
+    return _outward(verts, fixed)
+
+
+def _manifold(verts: np.ndarray, tris: np.ndarray):
+    import manifold3d as m3
+
+    mesh = m3.Mesh64(
+        vert_properties=np.ascontiguousarray(verts, np.float64),
+        tri_verts=np.ascontiguousarray(tris, np.uint64),
+    )
+    out = m3.Manifold(mesh)
+    if out.status() != m3.Error.NoError:
+        raise ValueError(f"not a closed manifold: {out.status()}")
+    return out.as_original()
+
+
+@dataclass(frozen=True)
+class EndPlane:
+    """An open end: its plane (``origin``, unit ``normal`` pointing out of the surface) and
+    which part it belongs to (``label``)."""
+
+    origin: np.ndarray
+    normal: np.ndarray
+    label: int
+
+
+def parent_end_planes(points: np.ndarray, n_xi: int, margin: float = 0.5) -> list[EndPlane]:
+    """The parent's two end planes, perpendicular to the axis through the centroids of the end
+    ring and the ring 3 in, placed ``margin`` mm inside the end ring's innermost point (a
+    reconstructed end ring is not quite planar): every point of the ring lies beyond it."""
+    p = np.asarray(points, float)
+    n = len(p) // n_xi
+    ring_pts = p.reshape(n, n_xi, 3)
+    rings = ring_pts.mean(axis=1)
+    out = []
+    for end, inner in ((0, min(3, n - 1)), (n - 1, max(n - 4, 0))):
+        nrm = rings[end] - rings[inner]
+        nrm /= np.linalg.norm(nrm)
+        h = (ring_pts[end] - rings[end]) @ nrm
+        out.append(EndPlane(rings[end] + (h.min() - margin) * nrm, nrm, PARENT_LABEL))
+    return out
+
+
+def _cutter(plane: EndPlane, half_width: float, depth: float):
+    """A box beyond ``plane``: its face on the plane, ``2 half_width`` across, ``depth`` deep."""
+    import manifold3d as m3
+
+    n = plane.normal
+    a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(n, a)
+    u /= np.linalg.norm(u)
+    w = np.cross(n, u)
+    box = m3.Manifold.cube((2 * half_width, 2 * half_width, depth), center=True)
+    frame = np.column_stack([u, w, n, plane.origin + 0.5 * depth * n])
+    return box.transform(frame.tolist()).as_original()
+
+
+def whole_surface(
+    parent_points: np.ndarray,
+    faces: np.ndarray,
+    n_xi: int,
+    tubes: Sequence[Tube],
+    *,
+    sides: int = 32,
+    inset: float | None = None,
+    end_margin: float = 0.5,
+    blend: float = 3.0,
+    blend_iterations: int = 20,
+):
+    """One labelled surface of the parent (its grid ``parent_points`` eta-major with
+    ``faces``) and the ``tubes`` (see the module docstring): a pyvista PolyData with cell field
+    ``label`` (0 parent, 1 + j the j-th tube) and field data ``labels`` (the names), open at
+    2 + len(tubes) flat ends. ``inset``: how far (mm) a tube starts inside the parent (default
+    its first radius + 1 mm)."""
+    import pyvista as pv
+
+    pv_, pf = closed_parent(parent_points, faces, n_xi)
+    union = _manifold(pv_, pf)
+    ids = {union.original_id(): PARENT_LABEL}
+    planes = parent_end_planes(parent_points, n_xi, end_margin)
+    ring = np.asarray(parent_points, float).reshape(-1, n_xi, 3)
+    widths = [
+        1.5 * np.linalg.norm(ring[k] - ring[k].mean(axis=0), axis=1).max() + 2.0 for k in (0, -1)
+    ]
+    for j, t in enumerate(tubes):
+        pts, rad = np.asarray(t.points, float), np.asarray(t.radius, float)
+        start = float(rad[0] + 1.0) if inset is None else float(inset)
+        tv, tf = tube_surface(pts, rad, sides, start=start, end=1.0)
+        tube = _manifold(tv, tf)
+        ids[tube.original_id()] = 1 + j
+        union = union + tube
+        d = pts[-1] - pts[-2]
+        planes.append(EndPlane(pts[-1], d / np.linalg.norm(d), 1 + j))
+        widths.append(1.5 * float(rad[-1]) + 1.0)
+    # each end cut flat by a box beyond its plane, no wider than the end needs (an infinite
+    # plane would cut a neighbouring vessel too); the box's face there is the cap, removed
+    caps = set()
+    for pl, half in zip(planes, widths, strict=True):
+        cut = _cutter(pl, half, 40.0)
+        caps.add(cut.original_id())
+        union = union - cut
+    mesh = union.to_mesh64()
+    verts = np.asarray(mesh.vert_properties)[:, :3].astype(float)
+    tris = np.asarray(mesh.tri_verts).astype(np.int64)
+    label = np.full(len(tris), -1, np.int64)
+    run_index = np.asarray(mesh.run_index).astype(np.int64) // 3  # in triangle corners
+    for r, oid in enumerate(np.asarray(mesh.run_original_id)):
+        oid = int(oid)
+        label[run_index[r] : run_index[r + 1]] = -2 if oid in caps else ids.get(oid, -1)
+    keep = label != -2
+    tris, label = tris[keep], label[keep]
+    used = np.unique(tris)
+    remap = np.full(len(verts), -1, np.int64)
+    remap[used] = np.arange(len(used))
+    verts, tris = verts[used], remap[tris]
+    if blend > 0 and len(tubes):
+        verts = _blend(verts, tris, label, blend, blend_iterations)
+    out = pv.PolyData.from_regular_faces(verts, tris)
+    out.cell_data["label"] = label
+    out.field_data["labels"] = np.array(["parent", *[t.name for t in tubes]])
+    return out
+
+
+def _edges(tris: np.ndarray) -> np.ndarray:
+    e = np.vstack([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]])
+    return np.unique(np.sort(e, axis=1), axis=0)
+
+
+def _blend(verts, tris, label, width: float, iterations: int) -> np.ndarray:
+    """Laplacian smoothing of the vertices within ``width`` mm (along the surface's edges) of a
+    seam between the parent's triangles and a tube's, each moved in proportion to how near it
+    is (1 on the seam, 0 at ``width``): the concave crease fills in to a fillet; boundary
+    vertices stay."""
+    from scipy import sparse
+    from scipy.sparse import csgraph
+
+    n = len(verts)
+    parent = np.zeros(n, bool)
+    vessel = np.zeros(n, bool)
+    parent[tris[label == PARENT_LABEL].ravel()] = True
+    vessel[tris[label != PARENT_LABEL].ravel()] = True
+    seam = np.flatnonzero(parent & vessel)
+    if not len(seam):
+        return verts
+    e = _edges(tris)
+    length = np.linalg.norm(verts[e[:, 0]] - verts[e[:, 1]], axis=1)
+    g = sparse.coo_matrix((length, (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
+    dist = csgraph.dijkstra(g, directed=False, indices=seam, min_only=True, limit=width)
+    # boundary vertices (the open ends) stay where the cuts put them
+    from ssm_lib.geometry.mesh import edge_face_counts
+
+    edges, counts = edge_face_counts(tris)
+    fixed = np.zeros(n, bool)
+    fixed[edges[counts == 1].ravel()] = True
+    weight = np.where(np.isfinite(dist) & ~fixed, 1.0 - np.clip(dist / width, 0, 1), 0.0)
+    movable = weight > 0
+    adj = sparse.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+    adj = (adj + adj.T).tocsr()
+    deg = np.asarray(adj.sum(axis=1)).ravel()
+    v = verts.copy()
+    for _ in range(iterations):
+        mean = adj @ v / np.maximum(deg, 1)[:, None]
+        step = 0.5 * weight[:, None] * (mean - v)
+        v[movable] += step[movable]
+    return v

@@ -1,0 +1,115 @@
+"""Whole-aorta surfaces (ssm_lib.geometry.whole): a cylinder parent on the common grid with
+straight tubes, where every answer is known: one manifold surface, open at its flat ends, the
+walls where they should be, labelled per part, no triangle through another."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ssm_lib.geometry.mesh import boundary_loops, edge_face_counts
+from ssm_lib.geometry.remesh import grid
+from ssm_lib.geometry.whole import Tube, tube_surface, whole_surface
+from ssm_lib.shape.generate import self_intersections
+
+R, L = 12.0, 200.0  # the parent: a cylinder of radius 12 along z, 200 mm long
+N_XI, N_ETA = 100, 100
+
+
+def parent():
+    g = grid(N_XI, N_ETA)
+    return np.c_[R * np.cos(g.xi), R * np.sin(g.xi), L * g.eta], g.faces
+
+
+def straight(start, direction, length, radius, k=24):
+    d = np.asarray(direction, float) / np.linalg.norm(direction)
+    s = np.linspace(0, length, k)
+    return np.asarray(start, float) + s[:, None] * d, np.full(k, float(radius))
+
+
+@pytest.fixture(scope="module")
+def surface():
+    pts, faces = parent()
+    lsa = Tube("LSA", *straight([R - 0.8, 0, 100], [1, 0, 0], 30.0, 4.0))
+    lcca = Tube("LCCA", *straight([0, R - 0.8, 130], [0, 1, 1], 30.0, 3.0))
+    return whole_surface(pts, faces, N_XI, [lsa, lcca]), (lsa, lcca)
+
+
+def test_one_manifold_surface_open_at_its_four_ends(surface):
+    """Every edge has one or two triangles (manifold), the boundary is four loops: the parent's
+    two ends (radius 12) and the tubes' (radii 3 and 4), each flat on its plane (1e-6 mm) and
+    perpendicular to its axis; one connected piece; no two triangles cross."""
+    m, (lsa, lcca) = surface
+    f = m.regular_faces
+    _, counts = edge_face_counts(f)
+    assert counts.max() == 2
+    loops = boundary_loops(m)
+    assert sorted(round(float(lp.radius), 6) for lp in loops) == [3.0, 4.0, R, R]
+    pts = np.asarray(m.points)
+    for lp in loops:
+        ring = pts[lp.point_ids]
+        c = ring.mean(axis=0)
+        _, _, vt = np.linalg.svd(ring - c)
+        assert np.abs((ring - c) @ vt[-1]).max() < 1e-6  # flat
+    tube_end = [lp for lp in loops if abs(lp.radius - 3.0) < 1e-6][0]
+    axis = lcca.points[-1] - lcca.points[-2]
+    assert np.abs((pts[tube_end.point_ids] - lcca.points[-1]) @ axis).max() < 1e-6
+    assert m.connectivity().cell_data["RegionId"].max() == 0
+    assert len(self_intersections(pts, f)) == 0
+
+
+def test_the_walls_lie_where_they_should(surface):
+    """Away from the junctions (more than 6 mm from a tube's ostium) the parent wall lies on the
+    cylinder and each tube's wall at its radius from its axis, to 1e-6 mm; near a junction the
+    fillet lies outside both (it fills the crease) and within 3 mm of them."""
+    m, tubes = surface
+    pts = np.asarray(m.points)
+    cells = m.cell_data["label"]
+    f = m.regular_faces
+    near = np.zeros(len(pts), bool)
+    for t in tubes:
+        near |= np.linalg.norm(pts - t.points[0], axis=1) < 6.0 + t.radius[0]
+    wall = np.unique(f[cells == 0].ravel())
+    far = wall[~near[wall]]
+    assert np.abs(np.hypot(pts[far, 0], pts[far, 1]) - R).max() < 1e-6
+    for j, t in enumerate(tubes, start=1):
+        mine = np.unique(f[cells == j].ravel())
+        mine = mine[~near[mine]]
+        d = t.points[-1] - t.points[0]
+        d /= np.linalg.norm(d)
+        off = pts[mine] - t.points[0]
+        radial = np.linalg.norm(off - (off @ d)[:, None] * d, axis=1)
+        assert np.abs(radial - t.radius[0]).max() < 1e-6, t.name
+    # the fillet: it fills the crease (outside the cylinder; the smoothing pulls the convex
+    # walls in by at most 0.05 mm) and stays within the 3 mm blend of the two walls
+    fil = np.flatnonzero(near)
+    to_parent = np.hypot(pts[fil, 0], pts[fil, 1]) - R
+    assert to_parent.min() > -0.05
+    to_tube = np.full(len(fil), np.inf)
+    for t in tubes:
+        d = (t.points[-1] - t.points[0]) / np.linalg.norm(t.points[-1] - t.points[0])
+        off = pts[fil] - t.points[0]
+        to_tube = np.minimum(
+            to_tube, np.abs(np.linalg.norm(off - (off @ d)[:, None] * d, axis=1) - t.radius[0])
+        )
+    assert np.minimum(np.abs(to_parent), to_tube).max() < 3.0
+
+
+def test_labels_name_the_parts(surface):
+    """label 0 is the parent wall, 1 and 2 the tubes in the order given, with their names."""
+    m, _ = surface
+    assert m.field_data["labels"].tolist() == ["parent", "LSA", "LCCA"]
+    assert set(np.unique(m.cell_data["label"])) == {0, 1, 2}
+
+
+def test_a_tube_is_a_closed_outward_surface():
+    """tube_surface: closed (every edge twice), positive volume close to pi r^2 length."""
+    p, r = straight([0, 0, 0], [0, 0, 1], 50.0, 5.0, k=30)
+    v, f = tube_surface(p, r, sides=64)
+    _, counts = edge_face_counts(f)
+    assert (counts == 2).all()
+    t = v[f]
+    vol = np.einsum("ij,ij->i", t[:, 0], np.cross(t[:, 1], t[:, 2])).sum() / 6
+    assert vol == pytest.approx(
+        np.pi * 25 * 50 * (64 / (2 * np.pi)) * np.sin(2 * np.pi / 64), rel=1e-9
+    )
