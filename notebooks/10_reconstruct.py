@@ -29,10 +29,16 @@ import warnings
 
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 
-from ssm_lib.io.dataset import dataset_to_dense
+from IPython.display import display
+
+from ssm_lib.io.dataset import dataset_to_dense, dataset_to_meshes
 from ssm_lib.pipeline.context import StageContext
 from ssm_lib.pipeline.steps.pca import shapes_of_model
-from ssm_lib.pipeline.steps.reconstruct import kept_mode_counts, reconstruction_dataset
+from ssm_lib.pipeline.steps.reconstruct import (
+    kept_mode_counts,
+    reconstruction_dataset,
+    whole_fidelity,
+)
 from ssm_lib.shape.model import ShapeModel
 from ssm_lib.viz.figures import show_figures
 
@@ -50,10 +56,35 @@ errors = [v for v in recon.data_vars if v.endswith("_error") or v.startswith("er
 recon[errors].mean("sample").to_dataframe()
 
 # %% [markdown]
+# ## Whole-aorta surfaces from all modes against their inputs
+# Each training sample's surface (parent and head vessels, joined) against its own opened mesh of
+# stage 00 in the model's frame, cut to the same ends: the symmetric surface distance (mm), and
+# how far each tube's seam lies from the model's GSDF zero contour (Hausdorff, mm).
+
+# %%
+fidelity = None
+if shapes.slots:
+    fidelity = whole_fidelity(
+        model,
+        shapes,
+        model_ds,
+        dataset_to_meshes(ctx.load("cohort")),
+        ctx.load("scale"),
+        ctx.load("align"),
+    )
+    display(fidelity.to_dataframe().unstack("slot").round(3))
+else:
+    print("a parent-only model (pca vessels=none): no whole-aorta surfaces")
+
+# %% [markdown]
 # ## Write the entry
 
 # %%
-ctx.write({"data": recon}, samples=shapes.sample_ids, failed={})
+ctx.write(
+    {"data": recon, **({"whole": fidelity} if fidelity is not None else {})},
+    samples=shapes.sample_ids,
+    failed={},
+)
 print(recon)
 
 # %% [markdown]

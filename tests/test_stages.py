@@ -125,6 +125,37 @@ def test_vessels_follow_the_true_branches(pipeline):
     assert errors["radius error mm"].max() <= 0.5, errors
 
 
+def test_the_whole_aorta_model_and_its_surfaces(pipeline):
+    """pca models the parent grid and the three vessels (24 points each: 72 rows after the
+    grid's) and reports each block; with all modes every training sample's whole surface lies
+    within 0.5 mm (mean symmetric distance) of its own input mesh cut to the same ends, and
+    each tube's seam within 1.5 mm (Hausdorff) of the model's GSDF zero contour; every
+    generated shape has its whole surface, manifold with 5 open ends and no crossing
+    triangles, or says what is wrong with it."""
+    import json
+
+    import pyvista as pv
+
+    reg, _, _ = pipeline
+    model_ds = reg.entry("pca", "latest").open_dataset("data")
+    assert json.loads(model_ds.attrs["vessel_slots"]) == ["BCA", "LCCA", "LSA"]
+    assert int(model_ds.attrs["vessel_points"]) == 72
+    blocks = reg.entry("pca", "latest").open_dataset("blocks")
+    np.testing.assert_allclose(blocks["variance_explained"].isel(n_modes=-1), 1.0, atol=1e-6)
+    whole = reg.entry("reconstruct", "latest").open_dataset("whole")
+    assert float(whole["surface_mean"].max()) <= 0.5, whole["surface_mean"].values
+    assert float(whole["ostium_hausdorff"].max()) <= 1.5, whole["ostium_hausdorff"].values
+    gen = reg.entry("generate", "latest")
+    ds = gen.open_dataset("data")
+    for name, files, problems in zip(
+        ds["shape"].values, ds["files"].values, ds["problems"].values, strict=True
+    ):
+        assert f"shapes/{name}_whole.vtp" in str(files).split()
+        m = pv.read(gen.path / "shapes" / f"{name}_whole.vtp")
+        assert set(np.unique(m.cell_data["label"])) == {0, 1, 2, 3}
+        assert "whole surface" not in str(problems), (name, problems)
+
+
 def test_parameterization_has_no_fold_and_spans_the_strip(pipeline):
     """parameterize: 0 folded triangles recorded and recomputed; eta is 0 on the inlet loop and
     1 on the outlet loop; xi covers [-pi, pi)."""

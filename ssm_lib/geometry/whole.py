@@ -212,11 +212,6 @@ def whole_surface(
     pv_, pf = closed_parent(parent_points, faces, n_xi)
     union = _manifold(pv_, pf)
     ids = {union.original_id(): PARENT_LABEL}
-    planes = parent_end_planes(parent_points, n_xi, end_margin)
-    ring = np.asarray(parent_points, float).reshape(-1, n_xi, 3)
-    widths = [
-        1.5 * np.linalg.norm(ring[k] - ring[k].mean(axis=0), axis=1).max() + 2.0 for k in (0, -1)
-    ]
     for j, t in enumerate(tubes):
         pts, rad = np.asarray(t.points, float), np.asarray(t.radius, float)
         start = float(rad[0] + 1.0) if inset is None else float(inset)
@@ -224,9 +219,7 @@ def whole_surface(
         tube = _manifold(tv, tf)
         ids[tube.original_id()] = 1 + j
         union = union + tube
-        d = pts[-1] - pts[-2]
-        planes.append(EndPlane(pts[-1], d / np.linalg.norm(d), 1 + j))
-        widths.append(1.5 * float(rad[-1]) + 1.0)
+    planes, widths = end_planes(parent_points, n_xi, tubes, end_margin)
     # each end cut flat by a box beyond its plane, no wider than the end needs (an infinite
     # plane would cut a neighbouring vessel too); the box's face there is the cap, removed
     caps = set()
@@ -298,3 +291,54 @@ def _blend(verts, tris, label, width: float, iterations: int) -> np.ndarray:
         step = 0.5 * weight[:, None] * (mean - v)
         v[movable] += step[movable]
     return v
+
+
+# --------------------------------------------------------------------------- fidelity
+def cut_beyond(mesh, planes: Sequence[EndPlane], widths: Sequence[float]):
+    """``mesh`` with what lies beyond each end plane removed, within ``widths[i]`` mm of the
+    plane's origin across it (so the cut is local, as in :func:`whole_surface`); exact on the
+    planes (a linear field clipped at 0)."""
+    pts = np.asarray(mesh.points, float)
+    f = np.full(len(pts), -np.inf)
+    for pl, w in zip(planes, widths, strict=True):
+        off = pts - pl.origin
+        h = off @ pl.normal
+        lateral = np.linalg.norm(off - h[:, None] * pl.normal, axis=1)
+        f = np.maximum(f, np.minimum(h, w - lateral))
+    m = mesh.copy()
+    m.point_data["_beyond"] = f
+    out = m.clip_scalar(scalars="_beyond", value=0.0, invert=True)
+    out = out.extract_surface(algorithm="dataset_surface").triangulate()
+    out.point_data.pop("_beyond", None)
+    return out
+
+
+def distances_to(points: np.ndarray, surface) -> np.ndarray:
+    """Distance (mm) from each point to the nearest point of ``surface``'s triangles."""
+    _, closest = surface.find_closest_cell(np.asarray(points, float), return_closest_point=True)
+    return np.linalg.norm(np.asarray(closest) - points, axis=1)
+
+
+def surface_distance(a, b) -> np.ndarray:
+    """Symmetric surface distance samples (mm): every vertex of ``a`` to ``b`` and every vertex
+    of ``b`` to ``a``, concatenated (mean, 95th percentile and maximum are taken over them)."""
+    return np.concatenate(
+        [distances_to(np.asarray(a.points), b), distances_to(np.asarray(b.points), a)]
+    )
+
+
+def end_planes(
+    parent_points: np.ndarray, n_xi: int, tubes: Sequence[Tube], margin: float = 0.5
+) -> tuple[list[EndPlane], list[float]]:
+    """The end planes of the whole surface of these parts and the half widths of their cuts,
+    as :func:`whole_surface` makes them (the parent's ends, then each tube's)."""
+    planes = parent_end_planes(parent_points, n_xi, margin)
+    ring = np.asarray(parent_points, float).reshape(-1, n_xi, 3)
+    widths = [
+        1.5 * np.linalg.norm(ring[k] - ring[k].mean(axis=0), axis=1).max() + 2.0 for k in (0, -1)
+    ]
+    for j, t in enumerate(tubes):
+        d = t.points[-1] - t.points[-2]
+        planes.append(EndPlane(np.asarray(t.points[-1], float), d / np.linalg.norm(d), 1 + j))
+        widths.append(1.5 * float(t.radius[-1]) + 1.0)
+    return planes, widths

@@ -169,8 +169,9 @@ STAGES: dict[str, Stage] = {
         declared_stage(
             "reconstruct",
             "10_reconstruct.py",
-            ("pca", "align"),
-            "data: errors with n modes, some shapes",
+            ("pca", "align", "cohort", "scale"),
+            "data: errors with n modes, some shapes; whole: the whole-aorta surfaces against "
+            "their inputs",
         ),
         declared_stage(
             "generate",

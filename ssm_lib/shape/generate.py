@@ -41,6 +41,7 @@ __all__ = [
     "generate_shapes",
     "self_intersections",
     "shape_mesh",
+    "whole_mesh",
     "zero_level_set",
 ]
 
@@ -75,6 +76,55 @@ def shape_mesh(
     for i, name in enumerate(fields[3:], start=3):
         mesh.point_data[name] = values[:, i].copy()
     return mesh
+
+
+def whole_mesh(
+    values: np.ndarray,
+    grid_faces: np.ndarray,
+    n_xi: int,
+    n_parent: int,
+    slots: Sequence[str],
+    k: int,
+    **kw,
+):
+    """A whole-aorta model shape (its rows: the parent grid's ``n_parent``, then ``k`` points of
+    x, y, z, radius per slot of ``slots``) as one labelled surface
+    (:func:`ssm_lib.geometry.whole.whole_surface`, ``kw`` passed on)."""
+    from ssm_lib.geometry.whole import Tube, whole_surface
+
+    values = np.asarray(values, dtype=np.float64)
+    tubes = [
+        Tube(
+            b,
+            values[n_parent + j * k : n_parent + (j + 1) * k, :3],
+            values[n_parent + j * k : n_parent + (j + 1) * k, 3],
+        )
+        for j, b in enumerate(slots)
+    ]
+    return whole_surface(values[:n_parent, :3], grid_faces, n_xi, tubes, **kw)
+
+
+def whole_problems(mesh, n_ends: int) -> list[str]:
+    """What is wrong with a whole-aorta surface ([] when nothing): an edge of more than two
+    triangles, a number of open ends other than ``n_ends``, more than one piece, or triangles
+    crossing each other (:func:`self_intersections`, an independent triangle-triangle test)."""
+    from ssm_lib.geometry.mesh import boundary_loops, edge_face_counts
+
+    f = np.asarray(mesh.regular_faces)
+    out = []
+    _, counts = edge_face_counts(f)
+    if counts.size and counts.max() > 2:
+        out.append(f"whole surface: {int((counts > 2).sum())} edges with more than two triangles")
+    ends = len(boundary_loops(mesh))
+    if ends != n_ends:
+        out.append(f"whole surface: {ends} open ends, expected {n_ends}")
+    pieces = int(mesh.connectivity().cell_data["RegionId"].max()) + 1 if mesh.n_cells else 0
+    if pieces != 1:
+        out.append(f"whole surface: {pieces} pieces")
+    crossing = len(self_intersections(np.asarray(mesh.points), f))
+    if crossing:
+        out.append(f"whole surface: {crossing} pairs of triangles cross")
+    return out
 
 
 def zero_level_set(mesh, field: str = "gsdf"):

@@ -25,9 +25,11 @@ def sd_weights(sd_values: str) -> list[float]:
 def generate_along_modes(model, model_ds, n_modes: int, sds, out_dir) -> list[dict]:
     """Shapes along each of the first ``n_modes`` modes at each weight in ``sds`` (standard
     deviations; all other weights 0), written to ``out_dir/shapes/<name>.vtp`` (with the point
-    field ``gsdf``) and ``<name>_ostia.vtp`` (the GSDF zero level set as polylines). Returns one
-    record per shape: name, mode, sd, files, the number of contour lines and the problems found
-    by :func:`check_plausible`."""
+    field ``gsdf``) and ``<name>_ostia.vtp`` (the GSDF zero level set as polylines); for a
+    whole-aorta model also ``<name>_whole.vtp``, the parent with its head vessels as one
+    labelled surface. Returns one record per shape: name, mode, sd, files, the number of contour
+    lines and the problems found by :func:`check_plausible` (and, for the whole surface, by
+    :func:`ssm_lib.shape.generate.whole_problems`)."""
     from pathlib import Path
 
     n_xi, n_eta = int(model_ds.attrs["n_xi"]), int(model_ds.attrs["n_eta"])
@@ -41,11 +43,26 @@ def generate_along_modes(model, model_ds, n_modes: int, sds, out_dir) -> list[di
             w[m] = sd
             weights.append(w)
             names.append(f"pc{m + 1}_{sd:+.1f}sd".replace(".", "p"))
+    import json
+
+    from ssm_lib.geometry.remesh import grid
+    from ssm_lib.shape.generate import whole_mesh, whole_problems
+
     out = []
+    slots = json.loads(model_ds.attrs.get("vessel_slots", "[]"))
+    k = int(model_ds.attrs.get("vessel_k", 0))
+    faces = grid(n_xi, n_eta).faces if faces is None else faces
     made = generate_shapes(model, np.array(weights), n_xi, n_eta, grid_faces=faces)
-    for name, w, (mesh, contours, problems) in zip(names, weights, made, strict=True):
+    rows = model.generate(np.array(weights)) if slots else [None] * len(weights)
+    for name, w, (mesh, contours, problems), values in zip(names, weights, made, rows, strict=True):
         mesh.save(folder / f"{name}.vtp")
         contours.save(folder / f"{name}_ostia.vtp")
+        files = f"shapes/{name}.vtp shapes/{name}_ostia.vtp"
+        if slots:
+            whole = whole_mesh(values, faces, n_xi, model.n_parent_, slots, k)
+            whole.save(folder / f"{name}_whole.vtp")
+            files += f" shapes/{name}_whole.vtp"
+            problems = problems + whole_problems(whole, 2 + len(slots))
         mode = int(np.flatnonzero(w)[0]) + 1 if np.any(w) else 0
         out.append(
             {
@@ -53,7 +70,7 @@ def generate_along_modes(model, model_ds, n_modes: int, sds, out_dir) -> list[di
                 "mode": mode,
                 "sd": float(w.sum()),
                 "mesh": mesh,
-                "files": f"shapes/{name}.vtp shapes/{name}_ostia.vtp",
+                "files": files,
                 "contour_lines": int(contours.n_lines),
                 "plausible": not problems,
                 "problems": "; ".join(problems),

@@ -63,3 +63,100 @@ def reconstruction_dataset(
     )
     errors.attrs["title"] = "reconstruction of every sample from its first n modes (stage 10)"
     return errors
+
+
+def whole_fidelity(model, shapes, model_ds, opened: dict, scale_ds, aligned_ds) -> xr.Dataset:
+    """How faithful the whole-aorta surfaces are, per training sample: its surface from all the
+    model's modes (:func:`ssm_lib.shape.generate.whole_mesh`) against its own opened input mesh
+    of stage 00 (``opened``: ``{sample: PolyData}``), brought into the model's frame (the scale
+    stage's factor about its origin, then the GPA rotation and translation) and cut to the same
+    ends (:func:`ssm_lib.geometry.whole.cut_beyond`):
+
+    - ``surface_mean``, ``surface_p95``, ``surface_max`` (mm): the symmetric surface distance
+      (every vertex of each surface to the other);
+    - ``ostium_hausdorff(sample, slot)`` (mm): Hausdorff distance between where each tube leaves
+      the parent (the seam of the whole surface) and the model's GSDF zero contour near it.
+    """
+    import json
+
+    from ssm_lib.geometry.whole import Tube, cut_beyond, end_planes, surface_distance
+    from ssm_lib.shape.generate import _densify, _segments, shape_mesh, whole_mesh, zero_level_set
+
+    slots = json.loads(model_ds.attrs.get("vessel_slots", "[]"))
+    k = int(model_ds.attrs.get("vessel_k", 0))
+    n_xi = int(model_ds.attrs["n_xi"])
+    faces = model_ds["grid_faces"].values
+    npar = model.n_parent_
+    rebuilt = model.reconstruct(shapes.X)
+    sc = {str(s): i for i, s in enumerate(scale_ds["sample"].values)}
+    al = {str(s): i for i, s in enumerate(aligned_ds["sample"].values)}
+    rows = {n: [] for n in ("surface_mean", "surface_p95", "surface_max")}
+    hd = np.full((len(shapes.sample_ids), len(slots)), np.nan)
+    for i, sid in enumerate(shapes.sample_ids):
+        values = rebuilt[i]
+        whole = whole_mesh(values, faces, n_xi, npar, slots, k)
+        f = float(scale_ds["scale_factor"].values[sc[sid]])
+        o = scale_ds["scale_origin"].values[sc[sid]]
+        rot = aligned_ds["rotation"].values[al[sid]]
+        tr = aligned_ds["translation"].values[al[sid]]
+        src = opened[sid].copy()
+        src.points = (o + f * (np.asarray(src.points) - o)) @ rot + tr
+        tubes = [
+            Tube(
+                b,
+                values[npar + j * k : npar + (j + 1) * k, :3],
+                values[npar + j * k : npar + (j + 1) * k, 3],
+            )
+            for j, b in enumerate(slots)
+        ]
+        planes, widths = end_planes(values[:npar, :3], n_xi, tubes)
+        d = surface_distance(cut_beyond(src, planes, widths), whole)
+        rows["surface_mean"].append(float(d.mean()))
+        rows["surface_p95"].append(float(np.percentile(d, 95)))
+        rows["surface_max"].append(float(d.max()))
+        contour = _densify(_segments(zero_level_set(shape_mesh(values[:npar], faces))), 0.1)
+        if not len(contour):
+            continue
+        pts, tri, lab = np.asarray(whole.points), whole.regular_faces, whole.cell_data["label"]
+        on_parent = np.zeros(len(pts), bool)
+        on_parent[tri[lab == 0].ravel()] = True
+        for j, t in enumerate(tubes):
+            mine = np.zeros(len(pts), bool)
+            mine[tri[lab == 1 + j].ravel()] = True
+            seam = pts[mine & on_parent]
+            if not len(seam):
+                continue
+            near = contour[np.linalg.norm(contour - t.points[0], axis=1) < 2 * t.radius[0] + 3.0]
+            if not len(near):
+                continue
+            a = np.linalg.norm(seam[:, None] - near[None], axis=-1)
+            hd[i, j] = float(max(a.min(axis=1).max(), a.min(axis=0).max()))
+    return xr.Dataset(
+        {
+            **{
+                n: ("sample", np.array(v), {"units": "mm", "long_name": long})
+                for (n, v), long in zip(
+                    rows.items(),
+                    (
+                        "mean symmetric distance of the whole surface to its input",
+                        "95th percentile of that distance",
+                        "largest distance",
+                    ),
+                    strict=True,
+                )
+            },
+            "ostium_hausdorff": (
+                ("sample", "slot"),
+                hd,
+                {
+                    "units": "mm",
+                    "long_name": "Hausdorff distance of the tube's seam to the GSDF zero contour",
+                },
+            ),
+        },
+        coords={
+            "sample": np.array(shapes.sample_ids, dtype=object),
+            "slot": np.array(slots, dtype=object),
+        },
+        attrs={"title": "whole-aorta surfaces from all modes against their inputs (stage 10)"},
+    )
