@@ -452,3 +452,52 @@ def fig_evaluation(eval_ds: xr.Dataset, size=(1500, 500)) -> FigureOutput:
         ax.grid(alpha=0.3)
     fig.tight_layout()
     return FigureOutput(fig)
+
+
+def fig_whole_modes(
+    model_ds: xr.Dataset, modes=(1, 2, 3), sds=(-2.0, 0.0, 2.0), camera=None, size=(1500, 1500)
+) -> FigureOutput:
+    """The whole aorta (the parent with its head vessels, one surface; beside Figs. 3.27 to
+    3.29) along PC 1 to 3 at -2, 0, +2 sd: one row per mode, the parent grey and each vessel in
+    its colour. Needs a whole-aorta model (vessel rows, ``vessel_slots``)."""
+    import json
+
+    from ssm_lib.shape.generate import whole_mesh
+    from ssm_lib.shape.model import ShapeModel
+
+    slots = json.loads(model_ds.attrs.get("vessel_slots", "[]"))
+    if not slots:
+        raise KeyError("the model has no head vessels (pca vessels=none)")
+    model = ShapeModel.from_dataset(model_ds)
+    modes = [m for m in modes if m <= model.n_components_]
+    n_xi = int(model_ds.attrs["n_xi"])
+    faces = model_ds["grid_faces"].values
+    k = int(model_ds.attrs["vessel_k"])
+    colours = {"BCA": "tab:red", "LCCA": "tab:green", "LSA": "tab:blue"}
+    panels, meshes = [], []
+    for m in modes:
+        for sd in sds:
+            w = np.zeros(m)
+            w[m - 1] = sd
+            values = model.generate(w)
+            surf = whole_mesh(values, faces, n_xi, model.n_parent_, slots, k)
+            meshes.append(np.asarray(surf.points))
+            items = [
+                (
+                    surf.extract_cells(np.flatnonzero(surf.cell_data["label"] == j)),
+                    {
+                        "color": "lightgray" if j == 0 else colours.get(slots[j - 1], "tab:orange"),
+                        "smooth_shading": True,
+                    },
+                )
+                for j in range(len(slots) + 1)
+            ]
+            panels.append(
+                {"items": items, "title": f"PC{m} {sd:+.0f} sd" if sd else f"PC{m}: mean"}
+            )
+    cam = camera or cohort_camera(meshes)
+    cols = len(sds)
+    img = render_panels(
+        panels, (size[0] // cols, size[1] // max(1, len(modes))), cols=cols, camera=cam
+    )
+    return FigureOutput(img)

@@ -13,7 +13,9 @@ Inputs (xarray Datasets, keyed by stage name in ``write_figures``):
   (:func:`ssm_lib.dataset.dataset_to_ostium_loops`) in ``branches`` (or a later mesh stage).
 - ``remesh`` / ``align``: dense ``shape(sample, vertex, feature)`` with ``xi``, ``eta`` coords,
   ``grid_faces`` and ``n_xi``, ``n_eta`` attrs (:func:`ssm_lib.dataset.dataset_to_dense`).
-- ``pca``: the model (``mean``, ``components``, ``explained_variance``, ``scores``, ...).
+- ``pca``: the model (``mean``, ``components``, ``explained_variance``, ``scores``, ...); the
+  thesis's figures see its parent grid's rows only, ``model`` (set from ``pca``) the whole
+  model with its head vessels (the ``whole_modes`` figure).
 - ``evaluation``: ``compactness``, ``generalization``, ``specificity`` over ``n_modes``.
 - ``reconstruct``: ``error_mean``, ``error_max``, ``gsdf_error``, ``ostium_error`` over
   (sample, n_modes), optionally ``reconstruction(sample, n, vertex, feature)``.
@@ -45,6 +47,7 @@ from ssm_lib.viz.fig_model import (
     fig_reconstruction_gsdf,
     fig_scores_heatmap,
     fig_variance,
+    fig_whole_modes,
     mode_camera,
 )
 from ssm_lib.viz.fig_samples import (
@@ -234,6 +237,14 @@ def _spec_list() -> list[FigureSpec]:
         )
     specs += [
         S(
+            "whole_modes",
+            "The whole aorta along PC 1 to 3 at -2, 0, +2 sd (beside Figs. 3.27 to 3.29)",
+            (1500, 1500),
+            (("model",),),
+            lambda d, c: fig_whole_modes(d[0], size=(1500, 1500)),
+            (("weight", "grid_faces"),),
+        ),
+        S(
             "fig3_30",
             "GSDF zero level set in (xi, eta) along PC 1 to 3",
             (1500, 550),
@@ -378,6 +389,7 @@ def write_figures(
     ids = dict(entry_ids or {})
     inputs = dict(inputs)
     if inputs.get("pca") is not None:  # the thesis's figures draw the parent grid's rows
+        inputs.setdefault("model", inputs["pca"])  # the whole model: its vessels too
         inputs["pca"] = parent_rows(inputs["pca"])
     ctx: dict[str, Any] = {"inputs": inputs, "sample": sample}
     records = []
