@@ -61,11 +61,17 @@ def _frames(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def tube_surface(
-    points: np.ndarray, radius: np.ndarray, sides: int = 32, start: float = 0.0, end: float = 0.0
+    points: np.ndarray,
+    radius: np.ndarray,
+    sides: int = 32,
+    start: float = 0.0,
+    end: float = 0.0,
+    taper: float = 1.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """A closed tube round a centerline (``points`` (k, 3), ``radius`` (k,)), extended ``start``
-    mm before its first point and ``end`` mm past its last along their directions: (vertices
-    (n, 3), triangles (m, 3)) oriented outward, fans closing both ends."""
+    mm before its first point (its radius going to ``taper`` times the first there) and ``end``
+    mm past its last along their directions: (vertices (n, 3), triangles (m, 3)) oriented
+    outward, fans closing both ends."""
     p = np.asarray(points, float)
     r = np.asarray(radius, float)
     t0 = p[1] - p[0]
@@ -73,7 +79,9 @@ def tube_surface(
     t1 = p[-1] - p[-2]
     t1 /= np.linalg.norm(t1)
     if start > 0:
-        p, r = np.vstack([p[0] - start * t0, p]), np.concatenate([[r[0]], r])
+        q = np.linspace(start, 0.0, 6)[:-1]  # rings inside the parent, tapering inward
+        p = np.vstack([p[0] - q[:, None] * t0, p])
+        r = np.concatenate([r[0] * (1.0 - (1.0 - taper) * q / start), r])
     if end > 0:
         p, r = np.vstack([p, p[-1] + end * t1]), np.concatenate([r, [r[-1]]])
     t, u, w = _frames(p)
@@ -118,6 +126,52 @@ def closed_parent(
     tris = np.vstack([np.asarray(faces, np.int64), np.asarray(fans, np.int64)])
     # the grid's own winding decides; the fans must agree with it: orient by edge pairing
     return _consistent(verts, tris, len(faces))
+
+
+def split_parent(points: np.ndarray, faces: np.ndarray, gsdf: np.ndarray):
+    """The parent's grid surface split along its GSDF zero contour (vertices exactly on it, by
+    linear interpolation on the edges, as the contour itself is drawn): a PolyData with the
+    point field ``gsdf`` (0 on the contour)."""
+    import pyvista as pv
+
+    mesh = pv.PolyData.from_regular_faces(np.asarray(points, float), np.asarray(faces, np.int64))
+    mesh.point_data["gsdf"] = np.asarray(gsdf, float)
+    if not (mesh["gsdf"] < 0).any():
+        return mesh
+    inside, outside = mesh.clip_scalar(scalars="gsdf", value=0.0, both=True)
+    parts = [
+        p.extract_surface(algorithm="dataset_surface").triangulate() for p in (inside, outside)
+    ]
+    out = parts[0].merge(parts[1], merge_points=True, tolerance=1e-9)
+    out = out.extract_surface(algorithm="dataset_surface").triangulate().clean(tolerance=0.0)
+    # VTK interpolates the clip scalar in single precision: the new points on the contour come
+    # out within ~1e-7 mm of 0; they are on it
+    g = np.asarray(out["gsdf"], float)
+    g[np.abs(g) < 1e-6] = 0.0
+    out.point_data["gsdf"] = g
+    for name in ("vtkOriginalPointIds", "vtkOriginalCellIds"):
+        out.point_data.pop(name, None)
+        out.cell_data.pop(name, None)
+    return out
+
+
+def close_loops(verts: np.ndarray, tris: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """An open surface closed by a fan round each boundary loop's centroid, oriented outward."""
+    import pyvista as pv
+
+    from ssm_lib.geometry.mesh import boundary_loops
+
+    loops = boundary_loops(pv.PolyData.from_regular_faces(verts, tris))
+    out_v, fans = [np.asarray(verts, float)], []
+    n = len(verts)
+    for lp in loops:
+        ids = np.asarray(lp.point_ids)
+        c = n + len(out_v) - 1  # the centroids follow the surface's own vertices
+        out_v.append(np.asarray(verts)[ids].mean(axis=0)[None])
+        fans += [[c, ids[(j + 1) % len(ids)], ids[j]] for j in range(len(ids))]
+    allv = np.vstack(out_v)
+    tris = np.vstack([np.asarray(tris, np.int64), np.asarray(fans, np.int64).reshape(-1, 3)])
+    return _consistent(allv, tris, len(tris) - len(fans))
 
 
 def _consistent(verts, tris, n_wall) -> tuple[np.ndarray, np.ndarray]:
@@ -196,26 +250,41 @@ def whole_surface(
     n_xi: int,
     tubes: Sequence[Tube],
     *,
+    gsdf: np.ndarray | None = None,
     sides: int = 32,
     inset: float | None = None,
     end_margin: float = 0.5,
     blend: float = 3.0,
     blend_iterations: int = 20,
+    taper: float = 0.5,
 ):
     """One labelled surface of the parent (its grid ``parent_points`` eta-major with
     ``faces``) and the ``tubes`` (see the module docstring): a pyvista PolyData with cell field
     ``label`` (0 parent, 1 + j the j-th tube) and field data ``labels`` (the names), open at
     2 + len(tubes) flat ends. ``inset``: how far (mm) a tube starts inside the parent (default
-    its first radius + 1 mm)."""
+    its first radius + 1 mm), its radius going down to ``taper`` times its first radius there
+    (so that where it crosses the wall it stays within its ostium).
+
+    With the parent's ``gsdf`` (per grid point; negative inside an ostium) the vessels join the
+    parent along its GSDF zero contour, the model's ostia: the parent is split along the contour,
+    the part of its wall inside an ostium that the tube leaves is smoothed into the fillet
+    (``blend_iterations`` Laplacian steps with the contour held, plus ``blend`` mm of the tube
+    next to the seam) and labelled with the nearest vessel, so each label's border with the
+    parent is the contour. Without it the fillet is ``blend`` mm either side of the seam."""
     import pyvista as pv
 
-    pv_, pf = closed_parent(parent_points, faces, n_xi)
+    if gsdf is not None:
+        split = split_parent(parent_points, faces, gsdf)
+        pv_, pf = close_loops(np.asarray(split.points), split.regular_faces)
+    else:
+        split = None
+        pv_, pf = closed_parent(parent_points, faces, n_xi)
     union = _manifold(pv_, pf)
     ids = {union.original_id(): PARENT_LABEL}
     for j, t in enumerate(tubes):
         pts, rad = np.asarray(t.points, float), np.asarray(t.radius, float)
         start = float(rad[0] + 1.0) if inset is None else float(inset)
-        tv, tf = tube_surface(pts, rad, sides, start=start, end=1.0)
+        tv, tf = tube_surface(pts, rad, sides, start=start, end=1.0, taper=taper)
         tube = _manifold(tv, tf)
         ids[tube.original_id()] = 1 + j
         union = union + tube
@@ -241,12 +310,88 @@ def whole_surface(
     remap = np.full(len(verts), -1, np.int64)
     remap[used] = np.arange(len(used))
     verts, tris = verts[used], remap[tris]
-    if blend > 0 and len(tubes):
+    if split is not None and len(tubes):
+        g = _parent_gsdf(verts, tris, label, split)
+        label = _ostium_labels(verts, tris, label, g, tubes)
+        verts = _fillet(verts, tris, label, g, blend, blend_iterations)
+    elif blend > 0 and len(tubes):
         verts = _blend(verts, tris, label, blend, blend_iterations)
     out = pv.PolyData.from_regular_faces(verts, tris)
     out.cell_data["label"] = label
     out.field_data["labels"] = np.array(["parent", *[t.name for t in tubes]])
     return out
+
+
+def _parent_gsdf(verts, tris, label, split) -> np.ndarray:
+    """The GSDF of every vertex of the parent's triangles (barycentric on the split parent it
+    lies on), +inf on the tubes' own vertices."""
+    g = np.full(len(verts), np.inf)
+    on = np.unique(tris[label == PARENT_LABEL].ravel())
+    cell, closest = split.find_closest_cell(verts[on], return_closest_point=True)
+    tri = split.regular_faces[cell]
+    a, b, c = (np.asarray(split.points)[tri[:, k]] for k in range(3))
+    v0, v1, v2 = b - a, c - a, np.asarray(closest) - a
+    d00, d01, d11 = (v0 * v0).sum(1), (v0 * v1).sum(1), (v1 * v1).sum(1)
+    d20, d21 = (v2 * v0).sum(1), (v2 * v1).sum(1)
+    den = np.where(np.abs(d00 * d11 - d01 * d01) > 0, d00 * d11 - d01 * d01, 1.0)
+    w1 = (d11 * d20 - d01 * d21) / den
+    w2 = (d00 * d21 - d01 * d20) / den
+    f = np.asarray(split["gsdf"])
+    g[on] = (1 - w1 - w2) * f[tri[:, 0]] + w1 * f[tri[:, 1]] + w2 * f[tri[:, 2]]
+    return g
+
+
+def _ostium_labels(verts, tris, label, g, tubes) -> np.ndarray:
+    """Parent triangles inside an ostium (every corner's GSDF <= 0) take the label of the
+    nearest tube (by its first point)."""
+    inside = (label == PARENT_LABEL) & (g[tris] <= 1e-9).all(axis=1)
+    if not inside.any():
+        return label
+    c = verts[tris[inside]].mean(axis=1)
+    starts = np.array([np.asarray(t.points[0], float) for t in tubes])
+    nearest = np.argmin(np.linalg.norm(c[:, None] - starts[None], axis=-1), axis=1)
+    out = label.copy()
+    out[inside] = 1 + nearest
+    return out
+
+
+def _fillet(verts, tris, label, g, width: float, iterations: int) -> np.ndarray:
+    """Laplacian smoothing with the parent outside the ostia held: free are the vertices inside
+    an ostium (GSDF < 0) and the tubes' vertices within ``width`` mm of them (weighted down to
+    0 at ``width``); boundary vertices stay."""
+    from scipy import sparse
+    from scipy.sparse import csgraph
+
+    from ssm_lib.geometry.mesh import edge_face_counts
+
+    n = len(verts)
+    inside = np.isfinite(g) & (g < -1e-9)
+    e = _edges(tris)
+    length = np.linalg.norm(verts[e[:, 0]] - verts[e[:, 1]], axis=1)
+    graph = sparse.coo_matrix((length, (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
+    weight = inside.astype(float)
+    on_tube = np.zeros(n, bool)
+    on_tube[tris[label != PARENT_LABEL].ravel()] = True
+    on_tube &= ~np.isfinite(g)
+    if inside.any() and width > 0:
+        dist = csgraph.dijkstra(
+            graph, directed=False, indices=np.flatnonzero(inside), min_only=True, limit=width
+        )
+        band = on_tube & np.isfinite(dist)
+        weight[band] = np.maximum(weight[band], 1.0 - dist[band] / width)
+    edges, counts = edge_face_counts(tris)
+    weight[edges[counts == 1].ravel()] = 0.0
+    movable = weight > 0
+    if not movable.any():
+        return verts
+    adj = sparse.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+    adj = (adj + adj.T).tocsr()
+    deg = np.maximum(np.asarray(adj.sum(axis=1)).ravel(), 1)
+    v = verts.copy()
+    for _ in range(iterations):
+        mean = adj @ v / deg[:, None]
+        v[movable] += (0.5 * weight[:, None] * (mean - v))[movable]
+    return v
 
 
 def _edges(tris: np.ndarray) -> np.ndarray:

@@ -101,6 +101,7 @@ def whole_mesh(
         )
         for j, b in enumerate(slots)
     ]
+    kw.setdefault("gsdf", values[:n_parent, 3])  # the vessels join the parent at its ostia
     return whole_surface(values[:n_parent, :3], grid_faces, n_xi, tubes, **kw)
 
 

@@ -80,7 +80,7 @@ def whole_fidelity(model, shapes, model_ds, opened: dict, scale_ds, aligned_ds) 
     import json
 
     from ssm_lib.geometry.whole import Tube, cut_beyond, end_planes, surface_distance
-    from ssm_lib.shape.generate import _densify, _segments, shape_mesh, whole_mesh, zero_level_set
+    from ssm_lib.shape.generate import shape_mesh, whole_mesh, zero_level_set
 
     slots = json.loads(model_ds.attrs.get("vessel_slots", "[]"))
     k = int(model_ds.attrs.get("vessel_k", 0))
@@ -114,8 +114,8 @@ def whole_fidelity(model, shapes, model_ds, opened: dict, scale_ds, aligned_ds) 
         rows["surface_mean"].append(float(d.mean()))
         rows["surface_p95"].append(float(np.percentile(d, 95)))
         rows["surface_max"].append(float(d.max()))
-        contour = _densify(_segments(zero_level_set(shape_mesh(values[:npar], faces))), 0.1)
-        if not len(contour):
+        loops = _contour_loops(zero_level_set(shape_mesh(values[:npar], faces)))
+        if not loops:
             continue
         pts, tri, lab = np.asarray(whole.points), whole.regular_faces, whole.cell_data["label"]
         on_parent = np.zeros(len(pts), bool)
@@ -126,9 +126,8 @@ def whole_fidelity(model, shapes, model_ds, opened: dict, scale_ds, aligned_ds) 
             seam = pts[mine & on_parent]
             if not len(seam):
                 continue
-            near = contour[np.linalg.norm(contour - t.points[0], axis=1) < 2 * t.radius[0] + 3.0]
-            if not len(near):
-                continue
+            # the contour loop of this tube's ostium: the one nearest its first point
+            near = min(loops, key=lambda c: np.linalg.norm(c - t.points[0], axis=1).min())
             a = np.linalg.norm(seam[:, None] - near[None], axis=-1)
             hd[i, j] = float(max(a.min(axis=1).max(), a.min(axis=0).max()))
     return xr.Dataset(
@@ -160,3 +159,21 @@ def whole_fidelity(model, shapes, model_ds, opened: dict, scale_ds, aligned_ds) 
         },
         attrs={"title": "whole-aorta surfaces from all modes against their inputs (stage 10)"},
     )
+
+
+def _contour_loops(contour, step: float = 0.1) -> list[np.ndarray]:
+    """The connected pieces of a GSDF zero contour (polylines), each densified every ``step``
+    mm: one array of points per ostium."""
+    from ssm_lib.shape.generate import _densify, _segments
+
+    if contour.n_cells == 0:
+        return []
+    pieces = contour.connectivity()
+    region = np.asarray(pieces.cell_data["RegionId"])
+    out = []
+    for r in np.unique(region):
+        part = pieces.extract_cells(np.flatnonzero(region == r)).extract_surface(algorithm=None)
+        pts = _densify(_segments(part), step)
+        if len(pts):
+            out.append(pts)
+    return out
