@@ -112,9 +112,9 @@ def test_vessels_follow_the_true_branches(pipeline):
     scale = reg.entry("scale", "latest").open_dataset("data")
     factor = dict(zip(map(str, scale["sample"].values), scale["scale_factor"].values))
     origin = dict(zip(map(str, scale["sample"].values), scale["scale_origin"].values))
-    np.testing.assert_allclose(
-        ds["length"].values, 40.0 * np.array([factor[s] for s in ds["sample"].values])[:, None]
-    )
+    expected = 40.0 * np.array([factor[s] for s in ds["sample"].values])[:, None]
+    np.testing.assert_allclose(ds["length"].values, np.broadcast_to(expected, (N, 3)))
+
     own = {
         s: {b: v.scaled(1.0 / factor[s], origin[s]) for b, v in vs.items()}
         for s, vs in dataset_to_vessels(ds).items()
