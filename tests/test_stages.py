@@ -155,15 +155,10 @@ def test_the_whole_aorta_model_and_its_surfaces(pipeline):
         assert "whole surface" not in str(problems), (name, problems)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="issue 13: where a tilted tube crosses the parent wall its footprint overshoots the "
-    "GSDF zero contour (up to 2.1 mm for a BCA of the synthetic cohort); lofting the tube onto "
-    "the contour is the fix",
-)
 def test_each_tube_leaves_the_parent_at_its_ostium(pipeline):
     """Where each tube leaves the parent, the whole surface's seam lies within 1.5 mm
-    (Hausdorff) of the model's GSDF zero contour (issue 13's bound)."""
+    (Hausdorff) of the model's GSDF zero contour (issue 13's bound; a lofted vessel meets the
+    parent on the contour itself, so the seam is the contour to rounding)."""
     reg, _, _ = pipeline
     whole = reg.entry("reconstruct", "latest").open_dataset("whole")
     assert float(whole["ostium_hausdorff"].max()) <= 1.5, whole["ostium_hausdorff"].values

@@ -113,3 +113,41 @@ def test_a_tube_is_a_closed_outward_surface():
     assert vol == pytest.approx(
         np.pi * 25 * 50 * (64 / (2 * np.pi)) * np.sin(2 * np.pi / 64), rel=1e-9
     )
+
+
+def test_a_lofted_vessel_meets_the_parent_at_its_ostium():
+    """With the parent's GSDF (a disc of radius 6 on the wall round where a tube of radius 4
+    leaves it), the vessel is lofted onto the disc's edge: one manifold surface with four flat
+    open ends, the vessel's label meeting the parent's exactly along the GSDF zero contour
+    (1e-6 mm), the parent wall untouched outside it, the tube's wall at its radius beyond the
+    fillet, and no triangles crossing."""
+    from ssm_lib.pipeline.steps.reconstruct import _seam
+
+    pts, faces = parent()
+    gsdf = np.hypot(R * np.arctan2(pts[:, 1], pts[:, 0]), pts[:, 2] - 100.0) - 6.0
+    lsa = Tube("LSA", *straight([R, 0, 100], [1, 0, 0], 30.0, 4.0))
+    m = whole_surface(pts, faces, N_XI, [lsa], gsdf=gsdf)
+    assert m.field_data["route"].tolist() == ["loft"]
+    _, counts = edge_face_counts(m.regular_faces)
+    assert counts.max() == 2
+    # the parent's ends are cut across its 100-gon: points on the chords, R (1 - cos(pi/100))
+    # = 0.006 mm inside the circle at most
+    radii = sorted(float(lp.radius) for lp in boundary_loops(m))
+    np.testing.assert_allclose(radii, [4.0, R, R], atol=0.006)
+    assert len(self_intersections(np.asarray(m.points), m.regular_faces)) == 0
+    seam = _seam(m, 1)
+    # on the cylinder, 6 mm (along the surface) from (R, 0, 100): the contour of this GSDF
+    along = np.hypot(R * np.arctan2(seam[:, 1], seam[:, 0]), seam[:, 2] - 100.0)
+    assert np.abs(np.hypot(seam[:, 0], seam[:, 1]) - R).max() < 0.006  # on the 100-gon wall
+    # the model's contour is the GSDF interpolated linearly on the grid's edges (2 mm rings):
+    # within 0.15 mm of the true circle; the seam is that contour itself
+    assert np.abs(along - 6.0).max() < 0.15
+    from ssm_lib.shape.generate import _densify, _segments, shape_mesh, zero_level_set
+
+    contour = _densify(_segments(zero_level_set(shape_mesh(np.c_[pts, gsdf], faces))), 0.1)
+    d = np.linalg.norm(seam[:, None] - contour[None], axis=-1)
+    assert max(d.min(axis=1).max(), d.min(axis=0).max()) < 0.06  # the 0.1 mm sampling
+    v = np.asarray(m.points)
+    tube = np.unique(m.regular_faces[m.cell_data["label"] == 1].ravel())
+    far = tube[v[tube, 0] > R + 4.0 + 1.0]  # beyond the fillet (it ends 4 mm up the vessel)
+    assert np.abs(np.hypot(v[far, 1], v[far, 2] - 100.0) - 4.0).max() < 1e-6

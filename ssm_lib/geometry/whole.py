@@ -257,6 +257,7 @@ def whole_surface(
     blend: float = 3.0,
     blend_iterations: int = 20,
     taper: float = 0.5,
+    route: str = "loft",
 ):
     """One labelled surface of the parent (its grid ``parent_points`` eta-major with
     ``faces``) and the ``tubes`` (see the module docstring): a pyvista PolyData with cell field
@@ -266,13 +267,21 @@ def whole_surface(
     (so that where it crosses the wall it stays within its ostium).
 
     With the parent's ``gsdf`` (per grid point; negative inside an ostium) the vessels join the
-    parent along its GSDF zero contour, the model's ostia: the parent is split along the contour,
+    parent along its GSDF zero contour, the model's ostia. ``route="loft"`` (the default):
+    each vessel is lofted onto its ostium's contour (:func:`lofted_surface`); where that cannot
+    be done (an ostium shared by two vessels, a contour not star-shaped from the vessel's axis)
+    the whole surface takes the boolean route, ``route="boolean"``: the parent is split along the contour,
     the part of its wall inside an ostium that the tube leaves is smoothed into the fillet
     (``blend_iterations`` Laplacian steps with the contour held, plus ``blend`` mm of the tube
     next to the seam) and labelled with the nearest vessel, so each label's border with the
     parent is the contour. Without it the fillet is ``blend`` mm either side of the seam."""
     import pyvista as pv
 
+    if gsdf is not None and route == "loft" and len(tubes):
+        surf, left = lofted_surface(parent_points, faces, n_xi, tubes, gsdf, end_margin=end_margin)
+        if not left:
+            surf.field_data["route"] = np.array(["loft"])
+            return surf
     if gsdf is not None:
         split = split_parent(parent_points, faces, gsdf)
         pv_, pf = close_loops(np.asarray(split.points), split.regular_faces)
@@ -319,6 +328,7 @@ def whole_surface(
     out = pv.PolyData.from_regular_faces(verts, tris)
     out.cell_data["label"] = label
     out.field_data["labels"] = np.array(["parent", *[t.name for t in tubes]])
+    out.field_data["route"] = np.array(["boolean"])
     return out
 
 
@@ -487,3 +497,173 @@ def end_planes(
         planes.append(EndPlane(np.asarray(t.points[-1], float), d / np.linalg.norm(d), 1 + j))
         widths.append(1.5 * float(t.radius[-1]) + 1.0)
     return planes, widths
+
+
+# --------------------------------------------------------------------------- the loft route
+def _hermite(a, ta, b, tb, t):
+    h00, h10 = 2 * t**3 - 3 * t**2 + 1, t**3 - 2 * t**2 + t
+    h01, h11 = -2 * t**3 + 3 * t**2, t**3 - t**2
+    return h00 * a + h10 * ta + h01 * b + h11 * tb
+
+
+def _loft(q: np.ndarray, wall_normal: np.ndarray, tube: Tube, fillet_rings: int, start: float):
+    """The rings of a vessel lofted onto its ostium loop ``q`` (m, 3), in loop order: the fillet
+    rings, then the tube's rings from ``start`` mm up its centerline to its end, each with m
+    points at the loop points' angles round the tube's axis (so consecutive rings join by
+    quads). None when the loop does not go once round the axis (not star-shaped from it)."""
+    p = np.asarray(tube.points, float)
+    r = np.asarray(tube.radius, float)
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+    start = min(start, 0.5 * s[-1])
+    keep = s > start
+    p0 = np.array([np.interp(start, s, p[:, k]) for k in range(3)])
+    pts = np.vstack([p0, p[keep]])
+    rad = np.concatenate([[np.interp(start, s, r)], r[keep]])
+    t, u, w = _frames(np.vstack([p[:1], pts]))
+    t, u, w = t[1:], u[1:], w[1:]
+    off = q - p[0]
+    theta = np.unwrap(np.arctan2(off @ w[0], off @ u[0]))
+    step = np.diff(np.append(theta, theta[0] + np.sign(theta[-1] - theta[0]) * 2 * np.pi))
+    if (
+        not (np.all(step > 0) or np.all(step < 0))
+        or abs(abs(theta[-1] - theta[0] + step[-1]) - 2 * np.pi) > 1e-6
+    ):
+        return None
+    ring = np.cos(theta)[None, :, None] * u[:, None] + np.sin(theta)[None, :, None] * w[:, None]
+    tube_rings = pts[:, None] + rad[:, None, None] * ring  # (n_rings, m, 3)
+    b = tube_rings[0]
+    v = p[0] - q  # toward the axis
+    ta = v - (v * wall_normal).sum(1)[:, None] * wall_normal
+    ta /= np.maximum(np.linalg.norm(ta, axis=1), 1e-12)[:, None]
+    length = np.linalg.norm(b - q, axis=1)[:, None]
+    fillet = [
+        _hermite(q, length * ta, b, length * t[0][None], k / (fillet_rings + 1))
+        for k in range(1, fillet_rings + 1)
+    ]
+    return np.concatenate([np.asarray(fillet).reshape(-1, len(q), 3), tube_rings])
+
+
+def _wall_normals(mesh, ids: np.ndarray) -> np.ndarray:
+    """Area-weighted vertex normals of ``mesh`` at ``ids`` (their sign does not matter here)."""
+    f = mesh.regular_faces
+    pts = np.asarray(mesh.points)
+    fn = np.cross(pts[f[:, 1]] - pts[f[:, 0]], pts[f[:, 2]] - pts[f[:, 0]])
+    n = np.zeros_like(pts)
+    for k in range(3):
+        np.add.at(n, f[:, k], fn)
+    n = n[ids]
+    return n / np.maximum(np.linalg.norm(n, axis=1), 1e-12)[:, None]
+
+
+def lofted_surface(
+    parent_points: np.ndarray,
+    faces: np.ndarray,
+    n_xi: int,
+    tubes: Sequence[Tube],
+    gsdf: np.ndarray,
+    *,
+    fillet_rings: int = 6,
+    start: float | None = None,
+    end_margin: float = 0.5,
+):
+    """One labelled surface of the parent and its vessels, each vessel lofted onto its ostium
+    (the GSDF zero contour) instead of united with the parent (see :func:`whole_surface`):
+
+    the parent, split along the contour, loses the wall inside its ostia and has its two ends cut
+    flat; each ostium's loop is joined to the vessel whose first point is nearest it by
+    ``fillet_rings`` rings of a cubic Hermite blend (leaving the wall along it, arriving along
+    the vessel's axis ``start`` mm up the vessel, default its first radius), then the tube's
+    rings, all with the loop's own points' angles round the axis, so the vessel meets the parent
+    exactly at the contour. The vessel ends are flat (each last ring is perpendicular to the last
+    segment). Returns the PolyData (cell ``label`` 0 parent, 1 + j vessel j; field data
+    ``labels``) and the tubes it could not loft (a loop shared by two vessels gives its second
+    one; a loop not star-shaped from the vessel's axis), which :func:`whole_surface` unites by the
+    boolean route."""
+    import pyvista as pv
+
+    from ssm_lib.geometry.mesh import boundary_loops
+
+    split = split_parent(parent_points, faces, gsdf)
+    outside = split.extract_cells(
+        np.flatnonzero((np.asarray(split["gsdf"])[split.regular_faces] >= 0).all(axis=1))
+    )
+    outside = outside.extract_surface(algorithm="dataset_surface").triangulate().clean()
+    planes = parent_end_planes(parent_points, n_xi, end_margin)
+    ring = np.asarray(parent_points, float).reshape(-1, n_xi, 3)
+    widths = [
+        1.5 * np.linalg.norm(ring[k] - ring[k].mean(axis=0), axis=1).max() + 2.0 for k in (0, -1)
+    ]
+    wall = cut_beyond(outside, planes, widths).clean()
+    verts = [np.asarray(wall.points, float)]
+    tris = [wall.regular_faces.astype(np.int64)]
+    labels = [np.zeros(wall.n_cells, np.int64)]
+    n = len(verts[0])
+    loops = [lp for lp in boundary_loops(wall) if not _on_end(lp, planes)]
+    starts = np.array([np.asarray(t.points[0], float) for t in tubes])
+    taken: set[int] = set()
+    left = []
+    owner = {}
+    for li, lp in enumerate(loops):
+        d = np.linalg.norm(starts - lp.center, axis=1)
+        j = int(np.argmin(d))
+        if j in taken:
+            continue
+        owner[li] = j
+        taken.add(j)
+    left = [t for j, t in enumerate(tubes) if j not in taken]
+    for li, j in owner.items():
+        lp = loops[li]
+        ids = np.asarray(lp.point_ids)
+        q = np.asarray(wall.points)[ids]
+        t = tubes[j]
+        rings = _loft(
+            q,
+            _wall_normals(wall, ids),
+            t,
+            fillet_rings,
+            float(t.radius[0]) if start is None else start,
+        )
+        if rings is None:
+            left.append(t)
+            continue
+        m = len(ids)
+        new = rings.reshape(-1, 3)
+        index = np.vstack([ids[None], n + np.arange(len(new)).reshape(-1, m)])
+        a, b = index[:-1], index[1:]
+        a1, b1 = np.roll(a, -1, axis=1), np.roll(b, -1, axis=1)
+        quads = np.concatenate([np.stack([a, a1, b1], -1), np.stack([a, b1, b], -1)], axis=1)
+        quads = quads.reshape(-1, 3)
+        verts.append(new)
+        tris.append(quads)
+        labels.append(np.full(len(quads), 1 + j, np.int64))
+        n += len(new)
+    v = np.vstack(verts)
+    f = _agree(np.vstack(tris), np.concatenate(labels))
+    out = pv.PolyData.from_regular_faces(v, f)
+    out.cell_data["label"] = np.concatenate(labels)
+    out.field_data["labels"] = np.array(["parent", *[t.name for t in tubes]])
+    return out, left
+
+
+def _on_end(loop, planes: Sequence[EndPlane], tol: float = 1e-5) -> bool:
+    return any(abs(float((loop.center - pl.origin) @ pl.normal)) < tol for pl in planes)
+
+
+def _agree(tris: np.ndarray, label: np.ndarray) -> np.ndarray:
+    """Each vessel's triangles turned to the parent wall's winding where they meet it (an edge
+    of the ostium loop is walked once each way)."""
+    wall = label == PARENT_LABEL
+    walked = {
+        (int(a), int(b)) for t in tris[wall] for a, b in ((t[0], t[1]), (t[1], t[2]), (t[2], t[0]))
+    }
+    out = tris.copy()
+    for j in np.unique(label[~wall]):
+        mine = np.flatnonzero(label == j)
+        same = sum(
+            (int(a), int(b)) in walked
+            for t in tris[mine]
+            for a, b in ((t[0], t[1]), (t[1], t[2]), (t[2], t[0]))
+        )
+        if same:
+            out[mine] = tris[mine][:, ::-1]
+    return out

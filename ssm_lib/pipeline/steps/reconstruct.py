@@ -117,13 +117,8 @@ def whole_fidelity(model, shapes, model_ds, opened: dict, scale_ds, aligned_ds) 
         loops = _contour_loops(zero_level_set(shape_mesh(values[:npar], faces)))
         if not loops:
             continue
-        pts, tri, lab = np.asarray(whole.points), whole.regular_faces, whole.cell_data["label"]
-        on_parent = np.zeros(len(pts), bool)
-        on_parent[tri[lab == 0].ravel()] = True
         for j, t in enumerate(tubes):
-            mine = np.zeros(len(pts), bool)
-            mine[tri[lab == 1 + j].ravel()] = True
-            seam = pts[mine & on_parent]
+            seam = _seam(whole, 1 + j)
             if not len(seam):
                 continue
             # the contour loop of this tube's ostium: the one nearest its first point
@@ -177,3 +172,22 @@ def _contour_loops(contour, step: float = 0.1) -> list[np.ndarray]:
         if len(pts):
             out.append(pts)
     return out
+
+
+def _seam(whole, label: int, step: float = 0.1) -> np.ndarray:
+    """Points every ``step`` mm along the edges where vessel ``label``'s triangles meet the
+    parent's (label 0) on a whole surface."""
+    from ssm_lib.shape.generate import _densify
+
+    tri, lab = whole.regular_faces, np.asarray(whole.cell_data["label"])
+    pts = np.asarray(whole.points)
+
+    def edges(mask):
+        e = np.vstack([tri[mask][:, [0, 1]], tri[mask][:, [1, 2]], tri[mask][:, [2, 0]]])
+        return {tuple(sorted(map(int, x))) for x in e}
+
+    shared = sorted(edges(lab == 0) & edges(lab == label))
+    if not shared:
+        return np.zeros((0, 3))
+    segs = np.array([[pts[a], pts[b]] for a, b in shared])
+    return _densify(segs, step)
