@@ -565,6 +565,7 @@ def lofted_surface(
     fillet_rings: int = 6,
     start: float | None = None,
     end_margin: float = 0.5,
+    relax: int = 30,
 ):
     """One labelled surface of the parent and its vessels, each vessel lofted onto its ostium
     (the GSDF zero contour) instead of united with the parent (see :func:`whole_surface`):
@@ -574,7 +575,9 @@ def lofted_surface(
     ``fillet_rings`` rings of a cubic Hermite blend (leaving the wall along it, arriving along
     the vessel's axis ``start`` mm up the vessel, default its first radius), then the tube's
     rings, all with the loop's own points' angles round the axis, so the vessel meets the parent
-    exactly at the contour. The vessel ends are flat (each last ring is perpendicular to the last
+    exactly at the contour; the fillet rings are then relaxed (``relax`` Laplacian steps, the
+    contour and the tube held), which untangles a fillet whose blend curves cross where the
+    contour is wavy. The vessel ends are flat (each last ring is perpendicular to the last
     segment). Returns the PolyData (cell ``label`` 0 parent, 1 + j vessel j; field data
     ``labels``) and the tubes it could not loft (a loop shared by two vessels gives its second
     one; a loop not star-shaped from the vessel's axis), which :func:`whole_surface` unites by the
@@ -601,7 +604,7 @@ def lofted_surface(
     loops = [lp for lp in boundary_loops(wall) if not _on_end(lp, planes)]
     starts = np.array([np.asarray(t.points[0], float) for t in tubes])
     taken: set[int] = set()
-    left = []
+    free: list[np.ndarray] = []
     owner = {}
     for li, lp in enumerate(loops):
         d = np.linalg.norm(starts - lp.center, axis=1)
@@ -636,9 +639,12 @@ def lofted_surface(
         verts.append(new)
         tris.append(quads)
         labels.append(np.full(len(quads), 1 + j, np.int64))
+        free.append(n + np.arange(fillet_rings * m))  # the fillet rings, relaxed below
         n += len(new)
     v = np.vstack(verts)
     f = _agree(np.vstack(tris), np.concatenate(labels))
+    if free and relax:
+        v = _relax(v, f, np.concatenate(free), relax)
     out = pv.PolyData.from_regular_faces(v, f)
     out.cell_data["label"] = np.concatenate(labels)
     out.field_data["labels"] = np.array(["parent", *[t.name for t in tubes]])
@@ -667,3 +673,18 @@ def _agree(tris: np.ndarray, label: np.ndarray) -> np.ndarray:
         if same:
             out[mine] = tris[mine][:, ::-1]
     return out
+
+
+def _relax(verts: np.ndarray, tris: np.ndarray, free: np.ndarray, iterations: int) -> np.ndarray:
+    """Laplacian steps moving only the vertices ``free`` (the others held)."""
+    from scipy import sparse
+
+    n = len(verts)
+    e = _edges(tris)
+    adj = sparse.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+    adj = (adj + adj.T).tocsr()[free]
+    deg = np.maximum(np.asarray(adj.sum(axis=1)).ravel(), 1)
+    v = verts.copy()
+    for _ in range(iterations):
+        v[free] += 0.5 * (adj @ v / deg[:, None] - v[free])
+    return v
