@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import re
 import shutil
 import subprocess
 import sys
@@ -29,7 +28,11 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-RAN = re.compile(r"^(\w+) +ran +[0-9a-f]{16}", re.MULTILINE)
+
+
+def _latest(registry: Path) -> dict[str, str]:
+    refs = registry / "refs"
+    return {p.parent.name: p.read_text().strip() for p in refs.glob("*/latest")}
 
 
 def _run(copy: Path, registry: Path, n: int) -> tuple[float, list[str], str]:
@@ -41,7 +44,7 @@ def _run(copy: Path, registry: Path, n: int) -> tuple[float, list[str], str]:
     dt = time.perf_counter() - t
     if proc.returncode != 0:
         sys.exit(f"{copy}: ssm run failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
-    return dt, RAN.findall(proc.stdout), proc.stdout
+    return dt, proc.stdout
 
 
 def measure(label: str, tree: Path, module: str, n: int, work: Path, registry_from: Path | None):
@@ -53,13 +56,17 @@ def measure(label: str, tree: Path, module: str, n: int, work: Path, registry_fr
         shutil.copytree(registry_from, registry)
         made = None
     else:
-        made, _, _ = _run(copy, registry, n)
-    noop, ran, out = _run(copy, registry, n)
-    if ran:
-        print(f"{label}: warning: the no-op re-run ran {ran}\n{out}")
+        made, _ = _run(copy, registry, n)
+    before = _latest(registry)
+    noop, out = _run(copy, registry, n)
+    if _latest(registry) != before:
+        print(f"{label}: warning: the no-op re-run made new entries\n{out}")
     target = copy / module
     target.write_text(target.read_text() + "\n# a comment\n")
-    rerun, ran, _ = _run(copy, registry, n)
+    before = _latest(registry)
+    rerun, _ = _run(copy, registry, n)
+    after = _latest(registry)
+    ran = sorted(s for s in after if after[s] != before.get(s))  # a new entry: the stage ran
     full = f"full run {made:.0f} s, " if made is not None else ""
     print(
         f"{label}: {full}no-op re-run {noop:.0f} s; after a comment in {module}: {rerun:.0f} s, "
