@@ -79,6 +79,8 @@ def test_every_figure_is_made_with_its_declared_size(written):
         "fig3_35",
     ]
     assert set(expected) <= set(by_id)
+    # the fixture's model is the thesis's (no vessel rows): the whole-aorta figure says so
+    assert "has no weight" in by_id.pop("whole_modes")["skipped"]
     for fid, rec in by_id.items():
         assert rec["skipped"] == "", (fid, rec["skipped"])
         png = out / f"{fid}.png"
@@ -130,6 +132,9 @@ def test_index_links_every_file_and_entry(written):
     for f in links:
         assert (out / f).is_file(), f
     for r in records:
+        if r["skipped"]:  # listed with its reason (whole_modes: the fixture has no vessels)
+            assert f"<b>{r['id']}</b>" in text
+            continue
         assert f"id='{r['id']}'" in text
         for eid in r["entries"].values():
             assert eid in text

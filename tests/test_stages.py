@@ -135,7 +135,7 @@ def test_the_whole_aorta_model_and_its_surfaces(pipeline):
 
     import pyvista as pv
 
-    reg, _, _ = pipeline
+    reg, _, root = pipeline
     model_ds = reg.entry("pca", "latest").open_dataset("data")
     assert json.loads(model_ds.attrs["vessel_slots"]) == ["BCA", "LCCA", "LSA"]
     assert int(model_ds.attrs["vessel_points"]) == 72
@@ -144,6 +144,8 @@ def test_the_whole_aorta_model_and_its_surfaces(pipeline):
     whole = reg.entry("reconstruct", "latest").open_dataset("whole")
     assert float(whole["surface_mean"].max()) <= 0.5, whole["surface_mean"].values
     assert np.isfinite(whole["ostium_hausdorff"].values).all()
+    figure = root / "reports" / "figures" / "whole_modes.png"  # the whole aorta along PC 1-3
+    assert figure.is_file() and figure.stat().st_size > 50_000
     gen = reg.entry("generate", "latest")
     ds = gen.open_dataset("data")
     for name, files, problems in zip(
@@ -260,8 +262,8 @@ def test_generated_shapes_are_meshes_with_ostia(pipeline):
     reg, _, _ = pipeline
     e = reg.entry("generate", "latest")
     ds = e.open_dataset("data")
-    for files in ds["files"].values:
-        mesh_file, contour_file = (e.path / f for f in str(files).split())
+    for files in ds["files"].values:  # the parent grid, its ostia (then the whole surface)
+        mesh_file, contour_file = (e.path / f for f in str(files).split()[:2])
         mesh = pv.read(mesh_file)
         assert mesh.n_points == 100 * 100 and "gsdf" in mesh.point_data
         assert pv.read(contour_file).n_lines > 0
