@@ -591,11 +591,7 @@ def lofted_surface(
         np.flatnonzero((np.asarray(split["gsdf"])[split.regular_faces] >= 0).all(axis=1))
     )
     outside = outside.extract_surface(algorithm="dataset_surface").triangulate().clean()
-    planes = parent_end_planes(parent_points, n_xi, end_margin)
-    ring = np.asarray(parent_points, float).reshape(-1, n_xi, 3)
-    widths = [
-        1.5 * np.linalg.norm(ring[k] - ring[k].mean(axis=0), axis=1).max() + 2.0 for k in (0, -1)
-    ]
+    planes, widths = end_planes(parent_points, n_xi, [], end_margin)  # the parent's two
     wall = cut_beyond(outside, planes, widths).clean()
     verts = [np.asarray(wall.points, float)]
     tris = [wall.regular_faces.astype(np.int64)]

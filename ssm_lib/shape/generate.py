@@ -41,6 +41,7 @@ __all__ = [
     "generate_shapes",
     "self_intersections",
     "shape_mesh",
+    "vessel_tubes",
     "whole_mesh",
     "zero_level_set",
 ]
@@ -78,6 +79,16 @@ def shape_mesh(
     return mesh
 
 
+def vessel_tubes(values: np.ndarray, n_parent: int, slots: Sequence[str], k: int) -> list:
+    """The head vessels of a whole-aorta model shape as :class:`ssm_lib.geometry.whole.Tube`
+    (its rows after the parent grid's ``n_parent``: ``k`` of x, y, z, radius per slot)."""
+    from ssm_lib.geometry.whole import Tube
+
+    v = np.asarray(values, dtype=np.float64)
+    rows = [v[n_parent + j * k : n_parent + (j + 1) * k] for j in range(len(slots))]
+    return [Tube(b, r[:, :3], r[:, 3]) for b, r in zip(slots, rows, strict=True)]
+
+
 def whole_mesh(
     values: np.ndarray,
     grid_faces: np.ndarray,
@@ -90,17 +101,10 @@ def whole_mesh(
     """A whole-aorta model shape (its rows: the parent grid's ``n_parent``, then ``k`` points of
     x, y, z, radius per slot of ``slots``) as one labelled surface
     (:func:`ssm_lib.geometry.whole.whole_surface`, ``kw`` passed on)."""
-    from ssm_lib.geometry.whole import Tube, whole_surface
+    from ssm_lib.geometry.whole import whole_surface
 
     values = np.asarray(values, dtype=np.float64)
-    tubes = [
-        Tube(
-            b,
-            values[n_parent + j * k : n_parent + (j + 1) * k, :3],
-            values[n_parent + j * k : n_parent + (j + 1) * k, 3],
-        )
-        for j, b in enumerate(slots)
-    ]
+    tubes = vessel_tubes(values, n_parent, slots, k)
     kw.setdefault("gsdf", values[:n_parent, 3])  # the vessels join the parent at its ostia
     return whole_surface(values[:n_parent, :3], grid_faces, n_xi, tubes, **kw)
 

@@ -79,8 +79,8 @@ def whole_fidelity(model, shapes, model_ds, opened: dict, scale_ds, aligned_ds) 
     """
     import json
 
-    from ssm_lib.geometry.whole import Tube, cut_beyond, end_planes, surface_distance
-    from ssm_lib.shape.generate import shape_mesh, whole_mesh, zero_level_set
+    from ssm_lib.geometry.whole import cut_beyond, end_planes, surface_distance
+    from ssm_lib.shape.generate import shape_mesh, vessel_tubes, whole_mesh, zero_level_set
 
     slots = json.loads(model_ds.attrs.get("vessel_slots", "[]"))
     k = int(model_ds.attrs.get("vessel_k", 0))
@@ -101,14 +101,7 @@ def whole_fidelity(model, shapes, model_ds, opened: dict, scale_ds, aligned_ds) 
         tr = aligned_ds["translation"].values[al[sid]]
         src = opened[sid].copy()
         src.points = (o + f * (np.asarray(src.points) - o)) @ rot + tr
-        tubes = [
-            Tube(
-                b,
-                values[npar + j * k : npar + (j + 1) * k, :3],
-                values[npar + j * k : npar + (j + 1) * k, 3],
-            )
-            for j, b in enumerate(slots)
-        ]
+        tubes = vessel_tubes(values, npar, slots, k)
         planes, widths = end_planes(values[:npar, :3], n_xi, tubes)
         d = surface_distance(cut_beyond(src, planes, widths), whole)
         rows["surface_mean"].append(float(d.mean()))
