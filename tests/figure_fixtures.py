@@ -277,3 +277,54 @@ def evaluation(model: xr.Dataset) -> xr.Dataset:
         },
         coords={"n_modes": n},
     )
+
+
+#: points per head vessel in :func:`whole_inputs`, and their length (mm)
+VESSEL_K, VESSEL_LENGTH = 8, 30.0
+
+
+def vessel_rows(p: dict, scale: float) -> np.ndarray:
+    """The three head vessels of a tube sample (3 * VESSEL_K, 4: x, y, z, radius mm), scaled by
+    ``scale``: straight lines from each ostium's centre along the wall's outward normal, of
+    radius 0.7 rho (so a tube stays inside its ostium's contour, the GSDF zero contour)."""
+    rows = []
+    for k in range(len(BRANCHES)):
+        xi, eta = np.array([p["xi_c"][k]]), np.array([p["eta_c"][k]])
+        c, _, _ = centerline(p, eta)
+        start = surface_points(p, xi, eta)[0]
+        out = (start - c[0]) / np.linalg.norm(start - c[0])
+        s = np.linspace(0.0, VESSEL_LENGTH, VESSEL_K)[:, None]
+        r = np.full((VESSEL_K, 1), 0.7 * p["rho"][k])
+        rows.append(np.hstack([start + s * out, r]) * scale)
+    return np.vstack(rows)
+
+
+def whole_inputs(n_samples: int = 6, n_xi: int = 48, n_eta: int = 60, seed: int = 0) -> dict:
+    """A whole-aorta model of the tube cohort (stage 09's layout, with the head vessels as a
+    second block: :func:`ssm_lib.pipeline.steps.pca.model_dataset`): ``pca`` the model,
+    ``shapes`` (n_sample, n_vertex + 3 VESSEL_K, 4) the training shapes it was fitted on."""
+    from ssm_lib.io.dataset import Dense
+    from ssm_lib.pipeline.steps.pca import Shapes, model_dataset
+    from ssm_lib.shape.model import ShapeModel
+
+    params = tube_params(n_samples, seed)
+    target = np.mean([centerline(p, np.zeros(1))[2] for p in params])
+    xi, eta, faces = grid(n_xi, n_eta)
+    parent = np.zeros((n_samples, n_xi * n_eta, 4))
+    shapes = []
+    for i, p in enumerate(params):
+        s = target / centerline(p, np.zeros(1))[2]
+        parent[i, :, :3] = surface_points(p, xi, eta) * s
+        parent[i, :, 3] = gsdf_values(p, xi, eta)[0] * s
+        shapes.append(np.vstack([parent[i], vessel_rows(p, s)]))
+    shapes = np.asarray(shapes)
+    centre = parent[:, :, :3].mean(axis=1, keepdims=True)
+    shapes[:, :, :3] -= centre
+    parent[:, :, :3] -= centre
+    ids = [p["sample"] for p in params]
+    dense = Dense(parent, ids, ["x", "y", "z", "gsdf"], {"xi": xi, "eta": eta}, faces, {})
+    n_parent = n_xi * n_eta
+    model = ShapeModel(vessel_points=3 * VESSEL_K).fit(shapes)
+    cohort = Shapes(shapes, ids, n_parent, list(BRANCHES), VESSEL_K, {})
+    ds = model_dataset(model, dense, {"n_xi": n_xi, "n_eta": n_eta}, {}, cohort)
+    return {"pca": ds, "shapes": shapes}

@@ -382,12 +382,11 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture(scope="module")
-def trame_server(inputs, tmp_path_factory):
-    _browser_or_skip()
-    folder = tmp_path_factory.mktemp("trame")
+def _serve(model, folder: Path):
+    """Serve the trame explorer for ``model`` in a subprocess (tests/explore_app_server.py);
+    yield (the page's URL with its secret, the export folder)."""
     model_path = folder / "model.nc"
-    inputs["pca"].to_netcdf(model_path)
+    model.to_netcdf(model_path)
     export_dir = folder / "exports"
     port = _free_port()
     log = open(folder / "server.log", "w")  # noqa: SIM115  (open while the server runs)
@@ -435,6 +434,12 @@ def trame_server(inputs, tmp_path_factory):
         except subprocess.TimeoutExpired:
             proc.kill()
         log.close()
+
+
+@pytest.fixture(scope="module")
+def trame_server(inputs, tmp_path_factory):
+    _browser_or_skip()
+    yield from _serve(inputs["pca"], tmp_path_factory.mktemp("trame"))
 
 
 def _status(page) -> str:
@@ -637,3 +642,136 @@ def test_trame_websocket_login_needs_the_launch_secret(trame_server):
         assert "Authentication failed" in reply["error"]["message"]
     status, reply = _wslink_hello(url, own, secret)
     assert status == 101 and reply["result"]["clientID"]
+
+
+# --------------------------------------------------------------------------- whole-aorta model
+@pytest.fixture(scope="module")
+def whole():
+    from figure_fixtures import whole_inputs
+
+    return whole_inputs()
+
+
+def test_the_apps_whole_surface_is_the_model_point(whole):
+    """The trame app's whole surface (pure parts, no server): at the mean and at PC1 +2 sd it
+    is one manifold surface open at its 5 ends (root, descending end, 3 vessels) with no
+    crossing triangles, labelled parent + 3 vessels, and its vessel ends sit on the model's
+    own vessel rows (each end ring: on the circle of the last radius round the last centerline
+    point, in the plane perpendicular to the last segment, to 1e-6 mm)."""
+    from ssm_lib.geometry.mesh import boundary_loops
+    from ssm_lib.shape.generate import whole_problems
+    from ssm_lib.shape.model import ShapeModel
+    from ssm_lib.viz.explore_app import current_scores, vessel_rows, whole_shape
+    from ssm_lib.viz.explorer import vessel_arrays
+
+    ds = whole["pca"]
+    a, va = model_arrays(ds), vessel_arrays(ds)
+    model = ShapeModel.from_dataset(ds)
+    for w in ([], [2.0]):
+        sc, _ = current_scores(a, w)
+        rows = vessel_rows(va, sc)
+        np.testing.assert_allclose(rows, model.generate(w)[model.n_parent_ :], atol=1e-9)
+        surf = whole_shape(a, va, sc, int(ds.attrs["n_xi"]))
+        assert whole_problems(surf, 5) == []
+        assert sorted(np.unique(surf.cell_data["label"])) == [0, 1, 2, 3]
+        pts = np.asarray(surf.points)
+        loops = [pts[lp.point_ids] for lp in boundary_loops(surf)]
+        for tube in rows.reshape(3, -1, 4):
+            tip, r = tube[-1, :3], tube[-1, 3]
+            axis = (tip - tube[-2, :3]) / np.linalg.norm(tip - tube[-2, :3])
+            end = min(loops, key=lambda q: np.linalg.norm(q.mean(axis=0) - tip))
+            np.testing.assert_allclose(np.linalg.norm(end - tip, axis=1), r, atol=1e-6)
+            np.testing.assert_allclose((end - tip) @ axis, 0.0, atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def whole_server(whole, tmp_path_factory):
+    _browser_or_skip()
+    yield from _serve(whole["pca"], tmp_path_factory.mktemp("trame-whole"))
+
+
+@pytest.mark.slow
+def test_trame_app_shows_the_whole_aorta(browser, whole_server, whole):
+    """With a whole-aorta model the app shows the whole surface (status "whole aorta"); a
+    slider rebuilds it (the view changes); the switch turns it off (the parent coloured by
+    GSDF: the view changes, the status drops "whole aorta"); the exported VTP is the whole
+    surface of the shown model point, labelled parent + 3 vessels, open at 5 ends."""
+    import pyvista as pv
+
+    from ssm_lib.geometry.mesh import boundary_loops
+    from ssm_lib.viz.explore_app import current_scores, whole_shape
+    from ssm_lib.viz.explorer import vessel_arrays
+
+    url, export_dir = whole_server
+    page = browser.new_page()
+    errors = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(url)
+    _wait_status(page, "mean shape | whole aorta")
+    page.wait_for_selector(".v-main img, .v-main canvas", timeout=15000)
+    page.wait_for_timeout(1500)
+    before = _view_shot(page)
+
+    page.get_by_role("button", name="PC1 +2 sd").click()
+    _wait_status(page, "PC1 +2.00 sd | whole aorta")
+    moved = _wait_view_change(page, before)
+    assert _changed(before, moved) > 0.01
+
+    page.get_by_role("button", name="export VTP").click()
+    _wait_status(page, "wrote")
+    export = Path(_status(page).split("wrote ", 1)[1].split(" | ")[0])
+    assert export.parent == export_dir.resolve()
+    mesh = pv.read(export)
+    ds = whole["pca"]
+    a = model_arrays(ds)
+    want = whole_shape(a, vessel_arrays(ds), current_scores(a, [2.0])[0], int(ds.attrs["n_xi"]))
+    np.testing.assert_allclose(mesh.points, want.points, atol=1e-4)
+    assert sorted(np.unique(mesh.cell_data["label"])) == [0, 1, 2, 3]
+    assert len(boundary_loops(mesh)) == 5
+
+    page.locator(".ssm-whole input").click()
+    _wait_status(page, "PC1 +2.00 sd | updates")
+    assert "whole aorta" not in _status(page)
+    parent = _wait_view_change(page, moved)
+    assert _changed(moved, parent) > 0.01
+    assert errors == []
+    page.close()
+
+
+@pytest.mark.slow
+def test_html_explorer_draws_the_vessels_and_moves_them(browser, whole, tmp_path):
+    """The HTML page of a whole-aorta model draws one line per head vessel (plotly traces named
+    BCA, LCCA, LSA); PC1 at +3 sd moves them to the model's vessel centerlines at +3 sd
+    (0.01 mm, the page's rounding) and the picture changes."""
+    from ssm_lib.shape.model import ShapeModel
+
+    ds = whole["pca"]
+    path = write_explorer(ds, tmp_path / "explorer.html", n_modes=3)
+    page = browser.new_page()
+    errors = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(path.as_uri())
+    page.wait_for_function("window.ssmReady === true", timeout=30000)
+    _reset(page)
+    names = page.evaluate(
+        "Array.from(document.getElementById('ssm-plot').data).map(t => t.name || '')"
+    )
+    assert names[2:5] == ["BCA", "LCCA", "LSA"]
+    plot = page.locator("#ssm-plot")
+    before = plot.screenshot()
+
+    def move():
+        page.focus("#ssm-w0")
+        page.keyboard.press("End")
+
+    _render(page, move)
+    after = plot.screenshot()
+    model = ShapeModel.from_dataset(ds)
+    want = model.generate([3.0])[model.n_parent_ :]
+    drawn = np.asarray(page.evaluate("Array.from(window.ssmVessels)")).reshape(-1, 4)
+    np.testing.assert_allclose(drawn, want, atol=1e-2)
+    line = page.evaluate("document.getElementById('ssm-plot').data[4].x")
+    np.testing.assert_allclose(line, want[-len(line) :, 0], atol=1e-2)
+    assert _changed(before, after) > 0.01
+    assert errors == []
+    page.close()

@@ -151,3 +151,66 @@ def test_a_lofted_vessel_meets_the_parent_at_its_ostium():
     tube = np.unique(m.regular_faces[m.cell_data["label"] == 1].ravel())
     far = tube[v[tube, 0] > R + 4.0 + 1.0]  # beyond the fillet (it ends 4 mm up the vessel)
     assert np.abs(np.hypot(v[far, 1], v[far, 2] - 100.0) - 4.0).max() < 1e-6
+
+
+@pytest.mark.parametrize("route", ["loft", "boolean"])
+@pytest.mark.parametrize("flip", [False, True])
+def test_the_whole_surface_faces_outward_whatever_the_grids_winding(route, flip):
+    """On a cylinder parent with one vessel, both routes give triangles facing outward (the
+    surface closed by a fan at each open end has a positive volume, and every triangle's
+    normal points away from the axis of the part it belongs to) with the grid's faces wound
+    either way."""
+    from ssm_lib.geometry.whole import close_loops
+
+    pts, faces = parent()
+    if flip:
+        faces = faces[:, ::-1].copy()
+    gsdf = np.hypot(R * np.arctan2(pts[:, 1], pts[:, 0]), pts[:, 2] - 100.0) - 6.0
+    lsa = Tube("LSA", *straight([R, 0, 100], [1, 0, 0], 30.0, 4.0))
+    m = whole_surface(pts, faces, N_XI, [lsa], gsdf=gsdf, route=route)
+    assert m.field_data["route"].tolist() == [route]
+    f = m.regular_faces
+    v, closed = close_loops(np.asarray(m.points), f)
+    np.testing.assert_array_equal(closed[: len(f)], f)  # closing it kept the winding
+    t = v[closed]
+    assert np.einsum("ij,ij->i", t[:, 0], np.cross(t[:, 1], t[:, 2])).sum() > 0
+    n = np.cross(t[: len(f), 1] - t[: len(f), 0], t[: len(f), 2] - t[: len(f), 0])
+    c = t[: len(f)].mean(axis=1)
+    lab = m.cell_data["label"]
+    radial_parent = c.copy()
+    radial_parent[:, 2] = 0.0  # away from the z axis
+    radial_tube = c - np.array([0.0, 0.0, 100.0])
+    radial_tube[:, 0] = 0.0  # away from the vessel's axis (x, at z = 100)
+    ok_parent = (n * radial_parent).sum(1)[lab == 0] > 0
+    far = (lab == 1) & (c[:, 0] > R + 5.0)  # the tube beyond its fillet
+    ok_tube = (n * radial_tube).sum(1)[far] > 0
+    assert ok_parent.all() and ok_tube.all()
+
+
+def test_cut_beyond_takes_all_of_a_vessel_that_curves_on_past_its_end():
+    """An L-shaped tube (radius 2: 20 mm along x, then 30 mm along y) cut at x = 10 by a plane
+    across it: the local cut (a cylinder of 5 mm beyond the plane) leaves the part after the bend
+    behind as a loose piece; ``pieces=True`` takes all that runs on past the plane (nothing of
+    the mesh beyond x = 10 is left) and keeps a second tube that lies beyond the plane elsewhere
+    (20 mm to the side)."""
+    import pyvista as pv
+
+    from ssm_lib.geometry.whole import EndPlane, cut_beyond
+
+    s = np.linspace(0, 1, 40)[:, None]
+    bend = np.vstack([s * [20.0, 0, 0], [20.0, 0, 0] + s[1:] * [0, 30.0, 0]])
+    v, f = tube_surface(bend, np.full(len(bend), 2.0), sides=24)
+    side_v, side_f = tube_surface(*straight([12, -20, 0], [1, 0, 0], 10.0, 2.0), sides=24)
+    mesh = pv.PolyData.from_regular_faces(np.vstack([v, side_v]), np.vstack([f, side_f + len(v)]))
+    plane = EndPlane(np.array([10.0, 0, 0]), np.array([1.0, 0, 0]), 1)
+    local = cut_beyond(mesh, [plane], [5.0])
+    assert (
+        local.connectivity().cell_data["RegionId"].max() == 2
+    )  # the stub, the loose piece, the side tube
+    cut = cut_beyond(mesh, [plane], [5.0], pieces=True)
+    pts = np.asarray(cut.points)
+    main = pts[pts[:, 1] > -10]
+    assert main[:, 0].max() == pytest.approx(10.0, abs=1e-6)  # the vessel: to its plane
+    side = pts[pts[:, 1] < -10]
+    assert side[:, 0].max() > 20.0  # the tube to the side is kept whole
+    assert cut.connectivity().cell_data["RegionId"].max() == 1

@@ -449,23 +449,68 @@ def _blend(verts, tris, label, width: float, iterations: int) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- fidelity
-def cut_beyond(mesh, planes: Sequence[EndPlane], widths: Sequence[float]):
+def cut_beyond(mesh, planes: Sequence[EndPlane], widths: Sequence[float], pieces: bool = False):
     """``mesh`` with what lies beyond each end plane removed, within ``widths[i]`` mm of the
     plane's origin across it (so the cut is local, as in :func:`whole_surface`); exact on the
-    planes (a linear field clipped at 0)."""
-    pts = np.asarray(mesh.points, float)
-    f = np.full(len(pts), -np.inf)
+    planes (a linear field clipped at 0).
+
+    ``pieces=True`` (a vessel of an input mesh, which runs on past the model's end and may curve
+    out of any local box): for each plane, every connected piece of the part beyond it (its
+    far-side vertices, joined by edges) that crosses the plane within ``widths[i]`` mm of the
+    origin goes, however far it runs; what lies beyond the plane elsewhere (a neighbouring
+    vessel, the other limb of the arch) stays."""
+    if not pieces:
+        pts = np.asarray(mesh.points, float)
+        f = np.full(len(pts), -np.inf)
+        for pl, w in zip(planes, widths, strict=True):
+            off = pts - pl.origin
+            h = off @ pl.normal
+            lateral = np.linalg.norm(off - h[:, None] * pl.normal, axis=1)
+            f = np.maximum(f, np.minimum(h, w - lateral))
+        return _clip_positive(mesh, f)
+    out = mesh
     for pl, w in zip(planes, widths, strict=True):
-        off = pts - pl.origin
-        h = off @ pl.normal
-        lateral = np.linalg.norm(off - h[:, None] * pl.normal, axis=1)
-        f = np.maximum(f, np.minimum(h, w - lateral))
+        h = (np.asarray(out.points, float) - pl.origin) @ pl.normal
+        drop = _pieces_through(out, h, pl, w)
+        if drop.any():
+            # the pieces to drop keep their distance (exact on the plane), the rest <= 0
+            out = _clip_positive(out, np.where(drop, h, np.where(h > 0, -1.0, h)))
+    return out
+
+
+def _clip_positive(mesh, f: np.ndarray):
+    """``mesh`` without where the point field ``f`` is positive (clipped exactly at f = 0)."""
     m = mesh.copy()
     m.point_data["_beyond"] = f
     out = m.clip_scalar(scalars="_beyond", value=0.0, invert=True)
     out = out.extract_surface(algorithm="dataset_surface").triangulate()
     out.point_data.pop("_beyond", None)
     return out
+
+
+def _pieces_through(mesh, h: np.ndarray, plane: EndPlane, width: float) -> np.ndarray:
+    """Per vertex: in a connected piece of the part beyond the plane (``h`` > 0, joined by
+    edges) that crosses the plane within ``width`` mm of its origin."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    pts = np.asarray(mesh.points, float)
+    beyond = h > 0
+    if not beyond.any():
+        return beyond
+    tri = mesh.regular_faces
+    e = np.vstack([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
+    both = beyond[e[:, 0]] & beyond[e[:, 1]]
+    n = len(pts)
+    graph = coo_matrix((np.ones(both.sum()), (e[both, 0], e[both, 1])), shape=(n, n))
+    _, region = connected_components(graph, directed=False)
+    cross = beyond[e[:, 0]] != beyond[e[:, 1]]
+    a, b = e[cross, 0], e[cross, 1]
+    at = pts[a] + (h[a] / (h[a] - h[b]))[:, None] * (pts[b] - pts[a])  # where they cross it
+    off = at - plane.origin
+    lateral = np.linalg.norm(off - (off @ plane.normal)[:, None] * plane.normal, axis=1)
+    far = np.where(beyond[a], a, b)[lateral < width]
+    return np.isin(region, np.unique(region[far])) & beyond
 
 
 def distances_to(points: np.ndarray, surface) -> np.ndarray:
@@ -578,10 +623,10 @@ def lofted_surface(
     exactly at the contour; the fillet rings are then relaxed (``relax`` Laplacian steps, the
     contour and the tube held), which untangles a fillet whose blend curves cross where the
     contour is wavy. The vessel ends are flat (each last ring is perpendicular to the last
-    segment). Returns the PolyData (cell ``label`` 0 parent, 1 + j vessel j; field data
-    ``labels``) and the tubes it could not loft (a loop shared by two vessels gives its second
-    one; a loop not star-shaped from the vessel's axis), which :func:`whole_surface` unites by the
-    boolean route."""
+    segment); the triangles face outward. Returns the PolyData (cell ``label`` 0 parent, 1 + j
+    vessel j; field data ``labels``) and the tubes it could not loft (a loop shared by two
+    vessels gives its second one; a loop not star-shaped from the vessel's axis), which
+    :func:`whole_surface` unites by the boolean route."""
     import pyvista as pv
 
     from ssm_lib.geometry.mesh import boundary_loops
@@ -641,6 +686,9 @@ def lofted_surface(
     f = _agree(np.vstack(tris), np.concatenate(labels))
     if free and relax:
         v = _relax(v, f, np.concatenate(free), relax)
+    # outward, as the boolean route's surface is: the winding that gives the surface closed at
+    # its ends a positive volume (the grid's own winding may be either)
+    f = close_loops(v, f)[1][: len(f)]
     out = pv.PolyData.from_regular_faces(v, f)
     out.cell_data["label"] = np.concatenate(labels)
     out.field_data["labels"] = np.array(["parent", *[t.name for t in tubes]])

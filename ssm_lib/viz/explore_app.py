@@ -1,5 +1,7 @@
 """The interactive PC explorer server (stage 13, ``ssm explore``): a trame app with a slider per
 mode, presets, a training-sample picker and an "export VTP" button; VTK renders on the server.
+A whole-aorta model is shown as its whole surface (the parent with its head vessels as tubes,
+:func:`whole_shape`), a parent-only one as the parent coloured by GSDF.
 
 trame and vtk are imported inside the functions, so importing this module is cheap. The shape
 convention is :func:`ssm_lib.viz.explorer.model_shape` (x, y, z, gsdf in mm).
@@ -30,7 +32,7 @@ from urllib.parse import urlsplit
 import numpy as np
 import xarray as xr
 
-from ssm_lib.viz.explorer import gsdf_limit, model_arrays, model_shape
+from ssm_lib.viz.explorer import gsdf_limit, model_arrays, model_shape, vessel_arrays
 
 __all__ = [
     "DEFAULT_EXPORT_DIR",
@@ -39,11 +41,14 @@ __all__ = [
     "NO_SAMPLE",
     "ExploreApp",
     "build_app",
+    "current_scores",
     "current_shape",
     "host_warning",
     "origin_allowed",
     "safe_export_path",
     "serve",
+    "vessel_rows",
+    "whole_shape",
     "write_export",
 ]
 
@@ -259,13 +264,13 @@ def _mesh_bytes(mesh, suffix: str) -> bytes:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def current_shape(
+def current_scores(
     arrays: dict, weights, sample: str | None = None, n_modes: int | None = None
 ) -> tuple[np.ndarray, str]:
-    """The shape to show (n_vertex, 4) mm and a one-line description (pure).
+    """The scores of the shape to show and a one-line description (pure).
 
     ``weights``: sd per mode for the first modes (the sliders); with ``sample`` (a training
-    sample id) the sample's reconstruction with its first ``n_modes`` scores instead.
+    sample id) the sample's first ``n_modes`` scores instead (its reconstruction).
     """
     if sample and sample != NO_SAMPLE:
         if sample not in arrays["samples"]:
@@ -273,18 +278,48 @@ def current_shape(
         k = len(arrays["variance"])
         n = k if n_modes is None else max(1, min(int(n_modes), k))
         sc = arrays["scores"][arrays["samples"].index(sample), :n]
-        return model_shape(arrays, scores=sc), f"sample {sample}: reconstruction with {n} modes"
+        return sc, f"sample {sample}: reconstruction with {n} modes"
     w = np.asarray(weights, float)
     parts = [f"PC{arrays['modes'][i]} {v:+.2f} sd" for i, v in enumerate(w) if v]
-    return model_shape(arrays, w), ", ".join(parts) if parts else "mean shape"
+    sc = w * np.sqrt(np.maximum(arrays["variance"][: len(w)], 0.0))
+    return sc, ", ".join(parts) if parts else "mean shape"
+
+
+def current_shape(
+    arrays: dict, weights, sample: str | None = None, n_modes: int | None = None
+) -> tuple[np.ndarray, str]:
+    """The parent shape to show (n_vertex, 4) mm and a one-line description (pure; the
+    arguments as :func:`current_scores`)."""
+    sc, text = current_scores(arrays, weights, sample, n_modes)
+    return model_shape(arrays, scores=sc), text
+
+
+def vessel_rows(vessels: dict, scores) -> np.ndarray:
+    """The head-vessel rows (n_slot * k, 4: x, y, z, radius mm) of the model point with these
+    scores, for the :func:`ssm_lib.viz.explorer.vessel_arrays` of a whole-aorta model (pure)."""
+    sc = np.asarray(scores, float)
+    wt = vessels["weight"]
+    return (vessels["mean"] * wt + np.tensordot(sc, vessels["components"][: len(sc)], axes=1)) / wt
+
+
+def whole_shape(arrays: dict, vessels: dict, scores, n_xi: int):
+    """The whole-aorta surface (:func:`ssm_lib.shape.generate.whole_mesh`: the parent with its
+    head vessels as tubes joined at the ostia; cell field ``label``) of the model point with
+    these scores."""
+    from ssm_lib.shape.generate import whole_mesh
+
+    parent = model_shape(arrays, scores=scores)
+    values = np.vstack([parent, vessel_rows(vessels, scores)])
+    return whole_mesh(values, arrays["faces"], n_xi, len(parent), vessels["slots"], vessels["k"])
 
 
 @dataclass
 class ExploreApp:
     """A built (not yet started) explorer: ``server`` is the trame server, ``state`` its state.
 
-    ``mesh`` is the pyvista PolyData shown (points in mm and its ``gsdf`` point field), updated
-    in place on every change.
+    ``mesh`` is the pyvista PolyData of the parent (points in mm and its ``gsdf`` point field),
+    ``whole`` (a whole-aorta model only, else None) the whole surface with its head vessels
+    (cell field ``label``); both are updated in place on every change.
     """
 
     server: Any
@@ -293,6 +328,7 @@ class ExploreApp:
     mesh: Any
     #: this launch's websocket secret (the page learns it from :attr:`url`)
     secret: str = field(default="", repr=False)
+    whole: Any = None
 
     @property
     def state(self):
@@ -326,9 +362,22 @@ class ExploreApp:
         return self.server.start(host=self.host, port=self.port, **kw)
 
 
-def _pipeline(mesh, lim: float):
+#: the whole surface's colours by cell ``label`` (0 the parent, then the vessels' slots), as
+#: in the whole-aorta figure (matplotlib's lightgray, tab:red, tab:green, tab:blue, tab:orange)
+WHOLE_COLOURS = (
+    (0.83, 0.83, 0.83),
+    (0.84, 0.15, 0.16),
+    (0.17, 0.63, 0.17),
+    (0.12, 0.47, 0.71),
+    (1.00, 0.50, 0.05),
+)
+
+
+def _pipeline(mesh, lim: float, whole=None):
     """VTK render window showing ``mesh`` coloured by gsdf (red inside an ostium, blue outside)
-    with its gsdf = 0 contour as black tubes."""
+    with its gsdf = 0 contour as black tubes; with ``whole`` (a PolyData with cell field
+    ``label``) a third actor draws it, each label in its colour of :data:`WHOLE_COLOURS`.
+    Returns the window, the renderer and the actors (surface, contour lines, whole or None)."""
     import vtkmodules.vtkInteractionStyle
     import vtkmodules.vtkRenderingOpenGL2  # noqa: F401  (the rendering backend)
     from vtkmodules.vtkFiltersCore import (
@@ -381,6 +430,29 @@ def _pipeline(mesh, lim: float):
     renderer.SetBackground(1.0, 1.0, 1.0)
     renderer.AddActor(surface)
     renderer.AddActor(lines)
+    whole_actor = None
+    if whole is not None:
+        from vtkmodules.vtkCommonCore import vtkLookupTable
+
+        table = vtkLookupTable()
+        table.SetNumberOfTableValues(len(WHOLE_COLOURS))
+        for i, rgb in enumerate(WHOLE_COLOURS):
+            table.SetTableValue(i, *rgb, 1.0)
+        table.SetTableRange(0, len(WHOLE_COLOURS) - 1)
+        table.Build()
+        wnormals = vtkPolyDataNormals()
+        wnormals.SetInputData(whole)
+        wnormals.SplittingOff()
+        wmapper = vtkPolyDataMapper()
+        wmapper.SetInputConnection(wnormals.GetOutputPort())
+        wmapper.SetScalarModeToUseCellFieldData()
+        wmapper.SelectColorArray("label")
+        wmapper.SetLookupTable(table)
+        wmapper.SetScalarRange(0, len(WHOLE_COLOURS) - 1)
+        wmapper.SetUseLookupTableScalarRange(True)
+        whole_actor = vtkActor()
+        whole_actor.SetMapper(wmapper)
+        renderer.AddActor(whole_actor)
     window = vtkRenderWindow()
     window.AddRenderer(renderer)
     window.SetOffScreenRendering(1)
@@ -388,7 +460,7 @@ def _pipeline(mesh, lim: float):
     interactor = vtkRenderWindowInteractor()
     interactor.SetRenderWindow(window)
     interactor.GetInteractorStyle().SetCurrentStyleToTrackballCamera()
-    return window, renderer, contour
+    return window, renderer, (surface, lines, whole_actor)
 
 
 def build_app(
@@ -421,8 +493,15 @@ def build_app(
         The trame server's name (default: a new one per call, so apps do not share state).
 
     State (``app.state``): ``w0`` .. ``w{n-1}`` (sd), ``sample`` (an id or :data:`NO_SAMPLE`),
-    ``n_recon`` (modes of the reconstruction), ``export_name``, ``status`` (what is shown, and
-    ``updates``, the number of shape updates the server made).
+    ``n_recon`` (modes of the reconstruction), ``whole`` (a whole-aorta model: show the whole
+    surface, the parent with its head vessels, default on), ``shown`` ("whole" or "parent":
+    what is drawn and exported), ``export_name``, ``status`` (what is shown, and ``updates``,
+    the number of shape updates the server made).
+
+    With a whole-aorta model the view shows the whole surface (parent grey, BCA red, LCCA
+    green, LSA blue), rebuilt for every change (about 0.5 s); "export VTP" then writes it with
+    its cell field ``label``. A model point whose surface cannot be built shows the parent and
+    says why in ``status``.
     """
     import pyvista as pv
     from trame.app import get_server
@@ -436,12 +515,20 @@ def build_app(
     safe_export_path(export_dir, export_name)  # a bad default fails here, not on the button
     export_dir = Path(export_dir).resolve()
     a = model_arrays(model_ds)
+    va = vessel_arrays(model_ds)
+    n_xi = int(model_ds.attrs.get("n_xi", 0))
     k = len(a["variance"])
     n_sl = max(0, min(int(n_modes), k))
     mean = a["mean"]
     mesh = pv.PolyData.from_regular_faces(np.ascontiguousarray(mean[:, :3]), a["faces"])
     mesh.point_data["gsdf"] = mean[:, 3].copy()
-    window, renderer, _ = _pipeline(mesh, gsdf_limit(mean[:, 3]))
+    whole = None
+    if va is not None:
+        whole = pv.PolyData()
+        whole.copy_from(whole_shape(a, va, np.zeros(0), n_xi), deep=True)
+    window, renderer, (surface_actor, lines_actor, whole_actor) = _pipeline(
+        mesh, gsdf_limit(mean[:, 3]), whole
+    )
     pos, focal, up = cohort_camera([mean[:, :3]], FRONT, margin=1.15)
     cam = renderer.GetActiveCamera()
     cam.SetPosition(*pos)
@@ -471,26 +558,44 @@ def build_app(
             "n_recon": k,
             "export_name": str(export_name),
             "export_dir": str(export_dir),
-            "status": "mean shape",
+            "has_vessels": va is not None,
+            "whole": va is not None,
+            "shown": "whole" if va is not None else "parent",
+            "status": "mean shape" + (" | whole aorta" if va is not None else ""),
             "updates": 0,
         }
     )
 
-    def show(shape: np.ndarray, text: str) -> None:
+    def show(scores: np.ndarray, text: str) -> None:
+        shape = model_shape(a, scores=scores)
         mesh.points = np.ascontiguousarray(shape[:, :3])
         mesh.point_data["gsdf"] = np.ascontiguousarray(shape[:, 3])
         mesh.Modified()
+        shown = "parent"
+        if whole is not None and state.whole:
+            try:
+                whole.copy_from(whole_shape(a, va, scores, n_xi), deep=True)
+                whole.Modified()
+                shown = "whole"
+                text += " | whole aorta"
+            except Exception as exc:  # a model point the surface cannot be built for
+                text += f" | whole surface failed ({exc}): the parent is shown"
+        if whole_actor is not None:
+            whole_actor.SetVisibility(shown == "whole")
+        surface_actor.SetVisibility(shown == "parent")
+        lines_actor.SetVisibility(shown == "parent")
+        state.shown = shown
         state.updates += 1
         state.status = f"{text} | updates {state.updates}"
         ctrl.view_update()
 
-    @state.change(*wkeys, "sample", "n_recon")
+    @state.change(*wkeys, "sample", "n_recon", "whole")
     def _on_change(**_):
         moved = any(key in state.modified_keys for key in wkeys)
         if moved and state.sample != NO_SAMPLE and "sample" not in state.modified_keys:
             state.sample = NO_SAMPLE  # touching a slider leaves the sample view
         weights = [float(state[key]) for key in wkeys]
-        show(*current_shape(a, weights, state.sample, state.n_recon))
+        show(*current_scores(a, weights, state.sample, state.n_recon))
 
     def preset(mode: int, sd: float) -> None:
         with state:
@@ -505,8 +610,11 @@ def build_app(
         except ValueError as exc:
             state.status = f"export refused: {exc} | updates {state.updates}"
             return
-        out = pv.PolyData.from_regular_faces(np.asarray(mesh.points).copy(), a["faces"])
-        out.point_data["gsdf"] = np.asarray(mesh.point_data["gsdf"]).copy()
+        if state.shown == "whole":  # the whole surface with its cell labels
+            out = whole.copy(deep=True)
+        else:
+            out = pv.PolyData.from_regular_faces(np.asarray(mesh.points).copy(), a["faces"])
+            out.point_data["gsdf"] = np.asarray(mesh.point_data["gsdf"]).copy()
         try:
             path = write_export(export_dir, state.export_name, _mesh_bytes(out, suffix))
         except (OSError, ValueError) as exc:
@@ -540,6 +648,15 @@ def build_app(
                         size="small",
                         classes="ma-1",
                     )
+            if va is not None:
+                v3.VSwitch(
+                    v_model=("whole", True),
+                    label="whole aorta (head vessels as tubes)",
+                    color="primary",
+                    density="compact",
+                    hide_details=True,
+                    classes="ssm-whole",
+                )
             html.Div("Training sample", classes="text-subtitle-2 mt-2")
             v3.VSelect(
                 v_model=("sample", NO_SAMPLE),
@@ -574,7 +691,9 @@ def build_app(
             view = vtk_widgets.VtkRemoteView(window, interactive_ratio=1)
             ctrl.view_update = view.update
 
-    return ExploreApp(server=server, host=host, port=int(port), mesh=mesh, secret=secret)
+    return ExploreApp(
+        server=server, host=host, port=int(port), mesh=mesh, secret=secret, whole=whole
+    )
 
 
 def serve(

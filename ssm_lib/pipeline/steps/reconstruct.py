@@ -70,15 +70,18 @@ def whole_fidelity(model, shapes, model_ds, opened: dict, scale_ds, aligned_ds) 
     model's modes (:func:`ssm_lib.shape.generate.whole_mesh`) against its own opened input mesh
     of stage 00 (``opened``: ``{sample: PolyData}``), brought into the model's frame (the scale
     stage's factor about its origin, then the GPA rotation and translation) and cut to the same
-    ends (:func:`ssm_lib.geometry.whole.cut_beyond`):
+    ends (:func:`ssm_lib.geometry.whole.cut_beyond`; its piece with the parent,
+    :func:`~ssm_lib.geometry.mesh.keep_component_containing`):
 
     - ``surface_mean``, ``surface_p95``, ``surface_max`` (mm): the symmetric surface distance
       (every vertex of each surface to the other);
     - ``ostium_hausdorff(sample, slot)`` (mm): Hausdorff distance between where each tube leaves
-      the parent (the seam of the whole surface) and the model's GSDF zero contour near it.
+      the parent (the seam of the whole surface) and the model's GSDF zero contour near it (for
+      an ostium two tubes share, both their seams together against its contour).
     """
     import json
 
+    from ssm_lib.geometry.mesh import keep_component_containing
     from ssm_lib.geometry.whole import cut_beyond, end_planes, surface_distance
     from ssm_lib.shape.generate import shape_mesh, vessel_tubes, whole_mesh, zero_level_set
 
@@ -103,20 +106,30 @@ def whole_fidelity(model, shapes, model_ds, opened: dict, scale_ds, aligned_ds) 
         src.points = (o + f * (np.asarray(src.points) - o)) @ rot + tr
         tubes = vessel_tubes(values, npar, slots, k)
         planes, widths = end_planes(values[:npar, :3], n_xi, tubes)
-        d = surface_distance(cut_beyond(src, planes, widths), whole)
+        # the input cut to the model's ends: each vessel with all of itself that runs on past
+        # its end, then only the piece with the parent
+        cut = cut_beyond(src, planes[:2], widths[:2])  # the parent's two ends
+        cut = cut_beyond(cut, planes[2:], widths[2:], pieces=True)
+        cut = keep_component_containing(cut, values[npar // 2, :3])
+        d = surface_distance(cut, whole)
         rows["surface_mean"].append(float(d.mean()))
         rows["surface_p95"].append(float(np.percentile(d, 95)))
         rows["surface_max"].append(float(d.max()))
         loops = _contour_loops(zero_level_set(shape_mesh(values[:npar], faces)))
         if not loops:
             continue
-        for j, t in enumerate(tubes):
-            seam = _seam(whole, 1 + j)
-            if not len(seam):
+        # each tube's ostium: the contour loop nearest its first point; a loop two tubes share
+        # (a common origin) is compared with both their seams together
+        owner = [
+            int(np.argmin([np.linalg.norm(c - t.points[0], axis=1).min() for c in loops]))
+            for t in tubes
+        ]
+        for j in range(len(tubes)):
+            seams = [_seam(whole, 1 + m) for m in range(len(tubes)) if owner[m] == owner[j]]
+            seam = np.vstack(seams)
+            if not len(_seam(whole, 1 + j)):
                 continue
-            # the contour loop of this tube's ostium: the one nearest its first point
-            near = min(loops, key=lambda c: np.linalg.norm(c - t.points[0], axis=1).min())
-            a = np.linalg.norm(seam[:, None] - near[None], axis=-1)
+            a = np.linalg.norm(seam[:, None] - loops[owner[j]][None], axis=-1)
             hd[i, j] = float(max(a.min(axis=1).max(), a.min(axis=0).max()))
     return xr.Dataset(
         {
