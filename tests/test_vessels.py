@@ -260,3 +260,45 @@ def test_a_bovine_trunk_named_as_one_group_is_shared_out():
             [("BCA+LCCA", ostium_loop([1, 0, 0], r))],
             parent_centerline(),
         )
+
+
+def test_an_ostium_without_a_vessel_end_fails_the_sample():
+    """Three ostia but vessel ends for two (the cohort stage found no end for the LCCA): the
+    sample fails, saying the LCCA's ostium has no vessel end, rather than lending it another
+    branch's centerline."""
+    with pytest.raises(SampleError, match=r"the LCCA ostium has no vessel end of its own"):
+        extract_vessels(
+            "s",
+            {
+                "BCA": [stage01(line([0, 0, 0], [1, 0, 0], 60), 4.0)],
+                "LSA": [stage01(line([0, 0, 50], [1, 0, 0], 60), 3.0)],
+            },
+            [
+                ("BCA", ostium_loop([1, 0, 0], 4.0)),
+                ("LCCA", ostium_loop([1, 0, 0], 3.0, z0=25.0)),
+                ("LSA", ostium_loop([1, 0, 0], 3.0, z0=50.0)),
+            ],
+            parent_centerline(),
+        )
+
+
+def test_the_vessel_starts_where_its_path_crosses_its_own_ostium():
+    """A path that first crosses the (infinite) ostium plane 30 mm from the ostium, elsewhere on
+    the parent (as a path lent from another branch's ostium does), turns back into the parent and
+    then leaves through its ostium at z = 30: the vessel starts at that second crossing, on
+    the plane, within its radius of the ostium's centre."""
+    r = 3.0
+    loop = ostium_loop([1, 0, 0], r, z0=30.0)
+    x0 = loop[:, 0].mean()
+    path = np.vstack(
+        [
+            line([0, 0, 0], [1, 0, 0], x0 + 4.0),
+            line([x0 + 4.0, 0, 0], [-1, 0, 0], 8.0)[1:],
+            line([x0 - 4.0, 0, 0], [0, 0, 1], 30.0)[1:],
+            line([x0 - 4.0, 0, 30.0], [1, 0, 0], 50.0)[1:],
+        ]
+    )
+    v = extract_vessel("s", "LCCA", [stage01(path, r)], loop, parent_centerline())
+    assert v.points[0][0] == pytest.approx(x0, abs=1e-6)
+    assert np.linalg.norm(v.points[0] - [x0, 0, 30.0]) < r
+    assert np.all(v.points[:, 2] == pytest.approx(30.0))

@@ -103,21 +103,12 @@ def _cut_end(mesh, origin, normal, tip, keep_point):
     elsewhere, is kept. The cut is exact on the plane. Returns the component nearest
     ``keep_point``.
     """
-    from scipy import sparse
-    from scipy.sparse import csgraph
-
-    from ssm_lib.geometry.mesh import faces_array
+    from ssm_lib.geometry.mesh import pieces_beyond
 
     p = np.asarray(mesh.points, dtype=float)
     h = (p - origin) @ normal
-    f = faces_array(mesh)
     beyond = h > 0
-    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    e = e[beyond[e[:, 0]] & beyond[e[:, 1]]]
-    n = len(p)
-    _, lab = csgraph.connected_components(
-        sparse.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)), directed=False
-    )
+    lab = pieces_beyond(mesh, h)
     cand = np.nonzero(beyond)[0]
     if len(cand) == 0:
         raise ValueError("the cut plane does not cross the surface")

@@ -102,6 +102,24 @@ def component_sizes(mesh) -> np.ndarray:
     return np.sort(np.bincount(ids))[::-1]
 
 
+def pieces_beyond(mesh, h: np.ndarray) -> np.ndarray:
+    """Per vertex, which connected piece of the part of ``mesh`` beyond a plane it is in: ``h``
+    the vertices' signed distances to the plane, the pieces the vertices with h > 0 joined by
+    edges between two of them (labels shared by no vertex of h <= 0, which get their own)."""
+    from scipy import sparse
+    from scipy.sparse import csgraph
+
+    f = faces_array(mesh)
+    beyond = np.asarray(h) > 0
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    e = e[beyond[e[:, 0]] & beyond[e[:, 1]]]
+    n = len(beyond)
+    _, lab = csgraph.connected_components(
+        sparse.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)), directed=False
+    )
+    return lab
+
+
 def keep_component_containing(mesh, point):
     """The component of ``mesh`` closest to ``point`` (mm), cleaned. Triangles count as
     connected through shared edges, not single vertices: a piece that touches the rest at one

@@ -277,22 +277,19 @@ def extract_parent(aorta, sample: str = "") -> Parent:
             f"{len(holes)} ostia for the {len(names)} arch branches of the cohort "
             f"stage ({', '.join(names)}): named {', '.join(renamed)} along the arch"
         )
-        d = [
-            [
-                np.median(
-                    np.min(
-                        [
-                            np.abs(t.distance(np.asarray(cut.points)[lp.point_ids]))
-                            for t in tubes[n]
-                        ],
-                        axis=0,
-                    )
-                )
-                for n in names
-            ]
-            for lp in holes
+        # each vessel end (not the cohort stage's group of ends, which one hole would then
+        # share with another) goes to the hole whose loop lies nearest its tube; a hole no end
+        # comes through (the cohort stage found no end for it) gets no centerline
+        ends = [(cl, t) for n in names for cl, t in zip(bcls[n], tubes[n], strict=True)]
+        hole_of = [
+            int(np.argmin([np.median(np.abs(t.distance(cpts[lp.point_ids]))) for lp in holes]))
+            for _, t in ends
         ]
-        bcls = {new: bcls[names[int(np.argmin(row))]] for new, row in zip(renamed, d, strict=True)}
+        bcls = {
+            new: [cl for (cl, _), h2 in zip(ends, hole_of, strict=True) if h2 == h]
+            for h, new in enumerate(renamed)
+            if h in hole_of
+        }
         order = [OstiumLoop(sample, n, lp.point_ids) for n, lp in zip(renamed, holes, strict=True)]
         return Parent(cut, _filled(cut, order, ptube), order, pcl, bcls, notes)
     # Each branch goes to the hole whose loop lies on its tube. Two branches in one hole share

@@ -121,13 +121,24 @@ def outward(cl: Centerline) -> Centerline:
 
 
 def _from_plane(cl: Centerline, center: np.ndarray, normal: np.ndarray) -> Centerline:
-    """``cl`` (running outward) from where it first crosses to the branch side of the plane
-    (center, normal); extended straight back to the plane when it starts beyond it."""
+    """``cl`` (running outward) from where it crosses to the branch side of the plane (center,
+    normal) through the ostium: of its crossings, the one nearest ``center`` (the plane is
+    infinite: a path that starts in another branch's ostium, as stage 01's may when the cohort
+    stage took two branches for one, crosses it there too); extended straight back to the plane
+    when it starts beyond it."""
     h = (cl.points - center) @ normal
     above = np.flatnonzero(h >= 0)
     if len(above) == 0:  # never leaves the parent side: nothing of it is the vessel
         return Centerline(cl.points[-1:], cl.radius[-1:], np.zeros(1))
-    j = int(above[0])
+    # the candidates: each first point past a crossing, and the start if it is beyond already
+    ups = np.flatnonzero((h[:-1] < 0) & (h[1:] >= 0)) + 1
+    t = h[ups - 1] / (h[ups - 1] - h[ups])
+    at = cl.points[ups - 1] + t[:, None] * (cl.points[ups] - cl.points[ups - 1])
+    cand, where = list(ups), list(at)
+    if h[0] >= 0:
+        cand.insert(0, 0)
+        where.insert(0, cl.points[0])
+    j = int(cand[np.argmin(np.linalg.norm(np.asarray(where) - center, axis=1))])
     if j == 0:
         d = cl.points[min(2, len(cl.points) - 1)] - cl.points[0]
         d = d / max(np.linalg.norm(d), 1e-12)
@@ -283,13 +294,22 @@ def extract_vessels(
         members = slot_order(name.split("+"))
         for m in members:
             owner[m] = (np.asarray(pts, float), members)
-    missing = [b for b in required if b not in owner or b not in centerlines]
+    missing = [b for b in required if b not in owner]
     if missing:
         have = ", ".join(slot_order(owner)) or "none"
         raise SampleError(
             sample,
             f"no {' or '.join(missing)} among its arch branches (has {have})",
             "the model needs one vessel per slot; check the cohort stage's branch names",
+        )
+    endless = [b for b in required if b not in centerlines]
+    if endless:
+        have = ", ".join(slot_order(centerlines)) or "none"
+        raise SampleError(
+            sample,
+            f"the {' and '.join(endless)} ostium has no vessel end of its own (the cohort "
+            f"stage found vessel ends for {have} only), so no centerline",
+            "check that the vessel is open at its end in the mesh, or name its end in a sidecar",
         )
     out: dict[str, Vessel] = {}
     for b in slot_order(set(owner) & set(centerlines)):

@@ -457,8 +457,9 @@ def cut_beyond(mesh, planes: Sequence[EndPlane], widths: Sequence[float], pieces
     ``pieces=True`` (a vessel of an input mesh, which runs on past the model's end and may curve
     out of any local box): for each plane, every connected piece of the part beyond it (its
     far-side vertices, joined by edges) that crosses the plane within ``widths[i]`` mm of the
-    origin goes, however far it runs; what lies beyond the plane elsewhere (a neighbouring
-    vessel, the other limb of the arch) stays."""
+    origin goes (or, when none does, the one that crosses nearest it within twice that: the
+    section of a fork is wider than its trunk), however far it runs; what lies beyond the plane
+    elsewhere (a neighbouring vessel, the other limb of the arch) stays."""
     if not pieces:
         pts = np.asarray(mesh.points, float)
         f = np.full(len(pts), -np.inf)
@@ -491,26 +492,27 @@ def _clip_positive(mesh, f: np.ndarray):
 def _pieces_through(mesh, h: np.ndarray, plane: EndPlane, width: float) -> np.ndarray:
     """Per vertex: in a connected piece of the part beyond the plane (``h`` > 0, joined by
     edges) that crosses the plane within ``width`` mm of its origin."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
+    from ssm_lib.geometry.mesh import pieces_beyond
 
     pts = np.asarray(mesh.points, float)
     beyond = h > 0
     if not beyond.any():
         return beyond
+    region = pieces_beyond(mesh, h)
     tri = mesh.regular_faces
     e = np.vstack([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
-    both = beyond[e[:, 0]] & beyond[e[:, 1]]
-    n = len(pts)
-    graph = coo_matrix((np.ones(both.sum()), (e[both, 0], e[both, 1])), shape=(n, n))
-    _, region = connected_components(graph, directed=False)
     cross = beyond[e[:, 0]] != beyond[e[:, 1]]
     a, b = e[cross, 0], e[cross, 1]
     at = pts[a] + (h[a] / (h[a] - h[b]))[:, None] * (pts[b] - pts[a])  # where they cross it
     off = at - plane.origin
     lateral = np.linalg.norm(off - (off @ plane.normal)[:, None] * plane.normal, axis=1)
-    far = np.where(beyond[a], a, b)[lateral < width]
-    return np.isin(region, np.unique(region[far])) & beyond
+    far = np.where(beyond[a], a, b)
+    pick = lateral < width
+    if len(lateral) and not pick.any() and lateral.min() < 2 * width:
+        # a vessel cut at its division: the section there is the fork's, wider than the
+        # trunk and off its axis; its piece is the one that crosses nearest the origin
+        pick = lateral == lateral.min()
+    return np.isin(region, np.unique(region[far[pick]])) & beyond
 
 
 def distances_to(points: np.ndarray, surface) -> np.ndarray:
