@@ -296,6 +296,19 @@ def _render(page, action):
     page.wait_for_timeout(300)
 
 
+def _pc1_to_plus_3(page) -> tuple[bytes, bytes]:
+    """Move PC1's slider to +3 sd (keyboard End); the plot's pictures before and after."""
+    plot = page.locator("#ssm-plot")
+    before = plot.screenshot()
+
+    def move():
+        page.focus("#ssm-w0")
+        page.keyboard.press("End")
+
+    _render(page, move)
+    return before, plot.screenshot()
+
+
 def _reset(page):
     _render(page, lambda: page.get_by_role("button", name="mean", exact=True).click())
 
@@ -333,15 +346,7 @@ def test_html_slider_changes_the_surface(explorer_page, inputs):
     drawn shape is the model's at +3 sd."""
     page, _ = explorer_page
     _reset(page)
-    plot = page.locator("#ssm-plot")
-    before = plot.screenshot()
-
-    def move():
-        page.focus("#ssm-w0")
-        page.keyboard.press("End")
-
-    _render(page, move)
-    after = plot.screenshot()
+    before, after = _pc1_to_plus_3(page)
     assert page.inner_text("#ssm-status").startswith("PC1 +3.00 sd")
     assert _changed(before, after) > 0.01
     shape = np.asarray(page.evaluate("Array.from(window.ssmShape)")).reshape(-1, 4)
@@ -460,6 +465,19 @@ def _wait_status(page, text: str):
         raise AssertionError(f"status never showed {text!r}; it shows {shown!r}") from None
 
 
+def _open_app(browser, url: str, status: str):
+    """A new page on the app, once its status says ``status`` and its view has drawn; and the
+    list its JavaScript errors go into."""
+    page = browser.new_page()
+    errors = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(url)
+    _wait_status(page, status)
+    page.wait_for_selector(".v-main img, .v-main canvas", timeout=15000)
+    page.wait_for_timeout(1500)
+    return page, errors
+
+
 def _view_shot(page) -> bytes:
     return page.locator(".v-main").screenshot()
 
@@ -483,13 +501,7 @@ def test_trame_app_slider_reaches_server_and_changes_view(browser, trame_server,
     import pyvista as pv
 
     url, export_dir = trame_server
-    page = browser.new_page()
-    errors = []
-    page.on("pageerror", lambda e: errors.append(str(e)))
-    page.goto(url)
-    _wait_status(page, "mean shape")
-    page.wait_for_selector(".v-main img, .v-main canvas", timeout=15000)
-    page.wait_for_timeout(1500)
+    page, errors = _open_app(browser, url, "mean shape")
     before = _view_shot(page)
     n_before = int(_status(page).rsplit("updates", 1)[1])
 
@@ -703,13 +715,7 @@ def test_trame_app_shows_the_whole_aorta(browser, whole_server, whole):
     from ssm_lib.viz.explorer import vessel_arrays
 
     url, export_dir = whole_server
-    page = browser.new_page()
-    errors = []
-    page.on("pageerror", lambda e: errors.append(str(e)))
-    page.goto(url)
-    _wait_status(page, "mean shape | whole aorta")
-    page.wait_for_selector(".v-main img, .v-main canvas", timeout=15000)
-    page.wait_for_timeout(1500)
+    page, errors = _open_app(browser, url, "mean shape | whole aorta")
     before = _view_shot(page)
 
     page.get_by_role("button", name="PC1 +2 sd").click()
@@ -757,15 +763,7 @@ def test_html_explorer_draws_the_vessels_and_moves_them(browser, whole, tmp_path
         "Array.from(document.getElementById('ssm-plot').data).map(t => t.name || '')"
     )
     assert names[2:5] == ["BCA", "LCCA", "LSA"]
-    plot = page.locator("#ssm-plot")
-    before = plot.screenshot()
-
-    def move():
-        page.focus("#ssm-w0")
-        page.keyboard.press("End")
-
-    _render(page, move)
-    after = plot.screenshot()
+    before, after = _pc1_to_plus_3(page)
     model = ShapeModel.from_dataset(ds)
     want = model.generate([3.0])[model.n_parent_ :]
     drawn = np.asarray(page.evaluate("Array.from(window.ssmVessels)")).reshape(-1, 4)
