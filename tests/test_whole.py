@@ -214,3 +214,28 @@ def test_cut_beyond_takes_all_of_a_vessel_that_curves_on_past_its_end():
     side = pts[pts[:, 1] < -10]
     assert side[:, 0].max() > 20.0  # the tube to the side is kept whole
     assert cut.connectivity().cell_data["RegionId"].max() == 1
+
+
+def test_two_vessels_in_one_ostium_take_the_hybrid_route():
+    """One GSDF disc (radius 8) that two vessels leave through (a shared ostium, as in a bovine
+    arch): the first is lofted onto the disc's contour, the second, which cannot be (the contour
+    is taken), is united with the rest by manifold3d; the result is one manifold surface with
+    no crossing triangles, open at its 4 flat ends, labelled parent and both vessels, facing
+    outward; the second vessel's end is on its end plane (no cutter: 1e-6 mm)."""
+    from ssm_lib.geometry.whole import close_loops
+    from ssm_lib.shape.generate import whole_problems
+
+    pts, faces = parent()
+    gsdf = np.hypot(R * np.arctan2(pts[:, 1], pts[:, 0]), pts[:, 2] - 100.0) - 8.0
+    bca = Tube("BCA", *straight([R, 0, 98], [1, 0, 0], 30.0, 4.0))
+    lcca = Tube("LCCA", *straight([R - 1.0, 0, 104], [1, 0, 1], 30.0, 2.5))
+    m = whole_surface(pts, faces, N_XI, [bca, lcca], gsdf=gsdf)
+    assert m.field_data["route"].tolist() == ["loft+boolean"]
+    assert whole_problems(m, 4) == []
+    assert set(np.unique(m.cell_data["label"])) == {0, 1, 2}
+    f = m.regular_faces
+    v, closed = close_loops(np.asarray(m.points), f)
+    np.testing.assert_array_equal(closed[: len(f)], f)  # already outward
+    end = [lp for lp in boundary_loops(m) if abs(lp.radius - 2.5) < 0.1][0]
+    axis = (lcca.points[-1] - lcca.points[-2]) / np.linalg.norm(lcca.points[-1] - lcca.points[-2])
+    assert np.abs((np.asarray(m.points)[end.point_ids] - lcca.points[-1]) @ axis).max() < 1e-6

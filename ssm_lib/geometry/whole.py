@@ -282,6 +282,13 @@ def whole_surface(
         if not left:
             surf.field_data["route"] = np.array(["loft"])
             return surf
+        if len(left) < len(tubes):  # loft what can be, unite the rest with it
+            try:
+                return _unite_leftovers(
+                    surf, tubes, left, sides, inset, taper, blend, blend_iterations
+                )
+            except ValueError:  # manifold3d refused the pieces: the boolean route below
+                pass
     if gsdf is not None:
         split = split_parent(parent_points, faces, gsdf)
         pv_, pf = close_loops(np.asarray(split.points), split.regular_faces)
@@ -625,7 +632,8 @@ def lofted_surface(
     exactly at the contour; the fillet rings are then relaxed (``relax`` Laplacian steps, the
     contour and the tube held), which untangles a fillet whose blend curves cross where the
     contour is wavy. The vessel ends are flat (each last ring is perpendicular to the last
-    segment); the triangles face outward. Returns the PolyData (cell ``label`` 0 parent, 1 + j
+    segment); a contour no vessel comes through is closed as parent wall; the triangles face
+    outward. Returns the PolyData (cell ``label`` 0 parent, 1 + j
     vessel j; field data ``labels``) and the tubes it could not loft (a loop shared by two
     vessels gives its second one; a loop not star-shaped from the vessel's axis), which
     :func:`whole_surface` unites by the boolean route."""
@@ -657,6 +665,7 @@ def lofted_surface(
         owner[li] = j
         taken.add(j)
     left = [t for j, t in enumerate(tubes) if j not in taken]
+    unlofted: set[int] = set()
     for li, j in owner.items():
         lp = loops[li]
         ids = np.asarray(lp.point_ids)
@@ -671,6 +680,7 @@ def lofted_surface(
         )
         if rings is None:
             left.append(t)
+            unlofted.add(li)
             continue
         m = len(ids)
         new = rings.reshape(-1, 3)
@@ -684,6 +694,25 @@ def lofted_surface(
         labels.append(np.full(len(quads), 1 + j, np.int64))
         free.append(n + np.arange(fillet_rings * m))  # the fillet rings, relaxed below
         n += len(new)
+    # a contour no vessel is lofted onto (a small island of negative GSDF the model makes where
+    # two ostia nearly touch, or one its vessel cannot be lofted onto, which the boolean route
+    # then unites): closed as parent wall by a fan round its centroid, wound as the wall round it
+    walked = {
+        (int(a), int(b)) for t in tris[0] for a, b in ((t[0], t[1]), (t[1], t[2]), (t[2], t[0]))
+    }
+    for li, lp in enumerate(loops):
+        if li in owner and li not in unlofted:
+            continue
+        ids = np.asarray(lp.point_ids)
+        verts.append(np.asarray(wall.points)[ids].mean(axis=0)[None])
+        nxt = np.roll(ids, -1)
+        flip = (int(ids[0]), int(nxt[0])) in walked
+        fan = (
+            np.c_[nxt, ids, np.full(len(ids), n)] if flip else np.c_[ids, nxt, np.full(len(ids), n)]
+        )
+        tris.append(fan.astype(np.int64))
+        labels.append(np.full(len(fan), PARENT_LABEL, np.int64))
+        n += 1
     v = np.vstack(verts)
     f = _agree(np.vstack(tris), np.concatenate(labels))
     if free and relax:
@@ -734,3 +763,66 @@ def _relax(verts: np.ndarray, tris: np.ndarray, free: np.ndarray, iterations: in
     for _ in range(iterations):
         v[free] += 0.5 * (adj @ v / deg[:, None] - v[free])
     return v
+
+
+#: the face id of the caps that only close the pieces for the boolean (removed after it); a
+#: wall's face id is 100 + its label
+_FAN = 99
+
+
+def _manifold_ids(verts: np.ndarray, tris: np.ndarray, face_id: np.ndarray):
+    """A closed manifold whose triangles carry ``face_id`` through the booleans."""
+    import manifold3d as m3
+
+    mesh = m3.Mesh64(
+        vert_properties=np.ascontiguousarray(verts, np.float64),
+        tri_verts=np.ascontiguousarray(tris, np.uint64),
+        face_id=np.ascontiguousarray(face_id, np.uint64),
+    )
+    out = m3.Manifold(mesh)
+    if out.status() != m3.Error.NoError:
+        raise ValueError(f"not a closed manifold: {out.status()}")
+    return out
+
+
+def _unite_leftovers(surf, tubes, left, sides, inset, taper, blend, iterations):
+    """The hybrid route, for the vessels :func:`lofted_surface` could not loft (a vessel sharing
+    an ostium with another runs inside it): the lofted surface, closed for the moment by fans
+    over its open ends, united by manifold3d with each leftover tube, built to end exactly on
+    its end plane (its last ring is perpendicular to its last segment) and closed there by a fan;
+    the fans are then removed (so the ends stay open and flat, and no cutter touches a
+    neighbour), and a ``blend`` mm fillet smooths where each united tube meets the rest."""
+    import pyvista as pv
+
+    verts, tris = np.asarray(surf.points, float), surf.regular_faces.astype(np.int64)
+    label = np.asarray(surf.cell_data["label"], np.int64)
+    cv, ct = close_loops(verts, tris)
+    union = _manifold_ids(cv, ct, np.concatenate([100 + label, np.full(len(ct) - len(tris), _FAN)]))
+    index = {id(t): j for j, t in enumerate(tubes)}
+    for t in left:
+        pts, rad = np.asarray(t.points, float), np.asarray(t.radius, float)
+        start = float(rad[0] + 1.0) if inset is None else float(inset)
+        tv, tf = tube_surface(pts, rad, sides, start=start, end=0.0, taper=taper)
+        code = np.full(len(tf), 100 + 1 + index[id(t)])
+        # the fan on its end plane goes; the one at its start stays part of the tube: it is
+        # inside the rest (and vanishes in the union) unless the tube starts outside it
+        code[len(tf) - 2 * sides + 1 :: 2] = _FAN
+        union = union + _manifold_ids(tv, tf, code)
+    mesh = union.to_mesh64()
+    v = np.asarray(mesh.vert_properties)[:, :3].astype(float)
+    f = np.asarray(mesh.tri_verts).astype(np.int64)
+    code = np.asarray(mesh.face_id).astype(np.int64)
+    keep = code >= 100
+    f, lab = f[keep], code[keep] - 100
+    used = np.unique(f)
+    remap = np.full(len(v), -1, np.int64)
+    remap[used] = np.arange(len(used))
+    v, f = v[used], remap[f]
+    united = np.isin(lab, [1 + index[id(t)] for t in left])
+    if blend > 0:
+        v = _blend(v, f, np.where(united, 1, PARENT_LABEL), blend, iterations)
+    out = pv.PolyData.from_regular_faces(v, f)
+    out.cell_data["label"] = lab
+    out.field_data["labels"] = np.array(["parent", *[t.name for t in tubes]])
+    out.field_data["route"] = np.array(["loft+boolean"])
+    return out
