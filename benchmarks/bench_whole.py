@@ -4,8 +4,9 @@
 
 On the ``pca``/``align`` entries of REGISTRY (a whole-aorta model), for each of the first
 training samples rebuilt from all modes, and for the mean shape: the surface by the loft route
-(each vessel lofted onto its GSDF zero contour) and by the boolean route (manifold3d union of the
-closed parent and the tubes, the ostium wall relaxed into a fillet), timed on one core; whether
+(each vessel lofted onto its GSDF zero contour; where two share one, the hybrid route: the other
+united by manifold3d) and by the boolean route (manifold3d union of the closed parent and the
+tubes, the ostium wall relaxed into a fillet), timed on one core; whether
 it is manifold with the right number of open ends and no crossing triangles; the Hausdorff
 distance (mm) between each vessel's seam and the model's contour; and the mean/max symmetric
 distance (mm) between the two routes' surfaces.
@@ -24,21 +25,8 @@ from ssm_lib.geometry.whole import surface_distance
 from ssm_lib.io.dataset import dataset_to_dense
 from ssm_lib.pipeline.registry import Registry
 from ssm_lib.pipeline.steps.pca import shapes_of_model
-from ssm_lib.pipeline.steps.reconstruct import _contour_loops, _seam
-from ssm_lib.shape.generate import shape_mesh, whole_mesh, whole_problems, zero_level_set
+from ssm_lib.shape.generate import ostium_hausdorff, vessel_tubes, whole_mesh, whole_problems
 from ssm_lib.shape.model import ShapeModel
-
-
-def seam_hausdorff(surf, values, npar, faces, slots, k) -> float:
-    loops = _contour_loops(zero_level_set(shape_mesh(values[:npar], faces)))
-    worst = 0.0
-    for j in range(len(slots)):
-        seam = _seam(surf, 1 + j)
-        start = values[npar + j * k, :3]
-        near = min(loops, key=lambda c: np.linalg.norm(c - start, axis=1).min())
-        d = np.linalg.norm(seam[:, None] - near[None], axis=-1)
-        worst = max(worst, d.min(axis=1).max(), d.min(axis=0).max())
-    return float(worst)
 
 
 def main() -> None:
@@ -59,23 +47,24 @@ def main() -> None:
     points = [("mean", model.mean_)] + list(zip(shapes.sample_ids, rebuilt, strict=False))
     whole_mesh(points[0][1], faces, n_xi, npar, slots, k)  # imports and first-call costs
     print(
-        f"{'shape':12} {'route':8} {'time s':>7} {'problems':>9} {'seam mm':>8} {'loft vs boolean mm':>20}"
+        f"{'shape':12} {'route':12} {'time s':>7} {'problems':>9} {'seam mm':>8} {'loft vs boolean mm':>20}"
     )
     for name, values in points:
         made = {}
-        for route in ("loft", "boolean"):
+        for route in ("loft", "boolean"):  # "loft" takes the hybrid route for a shared ostium
             t = time.perf_counter()
             surf = whole_mesh(values, faces, n_xi, npar, slots, k, route=route)
             dt = time.perf_counter() - t
             made[route] = surf
             bad = whole_problems(surf, 2 + len(slots))
             used = str(surf.field_data["route"][0])
-            h = seam_hausdorff(surf, values, npar, faces, slots, k)
+            tubes = vessel_tubes(values, npar, slots, k)
+            h = float(np.nanmax(ostium_hausdorff(surf, values[:npar], faces, tubes)))
             gap = ""
             if route == "boolean":
                 d = surface_distance(made["loft"], surf)
                 gap = f"{d.mean():.3f} / {d.max():.2f}"
-            print(f"{name:12} {used:8} {dt:7.2f} {len(bad):9d} {h:8.2f} {gap:>20}")
+            print(f"{name:12} {used:12} {dt:7.2f} {len(bad):9d} {h:8.2f} {gap:>20}")
 
 
 if __name__ == "__main__":

@@ -121,7 +121,7 @@ def test_a_lofted_vessel_meets_the_parent_at_its_ostium():
     open ends, the vessel's label meeting the parent's exactly along the GSDF zero contour
     (1e-6 mm), the parent wall untouched outside it, the tube's wall at its radius beyond the
     fillet, and no triangles crossing."""
-    from ssm_lib.pipeline.steps.reconstruct import _seam
+    from ssm_lib.shape.generate import seam_points
 
     pts, faces = parent()
     gsdf = np.hypot(R * np.arctan2(pts[:, 1], pts[:, 0]), pts[:, 2] - 100.0) - 6.0
@@ -135,16 +135,16 @@ def test_a_lofted_vessel_meets_the_parent_at_its_ostium():
     radii = sorted(float(lp.radius) for lp in boundary_loops(m))
     np.testing.assert_allclose(radii, [4.0, R, R], atol=0.006)
     assert len(self_intersections(np.asarray(m.points), m.regular_faces)) == 0
-    seam = _seam(m, 1)
+    seam = seam_points(m, 1)
     # on the cylinder, 6 mm (along the surface) from (R, 0, 100): the contour of this GSDF
     along = np.hypot(R * np.arctan2(seam[:, 1], seam[:, 0]), seam[:, 2] - 100.0)
     assert np.abs(np.hypot(seam[:, 0], seam[:, 1]) - R).max() < 0.006  # on the 100-gon wall
     # the model's contour is the GSDF interpolated linearly on the grid's edges (2 mm rings):
     # within 0.15 mm of the true circle; the seam is that contour itself
     assert np.abs(along - 6.0).max() < 0.15
-    from ssm_lib.shape.generate import _densify, _segments, shape_mesh, zero_level_set
+    from ssm_lib.shape.generate import densify, line_segments, shape_mesh, zero_level_set
 
-    contour = _densify(_segments(zero_level_set(shape_mesh(np.c_[pts, gsdf], faces))), 0.1)
+    contour = densify(line_segments(zero_level_set(shape_mesh(np.c_[pts, gsdf], faces))), 0.1)
     d = np.linalg.norm(seam[:, None] - contour[None], axis=-1)
     assert max(d.min(axis=1).max(), d.min(axis=0).max()) < 0.06  # the 0.1 mm sampling
     v = np.asarray(m.points)

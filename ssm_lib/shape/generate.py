@@ -38,7 +38,12 @@ from ssm_lib.geometry.mesh import faces_array
 __all__ = [
     "check_plausible",
     "contour_hausdorff",
+    "contour_loops",
+    "densify",
     "generate_shapes",
+    "line_segments",
+    "ostium_hausdorff",
+    "seam_points",
     "self_intersections",
     "shape_mesh",
     "vessel_tubes",
@@ -152,7 +157,7 @@ def zero_level_set(mesh, field: str = "gsdf"):
     return con.strip(join=True, max_length=10**7)
 
 
-def _segments(poly) -> np.ndarray:
+def line_segments(poly) -> np.ndarray:
     """All line segments (n, 2, 3) of a PolyData of lines/polylines."""
     if poly.n_points == 0 or poly.n_lines == 0:
         return np.zeros((0, 2, 3))
@@ -168,7 +173,9 @@ def _segments(poly) -> np.ndarray:
     return np.concatenate(segs) if segs else np.zeros((0, 2, 3))
 
 
-def _densify(segs: np.ndarray, step: float) -> np.ndarray:
+def densify(segs: np.ndarray, step: float) -> np.ndarray:
+    """Points along line segments (n, 2, 3): each one's ends and points at most ``step`` mm
+    apart between them."""
     length = np.linalg.norm(segs[:, 1] - segs[:, 0], axis=1)
     n = np.maximum(np.ceil(length / step).astype(np.int64), 1)
     seg = np.repeat(np.arange(len(segs)), n)
@@ -183,15 +190,72 @@ def contour_hausdorff(a, b, step: float = 0.05) -> float:
     Both are resampled every ``step`` mm or finer, so the result is within ``step / 2`` of the
     continuous Hausdorff distance. 0 when both are empty, inf when exactly one is.
     """
-    sa, sb = _segments(a), _segments(b)
+    sa, sb = line_segments(a), line_segments(b)
     if len(sa) == 0 and len(sb) == 0:
         return 0.0
     if len(sa) == 0 or len(sb) == 0:
         return float("inf")
-    pa, pb = _densify(sa, step), _densify(sb, step)
+    pa, pb = densify(sa, step), densify(sb, step)
     dab = cKDTree(pb).query(pa)[0].max()
     dba = cKDTree(pa).query(pb)[0].max()
     return float(max(dab, dba))
+
+
+def contour_loops(contour, step: float = 0.1) -> list[np.ndarray]:
+    """The connected pieces of a GSDF zero contour (:func:`zero_level_set`), each as points
+    every ``step`` mm along it: one array per ostium."""
+    if contour.n_cells == 0:
+        return []
+    pieces = contour.connectivity()
+    region = np.asarray(pieces.cell_data["RegionId"])
+    out = []
+    for r in np.unique(region):
+        part = pieces.extract_cells(np.flatnonzero(region == r)).extract_surface(algorithm=None)
+        pts = densify(line_segments(part), step)
+        if len(pts):
+            out.append(pts)
+    return out
+
+
+def seam_points(whole, label: int, step: float = 0.1) -> np.ndarray:
+    """Points every ``step`` mm along the edges where vessel ``label``'s triangles meet the
+    parent's (label 0) on a whole surface (:func:`whole_mesh`); none when they do not meet (a
+    vessel that leaves another, as the LCCA of a bovine arch leaves the BCA)."""
+    tri, lab = whole.regular_faces, np.asarray(whole.cell_data["label"])
+    pts = np.asarray(whole.points)
+
+    def edges(mask):
+        e = np.vstack([tri[mask][:, [0, 1]], tri[mask][:, [1, 2]], tri[mask][:, [2, 0]]])
+        return {tuple(sorted(map(int, x))) for x in e}
+
+    shared = sorted(edges(lab == 0) & edges(lab == label))
+    if not shared:
+        return np.zeros((0, 3))
+    return densify(np.array([[pts[a], pts[b]] for a, b in shared]), step)
+
+
+def ostium_hausdorff(whole, parent_values: np.ndarray, grid_faces: np.ndarray, tubes) -> np.ndarray:
+    """Per tube (:func:`vessel_tubes`), the Hausdorff distance (mm) between where it leaves the
+    parent on the whole surface (:func:`seam_points`) and the model's ostium, the GSDF zero
+    contour loop of ``parent_values`` (x, y, z, gsdf on the grid) nearest its first point; an
+    ostium two tubes share is compared with both their seams together. NaN for a tube that does
+    not meet the parent, or with no contour."""
+    out = np.full(len(tubes), np.nan)
+    loops = contour_loops(zero_level_set(shape_mesh(parent_values, grid_faces)))
+    if not loops:
+        return out
+    owner = [
+        int(np.argmin([np.linalg.norm(c - t.points[0], axis=1).min() for c in loops]))
+        for t in tubes
+    ]
+    seams = [seam_points(whole, 1 + j) for j in range(len(tubes))]
+    for j in range(len(tubes)):
+        if not len(seams[j]):
+            continue
+        seam = np.vstack([seams[m] for m in range(len(tubes)) if owner[m] == owner[j]])
+        d = np.linalg.norm(seam[:, None] - loops[owner[j]][None], axis=-1)
+        out[j] = float(max(d.min(axis=1).max(), d.min(axis=0).max()))
+    return out
 
 
 # --------------------------------------------------------------------------- self-intersection

@@ -83,7 +83,7 @@ def whole_fidelity(model, shapes, model_ds, opened: dict, scale_ds, aligned_ds) 
 
     from ssm_lib.geometry.mesh import keep_component_containing
     from ssm_lib.geometry.whole import cut_beyond, end_planes, surface_distance
-    from ssm_lib.shape.generate import shape_mesh, vessel_tubes, whole_mesh, zero_level_set
+    from ssm_lib.shape.generate import ostium_hausdorff, vessel_tubes, whole_mesh
 
     slots = json.loads(model_ds.attrs.get("vessel_slots", "[]"))
     k = int(model_ds.attrs.get("vessel_k", 0))
@@ -115,22 +115,7 @@ def whole_fidelity(model, shapes, model_ds, opened: dict, scale_ds, aligned_ds) 
         rows["surface_mean"].append(float(d.mean()))
         rows["surface_p95"].append(float(np.percentile(d, 95)))
         rows["surface_max"].append(float(d.max()))
-        loops = _contour_loops(zero_level_set(shape_mesh(values[:npar], faces)))
-        if not loops:
-            continue
-        # each tube's ostium: the contour loop nearest its first point; a loop two tubes share
-        # (a common origin) is compared with both their seams together
-        owner = [
-            int(np.argmin([np.linalg.norm(c - t.points[0], axis=1).min() for c in loops]))
-            for t in tubes
-        ]
-        for j in range(len(tubes)):
-            seams = [_seam(whole, 1 + m) for m in range(len(tubes)) if owner[m] == owner[j]]
-            seam = np.vstack(seams)
-            if not len(_seam(whole, 1 + j)):
-                continue
-            a = np.linalg.norm(seam[:, None] - loops[owner[j]][None], axis=-1)
-            hd[i, j] = float(max(a.min(axis=1).max(), a.min(axis=0).max()))
+        hd[i] = ostium_hausdorff(whole, values[:npar], faces, tubes)
     return xr.Dataset(
         {
             **{
@@ -160,40 +145,3 @@ def whole_fidelity(model, shapes, model_ds, opened: dict, scale_ds, aligned_ds) 
         },
         attrs={"title": "whole-aorta surfaces from all modes against their inputs (stage 10)"},
     )
-
-
-def _contour_loops(contour, step: float = 0.1) -> list[np.ndarray]:
-    """The connected pieces of a GSDF zero contour (polylines), each densified every ``step``
-    mm: one array of points per ostium."""
-    from ssm_lib.shape.generate import _densify, _segments
-
-    if contour.n_cells == 0:
-        return []
-    pieces = contour.connectivity()
-    region = np.asarray(pieces.cell_data["RegionId"])
-    out = []
-    for r in np.unique(region):
-        part = pieces.extract_cells(np.flatnonzero(region == r)).extract_surface(algorithm=None)
-        pts = _densify(_segments(part), step)
-        if len(pts):
-            out.append(pts)
-    return out
-
-
-def _seam(whole, label: int, step: float = 0.1) -> np.ndarray:
-    """Points every ``step`` mm along the edges where vessel ``label``'s triangles meet the
-    parent's (label 0) on a whole surface."""
-    from ssm_lib.shape.generate import _densify
-
-    tri, lab = whole.regular_faces, np.asarray(whole.cell_data["label"])
-    pts = np.asarray(whole.points)
-
-    def edges(mask):
-        e = np.vstack([tri[mask][:, [0, 1]], tri[mask][:, [1, 2]], tri[mask][:, [2, 0]]])
-        return {tuple(sorted(map(int, x))) for x in e}
-
-    shared = sorted(edges(lab == 0) & edges(lab == label))
-    if not shared:
-        return np.zeros((0, 3))
-    segs = np.array([[pts[a], pts[b]] for a, b in shared])
-    return _densify(segs, step)
