@@ -238,8 +238,9 @@ def ostium_hausdorff(whole, parent_values: np.ndarray, grid_faces: np.ndarray, t
     """Per tube (:func:`vessel_tubes`), the Hausdorff distance (mm) between where it leaves the
     parent on the whole surface (:func:`seam_points`) and the model's ostium, the GSDF zero
     contour loop of ``parent_values`` (x, y, z, gsdf on the grid) nearest its first point; an
-    ostium two tubes share is compared with both their seams together. NaN for a tube that does
-    not meet the parent, or with no contour."""
+    ostium two tubes share is compared with both their seams together (in a bovine arch the
+    LCCA leaves the BCA, not the parent: its value is their ostium's). NaN where no tube of an
+    ostium meets the parent, or with no contour."""
     out = np.full(len(tubes), np.nan)
     loops = contour_loops(zero_level_set(shape_mesh(parent_values, grid_faces)))
     if not loops:
@@ -250,9 +251,9 @@ def ostium_hausdorff(whole, parent_values: np.ndarray, grid_faces: np.ndarray, t
     ]
     seams = [seam_points(whole, 1 + j) for j in range(len(tubes))]
     for j in range(len(tubes)):
-        if not len(seams[j]):
-            continue
         seam = np.vstack([seams[m] for m in range(len(tubes)) if owner[m] == owner[j]])
+        if not len(seam):
+            continue
         d = np.linalg.norm(seam[:, None] - loops[owner[j]][None], axis=-1)
         out[j] = float(max(d.min(axis=1).max(), d.min(axis=0).max()))
     return out
