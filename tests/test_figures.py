@@ -81,6 +81,7 @@ def test_every_figure_is_made_with_its_declared_size(written):
     assert set(expected) <= set(by_id)
     # the fixture's model is the thesis's (no vessel rows): the whole-aorta figure says so
     assert "has no weight" in by_id.pop("whole_modes")["skipped"]
+    assert "has no weight" in by_id.pop("whole_reconstructions")["skipped"]
     for fid, rec in by_id.items():
         assert rec["skipped"] == "", (fid, rec["skipped"])
         png = out / f"{fid}.png"
@@ -231,3 +232,32 @@ def test_plane_triangulation_covers_the_periodic_domain():
     assert area.sum() == pytest.approx(2 * np.pi)
     assert np.ptp(x, axis=1).max() < np.pi
     np.testing.assert_array_equal(tri.y, eta[src])
+
+
+def test_whole_reconstructions_draw_each_sample_whole(tmp_path):
+    """A whole-aorta model's reconstructions (the tube cohort with three straight vessels): the
+    figure is made at its declared size, one panel per sample with its name."""
+    from figure_fixtures import whole_inputs
+
+    from ssm_lib.io.dataset import Dense
+    from ssm_lib.pipeline.steps.pca import Shapes
+    from ssm_lib.pipeline.steps.reconstruct import reconstruction_dataset
+    from ssm_lib.shape.model import ShapeModel
+
+    w = whole_inputs(n_samples=4)
+    model_ds = w["pca"]
+    model = ShapeModel.from_dataset(model_ds)
+    npar = model.n_parent_
+    ids = [str(s) for s in model_ds["sample"].values]
+    dense = Dense(
+        w["shapes"][:, :npar], ids, ["x", "y", "z", "gsdf"], {}, model_ds["grid_faces"].values, {}
+    )
+    shapes = Shapes(w["shapes"], ids, npar, ["BCA", "LCCA", "LSA"], model_ds.attrs["vessel_k"], {})
+    recon = reconstruction_dataset(model, dense, [model.n_components_], shapes)
+    records = figures.write_figures(
+        {"pca": model_ds, "reconstruct": recon}, tmp_path, figures=["whole_reconstructions"]
+    )
+    assert records[0]["skipped"] == ""
+    img = _png(tmp_path / "whole_reconstructions.png")
+    assert (img.shape[1], img.shape[0]) == (1600, 1600)
+    assert (img < 250).any(axis=-1).mean() > 0.01  # something is drawn

@@ -22,6 +22,7 @@ ENTRY_INPUTS = {
     "pca": ("pca", "data"),
     "evaluation": ("pca", "evaluation"),
     "reconstruct": ("reconstruct", "data"),
+    "whole": ("reconstruct", "whole"),
 }
 
 

@@ -454,6 +454,69 @@ def fig_evaluation(eval_ds: xr.Dataset, size=(1500, 500)) -> FigureOutput:
     return FigureOutput(fig)
 
 
+#: the head vessels' colours in the whole-aorta figures (the parent is light grey)
+WHOLE_COLOURS = {"BCA": "tab:red", "LCCA": "tab:green", "LSA": "tab:blue"}
+
+
+def _whole_panel(surf, slots, title: str) -> dict:
+    """A render panel of a whole surface: the parent grey, each vessel in its colour."""
+    items = [
+        (
+            surf.extract_cells(np.flatnonzero(surf.cell_data["label"] == j)),
+            {
+                "color": "lightgray" if j == 0 else WHOLE_COLOURS.get(slots[j - 1], "tab:orange"),
+                "smooth_shading": True,
+            },
+        )
+        for j in range(len(slots) + 1)
+    ]
+    return {"items": items, "title": title}
+
+
+def fig_whole_reconstructions(
+    model_ds: xr.Dataset,
+    recon_ds: xr.Dataset,
+    whole_ds: xr.Dataset | None = None,
+    max_samples: int = 16,
+    cols: int = 4,
+    size=(1600, 1600),
+) -> FigureOutput:
+    """Each training sample's whole surface (parent and head vessels, one surface) rebuilt from
+    all the model's modes (stage 10's ``reconstruction`` and ``vessel_reconstruction`` with the
+    most modes kept), the first ``max_samples``; with stage 10's ``whole`` dataset each title
+    gives the mean and 95th-percentile distance (mm) to the sample's own input."""
+    import json
+
+    from ssm_lib.shape.generate import whole_mesh
+
+    slots = json.loads(model_ds.attrs.get("vessel_slots", "[]"))
+    if not slots or "vessel_reconstruction" not in recon_ds:
+        raise KeyError("the model has no head vessels (pca vessels=none)")
+    n_xi, k = int(model_ds.attrs["n_xi"]), int(model_ds.attrs["vessel_k"])
+    faces = model_ds["grid_faces"].values
+    most = recon_ds["kept_modes"].values.max()
+    parent = (
+        recon_ds["reconstruction"].sel(kept_modes=most).transpose("sample", "vertex", "feature")
+    )
+    vessels = recon_ds["vessel_reconstruction"].sel(kept_modes=most)
+    vessels = vessels.transpose("sample", "vessel_row", "feature")
+    panels, meshes = [], []
+    for i, sid in enumerate(recon_ds["sample"].values[:max_samples]):
+        values = np.vstack([parent.values[i], vessels.values[i]])
+        surf = whole_mesh(values, faces, n_xi, parent.sizes["vertex"], slots, k)
+        meshes.append(np.asarray(surf.points))
+        title = str(sid)
+        if whole_ds is not None and sid in whole_ds["sample"].values:
+            w = whole_ds.sel(sample=sid)
+            title += f": {float(w['surface_mean']):.2f} / {float(w['surface_p95']):.1f} mm"
+        panels.append(_whole_panel(surf, slots, title))
+    rows = -(-len(panels) // cols)
+    img = render_panels(
+        panels, (size[0] // cols, size[1] // max(1, rows)), cols=cols, camera=cohort_camera(meshes)
+    )
+    return FigureOutput(img)
+
+
 def fig_whole_modes(
     model_ds: xr.Dataset, modes=(1, 2, 3), sds=(-2.0, 0.0, 2.0), camera=None, size=(1500, 1500)
 ) -> FigureOutput:
@@ -473,7 +536,6 @@ def fig_whole_modes(
     n_xi = int(model_ds.attrs["n_xi"])
     faces = model_ds["grid_faces"].values
     k = int(model_ds.attrs["vessel_k"])
-    colours = {"BCA": "tab:red", "LCCA": "tab:green", "LSA": "tab:blue"}
     panels, meshes = [], []
     for m in modes:
         for sd in sds:
@@ -482,18 +544,8 @@ def fig_whole_modes(
             values = model.generate(w)
             surf = whole_mesh(values, faces, n_xi, model.n_parent_, slots, k)
             meshes.append(np.asarray(surf.points))
-            items = [
-                (
-                    surf.extract_cells(np.flatnonzero(surf.cell_data["label"] == j)),
-                    {
-                        "color": "lightgray" if j == 0 else colours.get(slots[j - 1], "tab:orange"),
-                        "smooth_shading": True,
-                    },
-                )
-                for j in range(len(slots) + 1)
-            ]
             panels.append(
-                {"items": items, "title": f"PC{m} {sd:+.0f} sd" if sd else f"PC{m}: mean"}
+                _whole_panel(surf, slots, f"PC{m} {sd:+.0f} sd" if sd else f"PC{m}: mean")
             )
     cam = camera or cohort_camera(meshes)
     cols = len(sds)

@@ -48,6 +48,7 @@ from ssm_lib.viz.fig_model import (
     fig_scores_heatmap,
     fig_variance,
     fig_whole_modes,
+    fig_whole_reconstructions,
     mode_camera,
 )
 from ssm_lib.viz.fig_samples import (
@@ -243,6 +244,18 @@ def _spec_list() -> list[FigureSpec]:
             (("model",),),
             lambda d, c: fig_whole_modes(d[0], size=(1500, 1500)),
             (("weight", "grid_faces"),),
+        ),
+        S(
+            "whole_reconstructions",
+            "Each training sample's whole aorta rebuilt from all modes (title: mean / 95th "
+            "percentile distance to its input, mm)",
+            (1600, 1600),
+            (("model",), ("reconstruct",)),
+            lambda d, c: fig_whole_reconstructions(
+                d[0], d[1], c["inputs"].get("whole"), size=(1600, 1600)
+            ),
+            (("weight", "grid_faces"), ("vessel_reconstruction",)),
+            ("whole",),
         ),
         S(
             "fig3_30",
