@@ -266,7 +266,10 @@ def test_an_ostium_without_a_vessel_end_fails_the_sample():
     """Three ostia but vessel ends for two (the cohort stage found no end for the LCCA): the
     sample fails, saying the LCCA's ostium has no vessel end, rather than lending it another
     branch's centerline."""
-    with pytest.raises(SampleError, match=r"the LCCA ostium has no vessel end of its own"):
+    with pytest.raises(
+        SampleError,
+        match=r"no vessel end comes through the LCCA ostium \(the vessel ends found reach the BCA, LSA ostia only\)",
+    ):
         extract_vessels(
             "s",
             {

@@ -307,8 +307,8 @@ def extract_vessels(
         have = ", ".join(slot_order(centerlines)) or "none"
         raise SampleError(
             sample,
-            f"the {' and '.join(endless)} ostium has no vessel end of its own (the cohort "
-            f"stage found vessel ends for {have} only), so no centerline",
+            f"no vessel end comes through the {' or '.join(endless)} ostium (the vessel ends "
+            f"found reach the {have} ostia only), so it has no centerline",
             "check that the vessel is open at its end in the mesh, or name its end in a sidecar",
         )
     out: dict[str, Vessel] = {}
