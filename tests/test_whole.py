@@ -239,3 +239,23 @@ def test_two_vessels_in_one_ostium_take_the_hybrid_route():
     end = [lp for lp in boundary_loops(m) if abs(lp.radius - 2.5) < 0.1][0]
     axis = (lcca.points[-1] - lcca.points[-2]) / np.linalg.norm(lcca.points[-1] - lcca.points[-2])
     assert np.abs((np.asarray(m.points)[end.point_ids] - lcca.points[-1]) @ axis).max() < 1e-6
+
+
+def test_a_fillet_that_folds_is_made_longer():
+    """A vessel of radius 4.5 leaving the cylinder at 30 degrees to its wall from an ostium
+    disc of radius 8 (the contour reaches far up its side): with the fillet arriving one first
+    radius up the vessel the blend folds through the tube (crossing triangles); whole_mesh tries
+    the longer fillets of FILLET_LENGTHS and keeps one whose triangles do not cross (here the
+    third, 3 radii)."""
+    from ssm_lib.shape.generate import FILLET_LENGTHS, self_intersections, whole_mesh
+
+    pts, faces = parent()
+    gsdf = np.hypot(R * np.arctan2(pts[:, 1], pts[:, 0]), pts[:, 2] - 100.0) - 8.0
+    p, r = straight([R - 1.0, 0, 100], [1, 0, 1.7], 40.0, 4.5, k=24)
+    values = np.vstack([np.c_[pts, gsdf], np.c_[p, r]])
+    args = (values, faces, N_XI, len(pts), ["LSA"], 24)
+    short = whole_mesh(*args, fillet=FILLET_LENGTHS[0])
+    assert len(self_intersections(np.asarray(short.points), short.regular_faces)) > 0
+    m = whole_mesh(*args)
+    assert m.field_data["route"].tolist() == ["loft"]
+    assert len(self_intersections(np.asarray(m.points), m.regular_faces)) == 0

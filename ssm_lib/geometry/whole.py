@@ -258,6 +258,7 @@ def whole_surface(
     blend_iterations: int = 20,
     taper: float = 0.5,
     route: str = "loft",
+    fillet: float = 1.0,
 ):
     """One labelled surface of the parent (its grid ``parent_points`` eta-major with
     ``faces``) and the ``tubes`` (see the module docstring): a pyvista PolyData with cell field
@@ -274,11 +275,14 @@ def whole_surface(
     the part of its wall inside an ostium that the tube leaves is smoothed into the fillet
     (``blend_iterations`` Laplacian steps with the contour held, plus ``blend`` mm of the tube
     next to the seam) and labelled with the nearest vessel, so each label's border with the
-    parent is the contour. Without it the fillet is ``blend`` mm either side of the seam."""
+    parent is the contour. Without it the fillet is ``blend`` mm either side of the seam.
+    ``fillet``: how far up each lofted vessel its fillet arrives, in its first radii."""
     import pyvista as pv
 
     if gsdf is not None and route == "loft" and len(tubes):
-        surf, left = lofted_surface(parent_points, faces, n_xi, tubes, gsdf, end_margin=end_margin)
+        surf, left = lofted_surface(
+            parent_points, faces, n_xi, tubes, gsdf, end_margin=end_margin, fillet=fillet
+        )
         if not left:
             surf.field_data["route"] = np.array(["loft"])
             return surf
@@ -620,6 +624,7 @@ def lofted_surface(
     start: float | None = None,
     end_margin: float = 0.5,
     relax: int = 30,
+    fillet: float = 1.0,
 ):
     """One labelled surface of the parent and its vessels, each vessel lofted onto its ostium
     (the GSDF zero contour) instead of united with the parent (see :func:`whole_surface`):
@@ -627,7 +632,8 @@ def lofted_surface(
     the parent, split along the contour, loses the wall inside its ostia and has its two ends cut
     flat; each ostium's loop is joined to the vessel whose first point is nearest it by
     ``fillet_rings`` rings of a cubic Hermite blend (leaving the wall along it, arriving along
-    the vessel's axis ``start`` mm up the vessel, default its first radius), then the tube's
+    the vessel's axis ``start`` mm up the vessel, default ``fillet`` times its first radius),
+    then the tube's
     rings, all with the loop's own points' angles round the axis, so the vessel meets the parent
     exactly at the contour; the fillet rings are then relaxed (``relax`` Laplacian steps, the
     contour and the tube held), which untangles a fillet whose blend curves cross where the
@@ -676,7 +682,7 @@ def lofted_surface(
             _wall_normals(wall, ids),
             t,
             fillet_rings,
-            float(t.radius[0]) if start is None else start,
+            fillet * float(t.radius[0]) if start is None else start,
         )
         if rings is None:
             left.append(t)

@@ -94,6 +94,10 @@ def vessel_tubes(values: np.ndarray, n_parent: int, slots: Sequence[str], k: int
     return [Tube(b, r[:, :3], r[:, 3]) for b, r in zip(slots, rows, strict=True)]
 
 
+#: the fillet lengths (in each vessel's first radii) :func:`whole_mesh` tries, in order
+FILLET_LENGTHS = (1.0, 2.0, 3.0)
+
+
 def whole_mesh(
     values: np.ndarray,
     grid_faces: np.ndarray,
@@ -105,13 +109,44 @@ def whole_mesh(
 ):
     """A whole-aorta model shape (its rows: the parent grid's ``n_parent``, then ``k`` points of
     x, y, z, radius per slot of ``slots``) as one labelled surface
-    (:func:`ssm_lib.geometry.whole.whole_surface`, ``kw`` passed on)."""
+    (:func:`ssm_lib.geometry.whole.whole_surface`, ``kw`` passed on). A lofted surface whose
+    triangles near the vessels cross (:func:`self_intersections`: a fillet folded through its
+    tube or the wall) is made again with the longer fillets of :data:`FILLET_LENGTHS`;
+    ``fillet=`` fixes one."""
     from ssm_lib.geometry.whole import whole_surface
 
     values = np.asarray(values, dtype=np.float64)
     tubes = vessel_tubes(values, n_parent, slots, k)
     kw.setdefault("gsdf", values[:n_parent, 3])  # the vessels join the parent at its ostia
-    return whole_surface(values[:n_parent, :3], grid_faces, n_xi, tubes, **kw)
+    if "fillet" in kw:
+        return whole_surface(values[:n_parent, :3], grid_faces, n_xi, tubes, **kw)
+    # a lofted vessel whose fillet folds through its tube or the wall (an ostium reaching far
+    # up the vessel's side) is lofted again with a longer fillet; the first whose triangles near
+    # the vessels do not cross is kept, else the one with the fewest
+    best = None
+    for fillet in FILLET_LENGTHS:
+        surf = whole_surface(values[:n_parent, :3], grid_faces, n_xi, tubes, fillet=fillet, **kw)
+        if "loft" not in str(surf.field_data["route"][0]):
+            return surf  # the boolean route has no fillet length
+        crossing = len(self_intersections(*_near_vessels(surf)))
+
+        if best is None or crossing < best[0]:
+            best = (crossing, surf)
+        if crossing == 0:
+            break
+    return best[1]
+
+
+def _near_vessels(surf, reach: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
+    """The points and the triangles of a whole surface where a fillet can fold: the vessels'
+    and the parent wall's within ``reach`` mm of them (cheaper to test than all)."""
+    pts = np.asarray(surf.points)
+    tri = surf.regular_faces
+    vessel = np.asarray(surf.cell_data["label"]) > 0
+    d, _ = cKDTree(pts[np.unique(tri[vessel])]).query(pts[tri[~vessel]].mean(axis=1))
+    near = vessel.copy()
+    near[~vessel] = d < reach
+    return pts, tri[near]
 
 
 def whole_problems(mesh, n_ends: int) -> list[str]:
