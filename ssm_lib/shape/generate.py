@@ -110,7 +110,7 @@ def whole_mesh(
     """A whole-aorta model shape (its rows: the parent grid's ``n_parent``, then ``k`` points of
     x, y, z, radius per slot of ``slots``) as one labelled surface
     (:func:`ssm_lib.geometry.whole.whole_surface`, ``kw`` passed on). A lofted surface whose
-    triangles near the vessels cross (:func:`self_intersections`: a fillet folded through its
+    triangles near the ostia cross (:func:`self_intersections`: a fillet folded through its
     tube or the wall) is made again with the longer fillets of :data:`FILLET_LENGTHS`;
     ``fillet=`` fixes one."""
     from ssm_lib.geometry.whole import whole_surface
@@ -122,13 +122,13 @@ def whole_mesh(
         return whole_surface(values[:n_parent, :3], grid_faces, n_xi, tubes, **kw)
     # a lofted vessel whose fillet folds through its tube or the wall (an ostium reaching far
     # up the vessel's side) is lofted again with a longer fillet; the first whose triangles near
-    # the vessels do not cross is kept, else the one with the fewest
+    # the ostia do not cross is kept, else the one with the fewest
     best = None
     for fillet in FILLET_LENGTHS:
         surf = whole_surface(values[:n_parent, :3], grid_faces, n_xi, tubes, fillet=fillet, **kw)
         if "loft" not in str(surf.field_data["route"][0]):
             return surf  # the boolean route has no fillet length
-        crossing = len(self_intersections(*_near_vessels(surf)))
+        crossing = len(self_intersections(*_near_ostia(surf, tubes, fillet)))
 
         if best is None or crossing < best[0]:
             best = (crossing, surf)
@@ -137,15 +137,18 @@ def whole_mesh(
     return best[1]
 
 
-def _near_vessels(surf, reach: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
-    """The points and the triangles of a whole surface where a fillet can fold: the vessels'
-    and the parent wall's within ``reach`` mm of them (cheaper to test than all)."""
+def _near_ostia(surf, tubes, fillet: float, reach: float = 3.0) -> tuple[np.ndarray, np.ndarray]:
+    """The points and the triangles of a whole surface where a fillet of ``fillet`` first radii
+    can fold: those within one more first radius plus ``reach`` mm of a vessel's first point
+    (the fillet and the tube's first rings beyond it, and the wall round them; cheaper to test
+    than all)."""
     pts = np.asarray(surf.points)
     tri = surf.regular_faces
-    vessel = np.asarray(surf.cell_data["label"]) > 0
-    d, _ = cKDTree(pts[np.unique(tri[vessel])]).query(pts[tri[~vessel]].mean(axis=1))
-    near = vessel.copy()
-    near[~vessel] = d < reach
+    centre = pts[tri].mean(axis=1)
+    near = np.zeros(len(tri), bool)
+    for t in tubes:
+        ball = reach + (fillet + 1.0) * float(t.radius[0])
+        near |= np.linalg.norm(centre - np.asarray(t.points[0]), axis=1) < ball
     return pts, tri[near]
 
 
