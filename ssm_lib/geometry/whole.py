@@ -1,7 +1,11 @@
 """Whole-aorta surfaces: the parent surface on the common grid with each head vessel as a tube
 along its centerline and radii, joined into one labelled, manifold triangle surface.
 
-The route (measured against an implicit union on a voxel grid in ``benchmarks/bench_whole.py``):
+Three routes (:func:`whole_surface`; measured side by side in ``benchmarks/bench_whole.py``):
+the **loft** (the default with the model's GSDF: each vessel lofted onto its ostium's GSDF zero
+contour, :func:`lofted_surface`); the **hybrid** (``loft+boolean``: where two vessels share one
+contour, the first lofted and the other united by manifold3d, :func:`_unite_leftovers`); and the
+**boolean** route, the fallback where nothing can be lofted:
 
 1. the parent: the grid surface (n_eta rings of n_xi points, periodic in xi), closed at both
    ends by a fan round each end ring's centroid;
