@@ -194,17 +194,21 @@ def _consistent(verts, tris, n_wall) -> tuple[np.ndarray, np.ndarray]:
     return _outward(verts, fixed)
 
 
-def _manifold(verts: np.ndarray, tris: np.ndarray):
+def _manifold(verts: np.ndarray, tris: np.ndarray, face_id: np.ndarray | None = None):
+    """A closed manifold3d Manifold of the triangles: one original (its own id through the
+    booleans), or, with ``face_id``, its triangles carrying those ids instead."""
     import manifold3d as m3
 
+    kw = {} if face_id is None else {"face_id": np.ascontiguousarray(face_id, np.uint64)}
     mesh = m3.Mesh64(
         vert_properties=np.ascontiguousarray(verts, np.float64),
         tri_verts=np.ascontiguousarray(tris, np.uint64),
+        **kw,
     )
     out = m3.Manifold(mesh)
     if out.status() != m3.Error.NoError:
         raise ValueError(f"not a closed manifold: {out.status()}")
-    return out.as_original()
+    return out.as_original() if face_id is None else out
 
 
 @dataclass(frozen=True)
@@ -780,21 +784,6 @@ def _relax(verts: np.ndarray, tris: np.ndarray, free: np.ndarray, iterations: in
 _FAN = 99
 
 
-def _manifold_ids(verts: np.ndarray, tris: np.ndarray, face_id: np.ndarray):
-    """A closed manifold whose triangles carry ``face_id`` through the booleans."""
-    import manifold3d as m3
-
-    mesh = m3.Mesh64(
-        vert_properties=np.ascontiguousarray(verts, np.float64),
-        tri_verts=np.ascontiguousarray(tris, np.uint64),
-        face_id=np.ascontiguousarray(face_id, np.uint64),
-    )
-    out = m3.Manifold(mesh)
-    if out.status() != m3.Error.NoError:
-        raise ValueError(f"not a closed manifold: {out.status()}")
-    return out
-
-
 def _unite_leftovers(surf, tubes, left, sides, inset, taper, blend, iterations):
     """The hybrid route, for the vessels :func:`lofted_surface` could not loft (a vessel sharing
     an ostium with another runs inside it): the lofted surface, closed for the moment by fans
@@ -807,7 +796,7 @@ def _unite_leftovers(surf, tubes, left, sides, inset, taper, blend, iterations):
     verts, tris = np.asarray(surf.points, float), surf.regular_faces.astype(np.int64)
     label = np.asarray(surf.cell_data["label"], np.int64)
     cv, ct = close_loops(verts, tris)
-    union = _manifold_ids(cv, ct, np.concatenate([100 + label, np.full(len(ct) - len(tris), _FAN)]))
+    union = _manifold(cv, ct, np.concatenate([100 + label, np.full(len(ct) - len(tris), _FAN)]))
     index = {id(t): j for j, t in enumerate(tubes)}
     for t in left:
         pts, rad = np.asarray(t.points, float), np.asarray(t.radius, float)
@@ -817,7 +806,7 @@ def _unite_leftovers(surf, tubes, left, sides, inset, taper, blend, iterations):
         # the fan on its end plane goes; the one at its start stays part of the tube: it is
         # inside the rest (and vanishes in the union) unless the tube starts outside it
         code[len(tf) - 2 * sides + 1 :: 2] = _FAN
-        union = union + _manifold_ids(tv, tf, code)
+        union = union + _manifold(tv, tf, code)
     mesh = union.to_mesh64()
     v = np.asarray(mesh.vert_properties)[:, :3].astype(float)
     f = np.asarray(mesh.tri_verts).astype(np.int64)

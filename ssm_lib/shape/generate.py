@@ -129,7 +129,6 @@ def whole_mesh(
         if "loft" not in str(surf.field_data["route"][0]):
             return surf  # the boolean route has no fillet length
         crossing = len(self_intersections(*_near_ostia(surf, tubes, fillet)))
-
         if best is None or crossing < best[0]:
             best = (crossing, surf)
         if crossing == 0:
