@@ -497,7 +497,7 @@ def build_app(
     the number of shape updates the server made).
 
     With a whole-aorta model the view shows the whole surface (parent grey, BCA red, LCCA
-    green, LSA blue), rebuilt for every change (about 0.5 s); "export VTP" then writes it with
+    green, LSA blue), rebuilt for every change (1-5 s); "export VTP" then writes it with
     its cell field ``label``. A model point whose surface cannot be built shows the parent and
     says why in ``status``.
     """
