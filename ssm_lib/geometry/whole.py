@@ -711,6 +711,7 @@ def lofted_surface(
     # a contour no vessel is lofted onto (a small island of negative GSDF the model makes where
     # two ostia nearly touch, or one its vessel cannot be lofted onto, which the boolean route
     # then unites): closed as parent wall by a fan round its centroid, wound as the wall round it
+    # (the wall's directed edges serve the vessels' winding too, in _agree)
     walked = {
         (int(a), int(b)) for t in tris[0] for a, b in ((t[0], t[1]), (t[1], t[2]), (t[2], t[0]))
     }
@@ -728,7 +729,7 @@ def lofted_surface(
         labels.append(np.full(len(fan), PARENT_LABEL, np.int64))
         n += 1
     v = np.vstack(verts)
-    f = _agree(np.vstack(tris), np.concatenate(labels))
+    f = _agree(np.vstack(tris), np.concatenate(labels), walked)
     if free and relax:
         v = _relax(v, f, np.concatenate(free), relax)
     # outward, as the boolean route's surface is: the winding that gives the surface closed at
@@ -744,13 +745,10 @@ def _on_end(loop, planes: Sequence[EndPlane], tol: float = 1e-5) -> bool:
     return any(abs(float((loop.center - pl.origin) @ pl.normal)) < tol for pl in planes)
 
 
-def _agree(tris: np.ndarray, label: np.ndarray) -> np.ndarray:
+def _agree(tris: np.ndarray, label: np.ndarray, walked: set) -> np.ndarray:
     """Each vessel's triangles turned to the parent wall's winding where they meet it (an edge
-    of the ostium loop is walked once each way)."""
+    of the ostium loop is walked once each way); ``walked``: the wall's directed edges."""
     wall = label == PARENT_LABEL
-    walked = {
-        (int(a), int(b)) for t in tris[wall] for a, b in ((t[0], t[1]), (t[1], t[2]), (t[2], t[0]))
-    }
     out = tris.copy()
     for j in np.unique(label[~wall]):
         mine = np.flatnonzero(label == j)

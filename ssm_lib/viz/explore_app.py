@@ -32,7 +32,13 @@ from urllib.parse import urlsplit
 import numpy as np
 import xarray as xr
 
-from ssm_lib.viz.explorer import gsdf_limit, model_arrays, model_shape, vessel_arrays
+from ssm_lib.viz.explorer import (
+    gsdf_limit,
+    model_arrays,
+    model_shape,
+    vessel_arrays,
+    whole_colours,
+)
 
 __all__ = [
     "DEFAULT_EXPORT_DIR",
@@ -362,21 +368,10 @@ class ExploreApp:
         return self.server.start(host=self.host, port=self.port, **kw)
 
 
-#: the whole surface's colours by cell ``label`` (0 the parent, then the vessels' slots), as
-#: in the whole-aorta figure (matplotlib's lightgray, tab:red, tab:green, tab:blue, tab:orange)
-WHOLE_COLOURS = (
-    (0.83, 0.83, 0.83),
-    (0.84, 0.15, 0.16),
-    (0.17, 0.63, 0.17),
-    (0.12, 0.47, 0.71),
-    (1.00, 0.50, 0.05),
-)
-
-
-def _pipeline(mesh, lim: float, whole=None):
+def _pipeline(mesh, lim: float, whole=None, colours=()):
     """VTK render window showing ``mesh`` coloured by gsdf (red inside an ostium, blue outside)
     with its gsdf = 0 contour as black tubes; with ``whole`` (a PolyData with cell field
-    ``label``) a third actor draws it, each label in its colour of :data:`WHOLE_COLOURS`.
+    ``label``) a third actor draws it, label i in ``colours[i]`` (matplotlib names).
     Returns the window, the renderer and the actors (surface, contour lines, whole or None)."""
     import vtkmodules.vtkInteractionStyle
     import vtkmodules.vtkRenderingOpenGL2  # noqa: F401  (the rendering backend)
@@ -441,15 +436,16 @@ def _pipeline(mesh, lim: float, whole=None):
     renderer.AddActor(lines)
     whole_actor = None
     if whole is not None:
+        from matplotlib.colors import to_rgb
         from vtkmodules.vtkCommonCore import vtkLookupTable
 
         table = vtkLookupTable()
-        table.SetNumberOfTableValues(len(WHOLE_COLOURS))
-        for i, rgb in enumerate(WHOLE_COLOURS):
-            table.SetTableValue(i, *rgb, 1.0)
-        table.SetTableRange(0, len(WHOLE_COLOURS) - 1)
+        table.SetNumberOfTableValues(len(colours))
+        for i, name in enumerate(colours):
+            table.SetTableValue(i, *to_rgb(name), 1.0)
+        table.SetTableRange(0, len(colours) - 1)
         table.Build()
-        whole_actor = coloured(whole, "label", True, table, 0, len(WHOLE_COLOURS) - 1)
+        whole_actor = coloured(whole, "label", True, table, 0, len(colours) - 1)
         renderer.AddActor(whole_actor)
     window = vtkRenderWindow()
     window.AddRenderer(renderer)
@@ -525,7 +521,7 @@ def build_app(
         whole = pv.PolyData()
         whole.copy_from(whole_shape(a, va, np.zeros(0), n_xi), deep=True)
     window, renderer, (surface_actor, lines_actor, whole_actor) = _pipeline(
-        mesh, gsdf_limit(mean[:, 3]), whole
+        mesh, gsdf_limit(mean[:, 3]), whole, whole_colours(va["slots"]) if va else ()
     )
     pos, focal, up = cohort_camera([mean[:, :3]], FRONT, margin=1.15)
     cam = renderer.GetActiveCamera()

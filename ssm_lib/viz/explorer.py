@@ -27,8 +27,21 @@ __all__ = [
     "gsdf_limit",
     "model_arrays",
     "model_shape",
+    "whole_colours",
     "write_explorer",
 ]
+
+
+#: the whole-aorta figures' and the trame app's colours (matplotlib names): the parent, then
+#: each vessel slot's (a slot not listed gets OTHER_VESSEL_COLOUR)
+PARENT_COLOUR = "lightgray"
+VESSEL_COLOURS = {"BCA": "tab:red", "LCCA": "tab:green", "LSA": "tab:blue"}
+OTHER_VESSEL_COLOUR = "tab:orange"
+
+
+def whole_colours(slots: Sequence[str]) -> list[str]:
+    """The colour of each label of a whole surface: 0 the parent, 1 + j the j-th slot's."""
+    return [PARENT_COLOUR] + [VESSEL_COLOURS.get(str(s), OTHER_VESSEL_COLOUR) for s in slots]
 
 
 def model_arrays(model_ds: xr.Dataset) -> dict[str, Any]:

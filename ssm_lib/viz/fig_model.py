@@ -454,19 +454,15 @@ def fig_evaluation(eval_ds: xr.Dataset, size=(1500, 500)) -> FigureOutput:
     return FigureOutput(fig)
 
 
-#: the head vessels' colours in the whole-aorta figures (the parent is light grey)
-WHOLE_COLOURS = {"BCA": "tab:red", "LCCA": "tab:green", "LSA": "tab:blue"}
-
-
 def _whole_panel(surf, slots, title: str) -> dict:
-    """A render panel of a whole surface: the parent grey, each vessel in its colour."""
+    """A render panel of a whole surface: each label in its colour (:func:`whole_colours`)."""
+    from ssm_lib.viz.explorer import whole_colours
+
+    colours = whole_colours(slots)
     items = [
         (
             surf.extract_cells(np.flatnonzero(surf.cell_data["label"] == j)),
-            {
-                "color": "lightgray" if j == 0 else WHOLE_COLOURS.get(slots[j - 1], "tab:orange"),
-                "smooth_shading": True,
-            },
+            {"color": colours[j], "smooth_shading": True},
         )
         for j in range(len(slots) + 1)
     ]
