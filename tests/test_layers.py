@@ -6,6 +6,7 @@
 - ``viz`` draws from datasets: it never imports the pipeline (nor the registry in it) or the CLI.
 - ``io`` (files and the data model) never imports the pipeline, viz or the CLI.
 - ``synthetic`` (the independent oracle) imports no ``ssm_lib`` layer but geometry.
+- ``cfd`` (simulation cases) imports geometry and shape, the scientific stack and gmsh only.
 """
 
 from __future__ import annotations
@@ -24,12 +25,15 @@ ALLOWED_THIRD_PARTY = {
     "geometry": SCIENTIFIC | {"pygeodesic", "potpourri3d", "vmtk", "manifold3d"},
     # the estimator's manners are scikit-learn's; its learned arrays are also an xarray Dataset
     "shape": SCIENTIFIC | {"sklearn", "xarray"},
+    # simulation cases: volume meshes with gmsh
+    "cfd": SCIENTIFIC | {"gmsh"},
 }
 #: ssm_lib layers each layer may import
 ALLOWED_LAYERS = {
     "geometry": {"geometry", "errors"},
     "shape": {"shape", "geometry", "errors"},
     "synthetic": {"synthetic", "geometry", "errors"},
+    "cfd": {"cfd", "shape", "geometry", "errors"},
     "io": {"io", "geometry", "shape", "errors"},
     "viz": {"viz", "io", "geometry", "shape", "errors"},
 }

@@ -321,6 +321,28 @@ def _segment_crosses(p: np.ndarray, q: np.ndarray, t: np.ndarray, eps: float = 1
     return ok & (u > eps) & (v > eps) & (u + v < 1 - eps) & (tt > eps) & (tt < 1 - eps)
 
 
+def _near_pairs(c: np.ndarray, rad: np.ndarray) -> np.ndarray:
+    """Pairs (i < j) of bounding spheres (centres ``c``, radii ``rad``) that may overlap:
+    triangles are grouped by radius in classes a factor 2 apart, and each pair of classes is
+    searched within the sum of their largest radii (one search at the largest radius would pair
+    every small triangle with all those within it: millions of pairs for a surface with fine caps
+    and coarse walls)."""
+    r_min = max(float(rad.min()), 1e-12)
+    cls = np.floor(np.log2(np.maximum(rad, r_min) / r_min)).astype(np.int64)
+    groups = [np.flatnonzero(cls == k) for k in np.unique(cls)]
+    trees = [cKDTree(c[g]) for g in groups]
+    r_max = [float(rad[g].max()) for g in groups]
+    out = []
+    for a, (ga, ta) in enumerate(zip(groups, trees, strict=True)):
+        p = ta.query_pairs(2.0 * r_max[a], output_type="ndarray")
+        out.append(ga[p.reshape(-1, 2)])
+        for b in range(a + 1, len(groups)):
+            m = ta.sparse_distance_matrix(trees[b], r_max[a] + r_max[b], output_type="ndarray")
+            out.append(np.column_stack([ga[m["i"]], groups[b][m["j"]]]))
+    pairs = np.sort(np.concatenate(out).astype(np.int64), axis=1)
+    return pairs[pairs[:, 0] != pairs[:, 1]]
+
+
 def self_intersections(points: np.ndarray, faces: np.ndarray, chunk: int = 200_000) -> np.ndarray:
     """Pairs of triangles that share no vertex and intersect, int64 array (n_pairs, 2).
 
@@ -335,7 +357,7 @@ def self_intersections(points: np.ndarray, faces: np.ndarray, chunk: int = 200_0
     tri = points[faces]
     c = tri.mean(axis=1)
     rad = np.linalg.norm(tri - c[:, None], axis=2).max(axis=1)
-    pairs = cKDTree(c).query_pairs(2.0 * rad.max(), output_type="ndarray")
+    pairs = _near_pairs(c, rad)
     if len(pairs) == 0:
         return np.zeros((0, 2), dtype=np.int64)
     lo, hi = tri.min(axis=1), tri.max(axis=1)

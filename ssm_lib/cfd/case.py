@@ -1,0 +1,162 @@
+"""One CFD case folder from one whole-aorta surface: capped and labelled, volume-meshed, with its
+boundary conditions, checked, and written whole or not at all.
+
+A case folder holds:
+
+- ``surface.vtp``: the capped surface, cell array ``CellEntityIds`` (wall 1, inlet 2, outlets 3+);
+- one STL per face (``wall.stl``, ``root.stl``, ``descending.stl``, ``BCA.stl``, ...), which is
+  how SimVascular and OpenFOAM users import surfaces;
+- ``mesh.vtu``: the tetrahedra (``CellEntityIds`` 0) and the labelled boundary triangles;
+- ``case.json``: the faces (names, ids, areas, equivalent radii), the boundary conditions
+  (:mod:`ssm_lib.cfd.boundary`), the mesh's quality (:func:`ssm_lib.cfd.volume.tet_quality`), the
+  checks passed, the times, and whatever the caller records (mode weights, seed).
+
+The folder is built under a temporary name beside its final one and renamed when every file is
+written and every check of :mod:`ssm_lib.cfd.checks` has passed: a refused or interrupted case
+leaves nothing behind under its name.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from ssm_lib.cfd.boundary import boundary_conditions
+from ssm_lib.cfd.caps import cap_whole_surface
+from ssm_lib.cfd.checks import enclosed_volume, flow_problems, surface_problems, volume_problems
+from ssm_lib.cfd.volume import tet_quality, tetrahedralize
+
+__all__ = ["CaseRefused", "make_case"]
+
+
+class CaseRefused(ValueError):
+    """A case that fails a check; the message names the case and the reason."""
+
+
+def _write_stl(points: np.ndarray, tris: np.ndarray, path: Path) -> None:
+    import pyvista as pv
+
+    used, inverse = np.unique(tris, return_inverse=True)
+    pv.PolyData.from_regular_faces(points[used], inverse.reshape(-1, 3)).save(path, binary=True)
+
+
+def make_case(
+    whole,
+    vessel_names: Sequence[str],
+    root_point: np.ndarray,
+    folder: str | Path,
+    *,
+    edge_size: float = 1.0,
+    extension: float = 0.0,
+    bc: dict | None = None,
+    record: dict | None = None,
+    threads: int = 1,
+) -> dict:
+    """Make the case folder ``folder`` from a whole-aorta surface.
+
+    Parameters
+    ----------
+    whole : pyvista.PolyData
+        A whole-aorta surface with open flat ends and a cell ``label`` (0 parent, j vessel j).
+    vessel_names, root_point, extension
+        See :func:`ssm_lib.cfd.caps.cap_whole_surface`.
+    folder : path
+        The case folder to make; it must not exist.
+    edge_size : float
+        Target edge size of the volume mesh (mm).
+    bc : dict, optional
+        Keyword arguments of :func:`ssm_lib.cfd.boundary.boundary_conditions`.
+    record : dict, optional
+        Extra entries of ``case.json`` (e.g. the mode weights and the seed).
+
+    Returns
+    -------
+    dict
+        The content of ``case.json``.
+
+    Raises
+    ------
+    CaseRefused
+        A check failed; nothing is left under ``folder``.
+    """
+    folder = Path(folder)
+    name = folder.name
+    if folder.exists():
+        raise FileExistsError(f"{folder} exists; cases are never overwritten")
+    times = {}
+    t0 = time.perf_counter()
+    try:
+        capped = cap_whole_surface(whole, vessel_names, root_point, extension=extension)
+    except ValueError as exc:
+        raise CaseRefused(f"{name}: caps: {exc}") from None
+    surf = capped.mesh
+    pts = np.asarray(surf.points)
+    tris = np.asarray(surf.regular_faces)
+    ids = np.asarray(surf.cell_data["CellEntityIds"])
+    expected = [f.id for f in capped.faces]
+    problems = surface_problems(pts, tris, ids, expected)
+    if problems:
+        raise CaseRefused(f"{name}: surface: " + "; ".join(problems))
+    times["surface_s"] = time.perf_counter() - t0
+
+    outlets = [f.as_dict() for f in capped.faces if f.kind == "outlet"]
+    conditions = boundary_conditions(outlets, **(bc or {}))
+    problems = flow_problems(conditions)
+    if problems:
+        raise CaseRefused(f"{name}: boundary conditions: " + "; ".join(problems))
+
+    t1 = time.perf_counter()
+    try:
+        vm = tetrahedralize(pts, tris, ids, edge_size, threads=threads)
+    except ValueError as exc:
+        raise CaseRefused(f"{name}: volume mesh: {exc}") from None
+    times["volume_mesh_s"] = time.perf_counter() - t1
+    volume = enclosed_volume(pts, tris)
+    problems = volume_problems(vm, expected, volume)
+    if problems:
+        raise CaseRefused(f"{name}: volume mesh: " + "; ".join(problems))
+    quality = tet_quality(vm.points, vm.tets)
+    quality |= {
+        "edge_size_mm": float(edge_size),
+        "boundary_triangles": int(len(vm.boundary)),
+        "points": int(len(vm.points)),
+        "surface_volume_mm3": volume,
+        "mesher": "gmsh HXT",
+    }
+    case = {
+        "name": name,
+        "faces": [f.as_dict() for f in capped.faces],
+        "cell_entity_ids": {f.name: f.id for f in capped.faces},
+        "flow_extension_radii": float(extension),
+        "boundary_conditions": conditions,
+        "mesh": quality,
+        "checks": [
+            "surface: closed, manifold, one orientation, no crossing triangles, labels once, caps planar",
+            "volume: tetrahedra positive, boundary = labelled triangles, labels present, volume",
+            "flows: outlets sum to the inlet",
+        ],
+        **(record or {}),
+    }
+
+    tmp = folder.parent / f".{name}.partial"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    try:
+        surf.save(tmp / "surface.vtp")
+        for f in capped.faces:
+            _write_stl(pts, tris[ids == f.id], tmp / f"{f.name}.stl")
+        vm.to_grid().save(tmp / "mesh.vtu")
+        times["total_s"] = time.perf_counter() - t0
+        case["times"] = {k: round(v, 3) for k, v in times.items()}
+        (tmp / "case.json").write_text(json.dumps(case, indent=2) + "\n")
+        tmp.rename(folder)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return case

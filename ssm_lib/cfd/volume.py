@@ -1,0 +1,237 @@
+"""Volume meshes of capped, labelled surfaces with gmsh, and their quality measured from the
+tetrahedra themselves.
+
+Why gmsh (measured on the synthetic model's mean whole aorta, 161 cm3, one core; see
+``benchmarks/bench_cases.py`` and README):
+
+- it remeshes the surface to the target edge size, so the tetrahedra are isotropic up to the wall;
+  TetGen keeps the input triangles (the parent grid's are about 1 x 3.7 mm) or splits them
+  itself, and at 1 mm made 2.1-3.3 million tetrahedra in 100-155 s against gmsh's 0.83 million;
+- its HXT algorithm is the fastest 3D mesher we measured here;
+- it supports boundary-layer prisms (``extrudeBoundaryLayer``); they are not made here yet.
+
+The route: the capped surface goes in as one discrete surface; :func:`gmsh.model.mesh.
+classifySurfaces` splits it into patches that can be parametrised (the caps meet the wall at
+90 degrees, so they are patches of their own) and ``createGeometry`` parametrises them. That fails
+for some feature angles on some shapes ("wrong topology of boundary mesh for parametrization"),
+so the angles of :data:`FEATURE_ANGLES` are tried in turn. Each patch takes the face label of the
+input triangles it covers (it must cover one label only). Then gmsh meshes the surface at the
+target size and the volume inside it.
+
+Quality is computed here from the tetrahedra, not taken from the mesher: signed volume, the
+dihedral angles and the radius-edge ratio (circumradius over shortest edge; 0.61 for the regular
+tetrahedron).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["FEATURE_ANGLES", "VolumeMesh", "tetrahedralize", "tet_quality"]
+
+#: the feature angles (degrees) tried in turn to split the capped surface into patches
+FEATURE_ANGLES = (60.0, 75.0, 45.0, 30.0, 20.0)
+
+
+class VolumeMesh:
+    """A tetrahedral mesh: ``points`` (n, 3) mm, ``tets`` (m, 4) positively oriented (VTK's
+    order), ``boundary`` (b, 3) triangles with their face labels ``boundary_ids``."""
+
+    def __init__(self, points, tets, boundary, boundary_ids):
+        self.points = np.asarray(points, dtype=np.float64)
+        self.tets = np.asarray(tets, dtype=np.int64)
+        self.boundary = np.asarray(boundary, dtype=np.int64)
+        self.boundary_ids = np.asarray(boundary_ids, dtype=np.int32)
+
+    def to_grid(self):
+        """A pyvista UnstructuredGrid holding the tetrahedra (``CellEntityIds`` 0) and the
+        boundary triangles (their face labels), as VMTK's mesh generator writes them."""
+        import pyvista as pv
+
+        cells = np.concatenate(
+            [
+                np.column_stack([np.full(len(self.tets), 4), self.tets]).ravel(),
+                np.column_stack([np.full(len(self.boundary), 3), self.boundary]).ravel(),
+            ]
+        )
+        types = np.concatenate(
+            [
+                np.full(len(self.tets), pv.CellType.TETRA, dtype=np.uint8),
+                np.full(len(self.boundary), pv.CellType.TRIANGLE, dtype=np.uint8),
+            ]
+        )
+        grid = pv.UnstructuredGrid(cells, types, self.points)
+        grid.cell_data["CellEntityIds"] = np.concatenate(
+            [np.zeros(len(self.tets), np.int32), self.boundary_ids]
+        )
+        return grid
+
+
+def signed_volumes(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
+    """Signed volume (mm3) of each tetrahedron; positive in VTK's vertex order."""
+    p = np.asarray(points, dtype=np.float64)[np.asarray(tets)]
+    a, b, c = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]
+    return np.einsum("ij,ij->i", np.cross(a, b), c) / 6.0
+
+
+def tet_quality(points: np.ndarray, tets: np.ndarray) -> dict:
+    """Quality of tetrahedra from their vertices: element count, signed volume (min, total),
+    dihedral angles (min, max, the 1st percentile of each element's minimum; degrees) and the
+    radius-edge ratio (circumradius over shortest edge: max, 99th percentile, mean)."""
+    p = np.asarray(points, dtype=np.float64)[np.asarray(tets)]
+    vol = signed_volumes(points, tets)
+    # dihedral angles: between the two faces at each of the 6 edges, from the face normals
+    faces = [(1, 2, 3), (0, 3, 2), (0, 1, 3), (0, 2, 1)]  # face opposite vertex i, outward
+    normals = []
+    for i, j, k in faces:
+        n = np.cross(p[:, j] - p[:, i], p[:, k] - p[:, i])
+        normals.append(n / np.linalg.norm(n, axis=1, keepdims=True))
+    dihedral = []
+    for a in range(4):
+        for b in range(a + 1, 4):
+            cos = -np.einsum("ij,ij->i", normals[a], normals[b])
+            dihedral.append(np.degrees(np.arccos(np.clip(cos, -1, 1))))
+    dihedral = np.stack(dihedral, axis=1)
+    edges = [(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)]
+    length = np.stack([np.linalg.norm(p[:, i] - p[:, j], axis=1) for i, j in edges], axis=1)
+    # circumradius: |a^2 (b x c) + b^2 (c x a) + c^2 (a x b)| / (12 V)
+    a, b, c = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]
+    num = (
+        (a * a).sum(1)[:, None] * np.cross(b, c)
+        + (b * b).sum(1)[:, None] * np.cross(c, a)
+        + (c * c).sum(1)[:, None] * np.cross(a, b)
+    )
+    with np.errstate(divide="ignore", invalid="ignore"):
+        circum = np.linalg.norm(num, axis=1) / (12.0 * np.abs(vol))
+        ratio = circum / length.min(axis=1)
+    return {
+        "tetrahedra": int(len(tets)),
+        "min_volume_mm3": float(vol.min()) if len(vol) else 0.0,
+        "volume_mm3": float(vol.sum()),
+        "min_dihedral_deg": float(dihedral.min()) if len(vol) else 0.0,
+        "max_dihedral_deg": float(dihedral.max()) if len(vol) else 0.0,
+        "min_dihedral_p01_deg": float(np.percentile(dihedral.min(axis=1), 1)) if len(vol) else 0.0,
+        "max_radius_edge_ratio": float(np.max(ratio)) if len(vol) else 0.0,
+        "radius_edge_ratio_p99": float(np.percentile(ratio, 99)) if len(vol) else 0.0,
+        "mean_radius_edge_ratio": float(np.mean(ratio)) if len(vol) else 0.0,
+        "mean_edge_mm": float(length.mean()) if len(vol) else 0.0,
+    }
+
+
+def _surface_into_gmsh(gmsh, points, tris):
+    gmsh.model.add("capped")
+    gmsh.model.addDiscreteEntity(2, 1)
+    gmsh.model.mesh.addNodes(2, 1, np.arange(1, len(points) + 1), points.ravel())
+    gmsh.model.mesh.addElementsByType(1, 2, [], (tris + 1).ravel())
+
+
+def _patch_labels(gmsh, tree, labels) -> dict[int, int]:
+    """Each gmsh surface patch's face label: the label of the input triangles nearest the
+    centroids of its triangles (all of them must agree)."""
+    out = {}
+    for _, tag in gmsh.model.getEntities(2):
+        node_tags, coords, _ = gmsh.model.mesh.getNodes(2, tag, includeBoundary=True)
+        pos = np.zeros((int(node_tags.max()) + 1, 3))
+        pos[node_tags.astype(np.int64)] = coords.reshape(-1, 3)
+        _, _, elem_nodes = gmsh.model.mesh.getElements(2, tag)
+        tri = np.asarray(elem_nodes[0], dtype=np.int64).reshape(-1, 3)
+        _, j = tree.query(pos[tri].mean(axis=1))
+        found = np.unique(labels[j])
+        if len(found) != 1:
+            raise ValueError(f"a surface patch covers faces {found.tolist()}")
+        out[tag] = int(found[0])
+    return out
+
+
+def tetrahedralize(
+    points: np.ndarray,
+    tris: np.ndarray,
+    labels: np.ndarray,
+    edge_size: float = 1.0,
+    *,
+    threads: int = 1,
+    optimize: bool = True,
+) -> VolumeMesh:
+    """A tetrahedral mesh of the volume inside a closed, outward-oriented, labelled surface.
+
+    Parameters
+    ----------
+    points, tris : arrays (n, 3) float and (m, 3) int
+        The closed surface.
+    labels : int array (m,)
+        The face label of each triangle (``CellEntityIds``); the boundary of the volume mesh
+        carries them.
+    edge_size : float
+        Target edge length (mm) on the surface and inside (gmsh ``Mesh.MeshSizeMax``; the
+        minimum is a fifth of it).
+    threads : int
+        gmsh threads (1 for one core per case on the dask workers).
+    optimize : bool
+        gmsh's tetrahedron optimisation after meshing.
+
+    Raises
+    ------
+    ValueError
+        No feature angle gives patches gmsh can parametrise, or gmsh fails to mesh.
+    """
+    import gmsh
+    from scipy.spatial import cKDTree
+
+    points = np.asarray(points, dtype=np.float64)
+    tris = np.asarray(tris, dtype=np.int64)
+    labels = np.asarray(labels)
+    tree = cKDTree(points[tris].mean(axis=1))
+    gmsh.initialize(readConfigFiles=False)
+    try:
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.option.setNumber("General.Verbosity", 0)
+        gmsh.option.setNumber("General.NumThreads", int(threads))
+        errors = []
+        patch_label = None
+        for angle in FEATURE_ANGLES:
+            gmsh.clear()
+            _surface_into_gmsh(gmsh, points, tris)
+            try:
+                gmsh.model.mesh.classifySurfaces(np.radians(angle), True, True, np.pi)
+                gmsh.model.mesh.createGeometry()
+                patch_label = _patch_labels(gmsh, tree, labels)
+                break
+            except Exception as exc:  # gmsh raises a bare Exception with its last error
+                errors.append(f"{angle:g} deg: {exc}")
+        if patch_label is None:
+            raise ValueError(
+                "gmsh cannot parametrise the capped surface (" + "; ".join(errors) + ")"
+            )
+        loop = gmsh.model.geo.addSurfaceLoop(sorted(patch_label))
+        gmsh.model.geo.addVolume([loop])
+        gmsh.model.geo.synchronize()
+        gmsh.option.setNumber("Mesh.MeshSizeMax", float(edge_size))
+        gmsh.option.setNumber("Mesh.MeshSizeMin", 0.2 * float(edge_size))
+        gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
+        gmsh.option.setNumber("Mesh.Algorithm3D", 10)  # HXT
+        gmsh.option.setNumber("Mesh.Optimize", int(bool(optimize)))
+        try:
+            gmsh.model.mesh.generate(3)
+        except Exception as exc:
+            raise ValueError(f"gmsh could not mesh the volume: {exc}") from None
+        node_tags, coords, _ = gmsh.model.mesh.getNodes()
+        index = np.zeros(int(node_tags.max()) + 1, dtype=np.int64)
+        index[node_tags.astype(np.int64)] = np.arange(len(node_tags))
+        pts = coords.reshape(-1, 3)
+        tet_tags = gmsh.model.mesh.getElementsByType(4)[1]  # 4: 4-node tetrahedra
+        tets = index[np.asarray(tet_tags, dtype=np.int64).reshape(-1, 4)]
+        boundary, ids = [], []
+        for tag, lab in patch_label.items():
+            _, _, en = gmsh.model.mesh.getElements(2, tag)
+            tri = index[np.asarray(en[0], dtype=np.int64).reshape(-1, 3)]
+            boundary.append(tri)
+            ids.append(np.full(len(tri), lab, dtype=np.int32))
+    finally:
+        gmsh.finalize()
+    vol = signed_volumes(pts, tets)
+    if len(vol) and np.median(vol) < 0:  # gmsh's order is the other handedness: VTK's is kept
+        tets = tets[:, [0, 2, 1, 3]]
+    used = np.unique(np.concatenate([tets.ravel(), np.concatenate(boundary).ravel()]))
+    remap = np.full(len(pts), -1, dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    return VolumeMesh(pts[used], remap[tets], remap[np.concatenate(boundary)], np.concatenate(ids))
