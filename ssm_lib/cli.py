@@ -245,7 +245,10 @@ def _model_dataset(target: str, registry):
         return xr.load_dataset(path, engine="netcdf4")
     reg = Registry(registry)
     stage, _, ref = target.partition("/") if "/" in target else ("pca", "", target)
-    return reg.entry(stage, ref or "latest").open_dataset("data")
+    entry = reg.entry(stage, ref or "latest")
+    ds = entry.open_dataset("data")
+    ds.attrs["source_entry"] = f"{stage}/{entry.id}"
+    return ds
 
 
 def cmd_explore(args) -> int:
@@ -271,6 +274,51 @@ def cmd_explore(args) -> int:
         ),
     )
     return 0
+
+
+def cmd_sample(args) -> int:
+    """Draw whole aortas from a whole-aorta model (mode weights standard normal, truncated at
+    --sd-limit) and write each as a CFD case folder: the capped surface with its face labels
+    (surface.vtp, one STL per face), a tetrahedral mesh (mesh.vtu) and case.json with the
+    boundary conditions. Implausible draws are rejected, counted and never written; draws go on
+    until N cases are made (or 10 N draws)."""
+    import json
+    import os
+
+    from ssm_lib.pipeline.steps.cases import sample_cases, summary_lines
+    from ssm_lib.shape.model import ShapeModel
+
+    model_ds = _model_dataset(args.model, args.registry)
+    model = ShapeModel.from_dataset(model_ds)
+    out = Path(args.out)
+    if out.exists() and any(out.glob("case_*")):
+        raise ValueError(f"{out} already holds cases: give an empty or new --out folder")
+    summary = sample_cases(
+        model,
+        model_ds,
+        args.n,
+        out,
+        seed=args.seed,
+        modes=args.modes,
+        sd_limit=args.sd_limit,
+        edge_size=args.edge_size,
+        extension=args.extension,
+        bc={"inlet_flow_l_min": args.inlet_flow},
+        model_id=str(model_ds.attrs.get("source_entry", args.model)),
+        workers=args.workers,
+    )
+    record = {k: v for k, v in summary.items() if k != "accepted"}
+    record["cases"] = {
+        name: {"draw": c["draw"], "seed": c["seed"], "weights_sd": c["weights_sd"]}
+        for name, c in summary["accepted"].items()
+    }
+    tmp = out / ".sample.json.partial"
+    tmp.write_text(json.dumps(record, indent=2) + "\n")
+    os.replace(tmp, out / "sample.json")
+    for line in summary_lines(summary):
+        print(line)
+    print(f"cases in {out}/ (sample.json lists the draws, their weights and the rejections)")
+    return 0 if len(summary["accepted"]) == args.n else 1
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -432,6 +480,38 @@ def build_parser() -> argparse.ArgumentParser:
         "name and never overwrites (default reports/exports)",
     )
     p.set_defaults(func=cmd_explore)
+
+    p = sub.add_parser(
+        "sample",
+        help="draw whole aortas from a model and write each as a CFD case",
+        description=cmd_sample.__doc__,
+        allow_abbrev=False,
+    )
+    p.add_argument(
+        "model",
+        nargs="?",
+        default="pca/latest",
+        help="a model netCDF file, or a registry target (default pca/latest)",
+    )
+    registry_option(p)
+    p.add_argument("--n", type=int, default=20, help="cases to make (default 20)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the draws (default 0)")
+    p.add_argument("--modes", type=int, default=0, help="modes drawn (default 0: all)")
+    p.add_argument(
+        "--sd-limit", type=float, default=3.0, help="truncation of each weight, in sd (default 3)"
+    )
+    p.add_argument(
+        "--edge-size", type=float, default=1.0, help="volume mesh edge size, mm (default 1.0)"
+    )
+    p.add_argument(
+        "--extension", type=float, default=0.0, help="flow extensions, in radii (default 0)"
+    )
+    p.add_argument(
+        "--inlet-flow", type=float, default=5.0, help="steady inlet flow, L/min (default 5)"
+    )
+    p.add_argument("--workers", type=int, default=2, help="dask workers (default 2; 0: serial)")
+    p.add_argument("--out", type=Path, required=True, help="the folder of the case folders")
+    p.set_defaults(func=cmd_sample)
 
     p = sub.add_parser(
         "synth",

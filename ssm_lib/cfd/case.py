@@ -30,12 +30,13 @@ from ssm_lib.cfd.boundary import boundary_conditions
 from ssm_lib.cfd.caps import cap_whole_surface
 from ssm_lib.cfd.checks import enclosed_volume, flow_problems, surface_problems, volume_problems
 from ssm_lib.cfd.volume import tet_quality, tetrahedralize
+from ssm_lib.errors import SampleError
 
 __all__ = ["CaseRefused", "make_case"]
 
 
-class CaseRefused(ValueError):
-    """A case that fails a check; the message names the case and the reason."""
+class CaseRefused(SampleError):
+    """A case that fails a check: ``CaseRefused(name, "what: why")``."""
 
 
 def _write_stl(points: np.ndarray, tris: np.ndarray, path: Path) -> None:
@@ -93,7 +94,7 @@ def make_case(
     try:
         capped = cap_whole_surface(whole, vessel_names, root_point, extension=extension)
     except ValueError as exc:
-        raise CaseRefused(f"{name}: caps: {exc}") from None
+        raise CaseRefused(name, f"caps: {exc}") from None
     surf = capped.mesh
     pts = np.asarray(surf.points)
     tris = np.asarray(surf.regular_faces)
@@ -101,32 +102,40 @@ def make_case(
     expected = [f.id for f in capped.faces]
     problems = surface_problems(pts, tris, ids, expected)
     if problems:
-        raise CaseRefused(f"{name}: surface: " + "; ".join(problems))
+        raise CaseRefused(name, "surface: " + "; ".join(problems))
     times["surface_s"] = time.perf_counter() - t0
 
     outlets = [f.as_dict() for f in capped.faces if f.kind == "outlet"]
     conditions = boundary_conditions(outlets, **(bc or {}))
     problems = flow_problems(conditions)
     if problems:
-        raise CaseRefused(f"{name}: boundary conditions: " + "; ".join(problems))
+        raise CaseRefused(name, "boundary conditions: " + "; ".join(problems))
 
     t1 = time.perf_counter()
     try:
-        vm = tetrahedralize(pts, tris, ids, edge_size, threads=threads)
+        vm = tetrahedralize(
+            pts,
+            tris,
+            ids,
+            edge_size,
+            threads=threads,
+            min_radius=min(f.radius for f in capped.caps),
+        )
     except ValueError as exc:
-        raise CaseRefused(f"{name}: volume mesh: {exc}") from None
+        raise CaseRefused(name, f"volume mesh: {exc}") from None
     times["volume_mesh_s"] = time.perf_counter() - t1
     volume = enclosed_volume(pts, tris)
     problems = volume_problems(vm, expected, volume)
     if problems:
-        raise CaseRefused(f"{name}: volume mesh: " + "; ".join(problems))
+        raise CaseRefused(name, "volume mesh: " + "; ".join(problems))
     quality = tet_quality(vm.points, vm.tets)
     quality |= {
         "edge_size_mm": float(edge_size),
+        "edge_size_used_mm": float(vm.edge_size),
         "boundary_triangles": int(len(vm.boundary)),
         "points": int(len(vm.points)),
         "surface_volume_mm3": volume,
-        "mesher": "gmsh HXT",
+        "mesher": vm.mesher,
     }
     case = {
         "name": name,

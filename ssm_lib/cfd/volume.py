@@ -25,12 +25,53 @@ tetrahedron).
 
 from __future__ import annotations
 
+import os
+import sys
+from contextlib import contextmanager
+
 import numpy as np
 
 __all__ = ["FEATURE_ANGLES", "VolumeMesh", "tetrahedralize", "tet_quality"]
 
 #: the feature angles (degrees) tried in turn to split the capped surface into patches
 FEATURE_ANGLES = (60.0, 75.0, 45.0, 30.0, 20.0)
+#: when the target size fails, the size is cut to give this many edges round the thinnest end
+ROUND_EDGES = 12
+
+
+def _attempts(edge_size: float, min_radius: float | None):
+    """(3D algorithm, edge size) to try in turn: HXT then gmsh's Delaunay at the target size,
+    then both at a size that puts ROUND_EDGES edges round the thinnest end (a coarse wall can cut
+    through a thin vessel, which the 3D mesher then refuses)."""
+    sizes = [float(edge_size)]
+    if min_radius:
+        fine = 2 * np.pi * float(min_radius) / ROUND_EDGES
+        if fine < 0.95 * edge_size:
+            sizes.append(fine)
+    return [(a, h) for h in sizes for a in (10, 1)]
+
+
+#: gmsh's 3D algorithms, by number
+ALGORITHMS = {10: "HXT", 1: "Delaunay"}
+
+
+@contextmanager
+def _quiet_output():
+    """Silence what gmsh's C++ code prints on the process's stdout and stderr (HXT prints its
+    errors there whatever General.Terminal says); its errors still come back as exceptions."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = [os.dup(1), os.dup(2)]
+    null = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(null, 1)
+        os.dup2(null, 2)
+        yield
+    finally:
+        os.dup2(saved[0], 1)
+        os.dup2(saved[1], 2)
+        for fd in (*saved, null):
+            os.close(fd)
 
 
 class VolumeMesh:
@@ -42,6 +83,8 @@ class VolumeMesh:
         self.tets = np.asarray(tets, dtype=np.int64)
         self.boundary = np.asarray(boundary, dtype=np.int64)
         self.boundary_ids = np.asarray(boundary_ids, dtype=np.int32)
+        self.mesher = "gmsh"
+        self.edge_size = float("nan")  # the edge size the mesh was made at
 
     def to_grid(self):
         """A pyvista UnstructuredGrid holding the tetrahedra (``CellEntityIds`` 0) and the
@@ -143,6 +186,45 @@ def _patch_labels(gmsh, tree, labels) -> dict[int, int]:
     return out
 
 
+def _geometry(gmsh, points, tris, labels, tree) -> dict[int, int]:
+    """A fresh gmsh model of the volume inside the surface: the surface split into patches gmsh
+    can parametrise (the first angle of :data:`FEATURE_ANGLES` that works) and a volume inside
+    them. Returns each patch's face label."""
+    errors = []
+    for angle in FEATURE_ANGLES:
+        gmsh.clear()
+        _surface_into_gmsh(gmsh, points, tris)
+        try:
+            gmsh.model.mesh.classifySurfaces(np.radians(angle), True, True, np.pi)
+            gmsh.model.mesh.createGeometry()
+            patch_label = _patch_labels(gmsh, tree, labels)
+        except Exception as exc:
+            errors.append(f"{angle:g} deg: {exc}")
+            continue
+        loop = gmsh.model.geo.addSurfaceLoop(sorted(patch_label))
+        gmsh.model.geo.addVolume([loop])
+        gmsh.model.geo.synchronize()
+        return patch_label
+    raise ValueError("gmsh cannot parametrise the capped surface (" + "; ".join(errors) + ")")
+
+
+def _read_mesh(gmsh, patch_label):
+    """The mesh gmsh made: points, tetrahedra, boundary triangles and their face labels."""
+    node_tags, coords, _ = gmsh.model.mesh.getNodes()
+    index = np.zeros(int(node_tags.max()) + 1, dtype=np.int64)
+    index[node_tags.astype(np.int64)] = np.arange(len(node_tags))
+    pts = coords.reshape(-1, 3)
+    tet_tags = gmsh.model.mesh.getElementsByType(4)[1]  # 4: 4-node tetrahedra
+    tets = index[np.asarray(tet_tags, dtype=np.int64).reshape(-1, 4)]
+    boundary, ids = [], []
+    for tag, lab in patch_label.items():
+        _, _, en = gmsh.model.mesh.getElements(2, tag)
+        tri = index[np.asarray(en[0], dtype=np.int64).reshape(-1, 3)]
+        boundary.append(tri)
+        ids.append(np.full(len(tri), lab, dtype=np.int32))
+    return pts, tets, np.concatenate(boundary), np.concatenate(ids)
+
+
 def tetrahedralize(
     points: np.ndarray,
     tris: np.ndarray,
@@ -151,6 +233,7 @@ def tetrahedralize(
     *,
     threads: int = 1,
     optimize: bool = True,
+    min_radius: float | None = None,
 ) -> VolumeMesh:
     """A tetrahedral mesh of the volume inside a closed, outward-oriented, labelled surface.
 
@@ -168,6 +251,9 @@ def tetrahedralize(
         gmsh threads (1 for one core per case on the dask workers).
     optimize : bool
         gmsh's tetrahedron optimisation after meshing.
+    min_radius : float, optional
+        The thinnest end's radius (mm): when meshing at ``edge_size`` fails, it is tried again at
+        a size that puts :data:`ROUND_EDGES` edges round that end.
 
     Raises
     ------
@@ -181,57 +267,41 @@ def tetrahedralize(
     tris = np.asarray(tris, dtype=np.int64)
     labels = np.asarray(labels)
     tree = cKDTree(points[tris].mean(axis=1))
-    gmsh.initialize(readConfigFiles=False)
+    gmsh_version = gmsh.__version__
+    # no SIGINT handler: this runs on dask worker threads
+    gmsh.initialize(readConfigFiles=False, interruptible=False)
+    failures = []
     try:
         gmsh.option.setNumber("General.Terminal", 0)
         gmsh.option.setNumber("General.Verbosity", 0)
         gmsh.option.setNumber("General.NumThreads", int(threads))
-        errors = []
-        patch_label = None
-        for angle in FEATURE_ANGLES:
-            gmsh.clear()
-            _surface_into_gmsh(gmsh, points, tris)
+        gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
+        gmsh.option.setNumber("Mesh.Optimize", int(bool(optimize)))
+        for algorithm, size in _attempts(edge_size, min_radius):
+            gmsh.option.setNumber("Mesh.MeshSizeMax", size)
+            gmsh.option.setNumber("Mesh.MeshSizeMin", 0.2 * size)
+            gmsh.option.setNumber("Mesh.Algorithm3D", algorithm)
             try:
-                gmsh.model.mesh.classifySurfaces(np.radians(angle), True, True, np.pi)
-                gmsh.model.mesh.createGeometry()
-                patch_label = _patch_labels(gmsh, tree, labels)
+                patch_label = _geometry(gmsh, points, tris, labels, tree)
+                with _quiet_output():
+                    gmsh.model.mesh.generate(3)
+                pts, tets, boundary, ids = _read_mesh(gmsh, patch_label)
+                if len(tets) == 0:
+                    raise ValueError("no tetrahedra")
                 break
             except Exception as exc:  # gmsh raises a bare Exception with its last error
-                errors.append(f"{angle:g} deg: {exc}")
-        if patch_label is None:
-            raise ValueError(
-                "gmsh cannot parametrise the capped surface (" + "; ".join(errors) + ")"
-            )
-        loop = gmsh.model.geo.addSurfaceLoop(sorted(patch_label))
-        gmsh.model.geo.addVolume([loop])
-        gmsh.model.geo.synchronize()
-        gmsh.option.setNumber("Mesh.MeshSizeMax", float(edge_size))
-        gmsh.option.setNumber("Mesh.MeshSizeMin", 0.2 * float(edge_size))
-        gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
-        gmsh.option.setNumber("Mesh.Algorithm3D", 10)  # HXT
-        gmsh.option.setNumber("Mesh.Optimize", int(bool(optimize)))
-        try:
-            gmsh.model.mesh.generate(3)
-        except Exception as exc:
-            raise ValueError(f"gmsh could not mesh the volume: {exc}") from None
-        node_tags, coords, _ = gmsh.model.mesh.getNodes()
-        index = np.zeros(int(node_tags.max()) + 1, dtype=np.int64)
-        index[node_tags.astype(np.int64)] = np.arange(len(node_tags))
-        pts = coords.reshape(-1, 3)
-        tet_tags = gmsh.model.mesh.getElementsByType(4)[1]  # 4: 4-node tetrahedra
-        tets = index[np.asarray(tet_tags, dtype=np.int64).reshape(-1, 4)]
-        boundary, ids = [], []
-        for tag, lab in patch_label.items():
-            _, _, en = gmsh.model.mesh.getElements(2, tag)
-            tri = index[np.asarray(en[0], dtype=np.int64).reshape(-1, 3)]
-            boundary.append(tri)
-            ids.append(np.full(len(tri), lab, dtype=np.int32))
+                failures.append(f"{ALGORITHMS[algorithm]} at {size:.2g} mm: {exc}")
+        else:
+            raise ValueError("gmsh could not mesh the volume (" + "; ".join(failures) + ")")
     finally:
         gmsh.finalize()
     vol = signed_volumes(pts, tets)
     if len(vol) and np.median(vol) < 0:  # gmsh's order is the other handedness: VTK's is kept
         tets = tets[:, [0, 2, 1, 3]]
-    used = np.unique(np.concatenate([tets.ravel(), np.concatenate(boundary).ravel()]))
+    used = np.unique(np.concatenate([tets.ravel(), boundary.ravel()]))
     remap = np.full(len(pts), -1, dtype=np.int64)
     remap[used] = np.arange(len(used))
-    return VolumeMesh(pts[used], remap[tets], remap[np.concatenate(boundary)], np.concatenate(ids))
+    vm = VolumeMesh(pts[used], remap[tets], remap[boundary], ids)
+    vm.mesher = f"gmsh {gmsh_version} {ALGORITHMS[algorithm]}"
+    vm.edge_size = size
+    return vm

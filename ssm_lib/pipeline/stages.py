@@ -46,6 +46,7 @@ STAGE_NAMES = (
     "generate",
     "figures",
     "explorer",
+    "cases",
 )
 
 #: parameters every notebook takes from the runner; they are not part of an entry's identity.
@@ -194,6 +195,13 @@ STAGES: dict[str, Stage] = {
             "explorer.html: the PC explorer as one HTML file",
             publish=("explorer.html",),
             draws=True,
+        ),
+        declared_stage(
+            "cases",
+            "14_cases.py",
+            ("pca",),
+            "data: CFD cases drawn from the model (their folders under cases/: surface.vtp, "
+            "one STL per face, mesh.vtu, case.json); rejected draws and reasons in attrs",
         ),
     ]
 }
