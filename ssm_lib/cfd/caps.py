@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ssm_lib.geometry.mesh import boundary_loops
+from ssm_lib.geometry.mesh import boundary_loops, edge_face_counts
 
 __all__ = ["WALL", "INLET", "Face", "CappedSurface", "cap_whole_surface"]
 
@@ -114,10 +114,13 @@ def _cap(q: np.ndarray, normal: np.ndarray):
         t = Delaunay(allp).simplices
         t = t[_inside(uv, allp[t].mean(axis=1))]
         t[ccw(t) < 0] = t[ccw(t) < 0][:, ::-1]
-        edges = {
-            tuple(sorted(e)) for tr in t for e in ((tr[0], tr[1]), (tr[1], tr[2]), (tr[2], tr[0]))
-        }
-        if all(tuple(sorted((int(i), int((i + 1) % n)))) in edges for i in ring):
+        # valid when the cap's own boundary is exactly the loop, each edge once, none shared
+        # by more than two triangles (sliver triangles at nearly collinear loop points fail it)
+        e, count = edge_face_counts(t)
+        loop_edges = np.sort(np.column_stack([ring, np.roll(ring, -1)]), axis=1)
+        if count.max(initial=0) <= 2 and np.array_equal(
+            np.unique(e[count == 1], axis=0), np.unique(loop_edges, axis=0)
+        ):
             tris = t
     if tris is None:  # the fan from the centroid: every triangle must turn the same way
         inner = np.zeros((1, 2))
@@ -171,8 +174,8 @@ def cap_whole_surface(
         A point at the aortic root (e.g. the centroid of the parent grid's first ring): of the
         parent's two open ends, the one nearest it is the inlet.
     extension : float
-        Length of the straight flow extension at every end, in that end's equivalent radii
-        (0: none).
+        Length of the straight flow extension at every end, in that end's radii (the mean
+        distance of the end loop's points to its centre; 0: none).
 
     Returns
     -------

@@ -28,7 +28,13 @@ import numpy as np
 
 from ssm_lib.cfd.boundary import boundary_conditions
 from ssm_lib.cfd.caps import cap_whole_surface
-from ssm_lib.cfd.checks import enclosed_volume, flow_problems, surface_problems, volume_problems
+from ssm_lib.cfd.checks import (
+    enclosed_volume,
+    flow_problems,
+    surface_problems,
+    volume_problems,
+    volume_tolerance,
+)
 from ssm_lib.cfd.volume import tet_quality, tetrahedralize
 from ssm_lib.errors import SampleError
 
@@ -125,7 +131,8 @@ def make_case(
         raise CaseRefused(name, f"volume mesh: {exc}") from None
     times["volume_mesh_s"] = time.perf_counter() - t1
     volume = enclosed_volume(pts, tris)
-    problems = volume_problems(vm, expected, volume)
+    inlet = next(f for f in capped.faces if f.kind == "inlet")
+    problems = volume_problems(vm, expected, volume, volume_tolerance(vm.edge_size, inlet.radius))
     if problems:
         raise CaseRefused(name, "volume mesh: " + "; ".join(problems))
     quality = tet_quality(vm.points, vm.tets)

@@ -21,8 +21,14 @@ __all__ = ["surface_problems", "volume_problems", "flow_problems", "PLANAR_TOL_M
 
 #: how far (mm) a cap's points may lie from its best-fit plane
 PLANAR_TOL_MM = 1e-3
-#: relative difference allowed between the volume mesh's volume and the surface's
-VOLUME_TOL = 0.02
+
+
+def volume_tolerance(edge_size: float, radius: float) -> float:
+    """The relative volume a mesh at ``edge_size`` may lose against the surface of a vessel of
+    ``radius``: a circle of radius r drawn with chords of length h keeps a fraction
+    sin(2 pi / n) n / (2 pi) ~ 1 - (h / r)^2 / 6 of its area (n = 2 pi r / h); twice that, plus
+    1 %."""
+    return 0.01 + (float(edge_size) / float(radius)) ** 2 / 3.0
 
 
 def _pieces(tris: np.ndarray) -> int:
@@ -100,9 +106,12 @@ def _free_faces(tets: np.ndarray) -> np.ndarray:
     return u[c == 1]
 
 
-def volume_problems(mesh, expected_ids, surface_volume: float) -> list[str]:
+def volume_problems(
+    mesh, expected_ids, surface_volume: float, tolerance: float = 0.02
+) -> list[str]:
     """Problems of a volume mesh (:class:`ssm_lib.cfd.volume.VolumeMesh`) against the face
-    labels it must carry and the volume of the surface it fills."""
+    labels it must carry and the volume of the surface it fills (within ``tolerance``, relative:
+    :func:`volume_tolerance`)."""
     from ssm_lib.cfd.volume import signed_volumes
 
     out = []
@@ -126,10 +135,10 @@ def volume_problems(mesh, expected_ids, surface_volume: float) -> list[str]:
     if present != set(expected_ids):
         out.append(f"boundary labels {sorted(present)}, expected {sorted(expected_ids)}")
     total = float(vol.sum())
-    if abs(total - surface_volume) > VOLUME_TOL * abs(surface_volume):
+    if abs(total - surface_volume) > tolerance * abs(surface_volume):
         out.append(
             f"the mesh's volume {total:.1f} mm3 differs from the surface's "
-            f"{surface_volume:.1f} mm3 by more than {VOLUME_TOL:.0%}"
+            f"{surface_volume:.1f} mm3 by more than {tolerance:.1%}"
         )
     return out
 

@@ -15,6 +15,7 @@ surface is not one manifold piece with one open end per vessel end and no crossi
 from __future__ import annotations
 
 import json
+import re
 import time
 from collections import Counter
 from pathlib import Path
@@ -83,7 +84,8 @@ def rejection_reason(message: str) -> str:
     text = message.split("]", 1)[-1].split(":", 1)[-1].strip()  # drop "[cases] case_0003:"
     parts = [p.strip() for p in text.split(":")]
     kind = ": ".join(parts[:2]) if len(parts) > 2 else parts[0]
-    return kind.split(";")[0].split(" (")[0].strip()
+    kind = kind.split(";")[0].split(" (")[0].strip()
+    return re.sub(r"\d+(\.\d+)?", "N", kind)  # "17 open edges" and "20 open edges" are one kind
 
 
 def sample_cases(

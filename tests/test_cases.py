@@ -1,0 +1,256 @@
+"""CFD cases (ssm_lib.cfd, ssm sample, the cases stage): analytic cases first (the boundary
+conditions' closed forms, a capped cylinder whose volume is known), then checks that must fail on
+broken cases, then cases drawn from a whole-aorta model, re-checked from their files."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from ssm_lib.cfd.boundary import MMHG, boundary_conditions, murray_split, windkessel
+from ssm_lib.cfd.caps import cap_whole_surface
+from ssm_lib.cfd.checks import flow_problems, surface_problems, volume_problems, volume_tolerance
+from ssm_lib.cfd.volume import VolumeMesh, signed_volumes, tetrahedralize
+
+
+def _tube(radius=5.0, length=40.0, n=64, rings=21):
+    """An open cylinder along z (from z = 0 to ``length``), outward, labelled 0 (parent)."""
+    import pyvista as pv
+
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    z = np.linspace(0, length, rings)
+    pts = np.array([[radius * np.cos(a), radius * np.sin(a), zz] for zz in z for a in t])
+    tris = []
+    for j in range(rings - 1):
+        for i in range(n):
+            a, b = j * n + i, j * n + (i + 1) % n
+            c, d = a + n, b + n
+            tris += [(a, b, d), (a, d, c)]
+    mesh = pv.PolyData.from_regular_faces(pts, np.array(tris))
+    mesh.cell_data["label"] = np.zeros(mesh.n_cells, int)
+    return mesh
+
+
+def _polygon_area(radius, n):
+    return 0.5 * n * radius**2 * np.sin(2 * np.pi / n)
+
+
+def test_murray_split_follows_the_cube_of_the_radius():
+    """Radii 1, 1, 2: flows in the ratio 1 : 1 : 8 that sum to the inlet's."""
+    q = murray_split(10.0, [1.0, 1.0, 2.0])
+    np.testing.assert_allclose(q, [1.0, 1.0, 8.0], rtol=1e-12)
+
+
+def test_windkessel_outlets_in_parallel_give_back_the_totals():
+    """Split by area, the outlets' resistances in parallel are the total resistance and their
+    compliances add up to the total; Rp is the proximal fraction of each; with the Murray split
+    the steady flows P / R_i are Murray's."""
+    areas = [4.0, 1.0, 0.5, 0.8]
+    wk = windkessel(areas, 2.0e8, 1.0e-8, 0.1)
+    r = np.array([w["R_proximal"] + w["R_distal"] for w in wk])
+    assert np.isclose(1.0 / np.sum(1.0 / r), 2.0e8, rtol=1e-12)
+    assert np.isclose(sum(w["C"] for w in wk), 1.0e-8, rtol=1e-12)
+    assert all(np.isclose(w["R_proximal"], 0.1 * (w["R_proximal"] + w["R_distal"])) for w in wk)
+    outlets = [{"name": f"o{i}", "id": 3 + i, "area_mm2": a} for i, a in enumerate(areas)]
+    bc = boundary_conditions(outlets, split="murray")
+    p = 93.0 * MMHG
+    for o in bc["outlets"]:
+        w = o["windkessel"]
+        assert np.isclose(p / (w["R_proximal"] + w["R_distal"]), o["murray_flow"], rtol=1e-12)
+    assert np.isclose(bc["inlet"]["flow"], 5.0e-3 / 60.0)
+    assert flow_problems(bc) == []
+    bc["outlets"][0]["murray_flow"] *= 1.01
+    assert "sum to" in flow_problems(bc)[0]
+
+
+def test_a_capped_cylinder_is_closed_planar_and_meshes_to_its_volume():
+    """A cylinder of radius 5 and length 40 (a 64-gon in section): two flat caps of the 64-gon's
+    area, a closed surface enclosing the prism's volume exactly, and a volume mesh at 2 mm whose
+    tetrahedra are all positive, carry the three labels and fill the prism within 1 %. A flow
+    extension of 2 radii (the end loop's mean radius, 5 mm) at each end adds 20 mm."""
+    tube = _tube()
+    capped = cap_whole_surface(tube, [], np.array([0.0, 0.0, -1.0]))
+    names = [f.name for f in capped.faces]
+    assert names == ["wall", "root", "descending"]
+    root = capped.faces[1]
+    assert np.allclose(root.center, [0, 0, 0], atol=1e-9)
+    assert np.allclose(root.normal, [0, 0, -1], atol=1e-9)  # outward
+    area = _polygon_area(5.0, 64)
+    assert np.isclose(root.area, area, rtol=1e-9)
+    s = capped.mesh
+    pts, tris, ids = np.asarray(s.points), s.regular_faces, s.cell_data["CellEntityIds"]
+    assert surface_problems(pts, tris, ids, [1, 2, 3]) == []
+    from ssm_lib.cfd.checks import enclosed_volume
+
+    assert np.isclose(enclosed_volume(pts, tris), area * 40.0, rtol=1e-9)
+    vm = tetrahedralize(pts, tris, ids, 2.0)
+    assert volume_problems(vm, [1, 2, 3], area * 40.0, volume_tolerance(2.0, 5.0)) == []
+    assert (signed_volumes(vm.points, vm.tets) > 0).all()
+    # the remeshed wall's chords cut inside the circle: a loss of about (h / r)^2 / 6 = 2.7 %
+    loss = 1 - signed_volumes(vm.points, vm.tets).sum() / (area * 40.0)
+    assert 0 < loss < (2.0 / 5.0) ** 2 / 6 + 0.005
+    longer = cap_whole_surface(tube, [], np.array([0.0, 0.0, -1.0]), extension=2.0)
+    m = longer.mesh
+    assert np.isclose(
+        enclosed_volume(m.points, m.regular_faces), area * (40.0 + 4 * 5.0), rtol=1e-9
+    )
+    assert (
+        surface_problems(m.points, m.regular_faces, m.cell_data["CellEntityIds"], [1, 2, 3]) == []
+    )
+
+
+def test_the_checks_catch_broken_cases():
+    """Each check fails on the defect it is for: an open cap, a missing label, a cap pushed off
+    its plane, two tubes through each other, an inverted tetrahedron, a boundary not labelled."""
+    capped = cap_whole_surface(_tube(), [], np.array([0.0, 0.0, -1.0]))
+    s = capped.mesh
+    pts, tris, ids = np.asarray(s.points).copy(), s.regular_faces, s.cell_data["CellEntityIds"]
+    keep = ids != 3
+    assert any("open edges" in p for p in surface_problems(pts, tris[keep], ids[keep], [1, 2, 3]))
+    relabelled = np.where(ids == 3, 2, ids)
+    assert any("face labels" in p for p in surface_problems(pts, tris, relabelled, [1, 2, 3]))
+    bent = pts.copy()
+    inner = np.unique(tris[ids == 2])
+    bent[inner[-1], 2] += 0.5  # a cap point 0.5 mm off the plane z = 0
+    assert any("not planar" in p for p in surface_problems(bent, tris, ids, [1, 2, 3]))
+    other = _tube()
+    other.rotate_y(90, point=(0, 0, 20), inplace=True)
+    both = cap_whole_surface(other, [], np.array([-30.0, 0, 20])).mesh
+    n = len(pts)
+    crossing = surface_problems(
+        np.vstack([pts, both.points]),
+        np.vstack([tris, both.regular_faces + n]),
+        np.concatenate([ids, both.cell_data["CellEntityIds"]]),
+        [1, 2, 3],
+    )
+    assert any("cross" in p for p in crossing)
+    vm = tetrahedralize(pts, tris, ids, 3.0)
+    flipped = vm.tets.copy()
+    flipped[0] = flipped[0, [1, 0, 2, 3]]
+    bad = VolumeMesh(vm.points, flipped, vm.boundary, vm.boundary_ids)
+    assert any("non-positive" in p for p in volume_problems(bad, [1, 2, 3], 1.0))
+    cut = VolumeMesh(vm.points, vm.tets, vm.boundary[1:], vm.boundary_ids[1:])
+    assert any("labelled boundary" in p for p in volume_problems(cut, [1, 2, 3], 1.0))
+
+
+def test_draws_are_truncated_and_their_own():
+    """Each weight lies within the limit; draw i of a seed is the same whoever draws it."""
+    from ssm_lib.pipeline.steps.cases import draw_weights
+
+    w = np.array([draw_weights(5, 1.5, 7, i) for i in range(400)])
+    assert np.abs(w).max() <= 1.5
+    assert w.std() < 1.0  # truncation at 1.5 sd narrows the spread (0.79 for a normal)
+    assert np.array_equal(draw_weights(5, 1.5, 7, 123), w[123])
+    assert not np.array_equal(draw_weights(5, 1.5, 8, 123), w[123])
+
+
+@pytest.fixture(scope="module")
+def model_file(tmp_path_factory):
+    """A whole-aorta model of the tube cohort with three straight head vessels, as one file."""
+    from figure_fixtures import whole_inputs
+
+    path = tmp_path_factory.mktemp("model") / "model.nc"
+    whole_inputs(n_samples=5)["pca"].to_netcdf(path)
+    return path
+
+
+def test_two_sampled_cases_pass_every_check_read_back_from_their_files(model_file, tmp_path):
+    """Two cases drawn from a whole-aorta model at 3 mm, re-checked from what was written: the
+    capped surface closed, manifold, uncrossed, each label once and each cap planar; every
+    tetrahedron positive and the mesh's boundary labelled 1-6; the outlet flows summing to the
+    inlet's; one STL per face; the weights those of the recorded draw."""
+    import pyvista as pv
+    import xarray as xr
+
+    from ssm_lib.cli import main
+    from ssm_lib.pipeline.steps.cases import draw_weights
+
+    out = tmp_path / "cases"
+    code = main(
+        [
+            "sample",
+            str(model_file),
+            "--n",
+            "2",
+            "--edge-size",
+            "3",
+            "--workers",
+            "0",
+            "--seed",
+            "3",
+            "--out",
+            str(out),
+        ]
+    )
+    assert code == 0
+    summary = json.loads((out / "sample.json").read_text())
+    assert len(summary["cases"]) == 2 and summary["drawn"] >= 2
+    n_modes = int(xr.open_dataset(model_file).sizes["mode"])
+    for name, rec in summary["cases"].items():
+        folder = out / name
+        case = json.loads((folder / "case.json").read_text())
+        np.testing.assert_allclose(rec["weights_sd"], draw_weights(n_modes, 3.0, 3, rec["draw"]))
+        assert case["cell_entity_ids"] == {
+            "wall": 1,
+            "root": 2,
+            "descending": 3,
+            "BCA": 4,
+            "LCCA": 5,
+            "LSA": 6,
+        }
+        surf = pv.read(folder / "surface.vtp")
+        ids = surf.cell_data["CellEntityIds"]
+        assert surface_problems(surf.points, surf.regular_faces, ids, range(1, 7)) == []
+        grid = pv.read(folder / "mesh.vtu")
+        tets = grid.cells_dict[pv.CellType.TETRA]
+        vol = signed_volumes(grid.points, tets)
+        assert (vol > 0).all()
+        tri_ids = grid.cell_data["CellEntityIds"][grid.celltypes == pv.CellType.TRIANGLE]
+        assert set(np.unique(tri_ids)) == set(range(1, 7))
+        assert (grid.cell_data["CellEntityIds"][grid.celltypes == pv.CellType.TETRA] == 0).all()
+        from ssm_lib.cfd.checks import enclosed_volume
+
+        inlet_r = case["faces"][1]["equivalent_radius_mm"]
+        loss = 1 - vol.sum() / enclosed_volume(surf.points, surf.regular_faces)
+        assert 0 < loss < volume_tolerance(3.0, inlet_r)
+        bc = case["boundary_conditions"]
+        assert flow_problems(bc) == []
+        assert [o["id"] for o in bc["outlets"]] == [3, 4, 5, 6]
+        assert case["mesh"]["tetrahedra"] == len(tets)
+        for face in case["faces"]:
+            stl = pv.read(folder / f"{face['name']}.stl")
+            assert stl.n_cells == int((ids == face["id"]).sum())
+    assert not list(out.glob(".*partial"))
+    again = main(["sample", str(model_file), "--n", "1", "--workers", "0", "--out", str(out)])
+    assert again == 2  # never into a folder that holds cases
+
+
+def test_a_refused_case_leaves_nothing_behind(model_file, tmp_path):
+    """A slot with no open end is refused at the caps, an end left uncapped by the surface
+    check, each with the case's name and the reason; neither the case folder nor its partial
+    folder is left."""
+    import xarray as xr
+
+    from ssm_lib.cfd.case import CaseRefused, make_case
+    from ssm_lib.shape.generate import whole_mesh
+    from ssm_lib.shape.model import ShapeModel
+
+    ds = xr.load_dataset(model_file)
+    model = ShapeModel.from_dataset(ds)
+    values = model.generate(np.zeros((1, 1)))[0]
+    whole = whole_mesh(
+        values,
+        ds["grid_faces"].values,
+        int(ds.attrs["n_xi"]),
+        model.n_parent_,
+        ["BCA", "LCCA", "LSA"],
+        int(ds.attrs["vessel_k"]),
+    )
+    root = values[0, :3]
+    with pytest.raises(CaseRefused, match=r"case_x: caps: .*no open end for XX"):
+        make_case(whole, ["BCA", "LCCA", "LSA", "XX"], root, tmp_path / "case_x", edge_size=3)
+    with pytest.raises(CaseRefused, match=r"case_y: surface: \d+ open edges after capping"):
+        make_case(whole, ["BCA", "LCCA"], root, tmp_path / "case_y", edge_size=3)  # LSA left open
+    assert list(tmp_path.iterdir()) == []
