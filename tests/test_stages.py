@@ -31,7 +31,8 @@ N = 3  # synth_000..002: normal arches, three ostia each
 def pipeline(tmp_path_factory):
     root = tmp_path_factory.mktemp("stages")
     reg = Registry(root / "registry")
-    params = resolve_parameters({"cohort": {"n_synthetic": N}})
+    # the cases stage at a coarse size: the CFD cases' own checks are in test_cases.py
+    params = resolve_parameters({"cohort": {"n_synthetic": N}, "cases": {"edge_size": 3.0}})
     result = run(
         params,
         registry=reg,
@@ -54,7 +55,7 @@ def test_every_stage_ran_and_registered(pipeline):
     }
     for s in ids:
         meta = reg.entry(s, ids[s]).meta
-        if s not in ("generate", "figures"):  # these hold shapes and figures, not samples
+        if s not in ("generate", "figures", "cases"):  # shapes, figures and cases, not samples
             assert len(meta["samples"]) == N and meta["failed"] == {}, (s, meta["failed"])
         html = root / "reports" / STAGES[s].path.with_suffix(".html").name
         assert html.stat().st_size > 10_000, html
@@ -303,3 +304,26 @@ def test_gsdf_sign_agrees_with_the_true_branch_labels(pipeline):
         far = np.asarray(m["gdf"]) > 2.0
         right = (np.asarray(m["gsdf"]) < 0) == true_inside
         assert right[far].mean() >= 0.995, (sid, right[far].mean())
+
+
+def test_the_cases_stage_wrote_its_cases(pipeline):
+    """cases: the entry holds the n cases its dataset lists, each a whole case folder (surface,
+    one STL per face, volume mesh, case.json) and no partial folder; draws that were rejected
+    are listed with their reasons."""
+    import json
+
+    reg, result, root = pipeline
+    entry = reg.entry("cases", "latest")
+    ds = entry.open_dataset("data")
+    n = int(entry.meta["parameters"]["n"])
+    assert ds.sizes["case"] == n == len(entry.meta["samples"])
+    folder = entry.path / "cases"
+    for name in ds["case"].values:
+        files = {p.name for p in (folder / str(name)).iterdir()}
+        assert {"surface.vtp", "mesh.vtu", "case.json", "wall.stl", "root.stl"} <= files
+        case = json.loads((folder / str(name) / "case.json").read_text())
+        assert case["mesh"]["tetrahedra"] == int(ds["tetrahedra"].sel(case=name))
+        assert case["mesh"]["min_volume_mm3"] > 0
+    assert not list(folder.glob(".*"))
+    assert int(ds.attrs["drawn"]) == n + len(json.loads(ds.attrs["rejected"]))
+
