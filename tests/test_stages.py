@@ -326,4 +326,3 @@ def test_the_cases_stage_wrote_its_cases(pipeline):
         assert case["mesh"]["min_volume_mm3"] > 0
     assert not list(folder.glob(".*"))
     assert int(ds.attrs["drawn"]) == n + len(json.loads(ds.attrs["rejected"]))
-

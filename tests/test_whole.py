@@ -241,6 +241,22 @@ def test_two_vessels_in_one_ostium_take_the_hybrid_route():
     assert np.abs((np.asarray(m.points)[end.point_ids] - lcca.points[-1]) @ axis).max() < 1e-6
 
 
+def test_a_shared_ostium_vessel_that_starts_off_the_wall_still_joins_it():
+    """The second vessel of a shared ostium whose first point lies 6 mm outside the parent (the
+    model's vessel block moved it off the trunk, as random draws do): it is made to start one
+    radius inside the nearest wall, so the whole surface is still one manifold piece with 4 ends
+    and no crossing triangles (before: the tube 1.7 mm off the wall, "2 pieces")."""
+    from ssm_lib.shape.generate import whole_problems
+
+    pts, faces = parent()
+    gsdf = np.hypot(R * np.arctan2(pts[:, 1], pts[:, 0]), pts[:, 2] - 100.0) - 8.0
+    bca = Tube("BCA", *straight([R, 0, 98], [1, 0, 0], 30.0, 4.0))
+    lcca = Tube("LCCA", *straight([R + 6.0, 0, 110], [1, 0, 1], 30.0, 2.5))
+    m = whole_surface(pts, faces, N_XI, [bca, lcca], gsdf=gsdf)
+    assert m.field_data["route"].tolist() == ["loft+boolean"]
+    assert whole_problems(m, 4) == []
+
+
 def test_a_fillet_that_folds_is_made_longer():
     """A vessel of radius 4.5 leaving the cylinder at 30 degrees to its wall from an ostium
     disc of radius 8 (the contour reaches far up its side): with the fillet arriving one first

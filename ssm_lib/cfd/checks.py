@@ -58,7 +58,7 @@ def enclosed_volume(points: np.ndarray, tris: np.ndarray) -> float:
 def surface_problems(points, tris, ids, expected_ids) -> list[str]:
     """Problems of a capped surface (``ids``: its CellEntityIds; ``expected_ids``: wall first,
     then the caps, which must be planar)."""
-    from ssm_lib.shape.generate import self_intersections
+    from ssm_lib.geometry.intersect import self_intersections
 
     points = np.asarray(points, dtype=np.float64)
     tris = np.asarray(tris, dtype=np.int64)

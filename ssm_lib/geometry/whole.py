@@ -782,6 +782,34 @@ def _relax(verts: np.ndarray, tris: np.ndarray, free: np.ndarray, iterations: in
 _FAN = 99
 
 
+def _crossing(verts: np.ndarray, tris: np.ndarray) -> bool:
+    """Whether two triangles that share no vertex cross."""
+    from ssm_lib.geometry.intersect import self_intersections
+
+    return len(self_intersections(verts, tris)) > 0
+
+
+def _reach_in(rest, points: np.ndarray, radius: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A leftover vessel's centerline, made to start inside the closed surface ``rest`` (the
+    parent with the lofted vessels): a vessel that shares an ostium leaves from the trunk it
+    shares it with, but the model's vessel block moves independently of the parent's, so its
+    first point can lie just outside the trunk (a tube that then misses the rest by 1-2 mm, a
+    second piece). Then a point one first radius inside the nearest point of ``rest`` (along its
+    inward normal) is put before the first point; a first point inside is left as it is."""
+    import pyvista as pv
+
+    first = pv.PolyData(np.asarray(points[:1], float))
+    if first.compute_implicit_distance(rest)["implicit_distance"][0] <= 0:  # inside (or on)
+        return points, radius
+    cell, nearest = rest.find_closest_cell(points[0], return_closest_point=True)
+    tri = rest.regular_faces[cell]
+    p = np.asarray(rest.points)[tri]
+    normal = np.cross(p[1] - p[0], p[2] - p[0])
+    normal /= np.linalg.norm(normal)
+    start = np.asarray(nearest, float) - float(radius[0]) * normal  # outward normal: step in
+    return np.vstack([start, points]), np.concatenate([radius[:1], radius])
+
+
 def _unite_leftovers(surf, tubes, left, sides, inset, taper, blend, iterations):
     """The hybrid route, for the vessels :func:`lofted_surface` could not loft (a vessel sharing
     an ostium with another runs inside it): the lofted surface, closed for the moment by fans
@@ -796,8 +824,9 @@ def _unite_leftovers(surf, tubes, left, sides, inset, taper, blend, iterations):
     cv, ct = close_loops(verts, tris)
     union = _manifold(cv, ct, np.concatenate([100 + label, np.full(len(ct) - len(tris), _FAN)]))
     index = {id(t): j for j, t in enumerate(tubes)}
+    rest = pv.PolyData.from_regular_faces(cv, ct)
     for t in left:
-        pts, rad = np.asarray(t.points, float), np.asarray(t.radius, float)
+        pts, rad = _reach_in(rest, np.asarray(t.points, float), np.asarray(t.radius, float))
         start = float(rad[0] + 1.0) if inset is None else float(inset)
         tv, tf = tube_surface(pts, rad, sides, start=start, end=0.0, taper=taper)
         code = np.full(len(tf), 100 + 1 + index[id(t)])
@@ -816,8 +845,13 @@ def _unite_leftovers(surf, tubes, left, sides, inset, taper, blend, iterations):
     remap[used] = np.arange(len(used))
     v, f = v[used], remap[f]
     united = np.isin(lab, [1 + index[id(t)] for t in left])
-    if blend > 0:
-        v = _blend(v, f, np.where(united, 1, PARENT_LABEL), blend, iterations)
+    # the blend can fold the crease through the tube where it meets the rest at a grazing angle:
+    # then it is made half as wide, and at last left out
+    for width in (blend, blend / 2) if blend > 0 else ():
+        smooth = _blend(v, f, np.where(united, 1, PARENT_LABEL), width, iterations)
+        if not _crossing(smooth, f):
+            v = smooth
+            break
     out = pv.PolyData.from_regular_faces(v, f)
     out.cell_data["label"] = lab
     out.field_data["labels"] = np.array(["parent", *[t.name for t in tubes]])

@@ -1,0 +1,151 @@
+"""CFD cases: the time per case on one core, by step, and a sampling run on 2 workers.
+
+    OMP_NUM_THREADS=1 python benchmarks/bench_cases.py REGISTRY [--edge-size 1.0] [--shapes 3]
+    python benchmarks/bench_cases.py REGISTRY --sample 100 [--edge-size 1.0] [--workers 2]
+
+The first form makes the model's mean and ``--shapes - 1`` draws (seed 0) into cases in one
+process, one gmsh thread, and prints per shape the time of the whole surface, of the caps and
+their checks, of the volume mesh and of the case's files, with its element count and quality
+(target: at most 30 s per case at 1 mm). The second runs ``ssm sample --n N`` on the registry's
+model and prints its wall time, the draws against the accepted cases, the rejections' reasons and
+the peak resident memory of the whole process tree (the CLI and its dask workers, sampled every
+0.2 s) and of its largest process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def per_case(registry: Path, edge_size: float, shapes: int) -> None:
+    from ssm_lib.cfd.case import CaseRefused, make_case
+    from ssm_lib.pipeline.registry import Registry
+    from ssm_lib.pipeline.steps.cases import draw_weights
+    from ssm_lib.shape.generate import whole_mesh
+    from ssm_lib.shape.model import ShapeModel
+
+    entry = Registry(registry).entry("pca", "latest")
+    ds = entry.open_dataset("data")
+    model = ShapeModel.from_dataset(ds)
+    slots = json.loads(ds.attrs["vessel_slots"])
+    n_xi = int(ds.attrs["n_xi"])
+    weights = [np.zeros(model.n_components_)] + [
+        draw_weights(model.n_components_, 3.0, 0, i) for i in range(shapes - 1)
+    ]
+    print(f"model pca/{entry.id}; edge size {edge_size} mm; one core")
+    print("shape    whole s  caps+checks s  volume s  total s  tetrahedra  min dihedral  max r/e")
+    out = Path(tempfile.mkdtemp(prefix="bench_cases_"))
+    try:
+        for k, w in enumerate(weights):
+            values = model.generate(w[None])[0]
+            t0 = time.perf_counter()
+            whole = whole_mesh(
+                values,
+                ds["grid_faces"].values,
+                n_xi,
+                model.n_parent_,
+                slots,
+                int(ds.attrs["vessel_k"]),
+            )
+            t_whole = time.perf_counter() - t0
+            name = "mean" if k == 0 else f"draw_{k - 1}"
+            try:
+                case = make_case(
+                    whole, slots, values[:n_xi, :3].mean(axis=0), out / name, edge_size=edge_size
+                )
+            except CaseRefused as exc:
+                print(f"{name:8s} {t_whole:7.2f}  refused: {exc}")
+                continue
+            t = case["times"]
+            m = case["mesh"]
+            print(
+                f"{name:8s} {t_whole:7.2f}  {t['surface_s']:13.2f}  {t['volume_mesh_s']:8.2f}  "
+                f"{t_whole + t['total_s']:7.2f}  {m['tetrahedra']:10d}  {m['min_dihedral_deg']:12.1f}  "
+                f"{m['max_radius_edge_ratio']:7.1f}"
+            )
+    finally:
+        shutil.rmtree(out, ignore_errors=True)
+
+
+def _tree_rss(pid: int) -> tuple[int, int]:
+    import psutil
+
+    try:
+        root = psutil.Process(pid)
+        procs = [root] + root.children(recursive=True)
+    except psutil.NoSuchProcess:
+        return 0, 0
+    rss = []
+    for p in procs:
+        try:
+            rss.append(p.memory_info().rss)
+        except psutil.NoSuchProcess:
+            pass
+    return sum(rss), max(rss, default=0)
+
+
+def sample_run(registry: Path, n: int, edge_size: float, workers: int) -> None:
+    out = Path(tempfile.mkdtemp(prefix="bench_sample_")) / "cases"
+    cmd = [
+        sys.executable,
+        "-m",
+        "ssm_lib.cli",
+        "sample",
+        "--registry",
+        str(registry),
+        "--n",
+        str(n),
+        "--edge-size",
+        str(edge_size),
+        "--workers",
+        str(workers),
+        "--out",
+        str(out),
+    ]
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    peak_total = peak_one = 0
+    while proc.poll() is None:
+        total, one = _tree_rss(proc.pid)
+        peak_total, peak_one = max(peak_total, total), max(peak_one, one)
+        time.sleep(0.2)
+    wall = time.perf_counter() - t0
+    print(proc.stdout.read())
+    summary = json.loads((out / "sample.json").read_text())
+    acc = len(summary["cases"])
+    print(
+        f"ssm sample --n {n} --edge-size {edge_size} on {workers} workers: {wall:.0f} s wall, "
+        f"{wall / max(acc, 1):.1f} s per accepted case; {acc} accepted of {summary['drawn']} drawn "
+        f"({acc / summary['drawn']:.0%}); peak RSS {peak_total / 2**30:.2f} GiB for the process "
+        f"tree, {peak_one / 2**30:.2f} GiB for its largest process"
+    )
+    for kind, count in summary["reasons"].items():
+        print(f"  rejected {count}: {kind}")
+    shutil.rmtree(out.parent, ignore_errors=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("registry", type=Path)
+    ap.add_argument("--edge-size", type=float, default=1.0)
+    ap.add_argument("--shapes", type=int, default=3)
+    ap.add_argument("--sample", type=int, default=0, metavar="N")
+    ap.add_argument("--workers", type=int, default=2)
+    args = ap.parse_args()
+    if args.sample:
+        sample_run(args.registry, args.sample, args.edge_size, args.workers)
+    else:
+        per_case(args.registry, args.edge_size, args.shapes)
+
+
+if __name__ == "__main__":
+    main()
