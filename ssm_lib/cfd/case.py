@@ -63,6 +63,7 @@ def make_case(
     bc: dict | None = None,
     record: dict | None = None,
     threads: int = 1,
+    times: dict | None = None,
 ) -> dict:
     """Make the case folder ``folder`` from a whole-aorta surface.
 
@@ -80,6 +81,8 @@ def make_case(
         Keyword arguments of :func:`ssm_lib.cfd.boundary.boundary_conditions`.
     record : dict, optional
         Extra entries of ``case.json`` (e.g. the mode weights and the seed).
+    times : dict, optional
+        Times (s) of earlier steps to record beside this function's (e.g. the whole surface's).
 
     Returns
     -------
@@ -95,7 +98,7 @@ def make_case(
     name = folder.name
     if folder.exists():
         raise FileExistsError(f"{folder} exists; cases are never overwritten")
-    times = {}
+    times = dict(times or {})
     t0 = time.perf_counter()
     try:
         capped = cap_whole_surface(whole, vessel_names, root_point, extension=extension)

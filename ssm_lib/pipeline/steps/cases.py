@@ -73,8 +73,8 @@ def case_job(item: dict) -> dict:
         bc=item["bc"],
         record=record,
         threads=1,
+        times={"whole_surface_s": whole_s},
     )
-    case["times"]["whole_surface_s"] = round(whole_s, 3)
     return case
 
 
