@@ -254,3 +254,21 @@ def test_a_refused_case_leaves_nothing_behind(model_file, tmp_path):
     with pytest.raises(CaseRefused, match=r"case_y: surface: \d+ open edges after capping"):
         make_case(whole, ["BCA", "LCCA"], root, tmp_path / "case_y", edge_size=3)  # LSA left open
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_case_picture_shows_every_cap():
+    """The picture of a capped cylinder looks at its caps: the outlet's colour is in the rendered
+    panels (above the legend), as lit (a shade s c of its colour c, s in 0.4-1.2), in more than
+    a token number of pixels; the inlet's black and the wall's grey are not told apart from
+    the wall's shading, so only the coloured outlet is checked."""
+    from ssm_lib.viz.fig_cases import FACE_COLOURS, case_picture
+
+    capped = cap_whole_surface(_tube(), [], np.array([0.0, 0.0, -1.0]))
+    faces = [f.as_dict() for f in capped.faces]
+    img = case_picture(capped.mesh, faces).astype(float)
+    panels = img[: int(img.shape[0] * 0.8)].reshape(-1, 3)
+    k = [f["name"] for f in faces].index("descending")
+    c = np.array([int(FACE_COLOURS[k][i : i + 2], 16) for i in (1, 3, 5)], float)
+    shade = np.clip(panels @ c / (c @ c), 0.4, 1.2)
+    near = np.abs(panels - shade[:, None] * c).max(axis=1) < 25
+    assert near.sum() > 2000, int(near.sum())  # the cap: a disc about 150 px across
