@@ -293,6 +293,17 @@ def cmd_sample(args) -> int:
     out = Path(args.out)
     if out.exists() and any(out.glob("case_*")):
         raise ValueError(f"{out} already holds cases: give an empty or new --out folder")
+
+    def write(summary):  # sample.json after every batch of draws, replaced atomically
+        record = {k: v for k, v in summary.items() if k != "accepted"}
+        record["cases"] = {
+            name: {"draw": c["draw"], "seed": c["seed"], "weights_sd": c["weights_sd"]}
+            for name, c in summary["accepted"].items()
+        }
+        tmp = out / ".sample.json.partial"
+        tmp.write_text(json.dumps(record, indent=2) + "\n")
+        os.replace(tmp, out / "sample.json")
+
     summary = sample_cases(
         model,
         model_ds,
@@ -306,15 +317,8 @@ def cmd_sample(args) -> int:
         bc={"inlet_flow_l_min": args.inlet_flow},
         model_id=str(model_ds.attrs.get("source_entry", args.model)),
         workers=args.workers,
+        on_round=write,
     )
-    record = {k: v for k, v in summary.items() if k != "accepted"}
-    record["cases"] = {
-        name: {"draw": c["draw"], "seed": c["seed"], "weights_sd": c["weights_sd"]}
-        for name, c in summary["accepted"].items()
-    }
-    tmp = out / ".sample.json.partial"
-    tmp.write_text(json.dumps(record, indent=2) + "\n")
-    os.replace(tmp, out / "sample.json")
     for line in summary_lines(summary):
         print(line)
     print(f"cases in {out}/ (sample.json lists the draws, their weights and the rejections)")

@@ -105,11 +105,14 @@ def sample_cases(
     workers: int | None = 2,
     scheduler: str | None = None,
     progress: bool = True,
+    on_round=None,
 ) -> dict:
     """Draw whole aortas from ``model`` until ``n`` cases are made in ``out_dir``.
 
     Returns a summary: ``drawn``, ``accepted`` (case name -> its ``case.json``), ``rejected``
-    (draw name -> reason), ``reasons`` (kind -> count) and the run's settings."""
+    (draw name -> reason), ``reasons`` (kind -> count) and the run's settings. ``on_round``, if
+    given, is called with the summary so far after each batch of draws (``ssm sample`` writes
+    it, so an interrupted run keeps the record of its finished batches)."""
     from ssm_lib.geometry.remesh import grid
     from ssm_lib.pipeline.parallel import map_samples
 
@@ -140,6 +143,16 @@ def sample_cases(
         "edge_size": float(edge_size),
         "extension": float(extension),
         "bc": bc or {},
+    }
+    settings = {
+        "model": model_id,
+        "seed": int(seed),
+        "modes": n_modes,
+        "sd_limit": float(sd_limit),
+        "edge_size": float(edge_size),
+        "extension": float(extension),
+        "bc": bc or {},
+        "max_draws": max_draws,
     }
     accepted: dict[str, dict] = {}
     rejected: dict[str, str] = {}
@@ -172,6 +185,12 @@ def sample_cases(
         )
         accepted |= done
         rejected |= failed
+        if on_round is not None:
+            on_round(_summary(drawn, n, accepted, rejected, t0, settings))
+    return _summary(drawn, n, accepted, rejected, t0, settings)
+
+
+def _summary(drawn, n, accepted, rejected, t0, settings) -> dict:
     return {
         "drawn": drawn,
         "n": n,
@@ -179,16 +198,7 @@ def sample_cases(
         "rejected": dict(sorted(rejected.items())),
         "reasons": dict(Counter(rejection_reason(m) for m in rejected.values()).most_common()),
         "seconds": time.perf_counter() - t0,
-        "settings": {
-            "model": model_id,
-            "seed": int(seed),
-            "modes": n_modes,
-            "sd_limit": float(sd_limit),
-            "edge_size": float(edge_size),
-            "extension": float(extension),
-            "bc": bc or {},
-            "max_draws": max_draws,
-        },
+        "settings": settings,
     }
 
 
