@@ -341,6 +341,14 @@ def build_parser() -> argparse.ArgumentParser:
             help="registry folder (default: $SSM_REGISTRY or ./registry)",
         )
 
+    def model_argument(p):
+        p.add_argument(
+            "model",
+            nargs="?",
+            default="pca/latest",
+            help="a model netCDF file, or a registry target (default pca/latest)",
+        )
+
     def parameter_options(p):
         src = p.add_mutually_exclusive_group()
         src.add_argument("--cohort", type=Path, help="a folder of meshes (VTP, VTK, STL, PLY, OBJ)")
@@ -461,12 +469,7 @@ def build_parser() -> argparse.ArgumentParser:
         description=cmd_explore.__doc__,
         allow_abbrev=False,
     )
-    p.add_argument(
-        "model",
-        nargs="?",
-        default="pca/latest",
-        help="a model netCDF file, or a registry target (default pca/latest)",
-    )
+    model_argument(p)
     registry_option(p)
     p.add_argument(
         "--host",
@@ -491,12 +494,7 @@ def build_parser() -> argparse.ArgumentParser:
         description=cmd_sample.__doc__,
         allow_abbrev=False,
     )
-    p.add_argument(
-        "model",
-        nargs="?",
-        default="pca/latest",
-        help="a model netCDF file, or a registry target (default pca/latest)",
-    )
+    model_argument(p)
     registry_option(p)
     p.add_argument("--n", type=int, default=20, help="cases to make (default 20)")
     p.add_argument("--seed", type=int, default=0, help="seed of the draws (default 0)")
