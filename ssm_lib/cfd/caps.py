@@ -6,12 +6,12 @@ the inlet 2, the outlets 3 and up. Here the inlet is the aortic root and the out
 this order, the descending aorta and the head vessels in their model slots (BCA, LCCA, LSA).
 
 The open ends of a whole surface (:func:`ssm_lib.geometry.whole.whole_surface`) are cut flat,
-perpendicular to their centerlines, so each end loop is planar (to about 1e-7 mm). A cap is a fan
-of triangles from the loop's centroid, which is valid when the loop is star-shaped about its
-centroid, as a vessel's cross-section is: each fan triangle must face the same way as the cap's
-outward normal, else the case is refused. A flow extension is the end loop swept straight along
-the end's outward normal, ``length`` radii long, in rings about one loop edge apart; it belongs to
-the wall.
+perpendicular to their centerlines, so each end loop is planar (to about 1e-7 mm). A cap is the
+Delaunay triangulation of the loop and of interior points on a lattice about one loop edge apart
+(kept only when its own boundary is exactly the loop), else a fan from the centroid, which is
+valid when the loop is star-shaped about it, as a vessel's cross-section is; a fan that would
+fold refuses the case. A flow extension is the end loop swept straight along the end's outward
+normal, ``length`` radii long, in rings about one loop edge apart; it belongs to the wall.
 """
 
 from __future__ import annotations
