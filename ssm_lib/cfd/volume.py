@@ -16,8 +16,12 @@ classifySurfaces` splits it into patches that can be parametrised (the caps meet
 for some feature angles on some shapes ("wrong topology of boundary mesh for parametrization"),
 so the angles of :data:`FEATURE_ANGLES` are tried in turn. Each patch takes the face label of the
 input triangles it covers (it must cover one label only). Then gmsh meshes the surface at the
-target size and the volume inside it.
-
+target size (2D Delaunay, half the time of gmsh's default frontal algorithm here) and the volume
+inside it. When no angle gives patches gmsh can parametrise, or no 3D algorithm meshes the
+remeshed surface, the volume is meshed inside the input surface as it is (its triangles kept, one
+discrete surface per face label): slower, and the tetrahedra at the wall follow the input's
+anisotropic triangles, but it does not depend on a parametrisation. ``VolumeMesh.mesher`` says
+which route made the mesh.
 Quality is computed here from the tetrahedra, not taken from the mesher: signed volume, the
 dihedral angles and the radius-edge ratio (circumradius over shortest edge; 0.61 for the regular
 tetrahedron).
@@ -39,16 +43,16 @@ FEATURE_ANGLES = (60.0, 75.0, 45.0, 30.0, 20.0)
 ROUND_EDGES = 12
 
 
-def _attempts(edge_size: float, min_radius: float | None):
-    """(3D algorithm, edge size) to try in turn: HXT then gmsh's Delaunay at the target size,
-    then both at a size that puts ROUND_EDGES edges round the thinnest end (a coarse wall can cut
-    through a thin vessel, which the 3D mesher then refuses)."""
+def _sizes(edge_size: float, min_radius: float | None) -> list[float]:
+    """The edge sizes to try in turn: the target, then one that puts :data:`ROUND_EDGES` edges
+    round the thinnest end (a coarse wall can cut through a thin vessel, which the 3D mesher then
+    refuses)."""
     sizes = [float(edge_size)]
     if min_radius:
         fine = 2 * np.pi * float(min_radius) / ROUND_EDGES
         if fine < 0.95 * edge_size:
             sizes.append(fine)
-    return [(a, h) for h in sizes for a in (10, 1)]
+    return sizes
 
 
 #: gmsh's 3D algorithms, by number
@@ -208,6 +212,25 @@ def _geometry(gmsh, points, tris, labels, tree) -> dict[int, int]:
     raise ValueError("gmsh cannot parametrise the capped surface (" + "; ".join(errors) + ")")
 
 
+def _kept_surface(gmsh, points, tris, labels) -> dict[int, int]:
+    """A fresh gmsh model of the volume inside the surface as it is: one discrete surface per face
+    label, already meshed, so gmsh meshes only the volume and keeps the input triangles on the
+    boundary. Returns each surface's face label."""
+    gmsh.clear()
+    gmsh.model.add("kept")
+    patch_label = {}
+    for tag, lab in enumerate(np.unique(labels), start=1):
+        gmsh.model.addDiscreteEntity(2, tag)
+        if tag == 1:  # the nodes live on the first surface; the others' triangles use them
+            gmsh.model.mesh.addNodes(2, 1, np.arange(1, len(points) + 1), points.ravel())
+        gmsh.model.mesh.addElementsByType(tag, 2, [], (tris[labels == lab] + 1).ravel())
+        patch_label[tag] = int(lab)
+    loop = gmsh.model.geo.addSurfaceLoop(sorted(patch_label))
+    gmsh.model.geo.addVolume([loop])
+    gmsh.model.geo.synchronize()
+    return patch_label
+
+
 def _read_mesh(gmsh, patch_label):
     """The mesh gmsh made: points, tetrahedra, boundary triangles and their face labels."""
     node_tags, coords, _ = gmsh.model.mesh.getNodes()
@@ -225,6 +248,20 @@ def _read_mesh(gmsh, patch_label):
     return pts, tets, np.concatenate(boundary), np.concatenate(ids)
 
 
+def _mesh_volume(gmsh, patch_label, failures, algorithm, size, surface):
+    """Mesh the current gmsh model; the mesh and how it was made, or None (the failure noted)."""
+    try:
+        with _quiet_output():
+            gmsh.model.mesh.generate(3)
+        pts, tets, boundary, ids = _read_mesh(gmsh, patch_label)
+        if len(tets) == 0:
+            raise ValueError("no tetrahedra")
+    except Exception as exc:  # gmsh raises a bare Exception with its last error
+        failures.append(f"{ALGORITHMS[algorithm]} at {size:.2g} mm, surface {surface}: {exc}")
+        return None
+    return pts, tets, boundary, ids, algorithm, size, surface
+
+
 def tetrahedralize(
     points: np.ndarray,
     tris: np.ndarray,
@@ -234,6 +271,7 @@ def tetrahedralize(
     threads: int = 1,
     optimize: bool = True,
     min_radius: float | None = None,
+    keep_surface: bool = False,
 ) -> VolumeMesh:
     """A tetrahedral mesh of the volume inside a closed, outward-oriented, labelled surface.
 
@@ -254,11 +292,15 @@ def tetrahedralize(
     min_radius : float, optional
         The thinnest end's radius (mm): when meshing at ``edge_size`` fails, it is tried again at
         a size that puts :data:`ROUND_EDGES` edges round that end.
+    keep_surface : bool
+        Mesh the volume inside the input triangles as they are, without remeshing the surface
+        (the route taken anyway when remeshing fails).
 
     Raises
     ------
     ValueError
-        No feature angle gives patches gmsh can parametrise, or gmsh fails to mesh.
+        gmsh fails to mesh the volume both inside the remeshed surface and inside the surface as
+        it is; the message lists each attempt's failure.
     """
     import gmsh
     from scipy.spatial import cKDTree
@@ -271,30 +313,44 @@ def tetrahedralize(
     # no SIGINT handler: this runs on dask worker threads
     gmsh.initialize(readConfigFiles=False, interruptible=False)
     failures = []
+    result = None
     try:
         gmsh.option.setNumber("General.Terminal", 0)
         gmsh.option.setNumber("General.Verbosity", 0)
         gmsh.option.setNumber("General.NumThreads", int(threads))
         gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
         gmsh.option.setNumber("Mesh.Optimize", int(bool(optimize)))
-        for algorithm, size in _attempts(edge_size, min_radius):
+        gmsh.option.setNumber("Mesh.Algorithm", 5)  # 2D Delaunay: half the time of the default
+        parametrised = not keep_surface
+        for size in _sizes(edge_size, min_radius):
             gmsh.option.setNumber("Mesh.MeshSizeMax", size)
             gmsh.option.setNumber("Mesh.MeshSizeMin", 0.2 * size)
-            gmsh.option.setNumber("Mesh.Algorithm3D", algorithm)
-            try:
-                patch_label = _geometry(gmsh, points, tris, labels, tree)
-                with _quiet_output():
-                    gmsh.model.mesh.generate(3)
-                pts, tets, boundary, ids = _read_mesh(gmsh, patch_label)
-                if len(tets) == 0:
-                    raise ValueError("no tetrahedra")
+            for algorithm in ALGORITHMS:
+                if not parametrised:
+                    break
+                gmsh.option.setNumber("Mesh.Algorithm3D", algorithm)
+                try:
+                    patch_label = _geometry(gmsh, points, tris, labels, tree)
+                except ValueError as exc:  # no angle works: no size or algorithm will either
+                    failures.append(str(exc))
+                    parametrised = False
+                    break
+                result = _mesh_volume(gmsh, patch_label, failures, algorithm, size, "remeshed")
+                if result is not None:
+                    break
+            if result is not None:
                 break
-            except Exception as exc:  # gmsh raises a bare Exception with its last error
-                failures.append(f"{ALGORITHMS[algorithm]} at {size:.2g} mm: {exc}")
-        else:
+        if result is None:  # the surface as it is: gmsh's HXT meshes the volume inside it
+            gmsh.option.setNumber("Mesh.MeshSizeMax", float(edge_size))
+            gmsh.option.setNumber("Mesh.MeshSizeMin", 0.2 * float(edge_size))
+            gmsh.option.setNumber("Mesh.Algorithm3D", 10)
+            patch_label = _kept_surface(gmsh, points, tris, labels)
+            result = _mesh_volume(gmsh, patch_label, failures, 10, float(edge_size), "kept")
+        if result is None:
             raise ValueError("gmsh could not mesh the volume (" + "; ".join(failures) + ")")
     finally:
         gmsh.finalize()
+    pts, tets, boundary, ids, algorithm, size, surface = result
     vol = signed_volumes(pts, tets)
     if len(vol) and np.median(vol) < 0:  # gmsh's order is the other handedness: VTK's is kept
         tets = tets[:, [0, 2, 1, 3]]
@@ -302,6 +358,6 @@ def tetrahedralize(
     remap = np.full(len(pts), -1, dtype=np.int64)
     remap[used] = np.arange(len(used))
     vm = VolumeMesh(pts[used], remap[tets], remap[boundary], ids)
-    vm.mesher = f"gmsh {gmsh_version} {ALGORITHMS[algorithm]}"
+    vm.mesher = f"gmsh {gmsh_version} {ALGORITHMS[algorithm]}, surface {surface}"
     vm.edge_size = size
     return vm
