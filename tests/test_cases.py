@@ -292,3 +292,16 @@ def test_the_case_picture_shows_every_cap():
     shade = np.clip(panels @ c / (c @ c), 0.4, 1.2)
     near = np.abs(panels - shade[:, None] * c).max(axis=1) < 25
     assert near.sum() > 2000, int(near.sum())  # the cap: a disc about 150 px across
+
+
+def test_unique_triples_is_numpys_unique_of_sorted_rows():
+    """The int64-key shortcut of the volume checks gives numpy's answer: the same sorted rows in
+    the same order, the same counts (random triples with repeats, in any vertex order)."""
+    from ssm_lib.cfd.checks import _unique_triples
+
+    rng = np.random.default_rng(3)
+    f = rng.integers(0, 40, size=(5000, 3))
+    f = np.concatenate([f, f[:700, ::-1]])
+    u, c = _unique_triples(f, return_counts=True)
+    ref_u, ref_c = np.unique(np.sort(f, axis=1), axis=0, return_counts=True)
+    assert np.array_equal(u, ref_u) and np.array_equal(c, ref_c)
