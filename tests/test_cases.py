@@ -101,26 +101,6 @@ def test_a_capped_cylinder_is_closed_planar_and_meshes_to_its_volume():
     )
 
 
-def test_the_volume_inside_a_kept_surface_is_the_surface_exactly():
-    """The fallback route (the input triangles kept, no remeshing): the mesh's boundary is the
-    capped cylinder's triangles, each with its own label, and the tetrahedra fill the prism to
-    rounding (the chords are the input's, so nothing is lost as on the remeshed route)."""
-    capped = cap_whole_surface(_tube(), [], np.array([0.0, 0.0, -1.0]))
-    s = capped.mesh
-    pts, tris, ids = np.asarray(s.points), s.regular_faces, s.cell_data["CellEntityIds"]
-    vm = tetrahedralize(pts, tris, ids, 2.0, keep_surface=True)
-    assert "surface kept" in vm.mesher
-    assert len(vm.boundary) == len(tris)
-    # the same triangles with the same labels, whatever the point numbering
-    key = lambda p, t, lab: sorted(  # noqa: E731
-        (tuple(np.round(np.sort(p[tri], axis=0).ravel(), 9)), int(la)) for tri, la in zip(t, lab)
-    )
-    assert key(vm.points, vm.boundary, vm.boundary_ids) == key(pts, tris, ids)
-    area = _polygon_area(5.0, 64)
-    assert np.isclose(signed_volumes(vm.points, vm.tets).sum(), area * 40.0, rtol=1e-9)
-    assert volume_problems(vm, [1, 2, 3], area * 40.0, 1e-6) == []
-
-
 def test_the_checks_catch_broken_cases():
     """Each check fails on the defect it is for: an open cap, a missing label, a cap pushed off
     its plane, two tubes through each other, an inverted tetrahedron, a boundary not labelled."""

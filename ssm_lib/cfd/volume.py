@@ -17,11 +17,15 @@ for some feature angles on some shapes ("wrong topology of boundary mesh for par
 so the angles of :data:`FEATURE_ANGLES` are tried in turn. Each patch takes the face label of the
 input triangles it covers (it must cover one label only). Then gmsh meshes the surface at the
 target size (2D Delaunay, half the time of gmsh's default frontal algorithm here) and the volume
-inside it. When no angle gives patches gmsh can parametrise, or no 3D algorithm meshes the
-remeshed surface, the volume is meshed inside the input surface as it is (its triangles kept, one
-discrete surface per face label): slower, and the tetrahedra at the wall follow the input's
-anisotropic triangles, but it does not depend on a parametrisation. ``VolumeMesh.mesher`` says
-which route made the mesh.
+inside it. When a 3D algorithm fails, the next is tried, then a finer size (:data:`ROUND_EDGES`);
+a surface that no angle parametrises is refused at once, since no size or algorithm changes that.
+
+Meshing the volume inside the input triangles as they are (no parametrisation) was measured as
+a fallback and dropped: on the synthetic draws gmsh refused, it either failed too (HXT: "no
+tetrahedra") or took 730 s with a 1st-percentile dihedral angle of 4.7 degrees; TetGen on the
+same surfaces made 3.1 million tetrahedra in 142 s, some degenerate, or stopped with an internal
+error.
+
 Quality is computed here from the tetrahedra, not taken from the mesher: signed volume, the
 dihedral angles and the radius-edge ratio (circumradius over shortest edge; 0.61 for the regular
 tetrahedron).
@@ -212,25 +216,6 @@ def _geometry(gmsh, points, tris, labels, tree) -> dict[int, int]:
     raise ValueError("gmsh cannot parametrise the capped surface (" + "; ".join(errors) + ")")
 
 
-def _kept_surface(gmsh, points, tris, labels) -> dict[int, int]:
-    """A fresh gmsh model of the volume inside the surface as it is: one discrete surface per face
-    label, already meshed, so gmsh meshes only the volume and keeps the input triangles on the
-    boundary. Returns each surface's face label."""
-    gmsh.clear()
-    gmsh.model.add("kept")
-    patch_label = {}
-    for tag, lab in enumerate(np.unique(labels), start=1):
-        gmsh.model.addDiscreteEntity(2, tag)
-        if tag == 1:  # the nodes live on the first surface; the others' triangles use them
-            gmsh.model.mesh.addNodes(2, 1, np.arange(1, len(points) + 1), points.ravel())
-        gmsh.model.mesh.addElementsByType(tag, 2, [], (tris[labels == lab] + 1).ravel())
-        patch_label[tag] = int(lab)
-    loop = gmsh.model.geo.addSurfaceLoop(sorted(patch_label))
-    gmsh.model.geo.addVolume([loop])
-    gmsh.model.geo.synchronize()
-    return patch_label
-
-
 def _read_mesh(gmsh, patch_label):
     """The mesh gmsh made: points, tetrahedra, boundary triangles and their face labels."""
     node_tags, coords, _ = gmsh.model.mesh.getNodes()
@@ -248,7 +233,7 @@ def _read_mesh(gmsh, patch_label):
     return pts, tets, np.concatenate(boundary), np.concatenate(ids)
 
 
-def _mesh_volume(gmsh, patch_label, failures, algorithm, size, surface):
+def _mesh_volume(gmsh, patch_label, failures, algorithm, size):
     """Mesh the current gmsh model; the mesh and how it was made, or None (the failure noted)."""
     try:
         with _quiet_output():
@@ -257,9 +242,9 @@ def _mesh_volume(gmsh, patch_label, failures, algorithm, size, surface):
         if len(tets) == 0:
             raise ValueError("no tetrahedra")
     except Exception as exc:  # gmsh raises a bare Exception with its last error
-        failures.append(f"{ALGORITHMS[algorithm]} at {size:.2g} mm, surface {surface}: {exc}")
+        failures.append(f"{ALGORITHMS[algorithm]} at {size:.2g} mm: {exc}")
         return None
-    return pts, tets, boundary, ids, algorithm, size, surface
+    return pts, tets, boundary, ids, algorithm, size
 
 
 def tetrahedralize(
@@ -271,7 +256,6 @@ def tetrahedralize(
     threads: int = 1,
     optimize: bool = True,
     min_radius: float | None = None,
-    keep_surface: bool = False,
 ) -> VolumeMesh:
     """A tetrahedral mesh of the volume inside a closed, outward-oriented, labelled surface.
 
@@ -292,15 +276,12 @@ def tetrahedralize(
     min_radius : float, optional
         The thinnest end's radius (mm): when meshing at ``edge_size`` fails, it is tried again at
         a size that puts :data:`ROUND_EDGES` edges round that end.
-    keep_surface : bool
-        Mesh the volume inside the input triangles as they are, without remeshing the surface
-        (the route taken anyway when remeshing fails).
 
     Raises
     ------
     ValueError
-        gmsh fails to mesh the volume both inside the remeshed surface and inside the surface as
-        it is; the message lists each attempt's failure.
+        No feature angle gives patches gmsh can parametrise, or gmsh fails to mesh; the message
+        lists each attempt's failure.
     """
     import gmsh
     from scipy.spatial import cKDTree
@@ -321,36 +302,23 @@ def tetrahedralize(
         gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
         gmsh.option.setNumber("Mesh.Optimize", int(bool(optimize)))
         gmsh.option.setNumber("Mesh.Algorithm", 5)  # 2D Delaunay: half the time of the default
-        parametrised = not keep_surface
-        for size in _sizes(edge_size, min_radius):
+        for size, algorithm in [(h, a) for h in _sizes(edge_size, min_radius) for a in ALGORITHMS]:
             gmsh.option.setNumber("Mesh.MeshSizeMax", size)
             gmsh.option.setNumber("Mesh.MeshSizeMin", 0.2 * size)
-            for algorithm in ALGORITHMS:
-                if not parametrised:
-                    break
-                gmsh.option.setNumber("Mesh.Algorithm3D", algorithm)
-                try:
-                    patch_label = _geometry(gmsh, points, tris, labels, tree)
-                except ValueError as exc:  # no angle works: no size or algorithm will either
-                    failures.append(str(exc))
-                    parametrised = False
-                    break
-                result = _mesh_volume(gmsh, patch_label, failures, algorithm, size, "remeshed")
-                if result is not None:
-                    break
+            gmsh.option.setNumber("Mesh.Algorithm3D", algorithm)
+            try:
+                patch_label = _geometry(gmsh, points, tris, labels, tree)
+            except ValueError as exc:  # no angle works: no size or algorithm will either
+                failures.append(str(exc))
+                break
+            result = _mesh_volume(gmsh, patch_label, failures, algorithm, size)
             if result is not None:
                 break
-        if result is None:  # the surface as it is: gmsh's HXT meshes the volume inside it
-            gmsh.option.setNumber("Mesh.MeshSizeMax", float(edge_size))
-            gmsh.option.setNumber("Mesh.MeshSizeMin", 0.2 * float(edge_size))
-            gmsh.option.setNumber("Mesh.Algorithm3D", 10)
-            patch_label = _kept_surface(gmsh, points, tris, labels)
-            result = _mesh_volume(gmsh, patch_label, failures, 10, float(edge_size), "kept")
         if result is None:
             raise ValueError("gmsh could not mesh the volume (" + "; ".join(failures) + ")")
     finally:
         gmsh.finalize()
-    pts, tets, boundary, ids, algorithm, size, surface = result
+    pts, tets, boundary, ids, algorithm, size = result
     vol = signed_volumes(pts, tets)
     if len(vol) and np.median(vol) < 0:  # gmsh's order is the other handedness: VTK's is kept
         tets = tets[:, [0, 2, 1, 3]]
@@ -358,6 +326,6 @@ def tetrahedralize(
     remap = np.full(len(pts), -1, dtype=np.int64)
     remap[used] = np.arange(len(used))
     vm = VolumeMesh(pts[used], remap[tets], remap[boundary], ids)
-    vm.mesher = f"gmsh {gmsh_version} {ALGORITHMS[algorithm]}, surface {surface}"
+    vm.mesher = f"gmsh {gmsh_version} {ALGORITHMS[algorithm]}"
     vm.edge_size = size
     return vm
