@@ -285,3 +285,24 @@ def test_unique_triples_is_numpys_unique_of_sorted_rows():
     u, c = _unique_triples(f, return_counts=True)
     ref_u, ref_c = np.unique(np.sort(f, axis=1), axis=0, return_counts=True)
     assert np.array_equal(u, ref_u) and np.array_equal(c, ref_c)
+
+
+def test_rejections_of_one_kind_are_counted_together():
+    """The counting key drops the details: numbers, lists of rings and what follows the kind."""
+    from ssm_lib.pipeline.steps.cases import rejection_reason
+
+    a = "[cases] case_0007: implausible shape: self-intersection between rings 0, 7, 10 (eta 0-0.7) and the next ring: they cross"
+    b = "[cases] case_0015: implausible shape: self-intersection between ring 32 (eta 0.323) and the next ring: they cross"
+    assert (
+        rejection_reason(a)
+        == rejection_reason(b)
+        == ("implausible shape: self-intersection between rings N")
+    )
+    c = "[cases] case_0012: implausible shape: self-intersection at rings 2, 4, 6, ... (10 rings) (eta 0.02-0.9): the ring crosses itself"
+    assert rejection_reason(c) == "implausible shape: self-intersection at rings N"
+    assert rejection_reason("[cases] case_0004: surface: cap 6 is not planar: 0.591 mm") == (
+        "surface: cap N is not planar"
+    )
+    assert rejection_reason("[cases] case_0001: implausible shape: whole surface: 2 pieces") == (
+        "implausible shape: whole surface"
+    )

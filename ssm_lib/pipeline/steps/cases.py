@@ -85,7 +85,9 @@ def rejection_reason(message: str) -> str:
     parts = [p.strip() for p in text.split(":")]
     kind = ": ".join(parts[:2]) if len(parts) > 2 else parts[0]
     kind = kind.split(";")[0].split(" (")[0].strip()
-    return re.sub(r"\d+(\.\d+)?", "N", kind)  # "17 open edges" and "20 open edges" are one kind
+    kind = re.sub(r"\d+(\.\d+)?", "N", kind)  # "17 open edges" and "20 open edges" are one kind
+    kind = re.sub(r"N(, N)*(, \.\.\.)?", "N", kind)  # "rings 2, 6, 13, ..." and "ring 35" too
+    return re.sub(r"\brings? N\b", "rings N", kind)
 
 
 def sample_cases(
