@@ -314,6 +314,8 @@ def cmd_sample(args) -> int:
         sd_limit=args.sd_limit,
         edge_size=args.edge_size,
         extension=args.extension,
+        layers=args.layers,
+        first_layer=args.first_layer,
         bc={"inlet_flow_l_min": args.inlet_flow},
         model_id=str(model_ds.attrs.get("source_entry", args.model)),
         workers=args.workers,
@@ -507,6 +509,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--extension", type=float, default=0.0, help="flow extensions, in radii (default 0)"
+    )
+    p.add_argument(
+        "--layers",
+        type=int,
+        default=0,
+        help="boundary-layer prisms along the wall (default 0: none; needs --extension)",
+    )
+    p.add_argument(
+        "--first-layer",
+        type=float,
+        default=0.0,
+        help="the first layer's height, mm (default 0: a tenth of --edge-size; growth 1.2)",
     )
     p.add_argument(
         "--inlet-flow", type=float, default=5.0, help="steady inlet flow, L/min (default 5)"

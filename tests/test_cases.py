@@ -101,6 +101,61 @@ def test_a_capped_cylinder_is_closed_planar_and_meshes_to_its_volume():
     )
 
 
+def test_boundary_layers_on_a_cylinder_are_shells_of_the_asked_heights():
+    """Three prism layers (first 0.2 mm, growth 1.2: cumulative 0.2, 0.44, 0.728 mm) in a
+    cylinder of radius 5 with flow extensions of 1 radius, at 2 mm. In closed form:
+
+    - every prism node lies on one of the four cylinders r = 5 - h (0.02 mm: the remeshed
+      wall's chords are 2 mm on a 5 mm radius, a sagitta of 0.1 mm between its nodes only);
+    - the layers' volume is the shell's, pi (5^2 - 4.272^2) L over the 50 mm (3 %);
+    - the mesh's boundary quadrilaterals are the layers' ends, in the two caps' planes;
+    - tetrahedra and prisms together fill the capped prism (the chords' loss, as above), and
+      every check passes, the caps' planarity included."""
+    from ssm_lib.cfd.checks import enclosed_volume
+    from ssm_lib.cfd.volume import layer_heights, prism_volumes
+
+    heights = layer_heights(3, 0.2, 1.2)
+    np.testing.assert_allclose(heights, [0.2, 0.44, 0.728], rtol=1e-12)
+    capped = cap_whole_surface(_tube(), [], np.array([0.0, 0.0, -1.0]), extension=1.0)
+    s = capped.mesh
+    pts, tris, ids = np.asarray(s.points), s.regular_faces, s.cell_data["CellEntityIds"]
+    vm = tetrahedralize(pts, tris, ids, 2.0, layers=3, first_layer=0.2)
+    assert vm.layers == pytest.approx(tuple(heights))
+    assert len(vm.prisms) > 0 and len(vm.tets) > 0
+    r = np.linalg.norm(vm.points[np.unique(vm.prisms)][:, :2], axis=1)
+    shells = 5.0 - np.array([0.0, *heights])
+    assert np.abs(r[:, None] - shells[None]).min(axis=1).max() < 0.02
+    worst, pvol = prism_volumes(vm.points, vm.prisms)
+    assert (worst > 0).all()
+    shell = np.pi * (5.0**2 - (5.0 - heights[-1]) ** 2) * 50.0
+    assert abs(pvol.sum() / shell - 1) < 0.03
+    z = vm.points[np.unique(vm.quads)][:, 2]
+    assert set(np.unique(vm.quad_ids).tolist()) == {2, 3}
+    assert np.allclose(np.sort(np.unique(np.round(z, 9))), [-5.0, 45.0])
+    planes = {f.id: (f.center, f.normal) for f in capped.caps}
+    volume = enclosed_volume(pts, tris)
+    assert volume_problems(vm, [1, 2, 3], volume, volume_tolerance(2.0, 5.0), planes) == []
+    grid = vm.to_grid()
+    assert grid.n_cells == len(vm.tets) + len(vm.prisms) + len(vm.boundary) + len(vm.quads)
+    cells = grid.compute_cell_sizes(length=False, area=False)["Volume"]
+    # VTK splits a prism's warped quadrilaterals its own way: the same volume to 0.1 %
+    total = signed_volumes(vm.points, vm.tets).sum() + pvol.sum()
+    assert np.isclose(cells.sum(), total, rtol=1e-3)
+    assert (cells[len(vm.tets) : len(vm.tets) + len(vm.prisms)] > 0).all()  # VTK's own order
+    inverted = vm.prisms.copy()
+    inverted[0] = inverted[0, [0, 2, 1, 3, 5, 4]]
+    bad = VolumeMesh(
+        vm.points, vm.tets, vm.boundary, vm.boundary_ids, inverted, vm.quads, vm.quad_ids
+    )
+    assert any("inverted" in p for p in volume_problems(bad, [1, 2, 3], volume))
+    cut = VolumeMesh(
+        vm.points, vm.tets, vm.boundary, vm.boundary_ids, vm.prisms, vm.quads[1:], vm.quad_ids[1:]
+    )
+    assert any("quadrilaterals" in p for p in volume_problems(cut, [1, 2, 3], volume))
+    tilted = {2: (planes[2][0], np.array([0.0, 0.1, -1.0]) / np.sqrt(1.01)), 3: planes[3]}
+    assert any("off its cap" in p for p in volume_problems(vm, [1, 2, 3], volume, 0.05, tilted))
+
+
 def test_the_checks_catch_broken_cases():
     """Each check fails on the defect it is for: an open cap, a missing label, a cap pushed off
     its plane, two tubes through each other, an inverted tetrahedron, a boundary not labelled."""

@@ -282,6 +282,31 @@ def _alive(pid: int) -> bool:
 
 @pytest.mark.slow
 @pytest.mark.skipif(not Path("/proc").is_dir(), reason="needs /proc to follow the processes")
+def _as_a_terminal_job() -> None:
+    """In the child before exec: SIGINT as a terminal's foreground job has it (default action,
+    not blocked). A child inherits an ignored or blocked SIGINT from whatever ran the tests (a
+    background job of a non-interactive shell ignores it), and Python then installs no
+    KeyboardInterrupt handler: the run would go on after Ctrl-C and the test would fail for a
+    reason that is not the CLI's."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
+def _sigint_state(pid: int) -> str:
+    """Whether SIGINT is ignored, blocked or caught in a process, from /proc (Linux)."""
+    try:
+        lines = Path(f"/proc/{pid}/status").read_text().splitlines()
+    except OSError:
+        return "unknown"
+    masks = {
+        k: int(v, 16)
+        for k, _, v in (ln.partition(":\t") for ln in lines)
+        if k in ("SigIgn", "SigBlk", "SigCgt")
+    }
+    bit = 1 << (signal.SIGINT - 1)
+    return ", ".join(f"{k} {'yes' if m & bit else 'no'}" for k, m in masks.items())
+
+
 def test_ctrl_c_stops_in_one_line_with_nothing_left(tmp_path):
     """Before: about 190 lines of nested tracebacks. Now Ctrl-C during the cohort stage (its
     dask cluster running) prints one line, exits 130, leaves no entry and no process: not the
@@ -290,6 +315,7 @@ def test_ctrl_c_stops_in_one_line_with_nothing_left(tmp_path):
         ["--synthetic", "2", "--until", "cohort", "--workers", "2"],
         tmp_path,
         start_new_session=True,
+        preexec_fn=_as_a_terminal_job,
     )  # its own group, as a terminal's foreground job
     os.set_blocking(proc.stderr.fileno(), False)
     err, deadline = "", time.time() + 600
@@ -303,6 +329,8 @@ def test_ctrl_c_stops_in_one_line_with_nothing_left(tmp_path):
     time.sleep(3.0)
     below = _descendants(proc.pid)
     assert len(below) >= 3, below  # the kernel and two workers at least
+    state = _sigint_state(proc.pid)
+    assert state in ("unknown", "SigBlk no, SigIgn no, SigCgt yes"), state  # Python catches it
     os.killpg(proc.pid, signal.SIGINT)
     os.set_blocking(proc.stderr.fileno(), True)
     _, rest = proc.communicate(timeout=120)

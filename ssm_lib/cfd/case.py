@@ -6,7 +6,8 @@ A case folder holds:
 - ``surface.vtp``: the capped surface, cell array ``CellEntityIds`` (wall 1, inlet 2, outlets 3+);
 - one STL per face (``wall.stl``, ``root.stl``, ``descending.stl``, ``BCA.stl``, ...), which is
   how SimVascular and OpenFOAM users import surfaces;
-- ``mesh.vtu``: the tetrahedra (``CellEntityIds`` 0) and the labelled boundary triangles;
+- ``mesh.vtu``: the tetrahedra and the boundary-layer prisms (``CellEntityIds`` 0) and the
+  labelled boundary (triangles, and quadrilaterals where the layers meet the caps);
 - ``case.json``: the faces (names, ids, areas, equivalent radii), the boundary conditions
   (:mod:`ssm_lib.cfd.boundary`), the mesh's quality (:func:`ssm_lib.cfd.volume.tet_quality`), the
   checks passed, the times, and whatever the caller records (mode weights, seed).
@@ -35,7 +36,7 @@ from ssm_lib.cfd.checks import (
     volume_problems,
     volume_tolerance,
 )
-from ssm_lib.cfd.volume import tet_quality, tetrahedralize
+from ssm_lib.cfd.volume import prism_volumes, tet_quality, tetrahedralize
 from ssm_lib.errors import SampleError
 
 __all__ = ["CaseRefused", "make_case"]
@@ -60,6 +61,9 @@ def make_case(
     *,
     edge_size: float = 1.0,
     extension: float = 0.0,
+    layers: int = 0,
+    first_layer: float | None = None,
+    growth: float = 1.2,
     bc: dict | None = None,
     record: dict | None = None,
     threads: int = 1,
@@ -77,6 +81,8 @@ def make_case(
         The case folder to make; it must not exist.
     edge_size : float
         Target edge size of the volume mesh (mm).
+    layers, first_layer, growth
+        Boundary-layer prisms along the wall: see :func:`ssm_lib.cfd.volume.tetrahedralize`.
     bc : dict, optional
         Keyword arguments of :func:`ssm_lib.cfd.boundary.boundary_conditions`.
     record : dict, optional
@@ -127,6 +133,9 @@ def make_case(
             tris,
             ids,
             edge_size,
+            layers=layers,
+            first_layer=first_layer,
+            growth=growth,
             threads=threads,
             min_radius=min(f.radius for f in capped.caps),
         )
@@ -135,14 +144,23 @@ def make_case(
     times["volume_mesh_s"] = time.perf_counter() - t1
     volume = enclosed_volume(pts, tris)
     inlet = next(f for f in capped.faces if f.kind == "inlet")
-    problems = volume_problems(vm, expected, volume, volume_tolerance(vm.edge_size, inlet.radius))
+    planes = {f.id: (f.center, f.normal) for f in capped.caps}
+    tolerance = volume_tolerance(vm.edge_size, inlet.radius)
+    problems = volume_problems(vm, expected, volume, tolerance, planes)
     if problems:
         raise CaseRefused(name, "volume mesh: " + "; ".join(problems))
     quality = tet_quality(vm.points, vm.tets)
     quality |= {
         "edge_size_mm": float(edge_size),
         "edge_size_used_mm": float(vm.edge_size),
+        "prisms": int(len(vm.prisms)),
+        "boundary_layers": len(vm.layers),
+        "boundary_layer_heights_mm": [round(h, 4) for h in vm.layers],
+        "min_prism_volume_mm3": float(prism_volumes(vm.points, vm.prisms)[1].min())
+        if len(vm.prisms)
+        else None,
         "boundary_triangles": int(len(vm.boundary)),
+        "boundary_quadrilaterals": int(len(vm.quads)),
         "points": int(len(vm.points)),
         "surface_volume_mm3": volume,
         "mesher": vm.mesher,
@@ -156,7 +174,7 @@ def make_case(
         "mesh": quality,
         "checks": [
             "surface: closed, manifold, one orientation, no crossing triangles, labels once, caps planar",
-            "volume: tetrahedra positive, boundary = labelled triangles, labels present, volume",
+            "volume: elements positive, boundary = labelled faces, labels present, caps planar, volume",
             "flows: outlets sum to the inlet",
         ],
         **(record or {}),

@@ -109,22 +109,31 @@ def _unique_triples(f: np.ndarray, return_counts: bool = False):
     return (out, c) if return_counts else out
 
 
-def _free_faces(tets: np.ndarray) -> np.ndarray:
-    """The tetrahedron faces used by one tetrahedron only, as sorted vertex triples."""
-    f = np.concatenate(
-        [tets[:, [1, 2, 3]], tets[:, [0, 3, 2]], tets[:, [0, 1, 3]], tets[:, [0, 2, 1]]]
-    )
-    u, c = _unique_triples(f, return_counts=True)
-    return u[c == 1]
+def _free_faces(tets: np.ndarray, prisms: np.ndarray | None = None):
+    """The element faces used by one element only, as sorted vertex triples (triangles) and
+    sorted quadruples (the prisms' quadrilaterals). ``prisms`` are in VTK's wedge order."""
+    tri = [tets[:, [1, 2, 3]], tets[:, [0, 3, 2]], tets[:, [0, 1, 3]], tets[:, [0, 2, 1]]]
+    quad = np.zeros((0, 4), np.int64)
+    if prisms is not None and len(prisms):
+        tri += [prisms[:, [0, 1, 2]], prisms[:, [3, 4, 5]]]
+        quad = np.concatenate(
+            [prisms[:, [0, 1, 4, 3]], prisms[:, [1, 2, 5, 4]], prisms[:, [2, 0, 3, 5]]]
+        )
+    u, c = _unique_triples(np.concatenate(tri), return_counts=True)
+    q, qc = np.unique(np.sort(quad, axis=1), axis=0, return_counts=True)
+    return u[c == 1], q[qc == 1]
 
 
 def volume_problems(
-    mesh, expected_ids, surface_volume: float, tolerance: float = 0.02
+    mesh, expected_ids, surface_volume: float, tolerance: float = 0.02, planes=None, flat=None
 ) -> list[str]:
     """Problems of a volume mesh (:class:`ssm_lib.cfd.volume.VolumeMesh`) against the face
     labels it must carry and the volume of the surface it fills (within ``tolerance``, relative:
-    :func:`volume_tolerance`)."""
-    from ssm_lib.cfd.volume import signed_volumes
+    :func:`volume_tolerance`): every element positive, its free faces exactly the labelled
+    boundary, each label present. ``planes`` ({label: (centre, normal)}) are the caps' planes:
+    each cap face of the mesh must lie within ``flat`` mm of its plane (default
+    :data:`PLANAR_TOL_MM`, as the capped surface's caps)."""
+    from ssm_lib.cfd.volume import prism_volumes, signed_volumes
 
     out = []
     if len(mesh.tets) == 0:
@@ -134,19 +143,45 @@ def volume_problems(
         out.append(
             f"{int((vol <= 0).sum())} tetrahedra with non-positive volume (min {vol.min():.3g} mm3)"
         )
-    free = _free_faces(mesh.tets)
+    total = float(vol.sum())
+    if len(mesh.prisms):
+        worst, pvol = prism_volumes(mesh.points, mesh.prisms)
+        if (worst <= 0).any():
+            out.append(
+                f"{int((worst <= 0).sum())} boundary-layer prisms with an inverted part "
+                f"(min {worst.min():.3g} mm3)"
+            )
+        total += float(pvol.sum())
+    free, free_quads = _free_faces(mesh.tets, mesh.prisms)
     bnd = _unique_triples(mesh.boundary)
     if len(bnd) != len(mesh.boundary):
         out.append("a boundary triangle is listed twice")
     if len(free) != len(bnd) or not np.array_equal(free, bnd):
         out.append(
-            f"the tetrahedra's boundary ({len(free)} faces) is not the labelled boundary "
+            f"the elements' boundary ({len(free)} triangles) is not the labelled boundary "
             f"({len(bnd)} triangles)"
         )
-    present = set(np.unique(mesh.boundary_ids).tolist())
+    quads = np.unique(np.sort(mesh.quads, axis=1), axis=0)
+    if len(quads) != len(free_quads) or not np.array_equal(quads, free_quads):
+        out.append(
+            f"the prisms' boundary ({len(free_quads)} quadrilaterals) is not the labelled "
+            f"boundary ({len(quads)} quadrilaterals)"
+        )
+    present = set(np.unique(np.concatenate([mesh.boundary_ids, mesh.quad_ids])).tolist())
     if present != set(expected_ids):
         out.append(f"boundary labels {sorted(present)}, expected {sorted(expected_ids)}")
-    total = float(vol.sum())
+    for label, (centre, normal) in (planes or {}).items():
+        ids = np.unique(
+            np.concatenate(
+                [
+                    mesh.boundary[mesh.boundary_ids == label].ravel(),
+                    mesh.quads[mesh.quad_ids == label].ravel(),
+                ]
+            )
+        )
+        off = np.abs((mesh.points[ids] - np.asarray(centre)) @ np.asarray(normal))
+        if len(off) and off.max() > (PLANAR_TOL_MM if flat is None else flat):
+            out.append(f"face {label} of the mesh is {off.max():.2f} mm off its cap's plane")
     if abs(total - surface_volume) > tolerance * abs(surface_volume):
         out.append(
             f"the mesh's volume {total:.1f} mm3 differs from the surface's "

@@ -39,7 +39,15 @@ from contextlib import contextmanager
 
 import numpy as np
 
-__all__ = ["FEATURE_ANGLES", "VolumeMesh", "tetrahedralize", "tet_quality"]
+__all__ = [
+    "FEATURE_ANGLES",
+    "VolumeMesh",
+    "layer_heights",
+    "prism_volumes",
+    "signed_volumes",
+    "tet_quality",
+    "tetrahedralize",
+]
 
 #: the feature angles (degrees) tried in turn to split the capped surface into patches
 FEATURE_ANGLES = (60.0, 75.0, 45.0, 30.0, 20.0)
@@ -83,39 +91,69 @@ def _quiet_output():
 
 
 class VolumeMesh:
-    """A tetrahedral mesh: ``points`` (n, 3) mm, ``tets`` (m, 4) positively oriented (VTK's
-    order), ``boundary`` (b, 3) triangles with their face labels ``boundary_ids``."""
+    """A volume mesh: ``points`` (n, 3) mm, ``tets`` (m, 4) positively oriented (VTK's order),
+    ``prisms`` (k, 6) of the boundary layers in VTK's wedge order (positive), and the labelled
+    boundary: triangles ``boundary`` (b, 3) with their face labels ``boundary_ids``, and the
+    quadrilaterals ``quads`` (q, 4) where a boundary layer meets a cap, with ``quad_ids``."""
 
-    def __init__(self, points, tets, boundary, boundary_ids):
+    def __init__(
+        self, points, tets, boundary, boundary_ids, prisms=None, quads=None, quad_ids=None
+    ):
         self.points = np.asarray(points, dtype=np.float64)
-        self.tets = np.asarray(tets, dtype=np.int64)
+        self.tets = np.asarray(tets, dtype=np.int64).reshape(-1, 4)
+        self.prisms = np.zeros((0, 6), np.int64) if prisms is None else np.asarray(prisms, np.int64)
         self.boundary = np.asarray(boundary, dtype=np.int64)
         self.boundary_ids = np.asarray(boundary_ids, dtype=np.int32)
+        self.quads = np.zeros((0, 4), np.int64) if quads is None else np.asarray(quads, np.int64)
+        self.quad_ids = (
+            np.zeros(0, np.int32) if quad_ids is None else np.asarray(quad_ids, np.int32)
+        )
         self.mesher = "gmsh"
         self.edge_size = float("nan")  # the edge size the mesh was made at
+        self.layers: tuple[float, ...] = ()  # the boundary layers' cumulative heights (mm)
 
     def to_grid(self):
-        """A pyvista UnstructuredGrid holding the tetrahedra (``CellEntityIds`` 0) and the
-        boundary triangles (their face labels), as VMTK's mesh generator writes them."""
+        """A pyvista UnstructuredGrid holding the tetrahedra and prisms (``CellEntityIds`` 0)
+        and the boundary triangles and quadrilaterals (their face labels), as VMTK's mesh
+        generator writes them."""
         import pyvista as pv
 
+        blocks = [
+            (self.tets, pv.CellType.TETRA, np.zeros(len(self.tets), np.int32)),
+            (self.prisms, pv.CellType.WEDGE, np.zeros(len(self.prisms), np.int32)),
+            (self.boundary, pv.CellType.TRIANGLE, self.boundary_ids),
+            (self.quads, pv.CellType.QUAD, self.quad_ids),
+        ]
+        blocks = [b for b in blocks if len(b[0])]
         cells = np.concatenate(
-            [
-                np.column_stack([np.full(len(self.tets), 4), self.tets]).ravel(),
-                np.column_stack([np.full(len(self.boundary), 3), self.boundary]).ravel(),
-            ]
+            [np.column_stack([np.full(len(c), c.shape[1]), c]).ravel() for c, _, _ in blocks]
         )
-        types = np.concatenate(
-            [
-                np.full(len(self.tets), pv.CellType.TETRA, dtype=np.uint8),
-                np.full(len(self.boundary), pv.CellType.TRIANGLE, dtype=np.uint8),
-            ]
-        )
+        types = np.concatenate([np.full(len(c), t, dtype=np.uint8) for c, t, _ in blocks])
         grid = pv.UnstructuredGrid(cells, types, self.points)
-        grid.cell_data["CellEntityIds"] = np.concatenate(
-            [np.zeros(len(self.tets), np.int32), self.boundary_ids]
-        )
+        grid.cell_data["CellEntityIds"] = np.concatenate([ids for _, _, ids in blocks])
         return grid
+
+
+#: VTK's wedge order from gmsh's prism order, and back (the permutation is its own inverse):
+#: gmsh's first triangle turns towards the second, VTK's away from it
+PRISM_GMSH_VTK = [0, 2, 1, 3, 5, 4]
+#: a prism in gmsh's order as three tetrahedra, each positive when the prism is
+_PRISM_TETS = [(0, 1, 2, 3), (1, 2, 3, 4), (2, 3, 4, 5)]
+
+
+def prism_volumes(points: np.ndarray, prisms: np.ndarray) -> np.ndarray:
+    """Signed volume (mm3) of each prism in VTK's wedge order: the smallest of its three
+    tetrahedra's, times three (negative when any part of it is inverted), and its volume when
+    all three are positive. Returns (smallest_part_times_3, volume)."""
+    g = np.asarray(prisms, dtype=np.int64)[:, PRISM_GMSH_VTK]
+    parts = np.stack([signed_volumes(points, g[:, list(t)]) for t in _PRISM_TETS], axis=1)
+    return 3.0 * parts.min(axis=1), parts.sum(axis=1)
+
+
+def layer_heights(layers: int, first: float, growth: float) -> list[float]:
+    """The cumulative heights (mm) of ``layers`` boundary layers, the first ``first`` mm thick,
+    each next one ``growth`` times the one before."""
+    return [float(first * sum(growth**i for i in range(k + 1))) for k in range(int(layers))]
 
 
 def signed_volumes(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
@@ -176,36 +214,48 @@ def _surface_into_gmsh(gmsh, points, tris):
     gmsh.model.mesh.addElementsByType(1, 2, [], (tris + 1).ravel())
 
 
-def _patch_labels(gmsh, tree, labels) -> dict[int, int]:
-    """Each gmsh surface patch's face label: the label of the input triangles nearest the
-    centroids of its triangles (all of them must agree)."""
-    out = {}
-    for _, tag in gmsh.model.getEntities(2):
-        node_tags, coords, _ = gmsh.model.mesh.getNodes(2, tag, includeBoundary=True)
-        pos = np.zeros((int(node_tags.max()) + 1, 3))
-        pos[node_tags.astype(np.int64)] = coords.reshape(-1, 3)
-        _, _, elem_nodes = gmsh.model.mesh.getElements(2, tag)
-        tri = np.asarray(elem_nodes[0], dtype=np.int64).reshape(-1, 3)
-        _, j = tree.query(pos[tri].mean(axis=1))
-        found = np.unique(labels[j])
-        if len(found) != 1:
-            raise ValueError(f"a surface patch covers faces {found.tolist()}")
-        out[tag] = int(found[0])
-    return out
+#: nodes per element of gmsh's element types used here (2 triangle, 3 quadrangle, 4 tetrahedron,
+#: 6 prism)
+_NODES = {2: 3, 3: 4, 4: 4, 6: 6}
+
+
+def _nearest_label(gmsh, tag, tree, labels) -> int:
+    """The face label of the input triangles nearest the centroids of a gmsh surface's
+    elements (all of them must agree)."""
+    node_tags, coords, _ = gmsh.model.mesh.getNodes(2, tag, includeBoundary=True)
+    pos = np.zeros((int(node_tags.max()) + 1, 3))
+    pos[node_tags.astype(np.int64)] = coords.reshape(-1, 3)
+    types, _, nodes = gmsh.model.mesh.getElements(2, tag)
+    centroids = [
+        pos[np.asarray(el, dtype=np.int64).reshape(-1, _NODES[int(t)])].mean(axis=1)
+        for t, el in zip(types, nodes, strict=True)
+    ]
+    _, j = tree.query(np.concatenate(centroids))
+    found = np.unique(labels[j])
+    if len(found) != 1:
+        raise ValueError(f"a surface patch covers faces {found.tolist()}")
+    return int(found[0])
+
+
+def _classified(gmsh, points, tris, angle) -> list[int]:
+    """A fresh gmsh model of the discrete surface split into patches at ``angle`` and
+    parametrised; the patches' tags."""
+    gmsh.clear()
+    _surface_into_gmsh(gmsh, points, tris)
+    gmsh.model.mesh.classifySurfaces(np.radians(angle), True, True, np.pi)
+    gmsh.model.mesh.createGeometry()
+    return [tag for _, tag in gmsh.model.getEntities(2)]
 
 
 def _geometry(gmsh, points, tris, labels, tree) -> dict[int, int]:
     """A fresh gmsh model of the volume inside the surface: the surface split into patches gmsh
     can parametrise (the first angle of :data:`FEATURE_ANGLES` that works) and a volume inside
-    them. Returns each patch's face label."""
+    them. Returns each boundary patch's face label."""
     errors = []
     for angle in FEATURE_ANGLES:
-        gmsh.clear()
-        _surface_into_gmsh(gmsh, points, tris)
         try:
-            gmsh.model.mesh.classifySurfaces(np.radians(angle), True, True, np.pi)
-            gmsh.model.mesh.createGeometry()
-            patch_label = _patch_labels(gmsh, tree, labels)
+            patches = _classified(gmsh, points, tris, angle)
+            patch_label = {tag: _nearest_label(gmsh, tag, tree, labels) for tag in patches}
         except Exception as exc:
             errors.append(f"{angle:g} deg: {exc}")
             continue
@@ -216,35 +266,116 @@ def _geometry(gmsh, points, tris, labels, tree) -> dict[int, int]:
     raise ValueError("gmsh cannot parametrise the capped surface (" + "; ".join(errors) + ")")
 
 
-def _read_mesh(gmsh, patch_label):
-    """The mesh gmsh made: points, tetrahedra, boundary triangles and their face labels."""
+def _geometry_with_layers(gmsh, points, tris, labels, heights, wall) -> dict[int, int]:
+    """A fresh gmsh model with boundary layers: the wall alone is split into patches and
+    parametrised (as :func:`_geometry` does), its mesh extruded inward along the normals into
+    prism layers of the cumulative ``heights`` (gmsh's ``extrudeBoundaryLayer``), and the core
+    closed by a plane surface in each end's hole. Returns the wall patches' face label; the
+    faces where the layers meet the ends, and the plane surfaces in them, are labelled once
+    meshed (:func:`_read_mesh`)."""
+    wall_tris = tris[labels == wall]
+    used = np.unique(wall_tris)
+    remap = np.full(len(points), -1, dtype=np.int64)
+    remap[used] = np.arange(len(used))
+    errors = []
+    for angle in FEATURE_ANGLES:
+        try:
+            walls = _classified(gmsh, points[used], remap[wall_tris], angle)
+        except Exception as exc:
+            errors.append(f"{angle:g} deg: {exc}")
+            continue
+        gmsh.option.setNumber("Geometry.ExtrudeReturnLateralEntities", 0)
+        out = gmsh.model.geo.extrudeBoundaryLayer(
+            [(2, t) for t in walls], [1] * len(heights), [-h for h in heights], True
+        )
+        top = [tag for dim, tag in out if dim == 2]
+        gmsh.model.geo.synchronize()
+        holes = [abs(tag) for _, tag in gmsh.model.getBoundary([(2, t) for t in top])]
+        plugs = [gmsh.model.geo.addPlaneSurface([lp]) for lp in gmsh.model.geo.addCurveLoops(holes)]
+        gmsh.model.geo.addVolume([gmsh.model.geo.addSurfaceLoop(top + plugs)])
+        gmsh.model.geo.synchronize()
+        return {t: int(wall) for t in walls}
+    raise ValueError("gmsh cannot parametrise the wall (" + "; ".join(errors) + ")")
+
+
+def _boundary_surfaces(gmsh) -> list[int]:
+    """The surfaces of the current model that bound one volume only (the others are inside)."""
+    return [
+        tag
+        for _, tag in gmsh.model.getEntities(2)
+        if len(gmsh.model.getAdjacencies(2, tag)[0]) == 1
+    ]
+
+
+def _read_mesh(gmsh, patch_label, cap_tree, cap_labels):
+    """The mesh gmsh made: points, tetrahedra, prisms (VTK's order) and the boundary's
+    triangles and quadrilaterals with their face labels. A boundary surface that is not one of
+    ``patch_label``'s takes the label of the input cap triangles nearest it."""
     node_tags, coords, _ = gmsh.model.mesh.getNodes()
     index = np.zeros(int(node_tags.max()) + 1, dtype=np.int64)
     index[node_tags.astype(np.int64)] = np.arange(len(node_tags))
     pts = coords.reshape(-1, 3)
-    tet_tags = gmsh.model.mesh.getElementsByType(4)[1]  # 4: 4-node tetrahedra
-    tets = index[np.asarray(tet_tags, dtype=np.int64).reshape(-1, 4)]
-    boundary, ids = [], []
-    for tag, lab in patch_label.items():
-        _, _, en = gmsh.model.mesh.getElements(2, tag)
-        tri = index[np.asarray(en[0], dtype=np.int64).reshape(-1, 3)]
-        boundary.append(tri)
-        ids.append(np.full(len(tri), lab, dtype=np.int32))
-    return pts, tets, np.concatenate(boundary), np.concatenate(ids)
+
+    def elements(dim, tag, kind):
+        tags = gmsh.model.mesh.getElementsByType(kind, tag)[1]
+        return index[np.asarray(tags, dtype=np.int64).reshape(-1, _NODES[kind])]
+
+    tets = elements(3, -1, 4)
+    prisms = elements(3, -1, 6)[:, PRISM_GMSH_VTK]
+    faces = {3: ([], []), 4: ([], [])}
+    for tag in _boundary_surfaces(gmsh):
+        lab = patch_label.get(tag)
+        if lab is None:
+            lab = _nearest_label(gmsh, tag, cap_tree, cap_labels)
+        for kind, n in ((2, 3), (3, 4)):
+            el = elements(2, tag, kind)
+            faces[n][0].append(el)
+            faces[n][1].append(np.full(len(el), lab, dtype=np.int32))
+    (tri, tri_ids), (quad, quad_ids) = (
+        (
+            np.concatenate(faces[n][0]) if faces[n][0] else np.zeros((0, n), np.int64),
+            np.concatenate(faces[n][1]) if faces[n][1] else np.zeros(0, np.int32),
+        )
+        for n in (3, 4)
+    )
+    return pts, tets, prisms, tri, tri_ids, quad, quad_ids
 
 
-def _mesh_volume(gmsh, patch_label, failures, algorithm, size):
-    """Mesh the current gmsh model; the mesh and how it was made, or None (the failure noted)."""
+def _mesh_volume(gmsh, read, failures, algorithm, size):
+    """Mesh the current gmsh model; the mesh (``read()``) and how it was made, or None (the
+    failure noted)."""
     try:
         with _quiet_output():
             gmsh.model.mesh.generate(3)
-        pts, tets, boundary, ids = _read_mesh(gmsh, patch_label)
-        if len(tets) == 0:
+        mesh = read()
+        if len(mesh[1]) == 0:
             raise ValueError("no tetrahedra")
     except Exception as exc:  # gmsh raises a bare Exception with its last error
         failures.append(f"{ALGORITHMS[algorithm]} at {size:.2g} mm: {exc}")
         return None
-    return pts, tets, boundary, ids, algorithm, size
+    return (*mesh, algorithm, size)
+
+
+def _onto_cap_planes(pts, points, tris, labels, wall, boundary, ids, quads, quad_ids):
+    """The mesh's points with those of each cap face moved onto the input cap's plane.
+
+    gmsh extrudes the layers along its vertex normals, averaged over the remeshed wall
+    triangles round each vertex; where the wall meets a cap these lean out of the cap's plane
+    (by 0.03 mm at the top of 0.73 mm of layers in a 5 mm tube meshed at 2 mm), and so do the
+    layers' end faces. Their points are put back in the plane; the moves are along it, a
+    fraction of the layers' height, and the checks that follow re-measure every element."""
+    pts = pts.copy()
+    for lab in np.unique(labels):
+        if lab == wall:
+            continue
+        q = points[np.unique(tris[labels == lab])]
+        centre = q.mean(axis=0)
+        normal = np.linalg.svd(q - centre, full_matrices=False)[2][2]
+        on = np.unique(
+            np.concatenate([boundary[ids == lab].ravel(), quads[quad_ids == lab].ravel()])
+        )
+        pts[on] -= np.outer((pts[on] - centre) @ normal, normal)
+    return pts
 
 
 def tetrahedralize(
@@ -253,11 +384,16 @@ def tetrahedralize(
     labels: np.ndarray,
     edge_size: float = 1.0,
     *,
+    layers: int = 0,
+    first_layer: float | None = None,
+    growth: float = 1.2,
+    wall: int = 1,
     threads: int = 1,
     optimize: bool = True,
     min_radius: float | None = None,
 ) -> VolumeMesh:
-    """A tetrahedral mesh of the volume inside a closed, outward-oriented, labelled surface.
+    """A volume mesh of the inside of a closed, outward-oriented, labelled surface: tetrahedra,
+    and prism layers along the wall when ``layers`` > 0.
 
     Parameters
     ----------
@@ -269,6 +405,11 @@ def tetrahedralize(
     edge_size : float
         Target edge length (mm) on the surface and inside (gmsh ``Mesh.MeshSizeMax``; the
         minimum is a fifth of it).
+    layers : int
+        Boundary-layer prisms along the wall (label ``wall``): that many layers, the first
+        ``first_layer`` mm thick (default a tenth of ``edge_size``), each next ``growth`` times
+        thicker. The caps are planes at the ends of flow extensions, where the wall meets them
+        at a right angle: the layers' end faces then lie in the caps' planes.
     threads : int
         gmsh threads (1 for one core per case on the dask workers).
     optimize : bool
@@ -290,11 +431,15 @@ def tetrahedralize(
     tris = np.asarray(tris, dtype=np.int64)
     labels = np.asarray(labels)
     tree = cKDTree(points[tris].mean(axis=1))
+    caps = labels != wall
+    cap_tree = cKDTree(points[tris[caps]].mean(axis=1)) if caps.any() else tree
+    cap_labels = labels[caps] if caps.any() else labels
     gmsh_version = gmsh.__version__
     # no SIGINT handler: this runs on dask worker threads
     gmsh.initialize(readConfigFiles=False, interruptible=False)
     failures = []
     result = None
+    heights: list[float] = []
     try:
         gmsh.option.setNumber("General.Terminal", 0)
         gmsh.option.setNumber("General.Verbosity", 0)
@@ -306,26 +451,44 @@ def tetrahedralize(
             gmsh.option.setNumber("Mesh.MeshSizeMax", size)
             gmsh.option.setNumber("Mesh.MeshSizeMin", 0.2 * size)
             gmsh.option.setNumber("Mesh.Algorithm3D", algorithm)
+            heights = layer_heights(layers, first_layer or 0.1 * size, growth) if layers else []
             try:
-                patch_label = _geometry(gmsh, points, tris, labels, tree)
+                if heights:
+                    patch_label = _geometry_with_layers(gmsh, points, tris, labels, heights, wall)
+                else:
+                    patch_label = _geometry(gmsh, points, tris, labels, tree)
             except ValueError as exc:  # no angle works: no size or algorithm will either
                 failures.append(str(exc))
                 break
-            result = _mesh_volume(gmsh, patch_label, failures, algorithm, size)
+            result = _mesh_volume(
+                gmsh,
+                lambda pl=patch_label: _read_mesh(gmsh, pl, cap_tree, cap_labels),
+                failures,
+                algorithm,
+                size,
+            )
             if result is not None:
                 break
         if result is None:
             raise ValueError("gmsh could not mesh the volume (" + "; ".join(failures) + ")")
     finally:
         gmsh.finalize()
-    pts, tets, boundary, ids, algorithm, size = result
+    pts, tets, prisms, boundary, ids, quads, quad_ids, algorithm, size = result
     vol = signed_volumes(pts, tets)
     if len(vol) and np.median(vol) < 0:  # gmsh's order is the other handedness: VTK's is kept
         tets = tets[:, [0, 2, 1, 3]]
-    used = np.unique(np.concatenate([tets.ravel(), boundary.ravel()]))
+    if len(prisms) and np.median(prism_volumes(pts, prisms)[1]) < 0:
+        prisms = prisms[:, [0, 2, 1, 3, 5, 4]]
+    if heights:
+        pts = _onto_cap_planes(pts, points, tris, labels, wall, boundary, ids, quads, quad_ids)
+    cells = [tets.ravel(), prisms.ravel(), boundary.ravel(), quads.ravel()]
+    used = np.unique(np.concatenate(cells))
     remap = np.full(len(pts), -1, dtype=np.int64)
     remap[used] = np.arange(len(used))
-    vm = VolumeMesh(pts[used], remap[tets], remap[boundary], ids)
+    vm = VolumeMesh(
+        pts[used], remap[tets], remap[boundary], ids, remap[prisms], remap[quads], quad_ids
+    )
     vm.mesher = f"gmsh {gmsh_version} {ALGORITHMS[algorithm]}"
     vm.edge_size = size
+    vm.layers = tuple(heights)
     return vm

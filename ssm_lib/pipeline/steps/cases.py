@@ -70,6 +70,8 @@ def case_job(item: dict) -> dict:
         Path(item["folder"]),
         edge_size=item["edge_size"],
         extension=item["extension"],
+        layers=item.get("layers", 0),
+        first_layer=item.get("first_layer") or None,
         bc=item["bc"],
         record=record,
         threads=1,
@@ -101,6 +103,8 @@ def sample_cases(
     sd_limit: float = 3.0,
     edge_size: float = 1.0,
     extension: float = 0.0,
+    layers: int = 0,
+    first_layer: float = 0.0,
     bc: dict | None = None,
     max_draws: int | None = None,
     model_id: str = "",
@@ -144,6 +148,8 @@ def sample_cases(
         "sd_limit": float(sd_limit),
         "edge_size": float(edge_size),
         "extension": float(extension),
+        "layers": int(layers),
+        "first_layer": float(first_layer),
         "bc": bc or {},
     }
     settings = {
@@ -153,6 +159,8 @@ def sample_cases(
         "sd_limit": float(sd_limit),
         "edge_size": float(edge_size),
         "extension": float(extension),
+        "layers": int(layers),
+        "first_layer": float(first_layer),
         "bc": bc or {},
         "max_draws": max_draws,
     }
