@@ -3,6 +3,10 @@
     OMP_NUM_THREADS=1 python benchmarks/bench_cases.py REGISTRY [--edge-size 1.0] [--shapes 3]
     python benchmarks/bench_cases.py REGISTRY --sample 100 [--edge-size 1.0] [--workers 2]
 
+Both take ``--extension R`` (flow extensions, in radii) and ``--layers N`` (boundary-layer
+prisms), as ``ssm sample`` does; ``--compare-layers`` makes each shape of the first form twice,
+without and with ``--layers`` (3 if not given), side by side in one run.
+
 The first form makes the model's mean and ``--shapes - 1`` draws (seed 0) into cases in one
 process, one gmsh thread, and prints per shape the time of the whole surface, of the caps and
 their checks, of the volume mesh and of the case's files, with its element count and quality
@@ -26,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 
-def per_case(registry: Path, edge_size: float, shapes: int) -> None:
+def per_case(registry: Path, edge_size: float, shapes: int, extension=0.0, layers=(0,)) -> None:
     from ssm_lib.cfd.case import CaseRefused, make_case
     from ssm_lib.pipeline.registry import Registry
     from ssm_lib.pipeline.steps.cases import draw_weights
@@ -41,8 +45,11 @@ def per_case(registry: Path, edge_size: float, shapes: int) -> None:
     weights = [np.zeros(model.n_components_)] + [
         draw_weights(model.n_components_, 3.0, 0, i) for i in range(shapes - 1)
     ]
-    print(f"model pca/{entry.id}; edge size {edge_size} mm; one core")
-    print("shape    whole s  caps+checks s  volume s  total s  tetrahedra  min dihedral  max r/e")
+    print(f"model pca/{entry.id}; edge size {edge_size} mm; extension {extension}; one core")
+    print(
+        "shape    layers  whole s  caps+checks s  volume s  total s  tetrahedra   prisms  "
+        "min dihedral  max r/e"
+    )
     out = Path(tempfile.mkdtemp(prefix="bench_cases_"))
     try:
         for k, w in enumerate(weights):
@@ -58,20 +65,28 @@ def per_case(registry: Path, edge_size: float, shapes: int) -> None:
             )
             t_whole = time.perf_counter() - t0
             name = "mean" if k == 0 else f"draw_{k - 1}"
-            try:
-                case = make_case(
-                    whole, slots, values[:n_xi, :3].mean(axis=0), out / name, edge_size=edge_size
+            for n_layers in layers:
+                try:
+                    case = make_case(
+                        whole,
+                        slots,
+                        values[:n_xi, :3].mean(axis=0),
+                        out / f"{name}_{n_layers}",
+                        edge_size=edge_size,
+                        extension=extension,
+                        layers=n_layers,
+                    )
+                except CaseRefused as exc:
+                    print(f"{name:8s} {n_layers:6d} {t_whole:7.2f}  refused: {exc}")
+                    continue
+                t = case["times"]
+                m = case["mesh"]
+                print(
+                    f"{name:8s} {n_layers:6d} {t_whole:7.2f}  {t['surface_s']:13.2f}  "
+                    f"{t['volume_mesh_s']:8.2f}  {t_whole + t['total_s']:7.2f}  "
+                    f"{m['tetrahedra']:10d}  {m['prisms']:7d}  {m['min_dihedral_deg']:12.1f}  "
+                    f"{m['max_radius_edge_ratio']:7.1f}"
                 )
-            except CaseRefused as exc:
-                print(f"{name:8s} {t_whole:7.2f}  refused: {exc}")
-                continue
-            t = case["times"]
-            m = case["mesh"]
-            print(
-                f"{name:8s} {t_whole:7.2f}  {t['surface_s']:13.2f}  {t['volume_mesh_s']:8.2f}  "
-                f"{t_whole + t['total_s']:7.2f}  {m['tetrahedra']:10d}  {m['min_dihedral_deg']:12.1f}  "
-                f"{m['max_radius_edge_ratio']:7.1f}"
-            )
     finally:
         shutil.rmtree(out, ignore_errors=True)
 
@@ -93,7 +108,9 @@ def _tree_rss(pid: int) -> tuple[int, int]:
     return sum(rss), max(rss, default=0)
 
 
-def sample_run(registry: Path, n: int, edge_size: float, workers: int) -> None:
+def sample_run(
+    registry: Path, n: int, edge_size: float, workers: int, extension=0.0, layers=0
+) -> None:
     out = Path(tempfile.mkdtemp(prefix="bench_sample_")) / "cases"
     cmd = [
         sys.executable,
@@ -108,6 +125,10 @@ def sample_run(registry: Path, n: int, edge_size: float, workers: int) -> None:
         str(edge_size),
         "--workers",
         str(workers),
+        "--extension",
+        str(extension),
+        "--layers",
+        str(layers),
         "--out",
         str(out),
     ]
@@ -123,7 +144,8 @@ def sample_run(registry: Path, n: int, edge_size: float, workers: int) -> None:
     summary = json.loads((out / "sample.json").read_text())
     acc = len(summary["cases"])
     print(
-        f"ssm sample --n {n} --edge-size {edge_size} on {workers} workers: {wall:.0f} s wall, "
+        f"ssm sample --n {n} --edge-size {edge_size} --extension {extension} --layers {layers} "
+        f"on {workers} workers: {wall:.0f} s wall, "
         f"{wall / max(acc, 1):.1f} s per accepted case; {acc} accepted of {summary['drawn']} drawn "
         f"({acc / summary['drawn']:.0%}); peak RSS {peak_total / 2**30:.2f} GiB for the process "
         f"tree, {peak_one / 2**30:.2f} GiB for its largest process"
@@ -140,11 +162,17 @@ def main() -> None:
     ap.add_argument("--shapes", type=int, default=3)
     ap.add_argument("--sample", type=int, default=0, metavar="N")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--extension", type=float, default=0.0)
+    ap.add_argument("--layers", type=int, default=0)
+    ap.add_argument("--compare-layers", action="store_true")
     args = ap.parse_args()
     if args.sample:
-        sample_run(args.registry, args.sample, args.edge_size, args.workers)
+        sample_run(
+            args.registry, args.sample, args.edge_size, args.workers, args.extension, args.layers
+        )
     else:
-        per_case(args.registry, args.edge_size, args.shapes)
+        layers = (0, args.layers or 3) if args.compare_layers else (args.layers,)
+        per_case(args.registry, args.edge_size, args.shapes, args.extension, layers)
 
 
 if __name__ == "__main__":

@@ -21,7 +21,8 @@ from ssm_lib.pipeline.stages import STAGES
 ROOT = Path(__file__).resolve().parents[1]
 #: what a wheel is built from (the rest of a clone is not part of the package)
 SOURCES = ("pyproject.toml", "README.md", "constraints.txt", "ssm_lib", "notebooks")
-EARLY = ("cohort", "parent", "parameterize", "branches", "scale")
+#: the stages the installed package runs: two notebooks, the second reading the first's entry
+EARLY = ("cohort", "parent")
 
 
 def _subpackages() -> list[str]:
@@ -79,8 +80,9 @@ def _copy_sources(dest: Path) -> Path:
 def test_the_installed_package_runs_from_any_folder(tmp_path):
     """Build the wheel from a copy of the sources (it holds the notebooks and every
     subpackage), install it (not editable) into a fresh venv and run the installed
-    ``ssm run --synthetic 3 --until scale`` from a folder outside the repository: stages cohort
-    to scale are done, with the code and the notebooks of the venv.
+    ``ssm run --synthetic 3 --until parent`` from a folder outside the repository: stages cohort
+    and parent are done, with the code and the notebooks of the venv (the other stages' notebooks
+    are in the wheel, checked above; running them here too took 2 more minutes).
 
     The venv's dependencies are this test environment's (the locked set ./go installed): a
     ``.pth`` file adds its site-packages after the venv's own (and JUPYTER_PATH its Jupyter data:
@@ -144,7 +146,7 @@ def test_the_installed_package_runs_from_any_folder(tmp_path):
             "--synthetic",
             3,
             "--until",
-            "scale",
+            EARLY[-1],
             "--workers",
             0,
             "--registry",

@@ -164,6 +164,8 @@ def make_case(
         "points": int(len(vm.points)),
         "surface_volume_mm3": volume,
         "mesher": vm.mesher,
+        "boundary_layers_asked": int(layers),
+        "mesher_attempts_failed": list(vm.notes),
     }
     case = {
         "name": name,

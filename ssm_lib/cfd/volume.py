@@ -67,6 +67,9 @@ def _sizes(edge_size: float, min_radius: float | None) -> list[float]:
     return sizes
 
 
+#: how many times the boundary layers are made half as thick when some of their prisms invert
+#: (at a crease of the wall), before the volume is meshed without them
+LAYER_HALVINGS = 2
 #: gmsh's 3D algorithms, by number
 ALGORITHMS = {10: "HXT", 1: "Delaunay"}
 
@@ -111,6 +114,7 @@ class VolumeMesh:
         self.mesher = "gmsh"
         self.edge_size = float("nan")  # the edge size the mesh was made at
         self.layers: tuple[float, ...] = ()  # the boundary layers' cumulative heights (mm)
+        self.notes: list[str] = []  # the attempts that failed before this mesh was made
 
     def to_grid(self):
         """A pyvista UnstructuredGrid holding the tetrahedra and prisms (``CellEntityIds`` 0)
@@ -148,6 +152,46 @@ def prism_volumes(points: np.ndarray, prisms: np.ndarray) -> np.ndarray:
     g = np.asarray(prisms, dtype=np.int64)[:, PRISM_GMSH_VTK]
     parts = np.stack([signed_volumes(points, g[:, list(t)]) for t in _PRISM_TETS], axis=1)
     return 3.0 * parts.min(axis=1), parts.sum(axis=1)
+
+
+#: a prism's vertex order of the other handedness (VTK's order either way)
+_MIRROR = [0, 2, 1, 3, 5, 4]
+
+
+def _positive_prism_parts(points, prisms) -> np.ndarray:
+    """:func:`prism_volumes`' smallest part (times 3) of each prism, in whichever of the two
+    handednesses makes most of them positive."""
+    if np.median(prism_volumes(points, prisms)[1]) < 0:
+        prisms = prisms[:, _MIRROR]
+    return prism_volumes(points, prisms)[0]
+
+
+#: smoothing passes over the wall's vertex normals, along which the layers are extruded
+NORMAL_SMOOTHING = 5
+
+
+def smooth_normals(points: np.ndarray, tris: np.ndarray, passes: int) -> np.ndarray:
+    """Unit vertex normals of a triangle surface (area-weighted, as the triangles face), each
+    then replaced ``passes`` times by the normalised mean of its own and its neighbours'. At a
+    crease of the wall the extrusion directions then turn over a few rings of vertices
+    instead of one, so the offset layers do not fold there."""
+    from scipy.sparse import coo_matrix
+
+    p = np.asarray(points, dtype=np.float64)
+    t = np.asarray(tris, dtype=np.int64)
+    face = np.cross(p[t[:, 1]] - p[t[:, 0]], p[t[:, 2]] - p[t[:, 0]])  # twice the area, outward
+    n = np.zeros_like(p)
+    for k in range(3):
+        np.add.at(n, t[:, k], face)
+    rows = np.concatenate([t[:, 0], t[:, 1], t[:, 2], t[:, 1], t[:, 2], t[:, 0]])
+    cols = np.concatenate([t[:, 1], t[:, 2], t[:, 0], t[:, 0], t[:, 1], t[:, 2]])
+    adj = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(len(p), len(p))).tocsr()
+    adj.data[:] = 1.0  # each neighbour once, however many triangles it shares
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    for _ in range(int(passes)):
+        n = n + adj @ n
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
+    return n
 
 
 def layer_heights(layers: int, first: float, growth: float) -> list[float]:
@@ -230,6 +274,8 @@ def _nearest_label(gmsh, tag, tree, labels) -> int:
         pos[np.asarray(el, dtype=np.int64).reshape(-1, _NODES[int(t)])].mean(axis=1)
         for t, el in zip(types, nodes, strict=True)
     ]
+    if not centroids:
+        raise ValueError(f"surface {tag} has no elements")
     _, j = tree.query(np.concatenate(centroids))
     found = np.unique(labels[j])
     if len(found) != 1:
@@ -277,6 +323,7 @@ def _geometry_with_layers(gmsh, points, tris, labels, heights, wall) -> dict[int
     used = np.unique(wall_tris)
     remap = np.full(len(points), -1, dtype=np.int64)
     remap[used] = np.arange(len(used))
+    normals = smooth_normals(points[used], remap[wall_tris], NORMAL_SMOOTHING)
     errors = []
     for angle in FEATURE_ANGLES:
         try:
@@ -285,8 +332,18 @@ def _geometry_with_layers(gmsh, points, tris, labels, heights, wall) -> dict[int
             errors.append(f"{angle:g} deg: {exc}")
             continue
         gmsh.option.setNumber("Geometry.ExtrudeReturnLateralEntities", 0)
+        view = gmsh.view.add("normals")
+        q, t = points[used], remap[wall_tris]
+        data = np.concatenate(
+            [q[t].transpose(0, 2, 1).reshape(-1, 9), normals[t].reshape(-1, 9)], axis=1
+        )
+        gmsh.view.addListData(view, "VT", len(t), data.ravel())
         out = gmsh.model.geo.extrudeBoundaryLayer(
-            [(2, t) for t in walls], [1] * len(heights), [-h for h in heights], True
+            [(2, t) for t in walls],
+            [1] * len(heights),
+            [-h for h in heights],
+            True,
+            viewIndex=gmsh.view.getIndex(view),
         )
         top = [tag for dim, tag in out if dim == 2]
         gmsh.model.geo.synchronize()
@@ -378,6 +435,46 @@ def _onto_cap_planes(pts, points, tris, labels, wall, boundary, ids, quads, quad
     return pts
 
 
+def _mesh_sizes(
+    gmsh,
+    points,
+    tris,
+    labels,
+    wall,
+    heights,
+    edge_size,
+    min_radius,
+    failures,
+    tree,
+    cap_tree,
+    cap_labels,
+):
+    """The first mesh gmsh makes over the sizes of :func:`_sizes` and the 3D algorithms, with
+    the boundary layers of ``heights`` (none if empty); None if none (the failures noted)."""
+    for size, algorithm in [(h, a) for h in _sizes(edge_size, min_radius) for a in ALGORITHMS]:
+        gmsh.option.setNumber("Mesh.MeshSizeMax", size)
+        gmsh.option.setNumber("Mesh.MeshSizeMin", 0.2 * size)
+        gmsh.option.setNumber("Mesh.Algorithm3D", algorithm)
+        try:
+            if heights:
+                patch_label = _geometry_with_layers(gmsh, points, tris, labels, heights, wall)
+            else:
+                patch_label = _geometry(gmsh, points, tris, labels, tree)
+        except ValueError as exc:  # no angle works: no size or algorithm will either
+            failures.append(str(exc))
+            return None
+        result = _mesh_volume(
+            gmsh,
+            lambda pl=patch_label: _read_mesh(gmsh, pl, cap_tree, cap_labels),
+            failures,
+            algorithm,
+            size,
+        )
+        if result is not None:
+            return (*result, heights)
+    return None
+
+
 def tetrahedralize(
     points: np.ndarray,
     tris: np.ndarray,
@@ -437,9 +534,8 @@ def tetrahedralize(
     gmsh_version = gmsh.__version__
     # no SIGINT handler: this runs on dask worker threads
     gmsh.initialize(readConfigFiles=False, interruptible=False)
-    failures = []
+    failures: list[str] = []
     result = None
-    heights: list[float] = []
     try:
         gmsh.option.setNumber("General.Terminal", 0)
         gmsh.option.setNumber("General.Verbosity", 0)
@@ -447,38 +543,51 @@ def tetrahedralize(
         gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
         gmsh.option.setNumber("Mesh.Optimize", int(bool(optimize)))
         gmsh.option.setNumber("Mesh.Algorithm", 5)  # 2D Delaunay: half the time of the default
-        for size, algorithm in [(h, a) for h in _sizes(edge_size, min_radius) for a in ALGORITHMS]:
-            gmsh.option.setNumber("Mesh.MeshSizeMax", size)
-            gmsh.option.setNumber("Mesh.MeshSizeMin", 0.2 * size)
-            gmsh.option.setNumber("Mesh.Algorithm3D", algorithm)
-            heights = layer_heights(layers, first_layer or 0.1 * size, growth) if layers else []
-            try:
-                if heights:
-                    patch_label = _geometry_with_layers(gmsh, points, tris, labels, heights, wall)
-                else:
-                    patch_label = _geometry(gmsh, points, tris, labels, tree)
-            except ValueError as exc:  # no angle works: no size or algorithm will either
-                failures.append(str(exc))
-                break
-            result = _mesh_volume(
+        first = first_layer or 0.1 * edge_size
+        ladder = [first * 0.5**k for k in range(LAYER_HALVINGS + 1)] if layers else []
+        steps = [*ladder, None]  # the layers, thinner while prisms invert, then none
+        while steps:
+            h = steps.pop(0)
+            heights = layer_heights(layers, h, growth) if h else []
+            result = _mesh_sizes(
                 gmsh,
-                lambda pl=patch_label: _read_mesh(gmsh, pl, cap_tree, cap_labels),
+                points,
+                tris,
+                labels,
+                wall,
+                heights,
+                edge_size,
+                min_radius,
                 failures,
-                algorithm,
-                size,
+                tree,
+                cap_tree,
+                cap_labels,
             )
-            if result is not None:
+            if result is None and heights:  # gmsh refused the layers: thinner ones too
+                failures.append("so no boundary layers")
+                steps = [None]
+            elif result is not None and heights:
+                worst = _positive_prism_parts(result[0], result[2])
+                if (worst <= 0).any():
+                    failures.append(
+                        f"{int((worst <= 0).sum())} prisms inverted with a first layer of "
+                        f"{h:.3g} mm"
+                    )
+                    result = None
+                else:
+                    break
+            else:
                 break
         if result is None:
             raise ValueError("gmsh could not mesh the volume (" + "; ".join(failures) + ")")
     finally:
         gmsh.finalize()
-    pts, tets, prisms, boundary, ids, quads, quad_ids, algorithm, size = result
+    pts, tets, prisms, boundary, ids, quads, quad_ids, algorithm, size, heights = result
     vol = signed_volumes(pts, tets)
     if len(vol) and np.median(vol) < 0:  # gmsh's order is the other handedness: VTK's is kept
         tets = tets[:, [0, 2, 1, 3]]
     if len(prisms) and np.median(prism_volumes(pts, prisms)[1]) < 0:
-        prisms = prisms[:, [0, 2, 1, 3, 5, 4]]
+        prisms = prisms[:, _MIRROR]
     if heights:
         pts = _onto_cap_planes(pts, points, tris, labels, wall, boundary, ids, quads, quad_ids)
     cells = [tets.ravel(), prisms.ravel(), boundary.ravel(), quads.ravel()]
@@ -491,4 +600,5 @@ def tetrahedralize(
     vm.mesher = f"gmsh {gmsh_version} {ALGORITHMS[algorithm]}"
     vm.edge_size = size
     vm.layers = tuple(heights)
+    vm.notes = failures  # what was tried before, and why it was not kept
     return vm
