@@ -24,7 +24,7 @@ modes: int = 0  # modes drawn (0 for all)
 sd_limit: float = 3.0  # truncation of each mode weight, in standard deviations
 edge_size: float = 1.0  # target edge size of the volume mesh (mm)
 extension: float = 0.0  # flow extensions at every end, in radii (0 for none)
-layers: int = 0  # boundary-layer prisms along the wall (0 for none; needs an extension)
+layers: int = 3  # boundary-layer prisms along the wall (0 for none)
 first_layer: float = 0.0  # the first layer's height (mm; 0: a tenth of edge_size), growth 1.2
 inlet_flow: float = 5.0  # steady inlet flow (L/min)
 # Run settings, set by `ssm run` (not part of the entry id)

@@ -513,8 +513,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--layers",
         type=int,
-        default=0,
-        help="boundary-layer prisms along the wall (default 0: none; needs --extension)",
+        default=3,
+        help="boundary-layer prisms along the wall (default 3; 0: tetrahedra only)",
     )
     p.add_argument(
         "--first-layer",

@@ -213,9 +213,10 @@ def model_file(tmp_path_factory):
 
 def test_two_sampled_cases_pass_every_check_read_back_from_their_files(model_file, tmp_path):
     """Two cases drawn from a whole-aorta model at 3 mm, re-checked from what was written: the
-    capped surface closed, manifold, uncrossed, each label once and each cap planar; every
-    tetrahedron positive and the mesh's boundary labelled 1-6; the outlet flows summing to the
-    inlet's; one STL per face; the weights those of the recorded draw."""
+    capped surface closed, manifold, uncrossed, each label once and each cap planar; the volume
+    mesh (tetrahedra and 3 prism layers) with every element positive, its boundary exactly the
+    labelled faces 1-6, each cap face planar, its volume the surface's; the outlet flows summing
+    to the inlet's; one STL per face; the weights those of the recorded draw."""
     import pyvista as pv
     import xarray as xr
 
@@ -259,21 +260,41 @@ def test_two_sampled_cases_pass_every_check_read_back_from_their_files(model_fil
         ids = surf.cell_data["CellEntityIds"]
         assert surface_problems(surf.points, surf.regular_faces, ids, range(1, 7)) == []
         grid = pv.read(folder / "mesh.vtu")
-        tets = grid.cells_dict[pv.CellType.TETRA]
-        vol = signed_volumes(grid.points, tets)
-        assert (vol > 0).all()
-        tri_ids = grid.cell_data["CellEntityIds"][grid.celltypes == pv.CellType.TRIANGLE]
-        assert set(np.unique(tri_ids)) == set(range(1, 7))
-        assert (grid.cell_data["CellEntityIds"][grid.celltypes == pv.CellType.TETRA] == 0).all()
+        cells, kind = grid.cells_dict, grid.celltypes
+        entity = grid.cell_data["CellEntityIds"]
+        none = np.zeros((0, 6), int)
+        vm = VolumeMesh(
+            grid.points,
+            cells[pv.CellType.TETRA],
+            cells[pv.CellType.TRIANGLE],
+            entity[kind == pv.CellType.TRIANGLE],
+            cells.get(pv.CellType.WEDGE, none),
+            cells.get(pv.CellType.QUAD, none[:, :4]),
+            entity[kind == pv.CellType.QUAD],
+        )
+        mesh = case["mesh"]
+        assert mesh["boundary_layers_asked"] == 3 and len(vm.prisms) == mesh["prisms"]
+        # 3 layers, or none and why: at 3 mm the tube model's vessels are 2-3 edges round, and
+        # gmsh's remeshed triangles there can lie 60-80 degrees off the surface they remesh
+        if mesh["boundary_layers"] == 0:
+            assert len(vm.prisms) == 0 and mesh["mesher_attempts_failed"]
+        else:
+            assert mesh["boundary_layers"] == 3 and len(vm.prisms) > 0 and len(vm.quads) > 0
+        assert (entity[np.isin(kind, [pv.CellType.TETRA, pv.CellType.WEDGE])] == 0).all()
         from ssm_lib.cfd.checks import enclosed_volume
 
+        volume = enclosed_volume(surf.points, surf.regular_faces)
         inlet_r = case["faces"][1]["equivalent_radius_mm"]
-        loss = 1 - vol.sum() / enclosed_volume(surf.points, surf.regular_faces)
-        assert 0 < loss < volume_tolerance(3.0, inlet_r)
+        planes = {f["id"]: (f["center_mm"], f["normal"]) for f in case["faces"][1:]}
+        tolerance = volume_tolerance(3.0, inlet_r)
+        # every element positive, the free faces exactly the labelled triangles and
+        # quadrilaterals, labels 1-6, every cap face in its plane, the volume the surface's
+        assert volume_problems(vm, range(1, 7), volume, tolerance, planes) == []
+        assert set(np.unique(vm.quad_ids)) <= set(range(2, 7))  # the layers end in the caps
         bc = case["boundary_conditions"]
         assert flow_problems(bc) == []
         assert [o["id"] for o in bc["outlets"]] == [3, 4, 5, 6]
-        assert case["mesh"]["tetrahedra"] == len(tets)
+        assert case["mesh"]["tetrahedra"] == len(vm.tets)
         for face in case["faces"]:
             stl = pv.read(folder / f"{face['name']}.stl")
             assert stl.n_cells == int((ids == face["id"]).sum())

@@ -61,7 +61,7 @@ def make_case(
     *,
     edge_size: float = 1.0,
     extension: float = 0.0,
-    layers: int = 0,
+    layers: int = 3,
     first_layer: float | None = None,
     growth: float = 1.2,
     bc: dict | None = None,
@@ -149,16 +149,16 @@ def make_case(
     problems = volume_problems(vm, expected, volume, tolerance, planes)
     if problems:
         raise CaseRefused(name, "volume mesh: " + "; ".join(problems))
-    quality = tet_quality(vm.points, vm.tets)
+    quality = tet_quality(vm.points, vm.tets)  # the dihedral angles and ratios: tetrahedra
+    prism_volume = prism_volumes(vm.points, vm.prisms)[1] if len(vm.prisms) else np.zeros(0)
+    quality["volume_mm3"] += float(prism_volume.sum())  # the whole mesh's
     quality |= {
         "edge_size_mm": float(edge_size),
         "edge_size_used_mm": float(vm.edge_size),
         "prisms": int(len(vm.prisms)),
         "boundary_layers": len(vm.layers),
         "boundary_layer_heights_mm": [round(h, 4) for h in vm.layers],
-        "min_prism_volume_mm3": float(prism_volumes(vm.points, vm.prisms)[1].min())
-        if len(vm.prisms)
-        else None,
+        "min_prism_volume_mm3": float(prism_volume.min()) if len(prism_volume) else None,
         "boundary_triangles": int(len(vm.boundary)),
         "boundary_quadrilaterals": int(len(vm.quads)),
         "points": int(len(vm.points)),

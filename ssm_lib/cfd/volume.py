@@ -67,11 +67,32 @@ def _sizes(edge_size: float, min_radius: float | None) -> list[float]:
     return sizes
 
 
-#: how many times the boundary layers are made half as thick when some of their prisms invert
-#: (at a crease of the wall), before the volume is meshed without them
-LAYER_HALVINGS = 2
+#: smoothing passes over the wall's vertex normals, along which the layers are extruded
+NORMAL_SMOOTHING = 5
+#: the boundary layers tried in turn while some of their prisms invert (at a crease of the
+#: wall, or where a remeshed triangle cuts across a tight bend), before the volume is meshed
+#: without them: (first layer height as a fraction of the asked one, smoothing passes of the
+#: extrusion normals, None for gmsh's own)
+LAYER_TRIES = ((1.0, NORMAL_SMOOTHING), (1.0, None))
 #: gmsh's 3D algorithms, by number
 ALGORITHMS = {10: "HXT", 1: "Delaunay"}
+
+
+@contextmanager
+def _session(gmsh, threads: int, optimize: bool, curvature: int):
+    """A gmsh session with this module's options, finalised on the way out."""
+    # no SIGINT handler: this runs on dask worker threads
+    gmsh.initialize(readConfigFiles=False, interruptible=False)
+    try:
+        gmsh.option.setNumber("General.Terminal", 0)
+        gmsh.option.setNumber("General.Verbosity", 0)
+        gmsh.option.setNumber("General.NumThreads", int(threads))
+        gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", int(curvature))
+        gmsh.option.setNumber("Mesh.Optimize", int(bool(optimize)))
+        gmsh.option.setNumber("Mesh.Algorithm", 5)  # 2D Delaunay: half the time of the default
+        yield
+    finally:
+        gmsh.finalize()
 
 
 @contextmanager
@@ -164,10 +185,6 @@ def _positive_prism_parts(points, prisms) -> np.ndarray:
     if np.median(prism_volumes(points, prisms)[1]) < 0:
         prisms = prisms[:, _MIRROR]
     return prism_volumes(points, prisms)[0]
-
-
-#: smoothing passes over the wall's vertex normals, along which the layers are extruded
-NORMAL_SMOOTHING = 5
 
 
 def smooth_normals(points: np.ndarray, tris: np.ndarray, passes: int) -> np.ndarray:
@@ -312,7 +329,9 @@ def _geometry(gmsh, points, tris, labels, tree) -> dict[int, int]:
     raise ValueError("gmsh cannot parametrise the capped surface (" + "; ".join(errors) + ")")
 
 
-def _geometry_with_layers(gmsh, points, tris, labels, heights, wall) -> dict[int, int]:
+def _geometry_with_layers(
+    gmsh, points, tris, labels, heights, wall, smoothing: int | None
+) -> dict[int, int]:
     """A fresh gmsh model with boundary layers: the wall alone is split into patches and
     parametrised (as :func:`_geometry` does), its mesh extruded inward along the normals into
     prism layers of the cumulative ``heights`` (gmsh's ``extrudeBoundaryLayer``), and the core
@@ -323,7 +342,8 @@ def _geometry_with_layers(gmsh, points, tris, labels, heights, wall) -> dict[int
     used = np.unique(wall_tris)
     remap = np.full(len(points), -1, dtype=np.int64)
     remap[used] = np.arange(len(used))
-    normals = smooth_normals(points[used], remap[wall_tris], NORMAL_SMOOTHING)
+    if smoothing is not None:
+        normals = smooth_normals(points[used], remap[wall_tris], smoothing)
     errors = []
     for angle in FEATURE_ANGLES:
         try:
@@ -332,18 +352,17 @@ def _geometry_with_layers(gmsh, points, tris, labels, heights, wall) -> dict[int
             errors.append(f"{angle:g} deg: {exc}")
             continue
         gmsh.option.setNumber("Geometry.ExtrudeReturnLateralEntities", 0)
-        view = gmsh.view.add("normals")
-        q, t = points[used], remap[wall_tris]
-        data = np.concatenate(
-            [q[t].transpose(0, 2, 1).reshape(-1, 9), normals[t].reshape(-1, 9)], axis=1
-        )
-        gmsh.view.addListData(view, "VT", len(t), data.ravel())
+        view = -1  # gmsh's own normals: the mean of the remeshed triangles' round each node
+        if smoothing is not None:
+            q, t = points[used], remap[wall_tris]
+            data = np.concatenate(
+                [q[t].transpose(0, 2, 1).reshape(-1, 9), normals[t].reshape(-1, 9)], axis=1
+            )
+            view = gmsh.view.add("normals")
+            gmsh.view.addListData(view, "VT", len(t), data.ravel())
+            view = gmsh.view.getIndex(view)
         out = gmsh.model.geo.extrudeBoundaryLayer(
-            [(2, t) for t in walls],
-            [1] * len(heights),
-            [-h for h in heights],
-            True,
-            viewIndex=gmsh.view.getIndex(view),
+            [(2, t) for t in walls], [1] * len(heights), [-h for h in heights], True, viewIndex=view
         )
         top = [tag for dim, tag in out if dim == 2]
         gmsh.model.geo.synchronize()
@@ -442,6 +461,7 @@ def _mesh_sizes(
     labels,
     wall,
     heights,
+    smoothing,
     edge_size,
     min_radius,
     failures,
@@ -457,7 +477,9 @@ def _mesh_sizes(
         gmsh.option.setNumber("Mesh.Algorithm3D", algorithm)
         try:
             if heights:
-                patch_label = _geometry_with_layers(gmsh, points, tris, labels, heights, wall)
+                patch_label = _geometry_with_layers(
+                    gmsh, points, tris, labels, heights, wall, smoothing
+                )
             else:
                 patch_label = _geometry(gmsh, points, tris, labels, tree)
         except ValueError as exc:  # no angle works: no size or algorithm will either
@@ -487,6 +509,7 @@ def tetrahedralize(
     wall: int = 1,
     threads: int = 1,
     optimize: bool = True,
+    curvature: int = 0,
     min_radius: float | None = None,
 ) -> VolumeMesh:
     """A volume mesh of the inside of a closed, outward-oriented, labelled surface: tetrahedra,
@@ -511,6 +534,9 @@ def tetrahedralize(
         gmsh threads (1 for one core per case on the dask workers).
     optimize : bool
         gmsh's tetrahedron optimisation after meshing.
+    curvature : int
+        When > 0, the surface's edges are also at most 2 pi R / ``curvature`` where its radius
+        of curvature is R (gmsh ``Mesh.MeshSizeFromCurvature``).
     min_radius : float, optional
         The thinnest end's radius (mm): when meshing at ``edge_size`` fails, it is tried again at
         a size that puts :data:`ROUND_EDGES` edges round that end.
@@ -532,23 +558,16 @@ def tetrahedralize(
     cap_tree = cKDTree(points[tris[caps]].mean(axis=1)) if caps.any() else tree
     cap_labels = labels[caps] if caps.any() else labels
     gmsh_version = gmsh.__version__
-    # no SIGINT handler: this runs on dask worker threads
-    gmsh.initialize(readConfigFiles=False, interruptible=False)
     failures: list[str] = []
     result = None
-    try:
-        gmsh.option.setNumber("General.Terminal", 0)
-        gmsh.option.setNumber("General.Verbosity", 0)
-        gmsh.option.setNumber("General.NumThreads", int(threads))
-        gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
-        gmsh.option.setNumber("Mesh.Optimize", int(bool(optimize)))
-        gmsh.option.setNumber("Mesh.Algorithm", 5)  # 2D Delaunay: half the time of the default
-        first = first_layer or 0.1 * edge_size
-        ladder = [first * 0.5**k for k in range(LAYER_HALVINGS + 1)] if layers else []
-        steps = [*ladder, None]  # the layers, thinner while prisms invert, then none
-        while steps:
-            h = steps.pop(0)
-            heights = layer_heights(layers, h, growth) if h else []
+    first = first_layer or 0.1 * edge_size
+    steps = list(LAYER_TRIES) if layers else []
+    steps.append((0.0, None))  # then no layers
+    while steps:
+        scale, smoothing = steps.pop(0)
+        h = scale * first
+        heights = layer_heights(layers, h, growth) if h else []
+        with _session(gmsh, threads, optimize, curvature):  # each try from a clean gmsh
             result = _mesh_sizes(
                 gmsh,
                 points,
@@ -556,6 +575,7 @@ def tetrahedralize(
                 labels,
                 wall,
                 heights,
+                smoothing,
                 edge_size,
                 min_radius,
                 failures,
@@ -563,25 +583,24 @@ def tetrahedralize(
                 cap_tree,
                 cap_labels,
             )
-            if result is None and heights:  # gmsh refused the layers: thinner ones too
-                failures.append("so no boundary layers")
-                steps = [None]
-            elif result is not None and heights:
-                worst = _positive_prism_parts(result[0], result[2])
-                if (worst <= 0).any():
-                    failures.append(
-                        f"{int((worst <= 0).sum())} prisms inverted with a first layer of "
-                        f"{h:.3g} mm"
-                    )
-                    result = None
-                else:
-                    break
+        if result is None and heights:  # gmsh refused the layers: other ones too
+            failures.append("so no boundary layers")
+            steps = [(0.0, None)]
+        elif result is not None and heights:
+            worst = _positive_prism_parts(result[0], result[2])
+            if (worst <= 0).any():
+                normals = "gmsh's" if smoothing is None else f"{smoothing}-pass smoothed"
+                failures.append(
+                    f"{int((worst <= 0).sum())} prisms inverted with a first layer of {h:.3g} mm "
+                    f"along {normals} normals"
+                )
+                result = None
             else:
                 break
-        if result is None:
-            raise ValueError("gmsh could not mesh the volume (" + "; ".join(failures) + ")")
-    finally:
-        gmsh.finalize()
+        else:
+            break
+    if result is None:
+        raise ValueError("gmsh could not mesh the volume (" + "; ".join(failures) + ")")
     pts, tets, prisms, boundary, ids, quads, quad_ids, algorithm, size, heights = result
     vol = signed_volumes(pts, tets)
     if len(vol) and np.median(vol) < 0:  # gmsh's order is the other handedness: VTK's is kept
