@@ -11,7 +11,8 @@
 #
 # Whole aortas drawn from the whole-aorta model (mode weights standard normal, truncated at
 # `sd_limit`), each made into a CFD case: the capped surface with VMTK's face labels
-# (`CellEntityIds`: wall 1, inlet 2, outlets 3 and up), one STL per face, a tetrahedral mesh at
+# (`CellEntityIds`: wall 1, inlet 2, outlets 3 and up), one STL per face, a volume mesh (tetrahedra,
+# and `layers` of boundary-layer prisms along the wall) at
 # `edge_size` (gmsh) with its quality, and `case.json` with the boundary conditions (steady inlet
 # flow, Murray's split, a three-element Windkessel per outlet). Implausible draws are rejected,
 # counted and never written. `ssm sample` makes the same cases outside the registry.

@@ -279,8 +279,8 @@ def cmd_explore(args) -> int:
 def cmd_sample(args) -> int:
     """Draw whole aortas from a whole-aorta model (mode weights standard normal, truncated at
     --sd-limit) and write each as a CFD case folder: the capped surface with its face labels
-    (surface.vtp, one STL per face), a tetrahedral mesh (mesh.vtu) and case.json with the
-    boundary conditions. Implausible draws are rejected, counted and never written; draws go on
+    (surface.vtp, one STL per face), a volume mesh (mesh.vtu: tetrahedra, and boundary-layer
+    prisms along the wall) and case.json with the boundary conditions. Implausible draws are rejected, counted and never written; draws go on
     until N cases are made (or 10 N draws)."""
     import json
     import os

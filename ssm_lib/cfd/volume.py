@@ -1,5 +1,5 @@
-"""Volume meshes of capped, labelled surfaces with gmsh, and their quality measured from the
-tetrahedra themselves.
+"""Volume meshes of capped, labelled surfaces with gmsh (tetrahedra, and boundary-layer prisms
+along the wall), and their quality measured from the elements themselves.
 
 Why gmsh (measured on the synthetic model's mean whole aorta, 161 cm3, one core; see
 ``benchmarks/bench_cases.py`` and README):
@@ -8,7 +8,7 @@ Why gmsh (measured on the synthetic model's mean whole aorta, 161 cm3, one core;
   TetGen keeps the input triangles (the parent grid's are about 1 x 3.7 mm) or splits them
   itself, and at 1 mm made 2.1-3.3 million tetrahedra in 100-155 s against gmsh's 0.83 million;
 - its HXT algorithm is the fastest 3D mesher we measured here;
-- it supports boundary-layer prisms (``extrudeBoundaryLayer``); they are not made here yet.
+- it makes boundary-layer prisms (``extrudeBoundaryLayer``), which TetGen does not.
 
 The route: the capped surface goes in as one discrete surface; :func:`gmsh.model.mesh.
 classifySurfaces` splits it into patches that can be parametrised (the caps meet the wall at
@@ -20,15 +20,25 @@ target size (2D Delaunay, half the time of gmsh's default frontal algorithm here
 inside it. When a 3D algorithm fails, the next is tried, then a finer size (:data:`ROUND_EDGES`);
 a surface that no angle parametrises is refused at once, since no size or algorithm changes that.
 
+Boundary layers (``layers`` > 0): the wall alone goes in, is parametrised and remeshed as above,
+and its mesh is extruded inward into prism layers (the first a tenth of the edge size thick by
+default, each next 1.2 times thicker) along its vertex normals, smoothed over a few rings
+(:func:`smooth_normals`, given to gmsh as a vector view) so that they turn gradually at the
+wall's creases; a plane surface closes the core at each end and gmsh meshes the core with
+tetrahedra. The layers' end faces are put back in the caps' planes. Where prisms invert (where a
+remeshed triangle cuts across a bend tighter than the edge size, it can lie 60-80 degrees off the
+surface it remeshes), gmsh's own normals are tried, then no layers; ``case.json`` records what was
+tried and why (:data:`LAYER_TRIES`).
+
 Meshing the volume inside the input triangles as they are (no parametrisation) was measured as
 a fallback and dropped: on the synthetic draws gmsh refused, it either failed too (HXT: "no
 tetrahedra") or took 730 s with a 1st-percentile dihedral angle of 4.7 degrees; TetGen on the
 same surfaces made 3.1 million tetrahedra in 142 s, some degenerate, or stopped with an internal
 error.
 
-Quality is computed here from the tetrahedra, not taken from the mesher: signed volume, the
-dihedral angles and the radius-edge ratio (circumradius over shortest edge; 0.61 for the regular
-tetrahedron).
+Quality is computed here from the elements, not taken from the mesher: signed volumes (each
+prism as three tetrahedra), and for the tetrahedra the dihedral angles and the radius-edge ratio
+(circumradius over shortest edge; 0.61 for the regular tetrahedron).
 """
 
 from __future__ import annotations
