@@ -340,48 +340,54 @@ def _geometry(gmsh, points, tris, labels, tree) -> dict[int, int]:
 
 
 def _geometry_with_layers(
-    gmsh, points, tris, labels, heights, wall, smoothing: int | None
+    gmsh, points, tris, labels, tree, heights, wall, smoothing: int | None
 ) -> dict[int, int]:
-    """A fresh gmsh model with boundary layers: the wall alone is split into patches and
-    parametrised (as :func:`_geometry` does), its mesh extruded inward along the normals into
-    prism layers of the cumulative ``heights`` (gmsh's ``extrudeBoundaryLayer``), and the core
-    closed by a plane surface in each end's hole. Returns the wall patches' face label; the
-    faces where the layers meet the ends, and the plane surfaces in them, are labelled once
-    meshed (:func:`_read_mesh`)."""
-    wall_tris = tris[labels == wall]
-    used = np.unique(wall_tris)
-    remap = np.full(len(points), -1, dtype=np.int64)
-    remap[used] = np.arange(len(used))
+    """A fresh gmsh model with boundary layers: the capped surface is split into patches and
+    parametrised as :func:`_geometry` does (the wall alone, open at its ends, fails to
+    parametrise on shapes the capped surface passes), the wall patches' mesh is extruded inward
+    into prism layers of the cumulative ``heights`` (gmsh's ``extrudeBoundaryLayer``), along the
+    wall's smoothed vertex normals (``smoothing`` passes, None: gmsh's own), the caps are removed
+    and the core closed by a plane surface in each end's hole. Returns the wall patches' face
+    label; the faces where the layers meet the ends, and the plane surfaces in them, are
+    labelled once meshed (:func:`_read_mesh`)."""
     if smoothing is not None:
-        normals = smooth_normals(points[used], remap[wall_tris], smoothing)
+        wall_tris = tris[labels == wall]
+        used = np.unique(wall_tris)
+        remap = np.full(len(points), -1, dtype=np.int64)
+        remap[used] = np.arange(len(used))
+        q, t = points[used], remap[wall_tris]
+        normals = smooth_normals(q, t, smoothing)
+        data = np.concatenate(
+            [q[t].transpose(0, 2, 1).reshape(-1, 9), normals[t].reshape(-1, 9)], axis=1
+        ).ravel()
     errors = []
     for angle in FEATURE_ANGLES:
         try:
-            walls = _classified(gmsh, points[used], remap[wall_tris], angle)
+            patches = _classified(gmsh, points, tris, angle)
+            patch_label = {tag: _nearest_label(gmsh, tag, tree, labels) for tag in patches}
         except Exception as exc:
             errors.append(f"{angle:g} deg: {exc}")
             continue
+        walls = [t for t, lab in patch_label.items() if lab == wall]
+        caps = [t for t, lab in patch_label.items() if lab != wall]
         gmsh.option.setNumber("Geometry.ExtrudeReturnLateralEntities", 0)
         view = -1  # gmsh's own normals: the mean of the remeshed triangles' round each node
         if smoothing is not None:
-            q, t = points[used], remap[wall_tris]
-            data = np.concatenate(
-                [q[t].transpose(0, 2, 1).reshape(-1, 9), normals[t].reshape(-1, 9)], axis=1
-            )
             view = gmsh.view.add("normals")
-            gmsh.view.addListData(view, "VT", len(t), data.ravel())
+            gmsh.view.addListData(view, "VT", len(t), data)
             view = gmsh.view.getIndex(view)
         out = gmsh.model.geo.extrudeBoundaryLayer(
-            [(2, t) for t in walls], [1] * len(heights), [-h for h in heights], True, viewIndex=view
+            [(2, w) for w in walls], [1] * len(heights), [-h for h in heights], True, viewIndex=view
         )
         top = [tag for dim, tag in out if dim == 2]
         gmsh.model.geo.synchronize()
+        gmsh.model.removeEntities([(2, c) for c in caps])
         holes = [abs(tag) for _, tag in gmsh.model.getBoundary([(2, t) for t in top])]
         plugs = [gmsh.model.geo.addPlaneSurface([lp]) for lp in gmsh.model.geo.addCurveLoops(holes)]
         gmsh.model.geo.addVolume([gmsh.model.geo.addSurfaceLoop(top + plugs)])
         gmsh.model.geo.synchronize()
-        return {t: int(wall) for t in walls}
-    raise ValueError("gmsh cannot parametrise the wall (" + "; ".join(errors) + ")")
+        return {w: int(wall) for w in walls}
+    raise ValueError("gmsh cannot parametrise the capped surface (" + "; ".join(errors) + ")")
 
 
 def _boundary_surfaces(gmsh) -> list[int]:
@@ -488,7 +494,7 @@ def _mesh_sizes(
         try:
             if heights:
                 patch_label = _geometry_with_layers(
-                    gmsh, points, tris, labels, heights, wall, smoothing
+                    gmsh, points, tris, labels, tree, heights, wall, smoothing
                 )
             else:
                 patch_label = _geometry(gmsh, points, tris, labels, tree)
