@@ -109,7 +109,7 @@ def _tree_rss(pid: int) -> tuple[int, int]:
 
 
 def sample_run(
-    registry: Path, n: int, edge_size: float, workers: int, extension=0.0, layers=0
+    registry: Path, n: int, edge_size: float, workers: int, extension=0.0, layers=0, keep=False
 ) -> None:
     out = Path(tempfile.mkdtemp(prefix="bench_sample_")) / "cases"
     cmd = [
@@ -152,7 +152,33 @@ def sample_run(
     )
     for kind, count in summary["reasons"].items():
         print(f"  rejected {count}: {kind}")
-    shutil.rmtree(out.parent, ignore_errors=True)
+    cases = [json.loads((out / n / "case.json").read_text()) for n in summary["cases"]]
+    if cases:
+
+        def spread(values, fmt="{:.0f}"):
+            v = np.asarray(values, dtype=float)
+            return (
+                f"{fmt.format(v.min())}-{fmt.format(v.max())} (median {fmt.format(np.median(v))})"
+            )
+
+        m = [c["mesh"] for c in cases]
+        print(f"  s per case on a worker: {spread([c['times']['total_s'] for c in cases])}")
+        print(f"  volume mesh s: {spread([c['times']['volume_mesh_s'] for c in cases])}")
+        print(f"  tetrahedra: {spread([x['tetrahedra'] for x in m])}")
+        print(f"  prisms: {spread([x['prisms'] for x in m])}")
+        layered = sum(x["boundary_layers"] > 0 for x in m)
+        print(f"  with boundary layers: {layered} of {len(m)}")
+        print(f"  min dihedral: {spread([x['min_dihedral_deg'] for x in m], '{:.2f}')}")
+        print(
+            f"  1st percentile dihedral: {spread([x['min_dihedral_p01_deg'] for x in m], '{:.1f}')}"
+        )
+        print(f"  max dihedral: {spread([x['max_dihedral_deg'] for x in m], '{:.1f}')}")
+        print(f"  radius-edge p99: {spread([x['radius_edge_ratio_p99'] for x in m], '{:.2f}')}")
+        print(f"  radius-edge max: {spread([x['max_radius_edge_ratio'] for x in m], '{:.0f}')}")
+    if keep:
+        print(f"  cases kept in {out}")
+    else:
+        shutil.rmtree(out.parent, ignore_errors=True)
 
 
 def main() -> None:
@@ -165,10 +191,17 @@ def main() -> None:
     ap.add_argument("--extension", type=float, default=0.0)
     ap.add_argument("--layers", type=int, default=0)
     ap.add_argument("--compare-layers", action="store_true")
+    ap.add_argument("--keep", action="store_true", help="keep the sampled cases (--sample)")
     args = ap.parse_args()
     if args.sample:
         sample_run(
-            args.registry, args.sample, args.edge_size, args.workers, args.extension, args.layers
+            args.registry,
+            args.sample,
+            args.edge_size,
+            args.workers,
+            args.extension,
+            args.layers,
+            args.keep,
         )
     else:
         layers = (0, args.layers or 3) if args.compare_layers else (args.layers,)
