@@ -1,4 +1,6 @@
-"""Reading and writing surface mesh files (VTP, VTK, STL, PLY, OBJ) and their per-sample sidecars."""
+"""Reading and writing surface mesh files (VTP, VTK, STL, PLY, OBJ), reading segmentations
+(NRRD, NIfTI, MetaImage label maps, made into surfaces by :mod:`ssm_lib.io.label_maps`), and
+their per-sample sidecars."""
 
 from __future__ import annotations
 
@@ -10,12 +12,28 @@ import warnings
 from pathlib import Path
 
 from ssm_lib.errors import SampleError
+from ssm_lib.io.label_maps import LABEL_SUFFIXES
 
 MESH_SUFFIXES = (".vtp", ".vtk", ".stl", ".ply", ".obj")
+#: every input a cohort folder may hold
+INPUT_SUFFIXES = MESH_SUFFIXES + LABEL_SUFFIXES
+#: what a sample id drops from a file name, longest first
+_ID_SUFFIXES = (".seg.nrrd", ".nii.gz")
+
+
+def input_suffix(path) -> str:
+    """A file's input type: its suffix, lower case, ``.nii.gz`` counted as one."""
+    name = Path(path).name.lower()
+    return ".nii.gz" if name.endswith(".nii.gz") else Path(name).suffix
 
 
 def sample_id(path) -> str:
-    """Sample ids are the mesh file stems (``saitta_0001``)."""
+    """Sample ids are the input file names without their type (``saitta_0001`` from
+    ``saitta_0001.vtp``, ``D1`` from ``D1.seg.nrrd``, ``aorta_0001`` from ``aorta_0001.nii.gz``)."""
+    name = Path(path).name
+    for suffix in _ID_SUFFIXES:
+        if name.lower().endswith(suffix):
+            return name[: -len(suffix)]
     return Path(path).stem
 
 
@@ -88,22 +106,31 @@ def _quiet_vtk(record: logging.LogRecord) -> bool:
     return not record.pathname.endswith(os.path.join("utilities", "observers.py"))
 
 
-def read_mesh(path):
-    """Read one mesh file through pyvista; a clear error names the file when it cannot be read."""
+def read_mesh(path, options: dict | None = None):
+    """Read one mesh file through pyvista, or make the surface of a label map's aorta
+    (``options``: the sidecar's label-map keys, see :func:`ssm_lib.io.label_maps.
+    read_segmentation`); a clear error names the file when it cannot be read."""
     import pyvista as pv
 
     path = Path(path)
     sid = sample_id(path)
-    if path.suffix.lower() not in MESH_SUFFIXES:
+    if input_suffix(path) not in INPUT_SUFFIXES:
         raise SampleError(
             sid,
             f"{path.name}: unsupported file type {path.suffix!r}",
-            f"give one of {', '.join(MESH_SUFFIXES)}",
+            f"give one of {', '.join(INPUT_SUFFIXES)}",
         )
     hint = "check that the file is a complete, uncorrupted mesh"
     problem = path_problem(path)
     if problem:
         raise SampleError(sid, problem, "fix or remove it")
+    if input_suffix(path) in LABEL_SUFFIXES:
+        from ssm_lib.io.label_maps import read_segmentation
+
+        try:
+            return read_segmentation(path, options, sample=sid)
+        except ValueError as exc:  # the label's mask made no surface
+            raise SampleError(sid, f"{path.name}: {exc}", "check the label map's label") from None
     try:
         problem = _format_problem(path)
     except OSError as exc:
@@ -147,7 +174,7 @@ def read_sidecar(path) -> dict:
     """
     path = Path(path)
     for suffix in (".json", ".yaml", ".yml"):
-        side = path.with_suffix(suffix)
+        side = path.parent / f"{sample_id(path)}{suffix}"
         if side.is_file():
             try:
                 text = side.read_text()
@@ -188,13 +215,15 @@ def list_meshes(folder) -> list[Path]:
             "folder that holds the meshes (--cohort DIR or cohort.source)"
         )
     try:
-        files = sorted(p for p in folder.iterdir() if p.suffix.lower() in MESH_SUFFIXES)
+        files = sorted(p for p in folder.iterdir() if input_suffix(p) in INPUT_SUFFIXES)
     except PermissionError:
         raise PermissionError(
             f"cohort folder {folder} cannot be listed (permission denied)"
         ) from None
     if not files:
-        raise FileNotFoundError(f"no meshes ({', '.join(MESH_SUFFIXES)}) in cohort folder {folder}")
+        raise FileNotFoundError(
+            f"no meshes or label maps ({', '.join(INPUT_SUFFIXES)}) in cohort folder {folder}"
+        )
     return files
 
 

@@ -19,7 +19,8 @@ import xarray as xr
 
 from ssm_lib.io.dataset import meshes_to_dataset, set_provenance
 from ssm_lib.io.mesh_files import (
-    MESH_SUFFIXES,
+    INPUT_SUFFIXES,
+    input_suffix,
     list_meshes,
     path_problem,
     samples_by_id,
@@ -37,7 +38,7 @@ def source_fingerprint(source: str) -> dict:
     files = sorted(
         p
         for p in folder.iterdir()
-        if p.suffix.lower() in MESH_SUFFIXES + (".json", ".yaml", ".yml")
+        if input_suffix(p) in INPUT_SUFFIXES + (".json", ".yaml", ".yml")
     )
     for p in files:
         h.update(p.name.encode() + b"\0")

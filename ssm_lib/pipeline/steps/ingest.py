@@ -79,12 +79,19 @@ def ingest_surface(
     return IngestedSample(sample, source, aorta, int(surf.n_points), notes)
 
 
+#: sidecar keys that say how a label map becomes a surface (:mod:`ssm_lib.io.label_maps`)
+LABEL_MAP_KEYS = ("label", "max_anisotropy", "iso_mm", "sigma_mm", "smoothing", "target_faces")
+
+
 def ingest_file(path, **kwargs) -> IngestedSample:
-    """Read a mesh file and its sidecar override (``<stem>.json``/``.yaml``) and ingest it."""
+    """Read a mesh file or a label map and its sidecar override (``<sample>.json``/``.yaml``)
+    and ingest it."""
     path = Path(path)
     sid = sample_id(path)
+    overrides = read_sidecar(path)
+    surface = {k: overrides.pop(k) for k in LABEL_MAP_KEYS if k in overrides}
     return ingest_surface(
-        read_mesh(path), sid, source=str(path), overrides=read_sidecar(path), **kwargs
+        read_mesh(path, surface), sid, source=str(path), overrides=overrides, **kwargs
     )
 
 
