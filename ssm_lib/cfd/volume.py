@@ -486,8 +486,12 @@ def _mesh_sizes(
     cap_labels,
 ):
     """The first mesh gmsh makes over the sizes of :func:`_sizes` and the 3D algorithms, with
-    the boundary layers of ``heights`` (none if empty); None if none (the failures noted)."""
-    for size, algorithm in [(h, a) for h in _sizes(edge_size, min_radius) for a in ALGORITHMS]:
+    the boundary layers of ``heights`` (none if empty); None if none (the failures noted).
+    With layers, HXT at the asked size alone: where it fails, the volume is meshed without
+    layers next, and trying the other algorithm and size with layers first made a shape gmsh
+    refuses cost up to 12 gmsh runs."""
+    tries = [(h, a) for h in _sizes(edge_size, min_radius) for a in ALGORITHMS]
+    for size, algorithm in tries[:1] if heights else tries:
         gmsh.option.setNumber("Mesh.MeshSizeMax", size)
         gmsh.option.setNumber("Mesh.MeshSizeMin", 0.2 * size)
         gmsh.option.setNumber("Mesh.Algorithm3D", algorithm)
