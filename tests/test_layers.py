@@ -21,8 +21,10 @@ PACKAGE = Path(__file__).resolve().parents[1] / "ssm_lib"
 #: third-party packages each layer may import (its own package and ssm_lib.errors always)
 SCIENTIFIC = {"numpy", "scipy", "pyvista", "vtk", "vtkmodules"}
 ALLOWED_THIRD_PARTY = {
-    # geodesics, the VMTK route and robust mesh booleans (manifold3d: whole-aorta surfaces)
-    "geometry": SCIENTIFIC | {"pygeodesic", "potpourri3d", "vmtk", "manifold3d"},
+    # geodesics, the VMTK route, robust mesh booleans (manifold3d: whole-aorta surfaces) and
+    # mesh decimation (fast_simplification: surfaces of label maps)
+    "geometry": SCIENTIFIC
+    | {"pygeodesic", "potpourri3d", "vmtk", "manifold3d", "fast_simplification"},
     # the estimator's manners are scikit-learn's; its learned arrays are also an xarray Dataset
     "shape": SCIENTIFIC | {"sklearn", "xarray"},
     # simulation cases: volume meshes with gmsh
@@ -181,9 +183,9 @@ def test_the_rule_names_a_planted_forbidden_import(tmp_path):
     assert violations(pkg) == [
         "ssm_lib/geometry/bad.py:5 imports ssm_lib.pipeline.registry (geometry may import "
         "only errors, geometry)",
-        "ssm_lib/geometry/worse.py:1 imports xarray (geometry may import only manifold3d, "
-        "numpy, potpourri3d, pygeodesic, pyvista, scipy, vmtk, vtk, vtkmodules and the "
-        "stdlib)",
+        "ssm_lib/geometry/worse.py:1 imports xarray (geometry may import only "
+        "fast_simplification, manifold3d, numpy, potpourri3d, pygeodesic, pyvista, scipy, vmtk, "
+        "vtk, vtkmodules and the stdlib)",
         "ssm_lib/viz/bad.py:1 imports ssm_lib.pipeline (viz may import only errors, geometry, "
         "io, shape, viz)",
     ]
