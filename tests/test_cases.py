@@ -274,7 +274,7 @@ def test_two_sampled_cases_pass_every_check_read_back_from_their_files(model_fil
         )
         mesh = case["mesh"]
         assert mesh["boundary_layers_asked"] == 3 and len(vm.prisms) == mesh["prisms"]
-        # 3 layers, or none and why: at 3 mm the tube model's vessels are 2-3 edges round, and
+        # 3 layers, or none and why: at 3 mm the tube model's vessels are a few edges round, and
         # gmsh's remeshed triangles there can lie 60-80 degrees off the surface they remesh
         if mesh["boundary_layers"] == 0:
             assert len(vm.prisms) == 0 and mesh["mesher_attempts_failed"]
