@@ -176,7 +176,7 @@ PRISM_GMSH_VTK = [0, 2, 1, 3, 5, 4]
 _PRISM_TETS = [(0, 1, 2, 3), (1, 2, 3, 4), (2, 3, 4, 5)]
 
 
-def prism_volumes(points: np.ndarray, prisms: np.ndarray) -> np.ndarray:
+def prism_volumes(points: np.ndarray, prisms: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Signed volume (mm3) of each prism in VTK's wedge order: the smallest of its three
     tetrahedra's, times three (negative when any part of it is inverted), and its volume when
     all three are positive. Returns (smallest_part_times_3, volume)."""
@@ -320,23 +320,26 @@ def _classified(gmsh, points, tris, angle) -> list[int]:
     return [tag for _, tag in gmsh.model.getEntities(2)]
 
 
-def _geometry(gmsh, points, tris, labels, tree) -> dict[int, int]:
-    """A fresh gmsh model of the volume inside the surface: the surface split into patches gmsh
-    can parametrise (the first angle of :data:`FEATURE_ANGLES` that works) and a volume inside
-    them. Returns each boundary patch's face label."""
+def _parametrised(gmsh, points, tris, labels, tree) -> dict[int, int]:
+    """A fresh gmsh model of the capped surface split into patches gmsh can parametrise, at the
+    first angle of :data:`FEATURE_ANGLES` that works; each patch's face label."""
     errors = []
     for angle in FEATURE_ANGLES:
         try:
             patches = _classified(gmsh, points, tris, angle)
-            patch_label = {tag: _nearest_label(gmsh, tag, tree, labels) for tag in patches}
+            return {tag: _nearest_label(gmsh, tag, tree, labels) for tag in patches}
         except Exception as exc:
             errors.append(f"{angle:g} deg: {exc}")
-            continue
-        loop = gmsh.model.geo.addSurfaceLoop(sorted(patch_label))
-        gmsh.model.geo.addVolume([loop])
-        gmsh.model.geo.synchronize()
-        return patch_label
     raise ValueError("gmsh cannot parametrise the capped surface (" + "; ".join(errors) + ")")
+
+
+def _geometry(gmsh, points, tris, labels, tree) -> dict[int, int]:
+    """A fresh gmsh model of the volume inside the surface: its patches
+    (:func:`_parametrised`) and a volume inside them. Returns each patch's face label."""
+    patch_label = _parametrised(gmsh, points, tris, labels, tree)
+    gmsh.model.geo.addVolume([gmsh.model.geo.addSurfaceLoop(sorted(patch_label))])
+    gmsh.model.geo.synchronize()
+    return patch_label
 
 
 def _geometry_with_layers(
@@ -360,34 +363,26 @@ def _geometry_with_layers(
         data = np.concatenate(
             [q[t].transpose(0, 2, 1).reshape(-1, 9), normals[t].reshape(-1, 9)], axis=1
         ).ravel()
-    errors = []
-    for angle in FEATURE_ANGLES:
-        try:
-            patches = _classified(gmsh, points, tris, angle)
-            patch_label = {tag: _nearest_label(gmsh, tag, tree, labels) for tag in patches}
-        except Exception as exc:
-            errors.append(f"{angle:g} deg: {exc}")
-            continue
-        walls = [t for t, lab in patch_label.items() if lab == wall]
-        caps = [t for t, lab in patch_label.items() if lab != wall]
-        gmsh.option.setNumber("Geometry.ExtrudeReturnLateralEntities", 0)
-        view = -1  # gmsh's own normals: the mean of the remeshed triangles' round each node
-        if smoothing is not None:
-            view = gmsh.view.add("normals")
-            gmsh.view.addListData(view, "VT", len(t), data)
-            view = gmsh.view.getIndex(view)
-        out = gmsh.model.geo.extrudeBoundaryLayer(
-            [(2, w) for w in walls], [1] * len(heights), [-h for h in heights], True, viewIndex=view
-        )
-        top = [tag for dim, tag in out if dim == 2]
-        gmsh.model.geo.synchronize()
-        gmsh.model.removeEntities([(2, c) for c in caps])
-        holes = [abs(tag) for _, tag in gmsh.model.getBoundary([(2, t) for t in top])]
-        plugs = [gmsh.model.geo.addPlaneSurface([lp]) for lp in gmsh.model.geo.addCurveLoops(holes)]
-        gmsh.model.geo.addVolume([gmsh.model.geo.addSurfaceLoop(top + plugs)])
-        gmsh.model.geo.synchronize()
-        return {w: int(wall) for w in walls}
-    raise ValueError("gmsh cannot parametrise the capped surface (" + "; ".join(errors) + ")")
+    patch_label = _parametrised(gmsh, points, tris, labels, tree)
+    walls = [t for t, lab in patch_label.items() if lab == wall]
+    caps = [t for t, lab in patch_label.items() if lab != wall]
+    gmsh.option.setNumber("Geometry.ExtrudeReturnLateralEntities", 0)
+    view = -1  # gmsh's own normals: the mean of the remeshed triangles' round each node
+    if smoothing is not None:
+        view = gmsh.view.add("normals")
+        gmsh.view.addListData(view, "VT", len(t), data)
+        view = gmsh.view.getIndex(view)
+    out = gmsh.model.geo.extrudeBoundaryLayer(
+        [(2, w) for w in walls], [1] * len(heights), [-h for h in heights], True, viewIndex=view
+    )
+    top = [tag for dim, tag in out if dim == 2]
+    gmsh.model.geo.synchronize()
+    gmsh.model.removeEntities([(2, c) for c in caps])
+    holes = [abs(tag) for _, tag in gmsh.model.getBoundary([(2, t) for t in top])]
+    plugs = [gmsh.model.geo.addPlaneSurface([lp]) for lp in gmsh.model.geo.addCurveLoops(holes)]
+    gmsh.model.geo.addVolume([gmsh.model.geo.addSurfaceLoop(top + plugs)])
+    gmsh.model.geo.synchronize()
+    return {w: int(wall) for w in walls}
 
 
 def _boundary_surfaces(gmsh) -> list[int]:
@@ -408,19 +403,19 @@ def _read_mesh(gmsh, patch_label, cap_tree, cap_labels):
     index[node_tags.astype(np.int64)] = np.arange(len(node_tags))
     pts = coords.reshape(-1, 3)
 
-    def elements(dim, tag, kind):
+    def elements(tag, kind):
         tags = gmsh.model.mesh.getElementsByType(kind, tag)[1]
         return index[np.asarray(tags, dtype=np.int64).reshape(-1, _NODES[kind])]
 
-    tets = elements(3, -1, 4)
-    prisms = elements(3, -1, 6)[:, PRISM_GMSH_VTK]
+    tets = elements(-1, 4)
+    prisms = elements(-1, 6)[:, PRISM_GMSH_VTK]
     faces = {3: ([], []), 4: ([], [])}
     for tag in _boundary_surfaces(gmsh):
         lab = patch_label.get(tag)
         if lab is None:
             lab = _nearest_label(gmsh, tag, cap_tree, cap_labels)
         for kind, n in ((2, 3), (3, 4)):
-            el = elements(2, tag, kind)
+            el = elements(tag, kind)
             faces[n][0].append(el)
             faces[n][1].append(np.full(len(el), lab, dtype=np.int32))
     (tri, tri_ids), (quad, quad_ids) = (
