@@ -144,3 +144,52 @@ def test_vmtk_centerlines_option_gives_the_same_parent(real_data):
     assert [lp.branch for lp in par.loops] == [lp.branch for lp in native.loops]
     d, _ = cKDTree(resample(native.centerline.points, 0.1)).query(par.centerline.points[5:-5])
     assert d.mean() < 1.5
+
+
+def _plane_distance(points, origin, normal):
+    return np.abs((points - origin) @ normal)
+
+
+def test_anatomical_cuts_keep_the_asked_extent_about_the_ostia():
+    """The same anatomy in every sample: cut 30 mm upstream of the first ostium and 120 mm
+    beyond the last, the parent centerline runs 30 + (last - first) + 120 mm (1 mm: the cut
+    planes are perpendicular to the centerline, so its arc length between them is the asked
+    one up to the trim of its ends), the two new ends are planar loops in those planes
+    (perpendicular to the centerline within 5 degrees: the cut takes the chord over a radius
+    either side as the tangent, this test the first or last 2.5 mm), the ostium loops are the uncut parent's
+    (within 0.01 mm: the branches are clipped by the same rule, against the parent's tube
+    resampled from its new end), and the landmarks say where
+    the cuts were. Asking for more than the sample has keeps that end whole, with a note."""
+    truth = S.make_aorta(S.AortaParams(), "cut")
+    aorta = ingest_surface(truth.mesh, "cut").aorta
+    whole = extract_parent(aorta, "cut")
+    par = extract_parent(aorta, "cut", proximal_mm=30.0, distal_mm=120.0)
+    lo, first, last, hi = par.landmarks.abscissa
+    assert (first, last) == pytest.approx(tuple(whole.landmarks.abscissa[1:3]), abs=1e-9)
+    assert np.isnan(whole.landmarks.abscissa[[0, 3]]).all()
+    assert lo == pytest.approx(first - 30.0) and hi == pytest.approx(last + 120.0)
+    assert par.landmarks.length_mm == pytest.approx(whole.centerline.abscissa[-1], abs=1e-6)
+    assert par.centerline.abscissa[-1] == pytest.approx(hi - lo, abs=1.0)
+    assert [lp.branch for lp in par.loops] == [lp.branch for lp in whole.loops]
+    for a, b in zip(par.loops, whole.loops, strict=True):
+        pa = np.asarray(par.with_holes.points)[a.vertices]
+        pb = np.asarray(whole.with_holes.points)[b.vertices]
+        assert cKDTree(pb).query(pa)[0].max() < 0.01
+    cl = par.centerline
+    pts = np.asarray(par.with_holes.points)
+    ends = [lp for lp in boundary_loops(par.filled)]
+    assert len(ends) == 2
+    for end, k in ((cl.points[0], 0), (cl.points[-1], -1)):
+        lp = min(ends, key=lambda lp: np.linalg.norm(lp.center - end))
+        tangent = cl.points[5] - cl.points[0] if k == 0 else cl.points[-1] - cl.points[-6]
+        tangent /= np.linalg.norm(tangent)
+        loop_pts = np.asarray(par.filled.points)[lp.point_ids]
+        assert np.linalg.norm(lp.center - end) < 1.0
+        normal = np.linalg.svd(loop_pts - loop_pts.mean(axis=0))[2][2]
+        assert _plane_distance(loop_pts, loop_pts.mean(axis=0), normal).max() < 1e-6
+        assert abs(normal @ tangent) > np.cos(np.radians(5.0))
+    assert len(pts) < len(np.asarray(whole.with_holes.points))
+    far = extract_parent(aorta, "cut", proximal_mm=first + 5.0, distal_mm=1000.0)
+    assert np.isnan(far.landmarks.abscissa[[0, 3]]).all()
+    assert far.centerline.abscissa[-1] == pytest.approx(whole.centerline.abscissa[-1], abs=1e-6)
+    assert sum("kept whole" in n for n in far.notes) == 2

@@ -40,6 +40,7 @@ class Parent:
     branch_centerlines: dict[str, list[Centerline]] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
     patch: np.ndarray | None = None  # int8 per filled vertex, 1 inside a hole (None: by index)
+    landmarks: Landmarks | None = None  # where it was cut to the cohort's anatomy
 
 
 class _Tube:
@@ -167,6 +168,20 @@ def _behind_piece(mesh, sp: np.ndarray, near: np.ndarray) -> np.ndarray:
     return behind & (label == label[start])
 
 
+def _plane_cut(mesh, origin: np.ndarray, t: np.ndarray, near: np.ndarray):
+    """The surface without the piece behind the plane (``origin``, ``t`` pointing to what stays)
+    that holds the point nearest ``near``. Only that piece: an infinite plane would also cut
+    the descending aorta, which passes beside the root."""
+    side = mesh.copy()
+    side.point_data.clear()
+    sp = (np.asarray(side.points) - origin) @ t
+    side.point_data["_s"] = np.where(
+        _behind_piece(side, sp, near), sp, np.maximum(np.abs(sp), 1e-9)
+    )
+    m = side.clip_scalar(scalars="_s", value=0.0, invert=False)
+    return m.extract_surface(algorithm="dataset_surface").triangulate().clean(tolerance=0.0)
+
+
 def _trim_ends(mesh, cl: Centerline, sample: str, margin: float = 0.5):
     """The surface cut by a plane perpendicular to the centerline at each end, ``margin`` mm
     inside the end loop's innermost point, so both ends are clean planar loops (a ragged or
@@ -193,16 +208,7 @@ def _trim_ends(mesh, cl: Centerline, sample: str, margin: float = 0.5):
             keep[:run] = False
         else:
             keep[len(keep) - run :] = False
-        side = m.copy()
-        side.point_data.clear()
-        # Only the piece behind the plane that holds this end's loop: an infinite plane would
-        # also cut the descending aorta, which passes beside the root.
-        sp = (np.asarray(side.points) - origin) @ t
-        side.point_data["_s"] = np.where(
-            _behind_piece(side, sp, lp.center), sp, np.maximum(np.abs(sp), 1e-9)
-        )
-        m = side.clip_scalar(scalars="_s", value=0.0, invert=False)
-        m = m.extract_surface(algorithm="dataset_surface").triangulate().clean(tolerance=0.0)
+        m = _plane_cut(m, origin, t, lp.center)
     middle = cl.points[len(cl.points) // 2]
     m = keep_component_containing(m, middle)
     m.point_data.clear()
@@ -217,34 +223,123 @@ def _trim_ends(mesh, cl: Centerline, sample: str, margin: float = 0.5):
     return m, Centerline(p, r, arc_length(p)), planes
 
 
-def extract_parent(aorta, sample: str = "") -> Parent:
-    """Cut the arch branches of an opened aorta (:class:`ssm_lib.geometry.ends.OpenedAorta`) off at their
-    ostia and fill the holes. Raises :class:`SampleError` when a branch cannot be cut cleanly."""
-    from ssm_lib.geometry.sections import SectionCutter
+#: the anatomical landmarks of a parent, in order along its centerline (see :class:`Landmarks`)
+LANDMARKS = ("proximal_cut", "first_ostium", "last_ostium", "distal_cut")
 
-    cutter = SectionCutter(aorta.mesh)  # one for every centerline refined on this mesh
-    mesh, pcl, planes = _trim_ends(aorta.mesh, parent_centerline(aorta, cutter), sample)
-    ptube = _Tube(pcl)
-    groups: dict[str, list] = {}
-    for e in aorta.ends:
-        if e.role == "branch":
-            groups.setdefault(e.branch, []).append(e)
-    if not groups:
+
+@dataclass
+class Landmarks:
+    """Where a parent was cut to the same anatomy as the rest of the cohort.
+
+    ``abscissa`` (mm) of each of :data:`LANDMARKS` along the parent centerline before the cut,
+    from its root end: the first and last ostia (the projections of the first and last ostium
+    loops' centres onto the centerline), and the proximal and distal cuts (``proximal_mm``
+    upstream of the first ostium, ``distal_mm`` downstream of the last; NaN where that end was
+    kept whole). ``points`` (4, 3) are the same places on the centerline; ``length_mm`` the
+    centerline's length before the cuts."""
+
+    abscissa: np.ndarray
+    points: np.ndarray
+    length_mm: float
+
+
+def _ostium_abscissae(cl: Centerline, cut, holes) -> np.ndarray:
+    """Abscissa (mm) on ``cl`` of each hole loop's centre, in the holes' order."""
+    pts = np.asarray(cut.points)
+    centres = np.array([pts[lp.point_ids].mean(axis=0) for lp in holes])
+    _, at = cKDTree(cl.points).query(centres)
+    return cl.abscissa[at]
+
+
+def _at_abscissa(cl: Centerline, s: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """The point, unit tangent (towards larger abscissa) and radius of ``cl`` at abscissa ``s``.
+    The tangent is the chord over one local radius (at least 5 mm) either side: a centerline
+    wanders by a few mm in a wide root, and a cut perpendicular to a 2 mm chord there would
+    run obliquely through the wall."""
+    a = cl.abscissa
+    r = float(np.interp(s, a, cl.radius))
+
+    def point(q):
+        return np.array([np.interp(q, a, cl.points[:, k]) for k in range(3)])
+
+    w = max(5.0, r)
+    t = point(min(s + w, a[-1])) - point(max(s - w, 0.0))
+    return point(s), t / np.linalg.norm(t), r
+
+
+def _cut_to_anatomy(mesh, cl: Centerline, planes, s_lo, s_hi, s_ostia, sample: str):
+    """The trimmed parent wall cut again by a plane perpendicular to its centerline at abscissa
+    ``s_lo`` (proximal) and at ``s_hi`` (distal); ``None`` keeps that end.
+
+    A plane that would cross the end it replaces (a root whose centerline bends fast, so the
+    planes meet inside the vessel) moves away from that end, 1 mm at a time, until it does not,
+    but no nearer than 10 mm to the ostia (``s_ostia``: the first and last); the move is noted.
+    Returns (mesh, centerline from the new proximal end, planes like :func:`_trim_ends`, the
+    abscissae used (None: kept), notes)."""
+    from ssm_lib.geometry.centerline import arc_length
+
+    planes = list(planes)
+    pts = np.asarray(mesh.points)
+    loops = boundary_loops(mesh)
+    end_pts = []
+    for o, t in planes:  # the end loops: the boundary loops that lie in the trim planes
+        lp = min(loops, key=lambda lp: np.abs((pts[lp.point_ids] - o) @ t).max())
+        end_pts.append(pts[lp.point_ids])
+    keep = np.ones(len(cl.points), bool)
+    ends, used, notes = [None, None], [None, None], []
+    m = mesh
+    for k, (s, sign) in enumerate(((s_lo, 1.0), (s_hi, -1.0))):
+        if s is None:
+            continue
+        name = ("proximal", "distal")[k]
+        stop = s_ostia[0] - 10.0 if k == 0 else s_ostia[1] + 10.0
+        q = float(s)
+        while True:
+            origin, t, r = _at_abscissa(cl, q)
+            t = sign * t  # pointing into what stays
+            if ((end_pts[k] - origin) @ t).max() < -0.5:
+                break
+            q += sign
+            if sign * (stop - q) < 0:
+                q = None
+                break
+        if q is None:
+            notes.append(f"no {name} cut near {s:.0f} mm crosses the wall cleanly: end kept whole")
+            continue
+        if abs(q - s) > 1e-9:
+            notes.append(
+                f"the {name} cut moved from {s:.0f} to {q:.0f} mm along the centerline, where "
+                "its plane no longer crosses the end it replaces"
+            )
+        m = _plane_cut(m, origin, t, planes[k][0])  # the old end's centre lies in what goes
+        planes[k] = (origin, t)
+        ends[k], used[k] = (origin, r), q
+        keep &= (cl.abscissa > q) if k == 0 else (cl.abscissa < q)
+    if keep.sum() < 3:
         raise SampleError(
-            sample, "no arch branches to cut off", "check the cohort stage found the head vessels"
+            sample,
+            "the parent centerline is too short between its anatomical cuts",
+            "lower the parent stage's proximal_mm or distal_mm",
         )
+    m = keep_component_containing(m, cl.points[keep][len(cl.points[keep]) // 2])
+    m.point_data.clear()
+    p, r = cl.points[keep], cl.radius[keep]
+    if ends[0] is not None:
+        p, r = np.vstack([ends[0][0], p]), np.r_[ends[0][1], r]
+    if ends[1] is not None:
+        p, r = np.vstack([p, ends[1][0]]), np.r_[r, ends[1][1]]
+    return m, Centerline(p, r, arc_length(p)), planes, used, notes
+
+
+def _clip_branches(mesh, ptube: _Tube, tubes: dict, planes, aorta, names, sample: str):
+    """The wall with every branch clipped off at its ostium (the bisector of the parent's and
+    the branch's tubes), and the holes that leaves (the end loops and "other" ends excluded)."""
     pts = np.asarray(mesh.points, float)
     f_parent = ptube.distance(pts)
     f_branch = np.full(len(pts), np.inf)
-    bcls: dict[str, list[Centerline]] = {}
-    names = list(groups)
-    tubes: dict[str, list[_Tube]] = {}
     for name in names:
-        for e in groups[name]:
-            cl = _branch_centerline(aorta.mesh, e, ptube, cutter)
-            bcls.setdefault(name, []).append(cl)
-            tubes.setdefault(name, []).append(_Tube(cl))
-            f_branch = np.minimum(f_branch, tubes[name][-1].distance(pts))
+        for tube in tubes[name]:
+            f_branch = np.minimum(f_branch, tube.distance(pts))
     m = mesh.copy()
     m.point_data["_h"] = f_parent - f_branch  # > 0 on the branches
     cut = m.clip_scalar(scalars="_h", value=0.0, invert=True)
@@ -266,7 +361,82 @@ def extract_parent(aorta, sample: str = "") -> Parent:
             f"cutting the {len(names)} arch branches left no hole",
             "check the branch ends found by the cohort stage",
         )
+    return cut, holes
+
+
+def extract_parent(
+    aorta, sample: str = "", proximal_mm: float = 0.0, distal_mm: float = 0.0
+) -> Parent:
+    """Cut the arch branches of an opened aorta (:class:`ssm_lib.geometry.ends.OpenedAorta`) off at their
+    ostia and fill the holes. Raises :class:`SampleError` when a branch cannot be cut cleanly.
+
+    ``proximal_mm`` and ``distal_mm`` (0: keep that end whole) cut the parent to the same
+    anatomy in every sample: perpendicular to its centerline ``proximal_mm`` upstream of the
+    first ostium and ``distal_mm`` downstream of the last; the landmarks are in
+    ``Parent.landmarks``. A sample that does not reach that far keeps its end, with a note."""
+    from ssm_lib.geometry.sections import SectionCutter
+
+    cutter = SectionCutter(aorta.mesh)  # one for every centerline refined on this mesh
+    mesh, pcl, planes = _trim_ends(aorta.mesh, parent_centerline(aorta, cutter), sample)
+    ptube = _Tube(pcl)
+    groups: dict[str, list] = {}
+    for e in aorta.ends:
+        if e.role == "branch":
+            groups.setdefault(e.branch, []).append(e)
+    if not groups:
+        raise SampleError(
+            sample, "no arch branches to cut off", "check the cohort stage found the head vessels"
+        )
+    bcls: dict[str, list[Centerline]] = {}
+    names = list(groups)
+    tubes: dict[str, list[_Tube]] = {}
+    for name in names:
+        for e in groups[name]:
+            cl = _branch_centerline(aorta.mesh, e, ptube, cutter)
+            bcls.setdefault(name, []).append(cl)
+            tubes.setdefault(name, []).append(_Tube(cl))
+    cut, holes = _clip_branches(mesh, ptube, tubes, planes, aorta, names, sample)
     notes = []
+    s_ost = _ostium_abscissae(pcl, cut, holes)
+    ostia = (float(s_ost.min()), float(s_ost.max()))
+    length = float(pcl.abscissa[-1])
+    s_lo = ostia[0] - proximal_mm if proximal_mm > 0 else None
+    s_hi = ostia[1] + distal_mm if distal_mm > 0 else None
+    if s_lo is not None and s_lo < 1.0:
+        notes.append(
+            f"the root reaches {ostia[0]:.0f} mm upstream of the first ostium, not "
+            f"{proximal_mm:.0f} mm: kept whole"
+        )
+        s_lo = None
+    if s_hi is not None and s_hi > length - 1.0:
+        notes.append(
+            f"the descending aorta reaches {length - ostia[1]:.0f} mm beyond the last ostium, "
+            f"not {distal_mm:.0f} mm: kept whole"
+        )
+        s_hi = None
+    cut_cl = pcl
+    if s_lo is not None or s_hi is not None:
+        n_holes = len(holes)
+        mesh, cut_cl, planes, (s_lo, s_hi), moved = _cut_to_anatomy(
+            mesh, pcl, planes, s_lo, s_hi, ostia, sample
+        )
+        notes += moved
+        ptube = _Tube(cut_cl)
+        cut, holes = _clip_branches(mesh, ptube, tubes, planes, aorta, names, sample)
+        if len(holes) != n_holes:
+            raise SampleError(
+                sample,
+                f"the anatomical cuts changed the ostia ({n_holes} holes, then {len(holes)})",
+                "raise the parent stage's proximal_mm or distal_mm",
+            )
+    at = np.array([np.nan if v is None else v for v in (s_lo, ostia[0], ostia[1], s_hi)])
+    landmarks = Landmarks(
+        at,
+        np.array([_at_abscissa(pcl, a)[0] if np.isfinite(a) else np.full(3, np.nan) for a in at]),
+        length,
+    )
+    pcl = cut_cl
+    cpts = np.asarray(cut.points)
     if len(holes) > len(names):
         # The cohort stage took separate branches for one (e.g. two stubs read as a trunk): the
         # holes say how many ostia there are; name them in order along the parent centerline.
@@ -291,7 +461,7 @@ def extract_parent(aorta, sample: str = "") -> Parent:
             if h in hole_of
         }
         order = [OstiumLoop(sample, n, lp.point_ids) for n, lp in zip(renamed, holes, strict=True)]
-        return Parent(cut, _filled(cut, order, ptube), order, pcl, bcls, notes)
+        return Parent(cut, _filled(cut, order, ptube), order, pcl, bcls, notes, landmarks=landmarks)
     # Each branch goes to the hole whose loop lies on its tube. Two branches in one hole share
     # an ostium (a bovine arch, or ostia so close that no parent wall is left between them).
     # Every hole gets one branch first (the assignment with the least total distance: two
@@ -333,7 +503,7 @@ def extract_parent(aorta, sample: str = "") -> Parent:
     ]
     notes += [f"the {' and '.join(m)} ostia touch: one hole" for m in members if len(m) > 1]
     order = [lp for _, lp in sorted(named, key=lambda t: t[0])]
-    return Parent(cut, _filled(cut, order, ptube), order, pcl, bcls, notes)
+    return Parent(cut, _filled(cut, order, ptube), order, pcl, bcls, notes, landmarks=landmarks)
 
 
 def _filled(cut, loops: list[OstiumLoop], tube: _Tube):

@@ -58,15 +58,20 @@ def _sheet(meshes: dict, path, draw, *, max_samples=12, cols=6, panel=(300, 420)
 
 
 def render_parents(parents: dict, path, **kw) -> Path:
-    """Each parent with holes (grey), its filled patches (gold) and its ostium loops (red,
-    labelled), ``parents`` being ``{sample: ssm_lib.geometry.parent.Parent}``: the thesis's Figure 3.9."""
+    """Each parent with holes (grey), its filled patches (gold), its ostium loops (red,
+    labelled) and its landmarks on the centerline (the first and last ostia black, the
+    anatomical cuts blue), ``parents`` being ``{sample: ssm_lib.geometry.parent.Parent}``: the
+    thesis's Figure 3.9."""
     import numpy as np
     import pyvista as pv
 
     from ssm_lib.geometry.parent import patch_field
 
     def draw(pl, sid, par):
-        pl.add_mesh(par.with_holes, color="lightgray", smooth_shading=True)
+        marks = getattr(par, "landmarks", None)
+        # see-through where there are landmarks: they lie on the centerline, inside
+        opacity = 1.0 if marks is None else 0.55
+        pl.add_mesh(par.with_holes, color="lightgray", smooth_shading=True, opacity=opacity)
         patch = patch_field(par) > 0
         if patch.any():
             pl.add_mesh(
@@ -89,6 +94,13 @@ def render_parents(parents: dict, path, **kw) -> Path:
                 always_visible=True,
                 show_points=False,
             )
+        if marks is not None:  # the first and last ostia (black), the anatomical cuts (blue)
+            pl.add_mesh(pv.lines_from_points(par.centerline.points), color="dimgray", line_width=2)
+            scale = 0.02 * par.filled.length
+            for k, (point, at) in enumerate(zip(marks.points, marks.abscissa, strict=True)):
+                if np.isfinite(at):
+                    colour = "royalblue" if k in (0, 3) else "black"
+                    pl.add_mesh(pv.Sphere(radius=scale, center=point), color=colour)
 
     return _sheet(parents, path, draw, **kw)
 

@@ -6,6 +6,7 @@ import numpy as np
 
 from ssm_lib.geometry.centerline import parent_centerline
 from ssm_lib.geometry.parent import (
+    LANDMARKS,
     extract_parent,
     patch_field,
     user_parent,
@@ -13,15 +14,29 @@ from ssm_lib.geometry.parent import (
     without_ears,
 )
 
+#: the default anatomical cuts for a cohort of files (mm upstream of the first ostium, downstream
+#: of the last): they fit the shortest of the 20 shared real aortas (saitta_0010's root reaches
+#: 50 mm upstream of its BCA ostium, avt_D11's descending aorta 174 mm beyond its LSA ostium)
+REAL_CUTS_MM = (45.0, 170.0)
+
+
+def anatomy_cuts(proximal_mm: float, distal_mm: float, source: str) -> tuple[float, float]:
+    """The parent stage's cuts in mm (0: keep that end whole). A negative value is "auto":
+    :data:`REAL_CUTS_MM` for a cohort of files, whose samples end wherever their segmentation
+    did, and none for the synthetic cohort, whose ends are the generator's (its ascending
+    length is one of its known factors)."""
+    auto = (0.0, 0.0) if source == "synthetic" else REAL_CUTS_MM
+    return tuple(a if v < 0 else float(v) for v, a in zip((proximal_mm, distal_mm), auto))
+
 
 def parent_job(job):
-    """One sample of stage 01: (sample, OpenedAorta, user folder, centerline method) ->
-    (Parent, outlet centre)."""
+    """One sample of stage 01: (sample, OpenedAorta, user folder, centerline method, (proximal
+    mm, distal mm)) -> (Parent, outlet centre)."""
     import warnings
 
     from ssm_lib.errors import SampleError as _E
 
-    sid, aorta, user_dir, method = job
+    sid, aorta, user_dir, method, (proximal_mm, distal_mm) = job
     if method not in ("native", "vmtk"):
         raise _E(sid, f"unknown centerline method {method!r}", "use native or vmtk")
     if method == "vmtk":
@@ -48,7 +63,7 @@ def parent_job(job):
             return without_ears(
                 user_parent(sid, read_mesh(f), read_mesh(h), cl, aorta.branches)
             ), outlet.center
-        return without_ears(extract_parent(aorta, sid)), outlet.center
+        return without_ears(extract_parent(aorta, sid, proximal_mm, distal_mm)), outlet.center
 
 
 def parent_datasets(done: dict, parameters: dict) -> dict:
@@ -57,7 +72,9 @@ def parent_datasets(done: dict, parameters: dict) -> dict:
     - ``data``: the filled parents (ragged meshes) with the point field ``patch``;
     - ``holes``: the parents with holes;
     - ``loops``: each hole's ordered boundary loop (vertex ids into ``holes``, points in mm);
-    - ``centerlines``: each parent centerline with radii, and the outlet centre;
+    - ``centerlines``: each parent centerline with radii, the outlet centre, and the landmarks
+      it was cut at (``landmark_mm``, ``landmark_point``; NaN where an end was kept whole, and
+      for user parents);
     - ``branch_centerlines``: each arch branch's centerlines (one per vessel end), from the
       vessel's end inward (the ``vessels`` stage takes the head vessels from them).
     """
@@ -98,6 +115,30 @@ def parent_datasets(done: dict, parameters: dict) -> dict:
         ("sample", "xyz"),
         np.array([o for _, o in done.values()], float).reshape(-1, 3),
         {"units": "mm", "long_name": "centre of the descending outlet"},
+    )
+    cls = cls.assign_coords(landmark=list(LANDMARKS))
+    marks = [par.landmarks for par, _ in done.values()]
+    nan = np.full(len(LANDMARKS), np.nan)
+    cls["landmark_mm"] = (
+        ("sample", "landmark"),
+        np.array([nan if m is None else m.abscissa for m in marks]).reshape(-1, len(LANDMARKS)),
+        {
+            "units": "mm",
+            "long_name": "abscissa along the parent centerline before the anatomical cuts, "
+            "from its root end",
+        },
+    )
+    cls["landmark_point"] = (
+        ("sample", "landmark", "xyz"),
+        np.array([np.tile(nan, (3, 1)).T if m is None else m.points for m in marks]).reshape(
+            -1, len(LANDMARKS), 3
+        ),
+        {"units": "mm", "long_name": "the landmark on the parent centerline"},
+    )
+    cls["uncut_length_mm"] = (
+        "sample",
+        np.array([np.nan if m is None else m.length_mm for m in marks]),
+        {"units": "mm", "long_name": "parent centerline length before the anatomical cuts"},
     )
     bcls = branch_centerlines_to_dataset(
         (sid, branch, cl)
