@@ -205,6 +205,27 @@ def cmd_ingest(args) -> int:
     return _report(done, failed, args.out)
 
 
+def cmd_project(args) -> int:
+    """Place new aortas (meshes or segmentations) in a model: each runs through the model's own
+    stages 00-08 with the model's parameters, and its score, z-score and percentile per mode,
+    its Mahalanobis distance and its reconstruction error are printed and written to the
+    registry (stage `project`, with a one-page report.html). Exit 1 when a mesh was refused."""
+    import os
+
+    from ssm_lib.pipeline.console import kernel_env
+    from ssm_lib.pipeline.project import project_files
+    from ssm_lib.pipeline.registry import Registry
+
+    # the report's picture renders here: the render window a stage kernel gets (no X probing)
+    for key, value in kernel_env(verbose=True).items():
+        if key.startswith("VTK_"):
+            os.environ.setdefault(key, value)
+    ref = args.model.split("/", 1)[1] if args.model.startswith("pca/") else args.model
+    done, failed = project_files(Registry(args.registry), args.paths, ref, args.modes)
+    print(f"{len(done)} placed, {len(failed)} refused")
+    return 1 if failed else 0
+
+
 def cmd_synth(args) -> int:
     """Write the synthetic cohort (meshes with their ground truth) to a folder."""
     from ssm_lib import synthetic
@@ -451,6 +472,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("paths", nargs="+", type=Path, help="mesh files or folders of meshes")
     _add_ingest_options(p)
     p.set_defaults(func=cmd_ingest)
+
+    p = sub.add_parser(
+        "project", help="place new aortas in a model", description=cmd_project.__doc__
+    )
+    p.add_argument("paths", nargs="+", type=Path, help="mesh files or label maps")
+    p.add_argument("--model", default="pca/latest", help="the model: pca/ID or pca/NAME")
+    p.add_argument(
+        "--modes",
+        type=int,
+        default=None,
+        help="modes in the Mahalanobis distance (default: those explaining 90%% of the variance)",
+    )
+    registry_option(p)
+    p.set_defaults(func=cmd_project)
 
     p = sub.add_parser(
         "figures", help="the thesis's figures from the registry", description=cmd_figures.__doc__

@@ -326,3 +326,52 @@ def test_the_cases_stage_wrote_its_cases(pipeline):
         assert case["mesh"]["min_volume_mm3"] > 0
     assert not list(folder.glob(".*"))
     assert int(ds.attrs["drawn"]) == n + len(json.loads(ds.attrs["rejected"]))
+
+
+def test_a_left_out_sample_projected_into_a_model_of_the_others(pipeline, tmp_path):
+    """`ssm project` on the synthetic cohort, leave-one-out: synth_000's mesh, written to a
+    file and run through the model's own stages (00-08), is placed in a model of the other two
+    samples. (a) Its shape is the one GPA made of it, within 0.05 mm (mean point distance after
+    a rigid fit: the same stages ran on the same mesh). (b) Its reconstruction errors with 0 and
+    1 modes are the leave-one-out generalization's for that sample, within 2 % + 0.05 mm: they
+    differ only in where the shape sits (a rigid fit to the others' mean here, the GPA of all
+    three there). The CLI writes a `project` entry with its report."""
+    from sklearn.base import clone
+
+    from ssm_lib import synthetic
+    from ssm_lib.cli import main
+    from ssm_lib.io.dataset import dataset_to_dense
+    from ssm_lib.io.mesh_files import write_mesh
+    from ssm_lib.pipeline.project import model_context, place, shape_of_mesh
+    from ssm_lib.pipeline.steps.pca import shapes_of_model
+    from ssm_lib.shape.align import proper_rotation
+    from ssm_lib.shape.evaluation import generalization
+
+    reg, _, _ = pipeline
+    ctx = model_context(reg)
+    al = reg.entry("align", "latest")
+    shapes = shapes_of_model(
+        reg.entry("pca", "latest").open_dataset("data"),
+        dataset_to_dense(al.open_dataset("data")),
+        al.open_dataset("vessels") if "vessels" in al.datasets() else None,
+    )
+    i = shapes.sample_ids.index("synth_000")
+    params = synthetic.cohort_params(N, seed=0, ends="open")[0]
+    mesh = synthetic.make_aorta(params, "synth_000").to_polydata()
+    path = write_mesh(mesh, tmp_path / "synth_000.vtp")
+    full = ctx.model
+    ctx.model = clone(full).set_params(n_components=None).fit(np.delete(shapes.X, i, axis=0))
+    x, info = shape_of_mesh(path, ctx)
+    assert info["sample"] == "synth_000"
+    a, b = x[:, :3] - x[:, :3].mean(0), shapes.X[i, :, :3] - shapes.X[i, :, :3].mean(0)
+    gap = np.linalg.norm(a @ proper_rotation(a, b) - b, axis=1).mean()
+    assert gap < 0.05, gap
+    pl = place(ctx.model, x, "synth_000", n_modes=1)
+    loo = generalization(shapes.X, 1, model=full, samples=[i]).values[0]
+    mean_error = np.linalg.norm(ctx.model.mean_[:, :3] - shapes.X[i, :, :3], axis=1).mean()
+    assert pl.errors[0] == pytest.approx(mean_error, rel=0.02, abs=0.05)
+    assert pl.errors[1] == pytest.approx(loo[0], rel=0.02, abs=0.05)
+    assert main(["project", str(path), "--registry", str(reg.root)]) == 0
+    (eid,) = reg.ids("project")
+    assert (reg.entry_path("project", eid) / "report.html").stat().st_size > 10_000
+    assert reg.entry("project", eid).open_dataset("data").attrs["sample"] == "synth_000"

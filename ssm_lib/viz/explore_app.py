@@ -504,7 +504,7 @@ def build_app(
     from trame.widgets import vtk as vtk_widgets
     from trame.widgets import vuetify3 as v3
 
-    from ssm_lib.viz.render import FRONT, cohort_camera
+    from ssm_lib.viz.render import arch_view, cohort_camera
 
     safe_export_path(export_dir, export_name)  # a bad default fails here, not on the button
     export_dir = Path(export_dir).resolve()
@@ -523,7 +523,7 @@ def build_app(
     window, renderer, (surface_actor, lines_actor, whole_actor) = _pipeline(
         mesh, gsdf_limit(mean[:, 3]), whole, whole_colours(va["slots"]) if va else ()
     )
-    pos, focal, up = cohort_camera([mean[:, :3]], FRONT, margin=1.15)
+    pos, focal, up = cohort_camera([mean[:, :3]], arch_view(mean[:, :3]), margin=1.15)
     cam = renderer.GetActiveCamera()
     cam.SetPosition(*pos)
     cam.SetFocalPoint(*focal)

@@ -10,7 +10,6 @@ import xarray as xr
 
 from ssm_lib.viz.explorer import gsdf_limit, model_arrays, model_shape
 from ssm_lib.viz.render import (
-    FRONT,
     FigureOutput,
     _bar,
     _dense_mesh,
@@ -19,6 +18,7 @@ from ssm_lib.viz.render import (
     _periodic,
     _pick,
     _zero_contour,
+    arch_view,
     cohort_camera,
     grid_index,
     render_panels,
@@ -97,9 +97,12 @@ def mode_shapes(
     return out
 
 
-def mode_camera(model_ds: xr.Dataset, modes=(1, 2, 3), sds=(-2.0, 0.0, 2.0), view=FRONT):
-    """One camera for every shape of :func:`mode_shapes` (so figs 3.27 to 3.29 compare)."""
+def mode_camera(model_ds: xr.Dataset, modes=(1, 2, 3), sds=(-2.0, 0.0, 2.0), view=None):
+    """One camera for every shape of :func:`mode_shapes` (so figs 3.27 to 3.29 compare); by
+    default along the normal of the mean shape's arch plane (:func:`arch_view`)."""
     shapes = mode_shapes(model_ds, modes, sds)
+    if view is None:
+        view = arch_view(model_ds["mean"].values[:, :3])
     return cohort_camera([s[:, :3] for s in shapes.values()], view)
 
 

@@ -12,9 +12,7 @@ from ssm_lib.geometry.centerline import mesh_centerline_length
 from ssm_lib.geometry.mesh import faces_array
 from ssm_lib.viz.explorer import gsdf_limit
 from ssm_lib.viz.render import (
-    BACK,
     BRANCH_COLORS,
-    FRONT,
     MEMBERSHIP_COLORS,
     FigureOutput,
     _bar,
@@ -27,7 +25,9 @@ from ssm_lib.viz.render import (
     _polyline,
     _sym_limit,
     _zero_contour,
+    arch_view,
     cohort_camera,
+    opposite,
     render_panels,
 )
 
@@ -43,7 +43,8 @@ def fig_parametric_surface(
     ids = [str(s) for s in meshes_ds["sample"].values]
     sid = _pick(ids, sample)
     mesh = _meshes(meshes_ds, [sid])[sid]
-    cams = [cohort_camera([mesh.points], v) for v in (FRONT, BACK)]
+    view = arch_view(mesh.points)
+    cams = [cohort_camera([mesh.points], v) for v in (view, opposite(view))]
     panels = []
     for name, cmap, clim in (("xi", "twilight", (-np.pi, np.pi)), ("eta", "viridis", (0, 1))):
         for cam, view in zip(cams, ("front", "back")):
@@ -153,7 +154,8 @@ def fig_ostium_loops(
         for sid in chosen
     }
     meshes = {sid: m.translate(-shift[sid], inplace=False) for sid, m in meshes.items()}
-    cam = cohort_camera([m.points for m in meshes.values()], FRONT)
+    pts = [m.points for m in meshes.values()]
+    cam = cohort_camera(pts, arch_view(np.concatenate(pts)))
     panels, html = [], None
     for sid in chosen:
         loops = loops_of[sid]
@@ -256,7 +258,8 @@ def fig_field_surface(
     kw = _field_kwargs(field_name, vals)
     zero = _zero_contour(mesh)
     panels = []
-    for view, name in ((FRONT, "front"), (BACK, "back")):
+    front = arch_view(mesh.points)
+    for view, name in ((front, "front"), (opposite(front), "back")):
         items = [
             (
                 mesh,

@@ -8,8 +8,8 @@ ROLE_COLORS = {"inlet": "royalblue", "outlet": "seagreen", "branch": "crimson", 
 
 
 def render_cohort(results: dict, path, **kw) -> Path:
-    """A contact sheet of ingested samples ({sample: IngestedSample}): each surface seen from the
-    front (looking along +y) with its ends as spheres coloured by role and labelled by name."""
+    """A contact sheet of ingested samples ({sample: IngestedSample}): each surface seen along
+    the normal of its arch's plane with its ends as spheres coloured by role and labelled by name."""
     import pyvista as pv
 
     def draw(pl, sid, res):
@@ -31,10 +31,22 @@ def render_cohort(results: dict, path, **kw) -> Path:
     return _sheet(results, path, draw, **kw)
 
 
+def _points_of(item):
+    """The points of what a sheet panel draws: a mesh, a parent (its ``filled`` mesh) or an
+    ingested sample (its ``mesh``)."""
+    for name in ("filled", "mesh"):
+        if hasattr(item, name):
+            return getattr(item, name).points
+    return item.points
+
+
 def _sheet(meshes: dict, path, draw, *, max_samples=12, cols=6, panel=(300, 420)) -> Path:
-    """A contact sheet: ``draw(plotter, sample, mesh)`` in one panel per sample, seen from the
-    front (looking along +y, superior up), the same camera for every panel."""
+    """A contact sheet: ``draw(plotter, sample, mesh)`` in one panel per sample, each seen
+    along the normal of its arch's plane (:func:`ssm_lib.viz.render.arch_view`)."""
+    import numpy as np
     import pyvista as pv
+
+    from ssm_lib.viz.render import arch_view, cohort_camera
 
     names = list(meshes)[:max_samples]
     cols = max(1, min(cols, len(names)))
@@ -49,7 +61,8 @@ def _sheet(meshes: dict, path, draw, *, max_samples=12, cols=6, panel=(300, 420)
         pl.subplot(k // cols, k % cols)
         draw(pl, sid, meshes[sid])
         pl.add_text(sid, font_size=8)
-        pl.view_xz()
+        pts = np.asarray(_points_of(meshes[sid]))
+        pl.camera_position = cohort_camera([pts], arch_view(pts))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     pl.screenshot(str(path))

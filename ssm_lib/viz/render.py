@@ -23,6 +23,28 @@ BACK = ((-0.35, -1.0, 0.3), (0.0, 0.0, 1.0))
 MEMBERSHIP_COLORS = ("#d62728", "#bdbdbd", "#1f77b4")  # -1, 0, +1
 
 
+def arch_view(points, like=FRONT) -> tuple[tuple, tuple]:
+    """The view along the normal of the plane that fits ``points`` (n, 3) best: the arch and
+    the descending aorta lie near one plane, so this shows the arch in its plane, the "candy
+    cane" of the left-anterior-oblique view. The camera is on the side of ``like``'s direction
+    and ``like``'s up, put into the plane, is up (superior, in a patient's frame)."""
+    p = np.asarray(points, float).reshape(-1, 3)
+    _, _, vt = np.linalg.svd(p - p.mean(axis=0), full_matrices=False)
+    n = vt[2]
+    if n @ np.asarray(like[0], float) < 0:
+        n = -n
+    up = np.asarray(like[1], float)
+    up = up - (up @ n) * n
+    if np.linalg.norm(up) < 1e-6:
+        up = vt[0]
+    return tuple(n.tolist()), tuple((up / np.linalg.norm(up)).tolist())
+
+
+def opposite(view) -> tuple[tuple, tuple]:
+    """The same view from the other side."""
+    return tuple(-np.asarray(view[0], float)), tuple(view[1])
+
+
 class FigureOutput(NamedTuple):
     """``png``: a matplotlib Figure or an RGB uint8 array (H, W, 3); ``html``: a plotly Figure."""
 
