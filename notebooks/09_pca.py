@@ -31,6 +31,8 @@ n_components: int = 0  # modes kept (0: all)
 svd_solver: str = "auto"  # auto, full or randomized
 specificity_samples: int = 200  # random shapes per mode count for the specificity
 seed: int = 0  # random state of the solver and of the specificity
+bootstrap: int = 200  # bootstrap refits for the modes' stability (0: none)
+stability_modes: int = 10  # modes whose stability is measured
 # Run settings, set by `ssm run` (not part of the entry id)
 registry_dir: str = ""  # the registry folder (empty: $SSM_REGISTRY or ./registry)
 output_dir: str = ""  # the temporary folder of the entry (empty: scratch, nothing registered)
@@ -57,8 +59,10 @@ from ssm_lib.pipeline.steps.pca import (
     variance_table,
 )
 from ssm_lib.shape.evaluation import block_evaluation
+from ssm_lib.shape.stability import mode_stability, stability_dataset
+from ssm_lib.viz.fig_model import stability_figure
 from ssm_lib.viz.figures import show_figures
-from ssm_lib.viz.notebook import show_failures
+from ssm_lib.viz.notebook import show_failures, show_image
 
 ctx = StageContext.from_notebook("pca", globals())
 aligned = ctx.load("align")
@@ -99,6 +103,26 @@ blocks = block_evaluation(model, shapes.X)
 display(blocks.to_dataframe().unstack("block").head(12))
 
 # %% [markdown]
+# ## Modes you can trust: stability and how many rise above noise
+# Each full-data mode's angle to its match (up to sign and order) in `bootstrap` refits on
+# resampled cohorts and in every leave-one-out refit; the broken-stick and parallel-analysis
+# counts of the modes worth interpreting (`ssm_lib.shape.stability`).
+
+# %%
+stability = None
+if bootstrap > 0 and len(shapes.X) >= 4:
+    st = mode_stability(model, shapes.X, stability_modes, n_boot=bootstrap, random_state=seed)
+    stability = stability_dataset(st, model)
+    display(stability.to_dataframe().round(3))
+    print(
+        f"modes worth interpreting: {st.n_broken_stick} (broken stick), "
+        f"{st.n_parallel} (parallel analysis)"
+    )
+    show_image(stability_figure(st, model.explained_variance_ratio_, ctx.views / "stability.png"))
+else:
+    print("no stability: bootstrap = 0 or fewer than 4 samples")
+
+# %% [markdown]
 # ## Known factors of the synthetic cohort against the first modes
 
 # %%
@@ -113,7 +137,8 @@ else:
 # %%
 model_ds = model_dataset(model, dense, aligned.attrs, ctx.parameters, shapes)
 ctx.write(
-    {"data": model_ds, "evaluation": evaluation, "blocks": blocks},
+    {"data": model_ds, "evaluation": evaluation, "blocks": blocks}
+    | ({"stability": stability} if stability is not None else {}),
     samples=shapes.sample_ids,
     failed=shapes.dropped,
 )

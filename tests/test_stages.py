@@ -331,11 +331,12 @@ def test_the_cases_stage_wrote_its_cases(pipeline):
 def test_a_left_out_sample_projected_into_a_model_of_the_others(pipeline, tmp_path):
     """`ssm project` on the synthetic cohort, leave-one-out: synth_000's mesh, written to a
     file and run through the model's own stages (00-08), is placed in a model of the other two
-    samples. (a) Its shape is the one GPA made of it, within 0.05 mm (mean point distance after
-    a rigid fit: the same stages ran on the same mesh). (b) Its reconstruction errors with 0 and
-    1 modes are the leave-one-out generalization's for that sample, within 2 % + 0.05 mm: they
-    differ only in where the shape sits (a rigid fit to the others' mean here, the GPA of all
-    three there). The CLI writes a `project` entry with its report."""
+    samples. (a) Its shape is the one GPA made of it, within 1e-6 mm (mean point distance after
+    a rigid fit: the same stages ran on the same mesh; measured 2e-13). (b) Its reconstruction
+    errors with 0 and 1 modes are the leave-one-out generalization's for that sample, within
+    0.1 % (measured 2e-7 relative): the two differ only in where the shape sits, a rigid fit to
+    the others' mean here and the GPA of all three there. The CLI writes a `project` entry with
+    its report."""
     from sklearn.base import clone
 
     from ssm_lib import synthetic
@@ -365,12 +366,12 @@ def test_a_left_out_sample_projected_into_a_model_of_the_others(pipeline, tmp_pa
     assert info["sample"] == "synth_000"
     a, b = x[:, :3] - x[:, :3].mean(0), shapes.X[i, :, :3] - shapes.X[i, :, :3].mean(0)
     gap = np.linalg.norm(a @ proper_rotation(a, b) - b, axis=1).mean()
-    assert gap < 0.05, gap
+    assert gap < 1e-6, gap
     pl = place(ctx.model, x, "synth_000", n_modes=1)
     loo = generalization(shapes.X, 1, model=full, samples=[i]).values[0]
     mean_error = np.linalg.norm(ctx.model.mean_[:, :3] - shapes.X[i, :, :3], axis=1).mean()
-    assert pl.errors[0] == pytest.approx(mean_error, rel=0.02, abs=0.05)
-    assert pl.errors[1] == pytest.approx(loo[0], rel=0.02, abs=0.05)
+    assert pl.errors[0] == pytest.approx(mean_error, rel=1e-3)
+    assert pl.errors[1] == pytest.approx(loo[0], rel=1e-3)
     assert main(["project", str(path), "--registry", str(reg.root)]) == 0
     (eid,) = reg.ids("project")
     assert (reg.entry_path("project", eid) / "report.html").stat().st_size > 10_000

@@ -42,6 +42,7 @@ STAGE_NAMES = (
     "remesh",
     "align",
     "pca",
+    "metrics",
     "reconstruct",
     "generate",
     "figures",
@@ -168,21 +169,28 @@ STAGES: dict[str, Stage] = {
             "generalization, specificity; blocks: the same per block",
         ),
         declared_stage(
+            "metrics",
+            "10_metrics.py",
+            ("cohort", "parent", "scale", "vessels", "pca"),
+            "data: morphometrics (sample, metric) in each sample's own mm; correlation: each "
+            "metric against the first modes' scores",
+        ),
+        declared_stage(
             "reconstruct",
-            "10_reconstruct.py",
+            "11_reconstruct.py",
             ("pca", "align", "cohort", "scale"),
             "data: errors with n modes, some shapes; whole: the whole-aorta surfaces against "
             "their inputs",
         ),
         declared_stage(
             "generate",
-            "11_generate.py",
+            "12_generate.py",
             ("pca",),
             "data: generated shapes (their VTP files under shapes/)",
         ),
         declared_stage(
             "figures",
-            "12_figures.py",
+            "13_figures.py",
             ("parameterize", "branches", "scale", "gsdf", "remesh", "align", "pca", "reconstruct"),
             "figures/: the thesis figures (PNG, HTML) and index.html",
             publish=("figures",),
@@ -190,7 +198,7 @@ STAGES: dict[str, Stage] = {
         ),
         declared_stage(
             "explorer",
-            "13_explorer.py",
+            "14_explorer.py",
             ("pca", "reconstruct", "align"),
             "explorer.html: the PC explorer as one HTML file",
             publish=("explorer.html",),
@@ -198,7 +206,7 @@ STAGES: dict[str, Stage] = {
         ),
         declared_stage(
             "cases",
-            "14_cases.py",
+            "15_cases.py",
             ("pca",),
             "data: CFD cases drawn from the model (their folders under cases/: surface.vtp, "
             "one STL per face, mesh.vtu, case.json); rejected draws and reasons in attrs",

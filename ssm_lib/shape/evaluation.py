@@ -241,7 +241,7 @@ def reconstruction_errors(
     sample_ids: Sequence[str] | None = None,
     hausdorff_step: float = 0.05,
 ) -> xr.Dataset:
-    """Errors of each shape rebuilt from its first n modes (stage 10).
+    """Errors of each shape rebuilt from its first n modes (stage 11).
 
     Parameters
     ----------

@@ -1,5 +1,5 @@
 """Shapes as meshes: grid shapes to PolyData, their ostium contours (GSDF zero level sets) and a
-plausibility check; generation of new shapes from mode weights (stage 11).
+plausibility check; generation of new shapes from mode weights (stage 12).
 
 Plausibility (:func:`check_plausible`) is checked on the grid's structure (rings of constant eta,
 eta-major vertex order as in :func:`ssm_lib.geometry.remesh.grid`) plus one global test:

@@ -1,4 +1,4 @@
-"""The interactive PC explorer server (stage 13, ``ssm explore``): a trame app with a slider per
+"""The interactive PC explorer server (stage 14, ``ssm explore``): a trame app with a slider per
 mode, presets, a training-sample picker and an "export VTP" button; VTK renders on the server.
 A whole-aorta model is shown as its whole surface (the parent with its head vessels as tubes,
 :func:`whole_shape`), a parent-only one as the parent coloured by GSDF.

@@ -1,4 +1,4 @@
-"""The standalone PC explorer (stage 13): one self-contained HTML file (plotly.js inlined, no
+"""The standalone PC explorer (stage 14): one self-contained HTML file (plotly.js inlined, no
 server, works from file://) with a slider per mode, presets and a sample picker.
 
 Also the model convention shared by the figures and the trame app (until ``ssm_lib.shape.model`` is
@@ -604,7 +604,7 @@ def write_explorer(
     n_modes : int
         How many modes get a slider (-3 to +3 sd) and presets (+-2 sd).
     reconstructions : xarray.Dataset, optional
-        Stage 10: its ``error_mean``/``error_max`` are shown for the picked sample and n.
+        Stage 11: its ``error_mean``/``error_max`` are shown for the picked sample and n.
     training : xarray.Dataset, optional
         Stage 08 dense shapes: the picker can then show each training shape itself (embedded:
         n_sample x n_vertex x 4 numbers).

@@ -481,8 +481,8 @@ def fig_whole_reconstructions(
     size=(1600, 1600),
 ) -> FigureOutput:
     """Each training sample's whole surface (parent and head vessels, one surface) rebuilt from
-    all the model's modes (stage 10's ``reconstruction`` and ``vessel_reconstruction`` with the
-    most modes kept), the first ``max_samples``; with stage 10's ``whole`` dataset each title
+    all the model's modes (stage 11's ``reconstruction`` and ``vessel_reconstruction`` with the
+    most modes kept), the first ``max_samples``; with stage 11's ``whole`` dataset each title
     gives the mean and 95th-percentile distance (mm) to the sample's own input."""
     import json
 
@@ -552,3 +552,40 @@ def fig_whole_modes(
         panels, (size[0] // cols, size[1] // max(1, len(modes))), cols=cols, camera=cam
     )
     return FigureOutput(img)
+
+
+def stability_figure(st, ratios: np.ndarray, path):
+    """Two panels (``st``: :class:`ssm_lib.shape.stability.Stability`): each mode's bootstrap angles (boxes) and leave-one-out angles (dots) to the
+    full-data mode; each mode's variance share against the broken stick and the parallel
+    analysis' 95th percentile (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    k = st.bootstrap.shape[1]
+    modes = np.arange(1, k + 1)
+    fig, (a, b) = plt.subplots(1, 2, figsize=(12, 4))
+    a.boxplot(st.bootstrap, positions=modes, widths=0.5, showfliers=False)
+    for j in range(k):
+        a.plot(np.full(len(st.loo), j + 1.3), st.loo[:, j], ".", color="#d62728", ms=4)
+    a.set_xticks(modes, [str(m) for m in modes])
+    a.set_xlabel("mode")
+    a.set_ylabel("angle to the full-data mode (deg)")
+    a.set_title(f"bootstrap (B = {len(st.bootstrap)}, boxes) and leave-one-out (red)")
+    a.set_ylim(0, 90)
+    b.bar(modes, 100 * np.asarray(ratios[:k]), color="#9e9e9e", label="explained variance")
+    b.plot(modes, 100 * st.broken_stick, "o-", color="#1f77b4", label="broken stick")
+    b.plot(modes, 100 * st.parallel, "s--", color="#ff7f0e", label="parallel analysis (95th pct)")
+    b.set_xticks(modes, [str(m) for m in modes])
+    b.set_xlabel("mode")
+    b.set_ylabel("% of the variance")
+    b.set_title(
+        f"modes worth interpreting: {st.n_broken_stick} (broken stick), "
+        f"{st.n_parallel} (parallel analysis)"
+    )
+    b.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,4 +1,4 @@
-"""The thesis's figures (stage 12) from registry datasets: PNG for a paper, HTML to explore.
+"""The thesis's figures (stage 13) from registry datasets: PNG for a paper, HTML to explore.
 
 Each ``fig_*`` function is pure: datasets in, a :class:`FigureOutput` out (a matplotlib Figure or an
 RGB image array for the PNG, and optionally a plotly Figure for the HTML). :func:`write_figures` is

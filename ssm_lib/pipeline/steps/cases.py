@@ -1,4 +1,4 @@
-"""Stage 14 and ``ssm sample``: whole aortas drawn from a whole-aorta model, each made into a CFD
+"""Stage 15 and ``ssm sample``: whole aortas drawn from a whole-aorta model, each made into a CFD
 case folder (:mod:`ssm_lib.cfd.case`) on the dask workers.
 
 A draw's mode weights are standard normal per mode, truncated at ``sd_limit`` standard deviations
@@ -260,7 +260,7 @@ def cases_dataset(summary: dict, parameters: dict):
         },
         coords={"case": np.array(names, dtype=object), "mode": np.arange(1, n_modes + 1)},
     )
-    ds.attrs["title"] = "CFD cases drawn from the model (stage 14)"
+    ds.attrs["title"] = "CFD cases drawn from the model (stage 15)"
     ds.attrs["drawn"] = int(summary["drawn"])
     ds.attrs["rejected"] = json.dumps(summary["rejected"], sort_keys=True)
     ds.attrs["reasons"] = json.dumps(summary["reasons"])

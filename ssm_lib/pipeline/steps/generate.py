@@ -1,4 +1,4 @@
-"""Stage 11, generate: shapes along the first modes written as VTP files (:mod:`ssm_lib.shape.generate`), as the stage's dataset."""
+"""Stage 12, generate: shapes along the first modes written as VTP files (:mod:`ssm_lib.shape.generate`), as the stage's dataset."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ from ssm_lib.shape.generate import generate_shapes
 
 
 def sd_weights(sd_values: str) -> list[float]:
-    """The mode weights of stage 11 in standard deviations, in the order given: the
+    """The mode weights of stage 12 in standard deviations, in the order given: the
     comma-separated numbers of ``sd_values`` (``"-2,-1,0,1,2"``)."""
     try:
         sds = [float(v) for v in sd_values.split(",") if v.strip()]
@@ -100,6 +100,6 @@ def generated_dataset(shapes: list[dict], parameters: dict):
         },
         coords={"shape": np.array([s["name"] for s in shapes], dtype=object)},
     )
-    ds.attrs["title"] = "shapes generated from mode weights (stage 11)"
+    ds.attrs["title"] = "shapes generated from mode weights (stage 12)"
     ds.attrs["parameters"] = json.dumps(parameters, sort_keys=True)
     return ds

@@ -1,4 +1,4 @@
-"""Stage 10, reconstruct: every sample from its first n modes, with its errors (:mod:`ssm_lib.shape.evaluation`), as the stage's dataset."""
+"""Stage 11, reconstruct: every sample from its first n modes, with its errors (:mod:`ssm_lib.shape.evaluation`), as the stage's dataset."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from ssm_lib.shape.model import ShapeModel
 
 
 def kept_mode_counts(keep_shapes: str, n_components: int) -> list[int]:
-    """The mode counts whose reconstructed shapes stage 10 stores: the comma-separated counts of
+    """The mode counts whose reconstructed shapes stage 11 stores: the comma-separated counts of
     ``keep_shapes`` (``"1,2,3,5,10"``) and ``n_components`` (all modes), sorted, without
     repeats; a count above ``n_components`` is dropped."""
     try:
@@ -32,7 +32,7 @@ def kept_mode_counts(keep_shapes: str, n_components: int) -> list[int]:
 def reconstruction_dataset(
     model: ShapeModel, dense, keep: Sequence[int], shapes=None
 ) -> xr.Dataset:
-    """Stage 10: :func:`reconstruction_errors` for n = 0 .. all modes, and the reconstructed
+    """Stage 11: :func:`reconstruction_errors` for n = 0 .. all modes, and the reconstructed
     shapes for the mode counts in ``keep`` as ``reconstruction(sample, kept_modes, vertex,
     feature)`` (mm, the parent grid). ``dense`` is :class:`ssm_lib.io.dataset.Dense` (the
     aligned cohort); for a whole-aorta model ``shapes`` are the model's
@@ -61,7 +61,7 @@ def reconstruction_dataset(
         kept_modes=("kept_modes", np.asarray(keep, dtype=np.int64)),
         feature=("feature", list(dense.features)),
     )
-    errors.attrs["title"] = "reconstruction of every sample from its first n modes (stage 10)"
+    errors.attrs["title"] = "reconstruction of every sample from its first n modes (stage 11)"
     return errors
 
 
@@ -143,5 +143,5 @@ def whole_fidelity(model, shapes, model_ds, opened: dict, scale_ds, aligned_ds) 
             "sample": np.array(shapes.sample_ids, dtype=object),
             "slot": np.array(slots, dtype=object),
         },
-        attrs={"title": "whole-aorta surfaces from all modes against their inputs (stage 10)"},
+        attrs={"title": "whole-aorta surfaces from all modes against their inputs (stage 11)"},
     )

@@ -7,7 +7,7 @@
 # ---
 
 # %% [markdown]
-# # Stage 10 · reconstruct
+# # Stage 11 · reconstruct
 #
 # Every sample rebuilt from its first n modes, n = 0 (the mean) to all: mean and largest point
 # distance, GSDF error, and the ostium boundary error (the Hausdorff distance between the GSDF zero

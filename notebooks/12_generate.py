@@ -7,7 +7,7 @@
 # ---
 
 # %% [markdown]
-# # Stage 11 · generate
+# # Stage 12 · generate
 #
 # New shapes from mode weights in standard deviations (a warning past 3): by default each of the
 # first `modes` modes at each of `sd_values`. Each is written as a mesh (VTP) carrying its GSDF,

@@ -7,7 +7,7 @@
 # ---
 
 # %% [markdown]
-# # Stage 12 · figures
+# # Stage 13 · figures
 #
 # The thesis's figures regenerated from the registry entries of this run (never recomputed): each a
 # PNG for a paper and, where it helps, an interactive HTML, with an index page that says which

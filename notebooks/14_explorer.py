@@ -7,7 +7,7 @@
 # ---
 
 # %% [markdown]
-# # Stage 13 · explorer
+# # Stage 14 · explorer
 #
 # The interactive principal-component explorer as one HTML file with no server and no network
 # (`explorer.html`; `ssm run` copies it to `reports/explorer.html`): a slider per mode, the

@@ -7,7 +7,7 @@
 # ---
 
 # %% [markdown]
-# # Stage 14 · cases
+# # Stage 15 · cases
 #
 # Whole aortas drawn from the whole-aorta model (mode weights standard normal, truncated at
 # `sd_limit`), each made into a CFD case: the capped surface with VMTK's face labels

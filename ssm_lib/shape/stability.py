@@ -1,0 +1,157 @@
+"""Which modes can be trusted: their stability under resampling, and how many rise above noise.
+
+- **Stability** (bootstrap and leave-one-out): the model is fitted again on resampled cohorts;
+  each of its modes is matched to a full-data mode (up to sign and order: the assignment that
+  maximises the summed |cosine|, :func:`match_modes`) and the angle between them is recorded. A
+  mode whose angle stays small is a direction of the data, not of the particular samples; two
+  modes of nearly equal variance swap and mix, and both show large angles.
+- **How many modes** (:func:`broken_stick`, :func:`parallel_analysis`): a mode is worth
+  interpreting when it explains more variance than the broken-stick expectation (Jackson 1993)
+  or more than the same mode of cohorts whose features were permuted between samples
+  independently (Horn's parallel analysis, the 95th percentile).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from sklearn.utils import check_random_state
+
+
+class Stability(NamedTuple):
+    """``bootstrap`` (B, k) and ``loo`` (n, k): angles (degrees) of each full-data mode to its
+    match in each refit; ``broken_stick`` (k,) the expected variance ratios; ``parallel`` (k,)
+    the permuted cohorts' 95th percentile of each mode's variance ratio; ``n_broken_stick`` and
+    ``n_parallel``: the leading modes above each."""
+
+    bootstrap: np.ndarray
+    loo: np.ndarray
+    broken_stick: np.ndarray
+    parallel: np.ndarray
+    n_broken_stick: int
+    n_parallel: int
+
+
+def _directions(model, k: int) -> np.ndarray:
+    c = np.asarray(model.components_, float).reshape(model.n_components_, -1)[:k]
+    return c / np.linalg.norm(c, axis=1, keepdims=True)
+
+
+def _pca(flat: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The first ``k`` principal directions (unit rows) and all variance ratios of the rows of
+    ``flat`` (n, d): the model's own fit on its weighted features, through the n x n Gram
+    matrix (n is far below d, so a refit costs milliseconds and B = 200 is cheap)."""
+    a = flat - flat.mean(axis=0)
+    var, u = np.linalg.eigh(a @ a.T)
+    order = np.argsort(var)[::-1]
+    var, u = var[order], u[:, order]
+    keep = var > 1e-10 * max(var[0], 1e-300)
+    var, u = var[keep], u[:, keep]
+    v = (a.T @ u[:, :k]).T
+    return v / np.linalg.norm(v, axis=1, keepdims=True), var / var.sum()
+
+
+def _weighted(model, X) -> np.ndarray:
+    x = np.asarray(X, float) * np.asarray(model.weight_, float)
+    return x.reshape(len(x), -1)
+
+
+def match_modes(reference: np.ndarray, other: np.ndarray) -> np.ndarray:
+    """Angles (degrees) between each reference direction (k, d) and the direction of ``other``
+    (m, d) it is matched to, up to sign and order (the assignment maximising the summed
+    |cosine|); 90 for a reference mode left without a match (m < k)."""
+    from scipy.optimize import linear_sum_assignment
+
+    cos = np.abs(reference @ other.T)
+    rows, cols = linear_sum_assignment(-cos)
+    out = np.full(len(reference), 90.0)
+    out[rows] = np.degrees(np.arccos(np.clip(cos[rows, cols], 0.0, 1.0)))
+    return out
+
+
+def broken_stick(p: int) -> np.ndarray:
+    """The broken-stick expectation of the k-th largest of ``p`` variance shares:
+    ``(1/p) sum_{i=k}^{p} 1/i``."""
+    inv = 1.0 / np.arange(1, p + 1)
+    return np.cumsum(inv[::-1])[::-1] / p
+
+
+def _leading(values: np.ndarray, threshold: np.ndarray) -> int:
+    above = values > threshold
+    return int(np.argmin(above)) if not above.all() else len(values)
+
+
+def parallel_analysis(model, X, n_iter: int = 50, random_state=0) -> np.ndarray:
+    """The 95th percentile, over ``n_iter`` cohorts whose every feature column was permuted
+    between samples independently (the covariance destroyed, each feature's spread kept), of
+    each mode's explained variance ratio (the model's weighted features), shape (k,)."""
+    rng = check_random_state(random_state)
+    flat = _weighted(model, X)
+    k = model.n_components_
+    ratios = np.zeros((n_iter, k))
+    for it in range(n_iter):
+        perm = np.argsort(rng.random_sample(flat.shape), axis=0)
+        r = _pca(np.take_along_axis(flat, perm, axis=0), k)[1][:k]
+        ratios[it, : len(r)] = r
+    return np.percentile(ratios, 95, axis=0)
+
+
+def mode_stability(
+    model, X, n_modes: int | None = None, n_boot: int = 200, n_parallel: int = 50, random_state=0
+) -> Stability:
+    """Bootstrap (``n_boot`` resamples with replacement) and leave-one-out stability of the
+    first ``n_modes`` modes of ``model`` (fitted on the aligned shapes ``X``, (n, v, 4)), the
+    broken-stick expectation and the parallel analysis (:class:`Stability`)."""
+    rng = check_random_state(random_state)
+    flat = _weighted(model, X)
+    n = len(flat)
+    k = min(int(n_modes or model.n_components_), model.n_components_)
+    ref = _directions(model, k)
+    boot = np.zeros((int(n_boot), k))
+    for b in range(int(n_boot)):
+        idx = rng.randint(0, n, n)
+        while len(np.unique(idx)) < 3:  # a model needs shapes that differ
+            idx = rng.randint(0, n, n)
+        boot[b] = match_modes(ref, _pca(flat[idx], k + 2)[0])
+    loo = np.zeros((n, k))
+    for i in range(n):
+        loo[i] = match_modes(ref, _pca(np.delete(flat, i, axis=0), k + 2)[0])
+    stick = broken_stick(model.n_components_)[:k]
+    par = parallel_analysis(model, X, n_parallel, rng)[:k]
+    ratio = np.asarray(model.explained_variance_ratio_[:k])
+    return Stability(boot, loo, stick, par, _leading(ratio, stick), _leading(ratio, par))
+
+
+def stability_dataset(st: Stability, model):
+    """The stability as a dataset over ``mode`` (the ``pca`` entry's ``stability``)."""
+    import xarray as xr
+
+    k = st.bootstrap.shape[1]
+    return xr.Dataset(
+        {
+            "bootstrap_angle_median": ("mode", np.median(st.bootstrap, axis=0), {"units": "deg"}),
+            "bootstrap_angle_p90": (
+                "mode",
+                np.percentile(st.bootstrap, 90, axis=0),
+                {"units": "deg"},
+            ),
+            "loo_angle_median": ("mode", np.median(st.loo, axis=0), {"units": "deg"}),
+            "loo_angle_max": ("mode", st.loo.max(axis=0), {"units": "deg"}),
+            "explained_variance_ratio": ("mode", model.explained_variance_ratio_[:k]),
+            "broken_stick": ("mode", st.broken_stick, {"long_name": "broken-stick expectation"}),
+            "parallel_p95": (
+                "mode",
+                st.parallel,
+                {"long_name": "95th percentile of permuted cohorts' variance ratio"},
+            ),
+        },
+        coords={"mode": np.arange(1, k + 1)},
+        attrs={
+            "n_bootstrap": int(len(st.bootstrap)),
+            "n_broken_stick": st.n_broken_stick,
+            "n_parallel": st.n_parallel,
+            "title": "stability of the modes: bootstrap and leave-one-out angles to the "
+            "full-data modes (matched up to sign and order), broken stick, parallel analysis",
+        },
+    )

@@ -1,0 +1,50 @@
+"""Mode stability on a cohort of known structure: two strong directions, then noise."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ssm_lib.shape.model import ShapeModel
+from ssm_lib.shape.stability import broken_stick, match_modes, mode_stability
+
+
+def _cohort(n=30, v=200, seed=0):
+    """n shapes (v, 4): 10 a u + 5 b w + noise (sd 0.05 per coordinate), u and w
+    two fixed orthonormal directions, a and b standard normal: modes 1 and 2 are u and w."""
+    rng = np.random.default_rng(seed)
+    d = v * 4
+    q, _ = np.linalg.qr(rng.normal(size=(d, 2)))
+    a, b = rng.normal(size=(2, n))
+    x = 10.0 * np.outer(a, q[:, 0]) + 5.0 * np.outer(b, q[:, 1]) + 0.05 * rng.normal(size=(n, d))
+    return x.reshape(n, v, 4), q.T
+
+
+def test_two_strong_modes_are_stable_and_counted():
+    """The two planted directions come back within 5 degrees in the bootstrap median and
+    within 10 degrees at every leave-one-out refit; the noise modes wander (median above 30
+    degrees); the broken stick and the parallel analysis both count exactly 2 modes."""
+    x, truth = _cohort()
+    model = ShapeModel(gsdf_weight=1.0).fit(x)
+    full = np.asarray(model.components_).reshape(model.n_components_, -1)[:2]
+    assert match_modes(truth, full / np.linalg.norm(full, axis=1, keepdims=True)).max() < 5.0
+    st = mode_stability(model, x, n_modes=5, n_boot=100, n_parallel=30)
+    assert np.median(st.bootstrap[:, :2], axis=0).max() < 5.0
+    assert st.loo[:, :2].max() < 10.0
+    assert np.median(st.bootstrap[:, 2:], axis=0).min() > 30.0
+    assert st.n_broken_stick == 2 and st.n_parallel == 2
+
+
+def test_match_modes_is_blind_to_sign_and_order():
+    """A permuted, sign-flipped copy of an orthonormal set matches at 0 degrees; a missing
+    mode gets 90."""
+    q, _ = np.linalg.qr(np.random.default_rng(1).normal(size=(50, 4)))
+    ref = q.T
+    other = np.array([-ref[2], ref[0], ref[3]])
+    assert np.allclose(match_modes(ref, other), [0, 90, 0, 0], atol=1e-4)
+
+
+def test_broken_stick_sums_to_one_and_decreases():
+    """(1/p) sum_{i>=k} 1/i: the shares sum to 1 and decrease; the first of 2 is 3/4."""
+    b = broken_stick(10)
+    assert np.isclose(b.sum(), 1.0) and np.all(np.diff(b) < 0)
+    assert np.isclose(broken_stick(2)[0], 0.75)
