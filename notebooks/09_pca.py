@@ -118,7 +118,7 @@ if bootstrap > 0 and len(shapes.X) >= 4:
         f"modes worth interpreting: {st.n_broken_stick} (broken stick), "
         f"{st.n_parallel} (parallel analysis)"
     )
-    show_image(stability_figure(st, model.explained_variance_ratio_, ctx.views / "stability.png"))
+    show_image(stability_figure(stability, ctx.views / "stability.png"))
 else:
     print("no stability: bootstrap = 0 or fewer than 4 samples")
 

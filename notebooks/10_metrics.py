@@ -37,12 +37,12 @@ from IPython.display import display
 
 from ssm_lib.pipeline.context import StageContext
 from ssm_lib.pipeline.steps.metrics import (
-    correlation_heatmap,
     metrics_dataset,
     mode_correlations,
     ranges_table,
     sample_metrics,
 )
+from ssm_lib.viz.fig_model import correlation_heatmap
 from ssm_lib.viz.notebook import show_image
 
 ctx = StageContext.from_notebook("metrics", globals())

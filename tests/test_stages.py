@@ -376,3 +376,24 @@ def test_a_left_out_sample_projected_into_a_model_of_the_others(pipeline, tmp_pa
     (eid,) = reg.ids("project")
     assert (reg.entry_path("project", eid) / "report.html").stat().st_size > 10_000
     assert reg.entry("project", eid).open_dataset("data").attrs["sample"] == "synth_000"
+
+
+def test_the_metrics_entry_measures_every_sample(pipeline):
+    """metrics: every sample has its morphometrics in its own mm, in plausible ranges for the
+    synthetic arches (normal ones: three ostia, no bovine trunk; a descending tortuosity of 1
+    to 1.3; ostia 5 to 60 mm apart; a positive arch height and width), and each metric's
+    correlation with the modes lies in [-1, 1] (or is NaN for a constant one)."""
+    reg, _, _ = pipeline
+    e = reg.entry("metrics", "latest")
+    v = e.open_dataset("data")["value"].to_pandas()
+    assert sorted(v.index) == [f"synth_{i:03d}" for i in range(N)]
+    assert (v["bovine"] == 0).all()
+    assert v["descending_tortuosity"].between(1.0, 1.3).all()
+    assert (
+        v["bca_lcca_spacing_mm"].between(5, 60).all()
+        and v["lcca_lsa_spacing_mm"].between(5, 60).all()
+    )
+    assert (v["arch_height_mm"] > 0).all() and (v["arch_width_mm"] > 0).all()
+    assert v["ascending_max_diameter_mm"].between(15, 60).all()
+    r = e.open_dataset("correlation")["r"].values
+    assert np.all(np.isnan(r) | (np.abs(r) <= 1 + 1e-12))

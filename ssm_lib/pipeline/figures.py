@@ -13,6 +13,10 @@ from ssm_lib.viz.figures import write_figures, write_index
 
 #: which datasets of which stage's entry each figure input is (input name -> (stage, dataset))
 ENTRY_INPUTS = {
+    "cohort": ("cohort", "data"),
+    "parent": ("parent", "data"),
+    "holes": ("parent", "holes"),
+    "centerlines": ("parent", "centerlines"),
     "parameterize": ("parameterize", "data"),
     "branches": ("scale", "data"),
     "scale": ("scale", "data"),
@@ -23,6 +27,8 @@ ENTRY_INPUTS = {
     "evaluation": ("pca", "evaluation"),
     "reconstruct": ("reconstruct", "data"),
     "whole": ("reconstruct", "whole"),
+    "stability": ("pca", "stability"),
+    "correlation": ("metrics", "correlation"),
 }
 
 
@@ -36,7 +42,7 @@ def figures_from_entries(entries: Mapping[str, Any], out_dir, **kw) -> tuple[lis
         if entry is None or dataset not in entry.datasets():
             continue
         ds = entry.open_dataset(dataset)
-        if name == "branches":  # the loops ride with the scaled meshes
+        if name in ("branches", "holes"):  # the loops ride with the meshes they index
             loops = entry.open_dataset("loops")
             ds = xr.merge([ds, loops], compat="override", combine_attrs="override")
         inputs[name] = ds

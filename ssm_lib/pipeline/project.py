@@ -168,7 +168,12 @@ def shape_of_mesh(path, ctx: ModelContext, reference=None) -> tuple[np.ndarray, 
     ca, cb = a.mean(axis=0), b.mean(axis=0)
     rot = proper_rotation(a - ca, b - cb)
     x[:, :3] = (x[:, :3] - ca) @ rot + cb  # the vessel rows ride with the parent (stage 08)
-    return x, {"sample": sid, "parent": par, "scaled": with_g, "notes": smp.aorta.notes + smp.warnings + par.notes}
+    return x, {
+        "sample": sid,
+        "parent": par,
+        "scaled": with_g,
+        "notes": smp.aorta.notes + smp.warnings + par.notes,
+    }
 
 
 @dataclass

@@ -554,38 +554,97 @@ def fig_whole_modes(
     return FigureOutput(img)
 
 
-def stability_figure(st, ratios: np.ndarray, path):
-    """Two panels (``st``: :class:`ssm_lib.shape.stability.Stability`): each mode's bootstrap angles (boxes) and leave-one-out angles (dots) to the
-    full-data mode; each mode's variance share against the broken stick and the parallel
-    analysis' 95th percentile (PNG)."""
+def stability_figure(stab: xr.Dataset, path=None):
+    """The ``pca`` entry's ``stability``: each mode's angle to its full-data direction in the
+    bootstrap refits (median, whisker to the 90th percentile) and in the leave-one-out refits
+    (median, whisker to the largest); each mode's variance share against the broken stick and
+    the parallel analysis' 95th percentile. Written to ``path`` (PNG), or the matplotlib figure
+    when ``path`` is None."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    k = st.bootstrap.shape[1]
-    modes = np.arange(1, k + 1)
+    modes = stab["mode"].values
     fig, (a, b) = plt.subplots(1, 2, figsize=(12, 4))
-    a.boxplot(st.bootstrap, positions=modes, widths=0.5, showfliers=False)
-    for j in range(k):
-        a.plot(np.full(len(st.loo), j + 1.3), st.loo[:, j], ".", color="#d62728", ms=4)
-    a.set_xticks(modes, [str(m) for m in modes])
+    for name, hi, dx, colour, label in (
+        ("bootstrap_angle_median", "bootstrap_angle_p90", -0.12, "#1f77b4", "bootstrap"),
+        ("loo_angle_median", "loo_angle_max", 0.12, "#d62728", "leave-one-out"),
+    ):
+        med, top = stab[name].values, stab[hi].values
+        a.errorbar(
+            modes + dx,
+            med,
+            yerr=[np.zeros_like(med), top - med],
+            fmt="o",
+            color=colour,
+            capsize=3,
+            label=f"{label} (median, whisker to {'p90' if 'p90' in hi else 'max'})",
+        )
+    a.set_ylim(0, 90)
+    a.set_xticks(modes)
     a.set_xlabel("mode")
     a.set_ylabel("angle to the full-data mode (deg)")
-    a.set_title(f"bootstrap (B = {len(st.bootstrap)}, boxes) and leave-one-out (red)")
-    a.set_ylim(0, 90)
-    b.bar(modes, 100 * np.asarray(ratios[:k]), color="#9e9e9e", label="explained variance")
-    b.plot(modes, 100 * st.broken_stick, "o-", color="#1f77b4", label="broken stick")
-    b.plot(modes, 100 * st.parallel, "s--", color="#ff7f0e", label="parallel analysis (95th pct)")
-    b.set_xticks(modes, [str(m) for m in modes])
+    a.set_title(f"stability (B = {stab.attrs.get('n_bootstrap', '?')})")
+    a.legend(fontsize=8)
+    b.bar(modes, 100 * stab["explained_variance_ratio"].values, color="#9e9e9e", label="explained")
+    b.plot(modes, 100 * stab["broken_stick"].values, "o-", color="#1f77b4", label="broken stick")
+    b.plot(
+        modes,
+        100 * stab["parallel_p95"].values,
+        "s--",
+        color="#ff7f0e",
+        label="parallel analysis (95th pct)",
+    )
+    b.set_xticks(modes)
     b.set_xlabel("mode")
     b.set_ylabel("% of the variance")
     b.set_title(
-        f"modes worth interpreting: {st.n_broken_stick} (broken stick), "
-        f"{st.n_parallel} (parallel analysis)"
+        f"worth interpreting: {stab.attrs.get('n_broken_stick')} (broken stick), "
+        f"{stab.attrs.get('n_parallel')} (parallel analysis)"
     )
-    b.legend()
+    b.legend(fontsize=8)
     fig.tight_layout()
+    if path is None:
+        return fig
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def correlation_heatmap(corr: xr.Dataset, path=None):
+    """The metric-by-mode correlation (the metrics stage's ``correlation``) as an annotated
+    heatmap: written to ``path`` (PNG), or the matplotlib figure when ``path`` is None."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    r = corr["r"].values
+    metrics = [str(m) for m in corr["metric"].values]
+    fig, ax = plt.subplots(figsize=(1.1 * r.shape[1] + 4.5, 0.32 * len(metrics) + 1.2))
+    im = ax.imshow(np.nan_to_num(r), cmap="RdBu_r", vmin=-1, vmax=1, aspect="auto")
+    for i in range(r.shape[0]):
+        for j in range(r.shape[1]):
+            if np.isfinite(r[i, j]):
+                ax.text(
+                    j,
+                    i,
+                    f"{r[i, j]:.2f}",
+                    ha="center",
+                    va="center",
+                    fontsize=7,
+                    color="white" if abs(r[i, j]) > 0.6 else "black",
+                )
+    ax.set_xticks(range(r.shape[1]), [f"PC {m}" for m in corr["mode"].values])
+    ax.set_yticks(
+        range(len(metrics)), [f"{m} (n={n})" for m, n in zip(metrics, corr["n"].values)], fontsize=8
+    )
+    fig.colorbar(im, ax=ax, label="Pearson r")
+    ax.set_title("morphometrics against the modes' scores")
+    fig.tight_layout()
+    if path is None:
+        return fig
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path

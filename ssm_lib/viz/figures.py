@@ -7,6 +7,10 @@ shows them with the registry entries each came from.
 
 Inputs (xarray Datasets, keyed by stage name in ``write_figures``):
 
+- ``cohort``, ``parent`` and ``holes``: ragged meshes of stages 00 and 01 (the opened inputs, the
+  filled parents with ``patch``, the parents with holes with their ``loop_vertex`` loops);
+  ``centerlines``: stage 01's parent centerlines with their landmarks (Figs. 3.1 to 3.3, 3.6
+  to 3.8).
 - ``parameterize`` / ``branches`` / ``scale`` / ``gsdf``: ragged per-sample meshes
   (:func:`ssm_lib.dataset.dataset_to_meshes`) with point fields ``xi``, ``eta`` (and ``patch``);
   ``gsdf`` adds ``gdf``, ``membership``, ``gsdf``; ostium loops
@@ -16,7 +20,9 @@ Inputs (xarray Datasets, keyed by stage name in ``write_figures``):
 - ``pca``: the model (``mean``, ``components``, ``explained_variance``, ``scores``, ...); the
   thesis's figures see its parent grid's rows only, ``model`` (set from ``pca``) the whole
   model with its head vessels (the ``whole_modes`` figure).
-- ``evaluation``: ``compactness``, ``generalization``, ``specificity`` over ``n_modes``.
+- ``evaluation``: ``compactness``, ``generalization``, ``specificity`` over ``n_modes``;
+  ``stability``: the ``pca`` entry's mode stability; ``correlation``: the ``metrics`` entry's
+  metric-by-mode correlation.
 - ``reconstruct``: ``error_mean``, ``error_max``, ``gsdf_error``, ``ostium_error`` over
   (sample, n_modes), optionally ``reconstruction(sample, n, vertex, feature)``.
 
@@ -38,7 +44,15 @@ import numpy as np
 import xarray as xr
 
 from ssm_lib.viz.fig_grid import fig_grid, fig_gsdf_contours_plane, fig_remeshed_rings
+from ssm_lib.viz.fig_inputs import (
+    fig_holes_and_filled,
+    fig_inputs,
+    fig_parent_centerlines,
+    fig_parent_holes,
+    fig_parents_over_inputs,
+)
 from ssm_lib.viz.fig_model import (
+    correlation_heatmap,
     fig_evaluation,
     fig_mode_contours_plane,
     fig_mode_displacement,
@@ -50,6 +64,7 @@ from ssm_lib.viz.fig_model import (
     fig_whole_modes,
     fig_whole_reconstructions,
     mode_camera,
+    stability_figure,
 )
 from ssm_lib.viz.fig_samples import (
     fig_field_plane,
@@ -131,6 +146,43 @@ def _spec_list() -> list[FigureSpec]:
         return c.get("sample")
 
     specs = [
+        S(
+            "fig3_1",
+            "The input meshes, opened (each along its arch's plane)",
+            (1600, 900),
+            (("cohort",),),
+            lambda d, c: fig_inputs(d[0], size=(1600, 900)),
+        ),
+        S(
+            "fig3_2",
+            "The parents (gold) over the input meshes",
+            (1600, 900),
+            (("cohort",), ("parent",)),
+            lambda d, c: fig_parents_over_inputs(d[0], d[1], size=(1600, 900)),
+        ),
+        S(
+            "fig3_3",
+            "Parent centerlines, with the landmarks of the anatomical cuts",
+            (1600, 900),
+            (("parent",), ("centerlines",)),
+            lambda d, c: fig_parent_centerlines(d[0], d[1], size=(1600, 900)),
+            ((), ("cl_points",)),
+        ),
+        S(
+            "fig3_6",
+            "The parents with holes, the hole boundaries highlighted (Figs. 3.6 and 3.7)",
+            (1600, 900),
+            (("holes",),),
+            lambda d, c: fig_parent_holes(d[0], size=(1600, 900)),
+            (("loop_vertex",),),
+        ),
+        S(
+            "fig3_8",
+            "The parents with holes (grey) against the filled parents (patches gold)",
+            (1600, 900),
+            (("holes",), ("parent",)),
+            lambda d, c: fig_holes_and_filled(d[0], d[1], size=(1600, 900)),
+        ),
         S(
             "fig3_4",
             "Parametric coordinates xi and eta on the surface",
@@ -310,6 +362,22 @@ def _spec_list() -> list[FigureSpec]:
             (("pca",),),
             lambda d, c: fig_scores_heatmap(d[0], True, (1200, 900)),
             (("scores", "explained_variance"),),
+        ),
+        S(
+            "stability",
+            "Modes you can trust: bootstrap and leave-one-out angles, broken stick, parallel analysis",
+            (1200, 400),
+            (("stability",),),
+            lambda d, c: FigureOutput(stability_figure(d[0]), None),
+            (("bootstrap_angle_median",),),
+        ),
+        S(
+            "metrics_modes",
+            "Morphometrics against the modes' scores (Pearson r)",
+            (900, 900),
+            (("correlation",),),
+            lambda d, c: FigureOutput(correlation_heatmap(d[0]), None),
+            (("r",),),
         ),
         S(
             "evaluation",

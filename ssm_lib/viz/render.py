@@ -26,18 +26,24 @@ MEMBERSHIP_COLORS = ("#d62728", "#bdbdbd", "#1f77b4")  # -1, 0, +1
 def arch_view(points, like=FRONT) -> tuple[tuple, tuple]:
     """The view along the normal of the plane that fits ``points`` (n, 3) best: the arch and
     the descending aorta lie near one plane, so this shows the arch in its plane, the "candy
-    cane" of the left-anterior-oblique view. The camera is on the side of ``like``'s direction
-    and ``like``'s up, put into the plane, is up (superior, in a patient's frame)."""
+    cane" of the left-anterior-oblique view. ``like``'s up (superior, in a patient's frame),
+    put into the plane, is up; the side is the one that puts the lowest point (the descending
+    aorta, which reaches further down than the root) on the right and so the ascending aorta
+    on the left, as an LAO angiogram shows them."""
     p = np.asarray(points, float).reshape(-1, 3)
-    _, _, vt = np.linalg.svd(p - p.mean(axis=0), full_matrices=False)
+    c = p.mean(axis=0)
+    _, _, vt = np.linalg.svd(p - c, full_matrices=False)
     n = vt[2]
-    if n @ np.asarray(like[0], float) < 0:
-        n = -n
     up = np.asarray(like[1], float)
     up = up - (up @ n) * n
     if np.linalg.norm(up) < 1e-6:
         up = vt[0]
-    return tuple(n.tolist()), tuple((up / np.linalg.norm(up)).tolist())
+    up = up / np.linalg.norm(up)
+    lowest = p[np.argmin(p @ up)]
+    right = np.cross(-n, up)  # the screen's right for a camera at +n looking back
+    if (lowest - c) @ right < 0:
+        n = -n
+    return tuple(n.tolist()), tuple(up.tolist())
 
 
 def opposite(view) -> tuple[tuple, tuple]:

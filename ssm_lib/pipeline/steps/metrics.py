@@ -144,38 +144,3 @@ def mode_correlations(ds: xr.Dataset, model_ds: xr.Dataset, n_modes: int = 5) ->
         coords={"metric": ds["metric"].values, "mode": np.arange(1, k + 1)},
         attrs={"title": "correlation of each metric with each mode's scores (stage 10)"},
     )
-
-
-def correlation_heatmap(corr: xr.Dataset, path):
-    """The metric-by-mode correlation as an annotated heatmap (PNG)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    r = corr["r"].values
-    metrics = [str(m) for m in corr["metric"].values]
-    fig, ax = plt.subplots(figsize=(1.1 * r.shape[1] + 4.5, 0.32 * len(metrics) + 1.2))
-    im = ax.imshow(np.nan_to_num(r), cmap="RdBu_r", vmin=-1, vmax=1, aspect="auto")
-    for i in range(r.shape[0]):
-        for j in range(r.shape[1]):
-            if np.isfinite(r[i, j]):
-                ax.text(
-                    j,
-                    i,
-                    f"{r[i, j]:.2f}",
-                    ha="center",
-                    va="center",
-                    fontsize=7,
-                    color="white" if abs(r[i, j]) > 0.6 else "black",
-                )
-    ax.set_xticks(range(r.shape[1]), [f"PC {m}" for m in corr["mode"].values])
-    ax.set_yticks(
-        range(len(metrics)), [f"{m} (n={n})" for m, n in zip(metrics, corr["n"].values)], fontsize=8
-    )
-    fig.colorbar(im, ax=ax, label="Pearson r")
-    ax.set_title("morphometrics against the modes' scores")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
