@@ -136,6 +136,8 @@ else:
 
 # %%
 model_ds = model_dataset(model, dense, aligned.attrs, ctx.parameters, shapes)
+if stability is not None:  # the explorers show each mode's stability beside its name
+    model_ds["loo_angle_median"] = stability["loo_angle_median"].reindex(mode=model_ds["mode"])
 ctx.write(
     {"data": model_ds, "evaluation": evaluation, "blocks": blocks}
     | ({"stability": stability} if stability is not None else {}),

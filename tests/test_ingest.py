@@ -129,3 +129,21 @@ def test_sidecar_overrides_what_the_heuristics_decide(tmp_path):
         assert np.linalg.norm(by_name["outlet"].center - np.array(ends["inlet"])) < 1.0
         assert "TRUNK" in res.aorta.branches
         assert np.linalg.norm(by_name["TRUNK"].center - np.array(ends["BCA"])) < 1.0
+
+
+def test_a_collection_of_datasets_is_read_one_level_down(tmp_path):
+    """A cohort folder with no mesh of its own (``../shared/data/real``: one folder per
+    dataset) is read from its immediate subfolders; a dataset's own ``labels/`` one level
+    further down is not (its label maps are the same samples); the fingerprint names each
+    file by its path under the cohort folder."""
+    from ssm_lib.io.mesh_files import list_meshes
+    from ssm_lib.pipeline.steps.cohort import source_fingerprint
+
+    for d, names in (("a", ["x.vtp", "y.stl"]), ("b", ["z.ply"]), ("a/labels", ["x.nii.gz"])):
+        (tmp_path / d).mkdir(parents=True, exist_ok=True)
+        for n in names:
+            (tmp_path / d / n).write_bytes(b"not a mesh")
+    assert [p.name for p in list_meshes(tmp_path)] == ["x.vtp", "y.stl", "z.ply"]
+    assert source_fingerprint(str(tmp_path))["source_files"] == 3
+    (tmp_path / "w.vtp").write_bytes(b"")  # a mesh of its own: the folder alone is read
+    assert [p.name for p in list_meshes(tmp_path)] == ["w.vtp"]

@@ -39,7 +39,8 @@ def test_a_planar_arch_has_its_closed_form_metrics():
     ends) has tortuosity pi/2 and the straight legs 1 (1e-3: the polyline's chords); the
     Ou width is 2R and the height R at the level of the proximal end minus the leg (60 mm),
     so H = R + 60; the mean curvature of the whole is R's share (0.5 %: smoothing); torsion 0;
-    the ostium spacings are the arcs between the loops; a loop of radius 4 mm has area
+    the ostium spacings are the arcs between the loops and their distances the chords between
+    their centres; a loop of radius 4 mm has area
     16 pi (0.5 %); the largest diameter is twice the inscribed radius where it is largest."""
     cl, R = _arch()
     s_bca, s_lcca, s_lsa = 60.0, 60.0 + np.pi * R / 3, 60.0 + np.pi * R
@@ -56,6 +57,10 @@ def test_a_planar_arch_has_its_closed_form_metrics():
     assert m["arch_height_mm"] == pytest.approx(R + 60.0, abs=0.5)
     assert m["bca_lcca_spacing_mm"] == pytest.approx(np.pi * R / 3, abs=1.0)
     assert m["lcca_lsa_spacing_mm"] == pytest.approx(2 * np.pi * R / 3, abs=1.0)
+    # the loops' centres lie 10 mm outside the centerline, on a circle of radius R + 10: their
+    # straight distances are the chords 2 (R + 10) sin(angle / 2)
+    assert m["bca_lcca_distance_mm"] == pytest.approx(2 * (R + 10) * np.sin(np.pi / 6), abs=0.01)
+    assert m["lcca_lsa_distance_mm"] == pytest.approx(2 * (R + 10) * np.sin(np.pi / 3), abs=0.01)
     assert m["bca_ostium_area_mm2"] == pytest.approx(16 * np.pi, rel=5e-3)
     assert m["arch_max_diameter_mm"] == pytest.approx(30.0)
     assert m["ascending_max_diameter_mm"] == pytest.approx(24.0)

@@ -22,11 +22,15 @@ Definitions (and where they come from):
   the endovascular literature, e.g. Madhwal et al. 2008, J Endovasc Ther 15:231). NaN without
   an LCCA diameter (no LCCA vessel in the model's cohort).
 - ``*_tortuosity``: centerline length over chord of each segment (the distance metric of
-  Bullitt et al. 2003); descending thoracic values of about 1.05 to 1.15 are usual.
+  Bullitt et al. 2003); the descending one from where the centerline comes back down to the
+  level of its proximal end (below the arch: the distal arch's bend is not counted) to its
+  distal end; descending thoracic values of about 1.05 to 1.15 are usual.
 - ``mean_curvature_per_mm`` and ``mean_torsion_per_mm``: of the centerline smoothed over 5 mm,
   |r' x r''| / |r'|^3 and |(r' x r'') . r'''| / |r' x r''|^2, averaged over its length.
 - ``bca_lcca_spacing_mm``, ``lcca_lsa_spacing_mm``: the abscissa between consecutive ostia
-  (NaN when two share an ostium); ``*_ostium_area_mm2``: the area of each ostium loop projected
+  along the centerline (NaN when two share an ostium); ``*_distance_mm``: the straight
+  distance between the ostium loops' centroids, which lie on the outer wall, where the
+  spacing is longer than on the centerline (by about (R + r) / R on an arch of radius R); ``*_ostium_area_mm2``: the area of each ostium loop projected
   on its best-fit plane; ``bovine``: 1 when the BCA and LCCA share one ostium.
 - ``*_takeoff_deg``: each head vessel's takeoff angle (stage 05's), the angle between the
   vessel's first direction and the parent's tangent at its ostium.
@@ -57,6 +61,8 @@ UNITS = {
     "mean_torsion_per_mm": "1/mm",
     "bca_lcca_spacing_mm": "mm",
     "lcca_lsa_spacing_mm": "mm",
+    "bca_lcca_distance_mm": "mm",
+    "lcca_lsa_distance_mm": "mm",
     "bca_ostium_area_mm2": "mm2",
     "lcca_ostium_area_mm2": "mm2",
     "lsa_ostium_area_mm2": "mm2",
@@ -164,9 +170,13 @@ def morphometrics(
     out["mean_torsion_per_mm"] = float(np.mean(tau))
     names = [n for n, _ in loops]
     out["bovine"] = float(any("+" in n for n in names))
+    centre = {name: np.asarray(pts).mean(axis=0) for name, pts in loops}
     for a, b in (("BCA", "LCCA"), ("LCCA", "LSA")):
         if a in at and b in at:
             out[f"{a.lower()}_{b.lower()}_spacing_mm"] = abs(at[b] - at[a])
+            out[f"{a.lower()}_{b.lower()}_distance_mm"] = float(
+                np.linalg.norm(centre[b] - centre[a])
+            )
     for name, pts in loops:
         for part in name.split("+")[:1]:  # a shared ostium's area is the first branch's
             if part in ("BCA", "LCCA", "LSA"):

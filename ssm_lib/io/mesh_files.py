@@ -199,9 +199,25 @@ def read_sidecar(path) -> dict:
     return {}
 
 
+def cohort_folders(folder) -> list[Path]:
+    """The folders a cohort folder's samples are read from: the folder itself when it holds
+    meshes or label maps, else its immediate subfolders that do (a collection of datasets,
+    such as ``../shared/data/real`` with its ``avt_dongyang`` and ``saitta_vmp``; a dataset's
+    own subfolders, such as its ``labels``, are one level further down and not read)."""
+    folder = Path(folder)
+
+    def has_inputs(d: Path) -> bool:
+        return any(input_suffix(p) in INPUT_SUFFIXES for p in d.iterdir())
+
+    if has_inputs(folder):
+        return [folder]
+    return sorted(d for d in folder.iterdir() if d.is_dir() and has_inputs(d))
+
+
 def list_meshes(folder) -> list[Path]:
-    """Everything in a cohort folder with a mesh suffix, sorted by name; an error if there is
-    none. Broken links and folders named like meshes are listed too, so that each becomes one
+    """Everything in a cohort folder with a mesh suffix, sorted by name (or in its immediate
+    subfolders, when it has none itself: :func:`cohort_folders`); an error if there is none.
+    Broken links and folders named like meshes are listed too, so that each becomes one
     refused sample with its reason (:func:`read_mesh`) instead of stopping the cohort."""
     folder = Path(folder)
     if not folder.exists():
@@ -215,14 +231,23 @@ def list_meshes(folder) -> list[Path]:
             "folder that holds the meshes (--cohort DIR or cohort.source)"
         )
     try:
-        files = sorted(p for p in folder.iterdir() if input_suffix(p) in INPUT_SUFFIXES)
+        files = sorted(
+            (
+                p
+                for d in cohort_folders(folder)
+                for p in d.iterdir()
+                if input_suffix(p) in INPUT_SUFFIXES
+            ),
+            key=lambda p: p.name,
+        )
     except PermissionError:
         raise PermissionError(
             f"cohort folder {folder} cannot be listed (permission denied)"
         ) from None
     if not files:
         raise FileNotFoundError(
-            f"no meshes or label maps ({', '.join(INPUT_SUFFIXES)}) in cohort folder {folder}"
+            f"no meshes or label maps ({', '.join(INPUT_SUFFIXES)}) in cohort folder {folder} "
+            "or its immediate subfolders"
         )
     return files
 

@@ -504,6 +504,9 @@ def build_app(
     from trame.widgets import vtk as vtk_widgets
     from trame.widgets import vuetify3 as v3
 
+    from ssm_lib.io.dataset import parent_rows
+    from ssm_lib.shape.metrics import metrics_text, shape_metrics
+    from ssm_lib.viz.explorer import mode_note
     from ssm_lib.viz.render import arch_view, cohort_camera
 
     safe_export_path(export_dir, export_name)  # a bad default fails here, not on the button
@@ -560,8 +563,21 @@ def build_app(
         }
     )
 
+    xi_eta = None
+    if "xi" in parent_rows(model_ds).coords:
+        p = parent_rows(model_ds)
+        xi_eta = (p["xi"].values, p["eta"].values)
+    mean_metrics = shape_metrics(mean, *xi_eta, a["faces"]) if xi_eta else None
+
     def show(scores: np.ndarray, text: str) -> None:
         shape = model_shape(a, scores=scores)
+        if mean_metrics is not None:  # the shape on screen in clinical terms
+            try:
+                text += " | " + metrics_text(
+                    shape_metrics(shape, *xi_eta, a["faces"]), mean_metrics
+                )
+            except Exception as exc:  # a model point with a contour the metrics cannot read
+                text += f" | no metrics ({exc})"
         mesh.points = np.ascontiguousarray(shape[:, :3])
         mesh.point_data["gsdf"] = np.ascontiguousarray(shape[:, 3])
         mesh.Modified()
@@ -626,7 +642,7 @@ def build_app(
                     min=-3,
                     max=3,
                     step=0.1,
-                    label=f"PC{a['modes'][i]} ({100 * a['ratio'][i]:.1f} %)",
+                    label=f"PC{a['modes'][i]} ({mode_note(a, i)})",
                     thumb_label=True,
                     hide_details=True,
                     density="compact",

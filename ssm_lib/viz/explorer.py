@@ -80,11 +80,17 @@ def model_arrays(model_ds: xr.Dataset) -> dict[str, Any]:
         samples = [str(s) for s in model_ds["sample"].values]
     else:
         scores, samples = np.zeros((0, len(var))), []
+    stab = (
+        np.asarray(model_ds["loo_angle_median"].values, float)
+        if "loo_angle_median" in model_ds
+        else np.full(len(var), np.nan)
+    )
     return {
         "mean": mean,
         "components": comp.astype(float),
         "variance": var,
         "ratio": ratio,
+        "stability": stab,
         "weight": w,
         "scores": scores,
         "samples": samples,
@@ -92,6 +98,36 @@ def model_arrays(model_ds: xr.Dataset) -> dict[str, Any]:
         "faces": model_ds["grid_faces"].values.astype(np.int64),
         "features": FEATURES,
     }
+
+
+def mode_note(arrays: dict, i: int) -> str:
+    """What the explorers say of mode ``i`` beside its name: its share of the variance and,
+    when measured, its stability ("41.1 %, LOO 8 deg": the median leave-one-out angle to the
+    full-data mode; large angles mean a mode of these particular samples)."""
+    text = f"{100 * arrays['ratio'][i]:.1f} %"
+    angle = arrays["stability"][i] if i < len(arrays["stability"]) else np.nan
+    return text + (f", LOO {angle:.0f} deg" if np.isfinite(angle) else "")
+
+
+def preset_metrics(model_ds: xr.Dataset, arrays: dict, n_sliders: int) -> dict[str, str]:
+    """The morphometrics of the mean and of each mode at -2 and +2 sd against the mean's
+    (:func:`ssm_lib.shape.metrics.metrics_text`), keyed "mean" and "k:sd" (k from 0)."""
+    from ssm_lib.io.dataset import parent_rows
+    from ssm_lib.shape.metrics import metrics_text, shape_metrics
+
+    p = parent_rows(model_ds)
+    if "xi" not in p.coords or "eta" not in p.coords:
+        return {}
+    xi, eta = p["xi"].values, p["eta"].values
+    mean = shape_metrics(arrays["mean"], xi, eta, arrays["faces"])
+    out = {"mean": metrics_text(mean, mean)}
+    for k in range(n_sliders):
+        for sd in (-2, 2):
+            w = np.zeros(k + 1)
+            w[k] = sd
+            m = shape_metrics(model_shape(arrays, w), xi, eta, arrays["faces"])
+            out[f"{k}:{sd}"] = metrics_text(m, mean)
+    return out
 
 
 def vessel_arrays(model_ds: xr.Dataset) -> dict[str, Any] | None:
@@ -218,9 +254,10 @@ def explorer_data(
         "basis": [_flat(b, decimals) for b in basis],
         "faces": a["faces"].ravel().tolist(),
         "modes": [
-            {"label": f"PC{m}", "ratio": round(float(r), 6)}
-            for m, r in zip(a["modes"][:n_basis], a["ratio"][:n_basis])
+            {"label": f"PC{m}", "ratio": round(float(r), 6), "note": mode_note(a, i)}
+            for i, (m, r) in enumerate(zip(a["modes"][:n_basis], a["ratio"][:n_basis]))
         ],
+        "metrics": preset_metrics(model_ds, a, n_sliders),
         "n_sliders": n_sliders,
         "samples": a["samples"],
         "scores_sd": np.round(scores_sd, 5).tolist(),
@@ -421,13 +458,14 @@ _JS = r"""
       var row = document.createElement("div");
       row.className = "ssm-row";
       row.innerHTML = "<label for='ssm-w" + k + "'>" + D.modes[k].label + " (" +
-        (100 * D.modes[k].ratio).toFixed(1) + " %)</label>" +
+        D.modes[k].note + ")</label>" +
         "<input type='range' id='ssm-w" + k + "' min='-3' max='3' step='0.1' value='0'>" +
         "<span class='ssm-val' id='ssm-v" + k + "'>+0.00</span>";
       box.appendChild(row);
       row.querySelector("input").addEventListener("input", toModel);
     }
     var pre = document.getElementById("ssm-presets");
+    var met = document.getElementById("ssm-metrics");
     function preset(label, k, v) {
       var btn = document.createElement("button");
       btn.textContent = label;
@@ -436,9 +474,14 @@ _JS = r"""
         if (k >= 0) w[k] = v;
         setSliders(w);
         toModel();
+        var text = D.metrics[k >= 0 ? k + ":" + v : "mean"];
+        met.textContent = text ? label + ": " + text : "";
       });
       pre.appendChild(btn);
     }
+    document.getElementById("ssm-sliders").addEventListener("input", function () {
+      met.textContent = "";
+    });
     preset("mean", -1, 0);
     for (k = 0; k < D.n_sliders; k++) {
       preset(D.modes[k].label + " -2 sd", k, -2);
@@ -475,6 +518,7 @@ _PAGE = """<!DOCTYPE html>
   <h2 style="font-size:16px;margin:4px 0">%%TITLE%%</h2>
   <h3>Modes (standard deviations)</h3><div id="ssm-sliders"></div>
   <h3>Presets</h3><div id="ssm-presets"></div>
+  <div id="ssm-metrics" class="ssm-val" style="font-size:12px;margin:4px 0"></div>
   <h3>Training sample</h3>
   <div class="ssm-row"><label for="ssm-sample">sample</label>
     <select id="ssm-sample"><option value="">(none: the sliders)</option></select></div>

@@ -20,6 +20,7 @@ import xarray as xr
 from ssm_lib.io.dataset import meshes_to_dataset, set_provenance
 from ssm_lib.io.mesh_files import (
     INPUT_SUFFIXES,
+    cohort_folders,
     input_suffix,
     list_meshes,
     path_problem,
@@ -36,12 +37,16 @@ def source_fingerprint(source: str) -> dict:
     folder = Path(source)
     h = hashlib.sha256()
     files = sorted(
-        p
-        for p in folder.iterdir()
-        if input_suffix(p) in INPUT_SUFFIXES + (".json", ".yaml", ".yml")
+        (
+            p
+            for d in cohort_folders(folder)
+            for p in d.iterdir()
+            if input_suffix(p) in INPUT_SUFFIXES + (".json", ".yaml", ".yml")
+        ),
+        key=lambda p: p.relative_to(folder).as_posix(),
     )
     for p in files:
-        h.update(p.name.encode() + b"\0")
+        h.update(p.relative_to(folder).as_posix().encode() + b"\0")
         # An unreadable path (a broken link, a folder named x.vtp) is hashed by its reason: it
         # is one refused sample of the stage, not the end of the run, and fixing it changes the id.
         problem = path_problem(p)

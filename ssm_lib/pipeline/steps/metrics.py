@@ -12,6 +12,8 @@ from ssm_lib.geometry.morphometrics import METRICS, UNITS, morphometrics
 LITERATURE = {
     "bca_lcca_spacing_mm": (6.0, 18.0, "12 +- 6 mm along the centerline, as quoted in issue 15"),
     "lcca_lsa_spacing_mm": (13.0, 25.0, "19 +- 6 mm along the centerline, as quoted in issue 15"),
+    "bca_lcca_distance_mm": (6.0, 18.0, "12 +- 6 mm, as quoted in issue 15"),
+    "lcca_lsa_distance_mm": (13.0, 25.0, "19 +- 6 mm, as quoted in issue 15"),
     "descending_tortuosity": (1.05, 1.15, "descending thoracic aorta, as quoted in issue 15"),
 }
 
