@@ -159,6 +159,10 @@ def morphometrics(
     level = h[0]
     apex = int(np.argmax(h))
     down = np.flatnonzero((np.arange(len(h)) > apex) & (h <= level))
+    # the descending thoracic aorta proper starts below the arch, at that level (the distal
+    # arch's own bend is not its tortuosity)
+    start = s[down[0]] if len(down) else last
+    out["descending_tortuosity"] = _tortuosity(p, s, max(start, last), s[-1])
     if len(down):
         j = down[0]
         horizontal = (p[j] - p[0]) - ((p[j] - p[0]) @ up) * up
