@@ -53,7 +53,9 @@ def native(surface, sid):
     res = ingest_surface(surface, sid)
     t["ingest"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    par, outlet_center = parent_job((sid, res.aorta, "", "native"))  # the stage's own path
+    par, outlet_center = parent_job(
+        (sid, res.aorta, "", "native", (0.0, 0.0))
+    )  # the stage's own path
     t["parent"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     filled = par.filled.copy()

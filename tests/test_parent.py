@@ -122,12 +122,12 @@ def test_a_users_own_parent_is_checked_and_recorded(tmp_path):
     par = extract_parent(aorta, "u1")
     par.filled.save(tmp_path / "u1_parent.vtp")
     par.with_holes.save(tmp_path / "u1_parent_with_holes.vtp")
-    mine, _ = parent_job(("u1", aorta, str(tmp_path), "native"))
+    mine, _ = parent_job(("u1", aorta, str(tmp_path), "native", (0.0, 0.0)))
     assert [lp.branch for lp in mine.loops] == ["BCA", "LCCA", "LSA"]
     assert "user-given" in mine.notes[0]
     assert int(mine.patch.sum()) == par.filled.n_points - par.with_holes.n_points  # the fill
     with pytest.raises(SampleError, match=r"^u2: no user parent meshes"):
-        parent_job(("u2", aorta, str(tmp_path), "native"))
+        parent_job(("u2", aorta, str(tmp_path), "native", (0.0, 0.0)))
 
 
 @pytest.mark.real
