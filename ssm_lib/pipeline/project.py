@@ -72,7 +72,8 @@ def model_context(registry, ref: str = "latest") -> ModelContext:
 def shape_of_mesh(path, ctx: ModelContext, reference=None) -> tuple[np.ndarray, dict]:
     """A mesh file or label map as one row of the model: (X (rows, 4) in the model's frame,
     what the stages found: ``sample``, ``parent`` (:class:`ssm_lib.geometry.parent.Parent`),
-    ``scaled`` (the scaled parent with its fields), ``notes``).
+    ``scaled`` (the scaled parent with its fields), ``metrics`` (its morphometrics in its own
+    mm, :func:`ssm_lib.geometry.morphometrics.morphometrics`), ``notes``).
 
     ``reference`` (rows, 4): the shape to align to (default the model's mean). Raises
     :class:`SampleError` naming the stage that refused the mesh."""
@@ -142,6 +143,7 @@ def shape_of_mesh(path, ctx: ModelContext, reference=None) -> tuple[np.ndarray, 
             (sid, with_g, int(r.get("n_xi", 100)), int(r.get("n_eta", 100)), ctx.landmark_target),
         ).values
         rows = [grid]
+        found = {}
         if ctx.slots:
             v = p.get("vessels", {})
             found = stage(
@@ -161,6 +163,17 @@ def shape_of_mesh(path, ctx: ModelContext, reference=None) -> tuple[np.ndarray, 
                     "project it into a parent-only model (pca.vessels=none)",
                 )
             rows += [np.column_stack([found[b].points, found[b].radius]) for b in ctx.slots]
+    from ssm_lib.geometry.morphometrics import morphometrics
+
+    lcca = found.get("LCCA")
+    metrics = morphometrics(
+        par.centerline,
+        loops,
+        smp.aorta.superior,
+        np.asarray(par.filled.points),
+        float(2.0 * np.median(lcca.radius[5:]) / factor) if lcca is not None else np.nan,
+        {b: v.takeoff_angle for b, v in found.items()},
+    )
     x = np.vstack(rows)
     ref = ctx.model.mean_ if reference is None else np.asarray(reference)
     n = len(grid)
@@ -172,6 +185,7 @@ def shape_of_mesh(path, ctx: ModelContext, reference=None) -> tuple[np.ndarray, 
         "sample": sid,
         "parent": par,
         "scaled": with_g,
+        "metrics": metrics,
         "notes": smp.aorta.notes + smp.warnings + par.notes,
     }
 
@@ -298,6 +312,31 @@ def placement_dataset(pl: Placement, ctx: ModelContext, source: str):
     )
 
 
+def cohort_metric_rows(registry, pca_id: str, metrics: dict) -> list[tuple]:
+    """The patient's morphometrics beside the model cohort's (the ``metrics`` entry made from
+    this model, if there is one): rows of (metric, patient, cohort min, median, max, unit)."""
+    from ssm_lib.geometry.morphometrics import UNITS
+
+    entry = next(
+        (
+            registry.entry("metrics", i)
+            for i in registry.ids("metrics")
+            if registry.entry("metrics", i).inputs.get("pca") == pca_id
+        ),
+        None,
+    )
+    if entry is None:
+        return []
+    ds = entry.open_dataset("data")
+    rows = []
+    for m in map(str, ds["metric"].values):
+        v = ds["value"].sel(metric=m).values
+        v = v[np.isfinite(v)]
+        if len(v) and np.isfinite(metrics.get(m, np.nan)):
+            rows.append((m, float(metrics[m]), v.min(), float(np.median(v)), v.max(), UNITS[m]))
+    return rows
+
+
 def file_digest(path) -> str:
     """SHA-256 of a file (the projection entry's id depends on what was projected)."""
     import hashlib
@@ -342,7 +381,8 @@ def project_files(registry, paths, ref: str = "latest", n_modes: int | None = No
                 w.samples, w.failed = [sid], {}
                 w.write_dataset("data", ds)
                 w.write_dataset("shape", shape)
-                placement_report(pl, ctx, x, info, w.path / "report.html")
+                rows = cohort_metric_rows(registry, ctx.pca_id, info["metrics"])
+                placement_report(pl, ctx, x, info, w.path / "report.html", rows)
             eid = w.id
         except EntryExistsError:
             from ssm_lib.pipeline.hashing import entry_id

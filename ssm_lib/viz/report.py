@@ -129,13 +129,16 @@ def placement_report(pl, ctx, x: np.ndarray, info: dict, path, metrics=None) -> 
     )
     if metrics:
         mrows = "".join(
-            f"<tr><td style='text-align:left'>{html.escape(n)}</td><td>{v:.1f}</td>"
-            f"<td>{lo:.1f}</td><td>{med:.1f}</td><td>{hi:.1f}</td><td>{html.escape(u)}</td></tr>"
+            f"<tr><td style='text-align:left'>{html.escape(n)}</td>"
+            f"<td{' class=out' if not lo <= v <= hi else ''}>{v:.4g}</td>"
+            f"<td>{lo:.4g}</td><td>{med:.4g}</td><td>{hi:.4g}</td><td>{html.escape(u)}</td></tr>"
             for n, v, lo, med, hi, u in metrics
         )
         parts.append(
-            "<h2>Morphometrics against the cohort</h2><table><tr><th>metric</th><th>patient</th>"
-            f"<th>cohort min</th><th>median</th><th>max</th><th></th></tr>{mrows}</table>"
+            "<h2>Morphometrics against the cohort</h2><p>The patient in its own mm beside the "
+            "model cohort's samples (red: outside their range).</p><table><tr><th>metric</th>"
+            f"<th>patient</th><th>cohort min</th><th>median</th><th>max</th><th></th></tr>{mrows}"
+            "</table>"
         )
     if info.get("notes"):
         parts.append(
