@@ -109,6 +109,19 @@ def mode_note(arrays: dict, i: int) -> str:
     return text + (f", LOO {angle:.0f} deg" if np.isfinite(angle) else "")
 
 
+def _arch_camera(points: np.ndarray) -> dict:
+    """A plotly scene camera along the normal of the arch's plane
+    (:func:`ssm_lib.viz.render.arch_view`), the ascending aorta on the left."""
+    from ssm_lib.viz.render import arch_view
+
+    n, up = arch_view(points)
+    eye = 1.9 * np.asarray(n)
+    return {
+        "eye": dict(zip("xyz", map(float, eye), strict=True)),
+        "up": dict(zip("xyz", map(float, up), strict=True)),
+    }
+
+
 def preset_metrics(model_ds: xr.Dataset, arrays: dict, n_sliders: int) -> dict[str, str]:
     """The morphometrics of the mean and of each mode at -2 and +2 sd against the mean's
     (:func:`ssm_lib.shape.metrics.metrics_text`), keyed "mean" and "k:sd" (k from 0)."""
@@ -518,7 +531,7 @@ _PAGE = """<!DOCTYPE html>
   <h2 style="font-size:16px;margin:4px 0">%%TITLE%%</h2>
   <h3>Modes (standard deviations)</h3><div id="ssm-sliders"></div>
   <h3>Presets</h3><div id="ssm-presets"></div>
-  <div id="ssm-metrics" class="ssm-val" style="font-size:12px;margin:4px 0"></div>
+  <div id="ssm-metrics" style="font-size:12px;margin:4px 0"></div>
   <h3>Training sample</h3>
   <div class="ssm-row"><label for="ssm-sample">sample</label>
     <select id="ssm-sample"><option value="">(none: the sliders)</option></select></div>
@@ -607,7 +620,7 @@ def explorer_html(
             "yaxis": dict(axis, range=r[1]),
             "zaxis": dict(axis, range=r[2]),
             "aspectmode": "cube",
-            "camera": {"eye": {"x": 0.55, "y": 1.6, "z": 0.45}, "up": {"x": 0, "y": 0, "z": 1}},
+            "camera": _arch_camera(np.asarray(data["mean"], float).reshape(-1, 4)[:, :3]),
         },
     )
     plot = fig.to_html(
