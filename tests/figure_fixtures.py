@@ -185,6 +185,8 @@ def cohort_inputs(n_samples: int = 8, n_xi: int = 32, n_eta: int = 40, seed: int
     )
     model = fit_model(aligned, ids, xi, eta, faces, GSDF_WEIGHT)
     return {
+        **first_stage_inputs(params, param_meshes, loops, branches),
+        **model_extras(model, aligned),
         "parameterize": parameterize,
         "branches": branches,
         "scale": scale,
@@ -195,6 +197,55 @@ def cohort_inputs(n_samples: int = 8, n_xi: int = 32, n_eta: int = 40, seed: int
         "evaluation": evaluation(model),
         "reconstruct": reconstruction(model, aligned),
     }
+
+
+def first_stage_inputs(params, meshes: dict, loops, with_loops: xr.Dataset) -> dict:
+    """What the figures of stages 00-01 read: ``cohort`` (the meshes), ``parent`` (the same with
+    their patch flags), ``holes`` (with the ostium loops) and ``centerlines`` (each tube's
+    centerline with radius and landmarks at its first and last ostium)."""
+    from ssm_lib.geometry.centerline import Centerline, arc_length
+    from ssm_lib.geometry.parent import LANDMARKS
+    from ssm_lib.io.dataset import centerlines_to_dataset
+
+    bare = {}
+    for sid, m in meshes.items():
+        c = m.copy()
+        c.clear_data()
+        bare[sid] = c
+    cls = {}
+    for p in params:
+        pts = centerline(p, np.linspace(0, 1, 200))[0]
+        cls[p["sample"]] = Centerline(pts, np.full(len(pts), 10.0), arc_length(pts))
+    ds = centerlines_to_dataset(cls).assign_coords(landmark=list(LANDMARKS))
+    marks = np.full((len(cls), len(LANDMARKS), 3), np.nan)
+    for i, c in enumerate(cls.values()):
+        marks[i] = c.points[[0, 60, 120, -1]]
+    ds["landmark_point"] = (("sample", "landmark", "xyz"), marks)
+    return {
+        "cohort": meshes_to_dataset(bare),
+        "parent": meshes_to_dataset(meshes),
+        "holes": with_loops,
+        "centerlines": ds,
+    }
+
+
+def model_extras(model: xr.Dataset, aligned: np.ndarray) -> dict:
+    """The model's ``stability`` (20 bootstrap refits) and a metric-by-mode ``correlation``
+    of three made-up metrics (each a mode's score plus noise, so the heatmap has structure)."""
+    from ssm_lib.pipeline.steps.metrics import mode_correlations
+    from ssm_lib.shape.model import ShapeModel
+    from ssm_lib.shape.stability import mode_stability, stability_dataset
+
+    est = ShapeModel.from_dataset(model)
+    st = stability_dataset(mode_stability(est, aligned, 4, n_boot=20, n_parallel=10), est)
+    scores = model["scores"].values
+    rng = np.random.default_rng(0)
+    values = scores[:, :3] + rng.normal(scale=scores[:, :3].std(axis=0), size=(len(scores), 3))
+    metrics = xr.Dataset(
+        {"value": (("sample", "metric"), values)},
+        coords={"sample": model["sample"].values, "metric": ["a_mm", "b_mm", "c"]},
+    )
+    return {"stability": st, "correlation": mode_correlations(metrics, model, 3)}
 
 
 def fit_model(shape, ids, xi, eta, faces, gsdf_weight) -> xr.Dataset:

@@ -705,7 +705,7 @@ def whole_server(whole, tmp_path_factory):
 @pytest.mark.slow
 def test_trame_app_shows_the_whole_aorta(browser, whole_server, whole):
     """With a whole-aorta model the app shows the whole surface (status "whole aorta"); a
-    slider rebuilds it (the view changes); the switch turns it off (the parent coloured by
+    slider rebuilds it (the view changes) and shows its morphometrics; the switch turns it off (the parent coloured by
     GSDF: the view changes, the status drops "whole aorta"); the exported VTP is the whole
     surface of the shown model point, labelled parent + 3 vessels, open at 5 ends."""
     import pyvista as pv
@@ -722,6 +722,9 @@ def test_trame_app_shows_the_whole_aorta(browser, whole_server, whole):
     _wait_status(page, "PC1 +2.00 sd | whole aorta")
     moved = _wait_view_change(page, before)
     assert _changed(before, moved) > 0.01
+    # the shape on screen in clinical terms, against the mean's (a change beside each value)
+    shown = page.inner_text("#ssm-metrics")
+    assert "arch height" in shown and "mm (" in shown, shown
 
     page.get_by_role("button", name="export VTP").click()
     _wait_status(page, "wrote")

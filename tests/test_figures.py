@@ -15,6 +15,12 @@ from ssm_lib.viz import figures, render
 from ssm_lib.viz.explorer import model_arrays, model_shape
 
 ENTRY_IDS = {
+    "cohort": "k0a0",
+    "parent": "t0a0",
+    "holes": "t0a0",
+    "centerlines": "t0a0",
+    "stability": "m0a7",
+    "correlation": "x0a9",
     "parameterize": "p0a1",
     "branches": "b0a2",
     "scale": "s0a3",
@@ -54,6 +60,11 @@ def test_every_figure_is_made_with_its_declared_size(written):
     out, records, _ = written
     by_id = {r["id"]: r for r in records}
     expected = [
+        "fig3_1",
+        "fig3_2",
+        "fig3_3",
+        "fig3_6",
+        "fig3_8",
         "fig3_4",
         "fig3_5",
         "fig3_9",
@@ -77,6 +88,8 @@ def test_every_figure_is_made_with_its_declared_size(written):
         "fig3_33",
         "fig3_34",
         "fig3_35",
+        "stability",
+        "metrics_modes",
     ]
     assert set(expected) <= set(by_id)
     # the fixture's model is the thesis's (no vessel rows): the whole-aorta figure says so

@@ -172,7 +172,14 @@ def test_a_comment_reruns_only_the_stages_that_import_it(copy):
     } == set(drawing)
     assert {n for n, mods in closures.items() if "ssm_lib.viz.fig_model" in mods} == {"figures"}
     shown = {n for n, p in before.items() if "ssm_lib.viz.fig_model" in p.code.views}
-    assert shown == {"scale", "gsdf", "remesh", "pca", "metrics", "reconstruct"}  # they show figures
+    assert shown == {
+        "scale",
+        "gsdf",
+        "remesh",
+        "pca",
+        "metrics",
+        "reconstruct",
+    }  # they show figures
     assert {n for n, mods in closures.items() if "ssm_lib.geometry.gsdf" in mods} == {"gsdf"}
 
     _comment(pkg / "viz" / "fig_model.py")

@@ -92,7 +92,9 @@ def test_parameters_are_checked():
     """Unknown stages or parameters and values of the wrong type are errors, not warnings."""
     with pytest.raises(PipelineError, match="unknown parameter cohort.sed"):
         resolve_parameters({"cohort": {"sed": 1}})
-    with pytest.raises(PipelineError, match="unknown parameter pca.n; pca takes bootstrap, gsdf_weight"):
+    with pytest.raises(
+        PipelineError, match="unknown parameter pca.n; pca takes bootstrap, gsdf_weight"
+    ):
         resolve_parameters({"pca": {"n": 1}})
     with pytest.raises(PipelineError, match="unknown stage 'pcaa'"):
         resolve_parameters({"pcaa": {"n": 1}})

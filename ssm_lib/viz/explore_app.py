@@ -559,6 +559,7 @@ def build_app(
             "whole": va is not None,
             "shown": "whole" if va is not None else "parent",
             "status": "mean shape" + (" | whole aorta" if va is not None else ""),
+            "metrics": "",
             "updates": 0,
         }
     )
@@ -571,13 +572,6 @@ def build_app(
 
     def show(scores: np.ndarray, text: str) -> None:
         shape = model_shape(a, scores=scores)
-        if mean_metrics is not None:  # the shape on screen in clinical terms
-            try:
-                text += " | " + metrics_text(
-                    shape_metrics(shape, *xi_eta, a["faces"]), mean_metrics
-                )
-            except Exception as exc:  # a model point with a contour the metrics cannot read
-                text += f" | no metrics ({exc})"
         mesh.points = np.ascontiguousarray(shape[:, :3])
         mesh.point_data["gsdf"] = np.ascontiguousarray(shape[:, 3])
         mesh.Modified()
@@ -594,6 +588,13 @@ def build_app(
             whole_actor.SetVisibility(shown == "whole")
         surface_actor.SetVisibility(shown == "parent")
         lines_actor.SetVisibility(shown == "parent")
+        if mean_metrics is not None:  # the shape on screen in clinical terms
+            try:
+                state.metrics = metrics_text(
+                    shape_metrics(shape, *xi_eta, a["faces"]), mean_metrics
+                )
+            except Exception as exc:  # a model point with a contour the metrics cannot read
+                state.metrics = f"no metrics ({exc})"
         state.shown = shown
         state.updates += 1
         state.status = f"{text} | updates {state.updates}"
@@ -697,6 +698,7 @@ def build_app(
             html.Div("into {{ export_dir }}", classes="text-caption")
             v3.VBtn("export VTP", click=export_vtp, size="small", classes="ma-1 ssm-export")
             html.Div("{{ status }}", id="ssm-status", classes="text-caption mt-2")
+            html.Div("{{ metrics }}", id="ssm-metrics", classes="text-caption mt-1")
         with layout.content, v3.VContainer(fluid=True, classes="pa-0 fill-height"):
             view = vtk_widgets.VtkRemoteView(window, interactive_ratio=1)
             ctrl.view_update = view.update

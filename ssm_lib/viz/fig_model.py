@@ -622,7 +622,7 @@ def correlation_heatmap(corr: xr.Dataset, path=None):
 
     r = corr["r"].values
     metrics = [str(m) for m in corr["metric"].values]
-    fig, ax = plt.subplots(figsize=(1.1 * r.shape[1] + 4.5, 0.32 * len(metrics) + 1.2))
+    fig, ax = plt.subplots(figsize=(9, 9))  # the figures stage's declared 900 x 900 px
     im = ax.imshow(np.nan_to_num(r), cmap="RdBu_r", vmin=-1, vmax=1, aspect="auto")
     for i in range(r.shape[0]):
         for j in range(r.shape[1]):
