@@ -71,6 +71,7 @@ def test_every_figure_is_made_with_its_declared_size(written):
         "fig3_10",
         "fig3_14",
         "fig3_15",
+        "fig3_16",
         "fig3_17",
         "fig3_18",
         "fig3_19",

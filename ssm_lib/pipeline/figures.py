@@ -45,6 +45,10 @@ def figures_from_entries(entries: Mapping[str, Any], out_dir, **kw) -> tuple[lis
         if name in ("branches", "holes"):  # the loops ride with the meshes they index
             loops = entry.open_dataset("loops")
             ds = xr.merge([ds, loops], compat="override", combine_attrs="override")
+        if name == "gsdf" and entries.get("scale") is not None:
+            # the scaled loops index the same vertices (stage 06 adds fields, not points)
+            loops = entries["scale"].open_dataset("loops")
+            ds = xr.merge([ds, loops], compat="override", combine_attrs="override")
         inputs[name] = ds
         ids[name] = f"{entry.key.stage}/{entry.key.id}"
     records = write_figures(inputs, out_dir, ids, **kw)

@@ -345,3 +345,47 @@ def fig_field_plane(
         ax.text(uv[:, 0].mean(), uv[:, 1].max() + 0.01, branch, ha="center", fontsize=8)
     _plane_axes(ax, f"{sid}: {field_name} in the (xi, eta) plane (black: GSDF = 0)")
     return FigureOutput(fig)
+
+
+# --------------------------------------------------------------------------- 3.16
+def fig_gdf_shifted_plane(
+    meshes_ds: xr.Dataset, sample: str | None = None, size=(1500, 500), max_loops: int = 3
+) -> FigureOutput:
+    """Fig. 3.16: the GDF in the (xi, eta) plane, shifted in xi for each ostium so that its loop
+    lies in the middle, away from the xi = +-pi seam (the shift under which the membership is
+    decided, :mod:`ssm_lib.geometry.gsdf`), with that loop's polygon (white).
+
+    Needs the stage-05 ragged mesh dataset with ``gdf`` and the ostium loops.
+    """
+    from ssm_lib.io.dataset import dataset_to_ostium_loops
+
+    ids = [str(s) for s in meshes_ds["sample"].values]
+    sid = _pick(ids, sample)
+    mesh = _meshes(meshes_ds, [sid])[sid]
+    xi, eta = np.asarray(mesh.point_data["xi"]), np.asarray(mesh.point_data["eta"])
+    gdf = np.asarray(mesh.point_data["gdf"], float)
+    loops = [lp for lp in dataset_to_ostium_loops(meshes_ds) if lp.sample == sid][:max_loops]
+    kw = _field_kwargs("gdf", gdf)
+    fig = _mpl_figure(size)
+    for k, lp in enumerate(loops):
+        u = np.unwrap(xi[lp.vertices])
+        shift = 0.5 * (u.min() + u.max())
+        xs = (xi - shift + np.pi) % (2 * np.pi) - np.pi
+        tri, src = _plane_triangles(xs, eta, faces_array(mesh))
+        ax = fig.add_subplot(1, max(1, len(loops)), k + 1)
+        pc = ax.tripcolor(
+            tri,
+            gdf[src],
+            shading="gouraud",
+            cmap=kw["cmap"],
+            vmin=kw["clim"][0],
+            vmax=kw["clim"][1],
+        )
+        ax.plot(
+            np.r_[u, u[:1]] - shift, np.r_[eta[lp.vertices], eta[lp.vertices][:1]], "w-", lw=1.5
+        )
+        _plane_axes(ax, f"{lp.branch}: xi shifted by {shift:+.2f} rad")
+    if loops:
+        fig.colorbar(pc, ax=fig.axes, label=_FIELD_STYLE["gdf"]["label"], shrink=0.8)
+    fig.suptitle(f"{sid}: the GDF with each ostium moved off the seam")
+    return FigureOutput(fig)

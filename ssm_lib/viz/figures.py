@@ -69,6 +69,7 @@ from ssm_lib.viz.fig_model import (
 from ssm_lib.viz.fig_samples import (
     fig_field_plane,
     fig_field_surface,
+    fig_gdf_shifted_plane,
     fig_ostium_loops,
     fig_parametric_plane,
     fig_parametric_surface,
@@ -242,6 +243,14 @@ def _spec_list() -> list[FigureSpec]:
             )
         )
     specs += [
+        S(
+            "fig3_16",
+            "The GDF in the (xi, eta) plane, shifted off the seam for each ostium",
+            (1500, 500),
+            (("gsdf",),),
+            lambda d, c: fig_gdf_shifted_plane(d[0], sample(c), (1500, 500)),
+            (("gdf", "xi", "eta", "loop_vertex"),),
+        ),
         S(
             "fig3_21",
             "The remeshing grid",
