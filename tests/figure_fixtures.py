@@ -238,14 +238,15 @@ def model_extras(model: xr.Dataset, aligned: np.ndarray) -> dict:
 
     est = ShapeModel.from_dataset(model)
     st = stability_dataset(mode_stability(est, aligned, 4, n_boot=20, n_parallel=10), est)
-    scores = model["scores"].values
+    k = min(3, model.sizes["mode"])  # a cohort of 3 has 2 modes
+    scores = model["scores"].values[:, :k]
     rng = np.random.default_rng(0)
-    values = scores[:, :3] + rng.normal(scale=scores[:, :3].std(axis=0), size=(len(scores), 3))
+    values = scores + rng.normal(scale=scores.std(axis=0), size=scores.shape)
     metrics = xr.Dataset(
         {"value": (("sample", "metric"), values)},
-        coords={"sample": model["sample"].values, "metric": ["a_mm", "b_mm", "c"]},
+        coords={"sample": model["sample"].values, "metric": ["a_mm", "b_mm", "c"][:k]},
     )
-    return {"stability": st, "correlation": mode_correlations(metrics, model, 3)}
+    return {"stability": st, "correlation": mode_correlations(metrics, model, k)}
 
 
 def fit_model(shape, ids, xi, eta, faces, gsdf_weight) -> xr.Dataset:
