@@ -39,21 +39,26 @@ import warnings
 
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 
-import pandas as pd
 
 from ssm_lib.pipeline.context import StageContext
-from ssm_lib.pipeline.steps.cohort import build_cohort, cohort_datasets
-from ssm_lib.viz.notebook import show_failures, show_image
+from ssm_lib.pipeline.steps.cohort import build_cohort, cohort_datasets, cohort_items
+from ssm_lib.viz.notebook import sample_table, show_failures, show_image
 from ssm_lib.viz.plotting import render_cohort
 
 ctx = StageContext.from_notebook("cohort", globals())
 
 # %% [markdown]
-# ## Ingest every sample (in parallel; a bad mesh fails alone)
+# ## Ingest every sample not ingested before (in parallel; a bad mesh fails alone)
+# A sample is keyed by the hash of its file and sidecar (or of its generator parameters), the
+# stage's parameters and code: one stored before under the same key is reused, not read again.
 
 # %%
-done, failed = build_cohort(**ctx.parameters, **ctx.parallel)
-pd.DataFrame([res.summary() for res, _ in done.values()]).set_index("sample")
+_, _, sources, _ = cohort_items(**ctx.parameters)
+keys = ctx.sample_keys(sources)
+todo = ctx.to_run(keys)
+print(f"{len(keys)} samples: {len(todo)} to ingest, {ctx.reused} reused")
+done, failed = build_cohort(**ctx.parameters, **ctx.parallel, only=todo, require_one=not ctx.reused)
+sample_table([res.summary() for res, _ in done.values()])
 
 # %%
 show_failures(failed)
@@ -62,12 +67,11 @@ show_failures(failed)
 # ## What was found: the surfaces with their ends (blue inlet, green outlet, red arch branches)
 
 # %%
-show_image(render_cohort({s: r for s, (r, _) in done.items()}, ctx.views / "cohort.png"))
+if done:
+    show_image(render_cohort({s: r for s, (r, _) in done.items()}, ctx.views / "cohort.png"))
 
 # %% [markdown]
 # ## Write the entry
 
 # %%
-datasets = cohort_datasets(done, ctx.parameters)
-ctx.write(datasets, samples=list(done), failed=failed)
-print(datasets["data"])
+ctx.write_samples(lambda one: cohort_datasets(one, ctx.parameters), done, keys, failed)

@@ -41,18 +41,26 @@ import warnings
 
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 
-import pandas as pd
 from IPython.display import display
 
 from ssm_lib.pipeline.context import StageContext
 from ssm_lib.pipeline.steps.cohort import opened_aortas
 from ssm_lib.pipeline.steps.parent import anatomy_cuts, parent_datasets, parent_job
 from ssm_lib.synthetic.truth import parent_errors
-from ssm_lib.viz.notebook import show_failures, show_image
+from ssm_lib.viz.notebook import sample_table, show_failures, show_image
 from ssm_lib.viz.plotting import render_parents
 
 ctx = StageContext.from_notebook("parent", globals())
-aortas = opened_aortas(ctx.load("cohort"), ctx.load("cohort", "ends"))
+keys = (
+    ctx.sample_keys()
+)  # each sample's part key: its cohort part, this stage's parameters and code
+todo = ctx.to_run(keys)
+print(f"{len(keys)} samples: {len(todo)} to cut, {ctx.reused} reused")
+aortas = (
+    opened_aortas(ctx.load("cohort", samples=todo), ctx.load("cohort", "ends", samples=todo))
+    if todo
+    else {}
+)
 cuts = anatomy_cuts(proximal_mm, distal_mm, ctx.entry("cohort").parameters.get("source", ""))
 print(
     f"anatomical cuts: {cuts[0]:g} mm upstream of the first ostium, {cuts[1]:g} mm beyond the last (0: none)"
@@ -65,7 +73,7 @@ print(
 done, failed = ctx.map_samples(
     parent_job, {s: (s, a, user_parents, centerlines, cuts) for s, a in aortas.items()}
 )
-pd.DataFrame(
+sample_table(
     [
         {
             "sample": s,
@@ -83,7 +91,7 @@ pd.DataFrame(
         }
         for s, (p, _) in done.items()
     ]
-).set_index("sample")
+)
 
 # %%
 show_failures(failed)
@@ -94,8 +102,9 @@ show_failures(failed)
 # true ostium curve; the patch: distance to the true parent wall (all mm).
 
 # %%
-if "truth" in ctx.entry("cohort").datasets():
-    errors = parent_errors({s: p for s, (p, _) in done.items()}, ctx.load("cohort", "truth"))
+if done and "truth" in ctx.entry("cohort").datasets():
+    truth = ctx.load("cohort", "truth", samples=list(done))
+    errors = parent_errors({s: p for s, (p, _) in done.items()}, truth)
     display(errors.describe().T[["mean", "max"]])
     display(errors)
 else:
@@ -106,12 +115,11 @@ else:
 # Blue discs: the anatomical cuts; black points: the first and last ostia on the centerline.
 
 # %%
-show_image(render_parents({s: p for s, (p, _) in done.items()}, ctx.views / "parents.png"))
+if done:
+    show_image(render_parents({s: p for s, (p, _) in done.items()}, ctx.views / "parents.png"))
 
 # %% [markdown]
 # ## Write the entry
 
 # %%
-datasets = parent_datasets(done, ctx.parameters)
-ctx.write(datasets, samples=list(done), failed=failed)
-print(datasets["data"])
+ctx.write_samples(lambda one: parent_datasets(one, ctx.parameters), done, keys, failed)

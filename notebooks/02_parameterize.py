@@ -31,19 +31,22 @@ import warnings
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 
 import numpy as np
-import pandas as pd
 
 from ssm_lib.io.dataset import dataset_to_centerlines, dataset_to_meshes
 from ssm_lib.pipeline.context import StageContext
 from ssm_lib.pipeline.steps.parameterize import parameterize_job, parameterized_datasets
-from ssm_lib.viz.notebook import show_failures, show_image
+from ssm_lib.viz.notebook import sample_table, show_failures, show_image
 from ssm_lib.viz.plotting import plot_parameter_plane, render_field
 
 ctx = StageContext.from_notebook("parameterize", globals())
-parents = dataset_to_meshes(ctx.load("parent"))
-cls = ctx.load("parent", "centerlines")
-centerlines = dataset_to_centerlines(cls)
-outlets = dict(zip(map(str, cls["sample"].values), cls["outlet_center"].values))
+keys = ctx.sample_keys()
+todo = ctx.to_run(keys)
+print(f"{len(keys)} samples: {len(todo)} to map, {ctx.reused} reused")
+parents = dataset_to_meshes(ctx.load("parent", samples=todo)) if todo else {}
+if todo:
+    cls = ctx.load("parent", "centerlines", samples=todo)
+    centerlines = dataset_to_centerlines(cls)
+    outlets = dict(zip(map(str, cls["sample"].values), cls["outlet_center"].values))
 
 # %% [markdown]
 # ## Parameterize every sample
@@ -52,7 +55,7 @@ outlets = dict(zip(map(str, cls["sample"].values), cls["outlet_center"].values))
 done, failed = ctx.map_samples(
     parameterize_job, {s: (s, m, centerlines[s], outlets[s]) for s, m in parents.items()}
 )
-pd.DataFrame([{"sample": s, **p.summary()} for s, (_, p) in done.items()]).set_index("sample")
+sample_table([{"sample": s, **p.summary()} for s, (_, p) in done.items()])
 
 # %%
 show_failures(failed)
@@ -62,19 +65,19 @@ show_failures(failed)
 
 # %%
 meshes = {s: m for s, (m, _) in done.items()}
-show_image(render_field(meshes, "xi", ctx.views / "xi.png", cmap="hsv", clim=(-np.pi, np.pi)))
-show_image(render_field(meshes, "eta", ctx.views / "eta.png", cmap="viridis", clim=(0, 1)))
+if meshes:
+    show_image(render_field(meshes, "xi", ctx.views / "xi.png", cmap="hsv", clim=(-np.pi, np.pi)))
+    show_image(render_field(meshes, "eta", ctx.views / "eta.png", cmap="viridis", clim=(0, 1)))
 
 # %% [markdown]
 # ## The triangles in the (xi, eta) plane (the thesis's Figure 3.5): none folds
 
 # %%
-show_image(plot_parameter_plane(meshes, {}, ctx.views / "plane.png"))
+if meshes:
+    show_image(plot_parameter_plane(meshes, {}, ctx.views / "plane.png"))
 
 # %% [markdown]
 # ## Write the entry
 
 # %%
-datasets = parameterized_datasets(done, ctx.parameters)
-ctx.write(datasets, samples=list(done), failed=failed)
-print(datasets["data"])
+ctx.write_samples(lambda one: parameterized_datasets(one, ctx.parameters), done, keys, failed)

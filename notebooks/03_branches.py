@@ -42,13 +42,17 @@ from ssm_lib.viz.notebook import show_failures, show_image
 from ssm_lib.viz.plotting import plot_parameter_plane
 
 ctx = StageContext.from_notebook("branches", globals())
-meshes = dataset_to_meshes(ctx.load("parameterize"))
+keys = ctx.sample_keys()
+todo = ctx.to_run(keys)
+print(f"{len(keys)} samples: {len(todo)} to map, {ctx.reused} reused")
+meshes = dataset_to_meshes(ctx.load("parameterize", samples=todo)) if todo else {}
 
 # %% [markdown]
 # ## Map every loop
 
 # %%
-done, failed = ctx.map_samples(branches_job, branches_jobs(meshes, ctx.load("parent", "loops")))
+jobs = branches_jobs(meshes, ctx.load("parent", "loops", samples=todo)) if todo else {}
+done, failed = ctx.map_samples(branches_job, jobs)
 pd.DataFrame(
     [
         {
@@ -70,16 +74,17 @@ show_failures(failed)
 # ## The loops in the (xi, eta) plane
 
 # %%
-show_image(
-    plot_parameter_plane(
-        {s: meshes[s] for s in done}, loops_in_plane(done, meshes), ctx.views / "loops_plane.png"
+if done:
+    show_image(
+        plot_parameter_plane(
+            {s: meshes[s] for s in done},
+            loops_in_plane(done, meshes),
+            ctx.views / "loops_plane.png",
+        )
     )
-)
 
 # %% [markdown]
 # ## Write the entry
 
 # %%
-datasets = branches_datasets(done, meshes, ctx.parameters)
-ctx.write(datasets, samples=list(done), failed=failed)
-print(datasets["loops"])
+ctx.write_samples(lambda one: branches_datasets(one, meshes, ctx.parameters), done, keys, failed)

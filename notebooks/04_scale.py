@@ -9,12 +9,18 @@
 # %% [markdown]
 # # Stage 04 · scale
 #
-# Scales each sample isotropically so its centerline length is the cohort mean (or `length_mm`),
-# about its centerline's centroid. (xi, eta) are unchanged.
+# Scales each sample isotropically so its centerline length is `length_mm`, about its
+# centerline's centroid. (xi, eta) are unchanged. "auto" (< 0) is a fixed reference length by
+# kind of cohort (300 mm synthetic, 250 mm files: near their means), so that each sample's
+# scaled shape is its own and a cohort can grow without rescaling every sample. 0 is the thesis's
+# cohort mean: then every sample depends on all the others, and any change in the cohort
+# recomputes every sample from this stage on.
 
 # %% tags=["parameters"]
 # Parameters (papermill injects a cell after this one)
-length_mm: float = 0.0  # target centerline length in mm (0: the cohort mean)
+length_mm: float = (
+    -1.0
+)  # target centerline length in mm (<0: auto, a fixed reference; 0: the cohort mean)
 # Run settings, set by `ssm run` (not part of the entry id)
 registry_dir: str = ""  # the registry folder (empty: $SSM_REGISTRY or ./registry)
 output_dir: str = ""  # the temporary folder of the entry (empty: scratch, nothing registered)
@@ -32,29 +38,51 @@ import pandas as pd
 
 from ssm_lib.geometry.scale import scale_factors
 from ssm_lib.pipeline.context import StageContext
-from ssm_lib.pipeline.steps.scale import scale_inputs, scaled_datasets
+from ssm_lib.pipeline.steps.scale import reference_length, scale_inputs, scaled_datasets
 from ssm_lib.viz.figures import show_figures
 
 ctx = StageContext.from_notebook("scale", globals())
-param = ctx.load("parameterize")
-loops = ctx.load("branches", "loops")
-meshes, centerlines, lengths = scale_inputs(param, loops, ctx.load("parent", "centerlines"))
+target = reference_length(length_mm, ctx.entry("cohort").parameters.get("source", ""))
+pooled = {}
+if target == 0:  # the cohort mean: every sample's centerline length is needed
+    everyone = ctx.load("parameterize")
+    target = float(everyone["centerline_length"].mean())
+    pooled = {"target_length_mm": repr(target)}
+keys = ctx.sample_keys(cohort=pooled)
+todo = ctx.to_run(keys)
+print(
+    f"target length {target:.1f} mm; {len(keys)} samples: {len(todo)} to scale, {ctx.reused} reused"
+)
+if todo:
+    param = ctx.load("parameterize", samples=todo)
+    loops = ctx.load("branches", "loops", samples=todo)
+    meshes, centerlines, lengths = scale_inputs(
+        param, loops, ctx.load("parent", "centerlines", samples=todo)
+    )
+else:
+    meshes, centerlines, lengths = {}, {}, {}
 
 # %%
-factors, target = scale_factors(lengths, length_mm)
-print(f"target length {target:.1f} mm")
+factors, _ = scale_factors(lengths, target)
 pd.DataFrame({"length mm": lengths, "factor": factors})
 
 # %% [markdown]
 # ## Write the entry
 
 # %%
-datasets = scaled_datasets(meshes, loops, centerlines, lengths, factors, target, ctx.parameters)
-ctx.write(datasets, samples=list(meshes), failed={})
-print(datasets["data"])
+ctx.write_samples(
+    lambda one: scaled_datasets(
+        {s: meshes[s] for s in one}, loops, centerlines, lengths, factors, target, ctx.parameters
+    ),
+    {s: s for s in meshes},
+    keys,
+    {},
+)
 
 # %% [markdown]
 # ## Centerline lengths before and after, the centerlines overlaid (the thesis's Figure 3.10)
 
 # %%
-records = show_figures({"parameterize": param, "scale": datasets["data"]}, ["fig3_10"], ctx.views)
+if meshes:
+    shown = scaled_datasets(meshes, loops, centerlines, lengths, factors, target, ctx.parameters)
+    records = show_figures({"parameterize": param, "scale": shown["data"]}, ["fig3_10"], ctx.views)

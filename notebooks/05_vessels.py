@@ -41,12 +41,19 @@ from ssm_lib.viz.notebook import show_failures, show_image
 from ssm_lib.viz.plotting import render_vessels
 
 ctx = StageContext.from_notebook("vessels", globals())
-scaled = ctx.load("scale")
-jobs = vessels_jobs(
-    ctx.load("parent", "loops"),
-    ctx.load("parent", "branch_centerlines"),
-    ctx.load("parent", "centerlines"),
-    scaled,
+keys = ctx.sample_keys()
+todo = ctx.to_run(keys)
+print(f"{len(keys)} samples: {len(todo)} to trace, {ctx.reused} reused")
+scaled = ctx.load("scale", samples=todo) if todo else None
+jobs = (
+    vessels_jobs(
+        ctx.load("parent", "loops", samples=todo),
+        ctx.load("parent", "branch_centerlines", samples=todo),
+        ctx.load("parent", "centerlines", samples=todo),
+        scaled,
+    )
+    if todo
+    else {}
 )
 
 # %% [markdown]
@@ -79,12 +86,11 @@ show_failures(failed)
 # ## The vessels on their scaled parents
 
 # %%
-show_image(render_vessels(dataset_to_meshes(scaled), done, ctx.views / "vessels.png"))
+if done:
+    show_image(render_vessels(dataset_to_meshes(scaled), done, ctx.views / "vessels.png"))
 
 # %% [markdown]
 # ## Write the entry
 
 # %%
-datasets = vessels_datasets(done, k, ctx.parameters)
-ctx.write(datasets, samples=list(done), failed=failed)
-print(datasets["data"])
+ctx.write_samples(lambda one: vessels_datasets(one, k, ctx.parameters), done, keys, failed)

@@ -32,25 +32,28 @@ import warnings
 
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 
-import pandas as pd
 
 from ssm_lib.io.dataset import dataset_to_meshes
 from ssm_lib.pipeline.context import StageContext
 from ssm_lib.pipeline.steps.gsdf import gsdf_datasets, gsdf_job, gsdf_jobs
 from ssm_lib.viz.figures import show_figures
-from ssm_lib.viz.notebook import show_failures
+from ssm_lib.viz.notebook import sample_table, show_failures
 
 ctx = StageContext.from_notebook("gsdf", globals())
-meshes = dataset_to_meshes(ctx.load("scale"))
+keys = ctx.sample_keys()
+todo = ctx.to_run(keys)
+print(f"{len(keys)} samples: {len(todo)} to compute, {ctx.reused} reused")
+meshes = dataset_to_meshes(ctx.load("scale", samples=todo)) if todo else {}
 
 # %% [markdown]
 # ## GDF, membership and GSDF of every sample
 
 # %%
+loops = ctx.load("scale", "loops", samples=todo) if todo else None
 done, failed = ctx.map_samples(
-    gsdf_job, gsdf_jobs(meshes, ctx.load("scale", "loops"), method, edge_samples)
+    gsdf_job, gsdf_jobs(meshes, loops, method, edge_samples) if todo else {}
 )
-pd.DataFrame(
+sample_table(
     [
         {
             "sample": s,
@@ -62,7 +65,7 @@ pd.DataFrame(
         }
         for s, (_, i) in done.items()
     ]
-).set_index("sample")
+)
 
 # %%
 show_failures(failed)
@@ -71,16 +74,15 @@ show_failures(failed)
 # ## Write the entry
 
 # %%
-datasets = gsdf_datasets(done, ctx.parameters)
-ctx.write(datasets, samples=list(done), failed=failed)
-print(datasets["data"])
+ctx.write_samples(lambda one: gsdf_datasets(one, ctx.parameters), done, keys, failed)
 
 # %% [markdown]
 # ## GDF, membership and GSDF on the surface and in (xi, eta) (the thesis's Figures 3.14 to 3.20)
 
 # %%
-records = show_figures(
-    {"gsdf": datasets["data"]},
-    ["fig3_14", "fig3_15", "fig3_17", "fig3_18", "fig3_19", "fig3_20"],
-    ctx.views,
-)
+if done:
+    records = show_figures(
+        {"gsdf": gsdf_datasets(done, ctx.parameters)["data"]},
+        ["fig3_14", "fig3_15", "fig3_17", "fig3_18", "fig3_19", "fig3_20"],
+        ctx.views,
+    )

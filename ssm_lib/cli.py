@@ -188,6 +188,16 @@ def cmd_registry(args) -> int:
         stage, eid = _stage_ref(args.target, reg)
         reg.set_ref(stage, args.name, eid)
         print(f"{stage}/{args.name} -> {eid}")
+    elif args.action == "gc":
+        plan = reg.gc(apply=args.yes)
+        if args.list:
+            for stage, eid, size in plan.entries:
+                print(f"  {stage}/{eid}  {size / 1e6:.1f} MB")
+            for stage, key, size in plan.parts:
+                print(f"  part {stage}/{key}  {size / 1e6:.2f} MB")
+        print(plan.summary())
+        if not plan.applied and (plan.entries or plan.parts):
+            print("nothing removed: run `ssm registry gc --yes` to remove them")
     elif args.action == "export":
         stage, eid = _stage_ref(args.target, reg)
         out = reg.export(stage, eid, args.file)
@@ -435,7 +445,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser(
         "registry",
-        help="list, show, log, verify, tag, export entries",
+        help="list, show, log, verify, gc, tag, export entries",
         description=cmd_registry.__doc__,
     )
     rsub = p.add_subparsers(dest="action", required=True, metavar="ACTION")
@@ -455,6 +465,15 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="move corrupt entries aside (to .corrupt/) so the next run recomputes them",
     )
+    registry_option(q)
+    q = rsub.add_parser(
+        "gc",
+        help="remove what no ref reaches (a dry run without --yes)",
+        description="List, and with --yes remove, the entries outside the lineage of every "
+        "ref (latest and tags) and the stored sample parts no kept entry lists.",
+    )
+    q.add_argument("--yes", action="store_true", help="remove them (default: only list)")
+    q.add_argument("--list", action="store_true", help="name every entry and part it removes")
     registry_option(q)
     q = rsub.add_parser("tag", help="name an entry: refs/<stage>/NAME")
     q.add_argument("name")

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 STATUS_FILE = "_status.json"  # samples and failures, handed from the notebook to the runner
+PLAN_FILE = "_plan.json"  # the stage's sample-key salt, handed from the runner to the notebook
 
 
 def find_registry(start: str | os.PathLike | None = None) -> Path:
@@ -65,6 +66,7 @@ class StageContext:
         self.scheduler = scheduler
         self.max_failures = max_failures
         self._views: Path | None = None
+        self.reused = 0  # samples whose parts this run reuses (set by to_run)
 
     @classmethod
     def from_notebook(cls, stage: str, namespace: Mapping[str, Any]) -> StageContext:
@@ -111,6 +113,8 @@ class StageContext:
         stage's name on its progress bar and errors: ``({sample: result}, {sample: error})``."""
         from ssm_lib.pipeline.parallel import map_samples
 
+        # with samples reused from the store, every computed one failing leaves a cohort
+        kw.setdefault("require_one", not self.reused)
         return map_samples(
             func, dict(items), **{"desc": self.stage, "stage": self.stage, **self.parallel, **kw}
         )
@@ -142,9 +146,10 @@ class StageContext:
             )
         return self.registry.entry(stage, self.input_ids.get(stage, "latest"))
 
-    def load(self, stage: str, name: str = "data"):
-        """The dataset ``name`` of this run's ``stage`` entry, loaded into memory."""
-        return self.entry(stage).open_dataset(name)
+    def load(self, stage: str, name: str = "data", samples=None):
+        """The dataset ``name`` of this run's ``stage`` entry, loaded into memory (for a
+        per-sample stage, only ``samples`` when given)."""
+        return self.entry(stage).open_dataset(name, samples=samples)
 
     @property
     def out(self) -> Path:
@@ -170,22 +175,99 @@ class StageContext:
             atexit.register(shutil.rmtree, self._views, ignore_errors=True)
         return self._views
 
+    # ---- per-sample stages (ssm_lib.pipeline.parts)
+    @property
+    def salt(self) -> str:
+        """This stage's share of its sample keys: handed over by ``ssm run``, or computed from
+        the stage's parameters and code when the notebook runs by hand."""
+        plan = Path(self.output_dir) / PLAN_FILE if self.output_dir else None
+        if plan is not None and plan.is_file():
+            return json.loads(plan.read_text())["sample_salt"]
+        from ssm_lib.pipeline.hashing import stage_code
+        from ssm_lib.pipeline.stages import STAGES
+
+        spec = STAGES[self.stage]
+        return spec.salt(self.parameters, stage_code(spec.path, draws=spec.draws).hash)
+
+    def sample_keys(
+        self, sources: Mapping[str, str] | None = None, cohort: Mapping[str, str] | None = None
+    ) -> dict[str, str]:
+        """{sample: part key} for this run, in sample order. Stage 00 gives ``sources``
+        ({sample: hash of its input}); the others key each sample on its keys in every input
+        stage, over the samples all inputs have (in the first input's order). ``cohort``: what
+        the stage took from the whole cohort this time (a pooled value), in every key."""
+        from ssm_lib.pipeline.parts import sample_key
+
+        salt, extra = self.salt, dict(cohort or {})
+        if sources is not None:
+            return {s: sample_key(salt, s, {"source": h, **extra}) for s, h in sources.items()}
+        by_input = {
+            i: self.entry(i).part_keys()
+            for i in (self.inputs if self.inputs is not None else self.input_ids)
+        }
+        by_input = {i: k for i, k in by_input.items() if k}  # inputs that are per-sample
+        first = next(iter(by_input.values()), {})
+        return {
+            s: sample_key(salt, s, {**{i: k[s] for i, k in by_input.items()}, **extra})
+            for s in first
+            if all(s in k for k in by_input.values())
+        }
+
+    def to_run(self, keys: Mapping[str, str]) -> list[str]:
+        """The samples of ``keys`` with no whole part in the store: the ones to compute. A
+        corrupt part is never reused: its sample is computed again."""
+        from ssm_lib.pipeline.parts import PartStore
+
+        store = PartStore(self.registry.root)
+        todo = [s for s, k in keys.items() if not store.valid(self.stage, k)]
+        self.reused = len(keys) - len(todo)
+        return todo
+
+    def write_samples(
+        self,
+        build,
+        done: Mapping[str, Any],
+        keys: Mapping[str, str],
+        failed: Mapping[str, str],
+    ) -> Path:
+        """Store each computed sample's part (``build({sample: result})`` -> {name: Dataset},
+        the stage's own dataset builder on that one sample) and write the entry's index of
+        every sample's part, computed now or before, in the order of ``keys``."""
+        from ssm_lib.pipeline.parts import PARTS_FILE, PartStore
+
+        store = PartStore(self.registry.root)
+        digests = {s: store.write(self.stage, keys[s], s, build({s: done[s]})) for s in done}
+        parts, names = {}, set()
+        for s, k in keys.items():
+            if s in failed:
+                continue
+            rec = store.record(self.stage, k)
+            if s not in digests and (rec is None or not store.valid(self.stage, k)):
+                continue  # neither computed now nor stored (it was not asked for)
+            parts[s] = {"key": k, "sha256": digests.get(s) or store.meta_digest(self.stage, k)}
+            names |= {f[:-3] for f in (rec or {}).get("files", {})}
+        (self.out / PARTS_FILE).write_text(
+            json.dumps({"datasets": sorted(names), "parts": parts}, indent=1) + "\n"
+        )
+        computed = [s for s in keys if s in done or s in failed]
+        return self._status(list(parts), failed, computed)
+
     def write(self, datasets: dict, samples: list[str], failed: dict[str, str]) -> Path:
         """Write ``{name: Dataset}`` as ``<name>.nc`` (netCDF4) and the sample record."""
+        from ssm_lib.pipeline.parts import netcdf_encoding
+
         for name, ds in datasets.items():
-            # zlib on numeric variables: a 24-aorta cohort goes from 47 MB to about half.
-            enc = {
-                v: {"zlib": True, "complevel": 4}
-                for v in ds.variables
-                if ds[v].dtype.kind in "biuf"
-            }
-            ds.to_netcdf(self.out / f"{name}.nc", engine="netcdf4", encoding=enc)
-        (self.out / STATUS_FILE).write_text(
-            json.dumps({"samples": list(samples), "failed": dict(failed)}, sort_keys=True, indent=1)
-        )
+            ds.to_netcdf(self.out / f"{name}.nc", engine="netcdf4", encoding=netcdf_encoding(ds))
+        return self._status(samples, failed, None)
+
+    def _status(self, samples, failed, computed) -> Path:
+        record = {"samples": list(samples), "failed": dict(failed)}
+        if computed is not None:
+            record["computed"] = list(computed)
+        (self.out / STATUS_FILE).write_text(json.dumps(record, sort_keys=True, indent=1))
         if not self.output_dir:
             print(
-                f"run by hand: wrote {sorted(datasets)} to {self.out} (not registered; "
+                f"run by hand: wrote {len(samples)} samples to {self.out} (not registered; "
                 "`ssm run` registers entries)"
             )
         return self.out

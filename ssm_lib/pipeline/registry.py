@@ -71,7 +71,7 @@ META = "meta.json"
 _STAGE_RE = re.compile(r"^[a-z][a-z0-9_]*$")
 _ID_RE = re.compile(r"^[0-9a-f]{%d}$" % ID_LENGTH)
 _NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
-_RESERVED_STAGES = {"refs"}
+_RESERVED_STAGES = {"refs", "samples"}
 _compute_id = entry_id  # Registry.writer's argument is also called entry_id
 
 # Lock depth per (registry root, thread) held by this process, so nested ``Registry.lock()``
@@ -256,8 +256,47 @@ class Entry:
         return dict(self.meta.get("files", {}))
 
     def datasets(self) -> list[str]:
-        """Names of the entry's netCDF datasets (``<name>.nc`` files)."""
-        return sorted(f[:-3] for f in self.files if f.endswith(".nc") and "/" not in f)
+        """Names of the entry's netCDF datasets: its ``<name>.nc`` files, and for a per-sample
+        stage the datasets its parts hold (:mod:`ssm_lib.pipeline.parts`)."""
+        own = {f[:-3] for f in self.files if f.endswith(".nc") and "/" not in f}
+        return sorted(own | set(self.part_index().get("datasets", [])))
+
+    @property
+    def has_parts(self) -> bool:
+        """Whether the entry is a per-sample stage's index of parts (``parts.json``)."""
+        from ssm_lib.pipeline.parts import PARTS_FILE
+
+        return PARTS_FILE in self.files
+
+    def part_index(self) -> dict:
+        """The checked ``parts.json`` ({"datasets", "parts": {sample: {key, sha256}}}), or {}."""
+        from ssm_lib.pipeline.parts import PARTS_FILE, read_index
+
+        if not self.has_parts:
+            return {}
+        self.check([PARTS_FILE])
+        try:
+            return read_index(self.path)
+        except (OSError, ValueError) as e:
+            raise CorruptEntryError(self.stage, self.id, PARTS_FILE, str(e)) from None
+
+    def part_keys(self) -> dict[str, str]:
+        """{sample: part key} of a per-sample entry ({} for others)."""
+        return {s: r["key"] for s, r in self.part_index().get("parts", {}).items()}
+
+    def check_parts(self) -> None:
+        """Check every part the entry lists (its part.json and files); raise
+        :class:`CorruptEntryError` naming the first that differs."""
+        from ssm_lib.pipeline.parts import CorruptPartError, PartStore
+
+        store = PartStore(self.path.parent.parent)
+        for sample, rec in self.part_index().get("parts", {}).items():
+            try:
+                store.check(self.stage, rec["key"], rec["sha256"])
+            except CorruptPartError as e:
+                raise CorruptEntryError(
+                    self.stage, self.id, f"the part of {sample}", str(e)
+                ) from None
 
     def check(self, names: list[str] | None = None) -> None:
         """Check the entry's files (or only ``names``) against the sizes and sha256 in its
@@ -268,11 +307,15 @@ class Entry:
                 raise CorruptEntryError(self.stage, self.id, rel, "not listed in meta.json")
             check_file(self.stage, self.id, self.path, rel, files[rel])
 
-    def open_dataset(self, name: str = "data"):
-        """Load ``<name>.nc`` fully into memory (engine netcdf4) and close the file."""
+    def open_dataset(self, name: str = "data", samples=None):
+        """Load ``<name>.nc`` fully into memory (engine netcdf4) and close the file. For a
+        per-sample stage, the dataset assembled from its samples' parts (only ``samples``, in
+        that order, when given: nothing else is read)."""
         import xarray as xr
 
         path = self.path / f"{name}.nc"
+        if f"{name}.nc" not in self.files and self.has_parts:
+            return self._assembled(name, samples)
         if f"{name}.nc" not in self.files and not path.is_file():
             raise RegistryError(
                 f"entry {self.stage}/{self.id} has no dataset {name!r} "
@@ -287,6 +330,32 @@ class Entry:
                 f"cannot read {path} of entry {self.stage}/{self.id}: {e}; the file is corrupt: "
                 "run `ssm registry verify`, then delete the entry folder and rerun the stage"
             ) from e
+
+    def _assembled(self, name: str, samples=None):
+        from ssm_lib.pipeline.parts import CorruptPartError, PartStore, assemble
+
+        index = self.part_index()
+        if name not in index.get("datasets", []):
+            raise RegistryError(
+                f"entry {self.stage}/{self.id} has no dataset {name!r} "
+                f"(it has {self.datasets()}); pass one of those names"
+            )
+        try:
+            ds = assemble(PartStore(self.path.parent.parent), self.stage, index, name, samples)
+        except CorruptPartError as e:
+            raise CorruptEntryError(self.stage, self.id, f"a part of {name}", str(e)) from None
+        except KeyError as e:
+            raise RegistryError(f"entry {self.stage}/{self.id}: {e.args[0]}") from None
+        except Exception as e:  # netCDF4 raises OSError/RuntimeError/ValueError on bad files
+            raise RegistryError(
+                f"cannot read dataset {name!r} of entry {self.stage}/{self.id} from its parts: "
+                f"{e}; run `ssm registry verify --repair` and rerun the stage"
+            ) from e
+        if ds is None:
+            raise RegistryError(
+                f"entry {self.stage}/{self.id}: none of the samples asked for has dataset {name!r}"
+            )
+        return ds
 
 
 class Writer:
@@ -320,6 +389,7 @@ class Writer:
         self.code = None if code is None else json.loads(canonical_json(dict(code)))
         self.samples: list[str] | None = None
         self.failed: dict[str, str] = {}
+        self.computed: list[str] | None = None  # per-sample stages: the samples computed now
         self.start_time = _utcnow()
         self.end_time: str | None = None
         self.entry: Entry | None = None
@@ -378,11 +448,41 @@ class Writer:
         }
         if self.code is not None:
             meta["code"] = self.code
+        if self.computed is not None:
+            meta["computed"] = [str(s) for s in self.computed]
         return meta
 
 
 def _meta_text(meta: Mapping[str, Any]) -> str:
     return canonical_json(meta, indent=1) + "\n"
+
+
+def _folder_size(folder: Path) -> int:
+    return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
+
+
+@dataclass
+class GcPlan:
+    """What :meth:`Registry.gc` found (and removed, when ``applied``): (stage, id or part
+    key, bytes) of the unreachable entries and parts, and of those kept."""
+
+    entries: list = field(default_factory=list)
+    parts: list = field(default_factory=list)
+    kept: list = field(default_factory=list)
+    parts_kept: list = field(default_factory=list)
+    applied: bool = False
+
+    def summary(self) -> str:
+        def mb(rows):
+            return sum(r[2] for r in rows) / 1e6
+
+        verb = "removed" if self.applied else "would remove"
+        return (
+            f"{verb} {len(self.entries)} entries ({mb(self.entries):.1f} MB) and "
+            f"{len(self.parts)} sample parts ({mb(self.parts):.1f} MB); kept "
+            f"{len(self.kept)} entries ({mb(self.kept):.1f} MB) and {len(self.parts_kept)} "
+            f"parts ({mb(self.parts_kept):.1f} MB) that a ref reaches"
+        )
 
 
 # --------------------------------------------------------------------------- registry
@@ -719,6 +819,7 @@ class Registry:
             )
         entry = Entry(stage, id, self.entry_path(stage, id), meta)
         entry.check()
+        entry.check_parts()
         return entry
 
     def incomplete(self, stage: str, id: str) -> bool:
@@ -861,6 +962,7 @@ class Registry:
                 for rel in _list_files(folder):
                     if rel != META and rel not in files:
                         problems.append(Problem(ep, rel, "file not listed in meta.json"))
+                problems += self._part_problems(Entry(s, folder.name, folder, meta))
         for s, names in self.refs().items():
             for name, rid in names.items():
                 if not (_STAGE_RE.match(s) and self.exists(s, rid)):
@@ -874,6 +976,24 @@ class Registry:
                         )
                     )
         return problems
+
+    def _part_problems(self, entry: Entry) -> list[Problem]:
+        """The problems of the parts a per-sample entry lists (:mod:`ssm_lib.pipeline.parts`)."""
+        from ssm_lib.pipeline.parts import CorruptPartError, PartStore
+
+        if not entry.has_parts:
+            return []
+        try:
+            index = entry.part_index()
+        except RegistryError as e:
+            return [Problem(str(entry.path), "parts.json", str(e))]
+        store, out = PartStore(self.root), []
+        for sample, rec in index.get("parts", {}).items():
+            try:
+                store.check(entry.stage, rec["key"], rec["sha256"])
+            except (CorruptPartError, KeyError, ValueError) as e:
+                out.append(Problem(str(entry.path), f"part of {sample}", str(e)))
+        return out
 
     def repair(self, problems: list[Problem] | None = None) -> tuple[list[Path], list[str]]:
         """Move every entry folder :meth:`verify` finds a problem with aside, into
@@ -912,6 +1032,63 @@ class Registry:
                         (self.root / "refs" / s / name).unlink(missing_ok=True)
                         removed.append(f"{s}/{name}")
         return moved, removed
+
+    # ---- garbage collection
+    def _writers_alive(self) -> bool:
+        """Whether a run is writing an entry now (a ``.tmp/<token>.lock`` that is flock-ed)."""
+        if not self._tmp.is_dir():
+            return False
+        for item in self._tmp.glob("*.lock"):
+            try:
+                fd = os.open(item, os.O_RDWR)
+            except FileNotFoundError:
+                continue
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                fcntl.flock(fd, fcntl.LOCK_UN)
+            except OSError:
+                return True
+            finally:
+                os.close(fd)
+        return False
+
+    def gc(self, apply: bool = False) -> GcPlan:
+        """What no ref reaches, as ``dvc gc`` finds it: the entries outside the lineage of every
+        ref (``latest`` and tags) and the stored parts no kept entry lists. Removed only with
+        ``apply`` (under the registry lock, refused while a run writes to the registry: its
+        parts are in the store before its entry is)."""
+        from ssm_lib.pipeline.parts import PartStore
+
+        with self.lock():
+            kept: set[EntryKey] = set()
+            for s, names in self.refs().items():
+                for rid in names.values():
+                    if _STAGE_RE.match(s) and self.exists(s, rid):
+                        kept |= set(self.lineage(s, rid))
+            store, parts_kept = PartStore(self.root), set()
+            for key in kept:
+                e = self.entry(*key)
+                parts_kept |= {(key.stage, k) for k in e.part_keys().values()}
+            plan = GcPlan()
+            for key in self.list_entries():
+                (plan.kept if key in kept else plan.entries).append(
+                    (key.stage, key.id, _folder_size(self.entry_path(*key)))
+                )
+            for stage, k in store.keys():
+                target = plan.parts_kept if (stage, k) in parts_kept else plan.parts
+                target.append((stage, k, _folder_size(store.path(stage, k))))
+            if apply and (plan.entries or plan.parts):
+                if self._writers_alive():
+                    raise RegistryError(
+                        f"a run is writing to {self.root}: run `ssm registry gc` again when it "
+                        "has finished (its new parts are not listed by any entry yet)"
+                    )
+                for stage, eid, _ in plan.entries:
+                    shutil.rmtree(self.entry_path(stage, eid))
+                for stage, k, _ in plan.parts:
+                    shutil.rmtree(store.path(stage, k))
+                plan.applied = True
+        return plan
 
     def export(self, stage: str, ref: str, out_file: str | os.PathLike, name: str = "data") -> Path:
         """Write one self-describing netCDF file: the entry's dataset ``name`` with attrs

@@ -14,7 +14,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from ssm_lib.pipeline.context import STATUS_FILE
+from ssm_lib.pipeline.context import PLAN_FILE, STATUS_FILE
 from ssm_lib.pipeline.hashing import ImportGraph, StageCode, changes, entry_id, stage_code
 from ssm_lib.pipeline.notebooks import load_notebook
 from ssm_lib.pipeline.registry import CorruptEntryError, Registry, RegistryError
@@ -271,6 +271,10 @@ def run(
             code=p.code.record(),
         ) as w:
             executed = w.path / "notebook.ipynb"
+            if p.stage.per_sample:
+                (w.path / PLAN_FILE).write_text(
+                    json.dumps({"sample_salt": p.stage.salt(p.run_parameters, p.code_hash)})
+                )
             settings = {
                 "registry_dir": str(registry.root),
                 "output_dir": str(w.path),
@@ -313,12 +317,16 @@ def run(
                 )
             status = json.loads(status_path.read_text())
             status_path.unlink()
+            (w.path / PLAN_FILE).unlink(missing_ok=True)
             w.samples, w.failed = status["samples"], status["failed"]
+            w.computed = status.get("computed")
         if reports is not None:
             _export_html(w.entry.path / "notebook.ipynb", reports / f"{p.stage.path.stem}.html")
             _publish(w.entry.path, reports, p.stage.publish)
         registry.set_ref(name, "latest", p.id)
         failed = f", {len(w.failed)} failed" if w.failed else ""
+        if w.computed is not None:
+            failed += f"; {len(w.computed)} computed, {len(w.samples) + len(w.failed) - len(w.computed)} reused"
         kept = (
             (
                 "; another run wrote the identical entry first: that one was kept and this "
@@ -364,6 +372,44 @@ def _publish(entry_path: Path, reports: Path, names) -> None:
             shutil.copyfile(src, dst)
 
 
+def stored_samples(planned: list[Planned], registry: Registry) -> dict[str, tuple[int, int]]:
+    """{per-sample stage: (samples whose part is stored, samples)} for this configuration: the
+    sample keys are known before anything runs (:mod:`ssm_lib.pipeline.parts`), from stage
+    00's inputs on. A stage that pools the cohort (and the ones after it) cannot be told."""
+    from ssm_lib.pipeline.parts import PartStore, sample_key
+
+    store = PartStore(registry.root)
+    keys: dict[str, dict[str, str]] = {}
+    out = {}
+    for p in planned:
+        s = p.stage
+        if not s.per_sample:
+            continue
+        if s.pools is not None and s.pools(p.run_parameters):
+            break
+        salt = s.salt(p.run_parameters, p.code_hash)
+        if not s.inputs:
+            if s.sources is None:
+                break
+            try:
+                sources = s.sources(p.run_parameters)
+            except Exception:  # noqa: BLE001 -- a missing folder: the run says what is wrong
+                break
+            mine = {x: sample_key(salt, x, {"source": h}) for x, h in sources.items()}
+        else:
+            if any(i not in keys for i in s.inputs):
+                break
+            ins = [keys[i] for i in s.inputs]
+            mine = {
+                x: sample_key(salt, x, {i: keys[i][x] for i in s.inputs})
+                for x in ins[0]
+                if all(x in k for k in ins)
+            }
+        keys[s.name] = mine
+        out[s.name] = (sum(store.record(s.name, k) is not None for k in mine.values()), len(mine))
+    return out
+
+
 def status(
     params: dict[str, dict],
     *,
@@ -375,35 +421,43 @@ def status(
     produce with ``<stage>/latest``: which parameter, input or code change made it stale (the
     notebook, modules and package versions that changed, when ``latest`` recorded its code)."""
     out = []
-    for p in plan(params, None, stages, package_dir):
+    planned = plan(params, None, stages, package_dir)
+    counts = stored_samples(planned, registry)
+    for p in planned:
         name = p.stage.name
         if registry.exists(name, p.id):
             out.append((name, "fresh", p.id))
             continue
-        latest = registry.get_ref(name, "latest")
-        if latest is None or not registry.exists(name, latest):
-            out.append((name, "stale", "never run"))
-            continue
-        try:
-            meta = registry.entry(name, latest).meta
-        except RegistryError as exc:
-            out.append((name, "stale", f"its latest entry is unreadable ({exc})"))
-            continue
-        why = []
-        old = meta.get("parameters", {})
-        for k in sorted(set(old) | set(p.parameters)):
-            if old.get(k) != p.parameters.get(k):
-                why.append(f"parameter {k} changed ({old.get(k)!r} -> {p.parameters.get(k)!r})")
-        for k in sorted(set(meta.get("inputs", {})) | set(p.inputs)):
-            if meta.get("inputs", {}).get(k) != p.inputs.get(k):
-                why.append(
-                    f"input {k} changed ({meta.get('inputs', {}).get(k)} -> {p.inputs.get(k)})"
-                )
-        if meta.get("code_hash") != p.code_hash:
-            what = changes(meta.get("code"), p.code)
-            why.append(
-                "code changed (the notebook or a module it imports"
-                + (f": {', '.join(what)})" if what else ")")
-            )
-        out.append((name, "stale", "; ".join(why) or "differs from latest"))
+        why = _why_stale(p, registry)
+        if name in counts:
+            stored, total = counts[name]
+            why = f"{total - stored} of {total} samples to compute, {stored} stored; {why}"
+        out.append((name, "stale", why))
     return out
+
+
+def _why_stale(p: Planned, registry: Registry) -> str:
+    """What differs between the planned entry and ``<stage>/latest``."""
+    name = p.stage.name
+    latest = registry.get_ref(name, "latest")
+    if latest is None or not registry.exists(name, latest):
+        return "never run"
+    try:
+        meta = registry.entry(name, latest).meta
+    except RegistryError as exc:
+        return f"its latest entry is unreadable ({exc})"
+    why = []
+    old = meta.get("parameters", {})
+    for k in sorted(set(old) | set(p.parameters)):
+        if old.get(k) != p.parameters.get(k):
+            why.append(f"parameter {k} changed ({old.get(k)!r} -> {p.parameters.get(k)!r})")
+    for k in sorted(set(meta.get("inputs", {})) | set(p.inputs)):
+        if meta.get("inputs", {}).get(k) != p.inputs.get(k):
+            why.append(f"input {k} changed ({meta.get('inputs', {}).get(k)} -> {p.inputs.get(k)})")
+    if meta.get("code_hash") != p.code_hash:
+        what = changes(meta.get("code"), p.code)
+        why.append(
+            "code changed (the notebook or a module it imports"
+            + (f": {', '.join(what)})" if what else ")")
+        )
+    return "; ".join(why) or "differs from latest"

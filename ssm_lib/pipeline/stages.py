@@ -78,6 +78,22 @@ class Stage:
     publish: tuple[str, ...] = ()  # files or folders of the entry that `ssm run` copies to reports/
     draws: bool = False  # its product is pictures: its code hash follows ssm_lib.viz (hashing.py)
     help: dict = field(default_factory=dict, compare=False)  # parameter name -> help comment
+    # Per-sample stage: each sample's result is a part keyed by its own inputs
+    # (ssm_lib.pipeline.parts), reused when only other samples changed. ``key_ignores``: the
+    # parameters a sample's key leaves out because the sample's own input hash covers them.
+    per_sample: bool = False
+    key_ignores: tuple[str, ...] = ()
+    # stage 00: {sample: hash of its input} from the parameters; a per-sample stage that pools
+    # the cohort with these parameters (its keys then hold the pooled value, known only at run)
+    sources: Callable[[dict], dict] | None = field(default=None, compare=False)
+    pools: Callable[[dict], bool] | None = field(default=None, compare=False)
+
+    def salt(self, parameters: dict, code_hash: str) -> str:
+        """The stage's share of its sample keys (:func:`ssm_lib.pipeline.parts.stage_salt`)."""
+        from ssm_lib.pipeline.parts import stage_salt
+
+        own = {k: v for k, v in parameters.items() if k not in self.key_ignores}
+        return stage_salt(self.name, own, code_hash)
 
     @property
     def path(self) -> Path:
@@ -111,6 +127,10 @@ STAGES: dict[str, Stage] = {
             (),
             "data: opened meshes (ragged); ends: vessel ends; truth: synthetic ground truth",
             fingerprint=lambda p: cohort.source_fingerprint(p["source"]),
+            per_sample=True,
+            # a sample's key holds its file's hash, or its generator parameters
+            key_ignores=("source", "n_synthetic", "seed"),
+            sources=lambda p: cohort.cohort_items(**p)[2],
         ),
         declared_stage(
             "parent",
@@ -118,24 +138,29 @@ STAGES: dict[str, Stage] = {
             ("cohort",),
             "data: filled parents; holes: parents with holes; loops: ostium loops; "
             "centerlines: parent centerlines; branch_centerlines: arch-branch centerlines",
+            per_sample=True,
         ),
         declared_stage(
             "parameterize",
             "02_parameterize.py",
             ("parent",),
             "data: filled parents with xi, eta and the folded-triangle counts",
+            per_sample=True,
         ),
         declared_stage(
             "branches",
             "03_branches.py",
             ("parent", "parameterize"),
             "loops: ostium loops on the filled parent with xi, eta",
+            per_sample=True,
         ),
         declared_stage(
             "scale",
             "04_scale.py",
-            ("parent", "parameterize", "branches"),
+            ("parent", "parameterize", "branches", "cohort"),
             "data: scaled parents; loops; centerlines (scaled)",
+            per_sample=True,
+            pools=lambda p: p["length_mm"] == 0,  # the cohort mean
         ),
         declared_stage(
             "vessels",
@@ -143,9 +168,14 @@ STAGES: dict[str, Stage] = {
             ("parent", "scale"),
             "data: head vessels (sample, branch, point): centerline points and radii from the "
             "ostium outward, length, takeoff; in the scaled frame",
+            per_sample=True,
         ),
         declared_stage(
-            "gsdf", "06_gsdf.py", ("scale",), "data: scaled parents with gdf, membership and gsdf"
+            "gsdf",
+            "06_gsdf.py",
+            ("scale",),
+            "data: scaled parents with gdf, membership and gsdf",
+            per_sample=True,
         ),
         declared_stage(
             "remesh",

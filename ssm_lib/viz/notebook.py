@@ -32,3 +32,13 @@ def show_failures(failed: Mapping[str, str]):
         print("no sample failed")
         return None
     return pd.DataFrame({"error": dict(failed)}).rename_axis("sample")
+
+
+def sample_table(rows: list[dict], index: str = "sample"):
+    """A table of per-sample rows indexed by ``index``; a note when no sample was computed in
+    this run (every one was reused from the part store)."""
+    import pandas as pd
+
+    if not rows:
+        return "no sample computed in this run: every sample's result was reused"
+    return pd.DataFrame(rows).set_index(index)

@@ -82,6 +82,70 @@ def ingest_file_sample(job):
     return ingest_file(path, **kwargs), None
 
 
+def _file_digest(path: Path) -> str:
+    """sha256 of a sample's file and its sidecars (``<sample>.json``/``.yaml``/``.yml``, as
+    :func:`ssm_lib.io.mesh_files.read_sidecar` finds them)."""
+    from ssm_lib.io.mesh_files import sample_id
+
+    h = hashlib.sha256()
+    sid = sample_id(path)
+    for p in [path] + [path.parent / f"{sid}{x}" for x in (".json", ".yaml", ".yml")]:
+        h.update(p.name.encode() + b"\0")
+        # An unreadable file is hashed by its reason: fixing it changes the key.
+        problem = path_problem(p) if p == path else None
+        if problem is not None or not p.is_file():
+            h.update(b"absent\0" + (problem or "").encode())
+            continue
+        try:
+            with open(p, "rb") as f:
+                for chunk in iter(lambda: f.read(1 << 20), b""):
+                    h.update(chunk)
+        except OSError as exc:
+            h.update(b"unreadable\0" + str(exc.strerror).encode())
+        h.update(b"\0")
+    return h.hexdigest()
+
+
+def cohort_items(
+    source: str = "synthetic",
+    n_synthetic: int = 24,
+    seed: int = 0,
+    ends: str = "open",
+    units: str = "",
+    keep_largest: bool = False,
+    distal_cut: str = "auto",
+):
+    """What stage 00 works on, before any sample runs: ``(func, items, sources, refused)``,
+    with ``items`` {sample: argument of func}, ``sources`` {sample: hash of what the sample
+    is made from (its file and sidecars, or its generator parameters)}, which keys its part
+    (:mod:`ssm_lib.pipeline.parts`), and ``refused`` {sample: SampleError} (unreadable paths,
+    clashing ids)."""
+    import dataclasses
+
+    from ssm_lib import synthetic
+    from ssm_lib.io.canonical import canonical_json
+    from ssm_lib.pipeline.steps.ingest import ingest_options
+
+    kw = ingest_options(units, keep_largest, distal_cut)
+    if source == "synthetic":
+        if int(n_synthetic) < 1:
+            raise ValueError(
+                f"[cohort] n_synthetic={n_synthetic}: the synthetic cohort needs at "
+                "least 1 aorta (at least 3 for a shape model)"
+            )
+        params = synthetic.cohort_params(n_synthetic, seed=seed, ends=ends)
+        items = {sid: (p, sid, kw) for p, sid in zip(params, synthetic.sample_ids(n_synthetic))}
+        sources = {
+            sid: hashlib.sha256(canonical_json(dataclasses.asdict(p)).encode()).hexdigest()
+            for sid, (p, _, _) in items.items()
+        }
+        return ingest_synthetic_sample, items, sources, {}
+    paths, refused = samples_by_id(list_meshes(source))
+    items = {sid: (p, kw) for sid, p in paths.items()}
+    sources = {sid: _file_digest(Path(p)) for sid, p in paths.items()}
+    return ingest_file_sample, items, sources, refused
+
+
 def build_cohort(
     source: str = "synthetic",
     n_synthetic: int = 24,
@@ -95,27 +159,18 @@ def build_cohort(
     scheduler: str | None = None,
     max_failures: int | None = None,
     progress: bool = True,
+    only=None,
+    require_one: bool = True,
 ):
-    """Ingest the cohort: ({sample: (IngestedSample, truth json or None)}, {sample: error})."""
-    from ssm_lib import synthetic
+    """Ingest the cohort: ({sample: (IngestedSample, truth json or None)}, {sample: error});
+    ``only``: just these samples (the others' parts are stored already)."""
     from ssm_lib.pipeline.parallel import check_failures, map_samples, require_samples
-    from ssm_lib.pipeline.steps.ingest import ingest_options
 
-    kw = ingest_options(units, keep_largest, distal_cut)
-    refused: dict[str, str] = {}
-    if source == "synthetic":
-        if int(n_synthetic) < 1:
-            raise ValueError(
-                f"[cohort] n_synthetic={n_synthetic}: the synthetic cohort needs at "
-                "least 1 aorta (at least 3 for a shape model)"
-            )
-        params = synthetic.cohort_params(n_synthetic, seed=seed, ends=ends)
-        items = {sid: (p, sid, kw) for p, sid in zip(params, synthetic.sample_ids(n_synthetic))}
-        func = ingest_synthetic_sample
-    else:
-        paths, refused = samples_by_id(list_meshes(source))
-        items = {sid: (p, kw) for sid, p in paths.items()}
-        func = ingest_file_sample
+    func, items, _, refused = cohort_items(
+        source, n_synthetic, seed, ends, units, keep_largest, distal_cut
+    )
+    if only is not None:
+        items = {s: v for s, v in items.items() if s in only}  # refused: always said again
     done, failed = map_samples(
         func,
         items,
@@ -130,7 +185,8 @@ def build_cohort(
         sorted({**{k: str(e.in_stage("cohort")) for k, e in refused.items()}, **failed}.items())
     )
     check_failures("cohort", done, failed, max_failures)
-    require_samples("cohort", done, failed)
+    if require_one:
+        require_samples("cohort", done, failed)
     return done, failed
 
 

@@ -6,6 +6,21 @@ import numpy as np
 
 from ssm_lib.geometry.scale import scale_mesh
 
+#: the centerline length every sample is scaled to by default ("auto"), by kind of cohort: near
+#: the mean of the embedded synthetic cohort (310 mm) and of the 20 shared real aortas after the
+#: parent stage's anatomical cuts (244 mm). A fixed length, not the cohort's mean, keeps each
+#: sample's scaled shape its own: adding a sample rescales no other one.
+REFERENCE_MM = {"synthetic": 300.0, "files": 250.0}
+
+
+def reference_length(length_mm: float, source: str) -> float:
+    """The scale stage's target length in mm: ``length_mm`` when positive, the cohort mean
+    when 0 (returned as 0.0: it needs every sample), the :data:`REFERENCE_MM` of the cohort's
+    kind when negative ("auto")."""
+    if length_mm < 0:
+        return REFERENCE_MM["synthetic" if source == "synthetic" else "files"]
+    return float(length_mm)
+
 
 def scale_inputs(param_ds, loops_ds, centerlines_ds) -> tuple[dict, dict, dict]:
     """Stage 04's inputs: the parameterized parents that have ostium loops (a sample whose

@@ -44,13 +44,16 @@ def vessels_datasets(done: dict, k: int, parameters: dict) -> dict:
     """``{"data": ...}`` with dims (sample, branch, point): ``points(sample, branch, point,
     xyz)`` and ``radius(sample, branch, point)`` mm; per (sample, branch) ``length``,
     ``takeoff_angle``, ``ostium_center``, ``ostium_normal``, ``stop`` and ``present``; the
-    ``branch`` coordinate holds every slot any sample has (NaN where a sample has none)."""
+    ``branch`` coordinate holds BCA, LCCA, LSA and any other slot a sample has (NaN where a
+    sample has none)."""
     import xarray as xr
 
     from ssm_lib.io.dataset import set_provenance
 
     samples = list(done)
-    branches = slot_order({b for vs in done.values() for b in vs})
+    # The three usual slots always, so that one sample's dataset has the cohort's slots (a
+    # per-sample stage's parts are assembled along the sample dimension).
+    branches = slot_order({"BCA", "LCCA", "LSA"} | {b for vs in done.values() for b in vs})
     n, m = len(samples), len(branches)
     pts = np.full((n, m, k, 3), np.nan)
     rad = np.full((n, m, k), np.nan)
@@ -129,9 +132,11 @@ def vessels_datasets(done: dict, k: int, parameters: dict) -> dict:
         },
         attrs={"title": "head vessels from their ostia outward (stage 05)"},
     )
-    divided = [f"{s} {b}" for s in samples for b, v in done[s].items() if v.stop == "division"]
-    ds.attrs["divisions"] = (
-        "trunk kept to the division: " + ", ".join(divided) if divided else "no vessel divides"
+    # {sample: [branches kept only to their division]}: the trunk ends where the vessel divides
+    set_provenance(
+        ds,
+        "divisions",
+        {s: [b for b, v in done[s].items() if v.stop == "division"] for s in samples},
     )
     set_provenance(ds, "parameters", parameters)
     return {"data": ds}

@@ -1,0 +1,360 @@
+"""Per-sample results ("parts") of the per-sample stages, stored once and shared by entries.
+
+Stages 00-06 work on each sample alone. Each sample's result there is a *part*: the stage's
+datasets restricted to that one sample, kept in the registry's part store::
+
+    <root>/samples/<stage>/<key>/<name>.nc   one netCDF file per dataset, for one sample
+    <root>/samples/<stage>/<key>/part.json   {stage, key, sample, files: {name.nc: sha256, size}}
+
+A part's **key** is the hash of what the sample's result depends on, and nothing else
+(:func:`sample_key`): the stage, its parameters and code (the *salt*, :func:`stage_salt`), the
+sample id, and the keys of the same sample's parts in the stage's inputs (for stage 00, the hash
+of the sample's own file, or of its generator parameters). Keys therefore chain like a Merkle
+tree, and a sample's key in every stage is known before anything runs: adding one mesh to a
+cohort adds one new key per stage, and every other sample's parts are reused.
+
+A per-sample stage's registry entry holds no copy of its samples' data: its ``parts.json``
+lists, in sample order, each sample's part key and the sha256 of its ``part.json``, so the
+entry, the part index and the part files are checked as one chain on every read
+(:meth:`PartStore.read`). :func:`concat_parts` assembles the cohort's dataset from the parts,
+and :meth:`ssm_lib.pipeline.registry.Entry.open_dataset` does it for readers, who see the same
+dataset a whole-cohort write would have given (``tests/test_parts.py``).
+
+Why one netCDF file per (sample, dataset), not one zarr store or netCDF groups: a worker writes
+its sample's files with no lock and no shared file; a part is complete when its folder is
+renamed into place (atomic on one file system, also on a shared one); and reading one sample
+opens only its own small files, which netCDF4 does in about a millisecond each
+(``benchmarks/bench_scale.py`` measures reads and sizes).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import secrets
+import shutil
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ssm_lib.io.canonical import canonical_json
+
+__all__ = [
+    "PARTS_FILE",
+    "PART_META",
+    "STORE",
+    "CorruptPartError",
+    "PartStore",
+    "concat_parts",
+    "sample_key",
+    "stage_salt",
+]
+
+STORE = "samples"  # the part store's folder in the registry root
+PARTS_FILE = "parts.json"  # a per-sample stage entry's index of its parts
+PART_META = "part.json"
+KEY_LENGTH = 24
+#: attribute of a dataset naming the dimensions that are *not* per sample although a variable
+#: starts with them (JSON list); every other leading dimension is concatenated over samples
+SHARED_DIMS = "shared_dims"
+
+
+class CorruptPartError(RuntimeError):
+    """A stored part does not match its record (a changed, missing or unreadable file)."""
+
+
+def stage_salt(stage: str, parameters: Mapping[str, Any], code_hash: str) -> str:
+    """The part of every sample key that is the stage's own: its name, parameters and code."""
+    payload = {"stage": stage, "parameters": dict(parameters), "code_hash": code_hash}
+    return hashlib.sha256(canonical_json(payload).encode()).hexdigest()
+
+
+def sample_key(salt: str, sample: str, inputs: Mapping[str, str]) -> str:
+    """The key of ``sample``'s part: the stage's salt, the sample id and ``inputs`` ({input
+    stage: the sample's key there}; for stage 00, {"source": hash of the sample's input})."""
+    payload = {"salt": salt, "sample": str(sample), "inputs": dict(sorted(inputs.items()))}
+    return hashlib.sha256(canonical_json(payload).encode()).hexdigest()[:KEY_LENGTH]
+
+
+# ------------------------------------------------------------------------------------------------
+# Assembling a cohort dataset from per-sample datasets
+
+
+def _per_sample_dims(parts: Sequence) -> set[str]:
+    shared = set()
+    for p in parts:
+        shared |= set(json.loads(p.attrs.get(SHARED_DIMS, "[]")))
+    return {
+        v.dims[0] for p in parts for v in p.data_vars.values() if v.dims and v.dims[0] not in shared
+    }
+
+
+def _merged_attr(key: str, values: list) -> Any:
+    first = values[0]
+    if all(_same(v, first) for v in values[1:]):
+        return first
+    try:
+        dicts = [json.loads(v) for v in values]
+    except (TypeError, json.JSONDecodeError):
+        dicts = None
+    if dicts is None or not all(isinstance(d, dict) for d in dicts):
+        raise ValueError(
+            f"the samples' datasets disagree on attribute {key!r} ({first!r} against "
+            f"{next(v for v in values if not _same(v, first))!r}); a per-sample stage's "
+            "attributes must be the same for every sample, or a JSON object keyed by sample"
+        )
+    merged: dict = {}
+    for d in dicts:
+        merged.update(d)
+    return canonical_json(merged)
+
+
+def _same(a, b) -> bool:
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return np.array_equal(np.asarray(a), np.asarray(b))
+    return a == b
+
+
+def _on_common_labels(parts: list, per_sample: set[str]) -> list:
+    """The parts reindexed onto one set of labels along each labelled dimension that is not
+    per sample but whose labels differ between them (the vessels' ``branch`` slots when one
+    sample has an extra arch branch): the longest list of labels, then any other in order of
+    appearance; a missing slot is NaN, "" or False."""
+    labelled = {d for p in parts for d in p.dims if d not in per_sample and d in p.coords}
+    for d in sorted(labelled):
+        lists = [[str(x) for x in p[d].values] if d in p.coords else [] for p in parts]
+        if all(lab == lists[0] for lab in lists):
+            continue
+        union = list(dict.fromkeys(x for lab in sorted(lists, key=len, reverse=True) for x in lab))
+        out = []
+        for p in parts:
+            fill = {
+                n: (False if v.dtype == bool else "" if v.dtype.kind == "O" else np.nan)
+                for n, v in p.data_vars.items()
+                if d in v.dims
+            }
+            out.append(p.reindex({d: np.array(union, dtype=object)}, fill_value=fill))
+        parts = out
+    return parts
+
+
+def concat_parts(parts: Iterable, name: str = "data"):
+    """The cohort dataset made of per-sample datasets, in the given order.
+
+    Every variable whose first dimension is a per-sample one (``sample``, ``point``, ``face``,
+    ``loop``, ``end``..., i.e. any leading dimension not listed in the ``shared_dims``
+    attribute) is concatenated along it; any other variable (``xyz``, a parameter table) must
+    be the same in every part. Attributes must agree, except JSON objects keyed by sample (the
+    notes, a mesh's field data), which are merged. This is the inverse of writing each sample
+    alone: ``concat_parts([f({s}) for s in S]) == f(S)`` for the stages' dataset builders.
+    """
+    import xarray as xr
+
+    parts = list(parts)
+    if not parts:
+        raise ValueError(f"no part to assemble dataset {name!r} from")
+    if len(parts) == 1:
+        return parts[0]
+    dims = _per_sample_dims(parts)
+    parts = _on_common_labels(parts, dims)
+    # The variables in the order the parts first have them; a part with nothing along a
+    # variable's leading dimension (a sample with no ostium loop) may lack that variable.
+    names = list(dict.fromkeys(n for p in parts for n in p.variables))
+    owner = {n: next(p for p in parts if n in p.variables) for n in names}
+    for n in names:
+        v = owner[n].variables[n]
+        for p in parts:
+            if n not in p.variables and not (
+                v.dims and v.dims[0] in dims and not p.sizes.get(v.dims[0], 0)
+            ):
+                raise ValueError(
+                    f"dataset {name!r}: the samples do not all have variable {n!r}; every "
+                    "sample must carry the same ones"
+                )
+    first = parts[0]
+    out_vars, out_coords = {}, {}
+    for n in names:
+        v = owner[n].variables[n]
+        if v.dims and v.dims[0] in dims:
+            empty = np.zeros((0, *v.shape[1:]), dtype=v.dtype)
+            values = np.concatenate(
+                [np.asarray(p.variables[n].values) if n in p.variables else empty for p in parts],
+                axis=0,
+            )
+        else:
+            values = v.values
+            for p in parts[1:]:
+                if not _same(p.variables[n].values, values):
+                    raise ValueError(
+                        f"dataset {name!r}: variable {n!r} (dims {v.dims}) differs between "
+                        "samples although it is not per sample"
+                    )
+        target = out_coords if n in owner[n].coords else out_vars
+        target[n] = xr.Variable(v.dims, values, dict(v.attrs), dict(v.encoding))
+    keys = list(dict.fromkeys(k for p in parts for k in p.attrs))
+    attrs = {
+        k: _merged_attr(k, [p.attrs[k] for p in parts if k in p.attrs])
+        for k in keys
+        if k != SHARED_DIMS
+    }
+    if SHARED_DIMS in first.attrs:
+        attrs[SHARED_DIMS] = first.attrs[SHARED_DIMS]
+    return xr.Dataset(out_vars, coords=out_coords, attrs=attrs)
+
+
+# ------------------------------------------------------------------------------------------------
+# The store
+
+
+def netcdf_encoding(ds) -> dict:
+    """zlib on numeric variables: a 24-aorta cohort goes from 47 MB to about half."""
+    return {v: {"zlib": True, "complevel": 4} for v in ds.variables if ds[v].dtype.kind in "biuf"}
+
+
+def _sha256(path: Path) -> tuple[str, int]:
+    from ssm_lib.pipeline.registry import _sha256_file
+
+    return _sha256_file(path)
+
+
+class PartStore:
+    """The part store of a registry root (``<root>/samples``). The constructor only stores
+    the path."""
+
+    def __init__(self, root: str | os.PathLike):
+        self.root = Path(root)
+
+    @property
+    def folder(self) -> Path:
+        return self.root / STORE
+
+    def path(self, stage: str, key: str) -> Path:
+        if not (len(key) == KEY_LENGTH and all(c in "0123456789abcdef" for c in key)):
+            raise ValueError(f"invalid part key {key!r}")
+        return self.folder / stage / key
+
+    def record(self, stage: str, key: str) -> dict | None:
+        """The part's ``part.json``, or None when there is no complete part."""
+        try:
+            return json.loads((self.path(stage, key) / PART_META).read_text())
+        except (OSError, ValueError):
+            return None
+
+    def meta_digest(self, stage: str, key: str) -> str:
+        """sha256 of the part's ``part.json`` (what an entry's part index records)."""
+        return _sha256(self.path(stage, key) / PART_META)[0]
+
+    def check(self, stage: str, key: str, digest: str | None = None) -> dict:
+        """The part's record after checking it and its files (and, given ``digest``, that its
+        ``part.json`` is the one an entry recorded). Raises :class:`CorruptPartError`."""
+        where = f"part {stage}/{key}"
+        folder = self.path(stage, key)
+        rec = self.record(stage, key)
+        if rec is None or rec.get("key") != key or rec.get("stage") != stage:
+            raise CorruptPartError(f"{where} ({folder}) has no readable {PART_META}")
+        if digest is not None and self.meta_digest(stage, key) != digest:
+            raise CorruptPartError(f"{where}: its {PART_META} is not the one its entry recorded")
+        for rel, r in rec.get("files", {}).items():
+            p = folder / rel
+            if not p.is_file():
+                raise CorruptPartError(f"{where}: {rel} is missing")
+            if _sha256(p) != (r["sha256"], r["size"]):
+                raise CorruptPartError(f"{where}: {rel} changed (sha256 or size)")
+        return rec
+
+    def valid(self, stage: str, key: str) -> bool:
+        """Whether a whole, unchanged part is stored under ``key``."""
+        try:
+            self.check(stage, key)
+            return True
+        except CorruptPartError:
+            return False
+
+    def write(self, stage: str, key: str, sample: str, datasets: Mapping[str, Any]) -> str:
+        """Store ``{name: Dataset}`` (one sample) as the part ``key``; returns the sha256 of its
+        ``part.json``. Written into a temporary folder and renamed into place; an existing whole
+        part is kept (same key, same content), a corrupt one is moved aside first."""
+        final = self.path(stage, key)
+        if self.valid(stage, key):
+            return self.meta_digest(stage, key)
+        tmp = self.folder / ".tmp" / f"{stage}-{key}-{secrets.token_hex(4)}"
+        tmp.mkdir(parents=True)
+        try:
+            files = {}
+            for name, ds in datasets.items():
+                target = tmp / f"{name}.nc"
+                ds.to_netcdf(target, engine="netcdf4", encoding=netcdf_encoding(ds))
+                digest, size = _sha256(target)
+                files[target.name] = {"sha256": digest, "size": size}
+            (tmp / PART_META).write_text(
+                canonical_json({"stage": stage, "key": key, "sample": sample, "files": files})
+                + "\n"
+            )
+            final.parent.mkdir(parents=True, exist_ok=True)
+            if final.exists():  # corrupt (checked above): set aside, never reused
+                aside = self.folder / ".corrupt" / f"{stage}-{key}-{secrets.token_hex(3)}"
+                aside.parent.mkdir(parents=True, exist_ok=True)
+                os.rename(final, aside)
+            try:
+                os.rename(tmp, final)
+            except OSError:
+                if not self.valid(stage, key):  # another writer's whole part is as good
+                    raise
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+        return self.meta_digest(stage, key)
+
+    def read(self, stage: str, key: str, name: str, digest: str | None = None):
+        """One sample's dataset ``name`` from the part ``key``, loaded (checked first)."""
+        import xarray as xr
+
+        rec = self.check(stage, key, digest)
+        if f"{name}.nc" not in rec["files"]:
+            raise KeyError(name)
+        with xr.open_dataset(self.path(stage, key) / f"{name}.nc", engine="netcdf4") as ds:
+            return ds.load()
+
+    def keys(self, stage: str | None = None) -> list[tuple[str, str]]:
+        """(stage, key) of every folder in the store (whole or not)."""
+        if not self.folder.is_dir():
+            return []
+        stages = [stage] if stage else sorted(p.name for p in self.folder.iterdir())
+        return [
+            (s, p.name)
+            for s in stages
+            if not s.startswith(".") and (self.folder / s).is_dir()
+            for p in sorted((self.folder / s).iterdir())
+            if p.is_dir()
+        ]
+
+    def size(self, stage: str, key: str) -> int:
+        return sum(p.stat().st_size for p in self.path(stage, key).iterdir() if p.is_file())
+
+
+def read_index(entry_path: Path) -> dict:
+    """A per-sample entry's ``parts.json``: {"datasets": [...], "parts": {sample: {key,
+    sha256}}} (samples in order)."""
+    return json.loads((entry_path / PARTS_FILE).read_text())
+
+
+def assemble(store: PartStore, stage: str, index: Mapping, name: str, samples=None):
+    """Dataset ``name`` of a per-sample entry (its ``parts.json`` ``index``), over ``samples``
+    (default all, in the entry's order)."""
+    parts = index["parts"]
+    wanted = list(parts) if samples is None else [str(s) for s in samples]
+    unknown = [s for s in wanted if s not in parts]
+    if unknown:
+        raise KeyError(f"samples {unknown} are not in the entry")
+    pieces = []
+    for s in wanted:
+        rec = parts[s]
+        try:
+            pieces.append(store.read(stage, rec["key"], name, rec["sha256"]))
+        except KeyError:
+            continue  # this sample has no such dataset (e.g. no ground truth)
+    if not pieces:
+        return None
+    return concat_parts(pieces, name)

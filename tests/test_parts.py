@@ -1,0 +1,130 @@
+"""Per-sample parts (ssm_lib.pipeline.parts): a cohort dataset assembled from one-sample
+datasets is the dataset written for the whole cohort at once; stored parts are checked on every
+read, and a changed byte is never read as data."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import xarray as xr
+
+from ssm_lib.geometry.ostium import OstiumLoop
+from ssm_lib.io.dataset import meshes_to_dataset, ostium_loops_to_dataset, set_provenance
+from ssm_lib.pipeline.parts import (
+    CorruptPartError,
+    PartStore,
+    concat_parts,
+    sample_key,
+    stage_salt,
+)
+
+
+def _meshes():
+    import pyvista as pv
+
+    a = pv.Sphere(theta_resolution=8, phi_resolution=6).triangulate()
+    b = pv.Cylinder(resolution=10).triangulate().clean()
+    a.clear_data()
+    b.clear_data()
+    a.point_data["xi"] = np.linspace(0, 1, a.n_points)
+    b.point_data["xi"] = np.linspace(1, 2, b.n_points)
+    return {"s1": a, "s2": b}
+
+
+def _build(meshes: dict) -> xr.Dataset:
+    """A stage-like dataset: ragged meshes, a per-sample scalar, per-sample notes (a JSON
+    object keyed by sample) and attributes shared by every sample."""
+    ds = meshes_to_dataset(meshes)
+    ds["factor"] = ("sample", np.array([0.5 * m.n_points for m in meshes.values()]))
+    set_provenance(ds, "notes", {s: [f"{m.n_points} points"] for s, m in meshes.items()})
+    ds.attrs["title"] = "a test stage"
+    return ds
+
+
+def test_the_assembled_parts_are_the_whole_cohort_dataset():
+    """Ragged points and faces, point fields, per-sample variables, the xyz coordinate and
+    the per-sample notes: assembling each sample's own dataset gives the cohort's."""
+    meshes = _meshes()
+    whole = _build(meshes)
+    parts = [_build({s: m}) for s, m in meshes.items()]
+    xr.testing.assert_identical(concat_parts(parts), whole)
+    assert json.loads(concat_parts(parts).attrs["notes"]) == json.loads(whole.attrs["notes"])
+
+
+def test_loops_with_no_loop_for_one_sample_assemble():
+    """A sample with no ostium loop adds nothing along the loop dimensions."""
+    rows = [OstiumLoop("s1", "BCA", np.arange(4), np.zeros((4, 3)))]
+    whole = ostium_loops_to_dataset(rows)
+    parts = [ostium_loops_to_dataset(rows), ostium_loops_to_dataset([])]
+    assembled = concat_parts(parts)
+    assert assembled.sizes["loop"] == 1 and assembled.sizes["loop_point"] == 4
+    np.testing.assert_array_equal(assembled["loop_vertex"], whole["loop_vertex"])
+
+
+def test_slots_one_sample_lacks_are_filled_not_refused():
+    """A labelled dimension that is not per sample (the vessels' branch slots) is put on the
+    union of the samples' labels, NaN / False where a sample has no such slot."""
+
+    def one(sample, branches):
+        n = len(branches)
+        return xr.Dataset(
+            {
+                "length": (("sample", "branch"), np.ones((1, n))),
+                "present": (("sample", "branch"), np.ones((1, n), bool)),
+            },
+            coords={"sample": [sample], "branch": np.array(branches, dtype=object)},
+        )
+
+    ds = concat_parts([one("a", ["BCA", "LCCA", "LSA"]), one("b", ["BCA", "LCCA", "ARCH4", "LSA"])])
+    assert list(ds["branch"].values) == ["BCA", "LCCA", "ARCH4", "LSA"]
+    assert ds["present"].dtype == bool
+    assert ds["present"].values.tolist() == [[True, True, False, True], [True] * 4]
+    assert np.isnan(ds["length"].values[0, 2])
+
+
+def test_parts_that_disagree_on_a_shared_value_are_refused():
+    """A variable that is not per sample, or an attribute that is not a JSON object, must be
+    the same in every part: assembling otherwise would silently keep the first."""
+    a = xr.Dataset({"v": ("sample", [1.0])}, coords={"sample": ["a"]}, attrs={"target": 300.0})
+    b = xr.Dataset({"v": ("sample", [2.0])}, coords={"sample": ["b"]}, attrs={"target": 250.0})
+    with pytest.raises(ValueError, match="attribute 'target'"):
+        concat_parts([a, b])
+
+
+def test_keys_depend_on_exactly_what_the_sample_depends_on():
+    """The same stage, parameters, code and input keys give the same key; any one changed
+    gives another."""
+    salt = stage_salt("parent", {"proximal_mm": 45.0}, "code1")
+    k = sample_key(salt, "s1", {"cohort": "abc"})
+    again = stage_salt("parent", {"proximal_mm": 45.0}, "code1")
+    assert k == sample_key(again, "s1", {"cohort": "abc"})
+    others = {
+        sample_key(stage_salt("parent", {"proximal_mm": 30.0}, "code1"), "s1", {"cohort": "abc"}),
+        sample_key(stage_salt("parent", {"proximal_mm": 45.0}, "code2"), "s1", {"cohort": "abc"}),
+        sample_key(salt, "s2", {"cohort": "abc"}),
+        sample_key(salt, "s1", {"cohort": "abd"}),
+    }
+    assert k not in others and len(others) == 4
+
+
+def test_a_stored_part_is_checked_on_read(tmp_path):
+    """A part reads back as written; after one changed byte it is not valid (its sample is
+    computed again), reading it raises, and writing it again replaces it."""
+    store = PartStore(tmp_path)
+    key = sample_key("salt", "s1", {})
+    ds = _build({"s1": _meshes()["s1"]})
+    digest = store.write("parent", key, "s1", {"data": ds})
+    xr.testing.assert_identical(store.read("parent", key, "data", digest), ds)
+    assert store.valid("parent", key)
+    f = store.path("parent", key) / "data.nc"
+    raw = bytearray(f.read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    f.write_bytes(bytes(raw))
+    assert not store.valid("parent", key)
+    with pytest.raises(CorruptPartError, match="data.nc changed"):
+        store.read("parent", key, "data")
+    store.write("parent", key, "s1", {"data": ds})
+    assert store.valid("parent", key)
+    assert list((tmp_path / "samples" / ".corrupt").iterdir())  # set aside, not deleted
