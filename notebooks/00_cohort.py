@@ -74,4 +74,4 @@ if done:
 # ## Write the entry
 
 # %%
-ctx.write_samples(lambda one: cohort_datasets(one, ctx.parameters), done, keys, failed)
+ctx.write_samples(lambda one: cohort_datasets(one, ctx.key_parameters), done, keys, failed)

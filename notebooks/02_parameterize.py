@@ -80,4 +80,4 @@ if meshes:
 # ## Write the entry
 
 # %%
-ctx.write_samples(lambda one: parameterized_datasets(one, ctx.parameters), done, keys, failed)
+ctx.write_samples(lambda one: parameterized_datasets(one, ctx.key_parameters), done, keys, failed)

@@ -87,4 +87,4 @@ if done:
 # ## Write the entry
 
 # %%
-ctx.write_samples(lambda one: branches_datasets(one, meshes, ctx.parameters), done, keys, failed)
+ctx.write_samples(lambda one: branches_datasets(one, meshes, ctx.key_parameters), done, keys, failed)

@@ -72,7 +72,7 @@ pd.DataFrame({"length mm": lengths, "factor": factors})
 # %%
 ctx.write_samples(
     lambda one: scaled_datasets(
-        {s: meshes[s] for s in one}, loops, centerlines, lengths, factors, target, ctx.parameters
+        {s: meshes[s] for s in one}, loops, centerlines, lengths, factors, target, ctx.key_parameters
     ),
     {s: s for s in meshes},
     keys,

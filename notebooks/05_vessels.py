@@ -93,4 +93,4 @@ if done:
 # ## Write the entry
 
 # %%
-ctx.write_samples(lambda one: vessels_datasets(one, k, ctx.parameters), done, keys, failed)
+ctx.write_samples(lambda one: vessels_datasets(one, k, ctx.key_parameters), done, keys, failed)

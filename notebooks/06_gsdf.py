@@ -74,7 +74,7 @@ show_failures(failed)
 # ## Write the entry
 
 # %%
-ctx.write_samples(lambda one: gsdf_datasets(one, ctx.parameters), done, keys, failed)
+ctx.write_samples(lambda one: gsdf_datasets(one, ctx.key_parameters), done, keys, failed)
 
 # %% [markdown]
 # ## GDF, membership and GSDF on the surface and in (xi, eta) (the thesis's Figures 3.14 to 3.20)

@@ -106,7 +106,12 @@ def test_registry_verbs(capsys, tmp_path):
     )
     assert (tmp_path / "x.nc").stat().st_size > 0
     assert main(["registry", "verify", "--registry", reg]) == 0
-    data = tmp_path / "reg" / "cohort" / eid / "data.nc"
+    # the cohort entry lists its samples' parts: a flipped byte in one part's data names it
+    from ssm_lib.pipeline.parts import PartStore
+    from ssm_lib.pipeline.registry import Registry
+
+    key = next(iter(Registry(reg).entry("cohort", eid).part_keys().values()))
+    data = PartStore(reg).path("cohort", key) / "data.nc"
     raw = bytearray(data.read_bytes())
     raw[len(raw) // 2] ^= 0xFF
     data.write_bytes(bytes(raw))

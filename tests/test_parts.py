@@ -91,6 +91,12 @@ def test_parts_that_disagree_on_a_shared_value_are_refused():
     b = xr.Dataset({"v": ("sample", [2.0])}, coords={"sample": ["b"]}, attrs={"target": 250.0})
     with pytest.raises(ValueError, match="attribute 'target'"):
         concat_parts([a, b])
+    # JSON objects are merged only when each sample has its own keys (notes by sample), never
+    # when they are one record that differs (the parameters a part was made with)
+    a.attrs = {"parameters": '{"n":3}'}
+    b.attrs = {"parameters": '{"n":4}'}
+    with pytest.raises(ValueError, match="attribute 'parameters'"):
+        concat_parts([a, b])
 
 
 def test_keys_depend_on_exactly_what_the_sample_depends_on():

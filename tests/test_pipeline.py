@@ -123,11 +123,12 @@ def cohort_run(tmp_path_factory):
 
 @pytest.mark.slow
 def test_cohort_notebook_writes_its_entry(cohort_run):
-    """Stage 00 under papermill writes `cohort/<id>/` with data.nc (ragged meshes: points(point,
-    xyz) in mm, faces(face, corner), point_count/face_count(sample), label(point)), ends.nc (5
-    ends per aorta), truth.nc, the executed notebook (with its pictures), a meta.json listing
-    every file's sha256 and the code its id covers;
-    refs/cohort/latest points at it and reports/00_cohort.html exists."""
+    """Stage 00 under papermill writes `cohort/<id>/` with its index of per-sample parts
+    (parts.json: data, ragged meshes: points(point, xyz) in mm, faces(face, corner),
+    point_count/face_count(sample), label(point); ends, 5 ends per aorta; truth), the executed
+    notebook (with its pictures), a meta.json listing every file's sha256, the samples it
+    computed and the code its id covers; refs/cohort/latest points at it and
+    reports/00_cohort.html exists."""
     reg, params, result, log, root = cohort_run
     ((stage, eid, state),) = result
     assert (stage, state) == ("cohort", "ran")
@@ -135,7 +136,9 @@ def test_cohort_notebook_writes_its_entry(cohort_run):
     assert entry.id == eid
     meta = entry.meta
     assert meta["samples"] == ["synth_000", "synth_001"] and meta["failed"] == {}
-    assert set(meta["files"]) == {"data.nc", "ends.nc", "truth.nc", "notebook.ipynb"}
+    assert set(meta["files"]) == {"parts.json", "notebook.ipynb"}
+    assert entry.datasets() == ["data", "ends", "truth"]
+    assert meta["computed"] == ["synth_000", "synth_001"]
     # the quick look of the cohort is in the executed notebook, not a file of the entry: the
     # entry's id does not cover the drawing code (ssm_lib.viz), so neither do its files
     assert "image/png" in (entry.path / "notebook.ipynb").read_text()
@@ -178,7 +181,10 @@ def test_status_names_the_changed_parameter(cohort_run):
     reg, params, result, log, root = cohort_run
     states = status(params, registry=reg)
     assert states[0] == ("cohort", "fresh", result[0][1])
-    assert all(state == "stale" and why == "never run" for _, state, why in states[1:])
+    # the parent stage can say how many samples it will compute (none stored); the stages
+    # after the per-sample ones only that they never ran
+    assert states[1] == ("parent", "stale", "2 of 2 samples to compute, 0 stored; never run")
+    assert all(state == "stale" and why.endswith("never run") for _, state, why in states[1:])
     changed = resolve_parameters({"cohort": {"n_synthetic": 2, "seed": 5}})
     name, state, why = status(changed, registry=reg)[0]
     assert state == "stale" and "parameter seed changed (0 -> 5)" in why

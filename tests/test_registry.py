@@ -336,3 +336,45 @@ def test_default_root_from_env(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     assert Registry().root == tmp_path / "registry"
     assert not (tmp_path / "registry").exists() and not (tmp_path / "env_reg").exists()
+
+
+def _parts_entry(reg, stage, keys, params):
+    """A per-sample entry listing the parts ``keys`` ({sample: key}), each one sample's data."""
+    from ssm_lib.pipeline.parts import PartStore
+
+    store = PartStore(reg.root)
+    index = {"datasets": ["data"], "parts": {}}
+    for i, (s, k) in enumerate(keys.items()):
+        ds = xr.Dataset({"value": ("sample", [float(i)])}, coords={"sample": [s]})
+        index["parts"][s] = {"key": k, "sha256": store.write(stage, k, s, {"data": ds})}
+    with reg.writer(stage, parameters=params, inputs={}, code_hash=CODE) as w:
+        (w.path / "parts.json").write_text(json.dumps(index))
+        w.samples = list(keys)
+    return w.entry
+
+
+def test_gc_removes_only_what_no_ref_reaches(tmp_path, capsys):
+    """gc lists, then with --yes removes, the entries outside every ref's lineage and the parts
+    no kept entry lists; what a ref reaches reads and verifies as before."""
+    from ssm_lib.cli import main
+    from ssm_lib.pipeline.parts import PartStore
+
+    reg = Registry(tmp_path)
+    k1, k2, k3 = ("a" * 24, "b" * 24, "c" * 24)
+    kept = _parts_entry(reg, "cohort", {"s0": k1}, {"run": 1})
+    old = _parts_entry(reg, "cohort", {"s0": k2}, {"run": 0})
+    PartStore(reg.root).write("cohort", k3, "s9", {"data": _data(1)})  # an orphan part
+    reg.set_ref("cohort", "latest", kept.id)
+    plan = reg.gc()
+    assert [(s, i) for s, i, _ in plan.entries] == [("cohort", old.id)]
+    assert sorted(k for _, k, _ in plan.parts) == [k2, k3]
+    assert reg.exists("cohort", old.id) and PartStore(reg.root).valid("cohort", k2)  # a dry run
+    assert main(["registry", "gc", "--registry", str(tmp_path)]) == 0
+    assert "would remove 1 entries" in capsys.readouterr().out
+    assert main(["registry", "gc", "--yes", "--registry", str(tmp_path)]) == 0
+    assert "removed 1 entries" in capsys.readouterr().out
+    assert not reg.exists("cohort", old.id)
+    assert [k for _, k in PartStore(reg.root).keys("cohort")] == [k1]
+    assert reg.verify() == []
+    assert float(reg.entry("cohort", "latest").open_dataset()["value"][0]) == 0.0
+    assert reg.gc().entries == [] and reg.gc().parts == []

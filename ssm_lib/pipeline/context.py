@@ -177,6 +177,16 @@ class StageContext:
 
     # ---- per-sample stages (ssm_lib.pipeline.parts)
     @property
+    def key_parameters(self) -> dict[str, Any]:
+        """The parameters a sample's part depends on (and records): the stage's own, without
+        those its sample key leaves out (``Stage.key_ignores``: stage 00's source folder,
+        cohort size and seed, which the sample's own input hash covers)."""
+        from ssm_lib.pipeline.stages import STAGES
+
+        ignored = STAGES[self.stage].key_ignores if self.stage in STAGES else ()
+        return {k: v for k, v in self.parameters.items() if k not in ignored}
+
+    @property
     def salt(self) -> str:
         """This stage's share of its sample keys: handed over by ``ssm run``, or computed from
         the stage's parameters and code when the notebook runs by hand."""
@@ -229,7 +239,7 @@ class StageContext:
         done: Mapping[str, Any],
         keys: Mapping[str, str],
         failed: Mapping[str, str],
-    ) -> Path:
+    ) -> None:
         """Store each computed sample's part (``build({sample: result})`` -> {name: Dataset},
         the stage's own dataset builder on that one sample) and write the entry's index of
         every sample's part, computed now or before, in the order of ``keys``."""
@@ -250,7 +260,11 @@ class StageContext:
             json.dumps({"datasets": sorted(names), "parts": parts}, indent=1) + "\n"
         )
         computed = [s for s in keys if s in done or s in failed]
-        return self._status(list(parts), failed, computed)
+        self._status(list(parts), failed, computed)
+        print(
+            f"{len(parts)} samples in the entry: {len(digests)} computed now, "
+            f"{len(parts) - len(digests)} reused; {len(failed)} failed"
+        )
 
     def write(self, datasets: dict, samples: list[str], failed: dict[str, str]) -> Path:
         """Write ``{name: Dataset}`` as ``<name>.nc`` (netCDF4) and the sample record."""

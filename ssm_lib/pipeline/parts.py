@@ -100,11 +100,14 @@ def _merged_attr(key: str, values: list) -> Any:
         dicts = [json.loads(v) for v in values]
     except (TypeError, json.JSONDecodeError):
         dicts = None
-    if dicts is None or not all(isinstance(d, dict) for d in dicts):
+    keys = [set(d) for d in dicts] if dicts and all(isinstance(d, dict) for d in dicts) else []
+    disjoint = keys and sum(map(len, keys)) == len(set().union(*keys))
+    if not disjoint:
         raise ValueError(
             f"the samples' datasets disagree on attribute {key!r} ({first!r} against "
             f"{next(v for v in values if not _same(v, first))!r}); a per-sample stage's "
-            "attributes must be the same for every sample, or a JSON object keyed by sample"
+            "attributes must be the same for every sample, or JSON objects keyed by sample "
+            "(each sample's own keys)"
         )
     merged: dict = {}
     for d in dicts:
