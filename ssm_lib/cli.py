@@ -95,6 +95,8 @@ def cmd_run(args) -> int:
     a stage whose entry exists (same parameters, inputs and code) is not run again. Each refused
     sample is named in one line with its reason; the run ends with what it made (per stage the
     samples in and refused, the model's first variances, the reports)."""
+    import os
+
     from ssm_lib.pipeline.runner import run
     from ssm_lib.pipeline.summary import run_summary
 
@@ -104,7 +106,12 @@ def cmd_run(args) -> int:
         registry=reg,
         until=args.until,
         workers=args.workers,
-        scheduler=args.scheduler or "",
+        # a scheduler file is read by every stage's kernel, which runs in its entry's folder
+        scheduler=(
+            os.path.abspath(args.scheduler)
+            if args.scheduler and os.path.isfile(args.scheduler)
+            else args.scheduler or ""
+        ),
         max_failures=args.max_failures,
         reports=args.reports,
         verbose=args.verbose,
@@ -414,7 +421,11 @@ def build_parser() -> argparse.ArgumentParser:
         default=2,
         help="local dask workers for per-sample work (0 = in-process)",
     )
-    p.add_argument("--scheduler", help="address of an existing dask scheduler")
+    p.add_argument(
+        "--scheduler",
+        help="an existing dask scheduler: its address (tcp://HOST:PORT) or the file `dask "
+        "scheduler --scheduler-file FILE` wrote (a path every worker shares)",
+    )
     p.add_argument(
         "--max-failures",
         type=int,

@@ -51,7 +51,7 @@ def test_every_stage_ran_and_registered(pipeline):
     assert [(s, state) for s, _, state in result] == [(s, "ran") for s in STAGE_NAMES]
     ids = {s: i for s, i, _ in result}
     assert reg.entry("scale", "latest").inputs == {
-        k: ids[k] for k in ("parent", "parameterize", "branches")
+        k: ids[k] for k in ("parent", "parameterize", "branches", "cohort")
     }
     for s in ids:
         meta = reg.entry(s, ids[s]).meta
@@ -199,16 +199,17 @@ def test_branch_loops_carry_xi_eta_in_order_along_the_arch(pipeline):
         assert [b for b, _ in sorted(rows, key=lambda r: r[1])] == ["BCA", "LCCA", "LSA"]
 
 
-def test_scaling_gives_every_sample_the_mean_length(pipeline):
-    """scale: each sample's centerline is now the cohort mean length; the meshes and loops
-    scaled by the same factor; (xi, eta) unchanged."""
+def test_scaling_gives_every_sample_the_reference_length(pipeline):
+    """scale: each sample's centerline is now the synthetic cohort's reference length (300 mm,
+    "auto"); the meshes and loops scaled by the same factor; (xi, eta) unchanged."""
     reg, _, _ = pipeline
     ds = reg.entry("scale", "latest").open_dataset("data")
-    before = ds["length_before"].values
-    assert np.allclose(ds["length_after"].values, before.mean())
+    assert ds.attrs["target_length_mm"] == 300.0
+    assert np.allclose(ds["length_after"].values, 300.0)
+    np.testing.assert_allclose(ds["scale_factor"].values, 300.0 / ds["length_before"].values)
     scaled = dataset_to_centerlines(reg.entry("scale", "latest").open_dataset("centerlines"))
     for cl in scaled.values():
-        assert cl.abscissa[-1] == pytest.approx(before.mean(), rel=1e-3)
+        assert cl.abscissa[-1] == pytest.approx(300.0, rel=1e-3)
     param = dataset_to_meshes(reg.entry("parameterize", "latest").open_dataset("data"))
     for k, (sid, m) in enumerate(dataset_to_meshes(ds).items()):
         assert np.array_equal(m["xi"], param[sid]["xi"])

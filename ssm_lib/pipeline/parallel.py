@@ -82,7 +82,8 @@ def map_samples(
         default ``min(len(items), os.cpu_count())``, never more than ``len(items)``.
         ``0`` runs serially in this process without dask (for debugging); errors are still
         caught per sample.
-    scheduler : address of an existing dask scheduler to use instead of a LocalCluster; only
+    scheduler : address of an existing dask scheduler (or the file ``dask scheduler
+        --scheduler-file`` wrote) to use instead of a LocalCluster; only
         our client is closed at the end, never the cluster. Its ``allowed-failures`` setting is
         the cluster's own: there a crashing sample may be retried before it is recorded.
     max_failures : raise :class:`TooManyFailures` (after all samples finished) when more than
@@ -166,7 +167,11 @@ def _run_dask(func, items, stage, workers, scheduler, results, failed, bar) -> N
     with ExitStack() as stack:
         # Read by the Scheduler when it is created: a task whose worker died is not retried.
         stack.enter_context(dask.config.set({"distributed.scheduler.allowed-failures": 0}))
-        if scheduler is not None:
+        if scheduler is not None and os.path.isfile(scheduler):  # a `dask scheduler` file
+            client = stack.enter_context(
+                distributed.Client(scheduler_file=scheduler, set_as_default=False)
+            )
+        elif scheduler is not None:
             client = stack.enter_context(distributed.Client(scheduler, set_as_default=False))
         else:
             n = min(workers or (os.cpu_count() or 1), len(items))
