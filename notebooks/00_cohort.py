@@ -39,9 +39,10 @@ import warnings
 
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 
+from types import SimpleNamespace
 
 from ssm_lib.pipeline.context import StageContext
-from ssm_lib.pipeline.steps.cohort import build_cohort, cohort_datasets, cohort_items
+from ssm_lib.pipeline.steps.cohort import cohort_items, cohort_task, opened_aortas
 from ssm_lib.viz.notebook import sample_table, show_failures, show_image
 from ssm_lib.viz.plotting import render_cohort
 
@@ -51,27 +52,41 @@ ctx = StageContext.from_notebook("cohort", globals())
 # ## Ingest every sample not ingested before (in parallel; a bad mesh fails alone)
 # A sample is keyed by the hash of its file and sidecar (or of its generator parameters), the
 # stage's parameters and code: one stored before under the same key is reused, not read again.
+# Each worker reads its sample and stores its part in the registry; only a summary comes back.
 
 # %%
-_, _, sources, _ = cohort_items(**ctx.parameters)
+func, items, sources, refused = cohort_items(**ctx.parameters)
 keys = ctx.sample_keys(sources)
 todo = ctx.to_run(keys)
 print(f"{len(keys)} samples: {len(todo)} to ingest, {ctx.reused} reused")
-done, failed = build_cohort(**ctx.parameters, **ctx.parallel, only=todo, require_one=not ctx.reused)
-sample_table([res.summary() for res, _ in done.values()])
+summaries, failed = ctx.run_samples(
+    cohort_task, {s: (func, items[s], ctx.key_parameters) for s in todo}, keys
+)
+failed = dict(
+    sorted({**{s: str(e.in_stage("cohort")) for s, e in refused.items()}, **failed}.items())
+)
+sample_table(list(summaries.values()))
 
 # %%
 show_failures(failed)
 
 # %% [markdown]
 # ## What was found: the surfaces with their ends (blue inlet, green outlet, red arch branches)
+# The first samples computed in this run, read back from their parts.
 
 # %%
-if done:
-    show_image(render_cohort({s: r for s, (r, _) in done.items()}, ctx.views / "cohort.png"))
+shown = list(summaries)[:12]
+if shown:
+    aortas = opened_aortas(ctx.own("data", shown, keys), ctx.own("ends", shown, keys))
+    show_image(
+        render_cohort(
+            {s: SimpleNamespace(mesh=a.mesh, aorta=a) for s, a in aortas.items()},
+            ctx.views / "cohort.png",
+        )
+    )
 
 # %% [markdown]
-# ## Write the entry
+# ## Write the entry: the index of every sample's part
 
 # %%
-ctx.write_samples(lambda one: cohort_datasets(one, ctx.key_parameters), done, keys, failed)
+ctx.write_index(keys, failed)

@@ -44,11 +44,9 @@ warnings.filterwarnings("ignore", category=DeprecationWarning)
 from IPython.display import display
 
 from ssm_lib.pipeline.context import StageContext
-from ssm_lib.pipeline.steps.cohort import opened_aortas
-from ssm_lib.pipeline.steps.parent import anatomy_cuts, parent_datasets, parent_job
-from ssm_lib.synthetic.truth import parent_errors
-from ssm_lib.viz.notebook import sample_table, show_failures, show_image
-from ssm_lib.viz.plotting import render_parents
+from ssm_lib.pipeline.steps.parent import anatomy_cuts, parent_task
+from ssm_lib.viz.figures import show_figures
+from ssm_lib.viz.notebook import sample_table, show_failures
 
 ctx = StageContext.from_notebook("parent", globals())
 keys = (
@@ -56,11 +54,6 @@ keys = (
 )  # each sample's part key: its cohort part, this stage's parameters and code
 todo = ctx.to_run(keys)
 print(f"{len(keys)} samples: {len(todo)} to cut, {ctx.reused} reused")
-aortas = (
-    opened_aortas(ctx.load("cohort", samples=todo), ctx.load("cohort", "ends", samples=todo))
-    if todo
-    else {}
-)
 cuts = anatomy_cuts(proximal_mm, distal_mm, ctx.entry("cohort").parameters.get("source", ""))
 print(
     f"anatomical cuts: {cuts[0]:g} mm upstream of the first ostium, {cuts[1]:g} mm beyond the last (0: none)"
@@ -70,28 +63,9 @@ print(
 # ## Cut every sample (in parallel; a sample that cannot be cut fails alone)
 
 # %%
-done, failed = ctx.map_samples(
-    parent_job, {s: (s, a, user_parents, centerlines, cuts) for s, a in aortas.items()}
-)
-sample_table(
-    [
-        {
-            "sample": s,
-            "ostia": " ".join(lp.branch for lp in p.loops),
-            "loop vertices": " ".join(str(len(lp.vertices)) for lp in p.loops),
-            "filled points": p.filled.n_points - p.with_holes.n_points,
-            "centerline mm": round(float(p.centerline.abscissa[-1]), 1),
-            "uncut mm": round(p.landmarks.length_mm, 1) if p.landmarks else None,
-            "cut at mm": " ".join(
-                "-" if v != v else f"{v:.0f}" for v in p.landmarks.abscissa[[0, 3]]
-            )
-            if p.landmarks
-            else None,
-            "notes": "; ".join(p.notes),
-        }
-        for s, (p, _) in done.items()
-    ]
-)
+arg = (user_parents, centerlines, cuts, ctx.key_parameters)
+summaries, failed = ctx.run_samples(parent_task, {s: arg for s in todo}, keys)
+sample_table([r["row"] for r in summaries.values()])
 
 # %%
 show_failures(failed)
@@ -102,24 +76,36 @@ show_failures(failed)
 # true ostium curve; the patch: distance to the true parent wall (all mm).
 
 # %%
-if done and "truth" in ctx.entry("cohort").datasets():
-    truth = ctx.load("cohort", "truth", samples=list(done))
-    errors = parent_errors({s: p for s, (p, _) in done.items()}, truth)
+truth = [r["truth"] for r in summaries.values() if r["truth"] is not None]
+if truth:
+    errors = sample_table(truth)
     display(errors.describe().T[["mean", "max"]])
     display(errors)
 else:
-    print("no ground truth: a cohort of real meshes")
+    print("no ground truth: a cohort of real meshes (or no sample computed in this run)")
 
 # %% [markdown]
-# ## The parents with holes, the patches (gold), the ostium loops and the landmarks (the thesis's Figure 3.9)
-# Blue discs: the anatomical cuts; black points: the first and last ostia on the centerline.
+# ## The parents over their inputs, their centerlines with the landmarks, the holes (Figs. 3.2, 3.3, 3.6)
+# The first samples computed in this run, read back from their parts.
 
 # %%
-if done:
-    show_image(render_parents({s: p for s, (p, _) in done.items()}, ctx.views / "parents.png"))
+shown = list(summaries)[:12]
+if shown:
+    records = show_figures(
+        {
+            "cohort": ctx.load("cohort", samples=shown),
+            "parent": ctx.own("data", shown, keys),
+            "centerlines": ctx.own("centerlines", shown, keys),
+            "holes": ctx.own("holes", shown, keys).merge(
+                ctx.own("loops", shown, keys), compat="override", combine_attrs="override"
+            ),
+        },
+        ["fig3_2", "fig3_3", "fig3_6"],
+        ctx.views,
+    )
 
 # %% [markdown]
-# ## Write the entry
+# ## Write the entry: the index of every sample's part
 
 # %%
-ctx.write_samples(lambda one: parent_datasets(one, ctx.key_parameters), done, keys, failed)
+ctx.write_index(keys, failed)

@@ -30,54 +30,39 @@ import warnings
 
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 
-import numpy as np
-
-from ssm_lib.io.dataset import dataset_to_centerlines, dataset_to_meshes
 from ssm_lib.pipeline.context import StageContext
-from ssm_lib.pipeline.steps.parameterize import parameterize_job, parameterized_datasets
-from ssm_lib.viz.notebook import sample_table, show_failures, show_image
-from ssm_lib.viz.plotting import plot_parameter_plane, render_field
+from ssm_lib.pipeline.steps.parameterize import parameterize_task
+from ssm_lib.viz.figures import show_figures
+from ssm_lib.viz.notebook import sample_table, show_failures
 
 ctx = StageContext.from_notebook("parameterize", globals())
 keys = ctx.sample_keys()
 todo = ctx.to_run(keys)
 print(f"{len(keys)} samples: {len(todo)} to map, {ctx.reused} reused")
-parents = dataset_to_meshes(ctx.load("parent", samples=todo)) if todo else {}
-if todo:
-    cls = ctx.load("parent", "centerlines", samples=todo)
-    centerlines = dataset_to_centerlines(cls)
-    outlets = dict(zip(map(str, cls["sample"].values), cls["outlet_center"].values))
 
 # %% [markdown]
-# ## Parameterize every sample
+# ## Map every sample (in parallel)
 
 # %%
-done, failed = ctx.map_samples(
-    parameterize_job, {s: (s, m, centerlines[s], outlets[s]) for s, m in parents.items()}
-)
-sample_table([{"sample": s, **p.summary()} for s, (_, p) in done.items()])
+summaries, failed = ctx.run_samples(parameterize_task, {s: ctx.key_parameters for s in todo}, keys)
+sample_table(list(summaries.values()))
 
 # %%
 show_failures(failed)
 
 # %% [markdown]
-# ## xi and eta on the surface (the thesis's Figure 3.4)
+# ## xi and eta on the surface, and the triangles in the (xi, eta) plane: none folds (Figs. 3.4, 3.5)
+# The first sample computed in this run, read back from its part.
 
 # %%
-meshes = {s: m for s, (m, _) in done.items()}
-if meshes:
-    show_image(render_field(meshes, "xi", ctx.views / "xi.png", cmap="hsv", clim=(-np.pi, np.pi)))
-    show_image(render_field(meshes, "eta", ctx.views / "eta.png", cmap="viridis", clim=(0, 1)))
+if summaries:
+    shown = list(summaries)[:1]
+    records = show_figures(
+        {"parameterize": ctx.own("data", shown, keys)}, ["fig3_4", "fig3_5"], ctx.views
+    )
 
 # %% [markdown]
-# ## The triangles in the (xi, eta) plane (the thesis's Figure 3.5): none folds
+# ## Write the entry: the index of every sample's part
 
 # %%
-if meshes:
-    show_image(plot_parameter_plane(meshes, {}, ctx.views / "plane.png"))
-
-# %% [markdown]
-# ## Write the entry
-
-# %%
-ctx.write_samples(lambda one: parameterized_datasets(one, ctx.key_parameters), done, keys, failed)
+ctx.write_index(keys, failed)

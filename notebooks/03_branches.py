@@ -27,64 +27,45 @@ import warnings
 
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 
-import numpy as np
 import pandas as pd
 
-from ssm_lib.io.dataset import dataset_to_meshes
 from ssm_lib.pipeline.context import StageContext
-from ssm_lib.pipeline.steps.branches import (
-    branches_datasets,
-    branches_job,
-    branches_jobs,
-    loops_in_plane,
-)
-from ssm_lib.viz.notebook import show_failures, show_image
-from ssm_lib.viz.plotting import plot_parameter_plane
+from ssm_lib.pipeline.steps.branches import branches_task
+from ssm_lib.viz.figures import show_figures
+from ssm_lib.viz.notebook import show_failures
 
 ctx = StageContext.from_notebook("branches", globals())
 keys = ctx.sample_keys()
 todo = ctx.to_run(keys)
 print(f"{len(keys)} samples: {len(todo)} to map, {ctx.reused} reused")
-meshes = dataset_to_meshes(ctx.load("parameterize", samples=todo)) if todo else {}
 
 # %% [markdown]
-# ## Map every loop
+# ## Map every loop (in parallel over the samples)
 
 # %%
-jobs = branches_jobs(meshes, ctx.load("parent", "loops", samples=todo)) if todo else {}
-done, failed = ctx.map_samples(branches_job, jobs)
-pd.DataFrame(
-    [
-        {
-            "sample": s,
-            "branch": b,
-            "vertices": len(ids),
-            "max distance mm": d.max(),
-            "eta": np.asarray(meshes[s]["eta"])[ids].mean().round(3),
-        }
-        for s, rows in done.items()
-        for b, ids, d in rows
-    ]
-)
+summaries, failed = ctx.run_samples(branches_task, {s: ctx.key_parameters for s in todo}, keys)
+pd.DataFrame([row for rows in summaries.values() for row in rows])
 
 # %%
 show_failures(failed)
 
 # %% [markdown]
-# ## The loops in the (xi, eta) plane
+# ## The loops on their parents (Fig. 3.9)
+# The first samples computed in this run, read back from their parts.
 
 # %%
-if done:
-    show_image(
-        plot_parameter_plane(
-            {s: meshes[s] for s in done},
-            loops_in_plane(done, meshes),
-            ctx.views / "loops_plane.png",
-        )
+shown = list(summaries)[:6]
+if shown:
+    meshes = ctx.load("parameterize", samples=shown)
+    loops = ctx.own("loops", shown, keys)
+    records = show_figures(
+        {"branches": meshes.merge(loops, compat="override", combine_attrs="override")},
+        ["fig3_9"],
+        ctx.views,
     )
 
 # %% [markdown]
-# ## Write the entry
+# ## Write the entry: the index of every sample's part
 
 # %%
-ctx.write_samples(lambda one: branches_datasets(one, meshes, ctx.key_parameters), done, keys, failed)
+ctx.write_index(keys, failed)

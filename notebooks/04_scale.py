@@ -36,53 +36,51 @@ warnings.filterwarnings("ignore", category=DeprecationWarning)
 
 import pandas as pd
 
-from ssm_lib.geometry.scale import scale_factors
 from ssm_lib.pipeline.context import StageContext
-from ssm_lib.pipeline.steps.scale import reference_length, scale_inputs, scaled_datasets
+from ssm_lib.pipeline.steps.scale import reference_length, scale_task
 from ssm_lib.viz.figures import show_figures
+from ssm_lib.viz.notebook import show_failures
 
 ctx = StageContext.from_notebook("scale", globals())
 target = reference_length(length_mm, ctx.entry("cohort").parameters.get("source", ""))
 pooled = {}
 if target == 0:  # the cohort mean: every sample's centerline length is needed
-    everyone = ctx.load("parameterize")
-    target = float(everyone["centerline_length"].mean())
+    # (the one pooled value of the per-sample stages: it loads every parameterized sample)
+    target = float(ctx.load("parameterize")["centerline_length"].mean())
     pooled = {"target_length_mm": repr(target)}
 keys = ctx.sample_keys(cohort=pooled)
 todo = ctx.to_run(keys)
 print(
     f"target length {target:.1f} mm; {len(keys)} samples: {len(todo)} to scale, {ctx.reused} reused"
 )
-if todo:
-    param = ctx.load("parameterize", samples=todo)
-    loops = ctx.load("branches", "loops", samples=todo)
-    meshes, centerlines, lengths = scale_inputs(
-        param, loops, ctx.load("parent", "centerlines", samples=todo)
-    )
-else:
-    meshes, centerlines, lengths = {}, {}, {}
 
 # %%
-factors, _ = scale_factors(lengths, target)
-pd.DataFrame({"length mm": lengths, "factor": factors})
-
-# %% [markdown]
-# ## Write the entry
-
-# %%
-ctx.write_samples(
-    lambda one: scaled_datasets(
-        {s: meshes[s] for s in one}, loops, centerlines, lengths, factors, target, ctx.key_parameters
-    ),
-    {s: s for s in meshes},
-    keys,
-    {},
+summaries, failed = ctx.run_samples(
+    scale_task, {s: (target, ctx.key_parameters) for s in todo}, keys
 )
+pd.DataFrame(list(summaries.values()))
+
+# %%
+show_failures(failed)
 
 # %% [markdown]
 # ## Centerline lengths before and after, the centerlines overlaid (the thesis's Figure 3.10)
+# The samples computed in this run (at most 24), read back from their parts.
 
 # %%
-if meshes:
-    shown = scaled_datasets(meshes, loops, centerlines, lengths, factors, target, ctx.parameters)
-    records = show_figures({"parameterize": param, "scale": shown["data"]}, ["fig3_10"], ctx.views)
+shown = list(summaries)[:24]
+if shown:
+    records = show_figures(
+        {
+            "parameterize": ctx.load("parameterize", samples=shown),
+            "scale": ctx.own("data", shown, keys),
+        },
+        ["fig3_10"],
+        ctx.views,
+    )
+
+# %% [markdown]
+# ## Write the entry: the index of every sample's part
+
+# %%
+ctx.write_index(keys, failed)

@@ -30,13 +30,15 @@ scheduler: str = ""  # address of an existing dask scheduler (empty: start a loc
 max_failures: int = -1  # stop when more samples than this fail (-1: no limit)
 
 # %%
-import functools
+import warnings
+
+warnings.filterwarnings("ignore", category=DeprecationWarning)
 
 import pandas as pd
 
 from ssm_lib.io.dataset import dataset_to_meshes
 from ssm_lib.pipeline.context import StageContext
-from ssm_lib.pipeline.steps.vessels import vessels_datasets, vessels_job, vessels_jobs
+from ssm_lib.pipeline.steps.vessels import dataset_to_vessels, vessels_task
 from ssm_lib.viz.notebook import show_failures, show_image
 from ssm_lib.viz.plotting import render_vessels
 
@@ -44,53 +46,36 @@ ctx = StageContext.from_notebook("vessels", globals())
 keys = ctx.sample_keys()
 todo = ctx.to_run(keys)
 print(f"{len(keys)} samples: {len(todo)} to trace, {ctx.reused} reused")
-scaled = ctx.load("scale", samples=todo) if todo else None
-jobs = (
-    vessels_jobs(
-        ctx.load("parent", "loops", samples=todo),
-        ctx.load("parent", "branch_centerlines", samples=todo),
-        ctx.load("parent", "centerlines", samples=todo),
-        scaled,
-    )
-    if todo
-    else {}
-)
 
 # %% [markdown]
 # ## Every sample's vessels
-# (the work is light: it runs in this process)
+# (the work is light: it runs in this process, one sample at a time)
 
 # %%
-job = functools.partial(vessels_job, k=k, max_length=max_length, min_length=min_length)
-done, failed = ctx.map_samples(job, jobs, workers=0)
-pd.DataFrame(
-    [
-        {
-            "sample": s,
-            "branch": b,
-            "length mm": round(v.length, 1),
-            "stop": v.stop,
-            "takeoff deg": round(v.takeoff_angle, 1),
-            "radius mm (first, last)": f"{v.radius[0]:.1f}, {v.radius[-1]:.1f}",
-            "shared ostium": v.shared,
-        }
-        for s, vs in done.items()
-        for b, v in vs.items()
-    ]
-)
+arg = (k, max_length, min_length, ctx.key_parameters)
+summaries, failed = ctx.run_samples(vessels_task, {s: arg for s in todo}, keys, workers=0)
+pd.DataFrame([row for rows in summaries.values() for row in rows])
 
 # %%
 show_failures(failed)
 
 # %% [markdown]
 # ## The vessels on their scaled parents
+# The first samples computed in this run, read back from their parts.
 
 # %%
-if done:
-    show_image(render_vessels(dataset_to_meshes(scaled), done, ctx.views / "vessels.png"))
+shown = list(summaries)[:12]
+if shown:
+    show_image(
+        render_vessels(
+            dataset_to_meshes(ctx.load("scale", samples=shown)),
+            dataset_to_vessels(ctx.own("data", shown, keys)),
+            ctx.views / "vessels.png",
+        )
+    )
 
 # %% [markdown]
-# ## Write the entry
+# ## Write the entry: the index of every sample's part
 
 # %%
-ctx.write_samples(lambda one: vessels_datasets(one, k, ctx.key_parameters), done, keys, failed)
+ctx.write_index(keys, failed)

@@ -32,10 +32,8 @@ import warnings
 
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 
-
-from ssm_lib.io.dataset import dataset_to_meshes
 from ssm_lib.pipeline.context import StageContext
-from ssm_lib.pipeline.steps.gsdf import gsdf_datasets, gsdf_job, gsdf_jobs
+from ssm_lib.pipeline.steps.gsdf import gsdf_task
 from ssm_lib.viz.figures import show_figures
 from ssm_lib.viz.notebook import sample_table, show_failures
 
@@ -43,46 +41,39 @@ ctx = StageContext.from_notebook("gsdf", globals())
 keys = ctx.sample_keys()
 todo = ctx.to_run(keys)
 print(f"{len(keys)} samples: {len(todo)} to compute, {ctx.reused} reused")
-meshes = dataset_to_meshes(ctx.load("scale", samples=todo)) if todo else {}
 
 # %% [markdown]
 # ## GDF, membership and GSDF of every sample
 
 # %%
-loops = ctx.load("scale", "loops", samples=todo) if todo else None
-done, failed = ctx.map_samples(
-    gsdf_job, gsdf_jobs(meshes, loops, method, edge_samples) if todo else {}
-)
-sample_table(
-    [
-        {
-            "sample": s,
-            "ostia": i["n_loops"],
-            "negative regions": i["negative_regions"],
-            "sources": i["n_sources"],
-            "disagreements": i["disagreements"]["count"],
-            "seconds": round(i["seconds_total"], 2),
-        }
-        for s, (_, i) in done.items()
-    ]
-)
+arg = (method, edge_samples, ctx.key_parameters)
+summaries, failed = ctx.run_samples(gsdf_task, {s: arg for s in todo}, keys)
+sample_table(list(summaries.values()))
 
 # %%
 show_failures(failed)
 
 # %% [markdown]
-# ## Write the entry
-
-# %%
-ctx.write_samples(lambda one: gsdf_datasets(one, ctx.key_parameters), done, keys, failed)
-
-# %% [markdown]
 # ## GDF, membership and GSDF on the surface and in (xi, eta) (the thesis's Figures 3.14 to 3.20)
+# The first sample computed in this run, read back from its part.
 
 # %%
-if done:
+if summaries:
+    shown = list(summaries)[:1]
     records = show_figures(
-        {"gsdf": gsdf_datasets(done, ctx.parameters)["data"]},
+        {
+            "gsdf": ctx.own("data", shown, keys).merge(
+                ctx.load("scale", "loops", samples=shown),
+                compat="override",
+                combine_attrs="override",
+            )
+        },
         ["fig3_14", "fig3_15", "fig3_17", "fig3_18", "fig3_19", "fig3_20"],
         ctx.views,
     )
+
+# %% [markdown]
+# ## Write the entry: the index of every sample's part
+
+# %%
+ctx.write_index(keys, failed)

@@ -33,6 +33,8 @@ specificity_samples: int = 200  # random shapes per mode count for the specifici
 seed: int = 0  # random state of the solver and of the specificity
 bootstrap: int = 200  # bootstrap refits for the modes' stability (0: none)
 stability_modes: int = 10  # modes whose stability is measured
+evaluation_modes: int = 30  # most modes the evaluation curves reach (0: all, n - 2)
+loo_samples: int = 100  # shapes left out one at a time in the evaluation and stability (0: all)
 # Run settings, set by `ssm run` (not part of the entry id)
 registry_dir: str = ""  # the registry folder (empty: $SSM_REGISTRY or ./registry)
 output_dir: str = ""  # the temporary folder of the entry (empty: scratch, nothing registered)
@@ -58,7 +60,7 @@ from ssm_lib.pipeline.steps.pca import (
     model_shapes,
     variance_table,
 )
-from ssm_lib.shape.evaluation import block_evaluation
+from ssm_lib.shape.evaluation import block_evaluation, left_out_subset
 from ssm_lib.shape.stability import mode_stability, stability_dataset
 from ssm_lib.viz.fig_model import stability_figure
 from ssm_lib.viz.figures import show_figures
@@ -87,7 +89,16 @@ variance_table(model).head(15)
 # ## Evaluation: compactness, generalization (leave-one-out) and specificity
 
 # %%
-evaluation = model_evaluation(model, shapes.X, n_samples=specificity_samples, random_state=seed)
+# On a large cohort the leave-one-out fits leave out loo_samples shapes evenly spaced, not all.
+left_out = left_out_subset(len(shapes.X), loo_samples)
+evaluation = model_evaluation(
+    model,
+    shapes.X,
+    n_samples=specificity_samples,
+    random_state=seed,
+    max_modes=evaluation_modes,
+    left_out=left_out,
+)
 if evaluation.data_vars:
     display(evaluation.to_dataframe().head(15))
 else:
@@ -99,7 +110,7 @@ else:
 # training shapes and leave-one-out generalization, against the number of modes.
 
 # %%
-blocks = block_evaluation(model, shapes.X)
+blocks = block_evaluation(model, shapes.X, max_modes=evaluation_modes or None, samples=left_out)
 display(blocks.to_dataframe().unstack("block").head(12))
 
 # %% [markdown]
@@ -111,7 +122,9 @@ display(blocks.to_dataframe().unstack("block").head(12))
 # %%
 stability = None
 if bootstrap > 0 and len(shapes.X) >= 4:
-    st = mode_stability(model, shapes.X, stability_modes, n_boot=bootstrap, random_state=seed)
+    st = mode_stability(
+        model, shapes.X, stability_modes, n_boot=bootstrap, random_state=seed, left_out=left_out
+    )
     stability = stability_dataset(st, model)
     display(stability.to_dataframe().round(3))
     print(

@@ -305,3 +305,26 @@ def test_input_validation(cohort):
     assert compactness(m)[-1] >= 0.9 and m.n_components_ < 19
     with pytest.raises(ValueError, match="vertices"):
         m.transform(x[:, :10])
+
+
+def test_nearest_distance_is_the_differencing_one():
+    """The specificity's nearest-shape distance from |a|^2 + |b|^2 - 2 a.b per vertex is the
+    mean point distance computed by differencing, within 1e-9 mm, on shapes 100 mm across."""
+    from ssm_lib.shape.evaluation import nearest_distance
+
+    rng = np.random.default_rng(3)
+    train = 100 * rng.random((7, 500, 3))
+    shapes = train[rng.integers(0, 7, 20)] + rng.normal(0, 0.5, (20, 500, 3))
+    direct = np.linalg.norm(shapes[:, None] - train[None], axis=-1).mean(axis=-1).min(axis=1)
+    np.testing.assert_allclose(nearest_distance(shapes, train), direct, atol=1e-9)
+    assert nearest_distance(train, train) == pytest.approx(np.zeros(7), abs=1e-6)
+
+
+def test_left_out_subset_spreads_over_the_cohort():
+    """All shapes up to the limit; beyond it, that many distinct ones from first to last."""
+    from ssm_lib.shape.evaluation import left_out_subset
+
+    assert left_out_subset(24, 100) is None and left_out_subset(24, 0) is None
+    sub = left_out_subset(1000, 100)
+    assert len(sub) == 100 and sub[0] == 0 and sub[-1] == 999
+    assert np.all(np.diff(sub) >= 9) and np.all(np.diff(sub) <= 11)

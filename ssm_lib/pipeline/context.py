@@ -67,6 +67,7 @@ class StageContext:
         self.max_failures = max_failures
         self._views: Path | None = None
         self.reused = 0  # samples whose parts this run reuses (set by to_run)
+        self._digests: dict[str, str] = {}  # sample -> sha256 of the part computed now
 
     @classmethod
     def from_notebook(cls, stage: str, namespace: Mapping[str, Any]) -> StageContext:
@@ -233,37 +234,76 @@ class StageContext:
         self.reused = len(keys) - len(todo)
         return todo
 
-    def write_samples(
-        self,
-        build,
-        done: Mapping[str, Any],
-        keys: Mapping[str, str],
-        failed: Mapping[str, str],
-    ) -> None:
-        """Store each computed sample's part (``build({sample: result})`` -> {name: Dataset},
-        the stage's own dataset builder on that one sample) and write the entry's index of
-        every sample's part, computed now or before, in the order of ``keys``."""
+    def run_samples(
+        self, task, args: Mapping[str, Any], keys: Mapping[str, str], **kw
+    ) -> tuple[dict[str, Any], dict[str, str]]:
+        """Compute the samples of ``args`` ({sample: argument}, the ones :meth:`to_run` gave)
+        on the workers: each reads its own input parts from the registry, runs
+        ``task(sample, inputs, argument)`` and stores its part (:func:`ssm_lib.pipeline.parts.
+        run_part`); only each sample's small summary comes back. Returns ({sample: summary},
+        {sample: error})."""
+        from ssm_lib.pipeline.parts import run_part
+
+        root = str(self.registry.root)
+        indexes = {
+            i: self.entry(i).part_index().get("parts", {})
+            for i in (self.inputs if self.inputs is not None else self.input_ids)
+        }
+        jobs = {
+            s: (
+                root,
+                self.stage,
+                s,
+                keys[s],
+                {i: (idx[s]["key"], idx[s]["sha256"]) for i, idx in indexes.items() if s in idx},
+                task,
+                a,
+            )
+            for s, a in args.items()
+        }
+        results, failed = self.map_samples(run_part, jobs, **kw)
+        self._digests.update({s: d for s, (d, _) in results.items()})
+        return {s: summary for s, (_, summary) in results.items()}, failed
+
+    def own(self, name: str, samples, keys: Mapping[str, str]):
+        """Dataset ``name`` of this stage's parts for ``samples`` (for the quick looks), or
+        None when there is none."""
+        from ssm_lib.pipeline.parts import PartStore, assemble
+
+        store = PartStore(self.registry.root)
+        parts = {
+            s: {"key": keys[s], "sha256": store.meta_digest(self.stage, keys[s])}
+            for s in samples
+            if store.record(self.stage, keys[s]) is not None
+        }
+        return assemble(store, self.stage, {"parts": parts}, name) if parts else None
+
+    def write_index(self, keys: Mapping[str, str], failed: Mapping[str, str]) -> None:
+        """Write the entry's index of every sample's part, computed now or before, in the
+        order of ``keys``; the samples of ``failed`` (and those with no part) are left out."""
         from ssm_lib.pipeline.parts import PARTS_FILE, PartStore
 
         store = PartStore(self.registry.root)
-        digests = {s: store.write(self.stage, keys[s], s, build({s: done[s]})) for s in done}
         parts, names = {}, set()
         for s, k in keys.items():
             if s in failed:
                 continue
             rec = store.record(self.stage, k)
-            if s not in digests and (rec is None or not store.valid(self.stage, k)):
-                continue  # neither computed now nor stored (it was not asked for)
-            parts[s] = {"key": k, "sha256": digests.get(s) or store.meta_digest(self.stage, k)}
-            names |= {f[:-3] for f in (rec or {}).get("files", {})}
+            if rec is None or (s not in self._digests and not store.valid(self.stage, k)):
+                continue  # neither computed now nor stored before
+            parts[s] = {
+                "key": k,
+                "sha256": self._digests.get(s) or store.meta_digest(self.stage, k),
+            }
+            names |= {f[:-3] for f in rec.get("files", {})}
         (self.out / PARTS_FILE).write_text(
             json.dumps({"datasets": sorted(names), "parts": parts}, indent=1) + "\n"
         )
-        computed = [s for s in keys if s in done or s in failed]
+        computed = [s for s in keys if s in self._digests or s in failed]
         self._status(list(parts), failed, computed)
         print(
-            f"{len(parts)} samples in the entry: {len(digests)} computed now, "
-            f"{len(parts) - len(digests)} reused; {len(failed)} failed"
+            f"{len(parts)} samples in the entry: {len(self._digests)} computed now, "
+            f"{len(parts) - len(self._digests)} reused; {len(failed)} failed"
         )
 
     def write(self, datasets: dict, samples: list[str], failed: dict[str, str]) -> Path:

@@ -361,3 +361,40 @@ def assemble(store: PartStore, stage: str, index: Mapping, name: str, samples=No
     if not pieces:
         return None
     return concat_parts(pieces, name)
+
+
+# ------------------------------------------------------------------------------------------------
+# The per-sample work: in a worker, from the store to the store
+
+
+class SampleInputs:
+    """One sample's parts in a stage's inputs, read on demand (and checked) where the sample
+    is computed: a worker reads its own inputs from the registry, not from the kernel."""
+
+    def __init__(self, root, sample: str, parts: Mapping[str, tuple[str, str]]):
+        self.store = PartStore(root)
+        self.sample = sample
+        self.parts = dict(parts)  # {input stage: (part key, sha256 of its part.json)}
+
+    def has(self, stage: str, name: str = "data") -> bool:
+        if stage not in self.parts:
+            return False
+        rec = self.store.record(stage, self.parts[stage][0]) or {}
+        return f"{name}.nc" in rec.get("files", {})
+
+    def load(self, stage: str, name: str = "data"):
+        if stage not in self.parts:
+            raise KeyError(f"sample {self.sample} has no part in stage {stage}")
+        key, digest = self.parts[stage]
+        return self.store.read(stage, key, name, digest)
+
+
+def run_part(job):
+    """One sample of a per-sample stage, where a worker runs it: ``job`` is (registry root,
+    stage, sample, part key, {input stage: (key, sha256)}, task, argument). ``task(sample,
+    SampleInputs, argument)`` returns (that sample's datasets, a small summary); the datasets
+    are stored as the sample's part here, and only (sha256 of its part.json, summary) goes
+    back to the kernel."""
+    root, stage, sample, key, parts, task, arg = job
+    datasets, summary = task(sample, SampleInputs(root, sample, parts), arg)
+    return PartStore(root).write(stage, key, sample, datasets), summary

@@ -72,6 +72,16 @@ def generalization(
     return Curve(np.arange(1, m_max + 1), values.mean(axis=0), values.std(axis=0), values)
 
 
+def left_out_subset(n: int, most: int = 0) -> list[int] | None:
+    """The shapes a leave-one-out computation leaves out on a cohort of ``n``: all (None) when
+    ``most`` is 0 or at least ``n``, else ``most`` of them evenly spaced in sample order
+    (deterministic). Its mean estimates the full leave-one-out mean; the error of that
+    shortcut is measured in ``benchmarks/bench_scale.py --loo``."""
+    if most <= 0 or most >= n:
+        return None
+    return np.unique(np.linspace(0, n - 1, int(most)).round().astype(int)).tolist()
+
+
 def _loo_plan(n: int, max_modes, samples) -> tuple[int, list[int]]:
     if n < 3:
         raise ValueError(f"leave-one-out needs at least 3 shapes, got {n}")
@@ -136,6 +146,9 @@ def block_evaluation(
       of their reconstructions (mm);
     - ``generalization(n_modes, block)``: the same for leave-one-out reconstructions (mm; n_modes
       up to n - 2; NaN beyond, or for fewer than 3 shapes).
+
+    ``n_modes`` runs from 0 to the model's modes, or to ``max_modes``; ``samples``: the shapes
+    left out (default all).
     """
     check_is_fitted(model, "components_")
     x = model._check(X)
@@ -154,7 +167,7 @@ def block_evaluation(
         )
 
     total = sums(x - mean)
-    ms = np.arange(0, k + 1)
+    ms = np.arange(0, (k if max_modes is None else min(k, int(max_modes))) + 1)
     explained = np.empty((len(ms), 3))
     recon = np.empty((len(ms), 3))
     for row, m in enumerate(ms):
@@ -222,15 +235,27 @@ def specificity(
     rng = check_random_state(random_state)
     z = rng.standard_normal((int(n_samples), int(ms.max())))
     values = np.empty((int(n_samples), len(ms)))
-    v = xt.shape[1]
-    chunk = max(1, int(2**23 // max(1, len(xt) * v * 3)))  # ~64 MB of differences
     for col, m in enumerate(ms):
         shapes = _generate_quiet(model, z[:, :m])[..., :3]  # normal draws pass 3 sd
-        for i in range(0, len(shapes), chunk):
-            g = shapes[i : i + chunk]
-            d = np.linalg.norm(g[:, None] - xt[None], axis=-1).mean(axis=-1)  # (c, n_train)
-            values[i : i + chunk, col] = d.min(axis=1)
+        values[:, col] = nearest_distance(shapes, xt)
     return Curve(ms, values.mean(axis=0), values.std(axis=0), values)
+
+
+def nearest_distance(shapes: np.ndarray, train: np.ndarray) -> np.ndarray:
+    """For each shape (c, v, 3), its mean point distance (mm) to the nearest of ``train``
+    (n, v, 3). The squared distances come from ``|a|^2 + |b|^2 - 2 a.b`` per vertex, over
+    one training shape at a time (an (c, v) array, not a (c, n, v, 3) one): about 6 times
+    faster than differencing, equal to it within 1e-9 mm on aortas (``tests/test_model.py``).
+    """
+    shapes = np.ascontiguousarray(shapes, dtype=np.float64)
+    train = np.ascontiguousarray(train, dtype=np.float64)
+    g2 = np.einsum("cvk,cvk->cv", shapes, shapes)
+    best = np.full(len(shapes), np.inf)
+    for x in train:
+        d2 = g2 + np.einsum("vk,vk->v", x, x)[None] - 2.0 * np.einsum("cvk,vk->cv", shapes, x)
+        np.maximum(d2, 0.0, out=d2)
+        np.minimum(best, np.sqrt(d2, out=d2).mean(axis=1), out=best)
+    return best
 
 
 def reconstruction_errors(

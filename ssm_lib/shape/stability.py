@@ -98,11 +98,19 @@ def parallel_analysis(model, X, n_iter: int = 50, random_state=0) -> np.ndarray:
 
 
 def mode_stability(
-    model, X, n_modes: int | None = None, n_boot: int = 200, n_parallel: int = 50, random_state=0
+    model,
+    X,
+    n_modes: int | None = None,
+    n_boot: int = 200,
+    n_parallel: int = 50,
+    random_state=0,
+    left_out=None,
 ) -> Stability:
     """Bootstrap (``n_boot`` resamples with replacement) and leave-one-out stability of the
     first ``n_modes`` modes of ``model`` (fitted on the aligned shapes ``X``, (n, v, 4)), the
-    broken-stick expectation and the parallel analysis (:class:`Stability`)."""
+    broken-stick expectation and the parallel analysis (:class:`Stability`). ``left_out``:
+    the shapes left out one at a time (default all; :func:`ssm_lib.shape.evaluation.
+    left_out_subset` bounds them on large cohorts)."""
     rng = check_random_state(random_state)
     flat = _weighted(model, X)
     n = len(flat)
@@ -114,9 +122,10 @@ def mode_stability(
         while len(np.unique(idx)) < 3:  # a model needs shapes that differ
             idx = rng.randint(0, n, n)
         boot[b] = match_modes(ref, _pca(flat[idx], k + 2)[0])
-    loo = np.zeros((n, k))
-    for i in range(n):
-        loo[i] = match_modes(ref, _pca(np.delete(flat, i, axis=0), k + 2)[0])
+    left = range(n) if left_out is None else [int(i) for i in left_out]
+    loo = np.zeros((len(left), k))
+    for row, i in enumerate(left):
+        loo[row] = match_modes(ref, _pca(np.delete(flat, i, axis=0), k + 2)[0])
     stick = broken_stick(model.n_components_)[:k]
     par = parallel_analysis(model, X, n_parallel, rng)[:k]
     ratio = np.asarray(model.explained_variance_ratio_[:k])

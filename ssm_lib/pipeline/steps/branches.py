@@ -77,3 +77,24 @@ def branches_datasets(done: dict, meshes: dict, parameters: dict) -> dict:
     ds.attrs["title"] = "ostium loops on the filled parent with (xi, eta) (stage 03)"
     set_provenance(ds, "parameters", parameters)
     return {"loops": ds}
+
+
+def branches_task(sample: str, inputs, parameters):
+    """Stage 03 for one sample, in a worker: its parameterized parent and its stage-01 loops ->
+    (its datasets, one table row per loop)."""
+    from ssm_lib.io.dataset import dataset_to_meshes
+
+    meshes = dataset_to_meshes(inputs.load("parameterize"))
+    rows = branches_job(branches_jobs(meshes, inputs.load("parent", "loops"))[sample])
+    eta = np.asarray(meshes[sample]["eta"])
+    table = [
+        {
+            "sample": sample,
+            "branch": b,
+            "vertices": len(ids),
+            "max distance mm": float(d.max()),
+            "eta": round(float(eta[ids].mean()), 3),
+        }
+        for b, ids, d in rows
+    ]
+    return branches_datasets({sample: rows}, meshes, parameters), table

@@ -159,18 +159,13 @@ def build_cohort(
     scheduler: str | None = None,
     max_failures: int | None = None,
     progress: bool = True,
-    only=None,
-    require_one: bool = True,
 ):
-    """Ingest the cohort: ({sample: (IngestedSample, truth json or None)}, {sample: error});
-    ``only``: just these samples (the others' parts are stored already)."""
+    """Ingest the cohort: ({sample: (IngestedSample, truth json or None)}, {sample: error})."""
     from ssm_lib.pipeline.parallel import check_failures, map_samples, require_samples
 
     func, items, _, refused = cohort_items(
         source, n_synthetic, seed, ends, units, keep_largest, distal_cut
     )
-    if only is not None:
-        items = {s: v for s, v in items.items() if s in only}  # refused: always said again
     done, failed = map_samples(
         func,
         items,
@@ -185,8 +180,7 @@ def build_cohort(
         sorted({**{k: str(e.in_stage("cohort")) for k, e in refused.items()}, **failed}.items())
     )
     check_failures("cohort", done, failed, max_failures)
-    if require_one:
-        require_samples("cohort", done, failed)
+    require_samples("cohort", done, failed)
     return done, failed
 
 
@@ -372,3 +366,12 @@ def opened_aortas(data: xr.Dataset, ends: xr.Dataset, samples=None) -> dict:
         ]
         out[sid] = OpenedAorta(mesh, vessel_ends, sup[sid], mains[sid])
     return out
+
+
+def cohort_task(sample: str, inputs, arg):
+    """Stage 00 for one sample, in a worker (:func:`ssm_lib.pipeline.parts.run_part`):
+    ``arg`` = (ingest function, its item, parameters) -> (the sample's datasets, its summary
+    row)."""
+    func, item, parameters = arg
+    res, truth = func(item)
+    return cohort_datasets({sample: (res, truth)}, parameters), res.summary()

@@ -66,3 +66,27 @@ def gsdf_datasets(done: dict, parameters: dict) -> dict:
     data.attrs["gsdf_convention"] = "gsdf = membership * gdf (mm): negative inside an ostium"
     set_provenance(data, "parameters", parameters)
     return {"data": data}
+
+
+def gsdf_task(sample: str, inputs, arg):
+    """Stage 06 for one sample, in a worker: ``arg`` = (method, edge samples, parameters) ->
+    (its datasets, its summary row)."""
+    from ssm_lib.io.dataset import dataset_to_meshes
+
+    method, edge_samples, parameters = arg
+    meshes = dataset_to_meshes(inputs.load("scale"))
+    done = {
+        sample: gsdf_job(
+            gsdf_jobs(meshes, inputs.load("scale", "loops"), method, edge_samples)[sample]
+        )
+    }
+    i = done[sample][1]
+    row = {
+        "sample": sample,
+        "ostia": i["n_loops"],
+        "negative regions": i["negative_regions"],
+        "sources": i["n_sources"],
+        "disagreements": i["disagreements"]["count"],
+        "seconds": round(i["seconds_total"], 2),
+    }
+    return gsdf_datasets(done, parameters), row

@@ -54,3 +54,15 @@ def parameterized_datasets(done: dict, parameters: dict) -> dict:
     )
     set_provenance(data, "parameters", parameters)
     return {"data": data}
+
+
+def parameterize_task(sample: str, inputs, parameters):
+    """Stage 02 for one sample, in a worker: its filled parent and centerline read from its
+    parent part -> (its datasets, its summary row)."""
+    from ssm_lib.io.dataset import dataset_to_centerlines, dataset_to_meshes
+
+    mesh = dataset_to_meshes(inputs.load("parent"))[sample]
+    cls = inputs.load("parent", "centerlines")
+    cl = dataset_to_centerlines(cls)[sample]
+    done = {sample: parameterize_job((sample, mesh, cl, cls["outlet_center"].values[0]))}
+    return parameterized_datasets(done, parameters), {"sample": sample, **done[sample][1].summary()}

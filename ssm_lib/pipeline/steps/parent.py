@@ -156,3 +156,34 @@ def parent_datasets(done: dict, parameters: dict) -> dict:
             cls.data_vars, coords=cls.coords, attrs={"title": "parent centerlines (stage 01)"}
         ),
     }
+
+
+def parent_task(sample: str, inputs, arg):
+    """Stage 01 for one sample, in a worker: its opened aorta read from its cohort part, cut
+    and filled (:func:`parent_job`); ``arg`` = (user folder, centerline method, cuts,
+    parameters) -> (its datasets, {"row": its table row, "truth": its errors against the
+    synthetic ground truth, or None})."""
+    from ssm_lib.pipeline.steps.cohort import opened_aortas
+
+    user_dir, method, cuts, parameters = arg
+    aorta = opened_aortas(inputs.load("cohort"), inputs.load("cohort", "ends"))[sample]
+    par, outlet = parent_job((sample, aorta, user_dir, method, cuts))
+    row = {
+        "sample": sample,
+        "ostia": " ".join(lp.branch for lp in par.loops),
+        "loop vertices": " ".join(str(len(lp.vertices)) for lp in par.loops),
+        "filled points": par.filled.n_points - par.with_holes.n_points,
+        "centerline mm": round(float(par.centerline.abscissa[-1]), 1),
+        "uncut mm": round(par.landmarks.length_mm, 1) if par.landmarks else None,
+        "cut at mm": " ".join("-" if v != v else f"{v:.0f}" for v in par.landmarks.abscissa[[0, 3]])
+        if par.landmarks
+        else None,
+        "notes": "; ".join(par.notes),
+    }
+    truth = None
+    if inputs.has("cohort", "truth"):
+        from ssm_lib.synthetic.truth import parent_errors
+
+        errors = parent_errors({sample: par}, inputs.load("cohort", "truth"))
+        truth = {"sample": sample, **errors.iloc[0].to_dict()} if len(errors) else None
+    return parent_datasets({sample: (par, outlet)}, parameters), {"row": row, "truth": truth}

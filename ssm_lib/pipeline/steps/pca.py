@@ -104,12 +104,29 @@ def fit_shape_model(
     ).fit(shapes.X)
 
 
-def model_evaluation(model: ShapeModel, X, n_samples: int = 200, random_state=0) -> xr.Dataset:
-    """:func:`evaluation_dataset`, or, with fewer than 3 shapes (leave-one-out needs a model
-    of at least 2 others), an empty dataset whose ``note`` attribute says so."""
+def model_evaluation(
+    model: ShapeModel,
+    X,
+    n_samples: int = 200,
+    random_state=0,
+    max_modes: int | None = None,
+    left_out=None,
+) -> xr.Dataset:
+    """:func:`evaluation_dataset` (up to ``max_modes``, leaving out ``left_out``), or, with
+    fewer than 3 shapes (leave-one-out needs a model of at least 2 others), an empty dataset
+    whose ``note`` attribute says so."""
     if len(X) < 3:
         return xr.Dataset(attrs={"note": "fewer than 3 samples: no leave-one-out evaluation"})
-    return evaluation_dataset(model, X, n_samples=n_samples, random_state=random_state)
+    ds = evaluation_dataset(
+        model,
+        X,
+        max_modes=max_modes or None,
+        n_samples=n_samples,
+        random_state=random_state,
+        generalization_samples=left_out,
+    )
+    ds.attrs["generalization_left_out"] = len(X) if left_out is None else len(left_out)
+    return ds
 
 
 def model_dataset(model: ShapeModel, dense, aligned_attrs, parameters, shapes=None) -> xr.Dataset:

@@ -123,3 +123,21 @@ def scaled_datasets(
         }
     )
     return {"data": data, "loops": lp, "centerlines": cls}
+
+
+def scale_task(sample: str, inputs, arg):
+    """Stage 04 for one sample, in a worker: ``arg`` = (target length mm, parameters) -> (its
+    datasets, {"length mm", "factor"}). A sample with no ostium loop mapped is refused."""
+    from ssm_lib.errors import SampleError
+    from ssm_lib.geometry.scale import scale_factors
+
+    target, parameters = arg
+    loops = inputs.load("branches", "loops")
+    meshes, centerlines, lengths = scale_inputs(
+        inputs.load("parameterize"), loops, inputs.load("parent", "centerlines")
+    )
+    if sample not in meshes:
+        raise SampleError(sample, "no ostium loop was mapped to it", "see stage branches")
+    factors, _ = scale_factors(lengths, target)
+    datasets = scaled_datasets(meshes, loops, centerlines, lengths, factors, target, parameters)
+    return datasets, {"sample": sample, "length mm": lengths[sample], "factor": factors[sample]}

@@ -165,3 +165,29 @@ def dataset_to_vessels(ds) -> dict[str, dict[str, object]]:
             )
         out[str(s)] = row
     return out
+
+
+def vessels_task(sample: str, inputs, arg):
+    """Stage 05 for one sample, in a worker: ``arg`` = (k, max length, min length,
+    parameters) -> (its datasets, one table row per vessel)."""
+    k, max_length, min_length, parameters = arg
+    job = vessels_jobs(
+        inputs.load("parent", "loops"),
+        inputs.load("parent", "branch_centerlines"),
+        inputs.load("parent", "centerlines"),
+        inputs.load("scale"),
+    )[sample]
+    found = vessels_job(job, k=k, max_length=max_length, min_length=min_length)
+    rows = [
+        {
+            "sample": sample,
+            "branch": b,
+            "length mm": round(v.length, 1),
+            "stop": v.stop,
+            "takeoff deg": round(v.takeoff_angle, 1),
+            "radius mm (first, last)": f"{v.radius[0]:.1f}, {v.radius[-1]:.1f}",
+            "shared ostium": v.shared,
+        }
+        for b, v in found.items()
+    ]
+    return vessels_datasets({sample: found}, k, parameters), rows

@@ -1,0 +1,230 @@
+"""Benchmark (not a test): the pipeline at scale, synthetic cohorts of N aortas through
+``remesh``, then ``pca``.
+
+    python benchmarks/bench_scale.py [--n 24 96 384] [--out DIR] [--workers 2]
+    python benchmarks/bench_scale.py --loo REGISTRY [--keep 12]
+
+For each N, in a fresh registry under ``--out``, one ``ssm run --synthetic N --until remesh`` and
+then one ``--until pca`` (a subprocess each, as a user runs them), while a sampler polls the
+process tree every 0.2 s. Reported per stage:
+
+- seconds, and seconds per aorta (from the run's own "done in" lines);
+- the peak RSS of the stage's kernel (the notebook's process) and of the largest dask worker;
+- bytes per aorta: the stage's entry folder plus, for the per-sample stages, its samples' parts;
+
+then, per stage, the ratio of seconds per aorta and of kernel peak RSS between the two largest
+N (the targets: time linear within 25 %, kernel RSS flat within 25 %), and the line through
+the points extrapolated to N = 1,000.
+
+``--loo REGISTRY``: the error of the pca stage's large-cohort shortcut (``loo_samples``: leave
+out only that many shapes, evenly spaced) against the exact leave-one-out, on the registry's
+latest ``align`` entry: the generalization curve and the leave-one-out mode angles with every
+shape left out, and with ``--keep`` of them, and the seconds each took.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+PER_SAMPLE = ("cohort", "parent", "parameterize", "branches", "scale", "vessels", "gsdf")
+STAGES = (*PER_SAMPLE, "remesh", "align", "pca")
+
+
+def _role(proc) -> str | None:
+    """kernel (a stage notebook's ipykernel), worker (a dask worker process) or None."""
+    try:
+        cmd = " ".join(proc.cmdline())
+    except Exception:  # noqa: BLE001 -- gone
+        return None
+    if "ipykernel" in cmd:
+        return "kernel"
+    if "multiprocessing" in cmd or "spawn_main" in cmd or "forkserver" in cmd:
+        return "worker"
+    return None
+
+
+class Sampler(threading.Thread):
+    """Peak RSS (bytes) per stage of the kernel and of the largest worker under ``pid``; the
+    current stage is read from the run's output as it streams."""
+
+    def __init__(self, pid: int):
+        super().__init__(daemon=True)
+        import psutil
+
+        self.root = psutil.Process(pid)
+        self.stage = None
+        self.peak: dict[str, dict[str, int]] = {}
+        self.stop = threading.Event()
+
+    def run(self):
+        while not self.stop.is_set():
+            try:
+                procs = self.root.children(recursive=True)
+            except Exception:  # noqa: BLE001 -- the run ended
+                return
+            if self.stage:
+                mine = self.peak.setdefault(self.stage, {"kernel": 0, "worker": 0})
+                for p in procs:
+                    role = _role(p)
+                    if role is None:
+                        continue
+                    try:
+                        rss = p.memory_info().rss
+                    except Exception:  # noqa: BLE001 -- gone
+                        continue
+                    mine[role] = max(mine[role], rss)
+            time.sleep(0.2)
+
+
+def _run(n: int, registry: Path, until: str, workers: int) -> tuple[dict, dict]:
+    cmd = [
+        sys.executable,
+        "-m",
+        "ssm_lib.cli",
+        "run",
+        "--synthetic",
+        str(n),
+        "--until",
+        until,
+        "--registry",
+        str(registry),
+        "--reports",
+        str(registry.parent / "reports"),
+        "--workers",
+        str(workers),
+    ]
+    env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env
+    )
+    sampler = Sampler(proc.pid)
+    sampler.start()
+    seconds = {}
+    for line in proc.stdout:
+        m = re.match(r"(\w+): running ", line)
+        if m:
+            sampler.stage = m.group(1)
+        m = re.match(r"(\w+): done in ([0-9.]+) s", line)
+        if m:
+            seconds[m.group(1)] = float(m.group(2))
+    proc.wait()
+    sampler.stop.set()
+    if proc.returncode:
+        raise SystemExit(f"ssm run --synthetic {n} --until {until} failed ({proc.returncode})")
+    return seconds, sampler.peak
+
+
+def _bytes(registry: Path, stage: str) -> int:
+    """The stage's latest entry folder, plus the parts it lists."""
+    eid = (registry / "refs" / stage / "latest").read_text().strip()
+    folder = registry / stage / eid
+    total = sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
+    index = folder / "parts.json"
+    if index.is_file():
+        for rec in json.loads(index.read_text())["parts"].values():
+            part = registry / "samples" / stage / rec["key"]
+            total += sum(p.stat().st_size for p in part.iterdir())
+    return total
+
+
+def loo_shortcut(registry: Path, keep: int) -> None:
+    """Exact leave-one-out against leaving out ``keep`` shapes (see the module docstring)."""
+    from ssm_lib.io.dataset import dataset_to_dense
+    from ssm_lib.pipeline.registry import Registry
+    from ssm_lib.pipeline.steps.pca import fit_shape_model, model_shapes
+    from ssm_lib.shape.evaluation import generalization, left_out_subset
+    from ssm_lib.shape.stability import mode_stability
+
+    e = Registry(registry).entry("align", "latest")
+    shapes = model_shapes(dataset_to_dense(e.open_dataset("data")), e.open_dataset("vessels"))
+    model = fit_shape_model(shapes, 1.0, 0, "auto", 0, 1.0, 1.0)
+    n = len(shapes.X)
+    sub = left_out_subset(n, keep)
+    out = {}
+    for label, left in (("exact", None), (f"{len(sub)} of {n}", sub)):
+        t0 = time.perf_counter()
+        gen = generalization(shapes.X, min(10, n - 2), model=model, samples=left)
+        st = mode_stability(model, shapes.X, 5, n_boot=0, left_out=left)
+        out[label] = (gen.mean, np.median(st.loo, axis=0), time.perf_counter() - t0)
+    (g0, a0, t0), (g1, a1, t1) = out.values()
+    print(f"{n} shapes; left out: all ({t0:.1f} s) against {len(sub)} ({t1:.1f} s)")
+    print("| modes | generalization, exact (mm) | shortcut (mm) | difference (mm) |")
+    print("|---|---|---|---|")
+    for m in (1, 2, 3, 5, 10):
+        if m <= len(g0):
+            print(f"| {m} | {g0[m - 1]:.3f} | {g1[m - 1]:.3f} | {g1[m - 1] - g0[m - 1]:+.3f} |")
+    print("| mode | LOO angle median, exact (deg) | shortcut (deg) |\n|---|---|---|")
+    for k in range(len(a0)):
+        print(f"| PC{k + 1} | {a0[k]:.1f} | {a1[k]:.1f} |")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, nargs="+", default=[24, 96, 384])
+    ap.add_argument("--out", type=Path, default=Path("/tmp/bench_scale"))
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--loo", type=Path, help="measure the leave-one-out shortcut on REGISTRY")
+    ap.add_argument("--keep", type=int, default=12)
+    args = ap.parse_args()
+    if args.loo:
+        return loo_shortcut(args.loo, args.keep)
+    rows = {}
+    for n in args.n:
+        registry = args.out / f"n{n}" / "registry"
+        if registry.exists():
+            raise SystemExit(f"{registry} exists: give a fresh --out")
+        t0 = time.perf_counter()
+        seconds, peak = _run(n, registry, "remesh", args.workers)
+        more, peak2 = _run(n, registry, "pca", args.workers)
+        seconds.update({k: v for k, v in more.items() if k not in seconds})
+        peak.update({k: v for k, v in peak2.items() if k not in peak})
+        rows[n] = {
+            s: {
+                "seconds": seconds.get(s, float("nan")),
+                "kernel_mb": peak.get(s, {}).get("kernel", 0) / 2**20,
+                "worker_mb": peak.get(s, {}).get("worker", 0) / 2**20,
+                "mb_per_aorta": _bytes(registry, s) / n / 1e6,
+            }
+            for s in STAGES
+        }
+        print(f"N = {n}: {time.perf_counter() - t0:.0f} s in all", flush=True)
+    ns = sorted(rows)
+    print("\n| stage | N | s | s/aorta | kernel MB | worker MB | MB/aorta |")
+    print("|---|---|---|---|---|---|---|")
+    for s in STAGES:
+        for n in ns:
+            r = rows[n][s]
+            print(
+                f"| {s} | {n} | {r['seconds']:.1f} | {r['seconds'] / n:.3f} | "
+                f"{r['kernel_mb']:.0f} | {r['worker_mb']:.0f} | {r['mb_per_aorta']:.2f} |"
+            )
+    if len(ns) >= 2:
+        a, b = ns[-2], ns[-1]
+        print(
+            f"\n| stage | s/aorta N={b} / N={a} | kernel RSS N={b} / N={a} | s at N=1000 (line) |"
+        )
+        print("|---|---|---|---|")
+        for s in STAGES:
+            t = np.array([rows[n][s]["seconds"] for n in ns])
+            slope, icpt = np.polyfit(ns, t, 1)
+            ra = (rows[b][s]["seconds"] / b) / (rows[a][s]["seconds"] / a)
+            ka = rows[b][s]["kernel_mb"] / max(rows[a][s]["kernel_mb"], 1e-9)
+            print(f"| {s} | {ra:.2f} | {ka:.2f} | {icpt + slope * 1000:.0f} |")
+        total = sum(rows[b][s]["mb_per_aorta"] for s in STAGES)
+        print(f"\nregistry through pca at N={b}: {total:.2f} MB per aorta")
+    (args.out / "bench_scale.json").write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()
