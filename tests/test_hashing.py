@@ -173,13 +173,16 @@ def test_a_comment_reruns_only_the_stages_that_import_it(copy):
     assert {n for n, mods in closures.items() if "ssm_lib.viz.fig_model" in mods} == {"figures"}
     shown = {n for n, p in before.items() if "ssm_lib.viz.fig_model" in p.code.views}
     assert shown == {
+        "parent",
+        "parameterize",
+        "branches",
         "scale",
         "gsdf",
         "remesh",
         "pca",
         "metrics",
         "reconstruct",
-    }  # they show figures
+    }  # they show figures (the per-sample stages, of the parts they computed)
     assert {n for n, mods in closures.items() if "ssm_lib.geometry.gsdf" in mods} == {"gsdf"}
 
     _comment(pkg / "viz" / "fig_model.py")
@@ -237,7 +240,8 @@ def test_status_names_the_changed_module(copy, tmp_path):
     _comment(pkg / "errors.py")
     name, state, why = status(params, registry=reg, stages=stages, package_dir=pkg)[0]
     assert (name, state) == ("cohort", "stale")
-    assert why == "code changed (the notebook or a module it imports: ssm_lib.errors)"
+    # stage 00 also says how many of its samples are stored (none: the copy never ran)
+    assert why.endswith("; code changed (the notebook or a module it imports: ssm_lib.errors)")
 
 
 def test_changes_names_notebook_modules_and_versions(toy_package, tmp_path):

@@ -4,6 +4,7 @@ gives the entries a from-scratch run of the grown cohort gives, to the byte of t
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 
 import pytest
@@ -16,12 +17,13 @@ from ssm_lib.pipeline.stages import STAGES
 pytestmark = pytest.mark.slow
 
 PER_SAMPLE = [n for n, s in STAGES.items() if s.per_sample]
-UNTIL = "align"  # the first cohort stages after the per-sample ones (remesh pools the landmarks)
+UNTIL = "remesh"  # the first cohort stage after the per-sample ones (it pools the landmarks)
+GRID_MM = 1.5  # the synthetic meshes' marching grid: coarser than the generator's 1 mm, cheaper
 
 
 @pytest.fixture(scope="module")
 def grown(tmp_path_factory):
-    """Four synthetic aortas as VTP files, run through align; the fifth added, run again; and
+    """Four synthetic aortas as VTP files, run through remesh; the fifth added, run again; and
     the five from scratch in a second registry (the same folder, so the same entry ids)."""
     from ssm_lib import synthetic
 
@@ -31,10 +33,11 @@ def grown(tmp_path_factory):
     spare.mkdir()
     ids = synthetic.sample_ids(5)
     for i, (p, sid) in enumerate(zip(synthetic.cohort_params(5), ids, strict=True)):
-        mesh = synthetic.make_aorta(p, sid).to_polydata()
+        mesh = synthetic.make_aorta(dataclasses.replace(p, grid_spacing=GRID_MM), sid).to_polydata()
         mesh.save((folder if i < 4 else spare) / f"{sid}.vtp")
     params = resolve_parameters({"cohort": {"source": str(folder)}})
-    quiet = {"workers": 2, "reports": None, "log": lambda *_: None, "progress": False}
+    # in each stage's own process (no cluster): the suite runs two test processes already
+    quiet = {"workers": 0, "reports": None, "log": lambda *_: None, "progress": False}
     reg = Registry(root / "registry")
     run(params, registry=reg, until=UNTIL, **quiet)
     shutil.copy(spare / f"{ids[4]}.vtp", folder / f"{ids[4]}.vtp")
@@ -64,7 +67,7 @@ def test_status_said_beforehand_what_would_be_computed(grown):
 
 
 def test_the_grown_cohort_equals_a_run_from_scratch(grown):
-    """Same entry ids, and every dataset of every stage through align identical (values,
+    """Same entry ids, and every dataset of every stage through remesh identical (values,
     coordinates, attributes) to the from-scratch run's."""
     reg, scratch, second, third, _, _ = grown
     assert [(s, i) for s, i, _ in second] == [(s, i) for s, i, _ in third]

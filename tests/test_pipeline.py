@@ -93,7 +93,8 @@ def test_parameters_are_checked():
     with pytest.raises(PipelineError, match="unknown parameter cohort.sed"):
         resolve_parameters({"cohort": {"sed": 1}})
     with pytest.raises(
-        PipelineError, match="unknown parameter pca.n; pca takes bootstrap, gsdf_weight"
+        PipelineError,
+        match="unknown parameter pca.n; pca takes bootstrap, evaluation_modes, gsdf_weight",
     ):
         resolve_parameters({"pca": {"n": 1}})
     with pytest.raises(PipelineError, match="unknown stage 'pcaa'"):
