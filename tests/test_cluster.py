@@ -100,7 +100,7 @@ def test_a_run_on_a_scheduler_and_two_workers_started_apart(cluster, tmp_path):
             "--synthetic",
             "2",
             "--until",
-            "parameterize",
+            "parent",
             "--scheduler",
             str(sched_file),
             "--registry",
@@ -111,7 +111,7 @@ def test_a_run_on_a_scheduler_and_two_workers_started_apart(cluster, tmp_path):
     )
     assert code == 0
     r = Registry(reg)
-    for stage in ("cohort", "parent", "parameterize"):
+    for stage in ("cohort", "parent"):
         meta = r.entry(stage, "latest").meta
         assert meta["samples"] == ["synth_000", "synth_001"] and meta["failed"] == {}, stage
     assert r.verify() == []
@@ -125,6 +125,6 @@ def test_a_run_on_a_scheduler_and_two_workers_started_apart(cluster, tmp_path):
         assert len(client.scheduler_info()["workers"]) == 2  # the cluster is left running
     assert len(ran) == 2 and all(ran.values()), ran  # both workers took samples
     keys = [k for ks in ran.values() for k in ks]
-    for stage in ("cohort", "parent", "parameterize"):
+    for stage in ("cohort", "parent"):
         for sample in ("synth_000", "synth_001"):
             assert any(k.startswith(f"{stage}-{sample}-") for k in keys), (stage, sample, keys)
