@@ -1,10 +1,12 @@
 """Benchmark (not a test): the pipeline at scale, synthetic cohorts of N aortas through
 ``remesh``, then ``pca``.
 
-    python benchmarks/bench_scale.py [--n 24 96 384] [--out DIR] [--workers 2]
+    python benchmarks/bench_scale.py [--n 24 96 384] [--out DIR] [--workers 2] [--grid 1.5]
     python benchmarks/bench_scale.py --loo REGISTRY [--keep 12]
 
-For each N, in a fresh registry under ``--out``, one ``ssm run --synthetic N --until remesh`` and
+The synthetic surfaces are marched on a ``--grid`` of 1.5 mm (the demo's 1 mm costs about twice
+as much per aorta; N = 384 at 1 mm would take most of 2 h of 2 cores). For each N, in a fresh
+registry under ``--out``, one ``ssm run --synthetic N --until remesh`` and
 then one ``--until pca`` (a subprocess each, as a user runs them), while a sampler polls the
 process tree every 0.2 s. Reported per stage:
 
@@ -87,7 +89,7 @@ class Sampler(threading.Thread):
             time.sleep(0.2)
 
 
-def _run(n: int, registry: Path, until: str, workers: int) -> tuple[dict, dict]:
+def _run(n: int, registry: Path, until: str, workers: int, grid: float) -> tuple[dict, dict]:
     cmd = [
         sys.executable,
         "-m",
@@ -103,6 +105,8 @@ def _run(n: int, registry: Path, until: str, workers: int) -> tuple[dict, dict]:
         str(registry.parent / "reports"),
         "--workers",
         str(workers),
+        "-p",
+        f"cohort.grid_mm={grid}",
     ]
     env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
     proc = subprocess.Popen(
@@ -115,9 +119,10 @@ def _run(n: int, registry: Path, until: str, workers: int) -> tuple[dict, dict]:
         m = re.match(r"(\w+): running ", line)
         if m:
             sampler.stage = m.group(1)
-        m = re.match(r"(\w+): done in ([0-9.]+) s", line)
+        m = re.match(r"(\w+): done in ([0-9.]+) s \((\d+) samples(?:, (\d+) failed)?", line)
         if m:
             seconds[m.group(1)] = float(m.group(2))
+            seconds[f"{m.group(1)}.refused"] = int(m.group(4) or 0)
     proc.wait()
     sampler.stop.set()
     if proc.returncode:
@@ -174,6 +179,9 @@ def main() -> None:
     ap.add_argument("--n", type=int, nargs="+", default=[24, 96, 384])
     ap.add_argument("--out", type=Path, default=Path("/tmp/bench_scale"))
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument(
+        "--grid", type=float, default=1.5, help="the synthetic marching grid, mm (the demo's: 1)"
+    )
     ap.add_argument("--loo", type=Path, help="measure the leave-one-out shortcut on REGISTRY")
     ap.add_argument("--keep", type=int, default=12)
     args = ap.parse_args()
@@ -185,8 +193,8 @@ def main() -> None:
         if registry.exists():
             raise SystemExit(f"{registry} exists: give a fresh --out")
         t0 = time.perf_counter()
-        seconds, peak = _run(n, registry, "remesh", args.workers)
-        more, peak2 = _run(n, registry, "pca", args.workers)
+        seconds, peak = _run(n, registry, "remesh", args.workers, args.grid)
+        more, peak2 = _run(n, registry, "pca", args.workers, args.grid)
         seconds.update({k: v for k, v in more.items() if k not in seconds})
         peak.update({k: v for k, v in peak2.items() if k not in peak})
         rows[n] = {
@@ -195,19 +203,23 @@ def main() -> None:
                 "kernel_mb": peak.get(s, {}).get("kernel", 0) / 2**20,
                 "worker_mb": peak.get(s, {}).get("worker", 0) / 2**20,
                 "mb_per_aorta": _bytes(registry, s) / n / 1e6,
+                "refused": seconds.get(f"{s}.refused", 0),
             }
             for s in STAGES
         }
         print(f"N = {n}: {time.perf_counter() - t0:.0f} s in all", flush=True)
+        args.out.mkdir(parents=True, exist_ok=True)
+        (args.out / "bench_scale.json").write_text(json.dumps(rows, indent=1))
     ns = sorted(rows)
-    print("\n| stage | N | s | s/aorta | kernel MB | worker MB | MB/aorta |")
-    print("|---|---|---|---|---|---|---|")
+    print("\n| stage | N | s | s/aorta | kernel MB | worker MB | MB/aorta | refused |")
+    print("|---|---|---|---|---|---|---|---|")
     for s in STAGES:
         for n in ns:
             r = rows[n][s]
             print(
                 f"| {s} | {n} | {r['seconds']:.1f} | {r['seconds'] / n:.3f} | "
-                f"{r['kernel_mb']:.0f} | {r['worker_mb']:.0f} | {r['mb_per_aorta']:.2f} |"
+                f"{r['kernel_mb']:.0f} | {r['worker_mb']:.0f} | {r['mb_per_aorta']:.2f} | "
+                f"{r['refused']} |"
             )
     if len(ns) >= 2:
         a, b = ns[-2], ns[-1]

@@ -26,6 +26,7 @@ ends: str = "open"  # synthetic vessel ends: "open" (cut) or "closed" (flat caps
 units: str = ""  # units of the meshes: mm, cm or m ("" refuses sizes that look like m or cm)
 keep_largest: bool = False  # keep the largest component of a mesh with several (with a warning)
 distal_cut: str = "auto"  # crop whole aortas: auto (above the first abdominal branch), none or mm
+grid_mm: float = 1.0  # the synthetic surfaces' marching grid, mm (coarser: fewer vertices, faster)
 # Run settings, set by `ssm run` (not part of the entry id)
 registry_dir: str = ""  # the registry folder (empty: $SSM_REGISTRY or ./registry)
 output_dir: str = ""  # the temporary folder of the entry (empty: scratch, nothing registered)

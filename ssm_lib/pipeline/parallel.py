@@ -27,13 +27,20 @@ import time
 import uuid
 from collections import Counter, deque
 from collections.abc import Callable
-from contextlib import ExitStack
+from contextlib import ExitStack, contextmanager
 
 from tqdm import tqdm  # plain text bars: they stream to the console through papermill
 
 from ssm_lib.pipeline.console import dask_log_level
 
-__all__ = ["NoSampleLeft", "TooManyFailures", "check_failures", "map_samples", "require_samples"]
+__all__ = [
+    "NoSampleLeft",
+    "TooManyFailures",
+    "check_failures",
+    "local_cluster",
+    "map_samples",
+    "require_samples",
+]
 
 #: How often (s) the feeding loop wakes up while samples wait, to notice replaced workers.
 _POLL_SECONDS = 0.5
@@ -160,6 +167,44 @@ def _run_serial(func, items, stage, results, failed, bar) -> None:
         bar.set_postfix(failed=len(failed), refresh=False)
 
 
+@contextmanager
+def local_cluster(workers: int, env: dict[str, str] | None = None):
+    """A ``LocalCluster`` of ``workers`` processes (one thread each) for the whole of one
+    ``ssm run``; yields its scheduler's address, which each stage's kernel connects to (starting
+    a cluster per stage cost about 3 s each: the scheduler, the worker processes and their
+    imports). ``env``: variables the worker processes get (the kernels' own, see
+    :func:`ssm_lib.pipeline.console.kernel_env`)."""
+    import dask
+    import distributed
+
+    # Read by the Scheduler when it is created: a task whose worker died is not retried.
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
+        cluster = _new_local_cluster(distributed, workers, env)
+    try:
+        yield cluster.scheduler_address
+    finally:
+        cluster.close()
+
+
+def _new_local_cluster(distributed, n: int, env: dict[str, str] | None = None):
+    # silence_logs sets the distributed loggers' level here (the scheduler) and in each
+    # worker process: a sample's failure is in `failed` with its reason, and dask's own
+    # "Compute Failed" block (and its shutdown races) would repeat it with a traceback.
+    # The scheduler serves HTTP (health, metrics) even without a dashboard, by default on
+    # 8787: a second run at the same time warned "Port 8787 is already in use". Any free
+    # port on the loopback will do.
+    return distributed.LocalCluster(
+        n_workers=n,
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address=None,
+        scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
+        silence_logs=dask_log_level(),
+        **({"env": env} if env else {}),
+    )
+
+
 def _run_dask(func, items, stage, workers, scheduler, results, failed, bar) -> None:
     import dask
     import distributed
@@ -175,22 +220,7 @@ def _run_dask(func, items, stage, workers, scheduler, results, failed, bar) -> N
             client = stack.enter_context(distributed.Client(scheduler, set_as_default=False))
         else:
             n = min(workers or (os.cpu_count() or 1), len(items))
-            # silence_logs sets the distributed loggers' level here (the scheduler) and in each
-            # worker process: a sample's failure is in `failed` with its reason, and dask's own
-            # "Compute Failed" block (and its shutdown races) would repeat it with a traceback.
-            # The scheduler serves HTTP (health, metrics) even without a dashboard, by default on
-            # 8787: a second run at the same time warned "Port 8787 is already in use". Any free
-            # port on the loopback will do.
-            cluster = stack.enter_context(
-                distributed.LocalCluster(
-                    n_workers=n,
-                    threads_per_worker=1,
-                    processes=True,
-                    dashboard_address=None,
-                    scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
-                    silence_logs=dask_log_level(),
-                )
-            )
+            cluster = stack.enter_context(_new_local_cluster(distributed, n))
             client = stack.enter_context(distributed.Client(cluster, set_as_default=False))
         # Not the global default client (dask.compute elsewhere keeps its scheduler), but the
         # current one here, which distributed.wait looks up.

@@ -11,6 +11,7 @@ import json
 import shutil
 import sys
 import time
+from contextlib import ExitStack
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -217,13 +218,26 @@ def run(
     """Run the pipeline; returns (stage, id, "ran" | "fresh") per stage. A stage whose entry
     exists is not run; ``<stage>/latest`` points at this run's entry afterwards. Each sample a
     stage refused is logged in one line with its reason. ``verbose`` shows all the kernels and
-    dask print, library warnings included (:mod:`ssm_lib.pipeline.console`)."""
+    dask print, library warnings included (:mod:`ssm_lib.pipeline.console`). With ``workers``
+    and no ``scheduler``, one local dask cluster serves every stage of the run."""
+    with ExitStack() as cluster:
+        return _run(
+            params, registry, until, workers, scheduler, max_failures, reports, stages, log,
+            progress, verbose, cluster,
+        )  # fmt: skip
+
+
+def _run(
+    params, registry, until, workers, scheduler, max_failures, reports, stages, log, progress,
+    verbose, cluster: ExitStack,
+) -> list[tuple[str, str, str]]:  # fmt: skip
     import papermill as pm
 
     from ssm_lib.pipeline.kernel import execute_notebook
 
     done = []
     writable = registry.writable()
+    local = ""  # the address of this run's one LocalCluster, started when a stage first runs
     for p in plan(params, until, stages):
         name = p.stage.name
         if registry.exists(name, p.id):
@@ -260,6 +274,11 @@ def run(
                 f"{sorted(unknown)}: its parameters cell and the stage table "
                 "must agree"
             )
+        if workers and not scheduler and not local:
+            from ssm_lib.pipeline.console import kernel_env
+            from ssm_lib.pipeline.parallel import local_cluster
+
+            local = cluster.enter_context(local_cluster(int(workers), kernel_env(verbose)))
         log(f"{name}: running {p.stage.notebook} -> {name}/{p.id}")
         t0 = time.perf_counter()
         with registry.writer(
@@ -280,7 +299,7 @@ def run(
                 "output_dir": str(w.path),
                 "input_ids": json.dumps(p.inputs),
                 "workers": int(workers),
-                "scheduler": scheduler or "",
+                "scheduler": scheduler or local,
                 "max_failures": int(max_failures),
             }
             try:
@@ -307,7 +326,12 @@ def run(
                 what = exc.evalue if exc.ename in USER_ERRORS else f"{exc.ename}: {exc.evalue}"
                 raise PipelineError(f"stage {name} failed: {what}{where}") from None
             canonical_notebook(
-                executed, {str(w.path): f"$REGISTRY/{name}/{p.id}", str(registry.root): "$REGISTRY"}
+                executed,
+                {
+                    str(w.path): f"$REGISTRY/{name}/{p.id}",
+                    str(registry.root): "$REGISTRY",
+                    **({local: "$LOCAL_CLUSTER"} if local else {}),
+                },
             )
             status_path = w.path / STATUS_FILE
             if not status_path.is_file():

@@ -129,7 +129,7 @@ STAGES: dict[str, Stage] = {
             fingerprint=lambda p: cohort.source_fingerprint(p["source"]),
             per_sample=True,
             # a sample's key holds its file's hash, or its generator parameters
-            key_ignores=("source", "n_synthetic", "seed"),
+            key_ignores=("source", "n_synthetic", "seed", "grid_mm"),
             sources=lambda p: cohort.cohort_items(**p)[2],
         ),
         declared_stage(

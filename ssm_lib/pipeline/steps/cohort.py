@@ -114,6 +114,7 @@ def cohort_items(
     units: str = "",
     keep_largest: bool = False,
     distal_cut: str = "auto",
+    grid_mm: float = 1.0,
 ):
     """What stage 00 works on, before any sample runs: ``(func, items, sources, refused)``,
     with ``items`` {sample: argument of func}, ``sources`` {sample: hash of what the sample
@@ -133,7 +134,12 @@ def cohort_items(
                 f"[cohort] n_synthetic={n_synthetic}: the synthetic cohort needs at "
                 "least 1 aorta (at least 3 for a shape model)"
             )
-        params = synthetic.cohort_params(n_synthetic, seed=seed, ends=ends)
+        if not float(grid_mm) > 0:
+            raise ValueError(f"[cohort] grid_mm={grid_mm}: the marching grid must be > 0 mm")
+        params = [
+            dataclasses.replace(p, grid_spacing=float(grid_mm))
+            for p in synthetic.cohort_params(n_synthetic, seed=seed, ends=ends)
+        ]
         items = {sid: (p, sid, kw) for p, sid in zip(params, synthetic.sample_ids(n_synthetic))}
         sources = {
             sid: hashlib.sha256(canonical_json(dataclasses.asdict(p)).encode()).hexdigest()
