@@ -3,6 +3,7 @@
 
     python benchmarks/bench_scale.py [--n 24 96 384] [--out DIR] [--workers 2] [--grid 1.5]
     python benchmarks/bench_scale.py --loo REGISTRY [--keep 12]
+    python benchmarks/bench_scale.py --table DIR/bench_scale.json
 
 The synthetic surfaces are marched on a ``--grid`` of 1.5 mm (the demo's 1 mm costs about twice
 as much per aorta; N = 384 at 1 mm would take most of 2 h of 2 cores). For each N, in a fresh
@@ -184,9 +185,13 @@ def main() -> None:
     )
     ap.add_argument("--loo", type=Path, help="measure the leave-one-out shortcut on REGISTRY")
     ap.add_argument("--keep", type=int, default=12)
+    ap.add_argument("--table", type=Path, help="print the tables of a saved bench_scale.json")
     args = ap.parse_args()
     if args.loo:
         return loo_shortcut(args.loo, args.keep)
+    if args.table:
+        rows = {int(n): r for n, r in json.loads(args.table.read_text()).items()}
+        return print_table(rows)
     rows = {}
     for n in args.n:
         registry = args.out / f"n{n}" / "registry"
@@ -210,6 +215,11 @@ def main() -> None:
         print(f"N = {n}: {time.perf_counter() - t0:.0f} s in all", flush=True)
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "bench_scale.json").write_text(json.dumps(rows, indent=1))
+    print_table(rows)
+
+
+def print_table(rows: dict[int, dict]) -> None:
+    """The per-stage table, the ratios between the two largest N, the N = 1,000 line."""
     ns = sorted(rows)
     print("\n| stage | N | s | s/aorta | kernel MB | worker MB | MB/aorta | refused |")
     print("|---|---|---|---|---|---|---|---|")
@@ -235,7 +245,6 @@ def main() -> None:
             print(f"| {s} | {ra:.2f} | {ka:.2f} | {icpt + slope * 1000:.0f} |")
         total = sum(rows[b][s]["mb_per_aorta"] for s in STAGES)
         print(f"\nregistry through pca at N={b}: {total:.2f} MB per aorta")
-    (args.out / "bench_scale.json").write_text(json.dumps(rows, indent=1))
 
 
 if __name__ == "__main__":

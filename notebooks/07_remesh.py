@@ -34,20 +34,21 @@ warnings.filterwarnings("ignore", category=DeprecationWarning)
 
 import pandas as pd
 
-from ssm_lib.io.dataset import dataset_to_meshes
 from ssm_lib.pipeline.context import StageContext
 from ssm_lib.pipeline.steps.remesh import (
+    check_landmarks,
+    cohort_landmarks,
     landmarks_table,
+    landmarks_task,
     remesh_datasets,
-    remesh_job,
-    remesh_jobs,
-    sample_landmarks,
+    remesh_task,
 )
 from ssm_lib.viz.figures import show_figures
 from ssm_lib.viz.notebook import show_failures
 
 ctx = StageContext.from_notebook("remesh", globals())
-meshes = dataset_to_meshes(ctx.load("gsdf"))
+check_landmarks(landmarks)
+samples = ctx.input_samples("gsdf")  # each worker reads its own sample's gsdf part
 
 # %% [markdown]
 # ## Ostium landmarks
@@ -56,14 +57,18 @@ meshes = dataset_to_meshes(ctx.load("gsdf"))
 # cohort's are on average: the ostia then correspond across samples, and the mean shape has them.
 
 # %%
-own, target, failed = sample_landmarks(meshes, landmarks)
+own, failed = {}, {}
+if landmarks == "ostia":
+    own, failed = ctx.map_parts(landmarks_task, {s: None for s in samples})
+target = cohort_landmarks(own) if own else None
 landmarks_table(own, target)
 
 # %% [markdown]
 # ## Remesh every sample
 
 # %%
-done, remesh_failed = ctx.map_samples(remesh_job, remesh_jobs(meshes, n_xi, n_eta, target, failed))
+jobs = {s: (n_xi, n_eta, target) for s in samples if s not in failed}
+done, remesh_failed = ctx.map_parts(remesh_task, jobs)
 failed.update(remesh_failed)
 pd.DataFrame({"max distance to the parent (mm)": {s: r.max_distance for s, r in done.items()}})
 

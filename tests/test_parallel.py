@@ -142,6 +142,24 @@ def test_existing_scheduler_is_used_and_left_running():
         assert len(cluster.scheduler_info["workers"]) == 1
 
 
+@pytest.mark.slow
+def test_one_cluster_for_a_run_serves_every_call_and_keeps_dead_workers_unretried():
+    """local_cluster (the one ``ssm run`` starts for all its stages): two calls run in the same
+    worker process; a sample whose worker dies is recorded as died, not retried (the cluster's
+    allowed-failures is 0), and the next call still runs on the replaced worker."""
+    from ssm_lib.pipeline.parallel import local_cluster
+
+    with local_cluster(1) as address:
+        first, _ = map_samples(worker_pid, {"a": 0}, scheduler=address, progress=False)
+        again, _ = map_samples(worker_pid, {"b": 0}, scheduler=address, progress=False)
+        assert first["a"] == again["b"] != os.getpid()
+        items = {"s1": ("die",), "s2": ("ok", 0.0, 2)}
+        results, failed = map_samples(work, items, scheduler=address, progress=False, stage="t")
+        assert results == {"s2": 2} and "died" in failed["s1"]
+        after, _ = map_samples(worker_pid, {"c": 0}, scheduler=address, progress=False)
+        assert after["c"] != first["a"]  # the nanny's new process
+
+
 def test_empty_and_invalid():
     """No samples: nothing to do (no cluster); negative workers is a clear error."""
     assert map_samples(work, {}, progress=False) == ({}, {})

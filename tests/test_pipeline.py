@@ -238,6 +238,56 @@ def toy_stages(tmp_path):
     }
 
 
+#: a toy stage's per-sample work: the pid of the dask worker that ran it (``os.readlink`` of
+#: ``/proc/self`` is a one-argument function the kernel can send by reference)
+_WORKER_PID = (
+    "from ssm_lib.pipeline.parallel import map_samples\n"
+    "import os\n"
+    "pids, _ = map_samples(os.readlink, {'s0': '/proc/self', 's1': '/proc/self'}, "
+    "workers=workers, scheduler=scheduler or None, progress=False)\n"
+)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc/self").is_symlink(), reason="needs /proc (Linux)")
+def test_one_local_cluster_serves_every_stage_of_a_run(tmp_path):
+    """With workers and no scheduler, the runner starts one LocalCluster for the run: both toy
+    stages' samples ran in the same worker process (one worker), not in this process, and the
+    executed notebooks record the run's cluster as a placeholder, not a port."""
+    a, b = tmp_path / "a.ipynb", tmp_path / "b.ipynb"
+    for path, stage, load in ((a, "cohort", ""), (b, "parent", "ctx.load('cohort')\n")):
+        _toy_notebook(
+            path,
+            f"ctx = StageContext('{stage}', registry_dir, output_dir, input_ids)\n"
+            + load
+            + _WORKER_PID
+            + "ds = xr.Dataset({'pid': ('sample', [int(pids[s]) for s in ('s0', 's1')])}, "
+            "coords={'sample': ['s0', 's1']})\n"
+            "ctx.write({'data': ds}, ['s0', 's1'], {})",
+            "scale: int = 1  # a toy parameter",
+        )
+    stages = {
+        "cohort": Stage("cohort", str(a), (), {"scale": 1}, "toy"),
+        "parent": Stage("parent", str(b), ("cohort",), {"scale": 1}, "toy"),
+    }
+    reg = Registry(tmp_path / "reg")
+    done = run(
+        resolve_parameters({}, stages),
+        registry=reg,
+        workers=1,
+        reports=None,
+        stages=stages,
+        log=lambda *_: None,
+        progress=False,
+    )
+    pids = [set(reg.entry(s, e).open_dataset("data")["pid"].values.tolist()) for s, e, _ in done]
+    assert len(pids[0]) == 1 and pids[0] == pids[1], pids
+    assert os.getpid() not in pids[0]
+    for stage, eid, _ in done:
+        nb = nbformat.read(reg.entry(stage, eid).path / "notebook.ipynb", as_version=4)
+        assert nb.metadata["papermill"]["parameters"]["scheduler"] == "$LOCAL_CLUSTER"
+
+
 @pytest.mark.slow
 def test_changing_a_parameter_reruns_exactly_the_stages_after_it(tmp_path, toy_stages):
     """Change parent's parameter: only parent runs; change cohort's: both run; the downstream

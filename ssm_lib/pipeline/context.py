@@ -245,25 +245,39 @@ class StageContext:
         from ssm_lib.pipeline.parts import run_part
 
         root = str(self.registry.root)
+        parts = self._input_parts(args)
+        jobs = {s: (root, self.stage, s, keys[s], parts[s], task, a) for s, a in args.items()}
+        results, failed = self.map_samples(run_part, jobs, **kw)
+        self._digests.update({s: d for s, (d, _) in results.items()})
+        return {s: summary for s, (_, summary) in results.items()}, failed
+
+    def _input_parts(self, samples) -> dict[str, dict[str, tuple[str, str]]]:
+        """{sample: {input stage: (its part key, sha256 of its part.json)}} from the input
+        entries' indexes (the stages that store parts)."""
         indexes = {
             i: self.entry(i).part_index().get("parts", {})
             for i in (self.inputs if self.inputs is not None else self.input_ids)
         }
-        jobs = {
-            s: (
-                root,
-                self.stage,
-                s,
-                keys[s],
-                {i: (idx[s]["key"], idx[s]["sha256"]) for i, idx in indexes.items() if s in idx},
-                task,
-                a,
-            )
-            for s, a in args.items()
+        return {
+            s: {i: (idx[s]["key"], idx[s]["sha256"]) for i, idx in indexes.items() if s in idx}
+            for s in samples
         }
-        results, failed = self.map_samples(run_part, jobs, **kw)
-        self._digests.update({s: d for s, (d, _) in results.items()})
-        return {s: summary for s, (_, summary) in results.items()}, failed
+
+    def input_samples(self, stage: str) -> list[str]:
+        """The samples of input ``stage``'s entry, in its order."""
+        return list(self.entry(stage).samples)
+
+    def map_parts(self, task, args: Mapping[str, Any], **kw):
+        """For a cohort stage: ``task(sample, inputs, argument)`` for each sample of ``args``
+        on the workers, each reading its own input parts from the registry (nothing is stored
+        per sample, and the kernel never holds the inputs). Returns ({sample: result},
+        {sample: error}) as :meth:`map_samples`."""
+        from ssm_lib.pipeline.parts import run_on_inputs
+
+        root = str(self.registry.root)
+        parts = self._input_parts(args)
+        jobs = {s: (root, s, parts[s], task, a) for s, a in args.items()}
+        return self.map_samples(run_on_inputs, jobs, **kw)
 
     def own(self, name: str, samples, keys: Mapping[str, str]):
         """Dataset ``name`` of this stage's parts for ``samples`` (for the quick looks), or

@@ -398,3 +398,11 @@ def run_part(job):
     root, stage, sample, key, parts, task, arg = job
     datasets, summary = task(sample, SampleInputs(root, sample, parts), arg)
     return PartStore(root).write(stage, key, sample, datasets), summary
+
+
+def run_on_inputs(job):
+    """What a worker computes from one sample's stored input parts for a cohort stage (which
+    stores nothing per sample): ``job`` is (registry root, sample, {input stage: (key,
+    sha256)}, task, argument); returns ``task(sample, SampleInputs, argument)``."""
+    root, sample, parts, task, arg = job
+    return task(sample, SampleInputs(root, sample, parts), arg)

@@ -98,11 +98,7 @@ def sample_landmarks(
     cohort's mean of them; a sample with no ostium goes into ``failed`` with its reason and the
     others go on. With ``"none"`` (the thesis's map) there are none: ``({}, None, {})``.
     """
-    if landmarks not in LANDMARKS:
-        raise ValueError(
-            f"[remesh] landmarks={landmarks!r}: write ostia (each sample's ostia "
-            "moved to the cohort's mean place) or none (the thesis's map)"
-        )
+    check_landmarks(landmarks)
     own, failed = {}, {}
     if landmarks == "ostia":
         for s, m in meshes.items():
@@ -111,6 +107,34 @@ def sample_landmarks(
             except SampleError as exc:
                 failed[s] = str(exc)
     return own, (cohort_landmarks(own) if own else None), failed
+
+
+def check_landmarks(landmarks: str) -> None:
+    """Refuse a ``landmarks`` parameter that is neither ``ostia`` nor ``none``."""
+    if landmarks not in LANDMARKS:
+        raise ValueError(
+            f"[remesh] landmarks={landmarks!r}: write ostia (each sample's ostia "
+            "moved to the cohort's mean place) or none (the thesis's map)"
+        )
+
+
+def _gsdf_mesh(sample: str, inputs):
+    from ssm_lib.io.dataset import dataset_to_meshes
+
+    return dataset_to_meshes(inputs.load("gsdf"))[sample]
+
+
+def landmarks_task(sample: str, inputs, _arg=None):
+    """Stage 07's first pass for one sample, in a worker that reads its gsdf part: its ostium
+    landmarks (:func:`ssm_lib.geometry.remesh.ostium_landmarks`)."""
+    return ostium_landmarks(_gsdf_mesh(sample, inputs), sample)
+
+
+def remesh_task(sample: str, inputs, arg):
+    """Stage 07 for one sample, in a worker that reads its gsdf part: ``arg`` = (n_xi, n_eta,
+    the cohort's landmarks or None) -> RemeshResult (:func:`remesh_job`)."""
+    n_xi, n_eta, target = arg
+    return remesh_job((sample, _gsdf_mesh(sample, inputs), n_xi, n_eta, target))
 
 
 def landmarks_table(
