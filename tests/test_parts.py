@@ -134,3 +134,38 @@ def test_a_stored_part_is_checked_on_read(tmp_path):
     store.write("parent", key, "s1", {"data": ds})
     assert store.valid("parent", key)
     assert list((tmp_path / "samples" / ".corrupt").iterdir())  # set aside, not deleted
+
+
+def test_a_part_that_extends_its_input_stores_only_its_change(tmp_path):
+    """A stage that adds a field to its input's mesh (and leaves out one of its variables)
+    stores only the new field, reads back identical to the whole dataset, keeps the left-out
+    variable out, and is invalid once its base changes."""
+    from ssm_lib.pipeline.parts import SampleInputs
+
+    import pyvista as pv
+
+    store = PartStore(tmp_path)
+    mesh = pv.Sphere(theta_resolution=40, phi_resolution=30).triangulate()  # > MIN_SPARED
+    mesh.clear_data()
+    upstream = _build({"s1": mesh})
+    k0 = sample_key("salt0", "s1", {})
+    d0 = store.write("parameterize", k0, "s1", {"data": upstream})
+    inputs = SampleInputs(tmp_path, "s1", {"parameterize": (k0, d0)})
+    later = inputs.load("parameterize").drop_vars("factor")
+    later["gsdf"] = ("point", np.linspace(-1, 1, mesh.n_points))
+    k1 = sample_key("salt1", "s1", {"parameterize": k0})
+    bases = inputs.bases({"data": later})
+    assert bases["data"][:3] == ("parameterize", k0, d0)
+    d1 = store.write("gsdf", k1, "s1", {"data": later}, bases)
+    with xr.open_dataset(store.path("gsdf", k1) / "data.nc") as own:
+        assert set(own.variables) == {"gsdf"}  # not the mesh again
+    back = store.read("gsdf", k1, "data", d1)
+    xr.testing.assert_identical(back, later)
+    assert "factor" not in back
+    assert store.bases("gsdf", k1) == [("parameterize", k0)]
+    # the base changes: the part that extends it is no longer valid, and is not read
+    changed = bytearray((store.path("parameterize", k0) / "part.json").read_bytes())
+    (store.path("parameterize", k0) / "part.json").write_bytes(changed.replace(b'"s1"', b'"s9"'))
+    assert not store.valid("gsdf", k1)
+    with pytest.raises(CorruptPartError, match="missing or changed"):
+        store.read("gsdf", k1, "data")

@@ -378,3 +378,25 @@ def test_gc_removes_only_what_no_ref_reaches(tmp_path, capsys):
     assert reg.verify() == []
     assert float(reg.entry("cohort", "latest").open_dataset()["value"][0]) == 0.0
     assert reg.gc().entries == [] and reg.gc().parts == []
+
+
+def test_gc_keeps_the_parts_a_kept_part_is_stored_as_a_change_of(tmp_path):
+    """A kept entry's part that stores only its change of an input part keeps that input part
+    too, although no entry lists it any more; the entry still reads whole."""
+    from ssm_lib.pipeline.parts import PartStore
+
+    reg, store = Registry(tmp_path), PartStore(tmp_path)
+    kb, kd = "d" * 24, "e" * 24
+    base = xr.Dataset({"mesh": ("point", np.arange(2000.0))}, coords={"sample": ["s0"]})
+    db = store.write("parent", kb, "s0", {"data": base})
+    later = base.assign(gsdf=("point", -np.arange(2000.0)))
+    dd = store.write("gsdf", kd, "s0", {"data": later}, {"data": ("parent", kb, db, base)})
+    with reg.writer("gsdf", parameters={}, inputs={}, code_hash=CODE) as w:
+        index = {"datasets": ["data"], "parts": {"s0": {"key": kd, "sha256": dd}}}
+        (w.path / "parts.json").write_text(json.dumps(index))
+        w.samples = ["s0"]
+    reg.set_ref("gsdf", "latest", w.entry.id)
+    plan = reg.gc(apply=True)
+    assert plan.parts == [] and {k for _, k, _ in plan.parts_kept} == {kb, kd}
+    xr.testing.assert_identical(reg.entry("gsdf", "latest").open_dataset(), later)
+    assert reg.verify() == []

@@ -217,6 +217,31 @@ def netcdf_encoding(ds) -> dict:
     return {v: {"zlib": True, "complevel": 4} for v in ds.variables if ds[v].dtype.kind in "biuf"}
 
 
+#: a base is used only when the variables it spares weigh at least this much (bytes)
+MIN_SPARED = 4096
+
+
+def changes_of(ds, base):
+    """(``ds`` without the variables identical to ``base``'s, the names of ``base``'s variables
+    that ``ds`` lacks), or (``ds``, None) when that would spare less than :data:`MIN_SPARED`
+    bytes. :func:`overlay` undoes it."""
+    same = [v for v in ds.variables if v in base.variables and ds[v].identical(base[v])]
+    if sum(ds[v].nbytes for v in same) < MIN_SPARED:
+        return ds, None
+    return ds.drop_vars(same), sorted(str(v) for v in base.variables if v not in ds.variables)
+
+
+def overlay(base, own, drop):
+    """The dataset :func:`changes_of` took apart: ``base`` without ``drop``, with ``own``'s
+    variables over it, and ``own``'s attributes."""
+    import xarray as xr
+
+    kept = base.drop_vars([v for v in base.variables if v in own.variables or v in drop])
+    out = xr.merge([own, kept], compat="no_conflicts", join="exact", combine_attrs="override")
+    out.attrs = dict(own.attrs)
+    return out
+
+
 def _sha256(path: Path) -> tuple[str, int]:
     from ssm_lib.pipeline.registry import _sha256_file
 
@@ -266,7 +291,29 @@ class PartStore:
                 raise CorruptPartError(f"{where}: {rel} is missing")
             if _sha256(p) != (r["sha256"], r["size"]):
                 raise CorruptPartError(f"{where}: {rel} changed (sha256 or size)")
+        for name, b in rec.get("bases", {}).items():  # its files are checked when it is read
+            try:
+                same = self.meta_digest(b["stage"], b["key"]) == b["sha256"]
+            except (OSError, ValueError):
+                same = False
+            if not same:
+                raise CorruptPartError(
+                    f"{where}: {name} is stored as a change of part {b['stage']}/{b['key']}, "
+                    "which is missing or changed"
+                )
         return rec
+
+    def bases(self, stage: str, key: str) -> list[tuple[str, str]]:
+        """(stage, key) of the parts this one's datasets are stored as changes of (see
+        :meth:`write`), and of theirs, recursively."""
+        out, todo = [], [(stage, key)]
+        while todo:
+            rec = self.record(*todo.pop()) or {}
+            for b in rec.get("bases", {}).values():
+                if (b["stage"], b["key"]) not in out:
+                    out.append((b["stage"], b["key"]))
+                    todo.append((b["stage"], b["key"]))
+        return out
 
     def valid(self, stage: str, key: str) -> bool:
         """Whether a whole, unchanged part is stored under ``key``."""
@@ -276,26 +323,49 @@ class PartStore:
         except CorruptPartError:
             return False
 
-    def write(self, stage: str, key: str, sample: str, datasets: Mapping[str, Any]) -> str:
+    def write(
+        self,
+        stage: str,
+        key: str,
+        sample: str,
+        datasets: Mapping[str, Any],
+        bases: Mapping[str, tuple[str, str, str, Any]] | None = None,
+    ) -> str:
         """Store ``{name: Dataset}`` (one sample) as the part ``key``; returns the sha256 of its
         ``part.json``. Written into a temporary folder and renamed into place; an existing whole
-        part is kept (same key, same content), a corrupt one is moved aside first."""
+        part is kept (same key, same content), a corrupt one is moved aside first.
+
+        ``bases`` ({name: (stage, key, sha256 of its part.json, its dataset name)}): the
+        sample's dataset of the same name in an input part. Only what differs from it is
+        stored: the variables identical to the base's are left out, and the base's variables
+        the dataset does not have are listed to drop (:meth:`read` puts them together again).
+        A stage that adds xi and eta to its input mesh stores xi and eta, not the mesh again."""
         final = self.path(stage, key)
         if self.valid(stage, key):
             return self.meta_digest(stage, key)
         tmp = self.folder / ".tmp" / f"{stage}-{key}-{secrets.token_hex(4)}"
         tmp.mkdir(parents=True)
         try:
-            files = {}
+            files, based = {}, {}
             for name, ds in datasets.items():
+                if name in (bases or {}):
+                    b_stage, b_key, b_digest, base = bases[name]
+                    ds, drop = changes_of(ds, base)
+                    if drop is not None:
+                        based[name] = {
+                            "stage": b_stage,
+                            "key": b_key,
+                            "sha256": b_digest,
+                            "drop": drop,
+                        }
                 target = tmp / f"{name}.nc"
                 ds.to_netcdf(target, engine="netcdf4", encoding=netcdf_encoding(ds))
                 digest, size = _sha256(target)
                 files[target.name] = {"sha256": digest, "size": size}
-            (tmp / PART_META).write_text(
-                canonical_json({"stage": stage, "key": key, "sample": sample, "files": files})
-                + "\n"
-            )
+            record = {"stage": stage, "key": key, "sample": sample, "files": files}
+            if based:
+                record["bases"] = based
+            (tmp / PART_META).write_text(canonical_json(record) + "\n")
             final.parent.mkdir(parents=True, exist_ok=True)
             if final.exists():  # corrupt (checked above): set aside, never reused
                 aside = self.folder / ".corrupt" / f"{stage}-{key}-{secrets.token_hex(3)}"
@@ -318,7 +388,12 @@ class PartStore:
         if f"{name}.nc" not in rec["files"]:
             raise KeyError(name)
         with xr.open_dataset(self.path(stage, key) / f"{name}.nc", engine="netcdf4") as ds:
-            return ds.load()
+            own = ds.load()
+        b = rec.get("bases", {}).get(name)
+        if b is None:
+            return own
+        base = self.read(b["stage"], b["key"], name, b["sha256"])
+        return overlay(base, own, b["drop"])
 
     def keys(self, stage: str | None = None) -> list[tuple[str, str]]:
         """(stage, key) of every folder in the store (whole or not)."""
@@ -375,6 +450,7 @@ class SampleInputs:
         self.store = PartStore(root)
         self.sample = sample
         self.parts = dict(parts)  # {input stage: (part key, sha256 of its part.json)}
+        self.loaded: dict[tuple[str, str], Any] = {}  # what the task read, the bases to offer
 
     def has(self, stage: str, name: str = "data") -> bool:
         if stage not in self.parts:
@@ -385,8 +461,30 @@ class SampleInputs:
     def load(self, stage: str, name: str = "data"):
         if stage not in self.parts:
             raise KeyError(f"sample {self.sample} has no part in stage {stage}")
-        key, digest = self.parts[stage]
-        return self.store.read(stage, key, name, digest)
+        if (stage, name) not in self.loaded:
+            key, digest = self.parts[stage]
+            self.loaded[stage, name] = self.store.read(stage, key, name, digest)
+        return self.loaded[stage, name].copy(deep=True)  # the task may change it in place
+
+    def bases(self, datasets: Mapping[str, Any]) -> dict[str, tuple[str, str, str, Any]]:
+        """For each of ``datasets``, the input dataset of the same name the task read that
+        shares the most with it (bytes of identical variables): what
+        :meth:`PartStore.write` stores it as a change of."""
+        out = {}
+        for name, ds in datasets.items():
+            best = 0
+            for (stage, read), base in self.loaded.items():
+                if read != name:
+                    continue
+                spared = sum(
+                    ds[v].nbytes
+                    for v in ds.variables
+                    if v in base.variables and ds[v].identical(base[v])
+                )
+                if spared > best:
+                    best = spared
+                    out[name] = (stage, *self.parts[stage], base)
+        return out
 
 
 def run_part(job):
@@ -396,8 +494,9 @@ def run_part(job):
     are stored as the sample's part here, and only (sha256 of its part.json, summary) goes
     back to the kernel."""
     root, stage, sample, key, parts, task, arg = job
-    datasets, summary = task(sample, SampleInputs(root, sample, parts), arg)
-    return PartStore(root).write(stage, key, sample, datasets), summary
+    inputs = SampleInputs(root, sample, parts)
+    datasets, summary = task(sample, inputs, arg)
+    return PartStore(root).write(stage, key, sample, datasets, inputs.bases(datasets)), summary
 
 
 def run_on_inputs(job):

@@ -1069,6 +1069,8 @@ class Registry:
             for key in kept:
                 e = self.entry(*key)
                 parts_kept |= {(key.stage, k) for k in e.part_keys().values()}
+            for stage, k in list(parts_kept):  # and the parts theirs are stored as changes of
+                parts_kept |= set(store.bases(stage, k))
             plan = GcPlan()
             for key in self.list_entries():
                 (plan.kept if key in kept else plan.entries).append(
