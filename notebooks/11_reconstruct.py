@@ -16,6 +16,7 @@
 # %% tags=["parameters"]
 # Parameters (papermill injects a cell after this one)
 keep_shapes: str = "1,2,3,5,10"  # mode counts whose reconstructed shapes are stored (and all)
+shape_samples: int = 16  # samples whose reconstructed shapes are stored (the first; -1: all)
 # Run settings, set by `ssm run` (not part of the entry id)
 registry_dir: str = ""  # the registry folder (empty: $SSM_REGISTRY or ./registry)
 output_dir: str = ""  # the temporary folder of the entry (empty: scratch, nothing registered)
@@ -50,7 +51,7 @@ shapes = shapes_of_model(model_ds, dense, ctx.load("align", "vessels"))
 
 # %%
 recon = reconstruction_dataset(
-    model, dense, kept_mode_counts(keep_shapes, model.n_components_), shapes
+    model, dense, kept_mode_counts(keep_shapes, model.n_components_), shapes, shape_samples
 )
 errors = [v for v in recon.data_vars if v.endswith("_error") or v.startswith("error_")]
 recon[errors].mean("sample").to_dataframe()

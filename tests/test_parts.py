@@ -140,9 +140,9 @@ def test_a_part_that_extends_its_input_stores_only_its_change(tmp_path):
     """A stage that adds a field to its input's mesh (and leaves out one of its variables)
     stores only the new field, reads back identical to the whole dataset, keeps the left-out
     variable out, and is invalid once its base changes."""
-    from ssm_lib.pipeline.parts import SampleInputs
-
     import pyvista as pv
+
+    from ssm_lib.pipeline.parts import SampleInputs
 
     store = PartStore(tmp_path)
     mesh = pv.Sphere(theta_resolution=40, phi_resolution=30).triangulate()  # > MIN_SPARED

@@ -233,12 +233,15 @@ def _recon_shapes(recon_ds: xr.Dataset, model_ds: xr.Dataset, sample: str, ns: S
     out = {}
     if "reconstruction" in recon_ds:
         r = recon_ds["reconstruction"]
-        ndim = next(dm for dm in r.dims if dm not in ("sample", "vertex", "feature"))
-        r = r.sel(sample=sample).transpose(ndim, "vertex", "feature")
-        for i, n in enumerate(np.asarray(r[ndim].values)):
-            v = np.asarray(r.values[i], float)
-            if int(n) in ns and np.isfinite(v).all():
-                out[int(n)] = v
+        sdim = _shape_sample_dim(r)
+        ndim = next(dm for dm in r.dims if dm not in (sdim, "vertex", "feature"))
+        stored = [str(s) for s in r[sdim].values]
+        if sample in stored:
+            r = r.isel({sdim: stored.index(sample)}).transpose(ndim, "vertex", "feature")
+            for i, n in enumerate(np.asarray(r[ndim].values)):
+                v = np.asarray(r.values[i], float)
+                if int(n) in ns and np.isfinite(v).all():
+                    out[int(n)] = v
     ids = [str(s) for s in model_ds["sample"].values]
     for n in ns:
         if n not in out and sample in ids:
@@ -247,10 +250,17 @@ def _recon_shapes(recon_ds: xr.Dataset, model_ds: xr.Dataset, sample: str, ns: S
     return out
 
 
+def _shape_sample_dim(r: xr.DataArray) -> str:
+    """The samples of stored reconstructed shapes: ``shape_sample`` (stage 11 stores the
+    shapes of its first ``shape_samples`` samples only) or ``sample``."""
+    return "shape_sample" if "shape_sample" in r.dims else "sample"
+
+
 def _recon_ns(recon_ds, model_ds, max_panels=3):
     if "reconstruction" in recon_ds:
         r = recon_ds["reconstruction"]
-        ndim = next(dm for dm in r.dims if dm not in ("sample", "vertex", "feature"))
+        sdim = _shape_sample_dim(r)
+        ndim = next(dm for dm in r.dims if dm not in (sdim, "vertex", "feature"))
         ns = [int(n) for n in r[ndim].values]
     else:
         k = model_ds.sizes["mode"]
@@ -494,13 +504,12 @@ def fig_whole_reconstructions(
     n_xi, k = int(model_ds.attrs["n_xi"]), int(model_ds.attrs["vessel_k"])
     faces = model_ds["grid_faces"].values
     most = recon_ds["kept_modes"].values.max()
-    parent = (
-        recon_ds["reconstruction"].sel(kept_modes=most).transpose("sample", "vertex", "feature")
-    )
+    sdim = _shape_sample_dim(recon_ds["reconstruction"])
+    parent = recon_ds["reconstruction"].sel(kept_modes=most).transpose(sdim, "vertex", "feature")
     vessels = recon_ds["vessel_reconstruction"].sel(kept_modes=most)
-    vessels = vessels.transpose("sample", "vessel_row", "feature")
+    vessels = vessels.transpose(sdim, "vessel_row", "feature")
     panels, meshes = [], []
-    for i, sid in enumerate(recon_ds["sample"].values[:max_samples]):
+    for i, sid in enumerate(recon_ds[sdim].values[:max_samples]):
         values = np.vstack([parent.values[i], vessels.values[i]])
         surf = whole_mesh(values, faces, n_xi, parent.sizes["vertex"], slots, k)
         meshes.append(np.asarray(surf.points))

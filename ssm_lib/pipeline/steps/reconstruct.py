@@ -30,36 +30,43 @@ def kept_mode_counts(keep_shapes: str, n_components: int) -> list[int]:
 
 
 def reconstruction_dataset(
-    model: ShapeModel, dense, keep: Sequence[int], shapes=None
+    model: ShapeModel, dense, keep: Sequence[int], shapes=None, shape_samples: int = 16
 ) -> xr.Dataset:
-    """Stage 11: :func:`reconstruction_errors` for n = 0 .. all modes, and the reconstructed
-    shapes for the mode counts in ``keep`` as ``reconstruction(sample, kept_modes, vertex,
-    feature)`` (mm, the parent grid). ``dense`` is :class:`ssm_lib.io.dataset.Dense` (the
-    aligned cohort); for a whole-aorta model ``shapes`` are the model's
+    """Stage 11: :func:`reconstruction_errors` for n = 0 .. all modes (every sample, float64),
+    and for the first ``shape_samples`` samples (``-1``: all) the reconstructed shapes for the
+    mode counts in ``keep`` as ``reconstruction(shape_sample, kept_modes, vertex, feature)``
+    (mm, the parent grid, float32: they are drawn, never measured; any other sample's is the
+    model's mean plus its scores). Every shape would be 1.5 MB per sample; the figures show the
+    first 16. ``dense`` is :class:`ssm_lib.io.dataset.Dense` (the aligned cohort); for a
+    whole-aorta model ``shapes`` are the model's
     (:func:`ssm_lib.pipeline.steps.pca.shapes_of_model`), and the vessels' rows rebuilt go to
-    ``vessel_reconstruction(sample, kept_modes, vessel_row, feature)`` (x, y, z, radius)."""
+    ``vessel_reconstruction(shape_sample, kept_modes, vessel_row, feature)`` (x, y, z,
+    radius)."""
     X = dense.shape if shapes is None else shapes.X
     ids = dense.sample_ids if shapes is None else shapes.sample_ids
     errors = reconstruction_errors(
         model, X, dense.grid_faces, list(range(model.n_components_ + 1)), ids
     )
     keep = [k for k in keep if 0 <= k <= model.n_components_]
-    rebuilt = np.stack([model.reconstruct(X, k) for k in keep], axis=1)
+    shown = len(X) if int(shape_samples) < 0 else min(int(shape_samples), len(X))
+    rebuilt = np.stack([model.reconstruct(X[:shown], k) for k in keep], axis=1)
+    rebuilt = rebuilt.astype(np.float32)
     npar = model.n_parent_
     errors["reconstruction"] = (
-        ("sample", "kept_modes", "vertex", "feature"),
+        ("shape_sample", "kept_modes", "vertex", "feature"),
         rebuilt[:, :, :npar],
         {"units": "mm", "long_name": "shape rebuilt from its first kept_modes modes"},
     )
     if npar < X.shape[1]:
         errors["vessel_reconstruction"] = (
-            ("sample", "kept_modes", "vessel_row", "feature"),
+            ("shape_sample", "kept_modes", "vessel_row", "feature"),
             rebuilt[:, :, npar:],
             {"units": "mm", "long_name": "head vessels rebuilt (x, y, z, radius)"},
         )
     errors = errors.assign_coords(
         kept_modes=("kept_modes", np.asarray(keep, dtype=np.int64)),
         feature=("feature", list(dense.features)),
+        shape_sample=("shape_sample", [str(s) for s in list(ids)[:shown]]),
     )
     errors.attrs["title"] = "reconstruction of every sample from its first n modes (stage 11)"
     return errors
