@@ -395,10 +395,10 @@ def test_synthetic_zero_is_an_error(tmp_path, capsys):
         "ssm run: error: --synthetic 0: N must be at least 1 (at least 3 for a shape model)"
     )
     assert not (tmp_path / "r").exists()
-    from ssm_lib.pipeline.steps.cohort import build_cohort
+    from ssm_lib.pipeline.steps.cohort import cohort_items
 
     with pytest.raises(ValueError, match="at least 1 aorta"):
-        build_cohort(n_synthetic=0, workers=0)
+        cohort_items(n_synthetic=0)
 
 
 def test_a_missing_cohort_folder_is_named_as_the_cohort_folder(tmp_path, capsys):

@@ -68,6 +68,7 @@ class StageContext:
         self._views: Path | None = None
         self.reused = 0  # samples whose parts this run reuses (set by to_run)
         self._digests: dict[str, str] = {}  # sample -> sha256 of the part computed now
+        self._checked: dict[str, str] = {}  # sample -> key of the stored part to_run checked
 
     @classmethod
     def from_notebook(cls, stage: str, namespace: Mapping[str, Any]) -> StageContext:
@@ -207,22 +208,16 @@ class StageContext:
         ({sample: hash of its input}); the others key each sample on its keys in every input
         stage, over the samples all inputs have (in the first input's order). ``cohort``: what
         the stage took from the whole cohort this time (a pooled value), in every key."""
-        from ssm_lib.pipeline.parts import sample_key
+        from ssm_lib.pipeline.parts import stage_keys
 
-        salt, extra = self.salt, dict(cohort or {})
         if sources is not None:
-            return {s: sample_key(salt, s, {"source": h, **extra}) for s, h in sources.items()}
+            return stage_keys(self.salt, {}, sources, cohort)
         by_input = {
             i: self.entry(i).part_keys()
             for i in (self.inputs if self.inputs is not None else self.input_ids)
         }
         by_input = {i: k for i, k in by_input.items() if k}  # inputs that are per-sample
-        first = next(iter(by_input.values()), {})
-        return {
-            s: sample_key(salt, s, {**{i: k[s] for i, k in by_input.items()}, **extra})
-            for s in first
-            if all(s in k for k in by_input.values())
-        }
+        return stage_keys(self.salt, by_input, extra=cohort)
 
     def to_run(self, keys: Mapping[str, str]) -> list[str]:
         """The samples of ``keys`` with no whole part in the store: the ones to compute. A
@@ -231,6 +226,7 @@ class StageContext:
 
         store = PartStore(self.registry.root)
         todo = [s for s, k in keys.items() if not store.valid(self.stage, k)]
+        self._checked = {s: keys[s] for s in keys if s not in todo}  # write_index trusts these
         self.reused = len(keys) - len(todo)
         return todo
 
@@ -303,7 +299,8 @@ class StageContext:
             if s in failed:
                 continue
             rec = store.record(self.stage, k)
-            if rec is None or (s not in self._digests and not store.valid(self.stage, k)):
+            checked = s in self._digests or self._checked.get(s) == k
+            if rec is None or not (checked or store.valid(self.stage, k)):
                 continue  # neither computed now nor stored before
             parts[s] = {
                 "key": k,

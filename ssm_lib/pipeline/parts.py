@@ -79,6 +79,28 @@ def sample_key(salt: str, sample: str, inputs: Mapping[str, str]) -> str:
     return hashlib.sha256(canonical_json(payload).encode()).hexdigest()[:KEY_LENGTH]
 
 
+def stage_keys(
+    salt: str,
+    inputs: Mapping[str, Mapping[str, str]],
+    sources: Mapping[str, str] | None = None,
+    extra: Mapping[str, str] | None = None,
+) -> dict[str, str]:
+    """{sample: the key of its part} in one stage: stage 00 keys each sample on ``sources``
+    ({sample: hash of its input}); the others on its keys in every input stage (``inputs``,
+    {input stage: {sample: key}}), over the samples every input has, in the first input's
+    order. ``extra``: what the stage took from the whole cohort (a pooled value), in every
+    key. Both ``ssm status`` and the stage's notebook key samples with it."""
+    extra = dict(extra or {})
+    if sources is not None:
+        return {s: sample_key(salt, s, {"source": h, **extra}) for s, h in sources.items()}
+    first = next(iter(inputs.values()), {})
+    return {
+        s: sample_key(salt, s, {**{i: k[s] for i, k in inputs.items()}, **extra})
+        for s in first
+        if all(s in k for k in inputs.values())
+    }
+
+
 # ------------------------------------------------------------------------------------------------
 # Assembling a cohort dataset from per-sample datasets
 

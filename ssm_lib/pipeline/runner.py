@@ -400,7 +400,7 @@ def stored_samples(planned: list[Planned], registry: Registry) -> dict[str, tupl
     """{per-sample stage: (samples whose part is stored, samples)} for this configuration: the
     sample keys are known before anything runs (:mod:`ssm_lib.pipeline.parts`), from stage
     00's inputs on. A stage that pools the cohort (and the ones after it) cannot be told."""
-    from ssm_lib.pipeline.parts import PartStore, sample_key
+    from ssm_lib.pipeline.parts import PartStore, stage_keys
 
     store = PartStore(registry.root)
     keys: dict[str, dict[str, str]] = {}
@@ -419,16 +419,11 @@ def stored_samples(planned: list[Planned], registry: Registry) -> dict[str, tupl
                 sources = s.sources(p.run_parameters)
             except Exception:  # noqa: BLE001 -- a missing folder: the run says what is wrong
                 break
-            mine = {x: sample_key(salt, x, {"source": h}) for x, h in sources.items()}
+            mine = stage_keys(salt, {}, sources)
         else:
             if any(i not in keys for i in s.inputs):
                 break
-            ins = [keys[i] for i in s.inputs]
-            mine = {
-                x: sample_key(salt, x, {i: keys[i][x] for i in s.inputs})
-                for x in ins[0]
-                if all(x in k for k in ins)
-            }
+            mine = stage_keys(salt, {i: keys[i] for i in s.inputs})
         keys[s.name] = mine
         out[s.name] = (sum(store.record(s.name, k) is not None for k in mine.values()), len(mine))
     return out

@@ -47,20 +47,25 @@ def source_fingerprint(source: str) -> dict:
     )
     for p in files:
         h.update(p.relative_to(folder).as_posix().encode() + b"\0")
-        # An unreadable path (a broken link, a folder named x.vtp) is hashed by its reason: it
-        # is one refused sample of the stage, not the end of the run, and fixing it changes the id.
-        problem = path_problem(p)
-        if problem is None:
-            try:
-                with open(p, "rb") as f:
-                    for chunk in iter(lambda: f.read(1 << 20), b""):
-                        h.update(chunk)
-            except OSError as exc:
-                problem = f"{p.name} cannot be read ({exc.strerror})"
-        if problem is not None:
-            h.update(b"unreadable\0" + problem.encode())
-        h.update(b"\0")
+        _hash_file(h, p)
     return {"source_sha256": h.hexdigest(), "source_files": len(files)}
+
+
+def _hash_file(h, p: Path) -> None:
+    """``p``'s bytes into the hash ``h``. An unreadable path (a broken link, a folder named
+    x.vtp) is hashed by its reason: it is one refused sample of the stage, not the end of the
+    run, and fixing it changes the hash."""
+    problem = path_problem(p)
+    if problem is None:
+        try:
+            with open(p, "rb") as f:
+                for chunk in iter(lambda: f.read(1 << 20), b""):
+                    h.update(chunk)
+        except OSError as exc:
+            problem = f"{p.name} cannot be read ({exc.strerror})"
+    if problem is not None:
+        h.update(b"unreadable\0" + problem.encode())
+    h.update(b"\0")
 
 
 def ingest_synthetic_sample(job):
@@ -91,18 +96,10 @@ def _file_digest(path: Path) -> str:
     sid = sample_id(path)
     for p in [path] + [path.parent / f"{sid}{x}" for x in (".json", ".yaml", ".yml")]:
         h.update(p.name.encode() + b"\0")
-        # An unreadable file is hashed by its reason: fixing it changes the key.
-        problem = path_problem(p) if p == path else None
-        if problem is not None or not p.is_file():
-            h.update(b"absent\0" + (problem or "").encode())
+        if p != path and not p.is_file():
+            h.update(b"absent\0")
             continue
-        try:
-            with open(p, "rb") as f:
-                for chunk in iter(lambda: f.read(1 << 20), b""):
-                    h.update(chunk)
-        except OSError as exc:
-            h.update(b"unreadable\0" + str(exc.strerror).encode())
-        h.update(b"\0")
+        _hash_file(h, p)
     return h.hexdigest()
 
 
@@ -152,46 +149,9 @@ def cohort_items(
     return ingest_file_sample, items, sources, refused
 
 
-def build_cohort(
-    source: str = "synthetic",
-    n_synthetic: int = 24,
-    seed: int = 0,
-    ends: str = "open",
-    units: str = "",
-    keep_largest: bool = False,
-    distal_cut: str = "auto",
-    *,
-    workers: int | None = None,
-    scheduler: str | None = None,
-    max_failures: int | None = None,
-    progress: bool = True,
-):
-    """Ingest the cohort: ({sample: (IngestedSample, truth json or None)}, {sample: error})."""
-    from ssm_lib.pipeline.parallel import check_failures, map_samples, require_samples
-
-    func, items, _, refused = cohort_items(
-        source, n_synthetic, seed, ends, units, keep_largest, distal_cut
-    )
-    done, failed = map_samples(
-        func,
-        items,
-        workers=workers,
-        scheduler=scheduler,
-        desc="cohort",
-        progress=progress,
-        stage="cohort",
-        require_one=False,
-    )
-    failed = dict(
-        sorted({**{k: str(e.in_stage("cohort")) for k, e in refused.items()}, **failed}.items())
-    )
-    check_failures("cohort", done, failed, max_failures)
-    require_samples("cohort", done, failed)
-    return done, failed
-
-
 def cohort_datasets(done: dict, parameters: dict) -> dict[str, xr.Dataset]:
-    """The stage's datasets from :func:`build_cohort`'s results (see the module docstring)."""
+    """The stage's datasets from ``{sample: (IngestedSample, truth json or None)}`` (see the
+    module docstring)."""
     samples = list(done)
     meshes = {}
     for sid in samples:
