@@ -27,12 +27,11 @@ import warnings
 
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 
-import pandas as pd
 
 from ssm_lib.pipeline.context import StageContext
 from ssm_lib.pipeline.steps.branches import branches_task
 from ssm_lib.viz.figures import show_figures
-from ssm_lib.viz.notebook import show_failures
+from ssm_lib.viz.notebook import sample_table, show_failures
 
 ctx = StageContext.from_notebook("branches", globals())
 keys = ctx.sample_keys()
@@ -44,7 +43,7 @@ print(f"{len(keys)} samples: {len(todo)} to map, {ctx.reused} reused")
 
 # %%
 summaries, failed = ctx.run_samples(branches_task, {s: ctx.key_parameters for s in todo}, keys)
-pd.DataFrame([row for rows in summaries.values() for row in rows])
+sample_table([row for rows in summaries.values() for row in rows])
 
 # %%
 show_failures(failed)

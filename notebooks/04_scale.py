@@ -34,12 +34,11 @@ import warnings
 
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 
-import pandas as pd
 
 from ssm_lib.pipeline.context import StageContext
 from ssm_lib.pipeline.steps.scale import reference_length, scale_task
 from ssm_lib.viz.figures import show_figures
-from ssm_lib.viz.notebook import show_failures
+from ssm_lib.viz.notebook import sample_table, show_failures
 
 ctx = StageContext.from_notebook("scale", globals())
 target = reference_length(length_mm, ctx.entry("cohort").parameters.get("source", ""))
@@ -58,7 +57,7 @@ print(
 summaries, failed = ctx.run_samples(
     scale_task, {s: (target, ctx.key_parameters) for s in todo}, keys
 )
-pd.DataFrame(list(summaries.values()))
+sample_table(list(summaries.values()))
 
 # %%
 show_failures(failed)

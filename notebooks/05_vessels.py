@@ -34,12 +34,11 @@ import warnings
 
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 
-import pandas as pd
 
 from ssm_lib.io.dataset import dataset_to_meshes
 from ssm_lib.pipeline.context import StageContext
 from ssm_lib.pipeline.steps.vessels import dataset_to_vessels, vessels_task
-from ssm_lib.viz.notebook import show_failures, show_image
+from ssm_lib.viz.notebook import sample_table, show_failures, show_image
 from ssm_lib.viz.plotting import render_vessels
 
 ctx = StageContext.from_notebook("vessels", globals())
@@ -54,7 +53,7 @@ print(f"{len(keys)} samples: {len(todo)} to trace, {ctx.reused} reused")
 # %%
 arg = (k, max_length, min_length, ctx.key_parameters)
 summaries, failed = ctx.run_samples(vessels_task, {s: arg for s in todo}, keys, workers=0)
-pd.DataFrame([row for rows in summaries.values() for row in rows])
+sample_table([row for rows in summaries.values() for row in rows])
 
 # %%
 show_failures(failed)
