@@ -27,7 +27,6 @@ import warnings
 
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 
-
 from ssm_lib.pipeline.context import StageContext
 from ssm_lib.pipeline.steps.branches import branches_task
 from ssm_lib.viz.figures import show_figures

@@ -34,9 +34,10 @@ import warnings
 
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 
+import numpy as np
 
 from ssm_lib.pipeline.context import StageContext
-from ssm_lib.pipeline.steps.scale import reference_length, scale_task
+from ssm_lib.pipeline.steps.scale import centerline_length_task, reference_length, scale_task
 from ssm_lib.viz.figures import show_figures
 from ssm_lib.viz.notebook import sample_table, show_failures
 
@@ -44,8 +45,11 @@ ctx = StageContext.from_notebook("scale", globals())
 target = reference_length(length_mm, ctx.entry("cohort").parameters.get("source", ""))
 pooled = {}
 if target == 0:  # the cohort mean: every sample's centerline length is needed
-    # (the one pooled value of the per-sample stages: it loads every parameterized sample)
-    target = float(ctx.load("parameterize")["centerline_length"].mean())
+    # (the one pooled value of the per-sample stages; the workers read the lengths)
+    lengths, _ = ctx.map_parts(
+        centerline_length_task, {s: None for s in ctx.input_samples("parameterize")}
+    )
+    target = float(np.mean(list(lengths.values())))
     pooled = {"target_length_mm": repr(target)}
 keys = ctx.sample_keys(cohort=pooled)
 todo = ctx.to_run(keys)

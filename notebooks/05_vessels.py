@@ -34,7 +34,6 @@ import warnings
 
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 
-
 from ssm_lib.io.dataset import dataset_to_meshes
 from ssm_lib.pipeline.context import StageContext
 from ssm_lib.pipeline.steps.vessels import dataset_to_vessels, vessels_task

@@ -199,6 +199,31 @@ def test_branch_loops_carry_xi_eta_in_order_along_the_arch(pipeline):
         assert [b for b, _ in sorted(rows, key=lambda r: r[1])] == ["BCA", "LCCA", "LSA"]
 
 
+def test_scaling_to_the_cohort_mean_pools_the_lengths_the_workers_read(pipeline):
+    """scale with length_mm = 0 (the thesis's cohort mean): the target is the mean of the
+    parameterized samples' centerline lengths, which the workers read from their parts, and
+    every sample is scaled to it. (The module's other tests keep reading the default entry.)"""
+    reg, _, _ = pipeline
+    default = reg.resolve("scale", "latest")
+    params = resolve_parameters({"cohort": {"n_synthetic": N}, "scale": {"length_mm": 0}})
+    try:
+        run(
+            params,
+            registry=reg,
+            until="scale",
+            workers=0,
+            reports=None,
+            log=lambda *_: None,
+            progress=False,
+        )
+        ds = reg.entry("scale", "latest").open_dataset("data")
+    finally:
+        reg.set_ref("scale", "latest", default)
+    lengths = reg.entry("parameterize", "latest").open_dataset("data")["centerline_length"]
+    assert ds.attrs["target_length_mm"] == pytest.approx(float(lengths.mean()), rel=1e-12)
+    np.testing.assert_allclose(ds["length_after"].values, float(lengths.mean()), rtol=1e-3)
+
+
 def test_scaling_gives_every_sample_the_reference_length(pipeline):
     """scale: each sample's centerline is now the synthetic cohort's reference length (300 mm,
     "auto"); the meshes and loops scaled by the same factor; (xi, eta) unchanged."""

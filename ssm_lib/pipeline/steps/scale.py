@@ -22,6 +22,12 @@ def reference_length(length_mm: float, source: str) -> float:
     return float(length_mm)
 
 
+def centerline_length_task(sample: str, inputs, _arg=None) -> float:
+    """One sample's parent centerline length (mm), read by a worker from its parameterize
+    part: the cohort mean (``length_mm = 0``) pools these, and only they reach the kernel."""
+    return float(inputs.load("parameterize")["centerline_length"].values[0])
+
+
 def scale_inputs(param_ds, loops_ds, centerlines_ds) -> tuple[dict, dict, dict]:
     """Stage 04's inputs: the parameterized parents that have ostium loops (a sample whose
     loops were not mapped in stage 03 has none and is left out), their centerlines and their
