@@ -400,3 +400,9 @@ def test_gc_keeps_the_parts_a_kept_part_is_stored_as_a_change_of(tmp_path):
     assert plan.parts == [] and {k for _, k, _ in plan.parts_kept} == {kb, kd}
     xr.testing.assert_identical(reg.entry("gsdf", "latest").open_dataset(), later)
     assert reg.verify() == []
+    f = store.path("parent", kb) / "data.nc"  # a flipped byte under it: verify names the part
+    raw = bytearray(f.read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    f.write_bytes(bytes(raw))
+    problems = reg.verify()
+    assert [p.file for p in problems] == ["part of s0"] and "data.nc changed" in problems[0].message

@@ -991,6 +991,8 @@ class Registry:
         for sample, rec in index.get("parts", {}).items():
             try:
                 store.check(entry.stage, rec["key"], rec["sha256"])
+                for base in store.bases(entry.stage, rec["key"]):  # what a read puts under it
+                    store.check(*base)
             except (CorruptPartError, KeyError, ValueError) as e:
                 out.append(Problem(str(entry.path), f"part of {sample}", str(e)))
         return out
