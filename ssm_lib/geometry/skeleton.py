@@ -44,10 +44,19 @@ class VoxelSkeleton:
     spacing: float
     ends: list[int] = field(default_factory=list)
     branch_length: list[float] = field(default_factory=list)
+    _edge_csr: sparse.csr_matrix | None = field(default=None, repr=False, compare=False)
 
     def _graph(self, weights):
-        n = len(self.coords)
-        return sparse.csr_matrix((weights, (self.edges[:, 0], self.edges[:, 1])), shape=(n, n))
+        """The graph with ``weights`` on its edges (CSR). The CSR structure (each stored
+        entry's edge) is built once: the ends and paths take seven graphs of one skeleton."""
+        if self._edge_csr is None:
+            n = len(self.coords)
+            edge = np.arange(1, len(self.edges) + 1, dtype=np.int64)  # 0 would not be stored
+            self._edge_csr = sparse.csr_matrix(
+                (edge, (self.edges[:, 0], self.edges[:, 1])), shape=(n, n)
+            )
+        g = self._edge_csr
+        return sparse.csr_matrix((weights[g.data - 1], g.indices, g.indptr), shape=g.shape)
 
     def euclidean_distance(self, source: int) -> np.ndarray:
         """Geodesic distance (mm) inside the vessel from voxel ``source`` to every voxel."""
@@ -153,12 +162,13 @@ def find_ends(
     up = shell[a] < shell[b]
     lo = np.where(up, comp[a], comp[b])
     hi = np.where(up, comp[b], comp[a])
-    pairs = np.unique(np.stack([lo, hi], axis=1), axis=0)
+    # the distinct (lower, upper) piece pairs, in lexicographic order (as unique rows, faster)
+    pairs = np.unique(lo * np.int64(ncomp) + hi)
     children: dict[int, list[int]] = {}
     parents: dict[int, list[int]] = {}
-    for p, c in pairs:
-        children.setdefault(int(p), []).append(int(c))
-        parents.setdefault(int(c), []).append(int(p))
+    for p, c in zip((pairs // ncomp).tolist(), (pairs % ncomp).tolist(), strict=True):
+        children.setdefault(p, []).append(c)
+        parents.setdefault(c, []).append(p)
     # Highest shell reachable above each piece, to tell real side branches from voxel noise.
     top = comp_shell.copy()
     for c in np.argsort(-comp_shell):
