@@ -328,3 +328,30 @@ def test_left_out_subset_spreads_over_the_cohort():
     sub = left_out_subset(1000, 100)
     assert len(sub) == 100 and sub[0] == 0 and sub[-1] == 999
     assert np.all(np.diff(sub) >= 9) and np.all(np.diff(sub) <= 11)
+
+
+def test_leave_one_out_through_the_gram_matrix_is_the_refit_of_the_others():
+    """The leave-one-out reconstructions (generalization, block evaluation) come from the
+    Gram matrix of all shapes; they equal fitting the model's parameters on the others with a
+    full SVD (weights on the GSDF, the vessel rows and radii included), within 1e-9 mm."""
+    from sklearn.base import clone
+
+    from ssm_lib.shape.evaluation import _loo_reconstructions
+
+    rng = np.random.default_rng(0)
+    n, v = 14, 300
+    basis = rng.normal(size=(5, v * 4))
+    x = (rng.normal(size=(n, 5)) @ basis * 3 + rng.normal(size=(n, v * 4)) * 0.1).reshape(n, v, 4)
+    base = ShapeModel(
+        gsdf_weight=0.5, vessel_points=40, vessel_weight=2.0, radius_weight=3.0, svd_solver="full"
+    ).fit(x + 10)
+    left, m_max = [0, 5, 13], n - 2
+    got = {(r, m): s for r, m, s, _ in _loo_reconstructions(x + 10, base, m_max, left)}
+    for row, i in enumerate(left):
+        keep = np.r_[0:i, i + 1 : n]
+        est = clone(base).set_params(n_components=m_max).fit(x[keep] + 10)
+        scores = est.transform(x[i : i + 1] + 10)[0]
+        recon = est.mean_ * est.weight_
+        for m in range(m_max):
+            recon = recon + scores[m] * est.components_[m]
+            np.testing.assert_allclose(got[row, m], recon / est.weight_, atol=1e-9, rtol=0)

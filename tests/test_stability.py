@@ -48,3 +48,25 @@ def test_broken_stick_sums_to_one_and_decreases():
     b = broken_stick(10)
     assert np.isclose(b.sum(), 1.0) and np.all(np.diff(b) < 0)
     assert np.isclose(broken_stick(2)[0], 0.75)
+
+
+def test_a_refit_from_the_gram_matrix_is_the_fit_of_the_resample():
+    """A bootstrap or leave-one-out refit taken from the Gram matrix of all shapes (computed
+    once) gives the directions and variance ratios of fitting the resampled rows themselves
+    (repeated rows included), up to each direction's sign, within 1e-9."""
+    from ssm_lib.shape.stability import _pca_rows
+
+    rng = np.random.default_rng(3)
+    flat = rng.normal(size=(12, 500)) * np.linspace(3, 0.1, 500)
+    gram = flat @ flat.T
+    for idx in (rng.integers(0, 12, 12), np.r_[0:4, 5:12]):
+        a = flat[idx] - flat[idx].mean(axis=0)
+        var, u = np.linalg.eigh(a @ a.T)
+        order = np.argsort(var)[::-1]
+        v = (a.T @ u[:, order[:4]]).T
+        v /= np.linalg.norm(v, axis=1, keepdims=True)
+        got, ratios = _pca_rows(flat, idx, 4, gram)
+        np.testing.assert_allclose(np.abs(np.sum(got * v, axis=1)), 1.0, atol=1e-9)
+        var = var[order]
+        keep = var > 1e-10 * var[0]
+        np.testing.assert_allclose(ratios, var[keep] / var[keep].sum(), atol=1e-9)

@@ -10,7 +10,6 @@ from typing import NamedTuple
 
 import numpy as np
 import xarray as xr
-from sklearn.base import clone
 from sklearn.utils import check_random_state
 from sklearn.utils.validation import check_is_fitted
 
@@ -94,18 +93,42 @@ def _loo_plan(n: int, max_modes, samples) -> tuple[int, list[int]]:
 
 def _loo_reconstructions(x: np.ndarray, model, m_max: int, left: Sequence[int]):
     """For each left-out shape (row, in ``left`` order) and m = 0..m_max - 1: (row, m, its
-    reconstruction from the first m + 1 modes of a model of the others, the shape itself)."""
+    reconstruction from the first m + 1 modes of a model of the others, the shape itself).
+
+    The model of the others is the PCA of their weighted shapes (``model``'s weights), done
+    through the Gram matrix G = A A^T of all n weighted shapes, computed once: the others'
+    centred Gram H G H has the eigenvectors u_j and eigenvalues l_j, their modes are
+    B^T u_j / sqrt(l_j) (B: the others, centred), and the left-out shape's scores come from G's
+    column too. Each left-out shape then costs an (n - 1) x (n - 1) eigendecomposition and one
+    (d, n) x (n, m_max) product, not a fit of n - 1 shapes (n^2 d, several seconds each at
+    n = 384 and d = 40,000). It is the exact leave-one-out of a full-SVD fit (equal to 1e-9 mm,
+    ``tests/test_model.py``); a mode's sign does not change a reconstruction."""
     base = ShapeModel() if model is None else model
-    n = len(x)
+    n, v, f = x.shape
+    w = base._weights(v)
+    a = (x * w).reshape(n, v * f)
+    gram = a @ a.T
+    total = a.sum(axis=0)
     for row, i in enumerate(left):
         keep = np.r_[0:i, i + 1 : n]
-        est = clone(base).set_params(n_components=m_max).fit(x[keep])
-        s = est.transform(x[i : i + 1])[0]
-        recon = (est.mean_ * est.weight_).ravel()
-        c = est.components_.reshape(est.n_components_, -1)
+        g = gram[np.ix_(keep, keep)]
+        r = g.mean(axis=0)  # (others' mean) . each other, = O mu
+        c = r.mean()  # mu . mu
+        lam, u = np.linalg.eigh(g - r[:, None] - r[None, :] + c)
+        order = np.argsort(lam)[::-1][:m_max]
+        lam, u = lam[order], u[:, order]
+        gi = gram[keep, i]  # each other . the left-out shape
+        t = gi - r - gi.mean() + c  # B (a_i - mu)
+        good = lam > 1e-12 * max(lam[0], 1e-300)
+        scale = np.where(good, 1.0 / np.sqrt(np.where(good, lam, 1.0)), 0.0)
+        s = (u.T @ t) * scale  # the left-out shape's scores (mm, weighted)
+        cum = np.cumsum(u * (s * scale), axis=1)  # (n - 1, m_max): B^T cum[:, m] = its recon
+        mu = (total - a[i]) / (n - 1)
+        coef = np.zeros((n, m_max))
+        coef[keep] = cum
+        rec = a.T @ coef - np.outer(mu, cum.sum(axis=0))  # (d, m_max), centred
         for m in range(m_max):
-            recon = recon + s[m] * c[m]
-            yield row, m, recon.reshape(est.n_vertices_, -1) / est.weight_, x[i]
+            yield row, m, (mu + rec[:, m]).reshape(v, f) / w, x[i]
 
 
 # --------------------------------------------------------------------------- per block

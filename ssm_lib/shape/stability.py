@@ -41,14 +41,31 @@ def _directions(model, k: int) -> np.ndarray:
 def _pca(flat: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """The first ``k`` principal directions (unit rows) and all variance ratios of the rows of
     ``flat`` (n, d): the model's own fit on its weighted features, through the n x n Gram
-    matrix (n is far below d, so a refit costs milliseconds and B = 200 is cheap)."""
-    a = flat - flat.mean(axis=0)
-    var, u = np.linalg.eigh(a @ a.T)
+    matrix (n is far below d)."""
+    return _pca_rows(flat, np.arange(len(flat)), k, flat @ flat.T)
+
+
+def _pca_rows(
+    flat: np.ndarray, idx: np.ndarray, k: int, gram: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_pca` of ``flat[idx]`` (rows may repeat: a bootstrap resample) from ``gram`` =
+    ``flat @ flat.T``, computed once for every refit: the resample's centred Gram is
+    H G[idx, idx] H, and its directions B^T u_j come from one (d, n) x (n, k) product, so
+    a refit costs m^2 + n d k, not m^2 d (a second at n = 384, d = 40,000)."""
+    idx = np.asarray(idx)
+    g = gram[np.ix_(idx, idx)]
+    r = g.mean(axis=0)
+    var, u = np.linalg.eigh(g - r[:, None] - r[None, :] + r.mean())
     order = np.argsort(var)[::-1]
     var, u = var[order], u[:, order]
     keep = var > 1e-10 * max(var[0], 1e-300)
     var, u = var[keep], u[:, keep]
-    v = (a.T @ u[:, :k]).T
+    uk = u[:, :k]
+    coef = np.zeros((len(flat), uk.shape[1]))
+    np.add.at(coef, idx, uk)  # sum of the rows' weights, a repeated row counted each time
+    counts = np.bincount(idx, minlength=len(flat)).astype(float)
+    mean = flat.T @ counts / len(idx)
+    v = (flat.T @ coef - np.outer(mean, uk.sum(axis=0))).T
     return v / np.linalg.norm(v, axis=1, keepdims=True), var / var.sum()
 
 
@@ -116,16 +133,17 @@ def mode_stability(
     n = len(flat)
     k = min(int(n_modes or model.n_components_), model.n_components_)
     ref = _directions(model, k)
+    gram = flat @ flat.T  # once: every refit below is a resample of these rows
     boot = np.zeros((int(n_boot), k))
     for b in range(int(n_boot)):
         idx = rng.randint(0, n, n)
         while len(np.unique(idx)) < 3:  # a model needs shapes that differ
             idx = rng.randint(0, n, n)
-        boot[b] = match_modes(ref, _pca(flat[idx], k + 2)[0])
+        boot[b] = match_modes(ref, _pca_rows(flat, idx, k + 2, gram)[0])
     left = range(n) if left_out is None else [int(i) for i in left_out]
     loo = np.zeros((len(left), k))
     for row, i in enumerate(left):
-        loo[row] = match_modes(ref, _pca(np.delete(flat, i, axis=0), k + 2)[0])
+        loo[row] = match_modes(ref, _pca_rows(flat, np.r_[0:i, i + 1 : n], k + 2, gram)[0])
     stick = broken_stick(model.n_components_)[:k]
     par = parallel_analysis(model, X, n_parallel, rng)[:k]
     ratio = np.asarray(model.explained_variance_ratio_[:k])
