@@ -4,6 +4,7 @@
     python benchmarks/bench_scale.py [--n 24 96 384] [--out DIR] [--workers 2] [--grid 1.5]
     python benchmarks/bench_scale.py --loo REGISTRY [--keep 12]
     python benchmarks/bench_scale.py --table DIR/bench_scale.json
+    python benchmarks/bench_scale.py --pca REGISTRY
 
 The synthetic surfaces are marched on a ``--grid`` of 1.5 mm (the demo's 1 mm costs about twice
 as much per aorta; N = 384 at 1 mm would take most of 2 h of 2 cores). For each N, in a fresh
@@ -175,6 +176,37 @@ def loo_shortcut(registry: Path, keep: int) -> None:
         print(f"| PC{k + 1} | {a0[k]:.1f} | {a1[k]:.1f} |")
 
 
+def pca_profile(registry: Path) -> None:
+    """The pca stage's computations with its defaults on the registry's latest ``align``
+    entry, each timed: the fit, the evaluation curves, the block evaluation, the stability."""
+    from ssm_lib.io.dataset import dataset_to_dense
+    from ssm_lib.pipeline.registry import Registry
+    from ssm_lib.pipeline.steps.pca import fit_shape_model, model_evaluation, model_shapes
+    from ssm_lib.shape.evaluation import block_evaluation, left_out_subset
+    from ssm_lib.shape.stability import mode_stability
+
+    e = Registry(registry).entry("align", "latest")
+    shapes = model_shapes(dataset_to_dense(e.open_dataset("data")), e.open_dataset("vessels"))
+    n = len(shapes.X)
+    left = left_out_subset(n, 100)
+    steps = {
+        "fit": lambda: fit_shape_model(shapes, 1.0, 0, "auto", 0, 1.0, 1.0),
+        "evaluation": lambda m: model_evaluation(
+            m, shapes.X, n_samples=200, random_state=0, max_modes=30, left_out=left
+        ),
+        "blocks": lambda m: block_evaluation(m, shapes.X, max_modes=30, samples=left),
+        "stability": lambda m: mode_stability(m, shapes.X, 10, n_boot=200, left_out=left),
+    }
+    t0 = time.perf_counter()
+    model = steps.pop("fit")()
+    print(f"{n} shapes x {shapes.X.shape[1]} rows\n| step | s |\n|---|---|")
+    print(f"| fit | {time.perf_counter() - t0:.1f} |")
+    for name, step in steps.items():
+        t0 = time.perf_counter()
+        step(model)
+        print(f"| {name} | {time.perf_counter() - t0:.1f} |", flush=True)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, nargs="+", default=[24, 96, 384])
@@ -185,10 +217,13 @@ def main() -> None:
     )
     ap.add_argument("--loo", type=Path, help="measure the leave-one-out shortcut on REGISTRY")
     ap.add_argument("--keep", type=int, default=12)
+    ap.add_argument("--pca", type=Path, help="time the pca stage's computations on REGISTRY")
     ap.add_argument("--table", type=Path, help="print the tables of a saved bench_scale.json")
     args = ap.parse_args()
     if args.loo:
         return loo_shortcut(args.loo, args.keep)
+    if args.pca:
+        return pca_profile(args.pca)
     if args.table:
         rows = {int(n): r for n, r in json.loads(args.table.read_text()).items()}
         return print_table(rows)
