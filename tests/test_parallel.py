@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import os
 import time
+from pathlib import Path
 
 import dask
 import pytest
@@ -144,20 +145,26 @@ def test_existing_scheduler_is_used_and_left_running():
 
 @pytest.mark.slow
 def test_one_cluster_for_a_run_serves_every_call_and_keeps_dead_workers_unretried():
-    """local_cluster (the one ``ssm run`` starts for all its stages): two calls run in the same
-    worker process; a sample whose worker dies is recorded as died, not retried (the cluster's
-    allowed-failures is 0), and the next call still runs on the replaced worker."""
+    """local_cluster (the one ``ssm run`` starts for all its stages, in a process of its own):
+    two calls run in the same worker process; a sample whose worker dies is recorded as died,
+    not retried (the cluster's allowed-failures is 0), and the next call still runs on the
+    replaced worker. The cluster's workers do not see this test module, so the functions are
+    builtins: ``os.readlink("/proc/self")`` is the worker's pid, ``os._exit(1)`` kills it."""
     from ssm_lib.pipeline.parallel import local_cluster
 
+    if not Path("/proc/self").is_symlink():
+        pytest.skip("needs /proc (Linux)")
+    pid = {"a": "/proc/self"}
     with local_cluster(1) as address:
-        first, _ = map_samples(worker_pid, {"a": 0}, scheduler=address, progress=False)
-        again, _ = map_samples(worker_pid, {"b": 0}, scheduler=address, progress=False)
-        assert first["a"] == again["b"] != os.getpid()
-        items = {"s1": ("die",), "s2": ("ok", 0.0, 2)}
-        results, failed = map_samples(work, items, scheduler=address, progress=False, stage="t")
-        assert results == {"s2": 2} and "died" in failed["s1"]
-        after, _ = map_samples(worker_pid, {"c": 0}, scheduler=address, progress=False)
-        assert after["c"] != first["a"]  # the nanny's new process
+        first, _ = map_samples(os.readlink, pid, scheduler=address, progress=False)
+        again, _ = map_samples(os.readlink, pid, scheduler=address, progress=False)
+        assert first == again and int(first["a"]) != os.getpid()
+        results, failed = map_samples(
+            os._exit, {"s1": 1}, scheduler=address, progress=False, stage="t", require_one=False
+        )
+        assert results == {} and "died" in failed["s1"]
+        after, _ = map_samples(os.readlink, pid, scheduler=address, progress=False)
+        assert after["a"] != first["a"]  # the nanny's new process
 
 
 def test_empty_and_invalid():

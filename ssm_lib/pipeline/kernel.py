@@ -183,20 +183,26 @@ def execute_notebook(
             )
         except BaseException as exc:  # noqa: BLE001 -- handed to the main thread
             outcome["error"] = exc
+        finally:
+            done.set()
 
+    # The main thread waits on an Event, not on Thread.join: a join that Ctrl-C interrupts
+    # can leave the thread reported dead while it runs (CPython gh-90882), and the kernel was
+    # then killed at once instead of given its grace to stop.
+    done = threading.Event()
     thread = threading.Thread(target=work, name=f"papermill-{stage}", daemon=True)
     thread.start()
     try:
-        while thread.is_alive():
-            thread.join(0.2)
+        while not done.wait(0.2):
+            pass
     except KeyboardInterrupt:
         kernel.interrupt()
         try:
-            thread.join(grace)
+            done.wait(grace)
         except KeyboardInterrupt:
             pass  # a second Ctrl-C: do not wait for the cluster to close
         kernel.kill()
-        thread.join(10.0)
+        done.wait(10.0)
         if stream is not None:
             stream.end_line()
         raise StageInterrupted(f"during stage {stage}: its entry was not written") from None

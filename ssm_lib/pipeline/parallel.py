@@ -23,6 +23,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import os
+import signal
 import time
 import uuid
 from collections import Counter, deque
@@ -168,25 +169,72 @@ def _run_serial(func, items, stage, results, failed, bar) -> None:
 
 
 @contextmanager
-def local_cluster(workers: int, env: dict[str, str] | None = None):
+def local_cluster(workers: int, env: dict[str, str] | None = None, timeout: float = 120.0):
     """A ``LocalCluster`` of ``workers`` processes (one thread each) for the whole of one
     ``ssm run``; yields its scheduler's address, which each stage's kernel connects to (starting
     a cluster per stage cost about 3 s each: the scheduler, the worker processes and their
-    imports). ``env``: variables the worker processes get (the kernels' own, see
-    :func:`ssm_lib.pipeline.console.kernel_env`)."""
+    imports). ``env``: variables the cluster's processes get (the kernels' own, see
+    :func:`ssm_lib.pipeline.console.kernel_env`).
+
+    The cluster runs in a process of its own session (``python -m ssm_lib.pipeline.parallel``),
+    as a kernel does: Ctrl-C in the terminal reaches the runner, which stops the stage's kernel
+    (it cancels its tasks), not the workers in the middle of a task. It ends when the runner
+    closes its stdin, or dies."""
+    import subprocess
+    import sys
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="ssm-cluster-") as tmp:
+        address_file = os.path.join(tmp, "address")
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "ssm_lib.pipeline.parallel", str(int(workers)), address_file],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.DEVNULL,
+            env={**os.environ, **(env or {})},
+            start_new_session=True,
+        )
+        try:
+            deadline = time.monotonic() + timeout
+            while not os.path.exists(address_file):
+                if proc.poll() is not None or time.monotonic() > deadline:
+                    raise RuntimeError(
+                        f"the local dask cluster did not start (exit {proc.poll()}); run "
+                        "again with -v to see why, or give --workers 0"
+                    )
+                time.sleep(0.1)
+            with open(address_file, encoding="utf-8") as f:
+                yield f.read().strip()
+        finally:
+            proc.stdin.close()  # the cluster process closes the cluster and ends
+            try:
+                proc.wait(30)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+
+
+def _serve_cluster(workers: int, address_file: str) -> None:
+    """The cluster process of :func:`local_cluster`: start the cluster, write its address
+    (renamed into place, so it is read whole), and keep it until stdin closes."""
+    import sys
+
     import dask
     import distributed
 
     # Read by the Scheduler when it is created: a task whose worker died is not retried.
     with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
-        cluster = _new_local_cluster(distributed, workers, env)
+        cluster = _new_local_cluster(distributed, workers)
     try:
-        yield cluster.scheduler_address
+        tmp = address_file + ".tmp"
+        with open(tmp, "w", encoding="utf-8") as f:
+            f.write(cluster.scheduler_address)
+        os.replace(tmp, address_file)
+        sys.stdin.read()  # until the runner closes it, or dies
     finally:
         cluster.close()
 
 
-def _new_local_cluster(distributed, n: int, env: dict[str, str] | None = None):
+def _new_local_cluster(distributed, n: int):
     # silence_logs sets the distributed loggers' level here (the scheduler) and in each
     # worker process: a sample's failure is in `failed` with its reason, and dask's own
     # "Compute Failed" block (and its shutdown races) would repeat it with a traceback.
@@ -201,7 +249,6 @@ def _new_local_cluster(distributed, n: int, env: dict[str, str] | None = None):
         dashboard_address=None,
         scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
         silence_logs=dask_log_level(),
-        **({"env": env} if env else {}),
     )
 
 
@@ -324,3 +371,9 @@ def _error_message(stage: str, sample: str, exc: BaseException) -> str:
     if text.startswith("["):  # already "[stage] sample: ..."
         return text
     return f"[{stage}] {sample}: {type(exc).__name__}" + (f": {text}" if text else "")
+
+
+if __name__ == "__main__":  # the cluster process of local_cluster
+    import sys
+
+    _serve_cluster(int(sys.argv[1]), sys.argv[2])
