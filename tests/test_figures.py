@@ -248,17 +248,16 @@ def test_plane_triangulation_covers_the_periodic_domain():
     np.testing.assert_array_equal(tri.y, eta[src])
 
 
-def test_whole_reconstructions_draw_each_sample_whole(tmp_path):
-    """A whole-aorta model's reconstructions (the tube cohort with three straight vessels): the
-    figure is made at its declared size, one panel per sample with its name."""
+def _whole_model(n_samples: int = 4):
+    """The tube cohort with three straight vessels as stage 11 gets it: (its pca dataset, the
+    model, the aligned cohort as Dense, the model's shapes, the sample ids)."""
     from figure_fixtures import whole_inputs
 
     from ssm_lib.io.dataset import Dense
     from ssm_lib.pipeline.steps.pca import Shapes
-    from ssm_lib.pipeline.steps.reconstruct import reconstruction_dataset
     from ssm_lib.shape.model import ShapeModel
 
-    w = whole_inputs(n_samples=4)
+    w = whole_inputs(n_samples=n_samples)
     model_ds = w["pca"]
     model = ShapeModel.from_dataset(model_ds)
     npar = model.n_parent_
@@ -267,6 +266,15 @@ def test_whole_reconstructions_draw_each_sample_whole(tmp_path):
         w["shapes"][:, :npar], ids, ["x", "y", "z", "gsdf"], {}, model_ds["grid_faces"].values, {}
     )
     shapes = Shapes(w["shapes"], ids, npar, ["BCA", "LCCA", "LSA"], model_ds.attrs["vessel_k"], {})
+    return model_ds, model, dense, shapes, ids
+
+
+def test_whole_reconstructions_draw_each_sample_whole(tmp_path):
+    """A whole-aorta model's reconstructions (the tube cohort with three straight vessels): the
+    figure is made at its declared size, one panel per sample with its name."""
+    from ssm_lib.pipeline.steps.reconstruct import reconstruction_dataset
+
+    model_ds, model, dense, shapes, _ = _whole_model()
     recon = reconstruction_dataset(model, dense, [model.n_components_], shapes)
     records = figures.write_figures(
         {"pca": model_ds, "reconstruct": recon}, tmp_path, figures=["whole_reconstructions"]
@@ -281,23 +289,11 @@ def test_reconstructions_stored_for_the_first_samples_only_and_the_rest_from_the
     """Stage 11 keeps every sample's errors but the shapes of its first shape_samples only
     (float32): the figures' shape of a stored sample and of one rebuilt from the model's
     scores agree with the float64 reconstruction within float32's rounding (1e-3 mm)."""
-    from figure_fixtures import whole_inputs
-
-    from ssm_lib.io.dataset import Dense
-    from ssm_lib.pipeline.steps.pca import Shapes
     from ssm_lib.pipeline.steps.reconstruct import reconstruction_dataset
-    from ssm_lib.shape.model import ShapeModel
     from ssm_lib.viz.fig_model import _recon_shapes
 
-    w = whole_inputs(n_samples=4)
-    model_ds = w["pca"]
-    model = ShapeModel.from_dataset(model_ds)
+    model_ds, model, dense, shapes, ids = _whole_model()
     npar = model.n_parent_
-    ids = [str(s) for s in model_ds["sample"].values]
-    dense = Dense(
-        w["shapes"][:, :npar], ids, ["x", "y", "z", "gsdf"], {}, model_ds["grid_faces"].values, {}
-    )
-    shapes = Shapes(w["shapes"], ids, npar, ["BCA", "LCCA", "LSA"], model_ds.attrs["vessel_k"], {})
     k = model.n_components_
     recon = reconstruction_dataset(model, dense, [1, k], shapes, shape_samples=2)
     assert recon.sizes["sample"] == 4 and list(recon["shape_sample"].values) == ids[:2]
@@ -305,5 +301,5 @@ def test_reconstructions_stored_for_the_first_samples_only_and_the_rest_from_the
     for i in (0, 3):  # stored, and rebuilt from the scores
         got = _recon_shapes(recon, model_ds, ids[i], [1, k])
         for n in (1, k):
-            exact = model.reconstruct(w["shapes"][i : i + 1], n)[0, :npar]
+            exact = model.reconstruct(shapes.X[i : i + 1], n)[0, :npar]
             np.testing.assert_allclose(got[n], exact, atol=1e-3)
