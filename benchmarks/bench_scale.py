@@ -5,6 +5,7 @@
     python benchmarks/bench_scale.py --loo REGISTRY [--keep 12]
     python benchmarks/bench_scale.py --table DIR/bench_scale.json
     python benchmarks/bench_scale.py --pca REGISTRY
+    python benchmarks/bench_scale.py --spec REGISTRY [--candidates 1 2 4 8 16]
 
 The synthetic surfaces are marched on a ``--grid`` of 1.5 mm (the demo's 1 mm costs about twice
 as much per aorta; N = 384 at 1 mm would take most of 2 h of 2 cores). For each N, in a fresh
@@ -176,6 +177,40 @@ def loo_shortcut(registry: Path, keep: int) -> None:
         print(f"| PC{k + 1} | {a0[k]:.1f} | {a1[k]:.1f} |")
 
 
+def spec_shortlist(registry: Path, ks: list[int]) -> None:
+    """The specificity's shortlist (``candidates`` = k nearest by RMS distance) against the
+    exact nearest over every training shape, on the registry's latest ``align`` entry: per
+    k, the largest and mean difference of a random shape's distance (mm), the share of random
+    shapes whose distance differs, the curve's largest difference, and the seconds."""
+    from ssm_lib.io.dataset import dataset_to_dense
+    from ssm_lib.pipeline.registry import Registry
+    from ssm_lib.pipeline.steps.pca import fit_shape_model, model_shapes
+    from ssm_lib.shape.evaluation import specificity
+
+    e = Registry(registry).entry("align", "latest")
+    shapes = model_shapes(dataset_to_dense(e.open_dataset("data")), e.open_dataset("vessels"))
+    model = fit_shape_model(shapes, 1.0, 0, "auto", 0, 1.0, 1.0)
+    n, ms = len(shapes.X), range(1, min(30, len(shapes.X) - 2) + 1)
+    t0 = time.perf_counter()
+    exact = specificity(model, shapes.X, ms, n_samples=200, random_state=0)
+    t_exact = time.perf_counter() - t0
+    print(f"{n} shapes, 200 random shapes x {len(ms)} mode counts; exact: {t_exact:.1f} s")
+    print(
+        "| k | s | random shapes differing | largest difference (mm) | mean (mm) "
+        "| curve's largest difference (mm) |\n|---|---|---|---|---|---|"
+    )
+    for k in ks:
+        t0 = time.perf_counter()
+        short = specificity(model, shapes.X, ms, n_samples=200, random_state=0, candidates=k)
+        dt = time.perf_counter() - t0
+        d = short.values - exact.values
+        print(
+            f"| {k} | {dt:.1f} | {100 * np.mean(d > 1e-9):.2f} % | {d.max():.2e} | "
+            f"{d.mean():.1e} | {np.abs(short.mean - exact.mean).max():.2e} |",
+            flush=True,
+        )
+
+
 def pca_profile(registry: Path) -> None:
     """The pca stage's computations with its defaults on the registry's latest ``align``
     entry, each timed: the fit, the evaluation curves, the block evaluation, the stability."""
@@ -217,11 +252,15 @@ def main() -> None:
     )
     ap.add_argument("--loo", type=Path, help="measure the leave-one-out shortcut on REGISTRY")
     ap.add_argument("--keep", type=int, default=12)
+    ap.add_argument("--spec", type=Path, help="measure the specificity's shortlist on REGISTRY")
+    ap.add_argument("--candidates", type=int, nargs="+", default=[1, 2, 4, 8, 16])
     ap.add_argument("--pca", type=Path, help="time the pca stage's computations on REGISTRY")
     ap.add_argument("--table", type=Path, help="print the tables of a saved bench_scale.json")
     args = ap.parse_args()
     if args.loo:
         return loo_shortcut(args.loo, args.keep)
+    if args.spec:
+        return spec_shortlist(args.spec, args.candidates)
     if args.pca:
         return pca_profile(args.pca)
     if args.table:

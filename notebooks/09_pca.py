@@ -30,6 +30,7 @@ radius_weight: float = 1.0  # weight of the vessel radii against the parent's co
 n_components: int = 0  # modes kept (0: all)
 svd_solver: str = "auto"  # auto, full or randomized
 specificity_samples: int = 200  # random shapes per mode count for the specificity
+specificity_candidates: int = 16  # nearest by RMS distance searched exactly (0: every shape)
 seed: int = 0  # random state of the solver and of the specificity
 bootstrap: int = 200  # bootstrap refits for the modes' stability (0: none)
 stability_modes: int = 10  # modes whose stability is measured
@@ -89,12 +90,15 @@ variance_table(model).head(15)
 # ## Evaluation: compactness, generalization (leave-one-out) and specificity
 
 # %%
-# On a large cohort the leave-one-out fits leave out loo_samples shapes evenly spaced, not all.
+# On a large cohort the leave-one-out fits leave out loo_samples shapes evenly spaced, not all;
+# the specificity looks for a random shape's nearest among its specificity_candidates nearest
+# by RMS distance, which the scores give without a mesh.
 left_out = left_out_subset(len(shapes.X), loo_samples)
 evaluation = model_evaluation(
     model,
     shapes.X,
     n_samples=specificity_samples,
+    candidates=specificity_candidates,
     random_state=seed,
     max_modes=evaluation_modes,
     left_out=left_out,

@@ -355,3 +355,42 @@ def test_leave_one_out_through_the_gram_matrix_is_the_refit_of_the_others():
         for m in range(m_max):
             recon = recon + scores[m] * est.components_[m]
             np.testing.assert_allclose(got[row, m], recon / est.weight_, atol=1e-9, rtol=0)
+
+
+def test_rms_distances_from_the_scores_are_the_meshes_ones():
+    """rms_distances (from the scores, no mesh) equals the root-mean-square point distance
+    of the generated meshes to each training shape within 1e-9 mm, with a GSDF weight and
+    unequal vertex weights (a vessel block) in the model."""
+    from ssm_lib.shape.evaluation import rms_distances
+
+    rng = np.random.default_rng(5)
+    n, v = 25, 600
+    base = rng.normal(0, 20, (v, 4))
+    x = base[None] + rng.normal(0, 1, (n, 1, 1)) * rng.normal(0, 2, (v, 4))[None]
+    x = x + rng.normal(0, 0.4, (n, v, 4))
+    m = ShapeModel(gsdf_weight=2.0, vessel_points=100, vessel_weight=0.5, radius_weight=3.0)
+    m = m.fit(x)
+    s = rng.normal(0, 1, (6, 5)) * np.sqrt(m.explained_variance_[:5])
+    y = m.inverse_transform(s)[..., :3]
+    direct = np.sqrt(((y[:, None] - x[None, ..., :3]) ** 2).sum(-1).mean(-1))
+    np.testing.assert_allclose(rms_distances(m, x, s), direct, atol=1e-9)
+
+
+def test_specificity_shortlist_is_exact_with_enough_candidates_and_never_below():
+    """The shortlist (nearest among the k nearest by RMS distance) never reports less than the
+    exact nearest (it searches a subset), and with k as large as the nearest's RMS rank it is
+    the exact value; here 4 of 30 suffice, and 1 candidate differs for some random shapes."""
+    rng = np.random.default_rng(0)
+    n, v = 30, 800
+    base = rng.normal(0, 10, (v, 4))
+    x = base[None] + rng.normal(0, 1, (n, 1, 1)) * rng.normal(0, 1, (v, 4))[None]
+    x = x + rng.normal(0, 0.3, (n, v, 4))
+    m = ShapeModel(gsdf_weight=2.0).fit(x)
+    exact = specificity(m, x, range(1, 6), n_samples=100)
+    for k in (1, 2, 4, n, n + 5):
+        short = specificity(m, x, range(1, 6), n_samples=100, candidates=k)
+        assert (short.values >= exact.values - 1e-9).all()
+    assert (
+        np.abs(specificity(m, x, range(1, 6), 100, candidates=4).values - exact.values).max() < 1e-9
+    )
+    assert (specificity(m, x, range(1, 6), 100, candidates=1).values > exact.values + 1e-9).any()

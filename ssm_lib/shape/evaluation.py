@@ -223,6 +223,7 @@ def specificity(
     n_modes: Sequence[int] | None = None,
     n_samples: int = 200,
     random_state=0,
+    candidates: int = 0,
 ) -> Curve:
     """Specificity (ShapeWorks): do the model's random shapes look like real ones?
 
@@ -240,6 +241,13 @@ def specificity(
     n_samples : int
         Random shapes per mode count.
     random_state : int, RandomState or None
+    candidates : int
+        0 (default): the exact nearest over every training shape, a cost of n_samples x
+        n_train meshes per mode count. k > 0: the nearest among each random shape's k nearest
+        training shapes by root-mean-square point distance, which comes from the scores at
+        almost no cost (:func:`rms_distances`); the mean distance is at most the RMS one
+        (Jensen), so the shortlist holds the shapes close by both. It never reports less than
+        the exact value; how much more is measured by ``benchmarks/bench_scale.py --spec``.
 
     Returns
     -------
@@ -247,7 +255,7 @@ def specificity(
         ``values`` of shape (n_samples, len(n_modes)): each random shape's distance.
     """
     check_is_fitted(model, "components_")
-    xt = model._check(X_train, "X_train")[..., :3]
+    x = model._check(X_train, "X_train")
     ms = (
         np.arange(1, model.n_components_ + 1)
         if n_modes is None
@@ -257,11 +265,73 @@ def specificity(
         raise ValueError(f"n_modes must lie in 1..{model.n_components_}, got {ms.tolist()}")
     rng = check_random_state(random_state)
     z = rng.standard_normal((int(n_samples), int(ms.max())))
+    k = int(candidates)
+    shortlist = 0 < k < len(x)
+    xt = x[..., :3] if shortlist else np.ascontiguousarray(x[..., :3], dtype=np.float64)
+    terms = _rms_terms(model, x, int(ms.max())) if shortlist else None
     values = np.empty((int(n_samples), len(ms)))
     for col, m in enumerate(ms):
         shapes = _generate_quiet(model, z[:, :m])[..., :3]  # normal draws pass 3 sd
-        values[:, col] = nearest_distance(shapes, xt)
+        if shortlist:
+            rms = _rms_from_terms(terms, z[:, :m] * np.sqrt(model.explained_variance_[:m]))
+            near = np.argpartition(rms, k - 1, axis=1)[:, :k]
+            values[:, col] = nearest_among(shapes, xt, near)
+        else:
+            values[:, col] = nearest_distance(shapes, xt)
     return Curve(ms, values.mean(axis=0), values.std(axis=0), values)
+
+
+def rms_distances(model: ShapeModel, X, scores) -> np.ndarray:
+    """The root-mean-square point distance (x, y, z, mm) of each shape the model makes from
+    ``scores`` (c, j) to each shape of ``X`` (n, v, 4), shape (c, n), without making a mesh:
+    with y = mu + S C (C: the first j modes' x, y, z, unweighted), |y - x_i|^2 = |mu - x_i|^2
+    + 2 s . C (mu - x_i) + s C C^T s, whose terms are (n,), (j, n) and (j, j) products."""
+    s = np.atleast_2d(np.asarray(scores, dtype=np.float64))
+    return _rms_from_terms(_rms_terms(model, model._check(X), s.shape[1]), s)
+
+
+def _rms_terms(model: ShapeModel, x: np.ndarray, j: int):
+    """|mu - x_i|^2 (n,), C (mu - x_i) (j, n) and C C^T (j, j) of :func:`rms_distances`, for
+    the first j modes (any first m <= j of them are their leading rows and block)."""
+    n, v = len(x), model.n_vertices_
+    c = np.zeros((j, v, 4))
+    c[..., :3] = model.components_[:j, :, :3] / model.weight_[:, :3]
+    cf = c.reshape(j, -1)
+    mu = np.zeros((v, 4))
+    mu[:, :3] = model.mean_[:, :3]
+    cx = np.empty((n, j))
+    step = max(1, int(2**23 // max(1, v * 4)))  # blocks of ~64 MB: X is not copied
+    for i in range(0, n, step):
+        cx[i : i + step] = x[i : i + step].reshape(-1, v * 4) @ cf.T
+    p = (cf @ mu.ravel())[:, None] - cx.T
+    xyz = x[..., :3]
+    e = float((mu * mu).sum()) - 2.0 * np.einsum("nvk,vk->n", xyz, mu[:, :3])
+    e += np.einsum("nvk,nvk->n", xyz, xyz)
+    return e, p, cf @ cf.T, v
+
+
+def _rms_from_terms(terms, s: np.ndarray) -> np.ndarray:
+    e, p, q, v = terms
+    m = s.shape[1]
+    sq = e[None] + 2.0 * (s @ p[:m]) + np.einsum("cj,jk,ck->c", s, q[:m, :m], s)[:, None]
+    return np.sqrt(np.maximum(sq, 0.0) / v)
+
+
+def nearest_among(shapes: np.ndarray, train: np.ndarray, candidates: np.ndarray) -> np.ndarray:
+    """For each shape (c, v, 3), its mean point distance (mm) to the nearest of its own
+    ``candidates`` (c, k), indices into ``train`` (n, v, 3): each training shape is visited
+    once, for the shapes that list it."""
+    shapes = np.ascontiguousarray(shapes, dtype=np.float64)
+    g2 = np.einsum("cvk,cvk->cv", shapes, shapes)
+    best = np.full(len(shapes), np.inf)
+    for t in np.unique(candidates):
+        rows = np.flatnonzero((candidates == t).any(axis=1))
+        x = np.asarray(train[t], dtype=np.float64)
+        d2 = g2[rows] + np.einsum("vk,vk->v", x, x)[None]
+        d2 -= 2.0 * np.einsum("cvk,vk->cv", shapes[rows], x)
+        np.maximum(d2, 0.0, out=d2)
+        best[rows] = np.minimum(best[rows], np.sqrt(d2, out=d2).mean(axis=1))
+    return best
 
 
 def nearest_distance(shapes: np.ndarray, train: np.ndarray) -> np.ndarray:

@@ -111,6 +111,7 @@ def model_evaluation(
     random_state=0,
     max_modes: int | None = None,
     left_out=None,
+    candidates: int = 0,
 ) -> xr.Dataset:
     """:func:`evaluation_dataset` (up to ``max_modes``, leaving out ``left_out``), or, with
     fewer than 3 shapes (leave-one-out needs a model of at least 2 others), an empty dataset
@@ -124,6 +125,7 @@ def model_evaluation(
         n_samples=n_samples,
         random_state=random_state,
         generalization_samples=left_out,
+        specificity_candidates=candidates,
     )
     ds.attrs["generalization_left_out"] = len(X) if left_out is None else len(left_out)
     return ds
@@ -184,6 +186,7 @@ def evaluation_dataset(
     n_samples: int = 200,
     random_state=0,
     generalization_samples: Sequence[int] | None = None,
+    specificity_candidates: int = 0,
 ) -> xr.Dataset:
     """The three ShapeWorks curves on a common ``n_modes`` = 1..M axis, as a Dataset.
 
@@ -199,6 +202,8 @@ def evaluation_dataset(
         Random shapes per mode count for :func:`specificity`, and their seed.
     generalization_samples : sequence of int, optional
         Shapes left out in :func:`generalization` (default all).
+    specificity_candidates : int
+        :func:`specificity`'s ``candidates`` (default 0: the exact nearest shape).
 
     Returns
     -------
@@ -213,7 +218,14 @@ def evaluation_dataset(
     if m < 1:
         raise ValueError(f"the evaluation needs at least 3 shapes and 1 mode (M = {m})")
     gen = generalization(X, m, model=model, samples=generalization_samples)
-    spec = specificity(model, X, range(1, m + 1), n_samples=n_samples, random_state=random_state)
+    spec = specificity(
+        model,
+        X,
+        range(1, m + 1),
+        n_samples=n_samples,
+        random_state=random_state,
+        candidates=specificity_candidates,
+    )
     ds = xr.Dataset(
         {
             "compactness": (
@@ -243,6 +255,7 @@ def evaluation_dataset(
         coords={"n_modes": ("n_modes", np.arange(1, m + 1), {"long_name": "number of modes"})},
     )
     ds.attrs["specificity_samples"] = int(n_samples)
+    ds.attrs["specificity_candidates"] = int(specificity_candidates)
     return ds
 
 
