@@ -61,7 +61,7 @@ from ssm_lib.pipeline.steps.pca import (
     model_shapes,
     variance_table,
 )
-from ssm_lib.shape.evaluation import block_evaluation, left_out_subset
+from ssm_lib.shape.evaluation import block_evaluation, left_out_subset, loo_errors
 from ssm_lib.shape.stability import mode_stability, stability_dataset
 from ssm_lib.viz.fig_model import stability_figure
 from ssm_lib.viz.figures import show_figures
@@ -94,6 +94,10 @@ variance_table(model).head(15)
 # the specificity looks for a random shape's nearest among its specificity_candidates nearest
 # by RMS distance, which the scores give without a mesh.
 left_out = left_out_subset(len(shapes.X), loo_samples)
+# the leave-one-out reconstructions, once for the curves and the blocks below
+loo = (
+    loo_errors(shapes.X, evaluation_modes or None, model, left_out) if len(shapes.X) >= 3 else None
+)
 evaluation = model_evaluation(
     model,
     shapes.X,
@@ -102,6 +106,7 @@ evaluation = model_evaluation(
     random_state=seed,
     max_modes=evaluation_modes,
     left_out=left_out,
+    loo=loo,
 )
 if evaluation.data_vars:
     display(evaluation.to_dataframe().head(15))
@@ -114,7 +119,9 @@ else:
 # training shapes and leave-one-out generalization, against the number of modes.
 
 # %%
-blocks = block_evaluation(model, shapes.X, max_modes=evaluation_modes or None, samples=left_out)
+blocks = block_evaluation(
+    model, shapes.X, max_modes=evaluation_modes or None, samples=left_out, loo=loo
+)
 display(blocks.to_dataframe().unstack("block").head(12))
 
 # %% [markdown]

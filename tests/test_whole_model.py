@@ -129,3 +129,26 @@ def test_the_explorer_page_carries_the_vessels():
     plus = np.asarray(v["mean"]) + np.asarray(v["basis"][0])
     np.testing.assert_allclose(plus.reshape(K, 4), m.generate([1.0])[N_PARENT:], atol=2e-3)
     assert '"name":"LSA"' in explorer_html(ds, n_modes=2).replace(" ", "")
+
+
+def test_one_leave_one_out_serves_the_curve_and_the_blocks():
+    """The leave-one-out errors computed once (loo_errors) give the same generalization curve
+    as the mean point distance over every row of each left-out reconstruction (1e-12 mm: the
+    blocks' means weighted by their rows), and the same block evaluation as computing it
+    again; a loo of other left-out shapes is not reused."""
+    from ssm_lib.shape.evaluation import _loo_reconstructions, generalization, loo_errors
+    from ssm_lib.shape.model import point_distance
+
+    x, _, _ = cohort(n=10, seed=3)
+    m = ShapeModel(vessel_points=K, vessel_weight=0.5).fit(x)
+    loo = loo_errors(x, 5, m, [1, 4, 7])
+    direct = np.zeros((3, 5))
+    for row, k, shape, truth in _loo_reconstructions(x, m, 5, [1, 4, 7]):
+        direct[row, k] = point_distance(shape, truth).mean()
+    gen = generalization(x, 5, model=m, samples=[1, 4, 7], loo=loo)
+    np.testing.assert_allclose(gen.values, direct, atol=1e-12)
+    shared = block_evaluation(m, x, max_modes=5, samples=[1, 4, 7], loo=loo)
+    again = block_evaluation(m, x, max_modes=5, samples=[1, 4, 7])
+    assert shared.identical(again)
+    other = generalization(x, 5, model=m, samples=[0, 2], loo=loo)
+    assert other.values.shape == (2, 5)

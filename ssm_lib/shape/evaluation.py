@@ -39,6 +39,7 @@ def generalization(
     max_modes: int | None = None,
     model: ShapeModel | None = None,
     samples: Sequence[int] | None = None,
+    loo: LooErrors | None = None,
 ) -> Curve:
     """Leave-one-out generalization (ShapeWorks): how well a model of the others describes an
     unseen shape.
@@ -57,6 +58,9 @@ def generalization(
         Whose parameters (gsdf_weight, svd_solver, random_state) to use; default ShapeModel().
     samples : sequence of int, optional
         Only leave these out (default all), to bound the cost on large cohorts.
+    loo : LooErrors, optional
+        The errors of :func:`loo_errors`, if already computed for these shapes (it is used
+        when it left out the same shapes with at least ``max_modes`` modes).
 
     Returns
     -------
@@ -65,10 +69,49 @@ def generalization(
     """
     x = _as_shapes(X)
     m_max, left = _loo_plan(len(x), max_modes, samples)
-    values = np.empty((len(left), m_max))
-    for row, m, shape, truth in _loo_reconstructions(x, model, m_max, left):
-        values[row, m] = point_distance(shape, truth).mean()
+    if loo is None or loo.left != left or loo.values.shape[1] < m_max:
+        loo = loo_errors(x, m_max, model, left)
+    values = loo.overall()[:, :m_max]
     return Curve(np.arange(1, m_max + 1), values.mean(axis=0), values.std(axis=0), values)
+
+
+class LooErrors(NamedTuple):
+    """Leave-one-out reconstruction errors (mm): the shapes ``left`` out, and ``values``
+    (n_left, m_max, 3), each left-out shape's :func:`block_errors` with m = 1..m_max modes of a
+    model of the others; ``n_parent`` of the ``n_vertices`` rows are the parent grid's."""
+
+    left: list[int]
+    values: np.ndarray
+    n_parent: int
+    n_vertices: int
+
+    def overall(self) -> np.ndarray:
+        """The mean point distance over every row, (n_left, m_max): the blocks' means
+        weighted by their rows."""
+        parent, vessel = self.values[..., 0], self.values[..., 1]
+        nv = self.n_vertices - self.n_parent
+        if nv == 0:
+            return parent
+        return (self.n_parent * parent + nv * vessel) / self.n_vertices
+
+
+def loo_errors(
+    X,
+    max_modes: int | None = None,
+    model: ShapeModel | None = None,
+    samples: Sequence[int] | None = None,
+) -> LooErrors:
+    """The leave-one-out reconstructions' errors per block, computed once for both
+    :func:`generalization` and :func:`block_evaluation` (pass it as their ``loo``).
+    Parameters as :func:`generalization`'s."""
+    x = _as_shapes(X)
+    m_max, left = _loo_plan(len(x), max_modes, samples)
+    base = ShapeModel() if model is None else model
+    npar = x.shape[1] - int(base.vessel_points)
+    values = np.empty((len(left), m_max, 3))
+    for row, m, shape, truth in _loo_reconstructions(x, model, m_max, left):
+        values[row, m] = block_errors(npar, shape, truth)
+    return LooErrors(left, values, npar, x.shape[1])
 
 
 def left_out_subset(n: int, most: int = 0) -> list[int] | None:
@@ -157,7 +200,11 @@ def block_errors(n_parent: int, shapes, truth) -> np.ndarray:
 
 
 def block_evaluation(
-    model: ShapeModel, X, max_modes: int | None = None, samples: Sequence[int] | None = None
+    model: ShapeModel,
+    X,
+    max_modes: int | None = None,
+    samples: Sequence[int] | None = None,
+    loo: LooErrors | None = None,
 ) -> xr.Dataset:
     """A whole-aorta model's account per block (:data:`BLOCKS`) against the number of modes:
 
@@ -171,7 +218,7 @@ def block_evaluation(
       up to n - 2; NaN beyond, or for fewer than 3 shapes).
 
     ``n_modes`` runs from 0 to the model's modes, or to ``max_modes``; ``samples``: the shapes
-    left out (default all).
+    left out (default all); ``loo``: as :func:`generalization`'s.
     """
     check_is_fitted(model, "components_")
     x = model._check(X)
@@ -201,10 +248,9 @@ def block_evaluation(
     gen = np.full((len(ms), 3), np.nan)
     if len(x) >= 3:
         m_max, left = _loo_plan(len(x), max_modes, samples)
-        vals = np.empty((len(left), m_max, 3))
-        for row, m, shape, truth in _loo_reconstructions(x, model, m_max, left):
-            vals[row, m] = block_errors(npar, shape, truth)
-        gen[1 : m_max + 1] = vals.mean(axis=0)
+        if loo is None or loo.left != left or loo.values.shape[1] < m_max:
+            loo = loo_errors(x, m_max, model, left)
+        gen[1 : m_max + 1] = loo.values[:, :m_max].mean(axis=0)
     coords = {"n_modes": ms, "block": np.array(BLOCKS, dtype=object)}
     return xr.Dataset(
         {

@@ -102,14 +102,28 @@ def _leading(values: np.ndarray, threshold: np.ndarray) -> int:
 def parallel_analysis(model, X, n_iter: int = 50, random_state=0) -> np.ndarray:
     """The 95th percentile, over ``n_iter`` cohorts whose every feature column was permuted
     between samples independently (the covariance destroyed, each feature's spread kept), of
-    each mode's explained variance ratio (the model's weighted features), shape (k,)."""
+    each mode's explained variance ratio (the model's weighted features), shape (k,).
+
+    Only the ratios are needed, so each permuted cohort costs its n x n Gram matrix (float32,
+    accumulated over blocks of columns: a cohort is never permuted whole) and one n x n
+    eigendecomposition; permuting rows within a column keeps its mean, so the centred Gram
+    is H G H."""
     rng = check_random_state(random_state)
+    gen = np.random.default_rng(rng.randint(0, 2**31 - 1))
     flat = _weighted(model, X)
+    n, d = flat.shape
     k = model.n_components_
+    step = max(1, int(2**22 // max(1, n)))  # ~16 MB of float32 per block of columns
+    h = np.eye(n) - 1.0 / n
     ratios = np.zeros((n_iter, k))
     for it in range(n_iter):
-        perm = np.argsort(rng.random_sample(flat.shape), axis=0)
-        r = _pca(np.take_along_axis(flat, perm, axis=0), k)[1][:k]
+        gram = np.zeros((n, n), dtype=np.float64)
+        for j in range(0, d, step):
+            blk = gen.permuted(flat[:, j : j + step].astype(np.float32), axis=0)
+            gram += blk @ blk.T
+        var = np.linalg.eigvalsh(h @ gram @ h)[::-1]
+        var = var[var > 1e-10 * max(var[0], 1e-300)]
+        r = (var / var.sum())[:k]
         ratios[it, : len(r)] = r
     return np.percentile(ratios, 95, axis=0)
 

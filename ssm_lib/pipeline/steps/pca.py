@@ -112,6 +112,7 @@ def model_evaluation(
     max_modes: int | None = None,
     left_out=None,
     candidates: int = 0,
+    loo=None,
 ) -> xr.Dataset:
     """:func:`evaluation_dataset` (up to ``max_modes``, leaving out ``left_out``), or, with
     fewer than 3 shapes (leave-one-out needs a model of at least 2 others), an empty dataset
@@ -126,6 +127,7 @@ def model_evaluation(
         random_state=random_state,
         generalization_samples=left_out,
         specificity_candidates=candidates,
+        loo=loo,
     )
     ds.attrs["generalization_left_out"] = len(X) if left_out is None else len(left_out)
     return ds
@@ -187,6 +189,7 @@ def evaluation_dataset(
     random_state=0,
     generalization_samples: Sequence[int] | None = None,
     specificity_candidates: int = 0,
+    loo=None,
 ) -> xr.Dataset:
     """The three ShapeWorks curves on a common ``n_modes`` = 1..M axis, as a Dataset.
 
@@ -204,6 +207,8 @@ def evaluation_dataset(
         Shapes left out in :func:`generalization` (default all).
     specificity_candidates : int
         :func:`specificity`'s ``candidates`` (default 0: the exact nearest shape).
+    loo : LooErrors, optional
+        :func:`~ssm_lib.shape.evaluation.loo_errors` of these shapes, if already computed.
 
     Returns
     -------
@@ -217,7 +222,7 @@ def evaluation_dataset(
     m = m if max_modes is None else min(int(max_modes), m)
     if m < 1:
         raise ValueError(f"the evaluation needs at least 3 shapes and 1 mode (M = {m})")
-    gen = generalization(X, m, model=model, samples=generalization_samples)
+    gen = generalization(X, m, model=model, samples=generalization_samples, loo=loo)
     spec = specificity(
         model,
         X,
