@@ -4,6 +4,7 @@
     python benchmarks/bench_scale.py [--n 24 96 384] [--out DIR] [--workers 2] [--grid 1.5]
     python benchmarks/bench_scale.py --loo REGISTRY [--keep 12]
     python benchmarks/bench_scale.py --table DIR/bench_scale.json
+    python benchmarks/bench_scale.py --again --out DIR
     python benchmarks/bench_scale.py --pca REGISTRY
     python benchmarks/bench_scale.py --spec REGISTRY [--candidates 1 2 4 8 16]
 
@@ -255,6 +256,9 @@ def main() -> None:
     ap.add_argument("--spec", type=Path, help="measure the specificity's shortlist on REGISTRY")
     ap.add_argument("--candidates", type=int, nargs="+", default=[1, 2, 4, 8, 16])
     ap.add_argument("--pca", type=Path, help="time the pca stage's computations on REGISTRY")
+    ap.add_argument(
+        "--again", action="store_true", help="re-run the pca part on the registries in --out"
+    )
     ap.add_argument("--table", type=Path, help="print the tables of a saved bench_scale.json")
     args = ap.parse_args()
     if args.loo:
@@ -266,6 +270,8 @@ def main() -> None:
     if args.table:
         rows = {int(n): r for n, r in json.loads(args.table.read_text()).items()}
         return print_table(rows)
+    if args.again:
+        return again(args.out, args.workers, args.grid)
     rows = {}
     for n in args.n:
         registry = args.out / f"n{n}" / "registry"
@@ -289,6 +295,27 @@ def main() -> None:
         print(f"N = {n}: {time.perf_counter() - t0:.0f} s in all", flush=True)
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "bench_scale.json").write_text(json.dumps(rows, indent=1))
+    print_table(rows)
+
+
+def again(out: Path, workers: int, grid: float) -> None:
+    """Run ``--until pca`` again with this code on the registries of a finished benchmark
+    in ``out``, and replace the rows of the stages that ran (the others are cached)."""
+    rows = {int(n): r for n, r in json.loads((out / "bench_scale.json").read_text()).items()}
+    for n in sorted(rows):
+        registry = out / f"n{n}" / "registry"
+        seconds, peak = _run(n, registry, "pca", workers, grid)
+        for s in STAGES:
+            if s in seconds:
+                rows[n][s] = {
+                    "seconds": seconds[s],
+                    "kernel_mb": peak.get(s, {}).get("kernel", 0) / 2**20,
+                    "worker_mb": peak.get(s, {}).get("worker", 0) / 2**20,
+                    "mb_per_aorta": _bytes(registry, s) / n / 1e6,
+                    "refused": seconds.get(f"{s}.refused", 0),
+                }
+        print(f"N = {n}: ran again {sorted(k for k in seconds if '.' not in k)}", flush=True)
+    (out / "bench_scale.json").write_text(json.dumps(rows, indent=1))
     print_table(rows)
 
 
