@@ -136,6 +136,38 @@ def test_a_stored_part_is_checked_on_read(tmp_path):
     assert list((tmp_path / "samples" / ".corrupt").iterdir())  # set aside, not deleted
 
 
+def test_a_mesh_that_another_of_its_part_extends_is_stored_as_its_leading_rows(tmp_path):
+    """The parent with its holes is the first points and faces of the parent with the holes
+    filled: stored after it, it keeps only what differs (its counts and title), reads back
+    identical, and its part is corrupt once the dataset it is rows of is gone. A dataset
+    that is not a head of an earlier one is stored whole."""
+    import pyvista as pv
+
+    holes = pv.Sphere(theta_resolution=40, phi_resolution=30).triangulate()
+    holes.clear_data()
+    cap = pv.Disc(center=(0, 0, 2), inner=0, outer=0.4, c_res=12).triangulate()
+    filled = holes.merge(cap, merge_points=False)  # holes' points and faces come first
+    data = meshes_to_dataset({"s1": filled})
+    data["patch"] = ("point", (np.arange(filled.n_points) >= holes.n_points).astype("i1"))
+    data.attrs["title"] = "filled"
+    with_holes = meshes_to_dataset({"s1": holes})
+    with_holes.attrs["title"] = "with holes"
+    other = meshes_to_dataset({"s1": pv.Cube().triangulate()})
+    store = PartStore(tmp_path)
+    key = sample_key("salt", "s1", {})
+    digest = store.write("parent", key, "s1", {"data": data, "holes": with_holes, "x": other})
+    rec = store.record("parent", key)
+    assert set(rec["heads"]) == {"holes"} and rec["heads"]["holes"]["of"] == "data"
+    with xr.open_dataset(store.path("parent", key) / "holes.nc") as own:
+        assert "points" not in own and "faces" not in own
+    xr.testing.assert_identical(store.read("parent", key, "holes", digest), with_holes)
+    xr.testing.assert_identical(store.read("parent", key, "x", digest), other)
+    assert store.read("parent", key, "holes").attrs["title"] == "with holes"
+    (store.path("parent", key) / "data.nc").unlink()
+    with pytest.raises(CorruptPartError):
+        store.read("parent", key, "holes")
+
+
 def test_a_part_that_extends_its_input_stores_only_its_change(tmp_path):
     """A stage that adds a field to its input's mesh (and leaves out one of its variables)
     stores only the new field, reads back identical to the whole dataset, keeps the left-out

@@ -264,6 +264,21 @@ def overlay(base, own, drop):
     return out
 
 
+def head_of(ds, other):
+    """The leading rows of ``other`` along each dimension ``ds`` shares with it
+    ({dim: length}), when ``ds`` is at most as long as ``other`` in all of them, else None: a
+    mesh that another mesh of its part extends (the parent with its holes, the same parent
+    with the holes filled) is that mesh's first points and faces."""
+    size = {d: int(ds.sizes[d]) for d in ds.dims if d in other.dims}
+    if not size or any(n > other.sizes[d] for d, n in size.items()):
+        return None
+    return size
+
+
+def _head(ds, size):
+    return ds.isel({d: slice(0, n) for d, n in size.items()})
+
+
 def _sha256(path: Path) -> tuple[str, int]:
     from ssm_lib.pipeline.registry import _sha256_file
 
@@ -313,6 +328,9 @@ class PartStore:
                 raise CorruptPartError(f"{where}: {rel} is missing")
             if _sha256(p) != (r["sha256"], r["size"]):
                 raise CorruptPartError(f"{where}: {rel} changed (sha256 or size)")
+        for name, h in rec.get("heads", {}).items():
+            if f"{h['of']}.nc" not in rec.get("files", {}) or h["of"] in rec.get("heads", {}):
+                raise CorruptPartError(f"{where}: {name} is stored as rows of a missing dataset")
         for name, b in rec.get("bases", {}).items():  # its files are checked when it is read
             try:
                 same = self.meta_digest(b["stage"], b["key"]) == b["sha256"]
@@ -361,15 +379,21 @@ class PartStore:
         sample's dataset of the same name in an input part. Only what differs from it is
         stored: the variables identical to the base's are left out, and the base's variables
         the dataset does not have are listed to drop (:meth:`read` puts them together again).
-        A stage that adds xi and eta to its input mesh stores xi and eta, not the mesh again."""
+        A stage that adds xi and eta to its input mesh stores xi and eta, not the mesh again.
+
+        A dataset that is the leading rows of an earlier one of the same part (:func:`head_of`,
+        in ``datasets``' order, that one not itself stored so) is stored as a change of those
+        rows when that is smaller, recorded under ``heads``: the parent with its holes is
+        the first points and faces of the parent with the holes filled."""
         final = self.path(stage, key)
         if self.valid(stage, key):
             return self.meta_digest(stage, key)
         tmp = self.folder / ".tmp" / f"{stage}-{key}-{secrets.token_hex(4)}"
         tmp.mkdir(parents=True)
         try:
-            files, based = {}, {}
+            files, based, heads, whole = {}, {}, {}, {}
             for name, ds in datasets.items():
+                full = ds
                 if name in (bases or {}):
                     b_stage, b_key, b_digest, base = bases[name]
                     ds, drop = changes_of(ds, base)
@@ -380,6 +404,17 @@ class PartStore:
                             "sha256": b_digest,
                             "drop": drop,
                         }
+                for other, ods in whole.items():  # the leading rows of an earlier dataset?
+                    size = head_of(full, ods)
+                    if size is None:
+                        continue
+                    own, drop = changes_of(full, _head(ods, size))
+                    if drop is not None and own.nbytes < ds.nbytes:
+                        ds = own
+                        based.pop(name, None)
+                        heads[name] = {"of": other, "size": size, "drop": drop}
+                if name not in heads:
+                    whole[name] = full
                 target = tmp / f"{name}.nc"
                 ds.to_netcdf(target, engine="netcdf4", encoding=netcdf_encoding(ds))
                 digest, size = _sha256(target)
@@ -387,6 +422,8 @@ class PartStore:
             record = {"stage": stage, "key": key, "sample": sample, "files": files}
             if based:
                 record["bases"] = based
+            if heads:
+                record["heads"] = heads
             (tmp / PART_META).write_text(canonical_json(record) + "\n")
             final.parent.mkdir(parents=True, exist_ok=True)
             if final.exists():  # corrupt (checked above): set aside, never reused
@@ -411,6 +448,9 @@ class PartStore:
             raise KeyError(name)
         with xr.open_dataset(self.path(stage, key) / f"{name}.nc", engine="netcdf4") as ds:
             own = ds.load()
+        h = rec.get("heads", {}).get(name)
+        if h is not None:
+            return overlay(_head(self.read(stage, key, h["of"]), h["size"]), own, h["drop"])
         b = rec.get("bases", {}).get(name)
         if b is None:
             return own
