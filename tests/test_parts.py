@@ -168,6 +168,40 @@ def test_a_mesh_that_another_of_its_part_extends_is_stored_as_its_leading_rows(t
         store.read("parent", key, "holes")
 
 
+def test_a_scaled_mesh_is_stored_as_its_factor_and_origin(tmp_path):
+    """Stage 04's mesh is its input's points scaled about an origin: its part stores the
+    factor and the origin, not the points, and reads back bit for bit; points that are not
+    exactly that scaling (one moved by 1e-9 mm) are stored."""
+    import pyvista as pv
+
+    from ssm_lib.geometry.scale import scale_mesh
+    from ssm_lib.pipeline.parts import SampleInputs
+
+    mesh = pv.Sphere(theta_resolution=40, phi_resolution=30).triangulate()
+    mesh.clear_data()
+    store = PartStore(tmp_path)
+    k0 = sample_key("salt0", "s1", {})
+    d0 = store.write("parameterize", k0, "s1", {"data": meshes_to_dataset({"s1": mesh})})
+    origin, factor = np.array([0.1, -0.2, 0.3]), 1.0371
+    for moved in (False, True):
+        inputs = SampleInputs(tmp_path, "s1", {"parameterize": (k0, d0)})
+        base = inputs.load("parameterize")
+        scaled = scale_mesh(mesh, factor, origin)
+        if moved:
+            scaled.points[7] += 1e-9
+        ds = meshes_to_dataset({"s1": scaled})
+        ds["scale_factor"] = ("sample", [factor])
+        ds["scale_origin"] = (("sample", "xyz"), origin[None])
+        assert ds["faces"].identical(base["faces"])
+        key = sample_key(f"salt{moved}", "s1", {"parameterize": k0})
+        digest = store.write("scale", key, "s1", {"data": ds}, inputs.bases({"data": ds}))
+        with xr.open_dataset(store.path("scale", key) / "data.nc") as own:
+            assert ("points" in own) == moved and "faces" not in own
+        back = store.read("scale", key, "data", digest)
+        xr.testing.assert_identical(back, ds)
+        assert np.array_equal(back["points"].values, ds["points"].values)
+
+
 def test_a_part_that_extends_its_input_stores_only_its_change(tmp_path):
     """A stage that adds a field to its input's mesh (and leaves out one of its variables)
     stores only the new field, reads back identical to the whole dataset, keeps the left-out

@@ -243,22 +243,54 @@ def netcdf_encoding(ds) -> dict:
 MIN_SPARED = 4096
 
 
+#: a dataset with these per-sample variables (one sample: a factor and an xyz origin) may
+#: hold its base's points scaled about the origin, which are then not stored again (stage 04)
+SIMILARITY = ("scale_factor", "scale_origin")
+
+
+def _scaled(base_values, ds):
+    """``base_values`` scaled as ``ds``'s :data:`SIMILARITY` says, as stage 04 computes it:
+    origin + factor * (points - origin)."""
+    f, o = (ds[v].values for v in SIMILARITY)
+    origin = np.asarray(o, dtype=np.float64).reshape(3)
+    return origin + float(np.asarray(f).reshape(())) * (base_values - origin)
+
+
+def _is_scaled(var, base_var, ds) -> bool:
+    if not all(v in ds.variables and ds[v].size in (1, 3) for v in SIMILARITY):
+        return False
+    if var.dims != base_var.dims or var.shape != base_var.shape or var.shape[-1:] != (3,):
+        return False
+    if var.dtype != np.float64 or base_var.dtype != np.float64 or var.attrs != base_var.attrs:
+        return False
+    return bool(np.array_equal(var.values, _scaled(base_var.values, ds)))
+
+
 def changes_of(ds, base):
     """(``ds`` without the variables identical to ``base``'s, the names of ``base``'s variables
-    that ``ds`` lacks), or (``ds``, None) when that would spare less than :data:`MIN_SPARED`
-    bytes. :func:`overlay` undoes it."""
+    that ``ds`` lacks, the variables that are ``base``'s scaled by ``ds``'s
+    :data:`SIMILARITY`, exactly), or (``ds``, None, []) when that would spare less than
+    :data:`MIN_SPARED` bytes. :func:`overlay` undoes it."""
     same = [v for v in ds.variables if v in base.variables and ds[v].identical(base[v])]
-    if sum(ds[v].nbytes for v in same) < MIN_SPARED:
-        return ds, None
-    return ds.drop_vars(same), sorted(str(v) for v in base.variables if v not in ds.variables)
+    scaled = [
+        str(v)
+        for v in ds.data_vars
+        if v in base.variables and v not in same and _is_scaled(ds[v], base[v], ds)
+    ]
+    if sum(ds[v].nbytes for v in same + scaled) < MIN_SPARED:
+        return ds, None, []
+    drop = sorted(str(v) for v in base.variables if v not in ds.variables)
+    return ds.drop_vars(same + scaled), drop, scaled
 
 
-def overlay(base, own, drop):
-    """The dataset :func:`changes_of` took apart: ``base`` without ``drop``, with ``own``'s
-    variables over it, and ``own``'s attributes."""
+def overlay(base, own, drop, scaled=()):
+    """The dataset :func:`changes_of` took apart: ``base`` without ``drop``, ``scaled``
+    variables scaled, with ``own``'s variables over it, and ``own``'s attributes."""
     import xarray as xr
 
     kept = base.drop_vars([v for v in base.variables if v in own.variables or v in drop])
+    for v in scaled:
+        kept[v] = kept[v].copy(data=_scaled(kept[v].values, own))
     out = xr.merge([own, kept], compat="no_conflicts", join="exact", combine_attrs="override")
     out.attrs = dict(own.attrs)
     return out
@@ -379,7 +411,8 @@ class PartStore:
         sample's dataset of the same name in an input part. Only what differs from it is
         stored: the variables identical to the base's are left out, and the base's variables
         the dataset does not have are listed to drop (:meth:`read` puts them together again).
-        A stage that adds xi and eta to its input mesh stores xi and eta, not the mesh again.
+        A stage that adds xi and eta to its input mesh stores xi and eta, not the mesh again;
+        one that scales its input's points (:data:`SIMILARITY`) stores the factor and origin.
 
         A dataset that is the leading rows of an earlier one of the same part (:func:`head_of`,
         in ``datasets``' order, that one not itself stored so) is stored as a change of those
@@ -396,20 +429,20 @@ class PartStore:
                 full = ds
                 if name in (bases or {}):
                     b_stage, b_key, b_digest, base = bases[name]
-                    ds, drop = changes_of(ds, base)
+                    ds, drop, scaled = changes_of(ds, base)
                     if drop is not None:
                         based[name] = {
                             "stage": b_stage,
                             "key": b_key,
                             "sha256": b_digest,
                             "drop": drop,
-                        }
+                        } | ({"scaled": scaled} if scaled else {})
                 for other, ods in whole.items():  # the leading rows of an earlier dataset?
                     size = head_of(full, ods)
                     if size is None:
                         continue
-                    own, drop = changes_of(full, _head(ods, size))
-                    if drop is not None and own.nbytes < ds.nbytes:
+                    own, drop, scaled = changes_of(full, _head(ods, size))
+                    if drop is not None and not scaled and own.nbytes < ds.nbytes:
                         ds = own
                         based.pop(name, None)
                         heads[name] = {"of": other, "size": size, "drop": drop}
@@ -455,7 +488,7 @@ class PartStore:
         if b is None:
             return own
         base = self.read(b["stage"], b["key"], name, b["sha256"])
-        return overlay(base, own, b["drop"])
+        return overlay(base, own, b["drop"], b.get("scaled", ()))
 
     def keys(self, stage: str | None = None) -> list[tuple[str, str]]:
         """(stage, key) of every folder in the store (whole or not)."""
