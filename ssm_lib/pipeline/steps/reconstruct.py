@@ -29,10 +29,24 @@ def kept_mode_counts(keep_shapes: str, n_components: int) -> list[int]:
     return sorted({k for k in counts if k <= n_components} | {int(n_components)})
 
 
+def error_mode_counts(n_components: int, max_modes: int = 30) -> list[int]:
+    """The mode counts stage 11 measures the errors at: 0 (the mean) to ``max_modes``, and all
+    ``n_components`` (``max_modes`` <= 0: every count). On a cohort of 1,000 every count would
+    be 1,000 reconstructions of each sample, each with its ostium contours."""
+    top = n_components if max_modes <= 0 else min(int(max_modes), n_components)
+    return sorted(set(range(top + 1)) | {int(n_components)})
+
+
 def reconstruction_dataset(
-    model: ShapeModel, dense, keep: Sequence[int], shapes=None, shape_samples: int = 16
+    model: ShapeModel,
+    dense,
+    keep: Sequence[int],
+    shapes=None,
+    shape_samples: int = 16,
+    max_modes: int = 30,
 ) -> xr.Dataset:
-    """Stage 11: :func:`reconstruction_errors` for n = 0 .. all modes (every sample, float64),
+    """Stage 11: :func:`reconstruction_errors` at :func:`error_mode_counts` (0 .. ``max_modes``
+    and all modes; every sample, float64),
     and for the first ``shape_samples`` samples (``-1``: all) the reconstructed shapes for the
     mode counts in ``keep`` as ``reconstruction(shape_sample, kept_modes, vertex, feature)``
     (mm, the parent grid, float32: they are drawn, never measured; any other sample's is the
@@ -45,7 +59,7 @@ def reconstruction_dataset(
     X = dense.shape if shapes is None else shapes.X
     ids = dense.sample_ids if shapes is None else shapes.sample_ids
     errors = reconstruction_errors(
-        model, X, dense.grid_faces, list(range(model.n_components_ + 1)), ids
+        model, X, dense.grid_faces, error_mode_counts(model.n_components_, max_modes), ids
     )
     keep = [k for k in keep if 0 <= k <= model.n_components_]
     shown = len(X) if int(shape_samples) < 0 else min(int(shape_samples), len(X))
@@ -72,13 +86,72 @@ def reconstruction_dataset(
     return errors
 
 
-def whole_fidelity(model, shapes, model_ds, opened: dict, scale_ds, aligned_ds) -> xr.Dataset:
+def whole_fidelity_jobs(model, shapes, model_ds, aligned_ds) -> dict:
+    """{sample: the argument of :func:`whole_fidelity_task`}: its shape from all the model's
+    modes, the grid and vessel layout, and its GPA rotation and translation (the kernel
+    holds these: the cohort on the common grid). The input meshes and the scale factors are
+    read by the workers, each its own sample's."""
+    import json
+
+    layout = {
+        "faces": model_ds["grid_faces"].values,
+        "n_xi": int(model_ds.attrs["n_xi"]),
+        "npar": model.n_parent_,
+        "slots": json.loads(model_ds.attrs.get("vessel_slots", "[]")),
+        "k": int(model_ds.attrs.get("vessel_k", 0)),
+    }
+    rebuilt = model.reconstruct(shapes.X)
+    al = {str(s): i for i, s in enumerate(aligned_ds["sample"].values)}
+    return {
+        sid: {
+            **layout,
+            "values": rebuilt[i],
+            "rotation": aligned_ds["rotation"].values[al[sid]],
+            "translation": aligned_ds["translation"].values[al[sid]],
+        }
+        for i, sid in enumerate(shapes.sample_ids)
+    }
+
+
+def whole_fidelity_task(sample: str, inputs, job: dict) -> tuple[float, float, float, list]:
+    """One sample of :func:`whole_fidelity`, in a worker that reads the sample's input mesh
+    (stage 00) and scale factor and origin (stage 04) from its parts: (surface mean, p95,
+    max, the Hausdorff distance per slot), mm."""
+    from ssm_lib.geometry.mesh import keep_component_containing
+    from ssm_lib.geometry.whole import cut_beyond, end_planes, surface_distance
+    from ssm_lib.io.dataset import dataset_to_meshes
+    from ssm_lib.shape.generate import ostium_hausdorff, vessel_tubes, whole_mesh
+
+    values, faces, npar = job["values"], job["faces"], job["npar"]
+    whole = whole_mesh(values, faces, job["n_xi"], npar, job["slots"], job["k"])
+    scale = inputs.load("scale")
+    f = float(scale["scale_factor"].values[0])
+    o = scale["scale_origin"].values[0]
+    src = dataset_to_meshes(inputs.load("cohort"))[sample]
+    src.points = (o + f * (np.asarray(src.points) - o)) @ job["rotation"] + job["translation"]
+    tubes = vessel_tubes(values, npar, job["slots"], job["k"])
+    planes, widths = end_planes(values[:npar, :3], job["n_xi"], tubes)
+    # the input cut to the model's ends: each vessel with all of itself that runs on past
+    # its end, then only the piece with the parent
+    cut = cut_beyond(src, planes[:2], widths[:2])  # the parent's two ends
+    cut = cut_beyond(cut, planes[2:], widths[2:], pieces=True)
+    cut = keep_component_containing(cut, values[npar // 2, :3])
+    d = surface_distance(cut, whole)
+    hd = ostium_hausdorff(whole, values[:npar], faces, tubes)
+    return float(d.mean()), float(np.percentile(d, 95)), float(d.max()), list(map(float, hd))
+
+
+def whole_fidelity(
+    sample_ids: Sequence[str], slots: Sequence[str], rows: dict, failed: dict
+) -> xr.Dataset:
     """How faithful the whole-aorta surfaces are, per training sample: its surface from all the
     model's modes (:func:`ssm_lib.shape.generate.whole_mesh`) against its own opened input mesh
-    of stage 00 (``opened``: ``{sample: PolyData}``), brought into the model's frame (the scale
-    stage's factor about its origin, then the GPA rotation and translation) and cut to the same
-    ends (:func:`ssm_lib.geometry.whole.cut_beyond`; its piece with the parent,
-    :func:`~ssm_lib.geometry.mesh.keep_component_containing`):
+    of stage 00, brought into the model's frame (the scale stage's factor about its origin,
+    then the GPA rotation and translation) and cut to the same ends
+    (:func:`ssm_lib.geometry.whole.cut_beyond`; its piece with the parent,
+    :func:`~ssm_lib.geometry.mesh.keep_component_containing`). ``rows``: {sample: the result
+    of :func:`whole_fidelity_task`}, computed on the workers (``StageContext.map_parts`` over
+    :func:`whole_fidelity_jobs`); a sample in ``failed`` is NaN, its error in the attrs.
 
     - ``surface_mean``, ``surface_p95``, ``surface_max`` (mm): the symmetric surface distance
       (every vertex of each surface to the other);
@@ -88,54 +161,21 @@ def whole_fidelity(model, shapes, model_ds, opened: dict, scale_ds, aligned_ds) 
     """
     import json
 
-    from ssm_lib.geometry.mesh import keep_component_containing
-    from ssm_lib.geometry.whole import cut_beyond, end_planes, surface_distance
-    from ssm_lib.shape.generate import ostium_hausdorff, vessel_tubes, whole_mesh
-
-    slots = json.loads(model_ds.attrs.get("vessel_slots", "[]"))
-    k = int(model_ds.attrs.get("vessel_k", 0))
-    n_xi = int(model_ds.attrs["n_xi"])
-    faces = model_ds["grid_faces"].values
-    npar = model.n_parent_
-    rebuilt = model.reconstruct(shapes.X)
-    sc = {str(s): i for i, s in enumerate(scale_ds["sample"].values)}
-    al = {str(s): i for i, s in enumerate(aligned_ds["sample"].values)}
-    rows = {n: [] for n in ("surface_mean", "surface_p95", "surface_max")}
-    hd = np.full((len(shapes.sample_ids), len(slots)), np.nan)
-    for i, sid in enumerate(shapes.sample_ids):
-        values = rebuilt[i]
-        whole = whole_mesh(values, faces, n_xi, npar, slots, k)
-        f = float(scale_ds["scale_factor"].values[sc[sid]])
-        o = scale_ds["scale_origin"].values[sc[sid]]
-        rot = aligned_ds["rotation"].values[al[sid]]
-        tr = aligned_ds["translation"].values[al[sid]]
-        src = opened[sid].copy()
-        src.points = (o + f * (np.asarray(src.points) - o)) @ rot + tr
-        tubes = vessel_tubes(values, npar, slots, k)
-        planes, widths = end_planes(values[:npar, :3], n_xi, tubes)
-        # the input cut to the model's ends: each vessel with all of itself that runs on past
-        # its end, then only the piece with the parent
-        cut = cut_beyond(src, planes[:2], widths[:2])  # the parent's two ends
-        cut = cut_beyond(cut, planes[2:], widths[2:], pieces=True)
-        cut = keep_component_containing(cut, values[npar // 2, :3])
-        d = surface_distance(cut, whole)
-        rows["surface_mean"].append(float(d.mean()))
-        rows["surface_p95"].append(float(np.percentile(d, 95)))
-        rows["surface_max"].append(float(d.max()))
-        hd[i] = ostium_hausdorff(whole, values[:npar], faces, tubes)
+    nan = (np.nan, np.nan, np.nan, [np.nan] * len(slots))
+    got = [rows.get(s, nan) for s in sample_ids]
+    surf = np.array([r[:3] for r in got], dtype=float).reshape(len(sample_ids), 3)
+    hd = np.array([r[3] for r in got], dtype=float).reshape(len(sample_ids), len(slots))
+    longs = (
+        "mean symmetric distance of the whole surface to its input",
+        "95th percentile of that distance",
+        "largest distance",
+    )
+    names = ("surface_mean", "surface_p95", "surface_max")
     return xr.Dataset(
         {
             **{
-                n: ("sample", np.array(v), {"units": "mm", "long_name": long})
-                for (n, v), long in zip(
-                    rows.items(),
-                    (
-                        "mean symmetric distance of the whole surface to its input",
-                        "95th percentile of that distance",
-                        "largest distance",
-                    ),
-                    strict=True,
-                )
+                n: ("sample", surf[:, j], {"units": "mm", "long_name": long})
+                for j, (n, long) in enumerate(zip(names, longs, strict=True))
             },
             "ostium_hausdorff": (
                 ("sample", "slot"),
@@ -147,8 +187,11 @@ def whole_fidelity(model, shapes, model_ds, opened: dict, scale_ds, aligned_ds) 
             ),
         },
         coords={
-            "sample": np.array(shapes.sample_ids, dtype=object),
-            "slot": np.array(slots, dtype=object),
+            "sample": np.array(list(sample_ids), dtype=object),
+            "slot": np.array(list(slots), dtype=object),
         },
-        attrs={"title": "whole-aorta surfaces from all modes against their inputs (stage 11)"},
+        attrs={
+            "title": "whole-aorta surfaces from all modes against their inputs (stage 11)",
+            "failed": json.dumps({str(k): str(v) for k, v in failed.items()}, sort_keys=True),
+        },
     )
