@@ -335,15 +335,17 @@ def print_table(rows: dict[int, dict]) -> None:
     if len(ns) >= 2:
         a, b = ns[-2], ns[-1]
         print(
-            f"\n| stage | s/aorta N={b} / N={a} | kernel RSS N={b} / N={a} | s at N=1000 (line) |"
+            f"\n| stage | s/aorta N={b} / N={a} | s per added aorta N={a}->{b} "
+            f"| kernel RSS N={b} / N={a} | s at N=1000 (line) |"
         )
-        print("|---|---|---|---|")
+        print("|---|---|---|---|---|")
         for s in STAGES:
             t = np.array([rows[n][s]["seconds"] for n in ns])
             slope, icpt = np.polyfit(ns, t, 1)
             ra = (rows[b][s]["seconds"] / b) / (rows[a][s]["seconds"] / a)
+            added = (rows[b][s]["seconds"] - rows[a][s]["seconds"]) / (b - a)
             ka = rows[b][s]["kernel_mb"] / max(rows[a][s]["kernel_mb"], 1e-9)
-            print(f"| {s} | {ra:.2f} | {ka:.2f} | {icpt + slope * 1000:.0f} |")
+            print(f"| {s} | {ra:.2f} | {added:.3f} | {ka:.2f} | {icpt + slope * 1000:.0f} |")
         total = sum(rows[b][s]["mb_per_aorta"] for s in STAGES)
         print(f"\nregistry through pca at N={b}: {total:.2f} MB per aorta")
 
