@@ -5,7 +5,7 @@
     python benchmarks/bench_scale.py --loo REGISTRY [--keep 12]
     python benchmarks/bench_scale.py --table DIR/bench_scale.json
     python benchmarks/bench_scale.py --again --out DIR
-    python benchmarks/bench_scale.py --pca REGISTRY
+    python benchmarks/bench_scale.py --pca REGISTRY [--grow 1000]
     python benchmarks/bench_scale.py --spec REGISTRY [--candidates 1 2 4 8 16]
 
 The synthetic surfaces are marched on a ``--grid`` of 1.5 mm (the demo's 1 mm costs about twice
@@ -212,25 +212,42 @@ def spec_shortlist(registry: Path, ks: list[int]) -> None:
         )
 
 
-def pca_profile(registry: Path) -> None:
+def pca_profile(registry: Path, grow: int = 0) -> None:
     """The pca stage's computations with its defaults on the registry's latest ``align``
-    entry, each timed: the fit, the evaluation curves, the block evaluation, the stability."""
+    entry, each timed: the fit, the evaluation curves, the block evaluation, the stability.
+    ``grow`` > 0: first make the cohort that many shapes by drawing its shapes again with
+    replacement, each with 0.5 mm of noise (for timing only: the cost depends on the sizes,
+    not on the values)."""
     from ssm_lib.io.dataset import dataset_to_dense
     from ssm_lib.pipeline.registry import Registry
     from ssm_lib.pipeline.steps.pca import fit_shape_model, model_evaluation, model_shapes
-    from ssm_lib.shape.evaluation import block_evaluation, left_out_subset
+    from ssm_lib.shape.evaluation import block_evaluation, left_out_subset, loo_errors
     from ssm_lib.shape.stability import mode_stability
 
     e = Registry(registry).entry("align", "latest")
     shapes = model_shapes(dataset_to_dense(e.open_dataset("data")), e.open_dataset("vessels"))
+    loo = []
+    if grow > 0:
+        rng = np.random.default_rng(0)
+        pick = rng.integers(0, len(shapes.X), grow)
+        x = shapes.X[pick] + rng.normal(0.0, 0.5, (grow, *shapes.X.shape[1:]))
+        shapes = shapes._replace(X=x, sample_ids=[f"s{i}" for i in range(grow)])
     n = len(shapes.X)
     left = left_out_subset(n, 100)
     steps = {
         "fit": lambda: fit_shape_model(shapes, 1.0, 0, "auto", 0, 1.0, 1.0),
+        "leave-one-out": lambda m: loo.append(loo_errors(shapes.X, 30, m, left)),
         "evaluation": lambda m: model_evaluation(
-            m, shapes.X, n_samples=200, random_state=0, max_modes=30, left_out=left
+            m,
+            shapes.X,
+            n_samples=200,
+            random_state=0,
+            max_modes=30,
+            left_out=left,
+            candidates=16,
+            loo=loo[0],
         ),
-        "blocks": lambda m: block_evaluation(m, shapes.X, max_modes=30, samples=left),
+        "blocks": lambda m: block_evaluation(m, shapes.X, max_modes=30, samples=left, loo=loo[0]),
         "stability": lambda m: mode_stability(m, shapes.X, 10, n_boot=200, left_out=left),
     }
     t0 = time.perf_counter()
@@ -259,6 +276,7 @@ def main() -> None:
     ap.add_argument(
         "--again", action="store_true", help="re-run the pca part on the registries in --out"
     )
+    ap.add_argument("--grow", type=int, default=0, help="with --pca: resample to this many")
     ap.add_argument("--table", type=Path, help="print the tables of a saved bench_scale.json")
     args = ap.parse_args()
     if args.loo:
@@ -266,7 +284,7 @@ def main() -> None:
     if args.spec:
         return spec_shortlist(args.spec, args.candidates)
     if args.pca:
-        return pca_profile(args.pca)
+        return pca_profile(args.pca, args.grow)
     if args.table:
         rows = {int(n): r for n, r in json.loads(args.table.read_text()).items()}
         return print_table(rows)
