@@ -290,7 +290,8 @@ def main() -> None:
         return print_table(rows)
     if args.again:
         return again(args.out, args.workers, args.grid)
-    rows = {}
+    saved = args.out / "bench_scale.json"  # the rows of other N measured into this folder
+    rows = {int(n): r for n, r in json.loads(saved.read_text()).items()} if saved.is_file() else {}
     for n in args.n:
         registry = args.out / f"n{n}" / "registry"
         if registry.exists():
