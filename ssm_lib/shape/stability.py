@@ -114,17 +114,17 @@ def parallel_analysis(model, X, n_iter: int = 50, random_state=0) -> np.ndarray:
     n, d = flat.shape
     k = model.n_components_
     step = max(1, int(2**22 // max(1, n)))  # ~16 MB of float32 per block of columns
-    h = np.eye(n) - 1.0 / n
     ratios = np.zeros((n_iter, k))
     for it in range(n_iter):
         gram = np.zeros((n, n), dtype=np.float64)
         for j in range(0, d, step):
             blk = gen.permuted(flat[:, j : j + step].astype(np.float32), axis=0)
             gram += blk @ blk.T
-        var = np.linalg.eigvalsh(h @ gram @ h)[::-1]
+        r = gram.mean(axis=0)  # H G H without the two n x n x n products
+        var = np.linalg.eigvalsh(gram - r[:, None] - r[None, :] + r.mean())[::-1]
         var = var[var > 1e-10 * max(var[0], 1e-300)]
-        r = (var / var.sum())[:k]
-        ratios[it, : len(r)] = r
+        share = (var / var.sum())[:k]
+        ratios[it, : len(share)] = share
     return np.percentile(ratios, 95, axis=0)
 
 
