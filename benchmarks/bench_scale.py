@@ -301,20 +301,22 @@ def main() -> None:
         more, peak2 = _run(n, registry, "pca", args.workers, args.grid)
         seconds.update({k: v for k, v in more.items() if k not in seconds})
         peak.update({k: v for k, v in peak2.items() if k not in peak})
-        rows[n] = {
-            s: {
-                "seconds": seconds.get(s, float("nan")),
-                "kernel_mb": peak.get(s, {}).get("kernel", 0) / 2**20,
-                "worker_mb": peak.get(s, {}).get("worker", 0) / 2**20,
-                "mb_per_aorta": _bytes(registry, s) / n / 1e6,
-                "refused": seconds.get(f"{s}.refused", 0),
-            }
-            for s in STAGES
-        }
+        rows[n] = {s: _row(s, n, seconds, peak, registry) for s in STAGES}
         print(f"N = {n}: {time.perf_counter() - t0:.0f} s in all", flush=True)
         args.out.mkdir(parents=True, exist_ok=True)
         (args.out / "bench_scale.json").write_text(json.dumps(rows, indent=1))
     print_table(rows)
+
+
+def _row(stage: str, n: int, seconds: dict, peak: dict, registry: Path) -> dict:
+    """One stage's row of the table from a run's seconds and peaks."""
+    return {
+        "seconds": seconds.get(stage, float("nan")),
+        "kernel_mb": peak.get(stage, {}).get("kernel", 0) / 2**20,
+        "worker_mb": peak.get(stage, {}).get("worker", 0) / 2**20,
+        "mb_per_aorta": _bytes(registry, stage) / n / 1e6,
+        "refused": seconds.get(f"{stage}.refused", 0),
+    }
 
 
 def again(out: Path, workers: int, grid: float) -> None:
@@ -326,13 +328,7 @@ def again(out: Path, workers: int, grid: float) -> None:
         seconds, peak = _run(n, registry, "pca", workers, grid)
         for s in STAGES:
             if s in seconds:
-                rows[n][s] = {
-                    "seconds": seconds[s],
-                    "kernel_mb": peak.get(s, {}).get("kernel", 0) / 2**20,
-                    "worker_mb": peak.get(s, {}).get("worker", 0) / 2**20,
-                    "mb_per_aorta": _bytes(registry, s) / n / 1e6,
-                    "refused": seconds.get(f"{s}.refused", 0),
-                }
+                rows[n][s] = _row(s, n, seconds, peak, registry)
         print(f"N = {n}: ran again {sorted(k for k in seconds if '.' not in k)}", flush=True)
     (out / "bench_scale.json").write_text(json.dumps(rows, indent=1))
     print_table(rows)
