@@ -482,8 +482,10 @@ def _view_shot(page) -> bytes:
     return page.locator(".v-main").screenshot()
 
 
-def _wait_view_change(page, before: bytes, timeout: float = 10.0) -> bytes:
-    """The remote view's image arrives after the state: poll until it differs."""
+def _wait_view_change(page, before: bytes, timeout: float = 60.0) -> bytes:
+    """The remote view's image arrives after the state: poll until it differs. The server renders
+    off-screen on a machine another test may be loading (CI, two xdist workers), so the image can
+    arrive many seconds late; the poll returns as soon as it has."""
     deadline = time.monotonic() + timeout
     while True:
         shot = _view_shot(page)
