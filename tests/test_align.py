@@ -166,3 +166,27 @@ def test_align_dataset_records_the_motions():
     assert out.attrs["gpa_reference"] in {"s0", "s1", "s2", "s3"}
     assert out.attrs["gpa_converged"] == 1 and out.attrs["gpa_n_iter"] >= 1
     assert np.array_equal(ds["shape"].values, dense)  # the input is not modified
+
+
+def test_motions_alone_from_a_strided_view_match_the_full_result():
+    """GPA without the aligned copy (``return_aligned=False``), on the x, y, z *view* of an
+    (n, v, 4) cohort that also holds the GSDF, finds the same rotations, translations and mean
+    as on a contiguous copy (to 1e-12), and applying them gives the aligned shapes; stage 08's
+    dataset is those shapes, its GSDF untouched."""
+    x = rigid(tube_cohort(7, seed=4)[..., :3], seed=5)[2]
+    dense = np.concatenate([x, tube_cohort(7, seed=4)[..., 3:]], axis=-1)
+    view = dense[..., :3]
+    assert not view.flags["C_CONTIGUOUS"]
+    full = generalized_procrustes(np.ascontiguousarray(view), random_state=2)
+    lean = generalized_procrustes(view, random_state=2, return_aligned=False)
+    assert lean.aligned is None
+    assert np.abs(lean.rotations - full.rotations).max() < 1e-12
+    assert np.abs(lean.translations - full.translations).max() < 1e-9  # mm, |t| ~ 100 mm
+    assert np.abs(lean.mean - full.mean).max() < 1e-9
+    applied = apply_alignment(dense, lean.rotations, lean.translations)
+    assert np.abs(applied[..., :3] - full.aligned).max() < 1e-9
+    ds = remeshed_dataset({f"s{i}": d for i, d in enumerate(dense)}, 20, 12)
+    out = align_dataset(ds, random_state=2)
+    shape = out["shape"].transpose("sample", "vertex", "feature").values
+    assert np.abs(shape[..., :3] - full.aligned).max() < 1e-9
+    np.testing.assert_array_equal(shape[..., 3], dense[..., 3])

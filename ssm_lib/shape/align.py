@@ -34,8 +34,8 @@ class GPAResult:
 
     Attributes
     ----------
-    aligned : ndarray of shape (n_samples, n_vertices, 3)
-        The aligned shapes (mm), each centred at the origin.
+    aligned : ndarray of shape (n_samples, n_vertices, 3), or None
+        The aligned shapes (mm), each centred at the origin (None when not asked for).
     rotations : ndarray of shape (n_samples, 3, 3)
         Proper rotations (det +1) acting on row vectors: ``aligned[i] = shapes[i] @ R[i] + t[i]``.
     translations : ndarray of shape (n_samples, 3)
@@ -53,7 +53,7 @@ class GPAResult:
         Whether the last distance is below ``tol``.
     """
 
-    aligned: np.ndarray
+    aligned: np.ndarray | None
     rotations: np.ndarray
     translations: np.ndarray
     mean: np.ndarray
@@ -99,14 +99,19 @@ def procrustes_distance(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def generalized_procrustes(
-    shapes: np.ndarray, tol: float = 1e-5, max_iter: int = 100, random_state=0
+    shapes: np.ndarray,
+    tol: float = 1e-5,
+    max_iter: int = 100,
+    random_state=0,
+    return_aligned: bool = True,
 ) -> GPAResult:
     """Generalized Procrustes analysis with rotation and translation only.
 
     Parameters
     ----------
     shapes : ndarray of shape (n_samples, n_vertices, 3)
-        Corresponding points (mm).
+        Corresponding points (mm); may be a strided view (e.g. the x, y, z of a cohort array
+        that also holds the GSDF): it is read, never copied whole.
     tol : float
         Stop when the Procrustes distance (:func:`procrustes_distance`) between successive means
         is below this.
@@ -114,6 +119,10 @@ def generalized_procrustes(
         At most this many iterations (a result that did not converge has ``converged=False``).
     random_state : int, numpy Generator/RandomState or None
         Picks the shape used as the first mean (the result's frame is that shape's).
+    return_aligned : bool
+        Also return the aligned shapes (one array the size of ``shapes``). False: ``aligned`` is
+        None, and the memory used beyond ``shapes`` is one mean and one sample, whatever the
+        cohort's size (apply the motions with :func:`apply_alignment`, or sample by sample).
 
     Returns
     -------
@@ -124,23 +133,26 @@ def generalized_procrustes(
         raise ValueError(f"shapes must have shape (n_samples, n_vertices, 3), got {x.shape}")
     if len(x) == 0 or x.shape[1] < 3:
         raise ValueError(f"need at least one shape of at least 3 vertices, got {x.shape}")
-    if not np.isfinite(x).all():
-        raise ValueError("shapes contain NaN or infinite coordinates")
     n = len(x)
+    for i in range(n):  # sample by sample: no boolean array the size of the cohort
+        if not np.isfinite(x[i]).all():
+            raise ValueError("shapes contain NaN or infinite coordinates")
     reference = int(check_random_state(random_state).randint(n))
     centroid = x.mean(axis=1)
-    xc = x - centroid[:, None, :]
-    mean = xc[reference].copy()
+    mean = x[reference] - centroid[reference]
     rotations = np.tile(np.eye(3), (n, 1, 1))
     distances: list[float] = []
     converged = False
-    aligned = xc.copy()
     n_iter = 0
     for n_iter in range(1, int(max_iter) + 1):  # noqa: B007  (the count is reported after)
+        # Each shape centred, rotated onto the mean and summed, one at a time: the new mean
+        # without an aligned copy of the cohort.
+        total = np.zeros_like(mean)
         for i in range(n):
-            rotations[i] = proper_rotation(xc[i], mean)
-        aligned = np.einsum("nvi,nij->nvj", xc, rotations)
-        new_mean = aligned.mean(axis=0)
+            xc = x[i] - centroid[i]
+            rotations[i] = proper_rotation(xc, mean)
+            total += xc @ rotations[i]
+        new_mean = total / n
         d = procrustes_distance(new_mean, mean)
         distances.append(d)
         mean = new_mean
@@ -148,6 +160,9 @@ def generalized_procrustes(
             converged = True
             break
     translations = -np.einsum("ni,nij->nj", centroid, rotations)
+    aligned = None
+    if return_aligned:
+        aligned = np.einsum("nvi,nij->nvj", x - centroid[:, None, :], rotations)
     return GPAResult(
         aligned, rotations, translations, mean, reference, n_iter, distances, converged
     )

@@ -31,12 +31,19 @@ def align_dataset(
     if missing:
         raise ValueError(f"the dataset has no features {missing} (it has {feats})")
     idx = [feats.index(f) for f in features]
-    shape = ds["shape"].transpose("sample", "vertex", "feature").values.astype(np.float64)
+    shape = np.asarray(ds["shape"].transpose("sample", "vertex", "feature").values, np.float64)
+    # x, y, z as a view when they are consecutive features (no copy of the cohort); the GPA
+    # itself keeps one sample at a time, and the aligned shapes are written into the one
+    # output array, sample by sample: the cohort is held twice (input and output), not five times.
+    consecutive = idx == list(range(idx[0], idx[0] + len(idx)))
+    xyz = shape[..., idx[0] : idx[0] + len(idx)] if consecutive else shape[..., idx]
     res = generalized_procrustes(
-        shape[..., idx], tol=tol, max_iter=max_iter, random_state=random_state
+        xyz, tol=tol, max_iter=max_iter, random_state=random_state, return_aligned=False
     )
+    centroid = xyz.mean(axis=1)
     out_shape = shape.copy()
-    out_shape[..., idx] = res.aligned
+    for i in range(len(out_shape)):
+        out_shape[i][:, idx] = (xyz[i] - centroid[i]) @ res.rotations[i]
     out = ds.copy()
     out["shape"] = (("sample", "vertex", "feature"), out_shape, dict(ds["shape"].attrs))
     out = out.assign_coords(xyz=("xyz", np.array(features, dtype=object)))
