@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import xarray as xr
@@ -132,9 +132,21 @@ def landmarks_task(sample: str, inputs, _arg=None):
 
 def remesh_task(sample: str, inputs, arg):
     """Stage 07 for one sample, in a worker that reads its gsdf part: ``arg`` = (n_xi, n_eta,
-    the cohort's landmarks or None) -> RemeshResult (:func:`remesh_job`)."""
+    the cohort's landmarks or None) -> :class:`Remeshed`, what the stage's entry keeps of the
+    :class:`~ssm_lib.geometry.remesh.RemeshResult` (:func:`remesh_job`). The kernel holds one of
+    these per sample until it writes the entry, so not the nodes' triangles and weights, which
+    would double it."""
     n_xi, n_eta, target = arg
-    return remesh_job((sample, _gsdf_mesh(sample, inputs), n_xi, n_eta, target))
+    res = remesh_job((sample, _gsdf_mesh(sample, inputs), n_xi, n_eta, target))
+    return Remeshed(res.values, res.max_distance)
+
+
+class Remeshed(NamedTuple):
+    """One sample on the grid as the kernel receives it: ``values`` (n_grid, n_fields) and
+    ``max_distance`` (mm), as in :class:`~ssm_lib.geometry.remesh.RemeshResult`."""
+
+    values: np.ndarray
+    max_distance: float
 
 
 def landmarks_table(
