@@ -40,6 +40,13 @@ def worker_pid(_arg):
     return os.getpid()
 
 
+def worker_malloc(_arg):
+    """The worker's MALLOC_TRIM_THRESHOLD_ and whether the task's allocator tuning acted."""
+    from ssm_lib.pipeline.parallel import tune_worker_malloc
+
+    return os.environ.get("MALLOC_TRIM_THRESHOLD_"), tune_worker_malloc()
+
+
 # ------------------------------------------------------------------------------------------------
 
 
@@ -172,3 +179,32 @@ def test_empty_and_invalid():
     assert map_samples(work, {}, progress=False) == ({}, {})
     with pytest.raises(ValueError, match="workers"):
         map_samples(work, {"a": ("ok", 0, 1)}, workers=-1)
+
+
+@pytest.mark.slow
+def test_workers_keep_glibcs_malloc_defaults():
+    """The run's LocalCluster starts its workers without dask's MALLOC_TRIM_THRESHOLD_ (which
+    froze glibc's mmap threshold and cost the per-sample work a third of its time in page faults,
+    benchmarks/bench_malloc.py), so the workers have nothing to tune; in a process that has the
+    variable (a ``dask worker`` started by hand), the tuning acts once."""
+    import subprocess
+    import sys
+
+    # in a fresh process, as a run's cluster process is: a LocalCluster made with dask's
+    # defaults earlier in this one (other tests) put the variable into this process's environ
+    run = (
+        "import test_parallel as t; from ssm_lib.pipeline.parallel import map_samples as m; "
+        "r, f = m(t.worker_malloc, {'a': 0, 'b': 1}, workers=2, progress=False); "
+        "print(sorted(set(r.values())), f)"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "MALLOC_TRIM_THRESHOLD_"}
+    env["PYTHONPATH"] = os.pathsep.join([str(Path(__file__).parent), env.get("PYTHONPATH", "")])
+    out = subprocess.run([sys.executable, "-c", run], env=env, capture_output=True, text=True)
+    assert out.stdout.strip() == "[(None, False)] {}", out.stderr[-2000:]
+    code = (
+        "from ssm_lib.pipeline.parallel import tune_worker_malloc as t; "
+        "print(t(), t(), t.cache_info().misses)"
+    )
+    env = {**os.environ, "MALLOC_TRIM_THRESHOLD_": "65536"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.stdout.split() == ["True", "True", "1"], out.stderr

@@ -16,12 +16,22 @@ process dies, the dask scheduler counts *every* task assigned to that worker as 
 those still waiting behind the one that crashed, and with ``allowed-failures = 0`` all of them
 fail with ``KilledWorker``. Keeping at most one of our tasks per worker thread makes a
 ``KilledWorker`` name exactly the sample that was running when the process died.
+
+Why the workers' memory allocator is tuned (:func:`tune_worker_malloc`): dask's nanny starts
+every worker with ``MALLOC_TRIM_THRESHOLD_=65536``, so that freed memory goes back to the system.
+Setting any of glibc's thresholds also stops glibc from raising its mmap threshold as a program
+goes, so every array over 128 kB is a fresh ``mmap``, faulted in page by page and unmapped again.
+Our per-sample work makes and drops many such arrays: on the synthetic generation, the workers
+spent 8.6 s in the kernel for 24 s of their own (``benchmarks/bench_malloc.py``) and took 1.5x as
+long as with glibc's defaults.
 """
 
 from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import ctypes
+import functools
 import os
 import signal
 import time
@@ -41,6 +51,7 @@ __all__ = [
     "local_cluster",
     "map_samples",
     "require_samples",
+    "tune_worker_malloc",
 ]
 
 #: How often (s) the feeding loop wakes up while samples wait, to notice replaced workers.
@@ -241,15 +252,20 @@ def _new_local_cluster(distributed, n: int):
     # The scheduler serves HTTP (health, metrics) even without a dashboard, by default on
     # 8787: a second run at the same time warned "Port 8787 is already in use". Any free
     # port on the loopback will do.
-    return distributed.LocalCluster(
-        n_workers=n,
-        threads_per_worker=1,
-        processes=True,
-        host="127.0.0.1",
-        dashboard_address=None,
-        scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
-        silence_logs=dask_log_level(),
-    )
+    # No MALLOC_TRIM_THRESHOLD_ in the workers' environment: glibc's defaults, as in a plain
+    # Python process (see the module docstring). The nanny reads this when it is made.
+    import dask
+
+    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
+        return distributed.LocalCluster(
+            n_workers=n,
+            threads_per_worker=1,
+            processes=True,
+            host="127.0.0.1",
+            dashboard_address=None,
+            scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
+            silence_logs=dask_log_level(),
+        )
 
 
 def _run_dask(func, items, stage, workers, scheduler, results, failed, bar) -> None:
@@ -292,6 +308,7 @@ def _feed(client, func, items, stage, results, failed, bar) -> None:
                     # allow_other_workers: if that worker just died, any other one will do.
                     # The key names the sample, so the scheduler's own log lines do too.
                     future = client.submit(
+                        _in_worker,
                         func,
                         items[sample],
                         key=f"{stage}-{sample}-{uuid.uuid4().hex}",
@@ -333,6 +350,35 @@ def _feed(client, func, items, stage, results, failed, bar) -> None:
     finally:
         if running:  # interrupted: do not leave our tasks running on a shared cluster
             client.cancel(list(running))
+
+
+def _in_worker(func, item):
+    """One sample's ``func(item)`` in a dask worker, its allocator tuned first."""
+    tune_worker_malloc()
+    return func(item)
+
+
+#: glibc's mallopt parameters (malloc.h)
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+
+
+@functools.cache
+def tune_worker_malloc() -> bool:
+    """In a worker started with dask's ``MALLOC_TRIM_THRESHOLD_`` (a ``dask worker`` started by
+    hand: the run's own LocalCluster leaves it out), raise glibc's mmap threshold to 32 MiB, its
+    own upper bound, and the trim threshold to 128 MiB: arrays up to 32 MiB are then reused from
+    the heap instead of mapped afresh, and freed memory beyond 128 MiB at the heap's top still goes
+    back. Once per process; True if it tuned anything. Not glibc (or not Linux): nothing to do."""
+    if "MALLOC_TRIM_THRESHOLD_" not in os.environ or os.uname().sysname != "Linux":
+        return False
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        return bool(
+            libc.mallopt(_M_MMAP_THRESHOLD, 32 * 2**20)
+            and libc.mallopt(_M_TRIM_THRESHOLD, 128 * 2**20)
+        )
+    except (OSError, AttributeError):  # another C library
+        return False
 
 
 def _free_slots(client, running) -> list[str]:
