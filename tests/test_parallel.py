@@ -126,10 +126,15 @@ def test_max_failures_through_dask():
 
 
 @pytest.mark.slow
-def test_existing_scheduler_is_used_and_left_running():
+def test_existing_scheduler_is_used_and_left_running(monkeypatch):
     """With scheduler=address, the work runs on that cluster and only our client is closed: the
     cluster still serves a second call."""
     from distributed import LocalCluster
+
+    # A LocalCluster with dask's defaults puts MALLOC_TRIM_THRESHOLD_ into this process's
+    # environ, and every kernel a later test starts from here would inherit it (slow, see
+    # ssm_lib/pipeline/parallel.py): monkeypatch takes it out again afterwards.
+    monkeypatch.delenv("MALLOC_TRIM_THRESHOLD_", raising=False)
 
     with (
         dask.config.set({"distributed.scheduler.allowed-failures": 0}),
