@@ -21,9 +21,10 @@ Why the workers' memory allocator is tuned (:func:`tune_worker_malloc`): dask's 
 every worker with ``MALLOC_TRIM_THRESHOLD_=65536``, so that freed memory goes back to the system.
 Setting any of glibc's thresholds also stops glibc from raising its mmap threshold as a program
 goes, so every array over 128 kB is a fresh ``mmap``, faulted in page by page and unmapped again.
-Our per-sample work makes and drops many such arrays: on the synthetic generation, the workers
-spent 8.6 s in the kernel for 24 s of their own (``benchmarks/bench_malloc.py``) and took 1.5x as
-long as with glibc's defaults.
+Our per-sample work makes and drops many such arrays: generating 16 synthetic aortas on 2
+workers (``benchmarks/bench_malloc.py``), the workers' last tasks had 12.9 s of system time
+(the page faults) beside 40 s of user time, against 2.0 s with glibc's defaults, and took 1.4 to
+1.7 times as long.
 """
 
 from __future__ import annotations
