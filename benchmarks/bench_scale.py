@@ -15,6 +15,8 @@ then one ``--until pca`` (a subprocess each, as a user runs them), while a sampl
 process tree every 0.2 s. Reported per stage:
 
 - seconds, and seconds per aorta (from the run's own "done in" lines);
+- the CPU seconds per aorta (user + system, the kernel and every worker): on a shared machine
+  the wall-clock seconds also carry its other load, the CPU seconds only the work;
 - the peak RSS of the stage's kernel (the notebook's process) and of the largest dask worker;
 - bytes per aorta: the stage's entry folder plus, for the per-sample stages, its samples' parts;
 
@@ -61,8 +63,11 @@ def _role(proc) -> str | None:
 
 
 class Sampler(threading.Thread):
-    """Peak RSS (bytes) per stage of the kernel and of the largest worker under ``pid``; the
-    current stage is read from the run's output as it streams."""
+    """Peak RSS (bytes) per stage of the kernel and of the largest worker under ``pid``, and the
+    CPU seconds (user + system) the kernel and all workers spent in each stage; the current
+    stage is read from the run's output as it streams. The CPU seconds do not count the time a
+    process waited for a core, so on a shared, noisy machine they say whether the work per
+    aorta grew, where the wall-clock seconds also carry the machine's other load."""
 
     def __init__(self, pid: int):
         super().__init__(daemon=True)
@@ -71,6 +76,8 @@ class Sampler(threading.Thread):
         self.root = psutil.Process(pid)
         self.stage = None
         self.peak: dict[str, dict[str, int]] = {}
+        self.cpu: dict[str, dict[str, float]] = {}
+        self._seen: dict[int, float] = {}  # pid -> CPU seconds at the last poll
         self.stop = threading.Event()
 
     def run(self):
@@ -81,15 +88,20 @@ class Sampler(threading.Thread):
                 return
             if self.stage:
                 mine = self.peak.setdefault(self.stage, {"kernel": 0, "worker": 0})
+                spent = self.cpu.setdefault(self.stage, {"kernel": 0.0, "worker": 0.0})
                 for p in procs:
                     role = _role(p)
                     if role is None:
                         continue
                     try:
                         rss = p.memory_info().rss
+                        t = p.cpu_times()
                     except Exception:  # noqa: BLE001 -- gone
                         continue
                     mine[role] = max(mine[role], rss)
+                    now = t.user + t.system
+                    spent[role] += now - self._seen.get(p.pid, 0.0)
+                    self._seen[p.pid] = now
             time.sleep(0.2)
 
 
@@ -131,6 +143,9 @@ def _run(n: int, registry: Path, until: str, workers: int, grid: float) -> tuple
     sampler.stop.set()
     if proc.returncode:
         raise SystemExit(f"ssm run --synthetic {n} --until {until} failed ({proc.returncode})")
+    for stage, spent in sampler.cpu.items():
+        seconds[f"{stage}.cpu_kernel"] = spent["kernel"]
+        seconds[f"{stage}.cpu_workers"] = spent["worker"]
     return seconds, sampler.peak
 
 
@@ -316,6 +331,8 @@ def _row(stage: str, n: int, seconds: dict, peak: dict, registry: Path) -> dict:
         "worker_mb": peak.get(stage, {}).get("worker", 0) / 2**20,
         "mb_per_aorta": _bytes(registry, stage) / n / 1e6,
         "refused": seconds.get(f"{stage}.refused", 0),
+        "cpu_kernel": seconds.get(f"{stage}.cpu_kernel", float("nan")),
+        "cpu_workers": seconds.get(f"{stage}.cpu_workers", float("nan")),
     }
 
 
@@ -334,33 +351,44 @@ def again(out: Path, workers: int, grid: float) -> None:
     print_table(rows)
 
 
+def _cpu(row: dict) -> float:
+    """CPU seconds of a stage's row, kernel and workers (NaN in rows measured before them)."""
+    return row.get("cpu_kernel", float("nan")) + row.get("cpu_workers", float("nan"))
+
+
 def print_table(rows: dict[int, dict]) -> None:
     """The per-stage table, the ratios between the two largest N, the N = 1,000 line."""
     ns = sorted(rows)
-    print("\n| stage | N | s | s/aorta | kernel MB | worker MB | MB/aorta | refused |")
-    print("|---|---|---|---|---|---|---|---|")
+    print(
+        "\n| stage | N | s | s/aorta | CPU s/aorta | kernel MB | worker MB | MB/aorta | refused |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
     for s in STAGES:
         for n in ns:
             r = rows[n][s]
             print(
                 f"| {s} | {n} | {r['seconds']:.1f} | {r['seconds'] / n:.3f} | "
-                f"{r['kernel_mb']:.0f} | {r['worker_mb']:.0f} | {r['mb_per_aorta']:.2f} | "
-                f"{r['refused']} |"
+                f"{_cpu(r) / n:.3f} | {r['kernel_mb']:.0f} | {r['worker_mb']:.0f} | "
+                f"{r['mb_per_aorta']:.2f} | {r['refused']} |"
             )
     if len(ns) >= 2:
         a, b = ns[-2], ns[-1]
         print(
             f"\n| stage | s/aorta N={b} / N={a} | s per added aorta N={a}->{b} "
-            f"| kernel RSS N={b} / N={a} | s at N=1000 (line) |"
+            f"| CPU s/aorta N={b} / N={a} | kernel RSS N={b} / N={a} | s at N=1000 (line) |"
         )
-        print("|---|---|---|---|---|")
+        print("|---|---|---|---|---|---|")
         for s in STAGES:
             t = np.array([rows[n][s]["seconds"] for n in ns])
             slope, icpt = np.polyfit(ns, t, 1)
             ra = (rows[b][s]["seconds"] / b) / (rows[a][s]["seconds"] / a)
             added = (rows[b][s]["seconds"] - rows[a][s]["seconds"]) / (b - a)
             ka = rows[b][s]["kernel_mb"] / max(rows[a][s]["kernel_mb"], 1e-9)
-            print(f"| {s} | {ra:.2f} | {added:.3f} | {ka:.2f} | {icpt + slope * 1000:.0f} |")
+            rc = (_cpu(rows[b][s]) / b) / (_cpu(rows[a][s]) / a)
+            print(
+                f"| {s} | {ra:.2f} | {added:.3f} | {rc:.2f} | {ka:.2f} | "
+                f"{icpt + slope * 1000:.0f} |"
+            )
         total = sum(rows[b][s]["mb_per_aorta"] for s in STAGES)
         print(f"\nregistry through pca at N={b}: {total:.2f} MB per aorta")
 
