@@ -35,6 +35,7 @@ import ctypes
 import functools
 import os
 import signal
+import sys
 import time
 import uuid
 from collections import Counter, deque
@@ -193,7 +194,6 @@ def local_cluster(workers: int, env: dict[str, str] | None = None, timeout: floa
     (it cancels its tasks), not the workers in the middle of a task. It ends when the runner
     closes its stdin, or dies."""
     import subprocess
-    import sys
     import tempfile
 
     with tempfile.TemporaryDirectory(prefix="ssm-cluster-") as tmp:
@@ -228,8 +228,6 @@ def local_cluster(workers: int, env: dict[str, str] | None = None, timeout: floa
 def _serve_cluster(workers: int, address_file: str) -> None:
     """The cluster process of :func:`local_cluster`: start the cluster, write its address
     (renamed into place, so it is read whole), and keep it until stdin closes."""
-    import sys
-
     import dask
     import distributed
 
@@ -370,7 +368,7 @@ def tune_worker_malloc() -> bool:
     own upper bound, and the trim threshold to 128 MiB: arrays up to 32 MiB are then reused from
     the heap instead of mapped afresh, and freed memory beyond 128 MiB at the heap's top still goes
     back. Once per process; True if it tuned anything. Not glibc (or not Linux): nothing to do."""
-    if "MALLOC_TRIM_THRESHOLD_" not in os.environ or os.uname().sysname != "Linux":
+    if "MALLOC_TRIM_THRESHOLD_" not in os.environ or not sys.platform.startswith("linux"):
         return False
     try:
         libc = ctypes.CDLL("libc.so.6")
@@ -421,6 +419,4 @@ def _error_message(stage: str, sample: str, exc: BaseException) -> str:
 
 
 if __name__ == "__main__":  # the cluster process of local_cluster
-    import sys
-
     _serve_cluster(int(sys.argv[1]), sys.argv[2])
