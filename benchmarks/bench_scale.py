@@ -229,7 +229,8 @@ def spec_shortlist(registry: Path, ks: list[int]) -> None:
 
 def pca_profile(registry: Path, grow: int = 0) -> None:
     """The pca stage's computations with its defaults on the registry's latest ``align``
-    entry, each timed: the fit, the evaluation curves, the block evaluation, the stability.
+    entry, each timed, with the peak of numpy's memory during it (tracemalloc): the fit, the
+    evaluation curves, the block evaluation, the stability.
     ``grow`` > 0: first make the cohort that many shapes by drawing its shapes again with
     replacement, each with 0.5 mm of noise (for timing only: the cost depends on the sizes,
     not on the values)."""
@@ -265,14 +266,23 @@ def pca_profile(registry: Path, grow: int = 0) -> None:
         "blocks": lambda m: block_evaluation(m, shapes.X, max_modes=30, samples=left, loo=loo[0]),
         "stability": lambda m: mode_stability(m, shapes.X, 10, n_boot=200, left_out=left),
     }
+    import tracemalloc
+
+    print(f"data matrix: {shapes.X.nbytes / 1e6:.1f} MB")
+    tracemalloc.start()
     t0 = time.perf_counter()
     model = steps.pop("fit")()
-    print(f"{n} shapes x {shapes.X.shape[1]} rows\n| step | s |\n|---|---|")
-    print(f"| fit | {time.perf_counter() - t0:.1f} |")
+    print(f"{n} shapes x {shapes.X.shape[1]} rows\n| step | s | peak MB |\n|---|---|---|")
+    print(
+        f"| fit | {time.perf_counter() - t0:.1f} | {tracemalloc.get_traced_memory()[1] / 1e6:.1f} |"
+    )
     for name, step in steps.items():
+        tracemalloc.reset_peak()
         t0 = time.perf_counter()
         step(model)
-        print(f"| {name} | {time.perf_counter() - t0:.1f} |", flush=True)
+        peak = tracemalloc.get_traced_memory()[1] / 1e6
+        print(f"| {name} | {time.perf_counter() - t0:.1f} | {peak:.1f} |", flush=True)
+    tracemalloc.stop()
 
 
 def main() -> None:
@@ -287,7 +297,9 @@ def main() -> None:
     ap.add_argument("--keep", type=int, default=12)
     ap.add_argument("--spec", type=Path, help="measure the specificity's shortlist on REGISTRY")
     ap.add_argument("--candidates", type=int, nargs="+", default=[1, 2, 4, 8, 16])
-    ap.add_argument("--pca", type=Path, help="time the pca stage's computations on REGISTRY")
+    ap.add_argument(
+        "--pca", type=Path, help="time the pca stage's computations on REGISTRY, with their memory"
+    )
     ap.add_argument(
         "--again", action="store_true", help="re-run the pca part on the registries in --out"
     )
