@@ -36,6 +36,7 @@ import pandas as pd
 
 from ssm_lib.pipeline.context import StageContext
 from ssm_lib.pipeline.steps.remesh import (
+    CohortRows,
     check_landmarks,
     cohort_landmarks,
     landmarks_table,
@@ -68,9 +69,10 @@ landmarks_table(own, target)
 
 # %%
 jobs = {s: (n_xi, n_eta, target) for s in samples if s not in failed}
-done, remesh_failed = ctx.map_parts(remesh_task, jobs)
+rows = CohortRows(list(jobs), n_xi, n_eta)  # each sample's values go into its row as it arrives
+max_distance, remesh_failed = ctx.map_parts(remesh_task, jobs, keep=rows.put)
 failed.update(remesh_failed)
-pd.DataFrame({"max distance to the parent (mm)": {s: r.max_distance for s, r in done.items()}})
+pd.DataFrame({"max distance to the parent (mm)": max_distance})
 
 # %%
 show_failures(failed)
@@ -79,8 +81,8 @@ show_failures(failed)
 # ## Write the entry
 
 # %%
-datasets = remesh_datasets(done, n_xi, n_eta, ctx.parameters)
-ctx.write(datasets, samples=list(done), failed=failed)
+datasets = remesh_datasets(rows, max_distance, n_xi, n_eta, ctx.parameters)
+ctx.write(datasets, samples=list(max_distance), failed=failed)
 print(datasets["data"])
 
 # %% [markdown]

@@ -61,6 +61,13 @@ def test_results_in_input_order_with_two_workers():
     assert results == {"s1": 1, "s2": 2, "s3": 3, "s4": 4}
     pids, _ = map_samples(worker_pid, {"a": 0, "b": 1}, workers=2, progress=False)
     assert os.getpid() not in pids.values()
+    # keep: each result handed over as it arrives (in completion order), what it returns kept
+    arrived = []
+    kept, _ = map_samples(
+        work, items, workers=2, progress=False, keep=lambda s, r: arrived.append(s) or -r
+    )
+    assert list(kept) == ["s1", "s2", "s3", "s4"] and kept["s3"] == -3
+    assert sorted(arrived) == ["s1", "s2", "s3", "s4"] and arrived[-1] == "s1"  # the slowest
 
 
 def test_serial_workers_zero_same_results_in_process():
@@ -71,6 +78,8 @@ def test_serial_workers_zero_same_results_in_process():
     assert failed == {"a": "[t] a: ValueError: boom"}
     pids, _ = map_samples(worker_pid, {"x": 0}, workers=0, progress=False)
     assert pids == {"x": os.getpid()}
+    kept, failed = map_samples(work, items, workers=0, progress=False, keep=lambda s, r: s + r)
+    assert kept == {"b": "bB", "c": "cC"} and list(failed) == ["a"]
 
 
 @pytest.mark.slow

@@ -25,6 +25,8 @@ from ssm_lib.pipeline.steps.gsdf import gsdf_jobs
 from ssm_lib.pipeline.steps.pca import fit_shape_model, model_dataset, model_evaluation
 from ssm_lib.pipeline.steps.reconstruct import kept_mode_counts
 from ssm_lib.pipeline.steps.remesh import (
+    CohortRows,
+    Remeshed,
     landmarks_table,
     remesh_datasets,
     remesh_job,
@@ -131,14 +133,28 @@ def test_landmarks_of_a_cohort_and_a_sample_without_ostium(tubes):
 
 
 def test_remesh_datasets_hold_every_remeshed_sample(tubes):
-    """Stage 07's dataset from its results: shape(sample, vertex, feature) on the grid, each
-    sample's distance to its parent, the parameters in the attrs."""
+    """Stage 07's dataset from its results gathered into one array as they arrive: shape(sample,
+    vertex, feature) on the grid in the jobs' order (a sample that failed leaves no gap), each
+    sample's distance to its parent, the parameters in the attrs; the cohort array is the one
+    the results were copied into, not a copy of it."""
     meshes = dataset_to_meshes(tubes["gsdf"])
-    done = {s: remesh_job((s, m, 8, 10, None)) for s, m in list(meshes.items())[:2]}
-    ds = remesh_datasets(done, 8, 10, {"n_xi": 8, "n_eta": 10, "landmarks": "none"})["data"]
+    ids = list(meshes)[:3]
+    done = {s: remesh_job((s, meshes[s], 8, 10, None)) for s in ids}
+    rows = CohortRows(ids, 8, 10)
+    kept = {}
+    for s in (ids[2], ids[0]):  # in the order they complete; ids[1] "failed"
+        kept[s] = rows.put(s, Remeshed(done[s].values, done[s].max_distance))
+    kept = {s: kept[s] for s in ids if s in kept}  # map_samples returns the jobs' order
+    ds = remesh_datasets(rows, kept, 8, 10, {"n_xi": 8, "n_eta": 10, "landmarks": "none"})["data"]
     assert ds["shape"].shape == (2, 80, 4)
-    assert ds["max_surface_distance"].values.tolist() == [done[s].max_distance for s in done]
+    assert list(ds["sample"].values) == [ids[0], ids[2]]
+    np.testing.assert_array_equal(ds["shape"].values[1], done[ids[2]].values)
+    np.testing.assert_array_equal(ds["shape"].values[0], done[ids[0]].values)
+    assert np.shares_memory(ds["shape"].values, rows.values)
+    assert ds["max_surface_distance"].values.tolist() == [done[s].max_distance for s in kept]
     assert json.loads(ds.attrs["parameters"]) == {"n_xi": 8, "n_eta": 10, "landmarks": "none"}
+    with pytest.raises(ValueError, match=r"\[remesh\] .*: values of shape \(80, 4\), expected"):
+        CohortRows(ids, 9, 10).put(ids[0], Remeshed(done[ids[0]].values, 0.0))
 
 
 @pytest.mark.parametrize(

@@ -92,6 +92,7 @@ def map_samples(
     progress: bool = True,
     stage: str = "",
     require_one: bool = True,
+    keep: Callable[[str, object], object] | None = None,
 ) -> tuple[dict[str, object], dict[str, str]]:
     """Run ``func(items[sample])`` for every sample; return ``({sample: result}, {sample: error})``.
 
@@ -113,6 +114,9 @@ def map_samples(
     stage : the ``[stage]`` prefix of error messages (default: the function's name).
     require_one : raise :class:`NoSampleLeft` (with every sample's reason) when samples were
         given and every one failed; ``False`` returns the failures instead.
+    keep : ``keep(sample, result)`` is called on each result as it arrives, and what it returns
+        is kept in its place: a stage that gathers large results (e.g. into one preallocated
+        cohort array) then never holds them all twice.
 
     Error messages read ``[stage] sample: ExcType: message``; an exception whose message already
     starts with ``[`` (a :class:`ssm_lib.errors.SampleError`) is kept verbatim. A sample whose
@@ -122,7 +126,7 @@ def map_samples(
         raise ValueError(f"workers must be >= 0 (0 = serial, no dask), got {workers}")
     stage = stage or getattr(func, "__name__", "map_samples")
     order = list(items)
-    results: dict[str, object] = {}
+    results: dict[str, object] = {} if keep is None else _Kept(keep)
     failed: dict[str, str] = {}
     bar = tqdm(total=len(order), desc=desc or None, unit="sample", disable=not progress)
     try:
@@ -140,6 +144,17 @@ def map_samples(
     if require_one:
         require_samples(stage, results, failed)
     return results, failed
+
+
+class _Kept(dict):
+    """The results of :func:`map_samples` with ``keep``: each stored as ``keep(sample, result)``."""
+
+    def __init__(self, keep: Callable[[str, object], object]):
+        super().__init__()
+        self._keep = keep
+
+    def __setitem__(self, sample: str, result: object) -> None:
+        super().__setitem__(sample, self._keep(sample, result))
 
 
 def require_samples(stage: str, results: dict[str, object], failed: dict[str, str]) -> None:

@@ -24,12 +24,13 @@ LANDMARKS = ("ostia", "none")
 
 
 def remeshed_dataset(
-    values: Mapping[str, np.ndarray],
+    values: Mapping[str, np.ndarray] | np.ndarray,
     n_xi: int,
     n_eta: int,
     fields: Sequence[str] = DEFAULT_FIELDS,
     max_distance: Mapping[str, float] | None = None,
     attrs: Mapping[str, Any] | None = None,
+    sample_ids: Sequence[str] | None = None,
 ) -> xr.Dataset:
     """The remeshed cohort as ``shape(sample, vertex, feature)`` (via
     :func:`ssm_lib.io.dataset.dense_to_dataset`).
@@ -38,7 +39,8 @@ def remeshed_dataset(
     ----------
     values : dict of sample id -> ndarray of shape (n_xi * n_eta, n_fields)
         Each sample's :attr:`RemeshResult.values` (x, y, z, gsdf in mm); dict order is the
-        sample order.
+        sample order. Or the cohort already stacked, ``(n_samples, n_xi * n_eta, n_fields)``
+        with ``sample_ids``: then used as it is, not copied.
     n_xi, n_eta : int
         The grid they were remeshed on.
     fields : sequence of str
@@ -56,16 +58,25 @@ def remeshed_dataset(
         ``grid_faces(face, corner)``, attrs ``n_xi``, ``n_eta`` and ``vertex_order``.
     """
     g = grid(n_xi, n_eta)
-    ids = [str(s) for s in values]
-    arrays = [np.asarray(values[s], dtype=np.float64) for s in values]
-    for sid, a in zip(ids, arrays):
+    if isinstance(values, np.ndarray):
+        ids = [str(s) for s in sample_ids or ()]
+        arrays = list(values)  # views of its rows, for the check below
+    else:
+        ids = [str(s) for s in values]
+        arrays = [np.asarray(values[s], dtype=np.float64) for s in values]
+    if len(arrays) != len(ids):
+        raise ValueError(f"{len(arrays)} samples' values for {len(ids)} sample ids")
+    for sid, a in zip(ids, arrays, strict=True):
         if a.shape != (len(g.xi), len(fields)):
             raise ValueError(
                 f"sample {sid!r}: values have shape {a.shape}, expected "
                 f"({len(g.xi)}, {len(fields)}) for a {n_xi} x {n_eta} grid and "
                 f"fields {list(fields)}"
             )
-    shape = np.stack(arrays) if arrays else np.zeros((0, len(g.xi), len(fields)))
+    if isinstance(values, np.ndarray):
+        shape = np.asarray(values, dtype=np.float64)
+    else:
+        shape = np.stack(arrays) if arrays else np.zeros((0, len(g.xi), len(fields)))
     all_attrs = {
         "n_xi": g.n_xi,
         "n_eta": g.n_eta,
@@ -184,15 +195,53 @@ def remesh_job(job):
     return remesh(mesh, n_xi, n_eta, sample=sid)
 
 
-def remesh_datasets(done: Mapping[str, Any], n_xi: int, n_eta: int, parameters: Mapping) -> dict:
-    """``{"data": the remeshed cohort}`` from stage 07's results (``{sample: RemeshResult}``),
-    with each sample's largest distance to its parent and the parameters."""
+class CohortRows:
+    """The remeshed cohort gathered as it arrives: one preallocated array ``(n_samples, n_xi *
+    n_eta, n_fields)``, a row per sample of ``samples`` in their order, each sample's values
+    copied in by :meth:`put` (the ``keep`` of :meth:`StageContext.map_parts`), so the kernel
+    holds the cohort once, not once per sample and once stacked."""
+
+    def __init__(self, samples: Sequence[str], n_xi: int, n_eta: int, n_fields: int = 4):
+        self.row = {str(s): i for i, s in enumerate(samples)}
+        self.values = np.empty((len(self.row), n_xi * n_eta, n_fields))
+
+    def put(self, sample: str, result: Remeshed) -> float:
+        """Copy ``result.values`` into ``sample``'s row; keep its ``max_distance``."""
+        values = np.asarray(result.values, dtype=np.float64)
+        if values.shape != self.values.shape[1:]:
+            raise ValueError(
+                f"[remesh] {sample}: values of shape {values.shape}, expected "
+                f"{self.values.shape[1:]}: the workers ran another grid; rerun the stage"
+            )
+        self.values[self.row[sample]] = values
+        return float(result.max_distance)
+
+    def rows(self, samples: Sequence[str]) -> np.ndarray:
+        """The rows of ``samples`` (a subsequence of the samples, in their order), moved up in
+        place over the missing ones' rows: a view of the array, never a copy."""
+        at = [self.row[str(s)] for s in samples]
+        if sorted(at) != at:
+            raise ValueError("samples must keep the order they were given in")
+        for j, i in enumerate(at):
+            if i != j:
+                self.values[j] = self.values[i]
+        return self.values[: len(at)]
+
+
+def remesh_datasets(
+    rows: CohortRows, max_distance: Mapping[str, float], n_xi: int, n_eta: int, parameters: Mapping
+) -> dict:
+    """``{"data": the remeshed cohort}`` from stage 07's results: the samples of
+    ``max_distance`` (``{sample: largest distance to the parent}``, the results kept by
+    :meth:`CohortRows.put`) with their rows of ``rows``, and the parameters."""
+    samples = [str(s) for s in max_distance]
     return {
         "data": remeshed_dataset(
-            {s: r.values for s, r in done.items()},
+            rows.rows(samples),
             n_xi,
             n_eta,
-            max_distance={s: r.max_distance for s, r in done.items()},
+            max_distance=max_distance,
             attrs={"parameters": dict(parameters)},
+            sample_ids=samples,
         )
     }
