@@ -12,7 +12,9 @@
 # Generalized Procrustes analysis of the remeshed cohort: rotation and translation only (the scale
 # was set by stage 04), until the Procrustes distance between successive means changes by less
 # than `tol`; the reference shape is chosen by `seed`. The GSDF rides along unrotated; the head
-# vessels (stage 05) follow their parent's rotation and translation.
+# vessels (stage 05) follow their parent's rotation and translation. The remeshed cohort is read
+# one sample at a time from its file, once per iteration, and the aligned one written the same
+# way: the kernel never holds the cohort.
 
 # %% tags=["parameters"]
 # Parameters (papermill injects a cell after this one)
@@ -38,7 +40,7 @@ from ssm_lib.pipeline.context import StageContext
 from ssm_lib.pipeline.steps.align import align_dataset, align_vessels
 
 ctx = StageContext.from_notebook("align", globals())
-remeshed = ctx.load("remesh")
+remeshed = ctx.open("remesh")  # lazily: read one sample at a time, never held whole
 
 # %%
 aligned = align_dataset(remeshed, tol=tol, max_iter=max_iter, random_state=seed)
@@ -65,4 +67,5 @@ ctx.write(
     samples=[str(s) for s in aligned["sample"].values],
     failed={},
 )
-print(aligned)
+remeshed.close()
+print(aligned.drop_vars("shape"))

@@ -190,3 +190,55 @@ def test_motions_alone_from_a_strided_view_match_the_full_result():
     shape = out["shape"].transpose("sample", "vertex", "feature").values
     assert np.abs(shape[..., :3] - full.aligned).max() < 1e-9
     np.testing.assert_array_equal(shape[..., 3], dense[..., 3])
+
+
+def test_align_dataset_reads_a_cohort_file_one_sample_at_a_time(tmp_path):
+    """Stage 08 on the remeshed cohort opened lazily from its netCDF file (as the stage reads
+    it) gives the same motions and aligned shapes as on the cohort in memory (to 1e-12 mm), and
+    the numpy memory it uses while aligning and writing the result does not grow with the
+    cohort: from 20 to 80 samples (1.9 to 7.7 MB) its peak grows by less than a tenth of that
+    (a few kB per sample of dask's task graph), where holding the input or the output would
+    add all of it."""
+    import tracemalloc
+
+    import dask
+    import xarray as xr
+
+    from ssm_lib.pipeline.parts import netcdf_encoding
+
+    peaks, sizes = [], []
+    for n in (20, 80):
+        x = tube_cohort(n, seed=9, n_xi=60, n_eta=50)
+        x[..., :3] = rigid(x[..., :3], seed=3)[2]
+        ds = remeshed_dataset({f"s{i}": d for i, d in enumerate(x)}, 60, 50)
+        path, written = tmp_path / f"remesh{n}.nc", tmp_path / f"align{n}.nc"
+        ds.to_netcdf(path, engine="netcdf4", encoding=netcdf_encoding(ds))
+        in_memory = align_dataset(ds, random_state=1)
+        with xr.open_dataset(path, engine="netcdf4") as lazy:
+            tracemalloc.start()
+            out = align_dataset(lazy, random_state=1)
+            with dask.config.set(scheduler="synchronous"):
+                out.to_netcdf(written, engine="netcdf4", encoding=netcdf_encoding(out))
+            peaks.append(tracemalloc.get_traced_memory()[1])
+            tracemalloc.stop()
+        sizes.append(x.nbytes)
+        np.testing.assert_allclose(out["rotation"].values, in_memory["rotation"].values, atol=1e-12)
+        with xr.open_dataset(written, engine="netcdf4") as back:
+            got = back["shape"].values
+            assert back["shape"].encoding["chunksizes"] == (1, 3000, 4)
+        assert np.abs(got - in_memory["shape"].values).max() < 1e-12
+        np.testing.assert_array_equal(got[..., 3], x[..., 3])  # the GSDF rides along unchanged
+    assert peaks[1] - peaks[0] < 0.1 * (sizes[1] - sizes[0]), (peaks, sizes)
+
+
+def test_gpa_of_a_sequence_read_one_at_a_time_is_the_arrays():
+    """generalized_procrustes on a sequence of per-sample arrays (what a cohort on disk gives)
+    finds exactly the motions it finds on the stacked array; a sequence cannot return the
+    aligned copy."""
+    x = rigid(tube_cohort(6, seed=2)[..., :3], seed=8)[2]
+    a = generalized_procrustes(x, random_state=4, return_aligned=False)
+    b = generalized_procrustes([s for s in x], random_state=4, return_aligned=False)
+    np.testing.assert_array_equal(a.rotations, b.rotations)
+    np.testing.assert_array_equal(a.translations, b.translations)
+    with pytest.raises(ValueError, match="return_aligned=False"):
+        generalized_procrustes(list(x))

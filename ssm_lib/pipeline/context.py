@@ -153,6 +153,12 @@ class StageContext:
         per-sample stage, only ``samples`` when given)."""
         return self.entry(stage).open_dataset(name, samples=samples)
 
+    def open(self, stage: str, name: str = "data"):
+        """The dataset ``name`` of this run's ``stage`` entry opened lazily
+        (:meth:`~ssm_lib.pipeline.registry.Entry.open_lazy`): a stage that goes through a
+        cohort one sample at a time never holds it whole. Close it when done."""
+        return self.entry(stage).open_lazy(name)
+
     @property
     def out(self) -> Path:
         path = (
@@ -319,10 +325,18 @@ class StageContext:
 
     def write(self, datasets: dict, samples: list[str], failed: dict[str, str]) -> Path:
         """Write ``{name: Dataset}`` as ``<name>.nc`` (netCDF4) and the sample record."""
+        import dask
+
         from ssm_lib.pipeline.parts import netcdf_encoding
 
-        for name, ds in datasets.items():
-            ds.to_netcdf(self.out / f"{name}.nc", engine="netcdf4", encoding=netcdf_encoding(ds))
+        # A variable computed lazily (a dask array, e.g. stage 08's aligned cohort, read from
+        # its input one sample at a time) is computed and written chunk by chunk, here, in
+        # this thread: never on a cluster, which cannot see the files it reads.
+        with dask.config.set(scheduler="synchronous"):
+            for name, ds in datasets.items():
+                ds.to_netcdf(
+                    self.out / f"{name}.nc", engine="netcdf4", encoding=netcdf_encoding(ds)
+                )
         return self._status(samples, failed, None)
 
     def _status(self, samples, failed, computed) -> Path:

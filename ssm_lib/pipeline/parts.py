@@ -235,8 +235,18 @@ def concat_parts(parts: Iterable, name: str = "data"):
 
 
 def netcdf_encoding(ds) -> dict:
-    """zlib on numeric variables: a 24-aorta cohort goes from 47 MB to about half."""
-    return {v: {"zlib": True, "complevel": 4} for v in ds.variables if ds[v].dtype.kind in "biuf"}
+    """zlib on numeric variables (a 24-aorta cohort goes from 47 MB to about half), and a
+    variable over samples and more stored in chunks of one sample: a stage that reads a cohort
+    one sample at a time (stage 08) then reads and inflates only that sample."""
+    encoding = {}
+    for v in ds.variables:
+        var = ds[v]
+        if var.dtype.kind not in "biuf":
+            continue
+        encoding[v] = {"zlib": True, "complevel": 4}
+        if var.ndim >= 2 and var.dims[0] == "sample" and all(var.shape):
+            encoding[v]["chunksizes"] = (1, *var.shape[1:])
+    return encoding
 
 
 #: a base is used only when the variables it spares weigh at least this much (bytes)

@@ -331,6 +331,25 @@ class Entry:
                 "run `ssm registry verify`, then delete the entry folder and rerun the stage"
             ) from e
 
+    def open_lazy(self, name: str = "data"):
+        """``<name>.nc`` opened but not loaded: each variable is read when it is used, and a
+        slice of it reads only that slice (one sample of a cohort array, as its per-sample
+        chunks let). Checked against meta.json first, as :meth:`open_dataset` does; close it
+        when done. An entry of per-sample parts is assembled into memory instead."""
+        import xarray as xr
+
+        if f"{name}.nc" not in self.files:
+            return self.open_dataset(name)  # parts, or the error naming the datasets it has
+        self.check([f"{name}.nc"])
+        path = self.path / f"{name}.nc"
+        try:
+            return xr.open_dataset(path, engine="netcdf4")
+        except Exception as e:  # netCDF4 raises OSError/RuntimeError/ValueError on bad files
+            raise RegistryError(
+                f"cannot read {path} of entry {self.stage}/{self.id}: {e}; the file is corrupt: "
+                "run `ssm registry verify`, then delete the entry folder and rerun the stage"
+            ) from e
+
     def _assembled(self, name: str, samples=None):
         from ssm_lib.pipeline.parts import CorruptPartError, PartStore, assemble
 

@@ -99,7 +99,7 @@ def procrustes_distance(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def generalized_procrustes(
-    shapes: np.ndarray,
+    shapes,
     tol: float = 1e-5,
     max_iter: int = 100,
     random_state=0,
@@ -109,9 +109,11 @@ def generalized_procrustes(
 
     Parameters
     ----------
-    shapes : ndarray of shape (n_samples, n_vertices, 3)
-        Corresponding points (mm); may be a strided view (e.g. the x, y, z of a cohort array
-        that also holds the GSDF): it is read, never copied whole.
+    shapes : ndarray of shape (n_samples, n_vertices, 3), or a sequence of (n_vertices, 3)
+        Corresponding points (mm). An array may be a strided view (e.g. the x, y, z of a cohort
+        array that also holds the GSDF): it is read, never copied whole. A sequence (anything
+        with ``len`` and ``shapes[i]``) is read one sample at a time, once per iteration: a
+        cohort that stays on disk (``return_aligned`` must then be False).
     tol : float
         Stop when the Procrustes distance (:func:`procrustes_distance`) between successive means
         is below this.
@@ -128,18 +130,35 @@ def generalized_procrustes(
     -------
     GPAResult
     """
-    x = np.asarray(shapes, dtype=np.float64)
-    if x.ndim != 3 or x.shape[2] != 3:
-        raise ValueError(f"shapes must have shape (n_samples, n_vertices, 3), got {x.shape}")
-    if len(x) == 0 or x.shape[1] < 3:
-        raise ValueError(f"need at least one shape of at least 3 vertices, got {x.shape}")
-    n = len(x)
+    if isinstance(shapes, np.ndarray) or not hasattr(shapes, "__getitem__"):
+        shapes = np.asarray(shapes, dtype=np.float64)
+        if shapes.ndim != 3 or shapes.shape[2] != 3:
+            raise ValueError(
+                f"shapes must have shape (n_samples, n_vertices, 3), got {shapes.shape}"
+            )
+    elif return_aligned:
+        raise ValueError("a sequence of shapes is read one at a time: pass return_aligned=False")
+    n = len(shapes)
+
+    def sample(i: int) -> np.ndarray:
+        return np.asarray(shapes[i], dtype=np.float64)
+
+    first = sample(0) if n else np.zeros((0, 3))
+    if n == 0 or first.ndim != 2 or first.shape[1] != 3 or len(first) < 3:
+        raise ValueError(
+            f"need at least one shape of at least 3 vertices (n_vertices, 3), got {n} shapes "
+            f"of {first.shape}"
+        )
+    centroid = np.empty((n, 3))
     for i in range(n):  # sample by sample: no boolean array the size of the cohort
-        if not np.isfinite(x[i]).all():
+        xi = first if i == 0 else sample(i)
+        if xi.shape != first.shape:
+            raise ValueError(f"shape {i} has shape {xi.shape}, shape 0 {first.shape}")
+        if not np.isfinite(xi).all():
             raise ValueError("shapes contain NaN or infinite coordinates")
+        centroid[i] = xi.mean(axis=0)
     reference = int(check_random_state(random_state).randint(n))
-    centroid = x.mean(axis=1)
-    mean = x[reference] - centroid[reference]
+    mean = sample(reference) - centroid[reference]
     rotations = np.tile(np.eye(3), (n, 1, 1))
     distances: list[float] = []
     converged = False
@@ -149,7 +168,7 @@ def generalized_procrustes(
         # without an aligned copy of the cohort.
         total = np.zeros_like(mean)
         for i in range(n):
-            xc = x[i] - centroid[i]
+            xc = sample(i) - centroid[i]
             rotations[i] = proper_rotation(xc, mean)
             total += xc @ rotations[i]
         new_mean = total / n
@@ -162,7 +181,7 @@ def generalized_procrustes(
     translations = -np.einsum("ni,nij->nj", centroid, rotations)
     aligned = None
     if return_aligned:
-        aligned = np.einsum("nvi,nij->nvj", x - centroid[:, None, :], rotations)
+        aligned = np.einsum("nvi,nij->nvj", shapes - centroid[:, None, :], rotations)
     return GPAResult(
         aligned, rotations, translations, mean, reference, n_iter, distances, converged
     )

@@ -11,6 +11,27 @@ from ssm_lib.io.canonical import canonical_json
 from ssm_lib.shape.align import generalized_procrustes
 
 
+class _Rows:
+    """The ``features`` (columns ``idx``) of a cohort's ``shape(sample, vertex, feature)``, one
+    sample at a time: ``rows[i]`` reads sample ``i`` alone (from the file, when the dataset was
+    opened lazily)."""
+
+    def __init__(self, shape: xr.DataArray, idx: Sequence[int]):
+        self.shape = shape
+        self.idx = list(idx)
+
+    def __len__(self) -> int:
+        return int(self.shape.sizes["sample"])
+
+    def sample(self, i: int) -> np.ndarray:
+        """Sample ``i``'s every feature, (n_vertex, n_feature): a copy of its own."""
+        one = self.shape.isel(sample=i).transpose("vertex", "feature")
+        return np.array(one.values, dtype=np.float64)
+
+    def __getitem__(self, i: int) -> np.ndarray:
+        return self.sample(i)[:, self.idx]
+
+
 def align_dataset(
     ds: xr.Dataset,
     tol: float = 1e-5,
@@ -19,33 +40,48 @@ def align_dataset(
     features: Sequence[str] = ("x", "y", "z"),
 ) -> xr.Dataset:
     """Align a remeshed cohort Dataset (``shape(sample, vertex, feature)``, see
-    :func:`ssm_lib.geometry.remesh.remeshed_dataset`).
+    :func:`ssm_lib.pipeline.steps.remesh.remeshed_dataset`).
 
-    Returns a copy with ``shape`` aligned (the coordinate features rotated and translated, the
-    others unchanged), ``rotation(sample, row, column)``, ``translation(sample, xyz)`` (mm) with
-    ``aligned = original @ rotation + translation`` per sample, and attrs ``gpa_reference``
-    (sample id), ``gpa_n_iter``, ``gpa_converged``, ``gpa_tol`` and ``gpa_distances`` (JSON).
+    The cohort is read one sample at a time, once per GPA iteration: ``ds`` opened lazily
+    (:meth:`StageContext.open`) is never held whole. Returns a dataset with ``shape`` aligned
+    (the coordinate features rotated and translated, the others unchanged) as a lazy dask array
+    of one chunk per sample, each read from ``ds`` and moved when it is written or loaded (keep
+    ``ds`` open until then); ``rotation(sample, row, column)``, ``translation(sample, xyz)``
+    (mm) with ``aligned = original @ rotation + translation`` per sample, and attrs
+    ``gpa_reference`` (sample id), ``gpa_n_iter``, ``gpa_converged``, ``gpa_tol`` and
+    ``gpa_distances`` (JSON).
     """
+    import uuid
+
+    import dask.array as da
+
     feats = [str(f) for f in ds["feature"].values]
     missing = [f for f in features if f not in feats]
     if missing:
         raise ValueError(f"the dataset has no features {missing} (it has {feats})")
     idx = [feats.index(f) for f in features]
-    shape = np.asarray(ds["shape"].transpose("sample", "vertex", "feature").values, np.float64)
-    # x, y, z as a view when they are consecutive features (no copy of the cohort); the GPA
-    # itself keeps one sample at a time, and the aligned shapes are written into the one
-    # output array, sample by sample: the cohort is held twice (input and output), not five times.
-    consecutive = idx == list(range(idx[0], idx[0] + len(idx)))
-    xyz = shape[..., idx[0] : idx[0] + len(idx)] if consecutive else shape[..., idx]
+    rows = _Rows(ds["shape"], idx)
     res = generalized_procrustes(
-        xyz, tol=tol, max_iter=max_iter, random_state=random_state, return_aligned=False
+        rows, tol=tol, max_iter=max_iter, random_state=random_state, return_aligned=False
     )
-    centroid = xyz.mean(axis=1)
-    out_shape = shape.copy()
-    for i in range(len(out_shape)):
-        out_shape[i][:, idx] = (xyz[i] - centroid[i]) @ res.rotations[i]
-    out = ds.copy()
-    out["shape"] = (("sample", "vertex", "feature"), out_shape, dict(ds["shape"].attrs))
+    n, n_vertex = len(rows), int(ds.sizes["vertex"])
+
+    def aligned_block(block_info=None):
+        i = block_info[None]["chunk-location"][0]
+        one = rows.sample(i)
+        xyz = one[:, idx]
+        one[:, idx] = (xyz - xyz.mean(axis=0)) @ res.rotations[i]
+        return one[None]
+
+    shape = da.map_blocks(
+        aligned_block,
+        chunks=((1,) * n, (n_vertex,), (len(feats),)),
+        dtype=np.float64,
+        meta=np.empty((0, 0, 0)),
+        name=f"aligned-{uuid.uuid4().hex}",  # not a hash of the (lazy) input
+    )
+    out = ds.drop_vars("shape").load()
+    out["shape"] = (("sample", "vertex", "feature"), shape, dict(ds["shape"].attrs))
     out = out.assign_coords(xyz=("xyz", np.array(features, dtype=object)))
     out["rotation"] = (
         ("sample", "row", "column"),
