@@ -68,9 +68,10 @@ from ssm_lib.viz.figures import show_figures
 from ssm_lib.viz.notebook import show_failures, show_image
 
 ctx = StageContext.from_notebook("pca", globals())
-aligned = ctx.load("align")
-dense = dataset_to_dense(aligned)
+aligned = ctx.open("align")  # lazily: each sample read once, into the model's data matrix
+dense = dataset_to_dense(aligned, lazy=True)
 shapes = model_shapes(dense, ctx.load("align", "vessels"), vessels)
+aligned.close()
 print(
     f"{len(shapes.sample_ids)} samples; the parent grid's {shapes.n_parent} rows"
     + (f" and {shapes.k} points per vessel of {', '.join(shapes.slots)}" if shapes.slots else "")

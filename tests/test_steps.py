@@ -207,3 +207,43 @@ def test_model_fit_evaluation_and_dataset(tubes):
     with pytest.raises(ValueError, match=r"\[pca\] a shape model needs at least 2 samples"):
         fit_shape_model(one)
     assert isinstance(ev, xr.Dataset)
+
+
+def test_model_shapes_read_a_lazy_cohort_into_one_matrix(tmp_path):
+    """Stage 09's data matrix from the aligned cohort opened lazily (read one sample at a
+    time): each kept sample's grid rows, then k rows (x, y, z, radius) per vessel slot every
+    sample has, exactly as from the cohort in memory; a sample without vessels is dropped with
+    its reason, a slot one sample lacks is left out."""
+    import xarray as xr
+
+    from ssm_lib.pipeline.parts import netcdf_encoding
+    from ssm_lib.pipeline.steps.pca import model_shapes
+    from ssm_lib.pipeline.steps.remesh import remeshed_dataset
+
+    rng = np.random.default_rng(0)
+    ids = ["a", "b", "c", "d"]
+    values = {s: rng.normal(size=(8 * 5, 4)) for s in ids}
+    ds = remeshed_dataset(values, 8, 5)
+    ds.to_netcdf(tmp_path / "align.nc", engine="netcdf4", encoding=netcdf_encoding(ds))
+    k, have = 3, ["a", "c", "d"]  # "b": stage 05 refused it
+    present = np.ones((3, 2), dtype=bool)
+    present[1, 1] = False  # "c" has no second vessel: the slot is left out
+    vessels = xr.Dataset(
+        {
+            "points": (("sample", "branch", "point", "xyz"), rng.normal(size=(3, 2, k, 3))),
+            "radius": (("sample", "branch", "point"), rng.uniform(1, 2, (3, 2, k))),
+            "present": (("sample", "branch"), present),
+        },
+        coords={"sample": have, "branch": ["bca", "lsa"]},
+    )
+    with xr.open_dataset(tmp_path / "align.nc", engine="netcdf4") as lazy:
+        shapes = model_shapes(dataset_to_dense(lazy, lazy=True), vessels)
+    eager = model_shapes(dataset_to_dense(ds), vessels)
+    assert shapes.sample_ids == have and shapes.slots == ["bca"] and shapes.k == k
+    assert list(shapes.dropped) == ["b"]
+    np.testing.assert_array_equal(shapes.X, eager.X)
+    v = vessels.sel(branch="bca")
+    for j, s in enumerate(have):
+        np.testing.assert_array_equal(shapes.X[j, :40], values[s])
+        np.testing.assert_array_equal(shapes.X[j, 40:, :3], v["points"].sel(sample=s).values)
+        np.testing.assert_array_equal(shapes.X[j, 40:, 3], v["radius"].sel(sample=s).values)

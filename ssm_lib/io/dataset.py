@@ -465,7 +465,8 @@ def dataset_to_ostium_loops(ds: xr.Dataset) -> list[OstiumLoop]:
 
 # --------------------------------------------------------------------------- dense shapes
 class Dense(NamedTuple):
-    """Dense cohort: ``shape`` ndarray of shape (n_sample, n_vertex, n_feature)."""
+    """Dense cohort: ``shape`` ndarray of shape (n_sample, n_vertex, n_feature) (a DataArray
+    read lazily from :func:`dataset_to_dense` with ``lazy=True``)."""
 
     shape: np.ndarray
     sample_ids: list[str]
@@ -557,8 +558,10 @@ def dense_to_dataset(
     return xr.Dataset(data_vars, coords=xcoords, attrs=_encode_attrs(attrs))
 
 
-def dataset_to_dense(ds: xr.Dataset) -> Dense:
-    """Inverse of :func:`dense_to_dataset`."""
+def dataset_to_dense(ds: xr.Dataset, lazy: bool = False) -> Dense:
+    """Inverse of :func:`dense_to_dataset`. ``lazy``: ``shape`` stays the (sample, vertex,
+    feature) DataArray, read only where it is indexed (of a lazily opened dataset: one sample
+    read at a time as ``shape[i]``), not loaded as an ndarray."""
     if "shape" not in ds:
         raise ValueError("dataset has no 'shape' variable: it is not a dense (remeshed) dataset")
     da = ds["shape"].transpose("sample", "vertex", "feature")
@@ -569,7 +572,7 @@ def dataset_to_dense(ds: xr.Dataset) -> Dense:
     }
     gf = ds["grid_faces"].values.astype(np.int64) if "grid_faces" in ds else None
     return Dense(
-        da.values,
+        da if lazy else da.values,
         [str(s) for s in ds["sample"].values],
         [str(f) for f in ds["feature"].values],
         coords,

@@ -45,7 +45,7 @@ def model_shapes(
         raise ValueError(f"[pca] vessels={mode!r}: use one of {', '.join(VESSEL_MODES)}")
     n_parent = dense.shape.shape[1]
     if mode == "none" or vessels is None:
-        return Shapes(dense.shape, list(dense.sample_ids), n_parent, [], 0, {})
+        return Shapes(np.asarray(dense.shape), list(dense.sample_ids), n_parent, [], 0, {})
     have = [str(s) for s in vessels["sample"].values]
     keep = [s for s in dense.sample_ids if s in have]
     dropped = {
@@ -69,8 +69,14 @@ def model_shapes(
         )
         for b in slots
     ]
-    at = [dense.sample_ids.index(s) for s in keep]
-    X = np.concatenate([dense.shape[at], *rows], axis=1) if rows else dense.shape[at]
+    # One array for the cohort, each sample's grid rows read into it alone (from the file, for
+    # a lazily opened cohort), the vessels' rows after them: the cohort is held once.
+    X = np.empty((len(keep), n_parent + k * len(rows), dense.shape.shape[2]))
+    at = {s: i for i, s in enumerate(dense.sample_ids)}
+    for j, s in enumerate(keep):
+        X[j, :n_parent] = np.asarray(dense.shape[at[s]])
+    for b, r in enumerate(rows):
+        X[:, n_parent + b * k : n_parent + (b + 1) * k] = r
     return Shapes(X, keep, n_parent, list(slots), k, dropped)
 
 
