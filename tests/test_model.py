@@ -394,3 +394,28 @@ def test_specificity_shortlist_is_exact_with_enough_candidates_and_never_below()
         np.abs(specificity(m, x, range(1, 6), 100, candidates=4).values - exact.values).max() < 1e-9
     )
     assert (specificity(m, x, range(1, 6), 100, candidates=1).values > exact.values + 1e-9).any()
+
+
+def test_the_full_svd_is_sklearns_without_copying_the_cohort():
+    """The full-SVD fit factors the centred weighted cohort in place: the mean, singular values
+    and sign-fixed vectors are scikit-learn's full-SVD PCA's (to 1e-10), and the numpy memory
+    it takes beyond its input is about one cohort (the vectors it returns), where sklearn's
+    PCA takes two more (a Fortran copy for LAPACK and the output)."""
+    import tracemalloc
+
+    from sklearn.decomposition import PCA
+
+    from ssm_lib.shape.model import _centred_svd
+
+    rng = np.random.default_rng(2)
+    a = rng.normal(size=(30, 6000)) * np.linspace(5.0, 0.1, 6000) + rng.normal(size=6000)
+    ref = PCA(svd_solver="full").fit(a)
+    work = a.copy()
+    tracemalloc.start()
+    mean, s, vt = _centred_svd(work)
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < 1.3 * a.nbytes, peak / a.nbytes
+    np.testing.assert_allclose(mean, ref.mean_, atol=1e-12)
+    np.testing.assert_allclose(s[:29], ref.singular_values_[:29], rtol=1e-10)  # 30th: null
+    np.testing.assert_allclose(vt[:29], ref.components_[:29], atol=1e-10)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ssm_lib.shape.model import ShapeModel
+from ssm_lib.shape.model import ShapeModel, WeightedRows
 from ssm_lib.shape.stability import broken_stick, match_modes, mode_stability
 
 
@@ -57,16 +57,36 @@ def test_a_refit_from_the_gram_matrix_is_the_fit_of_the_resample():
     from ssm_lib.shape.stability import _pca_rows
 
     rng = np.random.default_rng(3)
-    flat = rng.normal(size=(12, 500)) * np.linspace(3, 0.1, 500)
-    gram = flat @ flat.T
+    rows = WeightedRows(rng.normal(size=(12, 125, 4)), np.linspace(3, 0.1, 500).reshape(125, 4))
+    flat = rows.columns(slice(None))
+    gram = rows.gram()
     for idx in (rng.integers(0, 12, 12), np.r_[0:4, 5:12]):
         a = flat[idx] - flat[idx].mean(axis=0)
         var, u = np.linalg.eigh(a @ a.T)
         order = np.argsort(var)[::-1]
         v = (a.T @ u[:, order[:4]]).T
         v /= np.linalg.norm(v, axis=1, keepdims=True)
-        got, ratios = _pca_rows(flat, idx, 4, gram)
+        got, ratios = _pca_rows(rows, idx, 4, gram)
         np.testing.assert_allclose(np.abs(np.sum(got * v, axis=1)), 1.0, atol=1e-9)
         var = var[order]
         keep = var > 1e-10 * var[0]
         np.testing.assert_allclose(ratios, var[keep] / var[keep].sum(), atol=1e-9)
+
+
+def test_weighted_rows_are_the_weighted_matrix_without_making_it():
+    """WeightedRows' products (Gram matrix over column blocks, a row, the column sums, A^T c)
+    equal those of the weighted matrix A = X * w made whole, within 1e-12 relative, with
+    blocks smaller than the matrix; its rows are a view of X, not a copy."""
+    rng = np.random.default_rng(5)
+    x = rng.normal(size=(9, 70, 4))
+    w = rng.uniform(0.5, 2.0, (70, 4))
+    a = (x * w).reshape(9, -1)
+    rows = WeightedRows(x, w)
+    rows.BLOCK_BYTES = 8 * 9 * 50  # 50 columns at a time: 6 blocks of the 280
+    assert np.shares_memory(rows.x, x)
+    np.testing.assert_allclose(rows.gram(), a @ a.T, rtol=1e-12)
+    np.testing.assert_allclose(rows.row(4), a[4], rtol=1e-12)
+    np.testing.assert_allclose(rows.column_sum(), a.sum(axis=0), rtol=1e-12)
+    c = rng.normal(size=(9, 3))
+    np.testing.assert_allclose(rows.t_dot(c), a.T @ c, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(rows.t_dot(c[:, 0]), a.T @ c[:, 0], rtol=1e-12, atol=1e-12)

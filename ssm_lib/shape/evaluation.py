@@ -13,7 +13,13 @@ import xarray as xr
 from sklearn.utils import check_random_state
 from sklearn.utils.validation import check_is_fitted
 
-from ssm_lib.shape.model import ShapeModel, _as_shapes, _generate_quiet, point_distance
+from ssm_lib.shape.model import (
+    ShapeModel,
+    WeightedRows,
+    _as_shapes,
+    _generate_quiet,
+    point_distance,
+)
 
 
 class Curve(NamedTuple):
@@ -149,9 +155,9 @@ def _loo_reconstructions(x: np.ndarray, model, m_max: int, left: Sequence[int]):
     base = ShapeModel() if model is None else model
     n, v, f = x.shape
     w = base._weights(v)
-    a = (x * w).reshape(n, v * f)
-    gram = a @ a.T
-    total = a.sum(axis=0)
+    a = WeightedRows(np.ascontiguousarray(x), w)  # the weighted shapes, never copied whole
+    gram = a.gram()
+    total = a.column_sum()
     for row, i in enumerate(left):
         keep = np.r_[0:i, i + 1 : n]
         g = gram[np.ix_(keep, keep)]
@@ -166,10 +172,10 @@ def _loo_reconstructions(x: np.ndarray, model, m_max: int, left: Sequence[int]):
         scale = np.where(good, 1.0 / np.sqrt(np.where(good, lam, 1.0)), 0.0)
         s = (u.T @ t) * scale  # the left-out shape's scores (mm, weighted)
         cum = np.cumsum(u * (s * scale), axis=1)  # (n - 1, m_max): B^T cum[:, m] = its recon
-        mu = (total - a[i]) / (n - 1)
+        mu = (total - a.row(i)) / (n - 1)
         coef = np.zeros((n, m_max))
         coef[keep] = cum
-        rec = a.T @ coef - np.outer(mu, cum.sum(axis=0))  # (d, m_max), centred
+        rec = a.t_dot(coef) - np.outer(mu, cum.sum(axis=0))  # (d, m_max), centred
         for m in range(m_max):
             yield row, m, (mu + rec[:, m]).reshape(v, f) / w, x[i]
 
@@ -226,6 +232,9 @@ def block_evaluation(
     k = model.n_components_
     scores = model.transform(x)
     mean = x.mean(axis=0)
+    # blocks of samples (~64 MB of shapes each): no array the size of the cohort is made
+    step = max(1, int(2**23 // max(1, x.shape[1] * x.shape[2])))
+    blocks = [slice(i, i + step) for i in range(0, len(x), step)]
 
     def sums(d: np.ndarray) -> np.ndarray:
         return np.array(
@@ -236,15 +245,24 @@ def block_evaluation(
             ]
         )
 
-    total = sums(x - mean)
+    total = sum(sums(x[b] - mean) for b in blocks)
     ms = np.arange(0, (k if max_modes is None else min(k, int(max_modes))) + 1)
     explained = np.empty((len(ms), 3))
     recon = np.empty((len(ms), 3))
     for row, m in enumerate(ms):
-        r = model.inverse_transform(scores[:, :m]) if m else np.broadcast_to(model.mean_, x.shape)
+        residual, errors = np.zeros(3), np.zeros(3)
+        for b in blocks:
+            xb = x[b]
+            r = (
+                model.inverse_transform(scores[b, :m])
+                if m
+                else np.broadcast_to(model.mean_, xb.shape)
+            )
+            residual += sums(xb - r)
+            errors += block_errors(npar, r, xb).sum(axis=0)
         with np.errstate(divide="ignore", invalid="ignore"):
-            explained[row] = 1.0 - sums(x - r) / total
-        recon[row] = block_errors(npar, r, x).mean(axis=0)
+            explained[row] = 1.0 - residual / total
+        recon[row] = errors / len(x)
     gen = np.full((len(ms), 3), np.nan)
     if len(x) >= 3:
         m_max, left = _loo_plan(len(x), max_modes, samples)

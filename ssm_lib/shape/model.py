@@ -39,6 +39,7 @@ __all__ = [
     "FEATURES",
     "Projection",
     "ShapeModel",
+    "WeightedRows",
     "point_distance",
 ]
 
@@ -95,6 +96,72 @@ def _as_shapes(X, name: str = "X") -> np.ndarray:
     if not np.isfinite(x).all():
         raise ValueError(f"{name} contains NaN or infinite values")
     return x
+
+
+def _centred_svd(a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The mean (d,), singular values (r,) and right singular vectors (r, d) of the rows of
+    ``a`` (n, d), r = min(n, d), as scikit-learn's full-SVD PCA gives them (LAPACK's gesdd; each
+    vector's largest entry positive), with ``a`` centred and then overwritten in place: LAPACK
+    factors ``a.T``, a Fortran-ordered view, so no copy of the cohort is made (sklearn's PCA
+    makes two), and the vectors are the output's own rows."""
+    from scipy import linalg
+
+    mean = a.mean(axis=0)
+    a -= mean
+    v, s, _ = linalg.svd(a.T, full_matrices=False, overwrite_a=True, check_finite=False)
+    vt = v.T  # a = U S V^T; C-ordered rows
+    for row in vt:  # sklearn's svd_flip(u_based_decision=False), a row at a time
+        if row[np.argmax(np.abs(row))] < 0:
+            row *= -1.0
+    return mean, s, vt
+
+
+class WeightedRows:
+    """The weighted data matrix ``A = X * weight`` (n, d) of shapes X (n, v, 4), as the products
+    the Gram-matrix methods (leave-one-out, stability) need, each computed from X block by
+    block: A itself, a second cohort-sized array, is never made.
+
+    ``x``: C-contiguous float64, so that its rows are a (n, d) view, not a copy; ``weight``:
+    (v, 4)."""
+
+    #: bytes of a block of A made at once (columns for :meth:`gram`)
+    BLOCK_BYTES = 2**26
+
+    def __init__(self, x: np.ndarray, weight: np.ndarray):
+        self.x = np.asarray(x, dtype=np.float64).reshape(len(x), -1)
+        self.w = np.asarray(weight, dtype=np.float64).ravel()
+        self.shape = self.x.shape
+
+    def _column_blocks(self):
+        n, d = self.x.shape
+        step = max(1, self.BLOCK_BYTES // (8 * max(1, n)))
+        return (slice(j, min(j + step, d)) for j in range(0, d, step))
+
+    def columns(self, cols: slice) -> np.ndarray:
+        """A[:, cols], a new array."""
+        return self.x[:, cols] * self.w[cols]
+
+    def gram(self) -> np.ndarray:
+        """A A^T, (n, n)."""
+        n = len(self.x)
+        g = np.zeros((n, n))
+        for cols in self._column_blocks():
+            b = self.columns(cols)
+            g += b @ b.T
+        return g
+
+    def row(self, i: int) -> np.ndarray:
+        """A[i], (d,)."""
+        return self.x[i] * self.w
+
+    def column_sum(self) -> np.ndarray:
+        """A summed over the rows, (d,)."""
+        return self.x.sum(axis=0) * self.w
+
+    def t_dot(self, coef: np.ndarray) -> np.ndarray:
+        """A^T coef for coef (n,) or (n, m): (d,) or (d, m); A^T = diag(w) X^T."""
+        out = self.x.T @ coef
+        return out * (self.w if out.ndim == 1 else self.w[:, None])
 
 
 def point_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -239,21 +306,33 @@ class ShapeModel(BaseEstimator):
         n, v, f = x.shape
         weight = self._weights(v)
         k, solver = self._resolve(n, v * f)
-        a = (x * weight).reshape(n, v * f)  # a new array: PCA may centre it in place
-        pca = PCA(n_components=k, svd_solver=solver, copy=False, random_state=self.random_state)
-        pca.fit(a)
+        a = (x * weight).reshape(n, v * f)  # a new array: centred and factored in place
+        if solver == "full" and isinstance(k, int):
+            mean, s, vt = _centred_svd(a)
+            ev = s**2 / (n - 1)
+            fit = (mean, vt, ev, ev / ev.sum(), s, k)
+        else:
+            pca = PCA(n_components=k, svd_solver=solver, copy=False, random_state=self.random_state)
+            pca.fit(a)
+            fit = (
+                pca.mean_,
+                pca.components_,
+                pca.explained_variance_,
+                pca.explained_variance_ratio_,
+                pca.singular_values_,
+                int(pca.n_components_),
+            )
         del a
+        mean, vt, ev, ratio, s, k_fit = fit
         # a float n_components can reach the null mode of the centred data
-        kk = min(int(pca.n_components_), n - 1)
+        kk = min(k_fit, n - 1)
         self.feature_weight_ = weight[0].copy()
         self.weight_ = weight
-        self.mean_ = pca.mean_.reshape(v, f) / weight
-        self.components_ = np.ascontiguousarray(pca.components_[:kk].reshape(kk, v, f))
-        self.explained_variance_ = np.asarray(pca.explained_variance_[:kk], dtype=np.float64)
-        self.explained_variance_ratio_ = np.asarray(
-            pca.explained_variance_ratio_[:kk], dtype=np.float64
-        )
-        self.singular_values_ = np.asarray(pca.singular_values_[:kk], dtype=np.float64)
+        self.mean_ = mean.reshape(v, f) / weight
+        self.components_ = np.ascontiguousarray(vt[:kk].reshape(kk, v, f))
+        self.explained_variance_ = np.asarray(ev[:kk], dtype=np.float64)
+        self.explained_variance_ratio_ = np.asarray(ratio[:kk], dtype=np.float64)
+        self.singular_values_ = np.asarray(s[:kk], dtype=np.float64)
         self.n_samples_ = n
         self.n_vertices_ = v
         self.n_components_ = kk

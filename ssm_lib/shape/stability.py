@@ -18,6 +18,8 @@ from typing import NamedTuple
 import numpy as np
 from sklearn.utils import check_random_state
 
+from ssm_lib.shape.model import WeightedRows
+
 
 class Stability(NamedTuple):
     """``bootstrap`` (B, k) and ``loo`` (n, k): angles (degrees) of each full-data mode to its
@@ -38,20 +40,15 @@ def _directions(model, k: int) -> np.ndarray:
     return c / np.linalg.norm(c, axis=1, keepdims=True)
 
 
-def _pca(flat: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """The first ``k`` principal directions (unit rows) and all variance ratios of the rows of
-    ``flat`` (n, d): the model's own fit on its weighted features, through the n x n Gram
-    matrix (n is far below d)."""
-    return _pca_rows(flat, np.arange(len(flat)), k, flat @ flat.T)
-
-
 def _pca_rows(
-    flat: np.ndarray, idx: np.ndarray, k: int, gram: np.ndarray
+    flat: WeightedRows, idx: np.ndarray, k: int, gram: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`_pca` of ``flat[idx]`` (rows may repeat: a bootstrap resample) from ``gram`` =
-    ``flat @ flat.T``, computed once for every refit: the resample's centred Gram is
-    H G[idx, idx] H, and its directions B^T u_j come from one (d, n) x (n, k) product, so
-    a refit costs m^2 + n d k, not m^2 d (a second at n = 384, d = 40,000)."""
+    """The first ``k`` principal directions (unit rows) and all variance ratios of the rows
+    ``idx`` of the weighted shapes ``flat`` (rows may repeat: a bootstrap resample), the
+    model's own fit on its weighted features, from ``gram`` = ``A A^T``, computed once for
+    every refit: the resample's centred Gram is H G[idx, idx] H, and its directions B^T u_j
+    come from one (d, n) x (n, k) product, so a refit costs m^2 + n d k, not m^2 d (a second
+    at n = 384, d = 40,000)."""
     idx = np.asarray(idx)
     g = gram[np.ix_(idx, idx)]
     r = g.mean(axis=0)
@@ -61,17 +58,19 @@ def _pca_rows(
     keep = var > 1e-10 * max(var[0], 1e-300)
     var, u = var[keep], u[:, keep]
     uk = u[:, :k]
-    coef = np.zeros((len(flat), uk.shape[1]))
+    n = flat.shape[0]
+    coef = np.zeros((n, uk.shape[1]))
     np.add.at(coef, idx, uk)  # sum of the rows' weights, a repeated row counted each time
-    counts = np.bincount(idx, minlength=len(flat)).astype(float)
-    mean = flat.T @ counts / len(idx)
-    v = (flat.T @ coef - np.outer(mean, uk.sum(axis=0))).T
+    counts = np.bincount(idx, minlength=n).astype(float)
+    mean = flat.t_dot(counts) / len(idx)
+    v = (flat.t_dot(coef) - np.outer(mean, uk.sum(axis=0))).T
     return v / np.linalg.norm(v, axis=1, keepdims=True), var / var.sum()
 
 
-def _weighted(model, X) -> np.ndarray:
-    x = np.asarray(X, float) * np.asarray(model.weight_, float)
-    return x.reshape(len(x), -1)
+def _weighted(model, X) -> WeightedRows:
+    """The model's weighted shapes A = X * weight as :class:`WeightedRows` (never copied)."""
+    x = np.ascontiguousarray(X, dtype=np.float64)
+    return WeightedRows(x, model.weight_)
 
 
 def match_modes(reference: np.ndarray, other: np.ndarray) -> np.ndarray:
@@ -118,7 +117,7 @@ def parallel_analysis(model, X, n_iter: int = 50, random_state=0) -> np.ndarray:
     for it in range(n_iter):
         gram = np.zeros((n, n), dtype=np.float64)
         for j in range(0, d, step):
-            blk = gen.permuted(flat[:, j : j + step].astype(np.float32), axis=0)
+            blk = gen.permuted(flat.columns(slice(j, j + step)).astype(np.float32), axis=0)
             gram += blk @ blk.T
         r = gram.mean(axis=0)  # H G H without the two n x n x n products
         var = np.linalg.eigvalsh(gram - r[:, None] - r[None, :] + r.mean())[::-1]
@@ -144,10 +143,10 @@ def mode_stability(
     left_out_subset` bounds them on large cohorts)."""
     rng = check_random_state(random_state)
     flat = _weighted(model, X)
-    n = len(flat)
+    n = flat.shape[0]
     k = min(int(n_modes or model.n_components_), model.n_components_)
     ref = _directions(model, k)
-    gram = flat @ flat.T  # once: every refit below is a resample of these rows
+    gram = flat.gram()  # once: every refit below is a resample of these rows
     boot = np.zeros((int(n_boot), k))
     for b in range(int(n_boot)):
         idx = rng.randint(0, n, n)
