@@ -400,7 +400,7 @@ def test_the_full_svd_is_sklearns_without_copying_the_cohort():
     """The full-SVD fit factors the centred weighted cohort in place: the mean, singular values
     and sign-fixed vectors are scikit-learn's full-SVD PCA's (to 1e-10), and the numpy memory
     it takes beyond its input is about one cohort (the vectors it returns), where sklearn's
-    PCA takes two more (a Fortran copy for LAPACK and the output)."""
+    PCA takes two more (a copy for LAPACK, and temporaries in its sign fix)."""
     import tracemalloc
 
     from sklearn.decomposition import PCA

@@ -232,8 +232,8 @@ def block_evaluation(
     k = model.n_components_
     scores = model.transform(x)
     mean = x.mean(axis=0)
-    # blocks of samples (~64 MB of shapes each): no array the size of the cohort is made
-    step = max(1, int(2**23 // max(1, x.shape[1] * x.shape[2])))
+    # blocks of samples (~16 MB of shapes each): no array the size of the cohort is made
+    step = max(1, int(2**21 // max(1, x.shape[1] * x.shape[2])))
     blocks = [slice(i, i + step) for i in range(0, len(x), step)]
 
     def sums(d: np.ndarray) -> np.ndarray:

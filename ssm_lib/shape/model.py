@@ -101,15 +101,14 @@ def _as_shapes(X, name: str = "X") -> np.ndarray:
 def _centred_svd(a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The mean (d,), singular values (r,) and right singular vectors (r, d) of the rows of
     ``a`` (n, d), r = min(n, d), as scikit-learn's full-SVD PCA gives them (LAPACK's gesdd; each
-    vector's largest entry positive), with ``a`` centred and then overwritten in place: LAPACK
-    factors ``a.T``, a Fortran-ordered view, so no copy of the cohort is made (sklearn's PCA
-    makes two), and the vectors are the output's own rows."""
+    vector's largest entry positive), with ``a`` centred and then overwritten in place by
+    LAPACK: the only cohort-sized array made is the vectors (sklearn's PCA makes a copy of the
+    centred cohort for LAPACK besides, and its sign fix two more temporaries)."""
     from scipy import linalg
 
     mean = a.mean(axis=0)
     a -= mean
-    v, s, _ = linalg.svd(a.T, full_matrices=False, overwrite_a=True, check_finite=False)
-    vt = v.T  # a = U S V^T; C-ordered rows
+    _, s, vt = linalg.svd(a, full_matrices=False, overwrite_a=True, check_finite=False)
     for row in vt:  # sklearn's svd_flip(u_based_decision=False), a row at a time
         if row[np.argmax(np.abs(row))] < 0:
             row *= -1.0
@@ -124,8 +123,8 @@ class WeightedRows:
     ``x``: C-contiguous float64, so that its rows are a (n, d) view, not a copy; ``weight``:
     (v, 4)."""
 
-    #: bytes of a block of A made at once (columns for :meth:`gram`)
-    BLOCK_BYTES = 2**26
+    #: bytes of a block of A made at once (columns, for :meth:`gram`): 16 MB
+    BLOCK_BYTES = 2**24
 
     def __init__(self, x: np.ndarray, weight: np.ndarray):
         self.x = np.asarray(x, dtype=np.float64).reshape(len(x), -1)
@@ -362,7 +361,7 @@ class ShapeModel(BaseEstimator):
         c = self.components_.reshape(self.n_components_, -1)
         mean_w = (self.mean_ * self.weight_).ravel()
         out = np.empty((len(x), self.n_components_))
-        step = max(1, int(2**23 // max(1, x.shape[1] * x.shape[2])))  # ~64 MB per block
+        step = max(1, int(2**21 // max(1, x.shape[1] * x.shape[2])))  # ~16 MB per block
         for i in range(0, len(x), step):
             blk = (x[i : i + step] * self.weight_).reshape(len(x[i : i + step]), -1)
             blk -= mean_w
