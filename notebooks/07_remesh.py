@@ -34,6 +34,7 @@ warnings.filterwarnings("ignore", category=DeprecationWarning)
 
 import pandas as pd
 
+from ssm_lib.io.chunk_cache import limit_chunk_cache
 from ssm_lib.pipeline.context import StageContext
 from ssm_lib.pipeline.steps.remesh import (
     CohortRows,
@@ -48,6 +49,7 @@ from ssm_lib.viz.figures import show_figures
 from ssm_lib.viz.notebook import show_failures
 
 ctx = StageContext.from_notebook("remesh", globals())
+limit_chunk_cache()  # the cohort's files are streamed: no 64 MB netCDF cache each
 check_landmarks(landmarks)
 samples = ctx.input_samples("gsdf")  # each worker reads its own sample's gsdf part
 

@@ -36,10 +36,12 @@ warnings.filterwarnings("ignore", category=DeprecationWarning)
 
 import json
 
+from ssm_lib.io.chunk_cache import limit_chunk_cache
 from ssm_lib.pipeline.context import StageContext
 from ssm_lib.pipeline.steps.align import align_dataset, align_vessels
 
 ctx = StageContext.from_notebook("align", globals())
+limit_chunk_cache()  # the cohort's files are streamed: no 64 MB netCDF cache each
 remeshed = ctx.open("remesh")  # lazily: read one sample at a time, never held whole
 
 # %%

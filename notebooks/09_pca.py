@@ -51,6 +51,7 @@ warnings.filterwarnings("ignore", category=DeprecationWarning)
 
 from IPython.display import display
 
+from ssm_lib.io.chunk_cache import limit_chunk_cache
 from ssm_lib.io.dataset import dataset_to_dense
 from ssm_lib.pipeline.context import StageContext
 from ssm_lib.pipeline.steps.pca import (
@@ -68,6 +69,7 @@ from ssm_lib.viz.figures import show_figures
 from ssm_lib.viz.notebook import show_failures, show_image
 
 ctx = StageContext.from_notebook("pca", globals())
+limit_chunk_cache()  # the cohort's files are streamed: no 64 MB netCDF cache each
 aligned = ctx.open("align")  # lazily: each sample read once, into the model's data matrix
 dense = dataset_to_dense(aligned, lazy=True)
 shapes = model_shapes(dense, ctx.load("align", "vessels"), vessels)

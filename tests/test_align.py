@@ -242,3 +242,18 @@ def test_gpa_of_a_sequence_read_one_at_a_time_is_the_arrays():
     np.testing.assert_array_equal(a.translations, b.translations)
     with pytest.raises(ValueError, match="return_aligned=False"):
         generalized_procrustes(list(x))
+
+
+def test_the_chunk_cache_is_limited_for_files_opened_after():
+    """limit_chunk_cache sets netCDF's per-variable HDF5 chunk cache (64 MB by default) for the
+    files the process opens from then on, keeping its other two settings."""
+    import netCDF4
+
+    from ssm_lib.io.chunk_cache import CHUNK_CACHE_BYTES, limit_chunk_cache
+
+    before = netCDF4.get_chunk_cache()
+    try:
+        limit_chunk_cache()
+        assert netCDF4.get_chunk_cache() == (CHUNK_CACHE_BYTES, *before[1:])
+    finally:
+        netCDF4.set_chunk_cache(*before)
