@@ -58,22 +58,19 @@ def remeshed_dataset(
         ``grid_faces(face, corner)``, attrs ``n_xi``, ``n_eta`` and ``vertex_order``.
     """
     g = grid(n_xi, n_eta)
-    if isinstance(values, np.ndarray):
-        ids = [str(s) for s in sample_ids or ()]
-        arrays = list(values)  # views of its rows, for the check below
-    else:
-        ids = [str(s) for s in values]
-        arrays = [np.asarray(values[s], dtype=np.float64) for s in values]
+    stacked = isinstance(values, np.ndarray)
+    ids = [str(s) for s in (sample_ids or () if stacked else values)]
+    arrays = values if stacked else [np.asarray(values[s], dtype=np.float64) for s in values]
     if len(arrays) != len(ids):
         raise ValueError(f"{len(arrays)} samples' values for {len(ids)} sample ids")
-    for sid, a in zip(ids, arrays, strict=True):
+    for sid, a in zip(ids, arrays, strict=True):  # an array's rows are views: nothing copied
         if a.shape != (len(g.xi), len(fields)):
             raise ValueError(
                 f"sample {sid!r}: values have shape {a.shape}, expected "
                 f"({len(g.xi)}, {len(fields)}) for a {n_xi} x {n_eta} grid and "
                 f"fields {list(fields)}"
             )
-    if isinstance(values, np.ndarray):
+    if stacked:
         shape = np.asarray(values, dtype=np.float64)
     else:
         shape = np.stack(arrays) if arrays else np.zeros((0, len(g.xi), len(fields)))
