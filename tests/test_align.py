@@ -194,7 +194,8 @@ def test_motions_alone_from_a_strided_view_match_the_full_result():
 
 def test_align_dataset_reads_a_cohort_file_one_sample_at_a_time(tmp_path):
     """Stage 08 on the remeshed cohort opened lazily from its netCDF file (as the stage reads
-    it) gives the same motions and aligned shapes as on the cohort in memory (to 1e-12 mm), and
+    it) gives the same motions as on the same cohort in memory (to 1e-12), the same aligned
+    shapes once both are stored (to the store's rounding, 2**-23 of a value), and
     the numpy memory it uses while aligning and writing the result does not grow with the
     cohort: from 20 to 80 samples (1.9 to 7.7 MB) its peak grows by less than a tenth of that
     (a few kB per sample of dask's task graph), where holding the input or the output would
@@ -213,7 +214,8 @@ def test_align_dataset_reads_a_cohort_file_one_sample_at_a_time(tmp_path):
         ds = remeshed_dataset({f"s{i}": d for i, d in enumerate(x)}, 60, 50)
         path, written = tmp_path / f"remesh{n}.nc", tmp_path / f"align{n}.nc"
         ds.to_netcdf(path, engine="netcdf4", encoding=netcdf_encoding(ds))
-        in_memory = align_dataset(ds, random_state=1)
+        stored = xr.load_dataset(path, engine="netcdf4")  # the cohort as the store rounds it
+        in_memory = align_dataset(stored, random_state=1)
         with xr.open_dataset(path, engine="netcdf4") as lazy:
             tracemalloc.start()
             out = align_dataset(lazy, random_state=1)
@@ -226,8 +228,10 @@ def test_align_dataset_reads_a_cohort_file_one_sample_at_a_time(tmp_path):
         with xr.open_dataset(written, engine="netcdf4") as back:
             got = back["shape"].values
             assert back["shape"].encoding["chunksizes"] == (1, 3000, 4)
-        assert np.abs(got - in_memory["shape"].values).max() < 1e-12
-        np.testing.assert_array_equal(got[..., 3], x[..., 3])  # the GSDF rides along unchanged
+        want = in_memory["shape"].values
+        assert np.all(np.abs(got - want) <= 2.0**-23 * np.abs(want) + 1e-12)
+        # the GSDF rides along unchanged (rounding what is already rounded changes nothing)
+        np.testing.assert_array_equal(got[..., 3], stored["shape"].values[..., 3])
     assert peaks[1] - peaks[0] < 0.1 * (sizes[1] - sizes[0]), (peaks, sizes)
 
 

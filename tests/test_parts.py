@@ -13,6 +13,9 @@ import xarray as xr
 from ssm_lib.geometry.ostium import OstiumLoop
 from ssm_lib.io.dataset import meshes_to_dataset, ostium_loops_to_dataset, set_provenance
 from ssm_lib.pipeline.parts import (
+    ROUNDED_ATTR,
+    ROUNDED_BITS,
+    ROUNDED_SIZE,
     CorruptPartError,
     PartStore,
     concat_parts,
@@ -171,7 +174,7 @@ def test_a_mesh_that_another_of_its_part_extends_is_stored_as_its_leading_rows(t
 def test_a_scaled_mesh_is_stored_as_its_factor_and_origin(tmp_path):
     """Stage 04's mesh is its input's points scaled about an origin: its part stores the
     factor and the origin, not the points, and reads back bit for bit; points that are not
-    exactly that scaling (one moved by 1e-9 mm) are stored."""
+    exactly that scaling (one moved by 1e-9 mm) are stored, as the store rounds them."""
     import pyvista as pv
 
     from ssm_lib.geometry.scale import scale_mesh
@@ -198,8 +201,12 @@ def test_a_scaled_mesh_is_stored_as_its_factor_and_origin(tmp_path):
         with xr.open_dataset(store.path("scale", key) / "data.nc") as own:
             assert ("points" in own) == moved and "faces" not in own
         back = store.read("scale", key, "data", digest)
-        xr.testing.assert_identical(back, ds)
-        assert np.array_equal(back["points"].values, ds["points"].values)
+        if moved:  # stored: rounded to ROUNDED_BITS significant bits
+            xr.testing.assert_allclose(back, ds, rtol=2.0**-ROUNDED_BITS, atol=0)
+            assert back.attrs == ds.attrs and back["points"].attrs == ds["points"].attrs
+        else:
+            xr.testing.assert_identical(back, ds)
+            assert np.array_equal(back["points"].values, ds["points"].values)
 
 
 def test_a_part_that_extends_its_input_stores_only_its_change(tmp_path):
@@ -218,7 +225,8 @@ def test_a_part_that_extends_its_input_stores_only_its_change(tmp_path):
     d0 = store.write("parameterize", k0, "s1", {"data": upstream})
     inputs = SampleInputs(tmp_path, "s1", {"parameterize": (k0, d0)})
     later = inputs.load("parameterize").drop_vars("factor")
-    later["gsdf"] = ("point", np.linspace(-1, 1, mesh.n_points))
+    # float32 values: the store's rounding (ROUNDED_BITS) leaves them as they are
+    later["gsdf"] = ("point", np.linspace(-1, 1, mesh.n_points).astype(np.float32).astype(float))
     k1 = sample_key("salt1", "s1", {"parameterize": k0})
     bases = inputs.bases({"data": later})
     assert bases["data"][:3] == ("parameterize", k0, d0)
@@ -235,3 +243,45 @@ def test_a_part_that_extends_its_input_stores_only_its_change(tmp_path):
     assert not store.valid("gsdf", k1)
     with pytest.raises(CorruptPartError, match="missing or changed"):
         store.read("gsdf", k1, "data")
+
+
+def test_large_float_arrays_are_stored_rounded_to_float32_precision(tmp_path):
+    """The store rounds float64 arrays of ROUNDED_SIZE values or more to ROUNDED_BITS
+    significant bits: each value within half a unit of the 23rd bit (a relative error of at
+    most 2**-24), in about half the bytes for an aorta-sized point array; float32 values and
+    values read back are stored unchanged (rounding is idempotent); smaller arrays and integers
+    are stored exactly; and the attribute netCDF adds to say so is not in what a reader gets."""
+    rng = np.random.default_rng(5)
+    points = rng.normal(100.0, 30.0, (40_000, 3))  # an aorta's points, mm
+    small = rng.normal(size=(ROUNDED_SIZE - 1,))
+    ds = xr.Dataset(
+        {
+            "points": (("point", "xyz"), points, {"units": "mm"}),
+            "small": ("k", small),
+            "label": ("point", rng.integers(0, 4, 40_000).astype("i1")),
+        }
+    )
+    store = PartStore(tmp_path)
+    k0, k1, k2 = (sample_key(f"salt{i}", "s1", {}) for i in range(3))
+    store.write("cohort", k0, "s1", {"data": ds})
+    back = store.read("cohort", k0, "data")
+    err = np.abs(back["points"].values - points) / np.abs(points)
+    assert 0 < err.max() <= 2.0**-24
+    np.testing.assert_array_equal(back["small"].values, small)
+    np.testing.assert_array_equal(back["label"].values, ds["label"].values)
+    assert back["points"].attrs == {"units": "mm"} and ROUNDED_ATTR not in back["points"].attrs
+    with xr.open_dataset(store.path("cohort", k0) / "data.nc") as raw:
+        assert ROUNDED_ATTR in raw["points"].attrs  # the file says what it holds
+    store.write("cohort", k1, "s1", {"data": back})
+    np.testing.assert_array_equal(
+        store.read("cohort", k1, "data")["points"].values, back["points"].values
+    )
+    as_f32 = ds.assign(points=ds["points"].astype(np.float32).astype(np.float64))
+    store.write("cohort", k2, "s1", {"data": as_f32})
+    np.testing.assert_array_equal(
+        store.read("cohort", k2, "data")["points"].values, as_f32["points"].values
+    )
+    exact = tmp_path / "exact.nc"
+    ds.to_netcdf(exact, engine="netcdf4", encoding={"points": {"zlib": True, "complevel": 4}})
+    rounded = store.size("cohort", k0)
+    assert rounded < 0.6 * exact.stat().st_size, (rounded, exact.stat().st_size)

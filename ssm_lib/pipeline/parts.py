@@ -234,19 +234,43 @@ def concat_parts(parts: Iterable, name: str = "data"):
 # The store
 
 
+#: float64 arrays of at least :data:`ROUNDED_SIZE` values are stored rounded to this many
+#: significant bits, float32's precision (a relative error below 2**-24, 0.02 um at 300 mm):
+#: netCDF's BitRound quantization zeroes the rest of each mantissa, which zlib then stores in
+#: about half the bytes (an aorta's points: 813 kB -> 380 kB). The variable stays float64
+#: and says so itself (netCDF writes its ``_QuantizeBitRoundNumberOfSignificantBits``).
+#: Rounding is idempotent: a value read back and stored again is stored unchanged.
+ROUNDED_BITS = 23
+#: smaller arrays (per-sample scalars, transforms, loops' few points) are stored exactly
+ROUNDED_SIZE = 1024
+ROUNDED_ATTR = "_QuantizeBitRoundNumberOfSignificantBits"
+
+
 def netcdf_encoding(ds) -> dict:
-    """zlib on numeric variables (a 24-aorta cohort goes from 47 MB to about half), and a
-    variable over samples and more stored in chunks of one sample: a stage that reads a cohort
-    one sample at a time (stage 08) then reads and inflates only that sample."""
+    """zlib on numeric variables (a 24-aorta cohort goes from 47 MB to about half), large
+    float64 arrays rounded to :data:`ROUNDED_BITS` significant bits, and a variable over
+    samples and more stored in chunks of one sample: a stage that reads a cohort one sample at
+    a time (stage 08) then reads and inflates only that sample."""
     encoding = {}
     for v in ds.variables:
         var = ds[v]
         if var.dtype.kind not in "biuf":
             continue
         encoding[v] = {"zlib": True, "complevel": 4}
+        if var.dtype == np.float64 and var.size >= ROUNDED_SIZE:
+            encoding[v].update(quantize_mode="BitRound", significant_digits=ROUNDED_BITS)
         if var.ndim >= 2 and var.dims[0] == "sample" and all(var.shape):
             encoding[v]["chunksizes"] = (1, *var.shape[1:])
     return encoding
+
+
+def as_read(ds):
+    """``ds`` as a reader sees it: without the attribute netCDF adds to a rounded variable
+    (it describes the file, not the data; a dataset compared with or stored as a change of
+    one read back must not differ by it)."""
+    for var in ds.variables.values():
+        var.attrs.pop(ROUNDED_ATTR, None)
+    return ds
 
 
 #: a base is used only when the variables it spares weigh at least this much (bytes)
@@ -490,7 +514,7 @@ class PartStore:
         if f"{name}.nc" not in rec["files"]:
             raise KeyError(name)
         with xr.open_dataset(self.path(stage, key) / f"{name}.nc", engine="netcdf4") as ds:
-            own = ds.load()
+            own = as_read(ds.load())
         h = rec.get("heads", {}).get(name)
         if h is not None:
             return overlay(_head(self.read(stage, key, h["of"]), h["size"]), own, h["drop"])

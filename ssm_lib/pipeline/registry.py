@@ -313,6 +313,8 @@ class Entry:
         that order, when given: nothing else is read)."""
         import xarray as xr
 
+        from ssm_lib.pipeline.parts import as_read
+
         path = self.path / f"{name}.nc"
         if f"{name}.nc" not in self.files and self.has_parts:
             return self._assembled(name, samples)
@@ -324,7 +326,7 @@ class Entry:
         self.check([f"{name}.nc"])  # hash on read: a changed byte is never read as data
         try:
             with xr.open_dataset(path, engine="netcdf4") as ds:
-                return ds.load()
+                return as_read(ds.load())
         except Exception as e:  # netCDF4 raises OSError/RuntimeError/ValueError on bad files
             raise RegistryError(
                 f"cannot read {path} of entry {self.stage}/{self.id}: {e}; the file is corrupt: "
@@ -338,12 +340,14 @@ class Entry:
         when done. An entry of per-sample parts is assembled into memory instead."""
         import xarray as xr
 
+        from ssm_lib.pipeline.parts import as_read
+
         if f"{name}.nc" not in self.files:
             return self.open_dataset(name)  # parts, or the error naming the datasets it has
         self.check([f"{name}.nc"])
         path = self.path / f"{name}.nc"
         try:
-            return xr.open_dataset(path, engine="netcdf4")
+            return as_read(xr.open_dataset(path, engine="netcdf4"))
         except Exception as e:  # netCDF4 raises OSError/RuntimeError/ValueError on bad files
             raise RegistryError(
                 f"cannot read {path} of entry {self.stage}/{self.id}: {e}; the file is corrupt: "
