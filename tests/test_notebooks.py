@@ -240,12 +240,26 @@ def test_show_figures_writes_displays_and_says_what_it_skipped(tmp_path, capsys)
 
 def test_show_image_and_show_failures(tmp_path, capsys):
     """show_image displays the file and returns nothing (no run path lands in the executed
-    notebook); show_failures gives the error table, or says that no sample failed."""
+    notebook); a picture wider than the width it is shown at is embedded at that width (a
+    1200 x 600 picture shown at 300 px: 300 x 150); show_failures gives the error table, or says
+    that no sample failed."""
+    import io
+
+    from PIL import Image
+
     shown = []
-    png = tmp_path / "a.png"
-    png.write_bytes(b"\x89PNG\r\n\x1a\n")
+    png, small = tmp_path / "a.png", tmp_path / "b.png"
+    rng = np.random.default_rng(0)
+    Image.fromarray(rng.integers(0, 255, (600, 1200, 3), dtype=np.uint8)).save(png)
+    Image.fromarray(rng.integers(0, 255, (100, 200, 3), dtype=np.uint8)).save(small)
     assert show_image(png, width=300, show=shown.append) is None
-    assert shown[0].filename == str(png) and shown[0].width == 300
+    assert shown[0].filename is None and shown[0].width == 300
+    with Image.open(io.BytesIO(shown[0].data)) as embedded:
+        assert embedded.size == (300, 150)
+    assert len(shown[0].data) < png.stat().st_size / 8
+    show_image(small, width=300, show=shown.append)  # narrower: the file as it is
+    show_image(png, show=shown.append)
+    assert shown[1].filename == str(small) and shown[2].filename == str(png)
     table = show_failures({"s1": "[gsdf] s1: no ostium"})
     assert table.to_dict() == {"error": {"s1": "[gsdf] s1: no ostium"}}
     assert show_failures({}) is None and capsys.readouterr().out == "no sample failed\n"

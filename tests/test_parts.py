@@ -285,3 +285,58 @@ def test_large_float_arrays_are_stored_rounded_to_float32_precision(tmp_path):
     ds.to_netcdf(exact, engine="netcdf4", encoding={"points": {"zlib": True, "complevel": 4}})
     rounded = store.size("cohort", k0)
     assert rounded < 0.6 * exact.stat().st_size, (rounded, exact.stat().st_size)
+
+
+def test_a_mesh_cut_from_its_input_stores_what_it_adds(tmp_path):
+    """A stage whose mesh keeps part of its input mesh's points and faces, in its own order,
+    and adds points and faces of its own (stage 01: the cohort's mesh less its head vessels,
+    the holes filled) stores the kept points and faces as indices into its input's and only the
+    new ones as coordinates: the part reads back bit for bit, in under half the bytes; a
+    mesh that shares no point with its input (a moved copy) is stored whole."""
+    import pyvista as pv
+
+    from ssm_lib.pipeline.parts import SampleInputs
+
+    rng = np.random.default_rng(2)
+    sphere = pv.Sphere(theta_resolution=80, phi_resolution=60).triangulate()
+    sphere.clear_data()
+    store = PartStore(tmp_path)
+    k0 = sample_key("salt0", "s1", {})
+    d0 = store.write("cohort", k0, "s1", {"data": meshes_to_dataset({"s1": sphere})})
+    inputs = SampleInputs(tmp_path, "s1", {"cohort": (k0, d0)})
+    base = inputs.load("cohort")
+    bp, bf = base["points"].values, base["faces"].values
+    # keep the faces below z = 0.3, renumber their points in a shuffled order, and cover the
+    # hole with a fan of triangles to one new point at the top
+    faces = bf[(bp[bf][:, :, 2] < 0.3).all(axis=1)]
+    used = rng.permutation(np.unique(faces))
+    index = np.full(len(bp), -1)
+    index[used] = np.arange(len(used))
+    edge = np.array([[a, b] for f in faces for a, b in zip(f, np.roll(f, -1), strict=True)])
+    seen = {tuple(e) for e in edge}
+    rim = [e for e in edge if (e[1], e[0]) not in seen]
+    points = np.vstack([bp[used], [[0.0, 0.0, 0.6]]])  # above the sphere's pole
+    top = len(used)
+    new_faces = [[index[b], index[a], top] for a, b in rim]
+    mesh = pv.PolyData.from_regular_faces(points, np.vstack([index[faces], new_faces]))
+    cut = meshes_to_dataset({"s1": mesh})
+    cut["patch"] = ("point", (np.arange(len(points)) == top).astype("i1"))
+    bases = inputs.bases({"data": cut})
+    assert bases["data"][:3] == ("cohort", k0, d0)
+    k1 = sample_key("salt1", "s1", {"cohort": k0})
+    d1 = store.write("parent", k1, "s1", {"data": cut}, bases)
+    assert store.record("parent", k1)["bases"]["data"]["subset"] is True
+    with xr.open_dataset(store.path("parent", k1) / "data.nc") as own:
+        assert "points" not in own and "faces" not in own
+        assert own.sizes["own_point"] == 1 and own.sizes["own_face"] == len(rim)
+    xr.testing.assert_identical(store.read("parent", k1, "data", d1), cut)
+    k2 = sample_key("salt2", "s1", {"cohort": k0})
+    whole = store.write("whole", k2, "s1", {"data": cut})
+    # under half, even with the kept points shuffled (their indices do not compress); a real
+    # parent, in its input's order, is a seventh (about 77 of 552 kB)
+    assert store.size("parent", k1) < 0.5 * store.size("whole", k2), whole
+    moved = cut.assign(points=(cut["points"] + 1.0).astype(np.float32).astype(float))
+    k3 = sample_key("salt3", "s1", {"cohort": k0})
+    d3 = store.write("moved", k3, "s1", {"data": moved}, inputs.bases({"data": moved}))
+    assert "subset" not in store.record("moved", k3).get("bases", {}).get("data", {})
+    xr.testing.assert_identical(store.read("moved", k3, "data", d3), moved)

@@ -155,6 +155,7 @@ def test_the_whole_aorta_model_and_its_surfaces(pipeline):
         assert f"shapes/{name}_whole.vtp" in str(files).split()
         m = pv.read(gen.path / "shapes" / f"{name}_whole.vtp")
         assert set(np.unique(m.cell_data["label"])) == {0, 1, 2, 3}
+        assert m.points.dtype == np.float32  # written in VTK's default precision
         assert "whole surface" not in str(problems), (name, problems)
 
 

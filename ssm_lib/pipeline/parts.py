@@ -300,6 +300,90 @@ def _is_scaled(var, base_var, ds) -> bool:
     return bool(np.array_equal(var.values, _scaled(base_var.values, ds)))
 
 
+#: a mesh that keeps its base's points and faces as they are, but not all of them, with points
+#: and faces of its own (stage 01's parent: the cohort's mesh less its head vessels, plus the
+#: points and faces that fill their holes) is stored as the index of each of its points and
+#: faces in the base (-1: its own) and its own points and faces only (:func:`mesh_subset_of`)
+SUBSET_VARS = {"points": ("base_point", "own_points"), "faces": ("base_face", "own_faces")}
+
+
+def _rows_in(rows: np.ndarray, base_rows: np.ndarray) -> np.ndarray:
+    """For each row of ``rows``, the index of a row of ``base_rows`` with the same bytes, or
+    -1 (sorted search over the rows as opaque byte strings: exact, no tolerance)."""
+    if rows.dtype != base_rows.dtype or rows.shape[1:] != base_rows.shape[1:] or not len(base_rows):
+        return np.full(len(rows), -1, dtype=np.int32)
+    row = np.dtype((np.void, rows.dtype.itemsize * int(np.prod(rows.shape[1:]))))
+    b = np.ascontiguousarray(base_rows).view(row).ravel()
+    r = np.ascontiguousarray(rows).view(row).ravel()
+    order = np.argsort(b, kind="stable")
+    at = order[np.minimum(np.searchsorted(b[order], r), len(b) - 1)]
+    return np.where(b[at] == r, at, -1).astype(np.int32)
+
+
+def mesh_subset_of(ds, base):
+    """``ds`` with its mesh (``points`` (point, xyz), ``faces`` (face, corner)) stored as what
+    it takes from ``base``'s mesh and what it adds (:data:`SUBSET_VARS`): ``base_point``,
+    ``own_points``, ``base_face`` (a face whose corners are base points, in the base's
+    order) and ``own_faces``; or None when that spares less than :data:`MIN_SPARED` bytes or
+    would not give ``ds``'s mesh back bit for bit, or when the mesh is the base's own.
+    :func:`mesh_from_subset` undoes it."""
+    if not all(v in ds.variables and v in base.variables for v in SUBSET_VARS):
+        return None
+    if all(ds[v].identical(base[v]) for v in SUBSET_VARS):
+        return None  # the base's mesh itself: changes_of leaves it out whole
+    points, faces = ds["points"].values, ds["faces"].values
+    if points.ndim != 2 or faces.ndim != 2 or faces.dtype.kind not in "iu":
+        return None
+    base_point = _rows_in(points, base["points"].values)
+    if not (base_point >= 0).any():
+        return None
+    mapped = np.where(base_point[faces] >= 0, base_point[faces], -1).astype(faces.dtype)
+    base_face = _rows_in(mapped, base["faces"].values.astype(faces.dtype, copy=False))
+    base_face[(mapped < 0).any(axis=1)] = -1
+    pd, fd = ds["points"].dims, ds["faces"].dims
+    encoded = ds.drop_vars(list(SUBSET_VARS)).assign(
+        base_point=(pd[0], base_point),
+        own_points=(("own_" + pd[0], pd[1]), points[base_point < 0], ds["points"].attrs),
+        base_face=(fd[0], base_face),
+        own_faces=(("own_" + fd[0], fd[1]), faces[base_face < 0], ds["faces"].attrs),
+    )
+    if (
+        ds["points"].nbytes
+        + ds["faces"].nbytes
+        - sum(encoded[v].nbytes for w in SUBSET_VARS.values() for v in w)
+        < MIN_SPARED
+    ):
+        return None
+    back = mesh_from_subset(encoded, base)
+    if not (back["points"].identical(ds["points"]) and back["faces"].identical(ds["faces"])):
+        return None
+    return encoded
+
+
+def mesh_from_subset(own, base):
+    """The dataset :func:`mesh_subset_of` stored: ``points`` and ``faces`` rebuilt from
+    ``base``'s and ``own``'s, in place of ``own``'s subset variables."""
+    base_point, base_face = own["base_point"].values, own["base_face"].values
+    bp = base["points"].values
+    points = np.empty((len(base_point), bp.shape[1]), dtype=own["own_points"].dtype)
+    taken = base_point >= 0
+    points[taken] = bp[base_point[taken]]
+    points[~taken] = own["own_points"].values
+    where = np.full(len(bp), -1, dtype=np.int64)  # base point -> its index here
+    where[base_point[taken]] = np.flatnonzero(taken)
+    own_faces = own["own_faces"].values
+    faces = np.empty((len(base_face), own_faces.shape[1]), dtype=own_faces.dtype)
+    kept = base_face >= 0
+    faces[kept] = where[base["faces"].values[base_face[kept]]]
+    faces[~kept] = own_faces
+    pd = (own["base_point"].dims[0], own["own_points"].dims[1])
+    fd = (own["base_face"].dims[0], own["own_faces"].dims[1])
+    return own.drop_vars([v for w in SUBSET_VARS.values() for v in w]).assign(
+        points=(pd, points, own["own_points"].attrs),
+        faces=(fd, faces, own["own_faces"].attrs),
+    )
+
+
 def changes_of(ds, base):
     """(``ds`` without the variables identical to ``base``'s, the names of ``base``'s variables
     that ``ds`` lacks, the variables that are ``base``'s scaled by ``ds``'s
@@ -463,14 +547,18 @@ class PartStore:
                 full = ds
                 if name in (bases or {}):
                     b_stage, b_key, b_digest, base = bases[name]
-                    ds, drop, scaled = changes_of(ds, base)
+                    subset = mesh_subset_of(ds, base)
+                    ds, drop, scaled = changes_of(ds if subset is None else subset, base)
+                    if drop is None and subset is not None:
+                        ds, drop = subset, []
                     if drop is not None:
-                        based[name] = {
-                            "stage": b_stage,
-                            "key": b_key,
-                            "sha256": b_digest,
-                            "drop": drop,
-                        } | ({"scaled": scaled} if scaled else {})
+                        if subset is not None:  # the base's mesh is rebuilt, not dropped
+                            drop = [v for v in drop if v not in SUBSET_VARS]
+                        based[name] = (
+                            {"stage": b_stage, "key": b_key, "sha256": b_digest, "drop": drop}
+                            | ({"scaled": scaled} if scaled else {})
+                            | ({"subset": True} if subset is not None else {})
+                        )
                 for other, ods in whole.items():  # the leading rows of an earlier dataset?
                     size = head_of(full, ods)
                     if size is None:
@@ -522,6 +610,8 @@ class PartStore:
         if b is None:
             return own
         base = self.read(b["stage"], b["key"], name, b["sha256"])
+        if b.get("subset"):
+            own = mesh_from_subset(own, base)
         return overlay(base, own, b["drop"], b.get("scaled", ()))
 
     def keys(self, stage: str | None = None) -> list[tuple[str, str]]:
@@ -605,11 +695,12 @@ class SampleInputs:
             for (stage, read), base in self.loaded.items():
                 if read != name:
                     continue
-                spared = sum(
-                    ds[v].nbytes
-                    for v in ds.variables
-                    if v in base.variables and ds[v].identical(base[v])
-                )
+                same = [v for v in ds.variables if v in base.variables and ds[v].identical(base[v])]
+                spared = sum(ds[v].nbytes for v in same)
+                if "points" not in same and (subset := mesh_subset_of(ds, base)) is not None:
+                    spared += sum(ds[v].nbytes for v in SUBSET_VARS) - sum(
+                        subset[v].nbytes for w in SUBSET_VARS.values() for v in w
+                    )
                 if spared > best:
                     best = spared
                     out[name] = (stage, *self.parts[stage], base)

@@ -16,11 +16,37 @@ def _display(obj) -> None:
 def show_image(
     path: str | Path, width: int | None = None, show: Callable[[object], None] = _display
 ) -> None:
-    """Display the PNG at ``path`` in the notebook (``width`` px, default its own). Returns
-    nothing, so the run's temporary path never lands in the executed notebook as an output."""
+    """Display the PNG at ``path`` in the notebook (``width`` px, default its own). A picture
+    wider than ``width`` is embedded at that width, not at its own: the executed notebook keeps
+    what it shows, and the full picture stays in its file (stage 13's notebook: 7.4 MB of
+    pictures shown at 700 px -> about a fifth). Returns nothing, so the run's temporary path
+    never lands in the executed notebook as an output."""
     from IPython.display import Image
 
-    show(Image(filename=str(path), width=width))
+    data = _downscaled_png(Path(path), width) if width else None
+    if data is None:
+        show(Image(filename=str(path), width=width))
+    else:
+        show(Image(data=data, format="png", width=width))
+
+
+def _downscaled_png(path: Path, width: int) -> bytes | None:
+    """The PNG at ``path`` resampled to ``width`` px wide (PNG bytes), or None when it is not
+    wider than that."""
+    import io
+
+    from PIL import Image as PILImage
+
+    with PILImage.open(path) as img:
+        if img.width <= width:
+            return None
+        height = max(1, round(img.height * width / img.width))
+        small = img.convert("RGBA" if "A" in img.getbands() else "RGB").resize(
+            (width, height), PILImage.Resampling.LANCZOS
+        )
+    buf = io.BytesIO()
+    small.save(buf, format="png", optimize=True)
+    return buf.getvalue()
 
 
 def show_failures(failed: Mapping[str, str]):

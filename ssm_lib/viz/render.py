@@ -277,8 +277,10 @@ def _plotly_surface(
     (points (n, 3), name) closed polylines drawn on top."""
     import plotly.graph_objects as go
 
-    p = np.asarray(mesh.points)
-    f = faces_array(mesh)
+    # float32 points, and 16-bit vertex indices where they fit: what a browser draws with
+    # anyway, in half the page (plotly embeds arrays as typed binary of their own dtype)
+    p = np.asarray(mesh.points, dtype=np.float32)
+    f = faces_array(mesh).astype(np.uint16 if len(p) <= 2**16 else np.int32)
     traces = [
         go.Mesh3d(
             x=p[:, 0],
@@ -287,7 +289,7 @@ def _plotly_surface(
             i=f[:, 0],
             j=f[:, 1],
             k=f[:, 2],
-            intensity=np.asarray(mesh.point_data[scalars], float),
+            intensity=np.asarray(mesh.point_data[scalars], np.float32),
             colorscale=colorscale,
             cmid=cmid,
             cmin=cmin,

@@ -22,6 +22,18 @@ def sd_weights(sd_values: str) -> list[float]:
     return sds
 
 
+def _save_float32(mesh, path) -> None:
+    """``mesh`` written with float32 points and fields (VTK's default precision; a model's
+    shape is not known to 2**-24 of its size), in about half the bytes of float64."""
+    out = mesh.copy()
+    out.points = np.asarray(out.points, dtype=np.float32)
+    for data in (out.point_data, out.cell_data):
+        for key in list(data.keys()):
+            if data[key].dtype == np.float64:
+                data[key] = data[key].astype(np.float32)
+    out.save(path)
+
+
 def generate_along_modes(model, model_ds, n_modes: int, sds, out_dir) -> list[dict]:
     """Shapes along each of the first ``n_modes`` modes at each weight in ``sds`` (standard
     deviations; all other weights 0), written to ``out_dir/shapes/<name>.vtp`` (with the point
@@ -55,12 +67,12 @@ def generate_along_modes(model, model_ds, n_modes: int, sds, out_dir) -> list[di
     made = generate_shapes(model, np.array(weights), n_xi, n_eta, grid_faces=faces)
     rows = model.generate(np.array(weights)) if slots else [None] * len(weights)
     for name, w, (mesh, contours, problems), values in zip(names, weights, made, rows, strict=True):
-        mesh.save(folder / f"{name}.vtp")
-        contours.save(folder / f"{name}_ostia.vtp")
+        _save_float32(mesh, folder / f"{name}.vtp")
+        _save_float32(contours, folder / f"{name}_ostia.vtp")
         files = f"shapes/{name}.vtp shapes/{name}_ostia.vtp"
         if slots:
             whole = whole_mesh(values, faces, n_xi, model.n_parent_, slots, k)
-            whole.save(folder / f"{name}_whole.vtp")
+            _save_float32(whole, folder / f"{name}_whole.vtp")
             files += f" shapes/{name}_whole.vtp"
             problems = problems + whole_problems(whole, 2 + len(slots))
         mode = int(np.flatnonzero(w)[0]) + 1 if np.any(w) else 0
