@@ -137,7 +137,13 @@ display(blocks.to_dataframe().unstack("block").head(12))
 stability = None
 if bootstrap > 0 and len(shapes.X) >= 4:
     st = mode_stability(
-        model, shapes.X, stability_modes, n_boot=bootstrap, random_state=seed, left_out=left_out
+        model,
+        shapes.X,
+        stability_modes,
+        n_boot=bootstrap,
+        random_state=seed,
+        left_out=left_out,
+        gram=None if loo is None else loo.gram,  # the leave-one-out's: computed once
     )
     stability = stability_dataset(st, model)
     display(stability.to_dataframe().round(3))

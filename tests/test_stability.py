@@ -90,3 +90,25 @@ def test_weighted_rows_are_the_weighted_matrix_without_making_it():
     c = rng.normal(size=(9, 3))
     np.testing.assert_allclose(rows.t_dot(c), a.T @ c, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(rows.t_dot(c[:, 0]), a.T @ c[:, 0], rtol=1e-12, atol=1e-12)
+
+
+def test_the_leave_one_outs_gram_matrix_serves_the_stability():
+    """The pca stage computes the weighted shapes' Gram matrix once: the one loo_errors
+    returns is the one mode_stability would compute (to rounding), and mode_stability given it
+    gives the same angles; a Gram matrix of another cohort's size is refused."""
+    import pytest
+
+    from ssm_lib.shape.evaluation import loo_errors
+
+    x, _ = _cohort(n=20)
+    model = ShapeModel().fit(x)
+    loo = loo_errors(x, 5, model)
+    np.testing.assert_allclose(
+        loo.gram, WeightedRows(x, model.weight_).gram(), rtol=1e-12, atol=1e-9
+    )
+    a = mode_stability(model, x, n_modes=3, n_boot=20, n_parallel=5, random_state=1)
+    b = mode_stability(model, x, n_modes=3, n_boot=20, n_parallel=5, random_state=1, gram=loo.gram)
+    np.testing.assert_allclose(b.bootstrap, a.bootstrap, atol=1e-9)
+    np.testing.assert_allclose(b.loo, a.loo, atol=1e-9)
+    with pytest.raises(ValueError, match="Gram matrix"):
+        mode_stability(model, x, n_modes=3, n_boot=2, gram=loo.gram[:-1, :-1])

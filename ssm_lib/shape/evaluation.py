@@ -84,12 +84,15 @@ def generalization(
 class LooErrors(NamedTuple):
     """Leave-one-out reconstruction errors (mm): the shapes ``left`` out, and ``values``
     (n_left, m_max, 3), each left-out shape's :func:`block_errors` with m = 1..m_max modes of a
-    model of the others; ``n_parent`` of the ``n_vertices`` rows are the parent grid's."""
+    model of the others; ``n_parent`` of the ``n_vertices`` rows are the parent grid's;
+    ``gram``: the Gram matrix of all the weighted shapes it was computed from (n, n), which
+    :func:`ssm_lib.shape.stability.mode_stability` takes rather than computing it again."""
 
     left: list[int]
     values: np.ndarray
     n_parent: int
     n_vertices: int
+    gram: np.ndarray | None = None
 
     def overall(self) -> np.ndarray:
         """The mean point distance over every row, (n_left, m_max): the blocks' means
@@ -115,9 +118,11 @@ def loo_errors(
     base = ShapeModel() if model is None else model
     npar = x.shape[1] - int(base.vessel_points)
     values = np.empty((len(left), m_max, 3))
-    for row, m, shape, truth in _loo_reconstructions(x, model, m_max, left):
+    x = np.ascontiguousarray(x)
+    gram = WeightedRows(x, base._weights(x.shape[1])).gram()
+    for row, m, shape, truth in _loo_reconstructions(x, model, m_max, left, gram):
         values[row, m] = block_errors(npar, shape, truth)
-    return LooErrors(left, values, npar, x.shape[1])
+    return LooErrors(left, values, npar, x.shape[1], gram)
 
 
 def left_out_subset(n: int, most: int = 0) -> list[int] | None:
@@ -140,7 +145,7 @@ def _loo_plan(n: int, max_modes, samples) -> tuple[int, list[int]]:
     return m_max, list(range(n)) if samples is None else [int(i) for i in samples]
 
 
-def _loo_reconstructions(x: np.ndarray, model, m_max: int, left: Sequence[int]):
+def _loo_reconstructions(x: np.ndarray, model, m_max: int, left: Sequence[int], gram=None):
     """For each left-out shape (row, in ``left`` order) and m = 0..m_max - 1: (row, m, its
     reconstruction from the first m + 1 modes of a model of the others, the shape itself).
 
@@ -151,12 +156,15 @@ def _loo_reconstructions(x: np.ndarray, model, m_max: int, left: Sequence[int]):
     column too. Each left-out shape then costs an (n - 1) x (n - 1) eigendecomposition and one
     (d, n) x (n, m_max) product, not a fit of n - 1 shapes (n^2 d, several seconds each at
     n = 384 and d = 40,000). It is the exact leave-one-out of a full-SVD fit (equal to 1e-9 mm,
-    ``tests/test_model.py``); a mode's sign does not change a reconstruction."""
+    ``tests/test_model.py``); a mode's sign does not change a reconstruction. ``gram``: G
+    if already computed."""
     base = ShapeModel() if model is None else model
     n, v, f = x.shape
     w = base._weights(v)
     a = WeightedRows(np.ascontiguousarray(x), w)  # the weighted shapes, never copied whole
-    gram = a.gram()
+    gram = a.gram() if gram is None else np.asarray(gram, dtype=np.float64)
+    if gram.shape != (n, n):
+        raise ValueError(f"the Gram matrix is {gram.shape}, not ({n}, {n}) for {n} shapes")
     total = a.column_sum()
     for row, i in enumerate(left):
         keep = np.r_[0:i, i + 1 : n]

@@ -135,18 +135,24 @@ def mode_stability(
     n_parallel: int = 50,
     random_state=0,
     left_out=None,
+    gram=None,
 ) -> Stability:
     """Bootstrap (``n_boot`` resamples with replacement) and leave-one-out stability of the
     first ``n_modes`` modes of ``model`` (fitted on the aligned shapes ``X``, (n, v, 4)), the
     broken-stick expectation and the parallel analysis (:class:`Stability`). ``left_out``:
     the shapes left out one at a time (default all; :func:`ssm_lib.shape.evaluation.
-    left_out_subset` bounds them on large cohorts)."""
+    left_out_subset` bounds them on large cohorts). ``gram``: the Gram matrix of ``X``
+    weighted by the model's ``weight_``, if already computed (the leave-one-out's,
+    :attr:`ssm_lib.shape.evaluation.LooErrors.gram`): one pass over the cohort fewer."""
     rng = check_random_state(random_state)
     flat = _weighted(model, X)
     n = flat.shape[0]
     k = min(int(n_modes or model.n_components_), model.n_components_)
     ref = _directions(model, k)
-    gram = flat.gram()  # once: every refit below is a resample of these rows
+    # once: every refit below is a resample of these rows
+    gram = flat.gram() if gram is None else np.asarray(gram, dtype=np.float64)
+    if gram.shape != (n, n):
+        raise ValueError(f"the Gram matrix is {gram.shape}, not ({n}, {n}) for {n} shapes")
     boot = np.zeros((int(n_boot), k))
     for b in range(int(n_boot)):
         idx = rng.randint(0, n, n)
