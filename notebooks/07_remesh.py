@@ -71,7 +71,7 @@ landmarks_table(own, target)
 
 # %%
 jobs = {s: (n_xi, n_eta, target) for s in samples if s not in failed}
-rows = CohortRows(list(jobs), n_xi, n_eta)  # each sample's values go into its row as it arrives
+rows = CohortRows(list(jobs), n_xi, n_eta)  # each sample's values spooled to disk as it arrives
 max_distance, remesh_failed = ctx.map_parts(remesh_task, jobs, keep=rows.put)
 failed.update(remesh_failed)
 pd.DataFrame({"max distance to the parent (mm)": max_distance})
@@ -84,11 +84,13 @@ show_failures(failed)
 
 # %%
 datasets = remesh_datasets(rows, max_distance, n_xi, n_eta, ctx.parameters)
-ctx.write(datasets, samples=list(max_distance), failed=failed)
+ctx.write(datasets, samples=list(max_distance), failed=failed)  # read back one sample at a time
+first = datasets["data"].isel(sample=slice(0, 1)).compute()  # the sample the figures show
+rows.close()
 print(datasets["data"])
 
 # %% [markdown]
 # ## The grid, the GSDF contours in (xi, eta), the remeshed rings (the thesis's Figures 3.21-3.23)
 
 # %%
-records = show_figures({"remesh": datasets["data"]}, ["fig3_21", "fig3_22", "fig3_23"], ctx.views)
+records = show_figures({"remesh": first}, ["fig3_21", "fig3_22", "fig3_23"], ctx.views)

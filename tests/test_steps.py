@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 
+import dask
 import numpy as np
 import pytest
 import xarray as xr
@@ -132,11 +133,12 @@ def test_landmarks_of_a_cohort_and_a_sample_without_ostium(tubes):
         sample_landmarks(meshes, "ostium")
 
 
-def test_remesh_datasets_hold_every_remeshed_sample(tubes):
-    """Stage 07's dataset from its results gathered into one array as they arrive: shape(sample,
+def test_remesh_datasets_hold_every_remeshed_sample(tubes, tmp_path):
+    """Stage 07's dataset from its results spooled to disk as they arrive: shape(sample,
     vertex, feature) on the grid in the jobs' order (a sample that failed leaves no gap), each
-    sample's distance to its parent, the parameters in the attrs; the cohort array is the one
-    the results were copied into, not a copy of it."""
+    sample's distance to its parent, the parameters in the attrs; the cohort array is lazy, one
+    chunk per sample read back from the spool (the kernel never holds the cohort), and written
+    to netCDF gives the values put; a closed spool can no longer be read."""
     meshes = dataset_to_meshes(tubes["gsdf"])
     ids = list(meshes)[:3]
     done = {s: remesh_job((s, meshes[s], 8, 10, None)) for s in ids}
@@ -150,11 +152,20 @@ def test_remesh_datasets_hold_every_remeshed_sample(tubes):
     assert list(ds["sample"].values) == [ids[0], ids[2]]
     np.testing.assert_array_equal(ds["shape"].values[1], done[ids[2]].values)
     np.testing.assert_array_equal(ds["shape"].values[0], done[ids[0]].values)
-    assert np.shares_memory(ds["shape"].values, rows.values)
+    assert ds["shape"].chunks == ((1, 1), (80,), (4,))  # lazy: one sample per chunk
+    path = tmp_path / "remesh.nc"
+    with dask.config.set(scheduler="synchronous"):
+        ds.to_netcdf(path, engine="netcdf4")
+    np.testing.assert_array_equal(xr.load_dataset(path)["shape"].values[1], done[ids[2]].values)
     assert ds["max_surface_distance"].values.tolist() == [done[s].max_distance for s in kept]
     assert json.loads(ds.attrs["parameters"]) == {"n_xi": 8, "n_eta": 10, "landmarks": "none"}
     with pytest.raises(ValueError, match=r"\[remesh\] .*: values of shape \(80, 4\), expected"):
         CohortRows(ids, 9, 10).put(ids[0], Remeshed(done[ids[0]].values, 0.0))
+    with pytest.raises(KeyError, match="no values were kept"):
+        rows.rows([ids[1]])
+    rows.close()
+    with pytest.raises(ValueError):  # the file is gone with it
+        rows.sample(ids[0])
 
 
 @pytest.mark.parametrize(

@@ -489,7 +489,7 @@ def dense_to_dataset(
     Parameters
     ----------
     shape : ndarray of shape (n_sample, n_vertex, n_feature)
-        x, y, z in mm; gsdf in mm.
+        x, y, z in mm; gsdf in mm (a dask array is kept as it is, not computed).
     sample_ids : sequence of str, length n_sample
     features : sequence of str, length n_feature
     coords : dict, optional
@@ -500,7 +500,8 @@ def dense_to_dataset(
     attrs : dict, optional
         e.g. grid sizes ``{"n_xi": 100, "n_eta": 100}``; non-scalars become JSON strings.
     """
-    shape = np.asarray(shape)
+    if getattr(shape, "__dask_graph__", None) is None:  # a dask array stays lazy
+        shape = np.asarray(shape)
     if shape.ndim != 3:
         raise ValueError(
             f"shape must have shape (n_sample, n_vertex, n_feature), got {shape.shape}"

@@ -40,7 +40,8 @@ def remeshed_dataset(
     values : dict of sample id -> ndarray of shape (n_xi * n_eta, n_fields)
         Each sample's :attr:`RemeshResult.values` (x, y, z, gsdf in mm); dict order is the
         sample order. Or the cohort already stacked, ``(n_samples, n_xi * n_eta, n_fields)``
-        with ``sample_ids``: then used as it is, not copied.
+        with ``sample_ids`` (an ndarray, or a dask array that stays lazy): then used as it is,
+        not copied.
     n_xi, n_eta : int
         The grid they were remeshed on.
     fields : sequence of str
@@ -58,7 +59,7 @@ def remeshed_dataset(
         ``grid_faces(face, corner)``, attrs ``n_xi``, ``n_eta`` and ``vertex_order``.
     """
     g = grid(n_xi, n_eta)
-    stacked = isinstance(values, np.ndarray)
+    stacked = not isinstance(values, Mapping)
     ids = [str(s) for s in (sample_ids or () if stacked else values)]
     arrays = values if stacked else [np.asarray(values[s], dtype=np.float64) for s in values]
     if len(arrays) != len(ids):
@@ -70,8 +71,9 @@ def remeshed_dataset(
                 f"({len(g.xi)}, {len(fields)}) for a {n_xi} x {n_eta} grid and "
                 f"fields {list(fields)}"
             )
-    if stacked:
-        shape = np.asarray(values, dtype=np.float64)
+    if stacked:  # a dask array (CohortRows.rows) stays lazy
+        lazy = getattr(values, "__dask_graph__", None) is not None
+        shape = values if lazy else np.asarray(values, dtype=np.float64)
     else:
         shape = np.stack(arrays) if arrays else np.zeros((0, len(g.xi), len(fields)))
     all_attrs = {
@@ -193,36 +195,84 @@ def remesh_job(job):
 
 
 class CohortRows:
-    """The remeshed cohort gathered as it arrives: one preallocated array ``(n_samples, n_xi *
-    n_eta, n_fields)``, a row per sample of ``samples`` in their order, each sample's values
-    copied in by :meth:`put` (the ``keep`` of :meth:`StageContext.map_parts`), so the kernel
-    holds the cohort once, not once per sample and once stacked."""
+    """The remeshed cohort gathered as it arrives, spooled to disk: each sample's values are
+    written by :meth:`put` (the ``keep`` of :meth:`StageContext.map_parts`) to its row of one
+    unnamed temporary file ``(n_samples, n_xi * n_eta, n_fields)`` float64, and :meth:`rows`
+    reads them back lazily, one sample at a time, as the entry is written. The kernel so holds
+    one sample's values at a time, never the cohort: its memory does not grow with the cohort
+    (stage 08 streams the same way). The file goes when the object is closed or collected (it
+    has no name to leave behind, even if the kernel dies)."""
 
-    def __init__(self, samples: Sequence[str], n_xi: int, n_eta: int, n_fields: int = 4):
+    def __init__(
+        self, samples: Sequence[str], n_xi: int, n_eta: int, n_fields: int = 4, folder=None
+    ):
+        import tempfile
+
         self.row = {str(s): i for i, s in enumerate(samples)}
-        self.values = np.empty((len(self.row), n_xi * n_eta, n_fields))
+        self.row_shape = (n_xi * n_eta, n_fields)
+        self._bytes = 8 * n_xi * n_eta * n_fields
+        # owned by the object: closed by close() or when it is collected
+        self._file = tempfile.TemporaryFile(prefix="ssm-remesh-", dir=folder)  # noqa: SIM115
+        self._put: set[str] = set()
 
     def put(self, sample: str, result: Remeshed) -> float:
-        """Copy ``result.values`` into ``sample``'s row; keep its ``max_distance``."""
-        values = np.asarray(result.values, dtype=np.float64)
-        if values.shape != self.values.shape[1:]:
+        """Write ``result.values`` to ``sample``'s row; keep its ``max_distance``."""
+        import os
+
+        values = np.ascontiguousarray(result.values, dtype=np.float64)
+        if values.shape != self.row_shape:
             raise ValueError(
                 f"[remesh] {sample}: values of shape {values.shape}, expected "
-                f"{self.values.shape[1:]}: the workers ran another grid; rerun the stage"
+                f"{self.row_shape}: the workers ran another grid; rerun the stage"
             )
-        self.values[self.row[sample]] = values
+        at = self.row[str(sample)] * self._bytes
+        if os.pwrite(self._file.fileno(), memoryview(values).cast("B"), at) != self._bytes:
+            raise OSError(f"[remesh] {sample}: could not spool its values (disk full?)")
+        self._put.add(str(sample))
         return float(result.max_distance)
 
-    def rows(self, samples: Sequence[str]) -> np.ndarray:
-        """The rows of ``samples`` (a subsequence of the samples, in their order), moved up in
-        place over the missing ones' rows: a view of the array, never a copy."""
-        at = [self.row[str(s)] for s in samples]
-        if sorted(at) != at:
-            raise ValueError("samples must keep the order they were given in")
-        for j, i in enumerate(at):
-            if i != j:
-                self.values[j] = self.values[i]
-        return self.values[: len(at)]
+    def sample(self, sample: str) -> np.ndarray:
+        """``sample``'s values as :meth:`put` wrote them, read from the file: a new array."""
+        import os
+
+        if str(sample) not in self._put:
+            raise KeyError(f"[remesh] {sample}: no values were kept for it")
+        out = np.empty(self.row_shape)
+        got = os.preadv(
+            self._file.fileno(), [memoryview(out).cast("B")], self.row[sample] * self._bytes
+        )
+        if got != self._bytes:
+            raise OSError(f"[remesh] {sample}: its spooled values are cut short")
+        return out
+
+    def rows(self, samples: Sequence[str]):
+        """The values of ``samples`` (each one :meth:`put`), in that order, as a dask array
+        ``(len(samples), n_xi * n_eta, n_fields)`` of one chunk per sample, read from the
+        file when computed (in the thread that computes it: ``ctx.write`` writes it chunk by
+        chunk)."""
+        import uuid
+
+        import dask.array as da
+
+        ids = [str(s) for s in samples]
+        missing = [s for s in ids if s not in self._put]
+        if missing:
+            raise KeyError(f"[remesh] no values were kept for {missing}")
+
+        def block(block_info=None):
+            return self.sample(ids[block_info[None]["chunk-location"][0]])[None]
+
+        return da.map_blocks(
+            block,
+            chunks=((1,) * len(ids), (self.row_shape[0],), (self.row_shape[1],)),
+            dtype=np.float64,
+            meta=np.empty((0, 0, 0)),
+            name=f"remeshed-{uuid.uuid4().hex}",
+        )
+
+    def close(self) -> None:
+        """Remove the file (the rows can no longer be read)."""
+        self._file.close()
 
 
 def remesh_datasets(
