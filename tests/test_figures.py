@@ -287,8 +287,9 @@ def test_whole_reconstructions_draw_each_sample_whole(tmp_path):
 
 def test_reconstructions_stored_for_the_first_samples_only_and_the_rest_from_the_scores():
     """Stage 11 keeps every sample's errors but the shapes of its first shape_samples only
-    (float32): the figures' shape of a stored sample and of one rebuilt from the model's
-    scores agree with the float64 reconstruction within float32's rounding (1e-3 mm)."""
+    (float32, to 2**-10 mm): the figures' shape of a stored sample and of one rebuilt from the
+    model's scores agree with the float64 reconstruction within that rounding (half a step,
+    0.5 um, and float32's: 1e-3 mm)."""
     from ssm_lib.pipeline.steps.reconstruct import reconstruction_dataset
     from ssm_lib.viz.fig_model import _recon_shapes
 

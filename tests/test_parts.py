@@ -302,7 +302,10 @@ def test_a_mesh_cut_from_its_input_stores_what_it_adds(tmp_path):
     sphere.clear_data()
     store = PartStore(tmp_path)
     k0 = sample_key("salt0", "s1", {})
-    d0 = store.write("cohort", k0, "s1", {"data": meshes_to_dataset({"s1": sphere})})
+    cohort = meshes_to_dataset({"s1": sphere})
+    cohort["label"] = ("point", np.zeros(sphere.n_points, "i1"))  # not the cut mesh's
+    cohort.attrs["title"] = "cohort"
+    d0 = store.write("cohort", k0, "s1", {"data": cohort})
     inputs = SampleInputs(tmp_path, "s1", {"cohort": (k0, d0)})
     base = inputs.load("cohort")
     bp, bf = base["points"].values, base["faces"].values
@@ -321,6 +324,8 @@ def test_a_mesh_cut_from_its_input_stores_what_it_adds(tmp_path):
     mesh = pv.PolyData.from_regular_faces(points, np.vstack([index[faces], new_faces]))
     cut = meshes_to_dataset({"s1": mesh})
     cut["patch"] = ("point", (np.arange(len(points)) == top).astype("i1"))
+    cut["point_count"] = cut["point_count"] * 1  # none of the base's variables as they are
+    cut = cut.drop_vars("xyz")
     bases = inputs.bases({"data": cut})
     assert bases["data"][:3] == ("cohort", k0, d0)
     k1 = sample_key("salt1", "s1", {"cohort": k0})

@@ -550,10 +550,10 @@ class PartStore:
                     subset = mesh_subset_of(ds, base)
                     ds, drop, scaled = changes_of(ds if subset is None else subset, base)
                     if drop is None and subset is not None:
-                        ds, drop = subset, []
+                        ds = subset  # no variable the same, but the mesh is mostly the base's
+                    if subset is not None:  # the base's variables this dataset has not
+                        drop = sorted(str(v) for v in base.variables if v not in full.variables)
                     if drop is not None:
-                        if subset is not None:  # the base's mesh is rebuilt, not dropped
-                            drop = [v for v in drop if v not in SUBSET_VARS]
                         based[name] = (
                             {"stage": b_stage, "key": b_key, "sha256": b_digest, "drop": drop}
                             | ({"scaled": scaled} if scaled else {})

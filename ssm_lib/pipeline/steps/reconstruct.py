@@ -37,6 +37,10 @@ def error_mode_counts(n_components: int, max_modes: int = 30) -> list[int]:
     return sorted(set(range(top + 1)) | {int(n_components)})
 
 
+#: the stored reconstructed shapes are rounded to 1 / DRAWN_STEPS mm
+DRAWN_STEPS = 1024
+
+
 def reconstruction_dataset(
     model: ShapeModel,
     dense,
@@ -49,7 +53,8 @@ def reconstruction_dataset(
     and all modes; every sample, float64),
     and for the first ``shape_samples`` samples (``-1``: all) the reconstructed shapes for the
     mode counts in ``keep`` as ``reconstruction(shape_sample, kept_modes, vertex, feature)``
-    (mm, the parent grid, float32: they are drawn, never measured; any other sample's is the
+    (mm, the parent grid, float32 to 1 / :data:`DRAWN_STEPS` mm: they are drawn, never
+    measured; any other sample's is the
     model's mean plus its scores). Every shape would be 1.5 MB per sample; the figures show the
     first 16. ``dense`` is :class:`ssm_lib.io.dataset.Dense` (the aligned cohort); for a
     whole-aorta model ``shapes`` are the model's
@@ -64,7 +69,9 @@ def reconstruction_dataset(
     keep = [k for k in keep if 0 <= k <= model.n_components_]
     shown = len(X) if int(shape_samples) < 0 else min(int(shape_samples), len(X))
     rebuilt = np.stack([model.reconstruct(X[:shown], k) for k in keep], axis=1)
-    rebuilt = rebuilt.astype(np.float32)
+    # to 2**-10 mm (under a micrometre): what is drawn, in about two thirds of the stored
+    # bytes (the float32 mantissa's last bits, noise to a picture, are zeros that compress)
+    rebuilt = (np.round(rebuilt * DRAWN_STEPS) / DRAWN_STEPS).astype(np.float32)
     npar = model.n_parent_
     errors["reconstruction"] = (
         ("shape_sample", "kept_modes", "vertex", "feature"),
