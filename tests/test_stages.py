@@ -184,12 +184,14 @@ def test_parameterization_has_no_fold_and_spans_the_strip(pipeline):
 
 
 def test_branch_loops_carry_xi_eta_in_order_along_the_arch(pipeline):
-    """branches: every loop maps onto the filled parent exactly (distance 0: the same points),
-    its (xi, eta) are those of its vertices, and BCA, LCCA, LSA follow each other along eta."""
+    """branches: every loop maps onto the filled parent's own points (to the registry's
+    rounding of the mesh, 2**-24 of a coordinate: under 2e-5 mm on a 200 mm aorta, where the
+    loops' few points are stored exactly), its (xi, eta) are those of its vertices, and BCA,
+    LCCA, LSA follow each other along eta."""
     reg, _, _ = pipeline
     ds = reg.entry("branches", "latest").open_dataset("loops")
     meshes = dataset_to_meshes(reg.entry("parameterize", "latest").open_dataset("data"))
-    assert float(ds["loop_distance"].max()) < 1e-9
+    assert float(ds["loop_distance"].max()) < 2e-5
     off = np.concatenate([[0], np.cumsum(ds["loop_count"].values)])
     by_sample: dict[str, list] = {}
     for k, lp in enumerate(dataset_to_ostium_loops(ds)):
@@ -358,8 +360,9 @@ def test_the_cases_stage_wrote_its_cases(pipeline):
 def test_a_left_out_sample_projected_into_a_model_of_the_others(pipeline, tmp_path):
     """`ssm project` on the synthetic cohort, leave-one-out: synth_000's mesh, written to a
     file and run through the model's own stages (00-08), is placed in a model of the other two
-    samples. (a) Its shape is the one GPA made of it, within 1e-6 mm (mean point distance after
-    a rigid fit: the same stages ran on the same mesh; measured 2e-13). (b) Its reconstruction
+    samples. (a) Its shape is the one GPA made of it, within 2e-5 mm (mean point distance after
+    a rigid fit: the same stages ran on the same mesh, here in memory and there through the
+    registry's rounding, 2**-24 of a coordinate per stage; measured 4e-6). (b) Its reconstruction
     errors with 0 and 1 modes are the leave-one-out generalization's for that sample, within
     0.1 % (measured 2e-7 relative): the two differ only in where the shape sits, a rigid fit to
     the others' mean here and the GPA of all three there. The CLI writes a `project` entry with
@@ -393,7 +396,9 @@ def test_a_left_out_sample_projected_into_a_model_of_the_others(pipeline, tmp_pa
     assert info["sample"] == "synth_000"
     a, b = x[:, :3] - x[:, :3].mean(0), shapes.X[i, :, :3] - shapes.X[i, :, :3].mean(0)
     gap = np.linalg.norm(a @ proper_rotation(a, b) - b, axis=1).mean()
-    assert gap < 1e-6, gap
+    # the new mesh goes through the stages in memory, the cohort's through the registry, which
+    # stores each stage's mesh to 2**-24 of a coordinate: a few um at most after 7 stages
+    assert gap < 2e-5, gap
     pl = place(ctx.model, x, "synth_000", n_modes=1)
     loo = generalization(shapes.X, 1, model=full, samples=[i]).values[0]
     mean_error = np.linalg.norm(ctx.model.mean_[:, :3] - shapes.X[i, :, :3], axis=1).mean()

@@ -327,7 +327,7 @@ class StageContext:
         """Write ``{name: Dataset}`` as ``<name>.nc`` (netCDF4) and the sample record."""
         import dask
 
-        from ssm_lib.pipeline.parts import netcdf_encoding
+        from ssm_lib.pipeline.parts import EXACT_STAGES, netcdf_encoding
 
         # A variable computed lazily (a dask array, e.g. stage 08's aligned cohort, read from
         # its input one sample at a time) is computed and written chunk by chunk, here, in
@@ -335,7 +335,9 @@ class StageContext:
         with dask.config.set(scheduler="synchronous"):
             for name, ds in datasets.items():
                 ds.to_netcdf(
-                    self.out / f"{name}.nc", engine="netcdf4", encoding=netcdf_encoding(ds)
+                    self.out / f"{name}.nc",
+                    engine="netcdf4",
+                    encoding=netcdf_encoding(ds, rounded=self.stage not in EXACT_STAGES),
                 )
         return self._status(samples, failed, None)
 

@@ -244,11 +244,15 @@ ROUNDED_BITS = 23
 #: smaller arrays (per-sample scalars, transforms, loops' few points) are stored exactly
 ROUNDED_SIZE = 1024
 ROUNDED_ATTR = "_QuantizeBitRoundNumberOfSignificantBits"
+#: stages whose entries are stored exactly: the model itself (stage 09), whose modes stay
+#: orthonormal to float64's precision and rebuild each training shape to 1e-12 mm
+EXACT_STAGES = ("pca",)
 
 
-def netcdf_encoding(ds) -> dict:
+def netcdf_encoding(ds, rounded: bool = True) -> dict:
     """zlib on numeric variables (a 24-aorta cohort goes from 47 MB to about half), large
-    float64 arrays rounded to :data:`ROUNDED_BITS` significant bits, and a variable over
+    float64 arrays rounded to :data:`ROUNDED_BITS` significant bits (unless not ``rounded``:
+    :data:`EXACT_STAGES`), and a variable over
     samples and more stored in chunks of one sample: a stage that reads a cohort one sample at
     a time (stage 08) then reads and inflates only that sample."""
     encoding = {}
@@ -257,7 +261,7 @@ def netcdf_encoding(ds) -> dict:
         if var.dtype.kind not in "biuf":
             continue
         encoding[v] = {"zlib": True, "complevel": 4}
-        if var.dtype == np.float64 and var.size >= ROUNDED_SIZE:
+        if rounded and var.dtype == np.float64 and var.size >= ROUNDED_SIZE:
             encoding[v].update(quantize_mode="BitRound", significant_digits=ROUNDED_BITS)
         if var.ndim >= 2 and var.dims[0] == "sample" and all(var.shape):
             encoding[v]["chunksizes"] = (1, *var.shape[1:])
