@@ -162,9 +162,7 @@ def _loo_reconstructions(x: np.ndarray, model, m_max: int, left: Sequence[int], 
     n, v, f = x.shape
     w = base._weights(v)
     a = WeightedRows(np.ascontiguousarray(x), w)  # the weighted shapes, never copied whole
-    gram = a.gram() if gram is None else np.asarray(gram, dtype=np.float64)
-    if gram.shape != (n, n):
-        raise ValueError(f"the Gram matrix is {gram.shape}, not ({n}, {n}) for {n} shapes")
+    gram = a.given_gram(gram)
     total = a.column_sum()
     for row, i in enumerate(left):
         keep = np.r_[0:i, i + 1 : n]

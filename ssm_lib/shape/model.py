@@ -149,6 +149,16 @@ class WeightedRows:
             g += b @ b.T
         return g
 
+    def given_gram(self, gram=None) -> np.ndarray:
+        """``gram`` (A A^T computed elsewhere, checked to be (n, n)), or :meth:`gram` when None."""
+        if gram is None:
+            return self.gram()
+        gram = np.asarray(gram, dtype=np.float64)
+        n = len(self.x)
+        if gram.shape != (n, n):
+            raise ValueError(f"the Gram matrix is {gram.shape}, not ({n}, {n}) for {n} shapes")
+        return gram
+
     def row(self, i: int) -> np.ndarray:
         """A[i], (d,)."""
         return self.x[i] * self.w

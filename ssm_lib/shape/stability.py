@@ -150,9 +150,7 @@ def mode_stability(
     k = min(int(n_modes or model.n_components_), model.n_components_)
     ref = _directions(model, k)
     # once: every refit below is a resample of these rows
-    gram = flat.gram() if gram is None else np.asarray(gram, dtype=np.float64)
-    if gram.shape != (n, n):
-        raise ValueError(f"the Gram matrix is {gram.shape}, not ({n}, {n}) for {n} shapes")
+    gram = flat.given_gram(gram)
     boot = np.zeros((int(n_boot), k))
     for b in range(int(n_boot)):
         idx = rng.randint(0, n, n)
