@@ -14,6 +14,7 @@ from ssm_lib.geometry.mesh import (
     boundary_loops,
     edge_face_counts,
     faces_array,
+    save_mesh,
     validate_surface,
 )
 from ssm_lib.io.mesh_files import read_mesh, read_sidecar
@@ -154,3 +155,35 @@ def test_bad_tube_without_branches(tmp_path):
     open_cylinder(radius=12, length=250).save(p)
     msg = _error(ingest_file, p)
     assert "tube" in msg and "no arch branches" in msg
+
+
+def test_vtk_xml_files_are_written_raw_and_compressed_and_read_back_whole(cylinder, tmp_path):
+    """save_mesh's VTP and VTU (raw appended binary, zlib) read back bit for bit, points, cells
+    and fields, in under 0.8 of pyvista's base64 file of the same mesh; float32=True stores the
+    points and float fields as float32 and leaves integer fields alone."""
+    surf = cylinder.copy()
+    rng = np.random.default_rng(0)
+    surf.points = surf.points + rng.normal(scale=1e-3, size=surf.points.shape)  # not compressible
+    surf.point_data["gsdf"] = rng.normal(size=surf.n_points)
+    surf.cell_data["CellEntityIds"] = np.arange(surf.n_cells, dtype=np.int32) % 5
+    grid = surf.cast_to_unstructured_grid()
+    for mesh, suffix in ((surf, ".vtp"), (grid, ".vtu")):
+        ours = save_mesh(mesh, tmp_path / f"ours{suffix}")
+        theirs = tmp_path / f"pyvista{suffix}"
+        mesh.save(theirs)
+        back = pv.read(ours)
+        assert np.array_equal(back.points, mesh.points)
+        if suffix == ".vtp":
+            assert np.array_equal(back.faces, mesh.faces)
+        else:
+            assert np.array_equal(back.cell_connectivity, mesh.cell_connectivity)
+        for key in ("gsdf",):
+            assert np.array_equal(back.point_data[key], mesh.point_data[key])
+        assert np.array_equal(back.cell_data["CellEntityIds"], mesh.cell_data["CellEntityIds"])
+        assert ours.stat().st_size < 0.8 * theirs.stat().st_size
+        small = pv.read(save_mesh(mesh, tmp_path / f"f32{suffix}", float32=True))
+        assert small.points.dtype == np.float32 and small.point_data["gsdf"].dtype == np.float32
+        assert small.cell_data["CellEntityIds"].dtype == np.int32
+        np.testing.assert_allclose(small.points, mesh.points, rtol=2**-23)
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        save_mesh(surf, tmp_path / "no" / "such" / "folder.vtp")

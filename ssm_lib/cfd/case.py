@@ -38,6 +38,7 @@ from ssm_lib.cfd.checks import (
 )
 from ssm_lib.cfd.volume import prism_volumes, tet_quality, tetrahedralize
 from ssm_lib.errors import SampleError
+from ssm_lib.geometry.mesh import save_mesh
 
 __all__ = ["CaseRefused", "make_case"]
 
@@ -187,10 +188,10 @@ def make_case(
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
     try:
-        surf.save(tmp / "surface.vtp")
+        save_mesh(surf, tmp / "surface.vtp")
         for f in capped.faces:
             _write_stl(pts, tris[ids == f.id], tmp / f"{f.name}.stl")
-        vm.to_grid().save(tmp / "mesh.vtu")
+        save_mesh(vm.to_grid(), tmp / "mesh.vtu")
         times["total_s"] = time.perf_counter() - t0
         case["times"] = {k: round(v, 3) for k, v in times.items()}
         (tmp / "case.json").write_text(json.dumps(case, indent=2) + "\n")

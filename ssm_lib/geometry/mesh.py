@@ -330,3 +330,42 @@ def split_boundary_ears(mesh):
         extra = np.zeros((len(new_pts),) + v.shape[1:], dtype=v.dtype)
         result.point_data[name] = np.concatenate([v, extra])
     return result
+
+
+#: the VTK XML files :func:`save_mesh` writes itself, by suffix
+_XML_WRITERS = {".vtp": "vtkXMLPolyDataWriter", ".vtu": "vtkXMLUnstructuredGridWriter"}
+
+
+def save_mesh(mesh, path, float32: bool = False):
+    """Write ``mesh`` to ``path`` (format from the suffix). VTK XML (``.vtp``, ``.vtu``) is
+    written as raw appended binary, zlib-compressed: pyvista's ``save`` encodes it in base64,
+    a third larger for the same values, which every VTK reader reads either way. ``float32``:
+    points and float64 fields written as float32 (VTK's default precision). Other suffixes go
+    through pyvista."""
+    from pathlib import Path
+
+    import vtk
+
+    path = Path(path)
+    if float32:
+        mesh = mesh.copy()
+        mesh.points = np.asarray(mesh.points, dtype=np.float32)
+        for data in (mesh.point_data, mesh.cell_data):
+            for key in list(data.keys()):
+                if data[key].dtype == np.float64:
+                    data[key] = data[key].astype(np.float32)
+    writer_name = _XML_WRITERS.get(path.suffix.lower())
+    if writer_name is None:
+        mesh.save(path)
+        return path
+    if not path.parent.is_dir():  # VTK would log an error and report success
+        raise FileNotFoundError(f"cannot write {path}: the folder {path.parent} does not exist")
+    writer = getattr(vtk, writer_name)()
+    writer.SetFileName(str(path))
+    writer.SetInputData(mesh)
+    writer.SetDataModeToAppended()
+    writer.EncodeAppendedDataOff()
+    writer.SetCompressorTypeToZLib()
+    if writer.Write() != 1 or writer.GetErrorCode():
+        raise OSError(f"VTK could not write {path} (error code {writer.GetErrorCode()})")
+    return path

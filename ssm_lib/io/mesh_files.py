@@ -271,8 +271,10 @@ def samples_by_id(paths) -> tuple[dict[str, Path], dict[str, SampleError]]:
 
 
 def write_mesh(mesh, path) -> Path:
-    """Write a mesh (format from the suffix, VTP recommended: it keeps every field)."""
+    """Write a mesh (format from the suffix, VTP recommended: it keeps every field;
+    :func:`ssm_lib.geometry.mesh.save_mesh`)."""
+    from ssm_lib.geometry.mesh import save_mesh
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    mesh.save(path)
-    return path
+    return save_mesh(mesh, path)

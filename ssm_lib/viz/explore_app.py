@@ -32,6 +32,7 @@ from urllib.parse import urlsplit
 import numpy as np
 import xarray as xr
 
+from ssm_lib.geometry.mesh import save_mesh
 from ssm_lib.viz.explorer import (
     gsdf_limit,
     model_arrays,
@@ -264,7 +265,7 @@ def _mesh_bytes(mesh, suffix: str) -> bytes:
     tmp = tempfile.mkdtemp(prefix="ssm-export-")
     try:
         path = Path(tmp) / f"shape{suffix.lower()}"
-        mesh.save(str(path))
+        save_mesh(mesh, path)
         return path.read_bytes()
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ssm_lib.geometry.mesh import save_mesh
 from ssm_lib.shape.generate import generate_shapes
 
 
@@ -20,18 +21,6 @@ def sd_weights(sd_values: str) -> list[float]:
     if not sds:
         raise ValueError(f"[generate] sd_values={sd_values!r}: give at least one weight")
     return sds
-
-
-def _save_float32(mesh, path) -> None:
-    """``mesh`` written with float32 points and fields (VTK's default precision; a model's
-    shape is not known to 2**-24 of its size), in about half the bytes of float64."""
-    out = mesh.copy()
-    out.points = np.asarray(out.points, dtype=np.float32)
-    for data in (out.point_data, out.cell_data):
-        for key in list(data.keys()):
-            if data[key].dtype == np.float64:
-                data[key] = data[key].astype(np.float32)
-    out.save(path)
 
 
 def generate_along_modes(model, model_ds, n_modes: int, sds, out_dir) -> list[dict]:
@@ -67,12 +56,12 @@ def generate_along_modes(model, model_ds, n_modes: int, sds, out_dir) -> list[di
     made = generate_shapes(model, np.array(weights), n_xi, n_eta, grid_faces=faces)
     rows = model.generate(np.array(weights)) if slots else [None] * len(weights)
     for name, w, (mesh, contours, problems), values in zip(names, weights, made, rows, strict=True):
-        _save_float32(mesh, folder / f"{name}.vtp")
-        _save_float32(contours, folder / f"{name}_ostia.vtp")
+        save_mesh(mesh, folder / f"{name}.vtp", float32=True)
+        save_mesh(contours, folder / f"{name}_ostia.vtp", float32=True)
         files = f"shapes/{name}.vtp shapes/{name}_ostia.vtp"
         if slots:
             whole = whole_mesh(values, faces, n_xi, model.n_parent_, slots, k)
-            _save_float32(whole, folder / f"{name}_whole.vtp")
+            save_mesh(whole, folder / f"{name}_whole.vtp", float32=True)
             files += f" shapes/{name}_whole.vtp"
             problems = problems + whole_problems(whole, 2 + len(slots))
         mode = int(np.flatnonzero(w)[0]) + 1 if np.any(w) else 0
