@@ -419,3 +419,41 @@ def test_the_full_svd_is_sklearns_without_copying_the_cohort():
     np.testing.assert_allclose(mean, ref.mean_, atol=1e-12)
     np.testing.assert_allclose(s[:29], ref.singular_values_[:29], rtol=1e-10)  # 30th: null
     np.testing.assert_allclose(vt[:29], ref.components_[:29], atol=1e-10)
+
+
+def test_a_fit_without_copy_is_the_same_model_and_gives_the_shapes_back(cohort, monkeypatch):
+    """copy=False factors the cohort's own array (weighted, centred, then written back from the
+    SVD): the modes, variances and mean are bit for bit those of a fit on a copy, the scores
+    within 1e-9 mm, and the array holds its shapes again within 1e-9 mm (float64 rounding of
+    u s V + mean, on coordinates of ~100 mm). The numpy memory the fit takes beyond its input
+    is about one cohort (the modes), where a fit on a copy takes two."""
+    import tracemalloc
+
+    X, _ = cohort
+    x = np.ascontiguousarray(np.concatenate([X] * 4), dtype=np.float64)  # 4 x the cohort
+    x += np.random.default_rng(0).normal(scale=0.5, size=x.shape)  # full rank
+    kept = x.copy()
+    # blocks (of the scores' transform) a tenth of this cohort, as they are of a real one
+    monkeypatch.setattr("ssm_lib.shape.model.BLOCK_BYTES", x.nbytes // 10)
+    peaks = {}
+    models = {}
+    for copy in (True, False):
+        tracemalloc.start()
+        models[copy] = ShapeModel(gsdf_weight=2.0, copy=copy).fit(x if not copy else kept)
+        peaks[copy] = tracemalloc.get_traced_memory()[1] / x.nbytes
+        tracemalloc.stop()
+    a, b = models[True], models[False]
+    assert np.array_equal(a.components_, b.components_)
+    assert np.array_equal(a.explained_variance_, b.explained_variance_)
+    assert np.array_equal(a.mean_, b.mean_)
+    np.testing.assert_allclose(b.scores_, a.scores_, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(x, kept, rtol=0, atol=1e-9)
+    assert not np.array_equal(x, kept)  # it was the workspace: not bit for bit
+    assert peaks[False] < 1.5 < 1.9 < peaks[True], peaks
+    # another dtype, or a randomized solver, is fitted on a copy and leaves X as it was
+    x32 = kept.astype(np.float32)
+    ShapeModel(copy=False).fit(x32)
+    assert np.array_equal(x32, kept.astype(np.float32))
+    before = kept.copy()
+    ShapeModel(n_components=3, svd_solver="randomized", copy=False).fit(kept)
+    assert np.array_equal(kept, before)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+import ssm_lib.shape.model as model_module
 from ssm_lib.shape.model import ShapeModel, WeightedRows
 from ssm_lib.shape.stability import broken_stick, match_modes, mode_stability
 
@@ -73,7 +74,7 @@ def test_a_refit_from_the_gram_matrix_is_the_fit_of_the_resample():
         np.testing.assert_allclose(ratios, var[keep] / var[keep].sum(), atol=1e-9)
 
 
-def test_weighted_rows_are_the_weighted_matrix_without_making_it():
+def test_weighted_rows_are_the_weighted_matrix_without_making_it(monkeypatch):
     """WeightedRows' products (Gram matrix over column blocks, a row, the column sums, A^T c)
     equal those of the weighted matrix A = X * w made whole, within 1e-12 relative, with
     blocks smaller than the matrix; its rows are a view of X, not a copy."""
@@ -82,7 +83,7 @@ def test_weighted_rows_are_the_weighted_matrix_without_making_it():
     w = rng.uniform(0.5, 2.0, (70, 4))
     a = (x * w).reshape(9, -1)
     rows = WeightedRows(x, w)
-    rows.BLOCK_BYTES = 8 * 9 * 50  # 50 columns at a time: 6 blocks of the 280
+    monkeypatch.setattr(model_module, "BLOCK_BYTES", 8 * 9 * 50)  # 50 columns: 6 blocks of 280
     assert np.shares_memory(rows.x, x)
     np.testing.assert_allclose(rows.gram(), a @ a.T, rtol=1e-12)
     np.testing.assert_allclose(rows.row(4), a[4], rtol=1e-12)

@@ -18,6 +18,7 @@ from ssm_lib.shape.model import (
     WeightedRows,
     _as_shapes,
     _generate_quiet,
+    block_step,
     point_distance,
 )
 
@@ -239,7 +240,7 @@ def block_evaluation(
     scores = model.transform(x)
     mean = x.mean(axis=0)
     # blocks of samples (~16 MB of shapes each): no array the size of the cohort is made
-    step = max(1, int(2**21 // max(1, x.shape[1] * x.shape[2])))
+    step = block_step(8 * x.shape[1] * x.shape[2])
     blocks = [slice(i, i + step) for i in range(0, len(x), step)]
 
     def sums(d: np.ndarray) -> np.ndarray:
@@ -370,7 +371,7 @@ def _rms_terms(model: ShapeModel, x: np.ndarray, j: int):
     mu = np.zeros((v, 4))
     mu[:, :3] = model.mean_[:, :3]
     cx = np.empty((n, j))
-    step = max(1, int(2**23 // max(1, v * 4)))  # blocks of ~64 MB: X is not copied
+    step = block_step(8 * v * 4)  # X is not copied
     for i in range(0, n, step):
         cx[i : i + step] = x[i : i + step].reshape(-1, v * 4) @ cf.T
     p = (cf @ mu.ravel())[:, None] - cx.T

@@ -57,6 +57,15 @@ CONVENTION = (
 #: randomized 3.3-7 s and 380 MB, the kept modes' total variance within 0.001 % of the full SVD's.
 AUTO_RANDOMIZED_MIN = 500
 _SD_WARN = 3.0
+#: bytes of a block of the cohort a computation makes at once (its rows or columns, weighted
+#: or centred): 16 MB, so that no second array the size of the cohort is made
+BLOCK_BYTES = 2**24
+
+
+def block_step(item_bytes: int) -> int:
+    """How many rows (or columns) of ``item_bytes`` each make one block of
+    :data:`BLOCK_BYTES` (at least 1)."""
+    return max(1, BLOCK_BYTES // max(1, int(item_bytes)))
 
 
 def _json(value: Any) -> str:
@@ -98,17 +107,29 @@ def _as_shapes(X, name: str = "X") -> np.ndarray:
     return x
 
 
-def _centred_svd(a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _centred_svd(a: np.ndarray, rebuild: np.ndarray | None = None):
     """The mean (d,), singular values (r,) and right singular vectors (r, d) of the rows of
     ``a`` (n, d), r = min(n, d), as scikit-learn's full-SVD PCA gives them (LAPACK's gesdd; each
     vector's largest entry positive), with ``a`` centred and then overwritten in place by
     LAPACK: the only cohort-sized array made is the vectors (sklearn's PCA makes a copy of the
-    centred cohort for LAPACK besides, and its sign fix two more temporaries)."""
+    centred cohort for LAPACK besides, and its sign fix two more temporaries).
+
+    ``rebuild`` (d,): afterwards ``a`` holds its rows again, divided by ``rebuild``: each row is
+    ``(mean + u_i s V) / rebuild``, exact to float64's rounding (all r vectors are kept),
+    written back a block of columns at a time."""
     from scipy import linalg
 
     mean = a.mean(axis=0)
     a -= mean
-    _, s, vt = linalg.svd(a, full_matrices=False, overwrite_a=True, check_finite=False)
+    u, s, vt = linalg.svd(a, full_matrices=False, overwrite_a=True, check_finite=False)
+    if rebuild is not None:
+        us = u * s
+        step = block_step(8 * len(a))
+        for j in range(0, a.shape[1], step):
+            cols = slice(j, j + step)
+            np.matmul(us, vt[:, cols], out=a[:, cols])
+            a[:, cols] += mean[cols]
+            a[:, cols] /= rebuild[cols]
     for row in vt:  # sklearn's svd_flip(u_based_decision=False), a row at a time
         if row[np.argmax(np.abs(row))] < 0:
             row *= -1.0
@@ -123,9 +144,6 @@ class WeightedRows:
     ``x``: C-contiguous float64, so that its rows are a (n, d) view, not a copy; ``weight``:
     (v, 4)."""
 
-    #: bytes of a block of A made at once (columns, for :meth:`gram`): 16 MB
-    BLOCK_BYTES = 2**24
-
     def __init__(self, x: np.ndarray, weight: np.ndarray):
         self.x = np.asarray(x, dtype=np.float64).reshape(len(x), -1)
         self.w = np.asarray(weight, dtype=np.float64).ravel()
@@ -133,7 +151,7 @@ class WeightedRows:
 
     def _column_blocks(self):
         n, d = self.x.shape
-        step = max(1, self.BLOCK_BYTES // (8 * max(1, n)))
+        step = block_step(8 * n)
         return (slice(j, min(j + step, d)) for j in range(0, d, step))
 
     def columns(self, cols: slice) -> np.ndarray:
@@ -236,6 +254,7 @@ class ShapeModel(BaseEstimator):
         vessel_points: int = 0,
         vessel_weight: float = 1.0,
         radius_weight: float = 1.0,
+        copy: bool = True,
     ):
         self.n_components = n_components
         self.gsdf_weight = gsdf_weight
@@ -244,6 +263,7 @@ class ShapeModel(BaseEstimator):
         self.vessel_points = vessel_points
         self.vessel_weight = vessel_weight
         self.radius_weight = radius_weight
+        self.copy = copy
 
     def _weights(self, v: int) -> np.ndarray:
         """The (v, 4) weight of every (row, feature), checked."""
@@ -315,9 +335,15 @@ class ShapeModel(BaseEstimator):
         n, v, f = x.shape
         weight = self._weights(v)
         k, solver = self._resolve(n, v * f)
-        a = (x * weight).reshape(n, v * f)  # a new array: centred and factored in place
-        if solver == "full" and isinstance(k, int):
-            mean, s, vt = _centred_svd(a)
+        full = solver == "full" and isinstance(k, int)
+        in_place = full and not self.copy and x is X and x.flags.c_contiguous
+        if in_place:  # X itself: weighted here, centred and factored, then written back
+            a = x.reshape(n, v * f)
+            a *= weight.ravel()
+        else:
+            a = (x * weight).reshape(n, v * f)  # a new array: centred and factored in place
+        if full:
+            mean, s, vt = _centred_svd(a, weight.ravel() if in_place else None)
             ev = s**2 / (n - 1)
             fit = (mean, vt, ev, ev / ev.sum(), s, k)
         else:
@@ -371,7 +397,7 @@ class ShapeModel(BaseEstimator):
         c = self.components_.reshape(self.n_components_, -1)
         mean_w = (self.mean_ * self.weight_).ravel()
         out = np.empty((len(x), self.n_components_))
-        step = max(1, int(2**21 // max(1, x.shape[1] * x.shape[2])))  # ~16 MB per block
+        step = block_step(8 * x.shape[1] * x.shape[2])
         for i in range(0, len(x), step):
             blk = (x[i : i + step] * self.weight_).reshape(len(x[i : i + step]), -1)
             blk -= mean_w

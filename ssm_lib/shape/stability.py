@@ -18,7 +18,7 @@ from typing import NamedTuple
 import numpy as np
 from sklearn.utils import check_random_state
 
-from ssm_lib.shape.model import WeightedRows
+from ssm_lib.shape.model import WeightedRows, block_step
 
 
 class Stability(NamedTuple):
@@ -112,7 +112,7 @@ def parallel_analysis(model, X, n_iter: int = 50, random_state=0) -> np.ndarray:
     flat = _weighted(model, X)
     n, d = flat.shape
     k = model.n_components_
-    step = max(1, int(2**22 // max(1, n)))  # ~16 MB of float32 per block of columns
+    step = block_step(4 * n)  # float32 columns
     ratios = np.zeros((n_iter, k))
     for it in range(n_iter):
         gram = np.zeros((n, n), dtype=np.float64)

@@ -107,6 +107,7 @@ def fit_shape_model(
         vessel_points=shapes.vessel_points,
         vessel_weight=vessel_weight,
         radius_weight=radius_weight,
+        copy=False,  # the cohort's matrix is the SVD's workspace, then holds the shapes again
     ).fit(shapes.X)
 
 
