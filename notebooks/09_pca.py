@@ -55,6 +55,7 @@ from ssm_lib.io.chunk_cache import limit_chunk_cache
 from ssm_lib.io.dataset import dataset_to_dense
 from ssm_lib.pipeline.context import StageContext
 from ssm_lib.pipeline.steps.pca import (
+    as_float32,
     factor_correlations,
     fit_shape_model,
     model_dataset,
@@ -82,6 +83,7 @@ show_failures(shapes.dropped)
 model = fit_shape_model(
     shapes, gsdf_weight, n_components, svd_solver, seed, vessel_weight, radius_weight
 )
+shapes = as_float32(shapes)  # the evaluation's cohort, at the registry's precision: half the bytes
 
 # %% [markdown]
 # ## Variance per mode and cumulative (the thesis's Figure 3.26 as numbers)

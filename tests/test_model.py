@@ -14,8 +14,11 @@ from ssm_lib.geometry.remesh import grid
 from ssm_lib.pipeline.steps.pca import evaluation_dataset
 from ssm_lib.shape.align import align_dense
 from ssm_lib.shape.evaluation import (
+    block_evaluation,
     compactness,
     generalization,
+    left_out_subset,
+    loo_errors,
     reconstruction_errors,
     specificity,
 )
@@ -457,3 +460,46 @@ def test_a_fit_without_copy_is_the_same_model_and_gives_the_shapes_back(cohort, 
     before = kept.copy()
     ShapeModel(n_components=3, svd_solver="randomized", copy=False).fit(kept)
     assert np.array_equal(kept, before)
+
+
+def test_the_evaluation_takes_float32_shapes_as_they_are(cohort, monkeypatch):
+    """The registry stores the aligned shapes to float32's precision, so stage 09 evaluates
+    them as float32: leave-one-out, per-block account, specificity and stability give the
+    float64 results of the same values (to 1e-9 relative: only the order of sums differs), and
+    none of them makes a float64 copy of the cohort: numpy's peak stays below 1.5 float32
+    cohorts (measured 1.07, as much as with float64 shapes), where such a copy alone is 2, with
+    blocks a tenth of the cohort, as they are of a real one."""
+    import tracemalloc
+
+    from ssm_lib.shape.stability import mode_stability
+
+    X, _ = cohort
+    rng = np.random.default_rng(1)
+    x32 = np.concatenate([X] * 4).astype(np.float32)
+    x32 += rng.normal(scale=0.5, size=x32.shape).astype(np.float32)
+    x64 = x32.astype(np.float64)  # the same values
+    monkeypatch.setattr("ssm_lib.shape.model.BLOCK_BYTES", x32.nbytes // 10)
+    model = ShapeModel(gsdf_weight=2.0).fit(x64)
+    left = left_out_subset(len(x64), 8)
+
+    def run(x):
+        loo = loo_errors(x, 6, model, left)
+        return {
+            "loo": loo.values,
+            "blocks": block_evaluation(model, x, max_modes=6, samples=left, loo=loo)[
+                "variance_explained"
+            ].values,
+            "specificity": specificity(model, x, [1, 3], n_samples=4, candidates=3).values,
+            "stability": mode_stability(
+                model, x, 3, n_boot=4, n_parallel=2, left_out=left[:3], gram=loo.gram
+            ).bootstrap,
+        }
+
+    want = run(x64)
+    tracemalloc.start()
+    got = run(x32)
+    peak = tracemalloc.get_traced_memory()[1] / x32.nbytes
+    tracemalloc.stop()
+    for key, value in want.items():
+        np.testing.assert_allclose(got[key], value, rtol=1e-9, atol=1e-9, err_msg=key)
+    assert peak < 1.5, peak

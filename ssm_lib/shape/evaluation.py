@@ -238,7 +238,7 @@ def block_evaluation(
     npar = model.n_parent_
     k = model.n_components_
     scores = model.transform(x)
-    mean = x.mean(axis=0)
+    mean = x.mean(axis=0, dtype=np.float64)
     # blocks of samples (~16 MB of shapes each): no array the size of the cohort is made
     step = block_step(8 * x.shape[1] * x.shape[2])
     blocks = [slice(i, i + step) for i in range(0, len(x), step)]
@@ -338,7 +338,7 @@ def specificity(
     z = rng.standard_normal((int(n_samples), int(ms.max())))
     k = int(candidates)
     shortlist = 0 < k < len(x)
-    xt = x[..., :3] if shortlist else np.ascontiguousarray(x[..., :3], dtype=np.float64)
+    xt = x[..., :3]  # a view: each training shape is made float64 when it is compared
     terms = _rms_terms(model, x, int(ms.max())) if shortlist else None
     values = np.empty((int(n_samples), len(ms)))
     for col, m in enumerate(ms):
@@ -370,14 +370,17 @@ def _rms_terms(model: ShapeModel, x: np.ndarray, j: int):
     cf = c.reshape(j, -1)
     mu = np.zeros((v, 4))
     mu[:, :3] = model.mean_[:, :3]
-    cx = np.empty((n, j))
-    step = block_step(8 * v * 4)  # X is not copied
-    for i in range(0, n, step):
-        cx[i : i + step] = x[i : i + step].reshape(-1, v * 4) @ cf.T
+    cx, e = np.empty((n, j)), np.empty(n)
+    step = block_step(8 * v * 4)
+    for i in range(0, n, step):  # float64 blocks of the (float32 or float64) shapes
+        blk = x[i : i + step].astype(np.float64)
+        cx[i : i + step] = blk.reshape(-1, v * 4) @ cf.T
+        xyz = blk[..., :3]
+        e[i : i + step] = np.einsum("nvk,nvk->n", xyz, xyz) - 2.0 * np.einsum(
+            "nvk,vk->n", xyz, mu[:, :3]
+        )
     p = (cf @ mu.ravel())[:, None] - cx.T
-    xyz = x[..., :3]
-    e = float((mu * mu).sum()) - 2.0 * np.einsum("nvk,vk->n", xyz, mu[:, :3])
-    e += np.einsum("nvk,nvk->n", xyz, xyz)
+    e += float((mu * mu).sum())
     return e, p, cf @ cf.T, v
 
 
@@ -412,10 +415,10 @@ def nearest_distance(shapes: np.ndarray, train: np.ndarray) -> np.ndarray:
     faster than differencing, equal to it within 1e-9 mm on aortas (``tests/test_model.py``).
     """
     shapes = np.ascontiguousarray(shapes, dtype=np.float64)
-    train = np.ascontiguousarray(train, dtype=np.float64)
     g2 = np.einsum("cvk,cvk->cv", shapes, shapes)
     best = np.full(len(shapes), np.inf)
     for x in train:
+        x = np.asarray(x, dtype=np.float64)
         d2 = g2 + np.einsum("vk,vk->v", x, x)[None] - 2.0 * np.einsum("cvk,vk->cv", shapes, x)
         np.maximum(d2, 0.0, out=d2)
         np.minimum(best, np.sqrt(d2, out=d2).mean(axis=1), out=best)

@@ -95,8 +95,17 @@ class Projection(NamedTuple):
     residual: np.ndarray
 
 
+#: the dtypes shapes are used in as given; any other is converted to float64
+SHAPE_DTYPES = (np.float64, np.float32)
+
+
 def _as_shapes(X, name: str = "X") -> np.ndarray:
-    x = np.asarray(X, dtype=np.float64)
+    """X checked: (n, v, 4), finite. float32 shapes (the registry stores them to float32's
+    precision) are kept as they are, half the memory of float64: every computation on them
+    goes by blocks of rows or columns, each made float64, never the cohort at once."""
+    x = np.asarray(X)
+    if x.dtype not in SHAPE_DTYPES:
+        x = x.astype(np.float64)
     if x.ndim != 3 or x.shape[2] != len(FEATURES):
         raise ValueError(
             f"{name} must have shape (n_samples, n_vertices, 4) with features "
@@ -141,11 +150,12 @@ class WeightedRows:
     the Gram-matrix methods (leave-one-out, stability) need, each computed from X block by
     block: A itself, a second cohort-sized array, is never made.
 
-    ``x``: C-contiguous float64, so that its rows are a (n, d) view, not a copy; ``weight``:
-    (v, 4)."""
+    ``x``: C-contiguous float64 or float32 (kept as it is, each block made float64), so that
+    its rows are a (n, d) view, not a copy; ``weight``: (v, 4)."""
 
     def __init__(self, x: np.ndarray, weight: np.ndarray):
-        self.x = np.asarray(x, dtype=np.float64).reshape(len(x), -1)
+        x = np.asarray(x)
+        self.x = (x if x.dtype in SHAPE_DTYPES else x.astype(np.float64)).reshape(len(x), -1)
         self.w = np.asarray(weight, dtype=np.float64).ravel()
         self.shape = self.x.shape
 
@@ -183,11 +193,14 @@ class WeightedRows:
 
     def column_sum(self) -> np.ndarray:
         """A summed over the rows, (d,)."""
-        return self.x.sum(axis=0) * self.w
+        return self.x.sum(axis=0, dtype=np.float64) * self.w
 
     def t_dot(self, coef: np.ndarray) -> np.ndarray:
         """A^T coef for coef (n,) or (n, m): (d,) or (d, m); A^T = diag(w) X^T."""
-        out = self.x.T @ coef
+        coef = np.asarray(coef, dtype=np.float64)
+        out = np.empty((self.shape[1],) + coef.shape[1:])
+        for cols in self._column_blocks():  # float32 rows are made float64 a block at a time
+            out[cols] = self.x[:, cols].T.astype(np.float64) @ coef
         return out * (self.w if out.ndim == 1 else self.w[:, None])
 
 
@@ -336,7 +349,8 @@ class ShapeModel(BaseEstimator):
         weight = self._weights(v)
         k, solver = self._resolve(n, v * f)
         full = solver == "full" and isinstance(k, int)
-        in_place = full and not self.copy and x is X and x.flags.c_contiguous
+        in_place = full and not self.copy and x is X and x.dtype == np.float64
+        in_place = in_place and x.flags.c_contiguous
         if in_place:  # X itself: weighted here, centred and factored, then written back
             a = x.reshape(n, v * f)
             a *= weight.ravel()

@@ -69,8 +69,7 @@ def _pca_rows(
 
 def _weighted(model, X) -> WeightedRows:
     """The model's weighted shapes A = X * weight as :class:`WeightedRows` (never copied)."""
-    x = np.ascontiguousarray(X, dtype=np.float64)
-    return WeightedRows(x, model.weight_)
+    return WeightedRows(np.ascontiguousarray(X), model.weight_)  # float32 stays float32
 
 
 def match_modes(reference: np.ndarray, other: np.ndarray) -> np.ndarray:

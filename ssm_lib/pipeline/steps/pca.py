@@ -111,6 +111,16 @@ def fit_shape_model(
     ).fit(shapes.X)
 
 
+def as_float32(shapes: Shapes) -> Shapes:
+    """``shapes`` with X as float32, for the evaluation after the fit: the registry stores the
+    aligned shapes' large arrays to float32's precision
+    (:data:`ssm_lib.pipeline.parts.ROUNDED_BITS`), so this changes none of the values it
+    rounded (past the fit's own rounding, 1e-13 mm; a small cohort's vessel radii, stored
+    exactly, by at most 2**-24 of their size, in the evaluation only) and halves the memory
+    the cohort takes; the evaluation works on it by float64 blocks."""
+    return shapes._replace(X=shapes.X.astype(np.float32))
+
+
 def model_evaluation(
     model: ShapeModel,
     X,
