@@ -287,15 +287,26 @@ def test_large_float_arrays_are_stored_rounded_to_float32_precision(tmp_path):
     assert rounded < 0.6 * exact.stat().st_size, (rounded, exact.stat().st_size)
 
 
-def test_a_mesh_cut_from_its_input_stores_what_it_adds(tmp_path):
+def test_a_mesh_cut_from_its_input_stores_what_it_adds(tmp_path, monkeypatch):
     """A stage whose mesh keeps part of its input mesh's points and faces, in its own order,
     and adds points and faces of its own (stage 01: the cohort's mesh less its head vessels,
     the holes filled) stores the kept points and faces as indices into its input's and only the
     new ones as coordinates: the part reads back bit for bit, in under half the bytes; a
-    mesh that shares no point with its input (a moved copy) is stored whole."""
+    mesh that shares no point with its input (a moved copy) is stored whole. The subset is
+    computed once per sample: choosing the base computes it, the write takes it."""
     import pyvista as pv
 
+    from ssm_lib.pipeline import parts
     from ssm_lib.pipeline.parts import SampleInputs
+
+    calls = []
+    count = parts.mesh_subset_of
+
+    def counted(ds, base):
+        calls.append(1)
+        return count(ds, base)
+
+    monkeypatch.setattr(parts, "mesh_subset_of", counted)
 
     rng = np.random.default_rng(2)
     sphere = pv.Sphere(theta_resolution=80, phi_resolution=60).triangulate()
@@ -331,6 +342,7 @@ def test_a_mesh_cut_from_its_input_stores_what_it_adds(tmp_path):
     k1 = sample_key("salt1", "s1", {"cohort": k0})
     d1 = store.write("parent", k1, "s1", {"data": cut}, bases)
     assert store.record("parent", k1)["bases"]["data"]["subset"] is True
+    assert len(calls) == 1  # in bases(), not again in write()
     with xr.open_dataset(store.path("parent", k1) / "data.nc") as own:
         assert "points" not in own and "faces" not in own
         assert own.sizes["own_point"] == 1 and own.sizes["own_face"] == len(rim)

@@ -529,8 +529,9 @@ class PartStore:
         ``part.json``. Written into a temporary folder and renamed into place; an existing whole
         part is kept (same key, same content), a corrupt one is moved aside first.
 
-        ``bases`` ({name: (stage, key, sha256 of its part.json, its dataset name)}): the
-        sample's dataset of the same name in an input part. Only what differs from it is
+        ``bases`` ({name: (stage, key, sha256 of its part.json, its dataset[, the dataset as
+        :func:`mesh_subset_of` it, when already computed])}): the sample's dataset of the
+        same name in an input part. Only what differs from it is
         stored: the variables identical to the base's are left out, and the base's variables
         the dataset does not have are listed to drop (:meth:`read` puts them together again).
         A stage that adds xi and eta to its input mesh stores xi and eta, not the mesh again;
@@ -550,8 +551,8 @@ class PartStore:
             for name, ds in datasets.items():
                 full = ds
                 if name in (bases or {}):
-                    b_stage, b_key, b_digest, base = bases[name]
-                    subset = mesh_subset_of(ds, base)
+                    b_stage, b_key, b_digest, base, *known = bases[name]
+                    subset = known[0] if known else mesh_subset_of(ds, base)
                     ds, drop, scaled = changes_of(ds if subset is None else subset, base)
                     if drop is None and subset is not None:
                         ds = subset  # no variable the same, but the mesh is mostly the base's
@@ -692,7 +693,9 @@ class SampleInputs:
     def bases(self, datasets: Mapping[str, Any]) -> dict[str, tuple[str, str, str, Any]]:
         """For each of ``datasets``, the input dataset of the same name the task read that
         shares the most with it (bytes of identical variables): what
-        :meth:`PartStore.write` stores it as a change of."""
+        :meth:`PartStore.write` stores it as a change of, with the dataset as a subset of
+        its mesh (:func:`mesh_subset_of`, None for none) when that was computed here: the
+        write does not compute it again."""
         out = {}
         for name, ds in datasets.items():
             best = 0
@@ -701,13 +704,16 @@ class SampleInputs:
                     continue
                 same = [v for v in ds.variables if v in base.variables and ds[v].identical(base[v])]
                 spared = sum(ds[v].nbytes for v in same)
-                if "points" not in same and (subset := mesh_subset_of(ds, base)) is not None:
-                    spared += sum(ds[v].nbytes for v in SUBSET_VARS) - sum(
-                        subset[v].nbytes for w in SUBSET_VARS.values() for v in w
-                    )
+                known = ()
+                if "points" not in same:
+                    known = (subset := mesh_subset_of(ds, base),)
+                    if subset is not None:
+                        spared += sum(ds[v].nbytes for v in SUBSET_VARS) - sum(
+                            subset[v].nbytes for w in SUBSET_VARS.values() for v in w
+                        )
                 if spared > best:
                     best = spared
-                    out[name] = (stage, *self.parts[stage], base)
+                    out[name] = (stage, *self.parts[stage], base, *known)
         return out
 
 
