@@ -71,9 +71,8 @@ def remeshed_dataset(
                 f"({len(g.xi)}, {len(fields)}) for a {n_xi} x {n_eta} grid and "
                 f"fields {list(fields)}"
             )
-    if stacked:  # a dask array (CohortRows.rows) stays lazy
-        lazy = getattr(values, "__dask_graph__", None) is not None
-        shape = values if lazy else np.asarray(values, dtype=np.float64)
+    if stacked:  # as it is: dense_to_dataset keeps a dask array (CohortRows.rows) lazy
+        shape = values
     else:
         shape = np.stack(arrays) if arrays else np.zeros((0, len(g.xi), len(fields)))
     all_attrs = {
