@@ -179,6 +179,7 @@ ctx.write(
     samples=shapes.sample_ids,
     failed=shapes.dropped,
 )
+del shapes  # the figures draw from the model: the cohort's matrix is let go first
 print(model_ds)
 
 # %% [markdown]
