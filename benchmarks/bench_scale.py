@@ -229,14 +229,21 @@ def spec_shortlist(registry: Path, ks: list[int]) -> None:
 
 def pca_profile(registry: Path, grow: int = 0) -> None:
     """The pca stage's computations with its defaults on the registry's latest ``align``
-    entry, each timed, with the peak of numpy's memory during it (tracemalloc): the fit, the
-    evaluation curves, the block evaluation, the stability.
+    entry, each timed, with the peak of numpy's memory during it (tracemalloc): the fit (on
+    the cohort's own matrix, as the stage does), the evaluation curves, the block evaluation,
+    the stability (on the float32 cohort and with the leave-one-out's Gram matrix, as the
+    stage does).
     ``grow`` > 0: first make the cohort that many shapes by drawing its shapes again with
     replacement, each with 0.5 mm of noise (for timing only: the cost depends on the sizes,
     not on the values)."""
     from ssm_lib.io.dataset import dataset_to_dense
     from ssm_lib.pipeline.registry import Registry
-    from ssm_lib.pipeline.steps.pca import fit_shape_model, model_evaluation, model_shapes
+    from ssm_lib.pipeline.steps.pca import (
+        as_float32,
+        fit_shape_model,
+        model_evaluation,
+        model_shapes,
+    )
     from ssm_lib.shape.evaluation import block_evaluation, left_out_subset, loo_errors
     from ssm_lib.shape.stability import mode_stability
 
@@ -264,7 +271,9 @@ def pca_profile(registry: Path, grow: int = 0) -> None:
             loo=loo[0],
         ),
         "blocks": lambda m: block_evaluation(m, shapes.X, max_modes=30, samples=left, loo=loo[0]),
-        "stability": lambda m: mode_stability(m, shapes.X, 10, n_boot=200, left_out=left),
+        "stability": lambda m: mode_stability(
+            m, shapes.X, 10, n_boot=200, left_out=left, gram=loo[0].gram
+        ),
     }
     import tracemalloc
 
@@ -272,6 +281,7 @@ def pca_profile(registry: Path, grow: int = 0) -> None:
     tracemalloc.start()
     t0 = time.perf_counter()
     model = steps.pop("fit")()
+    shapes = as_float32(shapes)
     print(f"{n} shapes x {shapes.X.shape[1]} rows\n| step | s | peak MB |\n|---|---|---|")
     print(
         f"| fit | {time.perf_counter() - t0:.1f} | {tracemalloc.get_traced_memory()[1] / 1e6:.1f} |"
