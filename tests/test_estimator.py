@@ -24,6 +24,7 @@ PARAMS = {
     "vessel_points": 0,
     "vessel_weight": 2.0,
     "radius_weight": 0.5,
+    "copy": True,  # fit on a copy: X is left as it was (copy=False: tests/test_model.py)
 }
 
 
