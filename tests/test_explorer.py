@@ -80,6 +80,32 @@ def test_embedded_basis_gives_the_model_shape(inputs):
     assert d["n_sliders"] == 3 and len(d["basis"]) == model.sizes["mode"]
 
 
+def test_a_shape_of_a_few_modes_reads_only_their_components(inputs):
+    """The figures draw a few modes of a model of N - 1: model_arrays(modes=k) holds the first
+    k modes' components (views of the model's, not copies) and model_shape of a dataset takes
+    only the modes it is given, its numpy peak a fraction of the components' bytes (they are
+    the model's one array the size of the cohort); the shape is the one from all the arrays."""
+    import tracemalloc
+
+    model = inputs["pca"].copy()
+    k = model.sizes["mode"]
+    model = model.isel(mode=np.arange(k).repeat(20))  # 20 times the modes: a large model
+    model = model.assign_coords(mode=np.arange(1, 20 * k + 1))
+    comp = model["components"].values
+    two = model_arrays(model, modes=2)
+    assert two["components"].shape[0] == 2 and len(two["variance"]) == 20 * k
+    assert np.shares_memory(two["components"], comp)
+    whole = model_arrays(model)
+    tracemalloc.start()
+    got = model_shape(model, [1.0, -0.5])
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < 0.2 * comp.nbytes, peak / comp.nbytes
+    np.testing.assert_array_equal(got, model_shape(whole, [1.0, -0.5]))
+    with pytest.raises(ValueError, match="first 2 modes"):
+        model_shape(two, [1.0, 0.0, 1.0])
+
+
 def test_page_is_self_contained(inputs):
     """No external script or stylesheet: plotly.js and the data are inlined."""
     html = explorer_html(inputs["pca"])

@@ -44,11 +44,13 @@ def whole_colours(slots: Sequence[str]) -> list[str]:
     return [PARENT_COLOUR] + [VESSEL_COLOURS.get(str(s), OTHER_VESSEL_COLOUR) for s in slots]
 
 
-def model_arrays(model_ds: xr.Dataset) -> dict[str, Any]:
+def model_arrays(model_ds: xr.Dataset, modes: int | None = None) -> dict[str, Any]:
     """The model's arrays with features in the order x, y, z, gsdf.
 
     Returns a dict: ``mean`` (n_vertex, 4) mm, ``components`` (n_mode, n_vertex, 4) (weighted
-    feature space, unit norm), ``variance`` (n_mode,) mm^2, ``ratio`` (n_mode,), ``weight``
+    feature space, unit norm; of the first ``modes`` modes only when given: a figure draws a
+    few modes of a model of N - 1, and the components are the model's one array the size of
+    the cohort), ``variance`` (n_mode,) mm^2, ``ratio`` (n_mode,), ``weight``
     (4,), ``scores`` (n_sample, n_mode), ``samples`` list of ids, ``modes`` (n_mode,) labels,
     ``faces`` (n_face, 3) int, ``features`` the tuple x, y, z, gsdf.
     """
@@ -64,7 +66,12 @@ def model_arrays(model_ds: xr.Dataset) -> dict[str, Any]:
         raise KeyError(f"the model has no feature(s) {missing} (it has {feats})")
     order = [feats.index(f) for f in FEATURES]
     mean = model_ds["mean"].transpose("vertex", "feature").values[:, order].astype(float)
-    comp = model_ds["components"].transpose("mode", "vertex", "feature").values[:, :, order]
+    comp = model_ds["components"].transpose("mode", "vertex", "feature")
+    if modes is not None:
+        comp = comp.isel(mode=slice(0, int(modes)))
+    comp = np.asarray(comp.values, dtype=float)  # a view where it can be: no copy
+    if order != list(range(len(order))):
+        comp = comp[:, :, order]
     var = np.asarray(model_ds["explained_variance"].values, float)
     if "feature_weight" in model_ds:
         w = np.asarray(model_ds["feature_weight"].values, float)[order]
@@ -87,7 +94,7 @@ def model_arrays(model_ds: xr.Dataset) -> dict[str, Any]:
     )
     return {
         "mean": mean,
-        "components": comp.astype(float),
+        "components": comp,
         "variance": var,
         "ratio": ratio,
         "stability": stab,
@@ -181,17 +188,24 @@ def model_shape(
     scores : sequence of float, optional
         Raw scores for the first ``len(scores)`` modes instead (e.g. a training sample's).
     """
-    a = model_ds if isinstance(model_ds, dict) else model_arrays(model_ds)
+    picked = scores if scores is not None else weights
+    given = np.asarray(() if picked is None else picked, float)
+    a = model_ds if isinstance(model_ds, dict) else model_arrays(model_ds, modes=len(given))
     k = len(a["variance"])
-    if scores is None:
-        w = np.zeros(0) if weights is None else np.asarray(weights, float)
-        if len(w) > k:
-            raise ValueError(f"{len(w)} weights for a model of {k} modes")
-        sc = w * np.sqrt(np.maximum(a["variance"][: len(w)], 0.0))
-    else:
-        sc = np.asarray(scores, float)
-        if len(sc) > k:
-            raise ValueError(f"{len(sc)} scores for a model of {k} modes")
+    if len(given) > k:
+        raise ValueError(
+            f"{len(given)} {'weights' if scores is None else 'scores'} for a model of {k} modes"
+        )
+    if len(given) > len(a["components"]):
+        raise ValueError(
+            f"{len(given)} modes asked of arrays holding the first {len(a['components'])} "
+            "modes' components (model_arrays(..., modes=))"
+        )
+    sc = (
+        given
+        if scores is not None
+        else given * np.sqrt(np.maximum(a["variance"][: len(given)], 0.0))
+    )
     wt = a["weight"]
     return (a["mean"] * wt + np.tensordot(sc, a["components"][: len(sc)], axes=1)) / wt
 

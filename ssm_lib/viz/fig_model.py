@@ -115,7 +115,7 @@ def fig_mode_variation(
     Needs the model (``mean``, ``components``, ``explained_variance``, ``feature_weight``,
     ``grid_faces``). ``camera``: shared with the other modes (:func:`mode_camera`).
     """
-    a = model_arrays(model_ds)
+    a = model_arrays(model_ds, modes=0)  # its faces and variances: no components
     shapes = mode_shapes(model_ds, (mode,), sds)
     if not shapes:
         raise KeyError(f"the model has no mode {mode} (it has {len(a['variance'])})")
@@ -187,7 +187,7 @@ def fig_mode_displacement(
 
     Needs the model.
     """
-    a = model_arrays(model_ds)
+    a = model_arrays(model_ds, modes=0)  # its faces and variances: no components
     mean = model_shape(model_ds, np.zeros(0))
     cam = camera or cohort_camera([mean[:, :3]])
     disp = {}
@@ -310,7 +310,7 @@ def fig_reconstruction_geometry(
     """
     ids = [str(s) for s in recon_ds["sample"].values]
     sid = _pick(ids, sample)
-    a = model_arrays(model_ds)
+    a = model_arrays(model_ds, modes=0)  # its faces and variances: no components
     orig = _original(sid, model_ds, aligned_ds)
     ns = _recon_ns(recon_ds, model_ds)
     recs = _recon_shapes(recon_ds, model_ds, sid, ns)
