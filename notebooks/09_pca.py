@@ -58,6 +58,7 @@ from ssm_lib.pipeline.steps.pca import (
     as_float32,
     factor_correlations,
     fit_shape_model,
+    known_factors,
     model_dataset,
     model_evaluation,
     model_shapes,
@@ -162,7 +163,8 @@ else:
 
 # %%
 if "truth" in ctx.entry("cohort").datasets():
-    display(factor_correlations(model, shapes.sample_ids, ctx.load("cohort", "truth")))
+    factors = known_factors(ctx.entry("cohort"), shapes.sample_ids)
+    display(factor_correlations(model, shapes.sample_ids, factors))
 else:
     print("a cohort of real meshes: no known factors")
 

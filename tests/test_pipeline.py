@@ -157,6 +157,14 @@ def test_cohort_notebook_writes_its_entry(cohort_run):
     assert sorted(set(ends["end_role"].values)) == ["branch", "inlet", "outlet"]
     truth = json.loads(str(entry.open_dataset("truth")["ground_truth"].values[0]))
     assert {"params", "ostia", "ends"} <= set(truth)
+    # stage 09 reads the known factors a few samples at a time: the same as all at once
+    from ssm_lib.pipeline.steps.pca import known_factors
+
+    every = entry.open_dataset("truth")
+    assert known_factors(entry, ["synth_001", "synth_000"], step=1) == {
+        str(s): json.loads(str(j))["factors"]
+        for s, j in zip(every["sample"].values, every["ground_truth"].values, strict=True)
+    }
     assert (root / "reports" / "00_cohort.html").stat().st_size > 10_000
     executed = nbformat.read(entry.path / "notebook.ipynb", as_version=4)
     assert any("injected-parameters" in c.metadata.get("tags", []) for c in executed.cells)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -297,24 +297,36 @@ def variance_table(model: ShapeModel):
     )
 
 
-def factor_correlations(model: ShapeModel, sample_ids: Sequence[str], truth_ds, n_modes: int = 5):
-    """Pearson r between each known factor of the synthetic cohort (its ground truth) and the
-    scores of the first ``n_modes`` modes; the column ``best`` is the largest |r|."""
+def known_factors(entry, sample_ids: Sequence[str], step: int = 32) -> dict[str, dict]:
+    """Each sample's known factors (its synthetic ground truth's ``factors``), read from the
+    cohort ``entry``'s ``truth`` ``step`` samples at a time: a sample's truth is a JSON text
+    of about 50,000 characters (195 kB as numpy's fixed-width unicode), so the whole cohort's
+    at once would take 0.4 MB per aorta."""
     import json
 
+    ids = [str(s) for s in sample_ids]
+    out = {}
+    for i in range(0, len(ids), step):
+        ds = entry.open_dataset("truth", samples=ids[i : i + step])
+        for s, j in zip(ds["sample"].values, ds["ground_truth"].values, strict=True):
+            out[str(s)] = json.loads(str(j))["factors"]
+    return out
+
+
+def factor_correlations(
+    model: ShapeModel, sample_ids: Sequence[str], factors: Mapping[str, Mapping], n_modes: int = 5
+):
+    """Pearson r between each known factor of the synthetic cohort (``factors``: {sample: {factor:
+    value}}, :func:`known_factors`) and the scores of the first ``n_modes`` modes; the column
+    ``best`` is the largest |r|."""
     import pandas as pd
 
-    truth = {
-        str(s): json.loads(str(j))
-        for s, j in zip(truth_ds["sample"].values, truth_ds["ground_truth"].values, strict=True)
-    }
-    ids = [s for s in sample_ids if s in truth]
-    rows = [i for i, s in enumerate(sample_ids) if s in truth]
+    ids = [s for s in sample_ids if s in factors]
+    rows = [i for i, s in enumerate(sample_ids) if s in factors]
     scores = np.asarray(model.scores_)[rows, :n_modes]
-    factors = sorted(truth[ids[0]]["factors"])
     out = {}
-    for f in factors:
-        v = np.array([truth[s]["factors"][f] for s in ids], float)
+    for f in sorted(factors[ids[0]]):
+        v = np.array([factors[s][f] for s in ids], float)
         out[f] = [
             float(np.corrcoef(v, scores[:, k])[0, 1]) if np.std(v) > 0 else np.nan
             for k in range(scores.shape[1])
