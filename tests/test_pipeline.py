@@ -158,6 +158,7 @@ def test_cohort_notebook_writes_its_entry(cohort_run):
     truth = json.loads(str(entry.open_dataset("truth")["ground_truth"].values[0]))
     assert {"params", "ostia", "ends"} <= set(truth)
     # stage 09 reads the known factors a few samples at a time: the same as all at once
+    from ssm_lib.pipeline.registry import NoSamplesDatasetError
     from ssm_lib.pipeline.steps.pca import known_factors
 
     every = entry.open_dataset("truth")
@@ -165,6 +166,17 @@ def test_cohort_notebook_writes_its_entry(cohort_run):
         str(s): json.loads(str(j))["factors"]
         for s, j in zip(every["sample"].values, every["ground_truth"].values, strict=True)
     }
+
+    class WithRealMeshes:  # the entry, as if synth_000 were a real mesh: no ground truth
+        def open_dataset(self, name, samples):
+            kept = [s for s in samples if s != "synth_000"]
+            if not kept:
+                raise NoSamplesDatasetError("none of the samples asked for has it")
+            return entry.open_dataset(name, samples=kept)
+
+    assert list(known_factors(WithRealMeshes(), ["synth_000", "synth_001"], step=1)) == [
+        "synth_001"
+    ]
     assert (root / "reports" / "00_cohort.html").stat().st_size > 10_000
     executed = nbformat.read(entry.path / "notebook.ipynb", as_version=4)
     assert any("injected-parameters" in c.metadata.get("tags", []) for c in executed.cells)

@@ -84,6 +84,11 @@ class RegistryError(Exception):
     """A registry operation failed; the message says which entry and what to do."""
 
 
+class NoSamplesDatasetError(RegistryError):
+    """None of the samples asked for has the dataset (e.g. no ground truth): a cohort's real
+    meshes beside synthetic ones."""
+
+
 class EntryExistsError(RegistryError):
     """The entry being written exists already (entries are never overwritten)."""
 
@@ -375,7 +380,7 @@ class Entry:
                 f"{e}; run `ssm registry verify --repair` and rerun the stage"
             ) from e
         if ds is None:
-            raise RegistryError(
+            raise NoSamplesDatasetError(
                 f"entry {self.stage}/{self.id}: none of the samples asked for has dataset {name!r}"
             )
         return ds

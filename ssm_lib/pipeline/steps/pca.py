@@ -301,13 +301,18 @@ def known_factors(entry, sample_ids: Sequence[str], step: int = 32) -> dict[str,
     """Each sample's known factors (its synthetic ground truth's ``factors``), read from the
     cohort ``entry``'s ``truth`` ``step`` samples at a time: a sample's truth is a JSON text
     of about 50,000 characters (195 kB as numpy's fixed-width unicode), so the whole cohort's
-    at once would take 0.4 MB per aorta."""
+    at once would take 0.4 MB per aorta. A sample without one (a real mesh) is left out."""
     import json
+
+    from ssm_lib.pipeline.registry import NoSamplesDatasetError
 
     ids = [str(s) for s in sample_ids]
     out = {}
     for i in range(0, len(ids), step):
-        ds = entry.open_dataset("truth", samples=ids[i : i + step])
+        try:
+            ds = entry.open_dataset("truth", samples=ids[i : i + step])
+        except NoSamplesDatasetError:
+            continue  # none of these samples has a ground truth
         for s, j in zip(ds["sample"].values, ds["ground_truth"].values, strict=True):
             out[str(s)] = json.loads(str(j))["factors"]
     return out
