@@ -249,11 +249,18 @@ def cmd_synth(args) -> int:
     from ssm_lib.io.mesh_files import write_mesh
 
     params = synthetic.cohort_params(args.n, seed=args.seed, ends=args.ends)
+    refused = 0
     for p, sid in zip(params, synthetic.sample_ids(args.n)):
-        aorta = synthetic.make_aorta(p, sid)
+        try:
+            aorta = synthetic.make_aorta(p, sid)
+        except ValueError as e:  # a draw whose geometry is impossible: the others still come
+            refused += 1
+            print(f"{sid}: refused: {e}; left out (another --seed draws other aortas)")
+            continue
         write_mesh(aorta.to_polydata(), args.out / f"{sid}.vtp")
         (args.out / f"{sid}.truth.json").write_text(aorta.ground_truth_json())
         print(f"{sid}: {aorta.mesh.n_points} vertices, {p.variant}, {len(aorta.ostia)} ostia")
+    print(f"{args.n - refused} of {args.n} aortas written to {args.out}, {refused} refused")
     return 0
 
 

@@ -132,6 +132,26 @@ def test_ingest_reports_a_bad_file_and_goes_on(capsys, tmp_path):
     assert "2 samples: 1 ingested, 1 refused" in out
 
 
+def test_synth_leaves_out_an_impossible_draw_and_writes_the_others(capsys, tmp_path, monkeypatch):
+    """A draw whose geometry the generator refuses (`ssm synth --n 25` has one: "arch too
+    tight") is one line naming the sample and why; the other aortas are written."""
+    from ssm_lib import synthetic
+
+    make = synthetic.make_aorta
+
+    def refuse_the_second(params, sid):
+        if sid == "synth_001":
+            raise ValueError("AortaParams: arch too tight")
+        return make(params, sid)
+
+    monkeypatch.setattr(synthetic, "make_aorta", refuse_the_second)
+    assert main(["synth", "--n", "2", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "synth_001: refused: AortaParams: arch too tight; left out" in out
+    assert "1 of 2 aortas written" in out
+    assert sorted(f.name for f in tmp_path.iterdir()) == ["synth_000.truth.json", "synth_000.vtp"]
+
+
 def test_parser_knows_its_verbs():
     parser = build_parser()
     assert parser.parse_args(["run"]).until is None
