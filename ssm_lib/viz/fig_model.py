@@ -86,14 +86,14 @@ def mode_shapes(
 ) -> dict[tuple[int, float], np.ndarray]:
     """{(mode, sd): shape (n_vertex, 4) unweighted mm}: the mean moved along each mode."""
     k = model_ds.sizes["mode"]
+    drawn = [m for m in modes if m <= k]
+    a = model_arrays(model_ds, modes=max(drawn, default=0))  # once, for every shape
     out = {}
-    for m in modes:
-        if m > k:
-            continue
+    for m in drawn:
         for s in sds:
             w = np.zeros(m)
             w[m - 1] = s
-            out[(m, float(s))] = model_shape(model_ds, w)
+            out[(m, float(s))] = model_shape(a, w)
     return out
 
 
@@ -187,15 +187,15 @@ def fig_mode_displacement(
 
     Needs the model.
     """
-    a = model_arrays(model_ds, modes=0)  # its faces and variances: no components
-    mean = model_shape(model_ds, np.zeros(0))
+    a = model_arrays(model_ds, modes=max(modes, default=0))  # once, for every shape
+    mean = model_shape(a, np.zeros(0))
     cam = camera or cohort_camera([mean[:, :3]])
     disp = {}
     for m in modes:
         if m <= len(a["variance"]):
             w = np.zeros(m)
             w[m - 1] = sd
-            disp[m] = np.linalg.norm(model_shape(model_ds, w)[:, :3] - mean[:, :3], axis=1)
+            disp[m] = np.linalg.norm(model_shape(a, w)[:, :3] - mean[:, :3], axis=1)
     top = max(float(v.max()) for v in disp.values()) or 1.0
     panels = []
     base = _dense_mesh(mean, a["faces"], a["features"])
