@@ -47,7 +47,30 @@ def worker_malloc(_arg):
     return os.environ.get("MALLOC_TRIM_THRESHOLD_"), tune_worker_malloc()
 
 
+def worker_writes_netcdf(path):
+    """Write a small dataset as a stage's worker does; whether the worker made a dask client."""
+    import numpy as np
+    import xarray as xr
+    from distributed import get_worker
+
+    xr.Dataset({"v": ("x", np.arange(3.0))}).to_netcdf(path, engine="netcdf4")
+    return get_worker()._client is not None
+
+
 # ------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_a_worker_writing_netcdf_makes_no_client_of_its_own(tmp_path):
+    """xarray's to_netcdf looks up dask's scheduler; in a worker that lookup used to make a
+    client connected back to the scheduler, held to the end of the run, whose shutdown could
+    print "Exception ignored in Client.__del__ ... IOLoop is closed" after Ctrl-C (the CI
+    failure of test_ctrl_c_stops_in_one_line_with_nothing_left). A sample's work runs under the
+    synchronous scheduler: the file is written and no worker client exists."""
+    items = {s: str(tmp_path / f"{s}.nc") for s in ("a", "b")}
+    results, failed = map_samples(worker_writes_netcdf, items, workers=1, progress=False)
+    assert failed == {} and results == {"a": False, "b": False}
+    assert all(Path(p).stat().st_size > 0 for p in items.values())
 
 
 @pytest.mark.slow

@@ -367,9 +367,19 @@ def _feed(client, func, items, stage, results, failed, bar) -> None:
 
 
 def _in_worker(func, item):
-    """One sample's ``func(item)`` in a dask worker, its allocator tuned first."""
+    """One sample's ``func(item)`` in a dask worker, its allocator tuned first.
+
+    Under dask's synchronous scheduler: anything dask-aware the sample's work calls runs in this
+    thread. Without it, a dask lookup in a worker (xarray's ``to_netcdf`` asks which scheduler is
+    active, to choose its file lock) makes a worker *client* connected back to the scheduler.
+    Each worker then held one for the rest of the run, and closing the cluster could find that
+    client's event loop already closed: "Exception ignored in Client.__del__ ... IOLoop is
+    closed", a traceback per worker after Ctrl-C."""
+    import dask
+
     tune_worker_malloc()
-    return func(item)
+    with dask.config.set(scheduler="synchronous"):
+        return func(item)
 
 
 #: glibc's mallopt parameters (malloc.h)
