@@ -382,3 +382,54 @@ def test_rejections_of_one_kind_are_counted_together():
     assert rejection_reason("[cases] case_0001: implausible shape: whole surface: 2 pieces") == (
         "implausible shape: whole surface"
     )
+
+
+def _bandwidth(cells: np.ndarray) -> int:
+    """The largest gap between two point indices of one cell: the half-bandwidth of the
+    matrix a solver assembles over these cells."""
+    return int((cells.max(axis=1) - cells.min(axis=1)).max())
+
+
+def _as_coordinates(points: np.ndarray, cells: np.ndarray) -> list:
+    """Each cell as the set of its points' coordinates: a mesh, whatever its numbering."""
+    return [frozenset(map(tuple, points[c].tolist())) for c in cells]
+
+
+def test_renumbering_keeps_the_mesh_and_narrows_its_band():
+    """A box of 30 x 4 x 4 grid points cut into tetrahedra (scipy's Delaunay), numbered at
+    random. The reverse Cuthill-McKee numbering keeps every tetrahedron and every labelled
+    boundary triangle (as sets of coordinates, each with its label), and narrows the band to a
+    few of the box's 30 cross-sections of 16 points: at most 5 of them (80; it takes 70, its
+    levels run diagonally across the box, and the grid's own numbering 21), where the random
+    numbering spans about all 480 points. Each kind of cell ends sorted by its lowest point."""
+    from scipy.spatial import Delaunay
+
+    from ssm_lib.cfd.volume import locality_order
+
+    g = np.stack(np.meshgrid(np.arange(30.0), np.arange(4.0), np.arange(4.0), indexing="ij"), -1)
+    points = g.reshape(-1, 3)
+    tets = Delaunay(points).simplices
+    rng = np.random.default_rng(0)
+    shuffle = rng.permutation(len(points))  # new index of each grid point
+    at = np.empty_like(shuffle)
+    at[shuffle] = np.arange(len(points))
+    points, tets = points[at], shuffle[tets]
+    faces = np.sort(np.concatenate([tets[:, [0, 1, 2]], tets[:, [0, 1, 3]], tets[:, [0, 2, 3]],
+                                    tets[:, [1, 2, 3]]]), axis=1)  # fmt: skip
+    faces, count = np.unique(faces, axis=0, return_counts=True)
+    boundary = faces[count == 1]  # on the box's surface: in one tetrahedron only
+    ids = np.where(points[boundary][:, :, 0].max(axis=1) == 0.0, 2, 1).astype(np.int32)
+    assert _bandwidth(tets) > 400
+
+    vm = VolumeMesh(points, tets, boundary, ids)
+    out = vm.renumbered()
+    assert set(_as_coordinates(out.points, out.tets)) == set(_as_coordinates(points, tets))
+    assert len(out.tets) == len(tets)
+    labelled = set(zip(_as_coordinates(out.points, out.boundary), out.boundary_ids.tolist()))
+    assert len(labelled) == len(boundary) and {i for _, i in labelled} == {1, 2}
+    assert labelled == set(zip(_as_coordinates(points, boundary), ids.tolist()))
+    assert _bandwidth(out.tets) <= 5 * 16
+    assert (np.diff(out.tets.min(axis=1)) >= 0).all()
+    assert (np.diff(out.boundary.min(axis=1)) >= 0).all()
+    order = locality_order(len(points), [tets])
+    assert sorted(order.tolist()) == list(range(len(points)))  # a permutation
