@@ -380,6 +380,38 @@ def test_html_slider_changes_the_surface(explorer_page, inputs):
 
 
 @pytest.mark.slow
+def test_page_carries_its_shapes_as_float32(inputs):
+    """The page's shapes and modes travel as base64 float32 (_packed): decoded, they are the
+    data's values to float32's precision (the mean, each mode, each training shape), and the
+    page's data is smaller than the same values as JSON numbers of 3 decimals (the reason:
+    5.3 characters a value, not about 7.5)."""
+    import base64
+    import json
+    import re
+
+    training = inputs["align"]
+    html = explorer_html(inputs["pca"], training=training)
+    text = re.search(r'id="ssm-data"[^>]*>(.*?)</script>', html, re.S).group(1)
+    packed = json.loads(text.replace("<\\/", "</"))
+    data = explorer_data(inputs["pca"], training=training)
+
+    def unpack(o):
+        return np.frombuffer(base64.b64decode(o["f4"]), dtype="<f4")
+
+    np.testing.assert_allclose(unpack(packed["mean"]), data["mean"], rtol=2**-23, atol=1e-6)
+    assert len(packed["basis"]) == len(data["basis"]) > 0
+    for got, want in zip(packed["basis"], data["basis"], strict=True):
+        np.testing.assert_allclose(unpack(got), want, rtol=2**-23, atol=1e-6)
+    assert packed["training"].keys() == data["training"].keys()
+    for sid, want in data["training"].items():
+        np.testing.assert_allclose(unpack(packed["training"][sid]), want, rtol=2**-23, atol=1e-6)
+    arrays = [packed["mean"], *packed["basis"], *packed["training"].values()]
+    values = sum(len(unpack(o)) for o in arrays)
+    assert sum(len(o["f4"]) for o in arrays) <= 16 / 3 * values + 4 * len(arrays)  # base64
+    plain = json.dumps(data, separators=(",", ":"))
+    assert len(text) < 0.85 * len(plain), (len(text), len(plain))  # this small tube: 0.81
+
+
 def test_html_sample_picker_shows_reconstructions(explorer_page, inputs):
     """Picking a sample and n shows its n-mode reconstruction (view changes, errors from the
     reconstruction entry in the status) and 'training shape' shows the aligned sample."""

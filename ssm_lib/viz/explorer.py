@@ -225,6 +225,30 @@ def _flat(arr: np.ndarray, decimals: int) -> list:
     return np.round(np.asarray(arr, np.float64).ravel(), decimals).tolist()
 
 
+def _packed(values) -> dict[str, str]:
+    """A float array as the page carries it: ``{"f4": base64 of its little-endian float32}``.
+    About 5.3 characters a value, where a JSON number of 3 decimals takes about 7.5: the 24-aorta
+    demo's page (its 24 training shapes, the mean and ten modes) goes from 15.5 MB to about
+    11 MB. float32 keeps the 3 decimals the values were rounded to (its spacing is 1.5e-5 mm
+    at 200 mm)."""
+    import base64
+
+    a = np.ascontiguousarray(values, dtype="<f4")
+    return {"f4": base64.b64encode(a.tobytes()).decode("ascii")}
+
+
+def _packed_data(data: dict[str, Any]) -> dict[str, Any]:
+    """:func:`explorer_data` with its shapes and modes :func:`_packed` (the page's script
+    unpacks them once, as it starts)."""
+    out = dict(data, mean=_packed(data["mean"]), basis=[_packed(b) for b in data["basis"]])
+    if data["training"] is not None:
+        out["training"] = {s: _packed(v) for s, v in data["training"].items()}
+    if data["vessels"] is not None:
+        v = data["vessels"]
+        out["vessels"] = dict(v, mean=_packed(v["mean"]), basis=[_packed(b) for b in v["basis"]])
+    return out
+
+
 def _bounds(shapes: Sequence[np.ndarray], pad: float = 0.05) -> list[list[float]]:
     pts = np.concatenate([s[:, :3] for s in shapes])
     lo, hi = pts.min(axis=0), pts.max(axis=0)
@@ -344,6 +368,23 @@ _JS = r"""
 (function () {
   "use strict";
   var D = JSON.parse(document.getElementById("ssm-data").textContent);
+  // the shapes and modes come as {"f4": base64 of little-endian float32} (_packed)
+  function unpack(o) {
+    var b = atob(o.f4), bytes = new DataView(new ArrayBuffer(b.length));
+    for (var i = 0; i < b.length; i++) bytes.setUint8(i, b.charCodeAt(i));
+    var out = new Float32Array(b.length / 4);
+    for (var j = 0; j < out.length; j++) out[j] = bytes.getFloat32(4 * j, true);
+    return out;
+  }
+  D.mean = unpack(D.mean);
+  D.basis = D.basis.map(unpack);
+  if (D.training) Object.keys(D.training).forEach(function (s) {
+    D.training[s] = unpack(D.training[s]);
+  });
+  if (D.vessels) {
+    D.vessels.mean = unpack(D.vessels.mean);
+    D.vessels.basis = D.vessels.basis.map(unpack);
+  }
   var gd = document.getElementById("ssm-plot");
   var V = D.n_vertex, K = D.basis.length;
   var weights = new Array(K).fill(0);
@@ -575,8 +616,8 @@ def explorer_html(
     import plotly.graph_objects as go
 
     data = explorer_data(model_ds, n_modes, reconstructions, training, **data_kw)
-    mean = np.asarray(data["mean"]).reshape(-1, 4)
-    f = np.asarray(data["faces"]).reshape(-1, 3)
+    mean = np.asarray(data["mean"], dtype=np.float32).reshape(-1, 4)  # as the page has it
+    f = np.asarray(data["faces"], dtype=np.int32).reshape(-1, 3)
     lim = data["gsdf_limit"]
     fig = go.Figure(
         [
@@ -644,7 +685,8 @@ def explorer_html(
         default_height="100vh",
         config={"displaylogo": False},
     )
-    text = json.dumps(data, separators=(",", ":"), allow_nan=False).replace("</", "<\\/")
+    packed = _packed_data(data)
+    text = json.dumps(packed, separators=(",", ":"), allow_nan=False).replace("</", "<\\/")
     esc = title.replace("&", "&amp;").replace("<", "&lt;")
     return (
         _PAGE.replace("%%CSS%%", _CSS)
