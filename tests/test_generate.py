@@ -200,3 +200,40 @@ def test_generate_shapes_from_a_model():
     assert contours.n_points > 0 and len(_polylines(contours)) == 1
     with pytest.warns(UserWarning, match="standard deviations"):
         generate_shapes(m, [[4.0]], n_xi=24, n_eta=16)
+
+
+def test_the_mean_along_each_mode_is_written_once(tmp_path):
+    """generate_along_modes at -1, 0 and +1 sd along two modes: the two 0 sd shapes are the mean,
+    computed and written once; the second's files are the first's (one file, two names: a
+    second copy would add nothing), its record has the same checks, and every other shape is a
+    file of its own."""
+    import os
+
+    import pyvista as pv
+
+    from ssm_lib.pipeline.steps.generate import generate_along_modes
+
+    x, _ = factor_cohort(10)
+    m = ShapeModel().fit(x)
+    g = grid(24, 16)
+    ds = m.to_dataset([f"s{i}" for i in range(10)], g.xi, g.eta, g.faces, {"n_xi": 24, "n_eta": 16})
+    out = generate_along_modes(m, ds, 2, [-1.0, 0.0, 1.0], tmp_path)
+    names = [r["name"] for r in out]
+    assert names == [
+        "pc1_-1p0sd",
+        "pc1_+0p0sd",
+        "pc1_+1p0sd",
+        "pc2_-1p0sd",
+        "pc2_+0p0sd",
+        "pc2_+1p0sd",
+    ]
+    shapes = tmp_path / "shapes"
+    for suffix in ("", "_ostia"):
+        a, b = shapes / f"pc1_+0p0sd{suffix}.vtp", shapes / f"pc2_+0p0sd{suffix}.vtp"
+        assert a.read_bytes() == b.read_bytes()
+        assert os.path.samefile(a, b)  # linked: one file on disk
+    assert out[1]["problems"] == out[4]["problems"] and out[1]["plausible"] == out[4]["plausible"]
+    inodes = {os.stat(shapes / f"{n}.vtp").st_ino for n in names}
+    assert len(inodes) == 5  # the six names, the mean once
+    mean = pv.read(shapes / "pc2_+0p0sd.vtp")
+    np.testing.assert_allclose(mean.points, m.mean_[:, :3], atol=1e-4)  # float32 files

@@ -50,20 +50,28 @@ def generate_along_modes(model, model_ds, n_modes: int, sds, out_dir) -> list[di
     from ssm_lib.shape.generate import whole_mesh, whole_problems
 
     out = []
+    first: dict[bytes, tuple[str, list[str]]] = {}  # weights -> the shape written for them
     slots = json.loads(model_ds.attrs.get("vessel_slots", "[]"))
     k = int(model_ds.attrs.get("vessel_k", 0))
     faces = grid(n_xi, n_eta).faces if faces is None else faces
     made = generate_shapes(model, np.array(weights), n_xi, n_eta, grid_faces=faces)
     rows = model.generate(np.array(weights)) if slots else [None] * len(weights)
+    suffixes = ["", "_ostia"] + (["_whole"] if slots else [])
     for name, w, (mesh, contours, problems), values in zip(names, weights, made, rows, strict=True):
-        save_mesh(mesh, folder / f"{name}.vtp", float32=True)
-        save_mesh(contours, folder / f"{name}_ostia.vtp", float32=True)
-        files = f"shapes/{name}.vtp shapes/{name}_ostia.vtp"
-        if slots:
-            whole = whole_mesh(values, faces, n_xi, model.n_parent_, slots, k)
-            save_mesh(whole, folder / f"{name}_whole.vtp", float32=True)
-            files += f" shapes/{name}_whole.vtp"
-            problems = problems + whole_problems(whole, 2 + len(slots))
+        files = " ".join(f"shapes/{name}{s}.vtp" for s in suffixes)
+        same = first.get(w.tobytes())
+        if same is not None:  # the mean again (0 sd along another mode): its files, linked
+            for s in suffixes:
+                _link(folder / f"{same[0]}{s}.vtp", folder / f"{name}{s}.vtp")
+            problems = same[1]
+        else:
+            save_mesh(mesh, folder / f"{name}.vtp", float32=True)
+            save_mesh(contours, folder / f"{name}_ostia.vtp", float32=True)
+            if slots:
+                whole = whole_mesh(values, faces, n_xi, model.n_parent_, slots, k)
+                save_mesh(whole, folder / f"{name}_whole.vtp", float32=True)
+                problems = problems + whole_problems(whole, 2 + len(slots))
+            first[w.tobytes()] = (name, problems)
         mode = int(np.flatnonzero(w)[0]) + 1 if np.any(w) else 0
         out.append(
             {
@@ -78,6 +86,18 @@ def generate_along_modes(model, model_ds, n_modes: int, sds, out_dir) -> list[di
             }
         )
     return out
+
+
+def _link(existing, path) -> None:
+    """``path`` as a second name of the file ``existing`` (a copy where the file system has no
+    hard links): a shape generated twice is stored once."""
+    import os
+    import shutil
+
+    try:
+        os.link(existing, path)
+    except OSError:
+        shutil.copyfile(existing, path)
 
 
 def generated_dataset(shapes: list[dict], parameters: dict):
