@@ -203,18 +203,20 @@ def locality_order(n_points: int, cells: Sequence[np.ndarray]) -> np.ndarray:
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import reverse_cuthill_mckee
 
-    rows, cols = [], []
-    for block in cells:
-        block = np.asarray(block, dtype=np.int32)
-        if not block.size:
-            continue
-        i, j = np.triu_indices(block.shape[1], k=1)  # each pair of a cell's points once
-        rows += [block[:, i].ravel(), block[:, j].ravel()]
-        cols += [block[:, j].ravel(), block[:, i].ravel()]
-    if not rows:
+    blocks = [np.asarray(b, dtype=np.int32) for b in cells if np.size(b)]
+    pairs = [np.triu_indices(b.shape[1], k=1) for b in blocks]  # each two points of a cell once
+    n = sum(len(b) * len(i) for b, (i, _) in zip(blocks, pairs))
+    if not n:
         return np.arange(n_points)
-    r, c = np.concatenate(rows), np.concatenate(cols)
-    graph = coo_matrix((np.ones(len(r), bool), (r, c)), shape=(n_points, n_points)).tocsr()
+    rows, cols = np.empty(2 * n, np.int32), np.empty(2 * n, np.int32)  # both ways: symmetric
+    at = 0
+    for b, (i, j) in zip(blocks, pairs):
+        m = len(b) * len(i)
+        rows[at : at + m], cols[at : at + m] = b[:, i].ravel(), b[:, j].ravel()
+        rows[n + at : n + at + m], cols[n + at : n + at + m] = cols[at : at + m], rows[at : at + m]
+        at += m
+    graph = coo_matrix((np.ones(2 * n, bool), (rows, cols)), shape=(n_points, n_points)).tocsr()
+    del rows, cols
     return reverse_cuthill_mckee(graph, symmetric_mode=True).astype(np.int64)
 
 
