@@ -33,7 +33,7 @@ import pandas as pd
 
 from ssm_lib.pipeline.context import StageContext
 from ssm_lib.pipeline.figures import figures_from_entries
-from ssm_lib.viz.notebook import show_image
+from ssm_lib.viz.notebook import show_linked_image
 
 ctx = StageContext.from_notebook("figures", globals())
 
@@ -54,7 +54,7 @@ pd.DataFrame(
 # %%
 for r in records:
     if not r.get("skipped"):
-        show_image(ctx.out / "figures" / r["files"][0], width=700)
+        show_linked_image(f"figures/{r['files'][0]}", width=700)  # beside the notebook
 
 # %%
 ctx.write({}, samples=[], failed={})

@@ -238,6 +238,21 @@ def test_show_figures_writes_displays_and_says_what_it_skipped(tmp_path, capsys)
     assert out.startswith("fig3_26 Variance") and "fig3_32 skipped:" in out
 
 
+def test_a_linked_image_is_a_reference_below_the_notebook():
+    """show_linked_image keeps an <img> that names the picture relative to the notebook (no
+    picture data), at the asked width; an absolute path, or one that climbs out of the
+    notebook's folder, is refused."""
+    from ssm_lib.viz.notebook import show_linked_image
+
+    shown = []
+    assert show_linked_image("figures/fig3_5.png", width=700, show=shown.append) is None
+    assert shown[0].data == '<img src="figures/fig3_5.png" width="700" alt="fig3_5.png">'
+    for bad in ("/tmp/fig.png", "../other/fig.png", "figures/../../x.png"):
+        with pytest.raises(ValueError, match="below the notebook"):
+            show_linked_image(bad, show=shown.append)
+    assert len(shown) == 1
+
+
 def test_show_image_and_show_failures(tmp_path, capsys):
     """show_image displays the file and returns nothing (no run path lands in the executed
     notebook); a picture wider than the width it is shown at is embedded at that width (a

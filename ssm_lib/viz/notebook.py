@@ -30,6 +30,26 @@ def show_image(
         show(Image(data=data, format="png", width=width))
 
 
+def show_linked_image(
+    relative: str | Path, width: int | None = None, show: Callable[[object], None] = _display
+) -> None:
+    """Display a picture by reference: the executed notebook keeps ``<img src="relative">``,
+    not the picture. For pictures that stay beside the notebook as files of the same entry, and
+    beside its report (stage 13's figures: ``figures/`` in the entry and ``reports/figures/``
+    beside ``reports/13_figures.html``); embedded, its 34 previews were 3.5 MB of the demo's
+    registry and as much of its reports. ``relative`` must be relative and stay below the
+    notebook's folder."""
+    from html import escape
+
+    from IPython.display import HTML
+
+    rel = Path(relative)
+    if rel.is_absolute() or ".." in rel.parts:
+        raise ValueError(f"{relative}: a linked picture must be a path below the notebook's folder")
+    size = f' width="{int(width)}"' if width else ""
+    show(HTML(f'<img src="{escape(rel.as_posix())}"{size} alt="{escape(rel.name)}">'))
+
+
 def _downscaled_png(path: Path, width: int) -> bytes | None:
     """The PNG at ``path`` resampled to ``width`` px wide (PNG bytes), or None when it is not
     wider than that."""
