@@ -228,8 +228,8 @@ def _flat(arr: np.ndarray, decimals: int) -> list:
 def _packed(values) -> dict[str, str]:
     """A float array as the page carries it: ``{"f4": base64 of its little-endian float32}``.
     About 5.3 characters a value, where a JSON number of 3 decimals takes about 7.5: the 24-aorta
-    demo's page (its 24 training shapes, the mean and ten modes) goes from 15.5 MB to about
-    11 MB. float32 keeps the 3 decimals the values were rounded to (its spacing is 1.5e-5 mm
+    demo's page (its 24 training shapes, the mean and ten modes) goes from 15.6 MB to 13.2 MB,
+    4.8 MB of which is plotly.js. float32 keeps the 3 decimals the values were rounded to (its spacing is 1.5e-5 mm
     at 200 mm)."""
     import base64
 
