@@ -160,7 +160,8 @@ def test_bad_tube_without_branches(tmp_path):
 def test_vtk_xml_files_are_written_raw_and_compressed_and_read_back_whole(cylinder, tmp_path):
     """save_mesh's VTP and VTU (raw appended binary, zlib) read back bit for bit, points, cells
     and fields, in under 0.8 of pyvista's base64 file of the same mesh; float32=True stores the
-    points and float fields as float32 and leaves integer fields alone."""
+    points and float fields as float32 and leaves integer fields alone; compressor="lzma" says
+    so in the file's header and reads back bit for bit too."""
     surf = cylinder.copy()
     rng = np.random.default_rng(0)
     surf.points = surf.points + rng.normal(scale=1e-3, size=surf.points.shape)  # not compressible
@@ -185,5 +186,12 @@ def test_vtk_xml_files_are_written_raw_and_compressed_and_read_back_whole(cylind
         assert small.points.dtype == np.float32 and small.point_data["gsdf"].dtype == np.float32
         assert small.cell_data["CellEntityIds"].dtype == np.int32
         np.testing.assert_allclose(small.points, mesh.points, rtol=2**-23)
+        packed = save_mesh(mesh, tmp_path / f"lzma{suffix}", compressor="lzma")
+        assert b'compressor="vtkLZMADataCompressor"' in packed.read_bytes()[:400]
+        again = pv.read(packed)
+        assert np.array_equal(again.points, mesh.points)
+        assert np.array_equal(again.cell_data["CellEntityIds"], mesh.cell_data["CellEntityIds"])
+    with pytest.raises(ValueError, match="compressor='bz2'"):
+        save_mesh(surf, tmp_path / "x.vtp", compressor="bz2")
     with pytest.raises(FileNotFoundError, match="does not exist"):
         save_mesh(surf, tmp_path / "no" / "such" / "folder.vtp")

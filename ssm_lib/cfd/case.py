@@ -191,7 +191,7 @@ def make_case(
         save_mesh(surf, tmp / "surface.vtp")
         for f in capped.faces:
             _write_stl(pts, tris[ids == f.id], tmp / f"{f.name}.stl")
-        save_mesh(vm.to_grid(), tmp / "mesh.vtu")
+        save_mesh(vm.to_grid(), tmp / "mesh.vtu", compressor="lzma")
         times["total_s"] = time.perf_counter() - t0
         case["times"] = {k: round(v, 3) for k, v in times.items()}
         (tmp / "case.json").write_text(json.dumps(case, indent=2) + "\n")

@@ -336,17 +336,30 @@ def split_boundary_ears(mesh):
 _XML_WRITERS = {".vtp": "vtkXMLPolyDataWriter", ".vtu": "vtkXMLUnstructuredGridWriter"}
 
 
-def save_mesh(mesh, path, float32: bool = False):
+#: VTK XML compression: the compressor's VTK class, its level and the block size (bytes). LZMA
+#: in 1 MB blocks, on the demo's first CFD volume mesh (0.87 million cells): 8.72 -> 6.54 MB
+#: against zlib's 32 kB blocks, in 2.8 s instead of 1.0 s, and read back in 0.45 s instead of
+#: 0.15 (VTK, ParaView and meshio read both)
+_COMPRESSORS = {
+    "zlib": ("vtkZLibDataCompressor", 5, None),
+    "lzma": ("vtkLZMADataCompressor", 1, 1 << 20),
+}
+
+
+def save_mesh(mesh, path, float32: bool = False, compressor: str = "zlib"):
     """Write ``mesh`` to ``path`` (format from the suffix). VTK XML (``.vtp``, ``.vtu``) is
-    written as raw appended binary, zlib-compressed: pyvista's ``save`` encodes it in base64,
-    a third larger for the same values, which every VTK reader reads either way. ``float32``:
-    points and float64 fields written as float32 (VTK's default precision). Other suffixes go
-    through pyvista."""
+    written as raw appended binary, compressed (``compressor``: ``"zlib"``, or ``"lzma"`` for
+    large files written once and read rarely, a quarter smaller and nearly three times slower
+    to write; :data:`_COMPRESSORS`): pyvista's ``save`` encodes it in base64, a third larger for
+    the same values, which every VTK reader reads either way. ``float32``: points and float64
+    fields written as float32 (VTK's default precision). Other suffixes go through pyvista."""
     from pathlib import Path
 
     import vtk
 
     path = Path(path)
+    if compressor not in _COMPRESSORS:
+        raise ValueError(f"compressor={compressor!r}: choose one of {sorted(_COMPRESSORS)}")
     if float32:
         mesh = mesh.copy()
         mesh.points = np.asarray(mesh.points, dtype=np.float32)
@@ -365,7 +378,12 @@ def save_mesh(mesh, path, float32: bool = False):
     writer.SetInputData(mesh)
     writer.SetDataModeToAppended()
     writer.EncodeAppendedDataOff()
-    writer.SetCompressorTypeToZLib()
+    kind, level, block = _COMPRESSORS[compressor]
+    packer = getattr(vtk, kind)()
+    packer.SetCompressionLevel(level)
+    writer.SetCompressor(packer)
+    if block:
+        writer.SetBlockSize(block)
     if writer.Write() != 1 or writer.GetErrorCode():
         raise OSError(f"VTK could not write {path} (error code {writer.GetErrorCode()})")
     return path
