@@ -15,8 +15,8 @@
 
 # %% tags=["parameters"]
 # Parameters (papermill injects a cell after this one)
-keep_shapes: str = "1,2,3,5,10"  # mode counts whose reconstructed shapes are stored (and all)
-shape_samples: int = 16  # samples whose reconstructed shapes are stored (the first; -1: all)
+keep_shapes: str = "1,2,3,5,10"  # mode counts whose reconstructed shapes are drawn (and all)
+shape_samples: int = 0  # samples whose reconstructed shapes are also stored (first; -1: all)
 max_modes: int = 30  # the errors are measured with 0 .. max_modes modes, and all (0: every count)
 # Run settings, set by `ssm run` (not part of the entry id)
 registry_dir: str = ""  # the registry folder (empty: $SSM_REGISTRY or ./registry)

@@ -275,7 +275,7 @@ def test_whole_reconstructions_draw_each_sample_whole(tmp_path):
     from ssm_lib.pipeline.steps.reconstruct import reconstruction_dataset
 
     model_ds, model, dense, shapes, _ = _whole_model()
-    recon = reconstruction_dataset(model, dense, [model.n_components_], shapes)
+    recon = reconstruction_dataset(model, dense, [model.n_components_], shapes)  # no shapes
     records = figures.write_figures(
         {"pca": model_ds, "reconstruct": recon}, tmp_path, figures=["whole_reconstructions"]
     )
@@ -283,6 +283,29 @@ def test_whole_reconstructions_draw_each_sample_whole(tmp_path):
     img = _png(tmp_path / "whole_reconstructions.png")
     assert (img.shape[1], img.shape[0]) == (1600, 1600)
     assert (img < 250).any(axis=-1).mean() > 0.01  # something is drawn
+
+
+def test_whole_reconstructions_from_the_model_are_the_stored_ones():
+    """By default stage 11 stores no shapes, only the mode counts to draw: the whole-aorta
+    figure then rebuilds each training sample from the model's scores, and those rows (parent
+    and head vessels) equal the float64 reconstruction from all modes to 1e-9 mm, and the
+    stored float32 ones to their 2**-10 mm rounding."""
+    from ssm_lib.pipeline.steps.reconstruct import reconstruction_dataset
+    from ssm_lib.viz.fig_model import _whole_rebuilt
+
+    model_ds, model, dense, shapes, ids = _whole_model()
+    k = model.n_components_
+    bare = reconstruction_dataset(model, dense, [1, k], shapes)
+    assert "reconstruction" not in bare and "vessel_reconstruction" not in bare
+    assert list(bare["kept_modes"].values) == [1, k]
+    stored = reconstruction_dataset(model, dense, [1, k], shapes, shape_samples=-1)
+    rebuilt = dict(_whole_rebuilt(model_ds, bare, 16))
+    kept = dict(_whole_rebuilt(model_ds, stored, 16))
+    assert list(rebuilt) == list(kept) == ids
+    exact = model.reconstruct(shapes.X, k)
+    for i, sid in enumerate(ids):
+        np.testing.assert_allclose(rebuilt[sid], exact[i], atol=1e-9)
+        np.testing.assert_allclose(kept[sid], exact[i], atol=2**-10)
 
 
 def test_reconstructions_stored_for_the_first_samples_only_and_the_rest_from_the_scores():

@@ -257,7 +257,9 @@ def _shape_sample_dim(r: xr.DataArray) -> str:
 
 
 def _recon_ns(recon_ds, model_ds, max_panels=3):
-    if "reconstruction" in recon_ds:
+    if "kept_modes" in recon_ds.coords:
+        ns = [int(n) for n in recon_ds["kept_modes"].values]
+    elif "reconstruction" in recon_ds:
         r = recon_ds["reconstruction"]
         sdim = _shape_sample_dim(r)
         ndim = next(dm for dm in r.dims if dm not in (sdim, "vertex", "feature"))
@@ -482,6 +484,29 @@ def _whole_panel(surf, slots, title: str) -> dict:
     return {"items": items, "title": title}
 
 
+def _whole_rebuilt(model_ds: xr.Dataset, recon_ds: xr.Dataset, max_samples: int):
+    """(sample, rows (n_vertex, 4)) of the first ``max_samples`` training samples rebuilt from
+    all the model's modes, parent rows then head-vessel rows: stage 11's stored shapes where it
+    stored them (``reconstruction`` and ``vessel_reconstruction``), else the model's mean plus
+    the sample's scores times the modes, over each row's feature weights, exactly."""
+    if "vessel_reconstruction" in recon_ds:
+        most = recon_ds["kept_modes"].values.max()
+        sdim = _shape_sample_dim(recon_ds["reconstruction"])
+        parent = recon_ds["reconstruction"].sel(kept_modes=most)
+        parent = parent.transpose(sdim, "vertex", "feature").values
+        vessels = recon_ds["vessel_reconstruction"].sel(kept_modes=most)
+        vessels = vessels.transpose(sdim, "vessel_row", "feature").values
+        for i, sid in enumerate(recon_ds[sdim].values[:max_samples]):
+            yield str(sid), np.vstack([parent[i], vessels[i]])
+        return
+    mean = model_ds["mean"].transpose("vertex", "feature").values
+    modes = model_ds["components"].transpose("mode", "vertex", "feature").values
+    weight = model_ds["weight"].transpose("vertex", "feature").values  # each row's features'
+    scores = model_ds["scores"].transpose("sample", "mode").values
+    for i, sid in enumerate(model_ds["sample"].values[:max_samples]):
+        yield str(sid), mean + np.tensordot(scores[i], modes, axes=1) / weight
+
+
 def fig_whole_reconstructions(
     model_ds: xr.Dataset,
     recon_ds: xr.Dataset,
@@ -491,33 +516,29 @@ def fig_whole_reconstructions(
     size=(1600, 1600),
 ) -> FigureOutput:
     """Each training sample's whole surface (parent and head vessels, one surface) rebuilt from
-    all the model's modes (stage 11's ``reconstruction`` and ``vessel_reconstruction`` with the
-    most modes kept), the first ``max_samples``; with stage 11's ``whole`` dataset each title
+    all the model's modes (:func:`_whole_rebuilt`), the first ``max_samples``; with stage 11's ``whole`` dataset each title
     gives the mean and 95th-percentile distance (mm) to the sample's own input."""
     import json
 
     from ssm_lib.shape.generate import whole_mesh
 
     slots = json.loads(model_ds.attrs.get("vessel_slots", "[]"))
-    if not slots or "vessel_reconstruction" not in recon_ds:
+    if not slots or "row_block" not in model_ds.coords or "weight" not in model_ds:
         raise KeyError("the model has no head vessels (pca vessels=none)")
     n_xi, k = int(model_ds.attrs["n_xi"]), int(model_ds.attrs["vessel_k"])
     faces = model_ds["grid_faces"].values
-    most = recon_ds["kept_modes"].values.max()
-    sdim = _shape_sample_dim(recon_ds["reconstruction"])
-    parent = recon_ds["reconstruction"].sel(kept_modes=most).transpose(sdim, "vertex", "feature")
-    vessels = recon_ds["vessel_reconstruction"].sel(kept_modes=most)
-    vessels = vessels.transpose(sdim, "vessel_row", "feature")
+    n_parent = int((np.asarray(model_ds["row_block"].values).astype(str) == "parent").sum())
     panels, meshes = [], []
-    for i, sid in enumerate(recon_ds[sdim].values[:max_samples]):
-        values = np.vstack([parent.values[i], vessels.values[i]])
-        surf = whole_mesh(values, faces, n_xi, parent.sizes["vertex"], slots, k)
+    for sid, values in _whole_rebuilt(model_ds, recon_ds, max_samples):
+        surf = whole_mesh(values, faces, n_xi, n_parent, slots, k)
         meshes.append(np.asarray(surf.points))
         title = str(sid)
         if whole_ds is not None and sid in whole_ds["sample"].values:
             w = whole_ds.sel(sample=sid)
             title += f": {float(w['surface_mean']):.2f} / {float(w['surface_p95']):.1f} mm"
         panels.append(_whole_panel(surf, slots, title))
+    if not panels:
+        raise KeyError("no training sample to draw")
     rows = -(-len(panels) // cols)
     img = render_panels(
         panels, (size[0] // cols, size[1] // max(1, rows)), cols=cols, camera=cohort_camera(meshes)

@@ -315,7 +315,7 @@ def _spec_list() -> list[FigureSpec]:
             lambda d, c: fig_whole_reconstructions(
                 d[0], d[1], c["inputs"].get("whole"), size=(1600, 1600)
             ),
-            (("weight", "grid_faces"), ("vessel_reconstruction",)),
+            (("weight", "grid_faces", "scores"), ()),
             ("whole",),
         ),
         S(

@@ -46,17 +46,19 @@ def reconstruction_dataset(
     dense,
     keep: Sequence[int],
     shapes=None,
-    shape_samples: int = 16,
+    shape_samples: int = 0,
     max_modes: int = 30,
 ) -> xr.Dataset:
     """Stage 11: :func:`reconstruction_errors` at :func:`error_mode_counts` (0 .. ``max_modes``
     and all modes; every sample, float64),
-    and for the first ``shape_samples`` samples (``-1``: all) the reconstructed shapes for the
-    mode counts in ``keep`` as ``reconstruction(shape_sample, kept_modes, vertex, feature)``
-    (mm, the parent grid, float32 to 1 / :data:`DRAWN_STEPS` mm: they are drawn, never
-    measured; any other sample's is the
-    model's mean plus its scores). Every shape would be 1.5 MB per sample; the figures show the
-    first 16. ``dense`` is :class:`ssm_lib.io.dataset.Dense` (the aligned cohort); for a
+    the mode counts ``keep`` to draw as the coordinate ``kept_modes``, and for the first
+    ``shape_samples`` samples (``-1``: all; by default none) the reconstructed shapes for those
+    counts as ``reconstruction(shape_sample, kept_modes, vertex, feature)`` (mm, the parent
+    grid, float32 to 1 / :data:`DRAWN_STEPS` mm: they are drawn, never measured). A training
+    sample's shape from its first n modes is the model's mean plus its first n scores times the
+    modes, which is how the figures rebuild it from stage 09's entry, exactly, when it is not
+    stored: stored, 16 samples' shapes were 6.8 MB of the 24-aorta demo's registry, each a
+    copy of what the model already holds. ``dense`` is :class:`ssm_lib.io.dataset.Dense` (the aligned cohort); for a
     whole-aorta model ``shapes`` are the model's
     (:func:`ssm_lib.pipeline.steps.pca.shapes_of_model`), and the vessels' rows rebuilt go to
     ``vessel_reconstruction(shape_sample, kept_modes, vessel_row, feature)`` (x, y, z,
@@ -68,27 +70,28 @@ def reconstruction_dataset(
     )
     keep = [k for k in keep if 0 <= k <= model.n_components_]
     shown = len(X) if int(shape_samples) < 0 else min(int(shape_samples), len(X))
-    rebuilt = np.stack([model.reconstruct(X[:shown], k) for k in keep], axis=1)
-    # to 2**-10 mm (under a micrometre): what is drawn, in about two thirds of the stored
-    # bytes (the float32 mantissa's last bits, noise to a picture, are zeros that compress)
-    rebuilt = (np.round(rebuilt * DRAWN_STEPS) / DRAWN_STEPS).astype(np.float32)
-    npar = model.n_parent_
-    errors["reconstruction"] = (
-        ("shape_sample", "kept_modes", "vertex", "feature"),
-        rebuilt[:, :, :npar],
-        {"units": "mm", "long_name": "shape rebuilt from its first kept_modes modes"},
-    )
-    if npar < X.shape[1]:
-        errors["vessel_reconstruction"] = (
-            ("shape_sample", "kept_modes", "vessel_row", "feature"),
-            rebuilt[:, :, npar:],
-            {"units": "mm", "long_name": "head vessels rebuilt (x, y, z, radius)"},
+    errors = errors.assign_coords(kept_modes=("kept_modes", np.asarray(keep, dtype=np.int64)))
+    if shown:
+        rebuilt = np.stack([model.reconstruct(X[:shown], k) for k in keep], axis=1)
+        # to 2**-10 mm (under a micrometre): what is drawn, in about two thirds of the stored
+        # bytes (the float32 mantissa's last bits, noise to a picture, are zeros that compress)
+        rebuilt = (np.round(rebuilt * DRAWN_STEPS) / DRAWN_STEPS).astype(np.float32)
+        npar = model.n_parent_
+        errors["reconstruction"] = (
+            ("shape_sample", "kept_modes", "vertex", "feature"),
+            rebuilt[:, :, :npar],
+            {"units": "mm", "long_name": "shape rebuilt from its first kept_modes modes"},
         )
-    errors = errors.assign_coords(
-        kept_modes=("kept_modes", np.asarray(keep, dtype=np.int64)),
-        feature=("feature", list(dense.features)),
-        shape_sample=("shape_sample", [str(s) for s in list(ids)[:shown]]),
-    )
+        if npar < X.shape[1]:
+            errors["vessel_reconstruction"] = (
+                ("shape_sample", "kept_modes", "vessel_row", "feature"),
+                rebuilt[:, :, npar:],
+                {"units": "mm", "long_name": "head vessels rebuilt (x, y, z, radius)"},
+            )
+        errors = errors.assign_coords(
+            feature=("feature", list(dense.features)),
+            shape_sample=("shape_sample", [str(s) for s in list(ids)[:shown]]),
+        )
     errors.attrs["title"] = "reconstruction of every sample from its first n modes (stage 11)"
     return errors
 
