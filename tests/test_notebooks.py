@@ -254,27 +254,39 @@ def test_a_linked_image_is_a_reference_below_the_notebook():
 
 
 def test_show_image_and_show_failures(tmp_path, capsys):
-    """show_image displays the file and returns nothing (no run path lands in the executed
-    notebook); a picture wider than the width it is shown at is embedded at that width (a
-    1200 x 600 picture shown at 300 px: 300 x 150); show_failures gives the error table, or says
-    that no sample failed."""
+    """show_image displays a preview and returns nothing (no run path lands in the executed
+    notebook): a picture wider than the width it is shown at is embedded at that width (a
+    1200 x 600 picture shown at 300 px: 300 x 150; at the default, 900 x 450), a narrower one
+    at its own, in a palette of at most 256 colours over white (a transparent pixel comes out
+    white, a flat colour as it was); show_failures gives the error table, or says that no
+    sample failed."""
     import io
 
     from PIL import Image
+
+    from ssm_lib.viz.notebook import PREVIEW_WIDTH
 
     shown = []
     png, small = tmp_path / "a.png", tmp_path / "b.png"
     rng = np.random.default_rng(0)
     Image.fromarray(rng.integers(0, 255, (600, 1200, 3), dtype=np.uint8)).save(png)
-    Image.fromarray(rng.integers(0, 255, (100, 200, 3), dtype=np.uint8)).save(small)
+    rgba = np.zeros((100, 200, 4), dtype=np.uint8)
+    rgba[:, :100] = (200, 30, 40, 255)  # left half opaque red, right half transparent
+    Image.fromarray(rgba).save(small)
     assert show_image(png, width=300, show=shown.append) is None
-    assert shown[0].filename is None and shown[0].width == 300
-    with Image.open(io.BytesIO(shown[0].data)) as embedded:
-        assert embedded.size == (300, 150)
-    assert len(shown[0].data) < png.stat().st_size / 8
-    show_image(small, width=300, show=shown.append)  # narrower: the file as it is
+    show_image(small, width=300, show=shown.append)
     show_image(png, show=shown.append)
-    assert shown[1].filename == str(small) and shown[2].filename == str(png)
+    sizes = []
+    for s in shown:
+        assert s.filename is None
+        with Image.open(io.BytesIO(s.data)) as embedded:
+            assert embedded.mode == "P" and len(embedded.getcolors(256)) <= 256
+            sizes.append(embedded.size)
+            if embedded.size == (200, 100):
+                px = np.asarray(embedded.convert("RGB"))
+                assert (px[:, :100] == (200, 30, 40)).all() and (px[:, 100:] == 255).all()
+    assert sizes == [(300, 150), (200, 100), (PREVIEW_WIDTH, PREVIEW_WIDTH // 2)]
+    assert len(shown[0].data) < png.stat().st_size / 8
     table = show_failures({"s1": "[gsdf] s1: no ostium"})
     assert table.to_dict() == {"error": {"s1": "[gsdf] s1: no ostium"}}
     assert show_failures({}) is None and capsys.readouterr().out == "no sample failed\n"

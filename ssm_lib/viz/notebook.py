@@ -13,21 +13,26 @@ def _display(obj) -> None:
     display(obj)
 
 
+#: the widest preview a stage notebook embeds (px): about the width a notebook shows
+PREVIEW_WIDTH = 900
+#: the colours of an embedded preview (an adaptive palette, dithered)
+PREVIEW_COLOURS = 256
+
+
 def show_image(
-    path: str | Path, width: int | None = None, show: Callable[[object], None] = _display
+    path: str | Path,
+    width: int | None = PREVIEW_WIDTH,
+    show: Callable[[object], None] = _display,
 ) -> None:
-    """Display the PNG at ``path`` in the notebook (``width`` px, default its own). A picture
-    wider than ``width`` is embedded at that width, not at its own: the executed notebook keeps
-    what it shows, and the full picture stays in its file (stage 13's notebook: 7.4 MB of
-    pictures shown at 700 px -> about a fifth). Returns nothing, so the run's temporary path
-    never lands in the executed notebook as an output."""
+    """Display the PNG at ``path`` in the notebook as a preview: at most ``width`` px wide
+    (None: its own width) and in :data:`PREVIEW_COLOURS` colours. The executed notebook keeps
+    what it shows and the file itself is untouched; the thesis's figures are written in full by
+    stage 13. On the 24-aorta demo the stage notebooks' 30 pictures (up to 1,800 px wide, full
+    colour) were 4.9 MB, 6.6 MB in the notebooks' base64; as previews, 1.4 MB. Returns
+    nothing, so the run's temporary path never lands in the executed notebook as an output."""
     from IPython.display import Image
 
-    data = _downscaled_png(Path(path), width) if width else None
-    if data is None:
-        show(Image(filename=str(path), width=width))
-    else:
-        show(Image(data=data, format="png", width=width))
+    show(Image(data=_preview_png(Path(path), width), format="png"))
 
 
 def show_linked_image(
@@ -50,22 +55,22 @@ def show_linked_image(
     show(HTML(f'<img src="{escape(rel.as_posix())}"{size} alt="{escape(rel.name)}">'))
 
 
-def _downscaled_png(path: Path, width: int) -> bytes | None:
-    """The PNG at ``path`` resampled to ``width`` px wide (PNG bytes), or None when it is not
-    wider than that."""
+def _preview_png(path: Path, width: int | None) -> bytes:
+    """The PNG at ``path`` over white, resampled to ``width`` px wide when it is wider, in an
+    adaptive palette of :data:`PREVIEW_COLOURS` colours (PNG bytes)."""
     import io
 
     from PIL import Image as PILImage
 
     with PILImage.open(path) as img:
-        if img.width <= width:
-            return None
-        height = max(1, round(img.height * width / img.width))
-        small = img.convert("RGBA" if "A" in img.getbands() else "RGB").resize(
-            (width, height), PILImage.Resampling.LANCZOS
-        )
+        rgba = img.convert("RGBA")
+    flat = PILImage.new("RGB", rgba.size, "white")
+    flat.paste(rgba, mask=rgba.getchannel("A"))
+    if width and flat.width > width:
+        height = max(1, round(flat.height * width / flat.width))
+        flat = flat.resize((int(width), height), PILImage.Resampling.LANCZOS)
     buf = io.BytesIO()
-    small.save(buf, format="png", optimize=True)
+    flat.quantize(PREVIEW_COLOURS).save(buf, format="png", optimize=True)
     return buf.getvalue()
 
 
