@@ -188,7 +188,7 @@ def make_case(
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
     try:
-        save_mesh(surf, tmp / "surface.vtp")
+        save_mesh(surf, tmp / "surface.vtp", compressor="lzma")
         for f in capped.faces:
             _write_stl(pts, tris[ids == f.id], tmp / f"{f.name}.stl")
         save_mesh(vm.to_grid(), tmp / "mesh.vtu", compressor="lzma")
