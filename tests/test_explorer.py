@@ -380,14 +380,18 @@ def test_html_slider_changes_the_surface(explorer_page, inputs):
 
 
 @pytest.mark.slow
-def test_page_carries_its_shapes_as_float32(inputs):
-    """The page's shapes and modes travel as base64 float32 (_packed): decoded, they are the
-    data's values to float32's precision (the mean, each mode, each training shape), and the
-    page's data is smaller than the same values as JSON numbers of 3 decimals (the reason:
-    5.3 characters a value, not about 7.5)."""
+def test_page_carries_its_shapes_packed(inputs):
+    """The page's shapes and modes travel packed (_packed): the modes and the training shapes
+    (each against the mean) as base64 int16 counts of 0.001 mm, the data's own rounding, and
+    decoded they are the data's values (to float32's precision, which the mean they are added
+    to has: 1.5e-5 mm at 200 mm); a value too far for int16 falls back to float32. The page's
+    data is then under half the same values as JSON numbers of 3 decimals (8/3 characters a
+    value, not about 7.5)."""
     import base64
     import json
     import re
+
+    from ssm_lib.viz.explorer import _packed
 
     training = inputs["align"]
     html = explorer_html(inputs["pca"], training=training)
@@ -395,21 +399,28 @@ def test_page_carries_its_shapes_as_float32(inputs):
     packed = json.loads(text.replace("<\\/", "</"))
     data = explorer_data(inputs["pca"], training=training)
 
-    def unpack(o):
-        return np.frombuffer(base64.b64decode(o["f4"]), dtype="<f4")
+    def unpack(o, mean=None):
+        if "f4" in o:
+            return np.frombuffer(base64.b64decode(o["f4"]), dtype="<f4").astype(float)
+        steps = np.frombuffer(base64.b64decode(o["i2"]), dtype="<i2") * o["step"]
+        return steps + (mean if o.get("base") == "mean" else 0.0)
 
-    np.testing.assert_allclose(unpack(packed["mean"]), data["mean"], rtol=2**-23, atol=1e-6)
+    mean = unpack(packed["mean"])
+    np.testing.assert_allclose(mean, data["mean"], rtol=2**-23, atol=1e-6)
     assert len(packed["basis"]) == len(data["basis"]) > 0
     for got, want in zip(packed["basis"], data["basis"], strict=True):
-        np.testing.assert_allclose(unpack(got), want, rtol=2**-23, atol=1e-6)
+        assert "i2" in got and got["step"] == 1e-3
+        np.testing.assert_allclose(unpack(got), want, rtol=0, atol=1e-9)
     assert packed["training"].keys() == data["training"].keys()
     for sid, want in data["training"].items():
-        np.testing.assert_allclose(unpack(packed["training"][sid]), want, rtol=2**-23, atol=1e-6)
-    arrays = [packed["mean"], *packed["basis"], *packed["training"].values()]
-    values = sum(len(unpack(o)) for o in arrays)
-    assert sum(len(o["f4"]) for o in arrays) <= 16 / 3 * values + 4 * len(arrays)  # base64
+        got = packed["training"][sid]
+        assert "i2" in got and got["base"] == "mean"
+        np.testing.assert_allclose(unpack(got, mean), want, rtol=0, atol=2e-5)
     plain = json.dumps(data, separators=(",", ":"))
-    assert len(text) < 0.85 * len(plain), (len(text), len(plain))  # this small tube: 0.81
+    assert len(text) < 0.5 * len(plain), (len(text), len(plain))  # this small tube: 0.46
+    far = _packed([1.0, 40.0])  # 40 mm is 40,000 steps of 0.001 mm: float32
+    assert set(far) == {"f4"}
+    np.testing.assert_array_equal(unpack(far), [1.0, 40.0])
 
 
 def test_html_sample_picker_shows_reconstructions(explorer_page, inputs):

@@ -225,27 +225,46 @@ def _flat(arr: np.ndarray, decimals: int) -> list:
     return np.round(np.asarray(arr, np.float64).ravel(), decimals).tolist()
 
 
-def _packed(values) -> dict[str, str]:
-    """A float array as the page carries it: ``{"f4": base64 of its little-endian float32}``.
-    About 5.3 characters a value, where a JSON number of 3 decimals takes about 7.5: the 24-aorta
-    demo's page (its 24 training shapes, the mean and ten modes) goes from 15.6 MB to 13.2 MB,
-    4.8 MB of which is plotly.js. float32 keeps the 3 decimals the values were rounded to (its spacing is 1.5e-5 mm
-    at 200 mm)."""
+def _packed(values, decimals: int = 3, base=None) -> dict[str, Any]:
+    """A float array as the page carries it. Its values are rounded to ``decimals`` (mm), so
+    where they (less ``base``, the mean a training shape is carried against) are within
+    +-32,767 steps of ``10**-decimals``, they travel as ``{"i2": base64 of little-endian int16
+    step counts, "step": 10**-decimals}`` (and ``"base": "mean"`` when against the mean),
+    exactly and in 8/3 characters a value; else as ``{"f4": base64 of little-endian
+    float32}``, 16/3 characters a value (float32 keeps the 3 decimals: its spacing is 1.5e-5
+    mm at 200 mm), where a JSON number of 3 decimals takes about 7.5. The 24-aorta demo's page
+    (its 24 training shapes, the mean and ten modes, each mode and shape in int16): 15.6 MB as
+    JSON numbers, 13.2 MB all float32, 9.6 MB so, 4.8 MB of which is plotly.js."""
     import base64
 
+    v = np.asarray(values, dtype=np.float64).ravel()
+    if base is not None:
+        v = v - np.asarray(base, dtype=np.float64).ravel()
+    steps = np.round(v * 10.0**decimals)
+    if len(steps) and np.abs(steps).max() <= np.iinfo(np.int16).max:
+        out = {
+            "i2": base64.b64encode(steps.astype("<i2").tobytes()).decode("ascii"),
+            "step": 10.0**-decimals,
+        }
+        return out if base is None else dict(out, base="mean")
     a = np.ascontiguousarray(values, dtype="<f4")
     return {"f4": base64.b64encode(a.tobytes()).decode("ascii")}
 
 
-def _packed_data(data: dict[str, Any]) -> dict[str, Any]:
-    """:func:`explorer_data` with its shapes and modes :func:`_packed` (the page's script
-    unpacks them once, as it starts)."""
-    out = dict(data, mean=_packed(data["mean"]), basis=[_packed(b) for b in data["basis"]])
+def _packed_data(data: dict[str, Any], decimals: int = 3) -> dict[str, Any]:
+    """:func:`explorer_data` (its values rounded to ``decimals``) with its shapes and modes
+    :func:`_packed`, each training shape against the mean (the page's script unpacks them once,
+    as it starts)."""
+
+    def pack(v, base=None):
+        return _packed(v, decimals, base)
+
+    out = dict(data, mean=pack(data["mean"]), basis=[pack(b) for b in data["basis"]])
     if data["training"] is not None:
-        out["training"] = {s: _packed(v) for s, v in data["training"].items()}
+        out["training"] = {s: pack(v, data["mean"]) for s, v in data["training"].items()}
     if data["vessels"] is not None:
         v = data["vessels"]
-        out["vessels"] = dict(v, mean=_packed(v["mean"]), basis=[_packed(b) for b in v["basis"]])
+        out["vessels"] = dict(v, mean=pack(v["mean"]), basis=[pack(b) for b in v["basis"]])
     return out
 
 
@@ -368,12 +387,22 @@ _JS = r"""
 (function () {
   "use strict";
   var D = JSON.parse(document.getElementById("ssm-data").textContent);
-  // the shapes and modes come as {"f4": base64 of little-endian float32} (_packed)
+  // the shapes and modes come as {"f4": base64 of little-endian float32} or {"i2": base64 of
+  // little-endian int16 step counts, "step": mm, "base": "mean" when against the mean} (_packed)
   function unpack(o) {
-    var b = atob(o.f4), bytes = new DataView(new ArrayBuffer(b.length));
+    var b = atob(o.f4 || o.i2), bytes = new DataView(new ArrayBuffer(b.length));
     for (var i = 0; i < b.length; i++) bytes.setUint8(i, b.charCodeAt(i));
-    var out = new Float32Array(b.length / 4);
-    for (var j = 0; j < out.length; j++) out[j] = bytes.getFloat32(4 * j, true);
+    var out, j;
+    if (o.f4) {
+      out = new Float32Array(b.length / 4);
+      for (j = 0; j < out.length; j++) out[j] = bytes.getFloat32(4 * j, true);
+      return out;
+    }
+    var base = o.base === "mean" ? D.mean : null;
+    out = new Float32Array(b.length / 2);
+    for (j = 0; j < out.length; j++) {
+      out[j] = bytes.getInt16(2 * j, true) * o.step + (base ? base[j] : 0);
+    }
     return out;
   }
   D.mean = unpack(D.mean);
@@ -685,7 +714,7 @@ def explorer_html(
         default_height="100vh",
         config={"displaylogo": False},
     )
-    packed = _packed_data(data)
+    packed = _packed_data(data, data_kw.get("decimals", 3))
     text = json.dumps(packed, separators=(",", ":"), allow_nan=False).replace("</", "<\\/")
     esc = title.replace("&", "&amp;").replace("<", "&lt;")
     return (
