@@ -357,3 +357,39 @@ def test_a_mesh_cut_from_its_input_stores_what_it_adds(tmp_path, monkeypatch):
     d3 = store.write("moved", k3, "s1", {"data": moved}, inputs.bases({"data": moved}))
     assert "subset" not in store.record("moved", k3).get("bases", {}).get("data", {})
     xr.testing.assert_identical(store.read("moved", k3, "data", d3), moved)
+
+
+def test_a_distance_that_is_a_signed_distances_magnitude_is_stored_once(tmp_path):
+    """Stage 06's geodesic distance is its signed distance's magnitude (gsdf = membership *
+    gdf): the part stores gsdf alone and says so in part.json; read back, gdf is |gsdf| with its
+    own attributes, bit for bit what storing it would have given (the store's rounding is the
+    same for a value and its negative), and the part is about half the bytes."""
+    rng = np.random.default_rng(3)
+    gdf = rng.uniform(0.0, 180.0, 30_000)  # mm, one aorta's parent
+    membership = np.where(rng.random(30_000) < 0.05, -1, 1).astype("i1")
+    ds = xr.Dataset(
+        {
+            "gdf": ("point", gdf, {"units": "mm", "long_name": "geodesic distance"}),
+            "membership": ("point", membership),
+            "gsdf": ("point", membership * gdf, {"units": "mm"}),
+        }
+    )
+    store = PartStore(tmp_path)
+    k0, k1 = (sample_key(f"salt{i}", "s1", {}) for i in range(2))
+    store.write("gsdf", k0, "s1", {"data": ds})
+    record = json.loads((store.path("gsdf", k0) / "part.json").read_text())
+    assert record["magnitudes"] == {
+        "data": {"gdf": {"of": "gsdf", "attrs": {"units": "mm", "long_name": "geodesic distance"}}}
+    }
+    with xr.open_dataset(store.path("gsdf", k0) / "data.nc") as raw:
+        assert "gdf" not in raw.variables
+    back = store.read("gsdf", k0, "data")
+    whole = ds.copy(deep=True)
+    whole["gsdf"].values[:5] = 1.0  # gdf is no longer its magnitude: stored whole
+    store.write("gsdf", k1, "s1", {"data": whole})
+    alone = store.read("gsdf", k1, "data")
+    assert "magnitudes" not in json.loads((store.path("gsdf", k1) / "part.json").read_text())
+    np.testing.assert_array_equal(back["gdf"].values, alone["gdf"].values)
+    np.testing.assert_array_equal(back["gdf"].values, np.abs(back["gsdf"].values))
+    assert back["gdf"].attrs == ds["gdf"].attrs and back["gdf"].dims == ("point",)
+    assert store.size("gsdf", k0) < 0.6 * store.size("gsdf", k1)

@@ -388,6 +388,38 @@ def mesh_from_subset(own, base):
     )
 
 
+def magnitudes_of(ds):
+    """(``ds`` without the float variables that are another variable's absolute value, bit
+    for bit, ``{name: {"of": that variable, "attrs": its attributes}}``): stage 06's geodesic
+    distance is its signed distance's magnitude (gsdf = membership * gdf), half of what its
+    parts would store again. Values rounded on the way (:data:`ROUNDED_BITS`) keep this, since
+    the rounding is the same for a value and its negative. :func:`with_magnitudes` undoes it."""
+    found = {}
+    for v in ds.data_vars:
+        var = ds[v]
+        if var.dtype.kind != "f" or var.size < ROUNDED_SIZE or v in found:
+            continue
+        if not all(isinstance(a, str | int | float) for a in var.attrs.values()):
+            continue  # the attributes go into part.json
+        for w in ds.data_vars:
+            other = ds[w]
+            if w == v or w in found or other.dims != var.dims or other.dtype != var.dtype:
+                continue
+            values = other.values
+            if (values < 0).any() and np.array_equal(var.values, np.abs(values)):
+                found[str(v)] = {"of": str(w), "attrs": dict(var.attrs)}
+                break
+    return (ds.drop_vars(list(found)), found) if found else (ds, {})
+
+
+def with_magnitudes(ds, magnitudes):
+    """``ds`` with the variables :func:`magnitudes_of` left out put back."""
+    for v, m in magnitudes.items():
+        of = ds[m["of"]]
+        ds[v] = (of.dims, np.abs(of.values), m["attrs"])
+    return ds
+
+
 def changes_of(ds, base):
     """(``ds`` without the variables identical to ``base``'s, the names of ``base``'s variables
     that ``ds`` lacks, the variables that are ``base``'s scaled by ``ds``'s
@@ -540,14 +572,16 @@ class PartStore:
         A dataset that is the leading rows of an earlier one of the same part (:func:`head_of`,
         in ``datasets``' order, that one not itself stored so) is stored as a change of those
         rows when that is smaller, recorded under ``heads``: the parent with its holes is
-        the first points and faces of the parent with the holes filled."""
+        the first points and faces of the parent with the holes filled. A variable that is
+        another's absolute value is stored as that (:func:`magnitudes_of`, under
+        ``magnitudes``)."""
         final = self.path(stage, key)
         if self.valid(stage, key):
             return self.meta_digest(stage, key)
         tmp = self.folder / ".tmp" / f"{stage}-{key}-{secrets.token_hex(4)}"
         tmp.mkdir(parents=True)
         try:
-            files, based, heads, whole = {}, {}, {}, {}
+            files, based, heads, whole, magnitudes = {}, {}, {}, {}, {}
             for name, ds in datasets.items():
                 full = ds
                 if name in (bases or {}):
@@ -575,6 +609,9 @@ class PartStore:
                         heads[name] = {"of": other, "size": size, "drop": drop}
                 if name not in heads:
                     whole[name] = full
+                ds, found = magnitudes_of(ds)
+                if found:
+                    magnitudes[name] = found
                 target = tmp / f"{name}.nc"
                 ds.to_netcdf(target, engine="netcdf4", encoding=netcdf_encoding(ds))
                 digest, size = _sha256(target)
@@ -584,6 +621,8 @@ class PartStore:
                 record["bases"] = based
             if heads:
                 record["heads"] = heads
+            if magnitudes:
+                record["magnitudes"] = magnitudes
             (tmp / PART_META).write_text(canonical_json(record) + "\n")
             final.parent.mkdir(parents=True, exist_ok=True)
             if final.exists():  # corrupt (checked above): set aside, never reused
@@ -608,6 +647,8 @@ class PartStore:
             raise KeyError(name)
         with xr.open_dataset(self.path(stage, key) / f"{name}.nc", engine="netcdf4") as ds:
             own = as_read(ds.load())
+        if name in rec.get("magnitudes", {}):
+            own = with_magnitudes(own, rec["magnitudes"][name])
         h = rec.get("heads", {}).get(name)
         if h is not None:
             return overlay(_head(self.read(stage, key, h["of"]), h["size"]), own, h["drop"])
