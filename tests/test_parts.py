@@ -393,3 +393,30 @@ def test_a_distance_that_is_a_signed_distances_magnitude_is_stored_once(tmp_path
     np.testing.assert_array_equal(back["gdf"].values, np.abs(back["gsdf"].values))
     assert back["gdf"].attrs == ds["gdf"].attrs and back["gdf"].dims == ("point",)
     assert store.size("gsdf", k0) < 0.6 * store.size("gsdf", k1)
+
+
+def test_long_text_is_stored_compressed_and_read_back_as_written(tmp_path):
+    """A synthetic aorta's ground truth is a JSON text of tens of kB, which as a netCDF string
+    of variable length cannot be compressed: text of PACKED_TEXT characters or more is stored
+    as compressed characters and read back the same text (non-ASCII included), in about half
+    the bytes; short text (sample ids) stays a plain string."""
+    from ssm_lib.pipeline.parts import PACKED_TEXT
+
+    rng = np.random.default_rng(4)
+    text = json.dumps({"points": np.round(rng.normal(size=(2000, 3)), 6).tolist(), "name": "Ø"})
+    assert len(text) >= PACKED_TEXT
+    ds = xr.Dataset(
+        {"ground_truth": ("sample", [text])}, coords={"sample": ("sample", ["synth_000"])}
+    )
+    store = PartStore(tmp_path)
+    key = sample_key("salt", "synth_000", {})
+    store.write("cohort", key, "synth_000", {"truth": ds})
+    back = store.read("cohort", key, "truth")
+    assert str(back["ground_truth"].values[0]) == text
+    assert str(back["sample"].values[0]) == "synth_000"
+    with xr.open_dataset(store.path("cohort", key) / "truth.nc") as raw:
+        assert raw["ground_truth"].encoding["dtype"] == np.dtype("S1")
+        assert raw["sample"].encoding["dtype"] != np.dtype("S1")
+    plain = tmp_path / "plain.nc"
+    ds.to_netcdf(plain, engine="netcdf4")
+    assert store.size("cohort", key) < 0.6 * plain.stat().st_size

@@ -249,8 +249,22 @@ ROUNDED_ATTR = "_QuantizeBitRoundNumberOfSignificantBits"
 EXACT_STAGES = ("pca",)
 
 
+#: text variables of at least this many characters are stored as compressed characters: a
+#: synthetic aorta's ground truth (JSON, 54 kB) in 31 kB
+PACKED_TEXT = 4096
+
+
+def _characters(var) -> int:
+    """The characters of a text variable (0 when it holds anything but strings)."""
+    values = np.asarray(var.values).ravel()
+    if not all(isinstance(x, str) for x in values):
+        return 0
+    return sum(len(x) for x in values)
+
+
 def netcdf_encoding(ds, rounded: bool = True) -> dict:
-    """zlib on numeric variables (a 24-aorta cohort goes from 47 MB to about half), large
+    """zlib on numeric variables (a 24-aorta cohort goes from 47 MB to about half) and long
+    text (:data:`PACKED_TEXT`), large
     float64 arrays rounded to :data:`ROUNDED_BITS` significant bits (unless not ``rounded``:
     :data:`EXACT_STAGES`), and a variable over
     samples and more stored in chunks of one sample: a stage that reads a cohort one sample at
@@ -258,6 +272,10 @@ def netcdf_encoding(ds, rounded: bool = True) -> dict:
     encoding = {}
     for v in ds.variables:
         var = ds[v]
+        if var.dtype.kind in "UO" and _characters(var) >= PACKED_TEXT:
+            # a netCDF string of variable length cannot be compressed; as characters it can
+            encoding[v] = {"dtype": "S1", "zlib": True, "complevel": 4}
+            continue
         if var.dtype.kind not in "biuf":
             continue
         encoding[v] = {"zlib": True, "complevel": 4}
