@@ -327,7 +327,7 @@ class StageContext:
         """Write ``{name: Dataset}`` as ``<name>.nc`` (netCDF4) and the sample record."""
         import dask
 
-        from ssm_lib.pipeline.parts import EXACT_STAGES, netcdf_encoding
+        from ssm_lib.pipeline.parts import netcdf_encoding
 
         # A variable computed lazily (a dask array, e.g. stage 08's aligned cohort, read from
         # its input one sample at a time) is computed and written chunk by chunk, here, in
@@ -337,7 +337,7 @@ class StageContext:
                 ds.to_netcdf(
                     self.out / f"{name}.nc",
                     engine="netcdf4",
-                    encoding=netcdf_encoding(ds, rounded=self.stage not in EXACT_STAGES),
+                    encoding=netcdf_encoding(ds),
                 )
         return self._status(samples, failed, None)
 

@@ -241,12 +241,11 @@ def concat_parts(parts: Iterable, name: str = "data"):
 #: and says so itself (netCDF writes its ``_QuantizeBitRoundNumberOfSignificantBits``).
 #: Rounding is idempotent: a value read back and stored again is stored unchanged.
 ROUNDED_BITS = 23
-#: smaller arrays (per-sample scalars, transforms, loops' few points) are stored exactly
+#: smaller arrays (per-sample scalars, transforms, loops' few points) are stored exactly. The
+#: model (stage 09) is rounded too: its modes are then orthonormal to 4e-9 and rebuild each
+#: training shape of the 24-aorta demo within 4e-6 mm (1e-11 mm exactly), in 3.3 MB, not 7.2
 ROUNDED_SIZE = 1024
 ROUNDED_ATTR = "_QuantizeBitRoundNumberOfSignificantBits"
-#: stages whose entries are stored exactly: the model itself (stage 09), whose modes stay
-#: orthonormal to float64's precision and rebuild each training shape to 1e-12 mm
-EXACT_STAGES = ("pca",)
 
 
 #: text variables of at least this many characters are stored as compressed characters: a
@@ -265,8 +264,8 @@ def _characters(var) -> int:
 def netcdf_encoding(ds, rounded: bool = True) -> dict:
     """zlib on numeric variables (a 24-aorta cohort goes from 47 MB to about half) and long
     text (:data:`PACKED_TEXT`), large
-    float64 arrays rounded to :data:`ROUNDED_BITS` significant bits (unless not ``rounded``:
-    :data:`EXACT_STAGES`), and a variable over
+    float64 arrays rounded to :data:`ROUNDED_BITS` significant bits (unless not ``rounded``),
+    and a variable over
     samples and more stored in chunks of one sample: a stage that reads a cohort one sample at
     a time (stage 08) then reads and inflates only that sample."""
     encoding = {}
