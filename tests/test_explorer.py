@@ -423,6 +423,45 @@ def test_page_carries_its_shapes_packed(inputs):
     np.testing.assert_array_equal(unpack(far), [1.0, 40.0])
 
 
+def test_shared_surface_page_opens_each_figure(browser, tmp_path):
+    """Figures that share a surface page (stage 13's Figs. 3.9 to 3.19): a figure's own page
+    opens the shared one at that figure, which draws it (its title, a WebGL canvas, no script
+    error); the menu switches to the other figure and says so in the address."""
+    import plotly.graph_objects as go
+
+    from ssm_lib.viz.figures import _write_html
+
+    rng = np.random.default_rng(1)
+    p = rng.normal(size=(300, 3)).astype(np.float32)
+    f = rng.integers(0, 300, (500, 3)).astype(np.uint16)
+
+    def surface(title):
+        mesh = go.Mesh3d(
+            x=p[:, 0], y=p[:, 1], z=p[:, 2], i=f[:, 0], j=f[:, 1], k=f[:, 2],
+            intensity=rng.random(300),
+        )  # fmt: skip
+        return go.Figure([mesh], {"title": {"text": title}})
+
+    records = {k: {"id": k, "title": k, "files": []} for k in ("fig_a", "fig_b")}
+    _write_html(tmp_path, [(records[k], surface(f"title {k}")) for k in records])
+    page = browser.new_page()
+    errors = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    try:
+        page.goto((tmp_path / "fig_b.html").as_uri())
+        page.wait_for_function("window.ssmShown === 'fig_b'", timeout=15000)
+        page.wait_for_selector("#plot canvas", timeout=15000)
+        assert page.url.endswith(f"{records['fig_b']['shared_html']}#fig_b")
+        assert "title fig_b" in page.locator("#plot .gtitle").text_content()
+        page.select_option("#pick", "fig_a")
+        page.wait_for_function("window.ssmShown === 'fig_a'", timeout=15000)
+        assert page.url.endswith("#fig_a")
+        assert "title fig_a" in page.locator("#plot .gtitle").text_content()
+        assert not errors, errors
+    finally:
+        page.close()
+
+
 def test_html_sample_picker_shows_reconstructions(explorer_page, inputs):
     """Picking a sample and n shows its n-mode reconstruction (view changes, errors from the
     reconstruction entry in the status) and 'training shape' shows the aligned sample."""

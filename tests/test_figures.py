@@ -126,14 +126,71 @@ def test_records_name_inputs_and_entry_ids(written):
 
 @pytest.mark.slow
 def test_interactive_versions_are_plotly_pages(written):
-    """The HTML figures reference the plotly.min.js written once beside them (works offline)."""
+    """The HTML figures reference the plotly.min.js written once beside them (works offline);
+    those that draw the same surface (Figs. 3.14, 3.17, 3.19: the gsdf stage's first sample)
+    open the one page that carries it, at themselves."""
     out, records, _ = written
     htmls = [f for r in records for f in r["files"] if f.endswith(".html")]
     assert {"fig3_4.html", "fig3_19.html", "fig3_26.html", "fig3_34.html"} <= set(htmls)
     assert (out / "plotly.min.js").stat().st_size > 1_000_000
-    for f in htmls:
-        text = (out / f).read_text()
-        assert 'src="plotly.min.js"' in text and "Plotly.newPlot" in text, f
+    by_id = {r["id"]: r for r in records}
+    assert by_id["fig3_14"]["shared_html"] == by_id["fig3_19"]["shared_html"]
+    for r in records:
+        for f in (f for f in r["files"] if f.endswith(".html")):
+            text = (out / f).read_text()
+            if "shared_html" in r:
+                assert f'url={r["shared_html"]}#{r["id"]}"' in text, f
+                text = (out / r["shared_html"]).read_text()
+                assert "Plotly.react" in text and f'"{r["id"]}"' in text
+            else:
+                assert "Plotly.newPlot" in text, f
+            assert 'src="plotly.min.js"' in text, f
+
+
+def test_figures_of_one_surface_share_a_page_that_carries_it_once(tmp_path):
+    """Two figures drawing the same Mesh3d in different fields share one page: its surface's
+    arrays once, and each figure put together again (its first trace with the surface) is
+    the figure's own plotly JSON; a figure of another surface gets its own plotly page."""
+    import json
+
+    import plotly.graph_objects as go
+    import plotly.io as pio
+
+    from ssm_lib.viz.figures import _write_html
+
+    rng = np.random.default_rng(2)
+    p = rng.normal(size=(500, 3)).astype(np.float32)
+    f = rng.integers(0, 500, (900, 3)).astype(np.uint16)
+
+    def surface(points, field, title):
+        mesh = go.Mesh3d(
+            x=points[:, 0], y=points[:, 1], z=points[:, 2], i=f[:, 0], j=f[:, 1], k=f[:, 2],
+            intensity=field,
+        )  # fmt: skip
+        return go.Figure([mesh, go.Scatter3d(x=[0, 1], y=[0, 1], z=[0, 1])], {"title": title})
+
+    fields = rng.random((3, 500)).astype(np.float32)
+    figs = {
+        "a": surface(p, fields[0], "A"),
+        "b": surface(p, fields[1], "B"),
+        "c": surface(p + 1, fields[2], "C"),
+    }
+    records = {k: {"id": k, "title": k.upper(), "files": []} for k in figs}
+    _write_html(tmp_path, [(records[k], fig) for k, fig in figs.items()])
+    page = records["a"]["shared_html"]
+    assert records["b"]["shared_html"] == page and "shared_html" not in records["c"]
+    text = (tmp_path / page).read_text()
+    blob = text.split('id="figures">', 1)[1].split("</script>", 1)[0]
+    carried = json.loads(blob.replace("<\\/", "</"))
+    assert carried["order"] == ["a", "b"]
+    for k in ("a", "b"):
+        data = carried["figures"][k]["data"]
+        data[0] = {**data[0], **carried["shared"]}
+        assert data == json.loads(pio.to_json(figs[k], validate=False))["data"]
+        assert f"url={page}#{k}" in (tmp_path / f"{k}.html").read_text()
+    assert text.count(carried["shared"]["x"]["bdata"]) == 1
+    assert "Plotly.newPlot" in (tmp_path / "c.html").read_text()
+    assert (tmp_path / "plotly.min.js").stat().st_size > 1_000_000
 
 
 @pytest.mark.slow

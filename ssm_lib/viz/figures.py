@@ -482,7 +482,7 @@ def write_figures(
         inputs.setdefault("model", inputs["pca"])  # the whole model: its vessels too
         inputs["pca"] = parent_rows(inputs["pca"])
     ctx: dict[str, Any] = {"inputs": inputs, "sample": sample}
-    records = []
+    records, pending = [], []
     wanted = set(figures) if figures is not None else None
     for spec in FIGURES:
         if wanted is not None and spec.id not in wanted:
@@ -516,11 +516,123 @@ def write_figures(
             rec["size_written"] = [w, h]
         rec["files"].append(png.name)
         if html and res.html is not None:
-            hp = out / f"{spec.id}.html"
-            res.html.write_html(str(hp), include_plotlyjs="directory", full_html=True)
-            rec["files"].append(hp.name)
+            pending.append((rec, res.html))
         records.append(rec)
+    _write_html(out, pending)
     return records
+
+
+#: the fields of a surface trace that the figures of one sample's mesh share
+_GEOMETRY = ("x", "y", "z", "i", "j", "k")
+
+
+def _surface_key(data: list) -> str | None:
+    """A digest of the surface a figure draws first (a Mesh3d's points and triangles), or None
+    when its first trace is not a surface."""
+    import hashlib
+    import json
+
+    first = data[0] if data else {}
+    if first.get("type") != "mesh3d" or not all(f in first for f in _GEOMETRY):
+        return None
+    text = json.dumps([first[f] for f in _GEOMETRY], sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+def _write_html(out: Path, pending: Sequence[tuple[dict, Any]]) -> None:
+    """Write each figure's interactive page ``<id>.html`` (plotly, with the ``plotly.min.js``
+    beside it) and add it to its record's files. Figures that draw the same surface (Figs.
+    3.9, 3.14, 3.17 and 3.19 draw one sample's scaled parent, each in its own field) share one
+    page, ``surfaces-<digest>.html``, which carries the surface once with a menu of those
+    figures; each figure's own page then opens that one at it (``#<id>``). On the 24-aorta
+    demo each of those four pages was 1.45 MB, 1.24 MB of it the same surface."""
+    import json
+
+    import plotly.io as pio
+
+    groups: dict[str, list] = {}
+    for rec, fig in pending:
+        spec = json.loads(pio.to_json(fig, validate=False))
+        groups.setdefault(_surface_key(spec["data"]) or f"id:{rec['id']}", []).append(
+            (rec, fig, spec)
+        )
+    for key, members in groups.items():
+        if len(members) < 2 or key.startswith("id:"):
+            for rec, fig, _ in members:
+                hp = out / f"{rec['id']}.html"
+                fig.write_html(str(hp), include_plotlyjs="directory", full_html=True)
+                rec["files"].append(hp.name)
+            continue
+        page = f"surfaces-{key}.html"
+        shared = {f: members[0][2]["data"][0][f] for f in _GEOMETRY}
+        figs, order = {}, []
+        for rec, _, spec in members:
+            data = spec["data"]
+            data[0] = {k: v for k, v in data[0].items() if k not in _GEOMETRY}
+            figs[rec["id"]] = {"title": rec["title"], "data": data, "layout": spec["layout"]}
+            order.append(rec["id"])
+        payload = json.dumps({"shared": shared, "figures": figs, "order": order})
+        text = _SURFACES_PAGE.replace("%%DATA%%", payload.replace("</", "<\\/"))
+        (out / page).write_text(text, encoding="utf-8")
+        for rec, _, _ in members:
+            target = _html.escape(f"{page}#{rec['id']}", quote=True)
+            (out / f"{rec['id']}.html").write_text(
+                _STUB_PAGE.replace("%%TARGET%%", target)
+                .replace("%%ID%%", _html.escape(rec["id"]))
+                .replace("%%TITLE%%", _html.escape(rec["title"])),
+                encoding="utf-8",
+            )
+            rec["files"].append(f"{rec['id']}.html")
+            rec["shared_html"] = page
+    if any("shared_html" in rec for rec, _ in pending) and not (out / "plotly.min.js").exists():
+        from plotly.offline import get_plotlyjs
+
+        (out / "plotly.min.js").write_text(get_plotlyjs(), encoding="utf-8")
+
+
+#: the page of figures that share a surface (:func:`_write_html`): the surface's arrays once,
+#: each figure's other traces and layout, a menu, and the figure named by the URL's #fragment
+_SURFACES_PAGE = """<!DOCTYPE html>
+<html><head><meta charset="utf-8"><title>figures</title>
+<script src="plotly.min.js"></script>
+<style>body{margin:0;font-family:sans-serif} #bar{padding:6px 10px;height:28px}
+#plot{width:100vw;height:calc(100vh - 40px)}</style></head>
+<body><div id="bar"><label>figure <select id="pick"></select></label></div>
+<div id="plot"></div>
+<script type="application/json" id="figures">%%DATA%%</script>
+<script>
+(function () {
+  "use strict";
+  var P = JSON.parse(document.getElementById("figures").textContent);
+  var pick = document.getElementById("pick");
+  P.order.forEach(function (id) {
+    var o = document.createElement("option");
+    o.value = id;
+    o.textContent = id + ": " + P.figures[id].title;
+    pick.appendChild(o);
+  });
+  function show(id) {
+    if (!Object.prototype.hasOwnProperty.call(P.figures, id)) id = P.order[0];
+    var f = P.figures[id];
+    var data = f.data.map(function (t, n) { return n === 0 ? Object.assign({}, t, P.shared) : t; });
+    Plotly.react("plot", data, f.layout, {responsive: true});
+    pick.value = id;
+    document.title = id;
+    window.ssmShown = id;
+  }
+  pick.addEventListener("change", function () { location.hash = pick.value; });
+  window.addEventListener("hashchange", function () { show(location.hash.slice(1)); });
+  show(location.hash.slice(1));
+})();
+</script></body></html>
+"""
+
+#: a figure's own page when it shares a surface page: it opens that page at the figure
+_STUB_PAGE = """<!DOCTYPE html>
+<html><head><meta charset="utf-8"><title>%%ID%%</title>
+<meta http-equiv="refresh" content="0; url=%%TARGET%%"></head>
+<body><a href="%%TARGET%%">%%ID%%: %%TITLE%%</a></body></html>
+"""
 
 
 def write_index(
