@@ -384,3 +384,41 @@ def test_reconstructions_stored_for_the_first_samples_only_and_the_rest_from_the
         for n in (1, k):
             exact = model.reconstruct(shapes.X[i : i + 1], n)[0, :npar]
             np.testing.assert_allclose(got[n], exact, atol=1e-3)
+
+
+def test_the_parametric_plane_draws_edges_only_where_they_can_be_seen():
+    """Fig. 3.5: a mesh whose triangles are a few pixels wide in the strip would be a grey
+    moire: the strip is drawn without edges, with an inset that magnifies it round the filled
+    holes (the patches other than the commonest) until the triangles are EDGE_PIXELS wide; a
+    coarse mesh is drawn with its edges and no inset."""
+    import pyvista as pv
+
+    from ssm_lib.io.dataset import meshes_to_dataset
+    from ssm_lib.viz.fig_samples import EDGE_PIXELS, fig_parametric_plane
+
+    def strip(n_xi, n_eta):
+        grid = pv.Plane(
+            center=(0, 0.5, 0), i_size=2 * np.pi * 0.999, j_size=0.999,
+            i_resolution=n_xi, j_resolution=n_eta,
+        ).triangulate()  # fmt: skip
+        grid.point_data["xi"], grid.point_data["eta"] = grid.points[:, 0], grid.points[:, 1]
+        hole = (np.abs(grid.points[:, 0] - 1.0) < 0.2) & (np.abs(grid.points[:, 1] - 0.3) < 0.05)
+        grid.point_data["patch"] = hole.astype(float)
+        return meshes_to_dataset({"s": grid})
+
+    def edged(ax):
+        return bool(np.allclose(ax.collections[0].get_linewidths(), 0.2))
+
+    fine = fig_parametric_plane(strip(300, 120)).png  # 72,000 triangles
+    main, _, inset = fine.axes
+    assert not edged(main) and edged(inset)
+    x0, x1 = inset.get_xlim()
+    y0, y1 = inset.get_ylim()
+    assert x0 < 1.0 < x1 and y0 < 0.3 < y1  # round the hole
+    # magnified EDGE_PIXELS over a triangle's width: 2 pi / 300 rad spans that many pixels
+    px_per_rad = (
+        fine.axes[2].get_position().width * fine.get_size_inches()[0] * fine.dpi / (x1 - x0)
+    )
+    assert 2 * np.pi / 300 * px_per_rad >= 0.6 * EDGE_PIXELS  # measured 9.3 (2.8 unmagnified)
+    coarse = fig_parametric_plane(strip(20, 10)).png
+    assert len(coarse.axes) == 2 and edged(coarse.axes[0])  # the strip and its colour bar

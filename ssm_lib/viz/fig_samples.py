@@ -72,11 +72,19 @@ def fig_parametric_surface(
     )
 
 
+#: edges are drawn where a triangle spans at least this many pixels (fewer make a grey moire,
+#: not a mesh: the demo's parents have 70,000 triangles, 4 px each in the 1,400 x 700 figure)
+EDGE_PIXELS = 12.0
+
+
 def fig_parametric_plane(
     meshes_ds: xr.Dataset, sample: str | None = None, size=(1400, 700)
 ) -> FigureOutput:
     """Fig. 3.5: the sample's mesh in the (xi, eta) plane (triangles coloured by ``patch`` if
-    present, else by z), with its ostium loops if the dataset has them.
+    present, else by z), with its ostium loops if the dataset has them. The triangles' edges
+    are drawn where they can be seen (:data:`EDGE_PIXELS`): on the whole strip when the mesh is
+    coarse enough, else in an inset that magnifies the strip round the ostia (or its middle)
+    until they can.
 
     Needs a ragged mesh dataset with ``xi``, ``eta``; ``patch`` and loops are optional.
     """
@@ -86,26 +94,58 @@ def fig_parametric_plane(
     xi, eta = np.asarray(mesh.point_data["xi"]), np.asarray(mesh.point_data["eta"])
     tri, src = _plane_triangles(xi, eta, faces_array(mesh))
     fig = _mpl_figure(size)
-    ax = fig.add_subplot(1, 1, 1)
+    main, bar, side = [0.06, 0.1, 0.6, 0.8], [0.675, 0.1, 0.012, 0.8], [0.75, 0.1, 0.23, 0.8]
+    ax, cax = fig.add_axes(main), fig.add_axes(bar)
     if "patch" in mesh.point_data:
         lab = np.asarray(mesh.point_data["patch"], float)[src]
-        fc = np.median(lab[tri.triangles], axis=1)
-        pc = ax.tripcolor(
-            tri, facecolors=fc, cmap="Pastel1", edgecolors="0.35", linewidth=0.2, vmin=0, vmax=8
-        )
+        colour = {"facecolors": np.median(lab[tri.triangles], axis=1), "cmap": "Pastel1"}
+        colour |= {"vmin": 0, "vmax": 8}
         label = "patch"
     else:
-        pc = ax.tripcolor(
-            tri, np.asarray(mesh.points)[src, 2], cmap="viridis", edgecolors="0.35", linewidth=0.2
-        )
+        colour = {"C": np.asarray(mesh.points)[src, 2], "cmap": "viridis"}
         label = "z (mm)"
-    fig.colorbar(pc, ax=ax, label=label)
-    for k, (branch, uv) in enumerate(_loop_params(meshes_ds, sid, mesh)):
-        ax.plot(*uv.T, "-", color=BRANCH_COLORS[k % 5], lw=2, label=branch)
+    loops = _loop_params(meshes_ds, sid, mesh)
+    sx, sy = main[2] * size[0] / (2 * np.pi), main[3] * size[1]  # pixels per rad, per eta
+    px = np.sqrt(2 * sx * 2 * np.pi * sy / max(len(tri.triangles), 1))  # a triangle's width
+    edges = {"edgecolors": "0.35", "linewidth": 0.2}
+    pc = ax.tripcolor(tri, **colour, **(edges if px >= EDGE_PIXELS else {}))
+    fig.colorbar(pc, cax=cax, label=label)
+    _plot_loops(ax, loops)
     if ax.get_legend_handles_labels()[0]:
         ax.legend(loc="upper right")
     _plane_axes(ax, f"{sid}: the parent mesh in the (xi, eta) plane")
+    if px < EDGE_PIXELS:
+        zoom = EDGE_PIXELS / px
+        cx, cy = _inset_centre(tri, loops, colour.get("facecolors"))
+        w, h = side[2] * size[0] / (sx * zoom), side[3] * size[1] / (sy * zoom)
+        inset = fig.add_axes(side)
+        inset.tripcolor(tri, **colour, **edges)
+        _plot_loops(inset, loops)
+        inset.set_xlim(cx - w / 2, cx + w / 2)
+        inset.set_ylim(cy - h / 2, cy + h / 2)
+        inset.set_title(f"the triangles, x{zoom:.1f}", fontsize=10)
+        inset.set_xlabel("xi (rad)")
+        ax.indicate_inset_zoom(inset, edgecolor="0.2")
     return FigureOutput(fig)
+
+
+def _inset_centre(tri, loops, patches) -> tuple[float, float]:
+    """Where Fig. 3.5's inset looks: the ostium loops' centre, else the centre of the triangles
+    of the patches other than the commonest (the filled holes), else the strip's middle."""
+    if loops:
+        return tuple(np.vstack([u for _, u in loops]).mean(axis=0))
+    if patches is not None:
+        values, counts = np.unique(patches, return_counts=True)
+        other = patches != values[np.argmax(counts)]
+        if other.any():
+            corners = tri.triangles[other].ravel()
+            return float(np.mean(tri.x[corners])), float(np.mean(tri.y[corners]))
+    return 0.0, 0.5
+
+
+def _plot_loops(ax, loops) -> None:
+    for k, (branch, uv) in enumerate(loops):
+        ax.plot(*uv.T, "-", color=BRANCH_COLORS[k % 5], lw=2, label=branch)
 
 
 def _plane_axes(ax, title: str) -> None:
