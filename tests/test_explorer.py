@@ -386,12 +386,12 @@ def test_page_carries_its_shapes_packed(inputs):
     decoded they are the data's values (to float32's precision, which the mean they are added
     to has: 1.5e-5 mm at 200 mm); a value too far for int16 falls back to float32. The page's
     data is then under half the same values as JSON numbers of 3 decimals (8/3 characters a
-    value, not about 7.5)."""
+    value, not about 7.5); the faces travel as base64 uint16."""
     import base64
     import json
     import re
 
-    from ssm_lib.viz.explorer import _packed
+    from ssm_lib.viz.explorer import _packed, _packed_indices
 
     training = inputs["align"]
     html = explorer_html(inputs["pca"], training=training)
@@ -416,8 +416,12 @@ def test_page_carries_its_shapes_packed(inputs):
         got = packed["training"][sid]
         assert "i2" in got and got["base"] == "mean"
         np.testing.assert_allclose(unpack(got, mean), want, rtol=0, atol=2e-5)
+    faces = np.frombuffer(base64.b64decode(packed["faces"]["u2"]), dtype="<u2")
+    np.testing.assert_array_equal(faces, data["faces"])  # 16-bit: the grid has < 65,536 points
     plain = json.dumps(data, separators=(",", ":"))
     assert len(text) < 0.5 * len(plain), (len(text), len(plain))  # this small tube: 0.46
+    wide = _packed_indices([0, 70_000])  # beyond 16 bits: int32
+    assert np.frombuffer(base64.b64decode(wide["i4"]), dtype="<i4").tolist() == [0, 70_000]
     far = _packed([1.0, 40.0])  # 40 mm is 40,000 steps of 0.001 mm: float32
     assert set(far) == {"f4"}
     np.testing.assert_array_equal(unpack(far), [1.0, 40.0])

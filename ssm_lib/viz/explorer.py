@@ -251,6 +251,18 @@ def _packed(values, decimals: int = 3, base=None) -> dict[str, Any]:
     return {"f4": base64.b64encode(a.tobytes()).decode("ascii")}
 
 
+def _packed_indices(values) -> dict[str, str]:
+    """Vertex indices as the page carries them: ``{"u2": base64 of little-endian uint16}``
+    when they fit (a grid of up to 65,536 vertices), else ``{"i4": ...}`` of int32: 8/3 or
+    16/3 characters an index, where a JSON number of the demo's grid takes about 5.9."""
+    import base64
+
+    a = np.asarray(values).ravel()
+    kind = "u2" if not len(a) or (a.min() >= 0 and a.max() < 2**16) else "i4"
+    raw = np.ascontiguousarray(a, dtype="<u2" if kind == "u2" else "<i4").tobytes()
+    return {kind: base64.b64encode(raw).decode("ascii")}
+
+
 def _packed_data(data: dict[str, Any], decimals: int = 3) -> dict[str, Any]:
     """:func:`explorer_data` (its values rounded to ``decimals``) with its shapes and modes
     :func:`_packed`, each training shape against the mean (the page's script unpacks them once,
@@ -260,6 +272,7 @@ def _packed_data(data: dict[str, Any], decimals: int = 3) -> dict[str, Any]:
         return _packed(v, decimals, base)
 
     out = dict(data, mean=pack(data["mean"]), basis=[pack(b) for b in data["basis"]])
+    out["faces"] = _packed_indices(data["faces"])
     if data["training"] is not None:
         out["training"] = {s: pack(v, data["mean"]) for s, v in data["training"].items()}
     if data["vessels"] is not None:
@@ -405,6 +418,17 @@ _JS = r"""
     }
     return out;
   }
+  // the faces' vertex indices come as {"u2": ...} or {"i4": ...} (_packed_indices)
+  function unpackIndices(o) {
+    var b = atob(o.u2 || o.i4), bytes = new DataView(new ArrayBuffer(b.length));
+    for (var i = 0; i < b.length; i++) bytes.setUint8(i, b.charCodeAt(i));
+    var wide = !o.u2, out = wide ? new Int32Array(b.length / 4) : new Uint16Array(b.length / 2);
+    for (var j = 0; j < out.length; j++) {
+      out[j] = wide ? bytes.getInt32(4 * j, true) : bytes.getUint16(2 * j, true);
+    }
+    return out;
+  }
+  D.faces = unpackIndices(D.faces);
   D.mean = unpack(D.mean);
   D.basis = D.basis.map(unpack);
   if (D.training) Object.keys(D.training).forEach(function (s) {
@@ -646,7 +670,8 @@ def explorer_html(
 
     data = explorer_data(model_ds, n_modes, reconstructions, training, **data_kw)
     mean = np.asarray(data["mean"], dtype=np.float32).reshape(-1, 4)  # as the page has it
-    f = np.asarray(data["faces"], dtype=np.int32).reshape(-1, 3)
+    f = np.asarray(data["faces"]).reshape(-1, 3)
+    f = f.astype(np.uint16 if len(mean) <= 2**16 else np.int32)  # plotly embeds its dtype
     lim = data["gsdf_limit"]
     fig = go.Figure(
         [
