@@ -156,6 +156,57 @@ def test_boundary_layers_on_a_cylinder_are_shells_of_the_asked_heights():
     assert any("off its cap" in p for p in volume_problems(vm, [1, 2, 3], volume, 0.05, tilted))
 
 
+def test_rounding_a_creased_wall_moves_the_crease_only_and_flattens_it():
+    """A capped cylinder of radius 5 whose middle ring (z = 20 mm) is pulled in to 3.5 mm: a
+    V-groove 1.5 mm deep between the rings 2 mm either side, a crease of 73.7 degrees between
+    its triangles (36.9 degrees at its rims). :func:`soften_creases` at 45 degrees over 4 mm:
+
+    - moves the groove's ring and the rings next to it (within 4 mm of its vertices) only, the
+      caps and the rest of the wall not at all;
+    - by symmetry, each moved ring stays a circle (its radius the same to 1e-9 mm);
+    - rounds the crease below 45 degrees, keeps the groove inside the cylinder (its bottom
+      between 3.5 and 5 mm) and moves no point more than the groove is deep;
+    - changes the enclosed volume by less than the groove's own volume."""
+    from ssm_lib.cfd.checks import enclosed_volume
+    from ssm_lib.cfd.volume import soften_creases
+
+    def capped(depth):
+        tube = _tube()
+        p = tube.points.copy()
+        p[:, :2] *= (1.0 - depth / 5.0 * np.isclose(p[:, 2], 20.0))[:, None]
+        tube.points = p
+        s = cap_whole_surface(tube, [], np.array([0.0, 0.0, -1.0])).mesh
+        return np.asarray(s.points), s.regular_faces, np.asarray(s.cell_data["CellEntityIds"])
+
+    def crease(pts, tris, ids):  # the largest angle between two wall triangles, degrees
+        n = np.cross(pts[tris[:, 1]] - pts[tris[:, 0]], pts[tris[:, 2]] - pts[tris[:, 0]])
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        wall = np.flatnonzero(ids == 1)
+        edges = {}
+        for f in wall:
+            for i, j in ((0, 1), (1, 2), (2, 0)):
+                edges.setdefault(tuple(sorted((tris[f, i], tris[f, j]))), []).append(f)
+        pairs = np.array([fs for fs in edges.values() if len(fs) == 2])
+        cos = np.einsum("ij,ij->i", n[pairs[:, 0]], n[pairs[:, 1]])
+        return np.degrees(np.arccos(np.clip(cos, -1, 1))).max()
+
+    pts, tris, ids = capped(1.5)
+    assert crease(pts, tris, ids) == pytest.approx(2 * np.degrees(np.arctan(1.5 / 2.0)), abs=0.1)
+    soft, moved = soften_creases(pts, tris, ids, 1, 45.0, 4.0, 10)
+    move = np.linalg.norm(soft - pts, axis=1)
+    z = np.round(pts[move > 0, 2], 9)
+    assert set(np.unique(z).tolist()) == {18.0, 20.0, 22.0} and moved == (move > 0).sum()
+    assert (move[np.unique(tris[ids != 1])] == 0).all()  # the caps and their rims
+    for ring in (18.0, 20.0, 22.0):
+        r = np.linalg.norm(soft[np.isclose(pts[:, 2], ring), :2], axis=1)
+        assert np.ptp(r) < 1e-9
+    assert crease(soft, tris, ids) < 45.0
+    bottom = np.linalg.norm(soft[np.isclose(pts[:, 2], 20.0), :2], axis=1)[0]
+    assert 3.5 < bottom < 5.0 and move.max() < 1.5
+    groove = enclosed_volume(*capped(0.0)[:2]) - enclosed_volume(pts, tris)
+    assert abs(enclosed_volume(soft, tris) - enclosed_volume(pts, tris)) < groove
+
+
 def test_the_checks_catch_broken_cases():
     """Each check fails on the defect it is for: an open cap, a missing label, a cap pushed off
     its plane, two tubes through each other, an inverted tetrahedron, a boundary not labelled."""

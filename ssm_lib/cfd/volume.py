@@ -56,6 +56,7 @@ __all__ = [
     "layer_heights",
     "prism_volumes",
     "signed_volumes",
+    "soften_creases",
     "tet_quality",
     "tetrahedralize",
 ]
@@ -270,6 +271,56 @@ def smooth_normals(points: np.ndarray, tris: np.ndarray, passes: int) -> np.ndar
         n = n + adj @ n
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-300)
     return n
+
+
+def soften_creases(
+    points: np.ndarray,
+    tris: np.ndarray,
+    labels: np.ndarray,
+    wall: int,
+    angle: float,
+    radius: float,
+    passes: int,
+) -> tuple[np.ndarray, int]:
+    """The surface's points with its wall's creases rounded: where two wall triangles meet at
+    more than ``angle`` degrees, the wall's vertices within ``radius`` mm of the crease are
+    smoothed ``passes`` times (Taubin's pair of steps, 0.5 then -0.53 of the mean of the
+    vertex's neighbours over the wall, which barely shrinks the surface); the caps, and the
+    wall's vertices on them, stay where they are. Returns the points and how many moved."""
+    from scipy.sparse import coo_matrix
+    from scipy.spatial import cKDTree
+
+    p = np.array(points, dtype=np.float64)
+    t = np.asarray(tris, dtype=np.int64)
+    labels = np.asarray(labels)
+    face = np.cross(p[t[:, 1]] - p[t[:, 0]], p[t[:, 2]] - p[t[:, 0]])
+    face /= np.maximum(np.linalg.norm(face, axis=1, keepdims=True), 1e-300)
+    edges = np.sort(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]), axis=1)
+    owner = np.tile(np.arange(len(t)), 3)
+    order = np.lexsort((edges[:, 1], edges[:, 0]))
+    edges, owner = edges[order], owner[order]
+    pair = (edges[:-1] == edges[1:]).all(axis=1)  # an edge of two triangles, listed twice
+    a, b = owner[:-1][pair], owner[1:][pair]
+    cos = np.einsum("ij,ij->i", face[a], face[b])
+    sharp = (cos < np.cos(np.radians(angle))) & (labels[a] == wall) & (labels[b] == wall)
+    if not sharp.any():
+        return p, 0
+    on_cap = np.zeros(len(p), dtype=bool)
+    on_cap[t[labels != wall].ravel()] = True
+    on_wall = np.zeros(len(p), dtype=bool)
+    on_wall[t[labels == wall].ravel()] = True
+    near, _ = cKDTree(p[np.unique(edges[:-1][pair][sharp])]).query(p, distance_upper_bound=radius)
+    move = on_wall & ~on_cap & np.isfinite(near)
+    w = t[labels == wall]
+    rows = np.concatenate([w[:, 0], w[:, 1], w[:, 2], w[:, 1], w[:, 2], w[:, 0]])
+    cols = np.concatenate([w[:, 1], w[:, 2], w[:, 0], w[:, 0], w[:, 1], w[:, 2]])
+    adj = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(len(p), len(p))).tocsr()
+    adj.data[:] = 1.0  # each neighbour once
+    degree = np.maximum(np.asarray(adj.sum(axis=1)).ravel(), 1.0)[:, None]
+    for _ in range(int(passes)):
+        for step in (0.5, -0.53):
+            p[move] += step * (adj @ p / degree - p)[move]
+    return p, int(move.sum())
 
 
 def layer_heights(layers: int, first: float, growth: float) -> list[float]:
