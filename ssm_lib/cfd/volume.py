@@ -30,6 +30,23 @@ remeshed triangle cuts across a bend tighter than the edge size, it can lie 60-8
 surface it remeshes), gmsh's own normals are tried, then no layers; ``case.json`` records what was
 tried and why (:data:`LAYER_TRIES`).
 
+The second try rounds the wall's creases first (:func:`soften_creases`: where two wall triangles
+meet at more than 45 degrees, 10 Taubin passes over the wall's vertices within two edge sizes).
+Measured on the demo's first case (gmsh 4.15.2, one thread, on a shared, loaded machine): its
+40 inverted prisms sit in one cluster at the brachiocephalic artery's junction with the arch,
+where the input wall folds at up to 115 degrees between triangles, some degenerate. There gmsh's
+remeshed wall itself folds (17 pairs of neighbouring remeshed triangles more than 90 degrees
+apart, up to 180), and normals cannot mend that: vertex normals of the remeshed wall (0-5
+smoothing passes), turned towards each adjacent triangle they made more than 73 degrees with,
+still left 11 vertices with one (up to 139 degrees off), and 37-46 prisms predicted inverted. Refining by curvature (``Mesh.MeshSizeFromCurvature`` 12) made 3.5 times the
+tetrahedra in 155 s and 66 inverted prisms; smoothing the normals over a 1.5 mm ball of the
+input instead of 5 rings left 29. With the creases rounded the first case meshes with no
+inverted prism (points moved up to 1.2 mm, the enclosed volume by -0.008 %), at about the
+cost of one try. The rounding is a second try, not the first, because the demo's second case,
+which meshes with layers at once, gets worse when rounded (radius-edge ratio p99 1.244 ->
+1.339, 1.6 % more tetrahedra); rounding along the normals only (no tangential drift) refolds
+the wall and gmsh can no longer parametrise it.
+
 Meshing the volume inside the input triangles as they are (no parametrisation) was measured as
 a fallback and dropped: on the synthetic draws gmsh refused, it either failed too (HXT: "no
 tetrahedra") or took 730 s with a 1st-percentile dihedral angle of 4.7 degrees; TetGen on the
@@ -84,8 +101,13 @@ NORMAL_SMOOTHING = 5
 #: the boundary layers tried in turn while some of their prisms invert (at a crease of the
 #: wall, or where a remeshed triangle cuts across a tight bend), before the volume is meshed
 #: without them: (first layer height as a fraction of the asked one, smoothing passes of the
-#: extrusion normals, None for gmsh's own)
-LAYER_TRIES = ((1.0, NORMAL_SMOOTHING), (1.0, None))
+#: extrusion normals, None for gmsh's own, whether the wall's creases are rounded first by
+#: :func:`soften_creases`)
+LAYER_TRIES = ((1.0, NORMAL_SMOOTHING, False), (1.0, NORMAL_SMOOTHING, True), (1.0, None, False))
+#: before the layered tries, the wall's creases sharper than this (degrees between two wall
+#: triangles) are rounded over this many edge sizes round them, with this many smoothing passes
+#: (:func:`soften_creases`)
+CREASE_ANGLE, CREASE_RADIUS, CREASE_PASSES = 45.0, 2.0, 10
 #: gmsh's 3D algorithms, by number
 ALGORITHMS = {10: "HXT", 1: "Delaunay"}
 
@@ -679,15 +701,24 @@ def tetrahedralize(
     result = None
     first = first_layer or 0.1 * edge_size
     steps = list(LAYER_TRIES) if layers else []
-    steps.append((0.0, None))  # then no layers
+    steps.append((0.0, None, False))  # then no layers
+    softened = None
     while steps:
-        scale, smoothing = steps.pop(0)
+        scale, smoothing, soften = steps.pop(0)
         h = scale * first
         heights = layer_heights(layers, h, growth) if h else []
+        surface, surface_tree = points, tree
+        if soften:  # the wall with its creases rounded
+            if softened is None:
+                softened = soften_creases(
+                    points, tris, labels, wall, CREASE_ANGLE, CREASE_RADIUS * edge_size,
+                    CREASE_PASSES,
+                )[0]  # fmt: skip
+            surface, surface_tree = softened, cKDTree(softened[tris].mean(axis=1))
         with _session(gmsh, threads, optimize, curvature):  # each try from a clean gmsh
             result = _mesh_sizes(
                 gmsh,
-                points,
+                surface,
                 tris,
                 labels,
                 wall,
@@ -696,20 +727,21 @@ def tetrahedralize(
                 edge_size,
                 min_radius,
                 failures,
-                tree,
+                surface_tree,
                 cap_tree,
                 cap_labels,
             )
         if result is None and heights:  # gmsh refused the layers: other ones too
             failures.append("so no boundary layers")
-            steps = [(0.0, None)]
+            steps = [(0.0, None, False)]
         elif result is not None and heights:
             worst = _positive_prism_parts(result[0], result[2])
             if (worst <= 0).any():
                 normals = "gmsh's" if smoothing is None else f"{smoothing}-pass smoothed"
+                normals += " normals of the wall with its creases rounded" if soften else " normals"
                 failures.append(
                     f"{int((worst <= 0).sum())} prisms inverted with a first layer of {h:.3g} mm "
-                    f"along {normals} normals"
+                    f"along {normals}"
                 )
                 result = None
             else:
