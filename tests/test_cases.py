@@ -331,6 +331,14 @@ def test_two_sampled_cases_pass_every_check_read_back_from_their_files(model_fil
             assert len(vm.prisms) == 0 and mesh["mesher_attempts_failed"]
         else:
             assert mesh["boundary_layers"] == 3 and len(vm.prisms) > 0 and len(vm.quads) > 0
+        # the wall was meshed as given (no point moved), or rounded at its creases, and then
+        # the second layered try is the one kept and says how far it moved the wall
+        rounded = any("creases rounded" in n for n in mesh["mesher_attempts_failed"])
+        if mesh["wall_rounded_points"] == 0:
+            assert mesh["wall_rounded_max_mm"] == 0.0
+        else:
+            assert 0 < mesh["wall_rounded_max_mm"] < 3.0 and not rounded
+            assert "smoothed normals" in mesh["mesher_attempts_failed"][0]
         assert (entity[np.isin(kind, [pv.CellType.TETRA, pv.CellType.WEDGE])] == 0).all()
         from ssm_lib.cfd.checks import enclosed_volume
 

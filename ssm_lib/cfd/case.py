@@ -167,6 +167,9 @@ def make_case(
         "mesher": vm.mesher,
         "boundary_layers_asked": int(layers),
         "mesher_attempts_failed": list(vm.notes),
+        # the wall was meshed with its creases rounded: it then differs from surface.vtp there
+        "wall_rounded_points": vm.wall_rounded[0],
+        "wall_rounded_max_mm": round(vm.wall_rounded[1], 4),
     }
     case = {
         "name": name,

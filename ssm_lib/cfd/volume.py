@@ -170,6 +170,9 @@ class VolumeMesh:
         self.edge_size = float("nan")  # the edge size the mesh was made at
         self.layers: tuple[float, ...] = ()  # the boundary layers' cumulative heights (mm)
         self.notes: list[str] = []  # the attempts that failed before this mesh was made
+        # the wall meshed with its creases rounded (soften_creases): the points moved and the
+        # largest move (mm), 0 when the wall is meshed as given
+        self.wall_rounded: tuple[int, float] = (0, 0.0)
 
     def renumbered(self) -> VolumeMesh:
         """The same mesh with its points in reverse Cuthill-McKee order (:func:`locality_order`)
@@ -191,8 +194,8 @@ class VolumeMesh:
         boundary, boundary_ids = sort(self.boundary, self.boundary_ids)
         quads, quad_ids = sort(self.quads, self.quad_ids)
         out = VolumeMesh(self.points[order], tets, boundary, boundary_ids, prisms, quads, quad_ids)
-        out.mesher, out.edge_size, out.layers, out.notes = (
-            self.mesher, self.edge_size, self.layers, list(self.notes),
+        out.mesher, out.edge_size, out.layers, out.notes, out.wall_rounded = (
+            self.mesher, self.edge_size, self.layers, list(self.notes), self.wall_rounded,
         )  # fmt: skip
         return out
 
@@ -715,6 +718,7 @@ def tetrahedralize(
                     CREASE_PASSES,
                 )[0]  # fmt: skip
             surface, surface_tree = softened, cKDTree(softened[tris].mean(axis=1))
+        kept_surface = surface
         with _session(gmsh, threads, optimize, curvature):  # each try from a clean gmsh
             result = _mesh_sizes(
                 gmsh,
@@ -769,4 +773,6 @@ def tetrahedralize(
     vm.edge_size = size
     vm.layers = tuple(heights)
     vm.notes = failures  # what was tried before, and why it was not kept
+    moved = np.linalg.norm(kept_surface - points, axis=1)
+    vm.wall_rounded = (int((moved > 0).sum()), float(moved.max(initial=0.0)))
     return vm
