@@ -148,9 +148,10 @@ def test_interactive_versions_are_plotly_pages(written):
 
 
 def test_figures_of_one_surface_share_a_page_that_carries_it_once(tmp_path):
-    """Two figures drawing the same Mesh3d in different fields share one page: its surface's
-    arrays once, and each figure put together again (its first trace with the surface) is
-    the figure's own plotly JSON; a figure of another surface gets its own plotly page."""
+    """Figures drawing Mesh3d surfaces of the same triangles share one page: each of their
+    arrays of points and triangles once, and each figure put together again (its first trace
+    with its arrays) is the figure's own plotly JSON; a figure of other triangles gets its own
+    plotly page."""
     import json
 
     import plotly.graph_objects as go
@@ -169,27 +170,34 @@ def test_figures_of_one_surface_share_a_page_that_carries_it_once(tmp_path):
         )  # fmt: skip
         return go.Figure([mesh, go.Scatter3d(x=[0, 1], y=[0, 1], z=[0, 1])], {"title": title})
 
-    fields = rng.random((3, 500)).astype(np.float32)
+    fields = rng.random((4, 500)).astype(np.float32)
     figs = {
         "a": surface(p, fields[0], "A"),
         "b": surface(p, fields[1], "B"),
-        "c": surface(p + 1, fields[2], "C"),
+        "c": surface(p + 1, fields[2], "C"),  # the same triangles, moved: shares i, j, k
     }
+    other = rng.integers(0, 500, (900, 3)).astype(np.uint16)
+    figs["d"] = go.Figure(
+        [go.Mesh3d(x=p[:, 0], y=p[:, 1], z=p[:, 2], i=other[:, 0], j=other[:, 1], k=other[:, 2])]
+    )
     records = {k: {"id": k, "title": k.upper(), "files": []} for k in figs}
     _write_html(tmp_path, [(records[k], fig) for k, fig in figs.items()])
     page = records["a"]["shared_html"]
-    assert records["b"]["shared_html"] == page and "shared_html" not in records["c"]
+    assert records["b"]["shared_html"] == records["c"]["shared_html"] == page
+    assert "shared_html" not in records["d"]
     text = (tmp_path / page).read_text()
     blob = text.split('id="figures">', 1)[1].split("</script>", 1)[0]
     carried = json.loads(blob.replace("<\\/", "</"))
-    assert carried["order"] == ["a", "b"]
-    for k in ("a", "b"):
+    assert carried["order"] == ["a", "b", "c"]
+    for k in ("a", "b", "c"):
         data = carried["figures"][k]["data"]
-        data[0] = {**data[0], **carried["shared"]}
+        data[0] = {f: carried["pool"][v["pool"]] if "pool" in v else v for f, v in data[0].items()}
         assert data == json.loads(pio.to_json(figs[k], validate=False))["data"]
         assert f"url={page}#{k}" in (tmp_path / f"{k}.html").read_text()
-    assert text.count(carried["shared"]["x"]["bdata"]) == 1
-    assert "Plotly.newPlot" in (tmp_path / "c.html").read_text()
+    assert len(carried["pool"]) == 9  # a's and b's x, y, z, c's own, and i, j, k: once each
+    for array in carried["pool"].values():
+        assert text.count(array["bdata"]) == 1
+    assert "Plotly.newPlot" in (tmp_path / "d.html").read_text()
     assert (tmp_path / "plotly.min.js").stat().st_size > 1_000_000
 
 

@@ -529,30 +529,36 @@ def write_figures(
     return records
 
 
-#: the fields of a surface trace that the figures of one sample's mesh share
+#: the fields of a surface trace that figures of one sample's mesh share: its points, and its
+#: triangles (the same through stages 02 to 06, which move the points or add fields)
 _GEOMETRY = ("x", "y", "z", "i", "j", "k")
 
 
-def _surface_key(data: list) -> str | None:
-    """A digest of the surface a figure draws first (a Mesh3d's points and triangles), or None
-    when its first trace is not a surface."""
+def _digest(value) -> str:
     import hashlib
     import json
 
+    return hashlib.sha256(json.dumps(value, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def _surface_key(data: list) -> str | None:
+    """A digest of the triangles of the surface a figure draws first (a Mesh3d's i, j, k), or
+    None when its first trace is not a surface."""
     first = data[0] if data else {}
     if first.get("type") != "mesh3d" or not all(f in first for f in _GEOMETRY):
         return None
-    text = json.dumps([first[f] for f in _GEOMETRY], sort_keys=True)
-    return hashlib.sha256(text.encode()).hexdigest()[:12]
+    return _digest([first[f] for f in ("i", "j", "k")])
 
 
 def _write_html(out: Path, pending: Sequence[tuple[dict, Any]]) -> None:
     """Write each figure's interactive page ``<id>.html`` (plotly, with the ``plotly.min.js``
-    beside it) and add it to its record's files. Figures that draw the same surface (Figs.
-    3.9, 3.14, 3.17 and 3.19 draw one sample's scaled parent, each in its own field) share one
-    page, ``surfaces-<digest>.html``, which carries the surface once with a menu of those
+    beside it) and add it to its record's files. Figures that draw surfaces of the same
+    triangles (Figs. 3.4, 3.9, 3.14, 3.17 and 3.19 draw one sample's parent, as parameterised,
+    scaled and with its GSDF, each in its own field) share one page, ``surfaces-<digest>.html``,
+    which carries each of their arrays of points and triangles once, with a menu of those
     figures; each figure's own page then opens that one at it (``#<id>``). On the 24-aorta
-    demo each of those four pages was 1.45 MB, 1.24 MB of it the same surface."""
+    demo each of those five pages was 1.45 to 1.49 MB, 1.24 MB of it points and triangles, of
+    which the five held two sets of points and one of triangles."""
     import json
 
     import plotly.io as pio
@@ -571,14 +577,18 @@ def _write_html(out: Path, pending: Sequence[tuple[dict, Any]]) -> None:
                 rec["files"].append(hp.name)
             continue
         page = f"surfaces-{key}.html"
-        shared = {f: members[0][2]["data"][0][f] for f in _GEOMETRY}
-        figs, order = {}, []
+        pool, figs, order = {}, {}, []
         for rec, _, spec in members:
             data = spec["data"]
-            data[0] = {k: v for k, v in data[0].items() if k not in _GEOMETRY}
+            first = dict(data[0])
+            for f in _GEOMETRY:  # each array once, in the pool, named by its digest
+                name = _digest(first[f])
+                pool.setdefault(name, first[f])
+                first[f] = {"pool": name}
+            data[0] = first
             figs[rec["id"]] = {"title": rec["title"], "data": data, "layout": spec["layout"]}
             order.append(rec["id"])
-        payload = json.dumps({"shared": shared, "figures": figs, "order": order})
+        payload = json.dumps({"pool": pool, "figures": figs, "order": order})
         text = _SURFACES_PAGE.replace("%%DATA%%", payload.replace("</", "<\\/"))
         (out / page).write_text(text, encoding="utf-8")
         for rec, _, _ in members:
@@ -597,8 +607,9 @@ def _write_html(out: Path, pending: Sequence[tuple[dict, Any]]) -> None:
         (out / "plotly.min.js").write_text(get_plotlyjs(), encoding="utf-8")
 
 
-#: the page of figures that share a surface (:func:`_write_html`): the surface's arrays once,
-#: each figure's other traces and layout, a menu, and the figure named by the URL's #fragment
+#: the page of figures that share a surface (:func:`_write_html`): the surfaces' arrays once,
+#: each figure's traces (naming its arrays) and layout, a menu, and the figure named by the
+#: URL's #fragment
 _SURFACES_PAGE = """<!DOCTYPE html>
 <html><head><meta charset="utf-8"><title>figures</title>
 <script src="plotly.min.js"></script>
@@ -621,7 +632,12 @@ _SURFACES_PAGE = """<!DOCTYPE html>
   function show(id) {
     if (!Object.prototype.hasOwnProperty.call(P.figures, id)) id = P.order[0];
     var f = P.figures[id];
-    var data = f.data.map(function (t, n) { return n === 0 ? Object.assign({}, t, P.shared) : t; });
+    var data = f.data.map(function (t, n) {
+      if (n) return t;
+      var u = Object.assign({}, t);  // the surface: its arrays from the pool
+      Object.keys(u).forEach(function (k) { if (u[k] && u[k].pool) u[k] = P.pool[u[k].pool]; });
+      return u;
+    });
     Plotly.react("plot", data, f.layout, {responsive: true});
     pick.value = id;
     document.title = id;
