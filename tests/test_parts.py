@@ -420,3 +420,41 @@ def test_long_text_is_stored_compressed_and_read_back_as_written(tmp_path):
     plain = tmp_path / "plain.nc"
     ds.to_netcdf(plain, engine="netcdf4")
     assert store.size("cohort", key) < 0.6 * plain.stat().st_size
+
+
+def test_a_small_dataset_is_stored_without_hdf5s_overhead_and_reads_back_the_same(tmp_path):
+    """netCDF-4 spends a few kB of HDF5 structure on each variable: a part's small dataset
+    (an aorta's ends: names, roles, centres, a path) is kept as CDF5 when that is smaller, and
+    reads back identical to what its netCDF-4 file held, text (non-ASCII included), int64 and
+    rounded floats; a large one stays netCDF-4 (compressed)."""
+    from ssm_lib.pipeline.parts import SMALL_FILE, as_read, netcdf_encoding
+
+    rng = np.random.default_rng(6)
+    ends = xr.Dataset(
+        {
+            "end_name": ("end", ["root", "descending", "BCA", "LCCA", "LSA"]),
+            "end_role": ("end", ["inlet", "outlet", "outlet", "outlet", "outlet"]),
+            "end_center": (("end", "xyz"), rng.normal(size=(5, 3)), {"units": "mm"}),
+            "end_path_count": ("end", np.array([100, 90, 30, 30, 24], dtype=np.int64)),
+            "end_path": (("path_point", "xyz"), rng.normal(50, 20, (474, 3)), {"units": "mm"}),
+        },
+        attrs={"note": "Ø 25 mm"},
+    )
+    big = xr.Dataset({"points": (("point", "xyz"), rng.normal(100, 30, (40_000, 3)))})
+    store = PartStore(tmp_path)
+    key = sample_key("salt", "s1", {})
+    store.write("cohort", key, "s1", {"ends": ends, "data": big})
+    folder = store.path("cohort", key)
+    assert (folder / "ends.nc").read_bytes()[:4] == b"CDF\x05"
+    assert (folder / "data.nc").read_bytes()[:4] == b"\x89HDF"
+    plain = tmp_path / "ends4.nc"
+    ends.to_netcdf(plain, engine="netcdf4", encoding=netcdf_encoding(ends))
+    assert plain.stat().st_size < SMALL_FILE
+    assert (folder / "ends.nc").stat().st_size < 0.7 * plain.stat().st_size
+    with xr.open_dataset(plain, engine="netcdf4") as f:
+        as_netcdf4 = as_read(f.load())
+    back = store.read("cohort", key, "ends")
+    assert back.identical(as_netcdf4)
+    assert str(back.attrs["note"]) == "Ø 25 mm" and back["end_path_count"].dtype == np.int64
+    big_back = store.read("cohort", key, "data")["points"].values
+    np.testing.assert_allclose(big_back, big["points"].values, rtol=2.0**-ROUNDED_BITS, atol=0)

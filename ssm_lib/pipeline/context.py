@@ -327,18 +327,14 @@ class StageContext:
         """Write ``{name: Dataset}`` as ``<name>.nc`` (netCDF4) and the sample record."""
         import dask
 
-        from ssm_lib.pipeline.parts import netcdf_encoding
+        from ssm_lib.pipeline.parts import write_netcdf
 
         # A variable computed lazily (a dask array, e.g. stage 08's aligned cohort, read from
         # its input one sample at a time) is computed and written chunk by chunk, here, in
         # this thread: never on a cluster, which cannot see the files it reads.
         with dask.config.set(scheduler="synchronous"):
             for name, ds in datasets.items():
-                ds.to_netcdf(
-                    self.out / f"{name}.nc",
-                    engine="netcdf4",
-                    encoding=netcdf_encoding(ds),
-                )
+                write_netcdf(ds, self.out / f"{name}.nc")
         return self._status(samples, failed, None)
 
     def _status(self, samples, failed, computed) -> Path:
