@@ -223,8 +223,9 @@ def test_only_declared_inputs_can_be_read(registry_with_two_entries):
 
 # --------------------------------------------------------------------------- inline display
 def test_show_figures_writes_displays_and_says_what_it_skipped(tmp_path, capsys):
-    """The figures that the inputs allow are written (PNG only) and displayed, each announced by
-    its id and title; one whose input is missing is announced as skipped with the reason."""
+    """The figures that the inputs allow are written (PNG only) and displayed as previews, each
+    announced by its id and title; one whose input is missing is announced as skipped with the
+    reason."""
     inputs = cohort_inputs(n_samples=3, n_xi=16, n_eta=20)
     shown = []
     records = show_figures(
@@ -233,7 +234,13 @@ def test_show_figures_writes_displays_and_says_what_it_skipped(tmp_path, capsys)
     assert [r["id"] for r in records] == ["fig3_26", "fig3_32"]
     assert (tmp_path / "figs" / "fig3_26.png").is_file()
     assert not list((tmp_path / "figs").glob("*.html"))
-    assert len(shown) == 1 and shown[0].filename == str(tmp_path / "figs" / "fig3_26.png")
+    import io
+
+    from PIL import Image
+
+    assert len(shown) == 1 and shown[0].filename is None  # a preview of the 1400 x 1000 figure
+    with Image.open(io.BytesIO(shown[0].data)) as preview:
+        assert preview.size == (900, 643)
     out = capsys.readouterr().out
     assert out.startswith("fig3_26 Variance") and "fig3_32 skipped:" in out
 
