@@ -239,11 +239,11 @@ def concat_parts(parts: Iterable, name: str = "data"):
 #: netCDF's BitRound quantization zeroes the rest of each mantissa, which zlib then stores in
 #: about half the bytes (an aorta's points: 813 kB -> 380 kB). The variable stays float64
 #: and says so itself (netCDF writes its ``_QuantizeBitRoundNumberOfSignificantBits``).
-#: Rounding is idempotent: a value read back and stored again is stored unchanged.
+#: Rounding is idempotent: a value read back and stored again is stored unchanged. The model
+#: (stage 09) is rounded too: its modes are then orthonormal to 4e-9 and rebuild each training
+#: shape of the 24-aorta demo within 4e-6 mm (5e-12 mm stored exactly), in 3.3 MB, not 7.2.
 ROUNDED_BITS = 23
-#: smaller arrays (per-sample scalars, transforms, loops' few points) are stored exactly. The
-#: model (stage 09) is rounded too: its modes are then orthonormal to 4e-9 and rebuild each
-#: training shape of the 24-aorta demo within 4e-6 mm (1e-11 mm exactly), in 3.3 MB, not 7.2
+#: smaller arrays (per-sample scalars, transforms, loops' few points) are stored exactly
 ROUNDED_SIZE = 1024
 ROUNDED_ATTR = "_QuantizeBitRoundNumberOfSignificantBits"
 
