@@ -253,12 +253,14 @@ ROUNDED_ATTR = "_QuantizeBitRoundNumberOfSignificantBits"
 PACKED_TEXT = 4096
 
 
+def _is_text(var) -> bool:
+    """Whether a variable holds strings only."""
+    return all(isinstance(x, str) for x in np.asarray(var.values).flat)
+
+
 def _characters(var) -> int:
     """The characters of a text variable (0 when it holds anything but strings)."""
-    values = np.asarray(var.values).ravel()
-    if not all(isinstance(x, str) for x in values):
-        return 0
-    return sum(len(x) for x in values)
+    return sum(len(x) for x in np.asarray(var.values).flat) if _is_text(var) else 0
 
 
 def netcdf_encoding(ds, rounded: bool = True) -> dict:
@@ -342,7 +344,7 @@ def as_read(ds):
         dtype = var.attrs.pop(DTYPE_ATTR, None)
         if dtype is not None:
             ds[name] = var.astype(np.dtype(str(dtype)))
-        elif var.dtype == object and var.size and all(isinstance(x, str) for x in var.values.flat):
+        elif var.dtype == object and var.size and _is_text(var):
             ds[name] = var.astype(str)  # a CDF5 file's text, as netCDF-4's reads (numpy str)
     return ds
 

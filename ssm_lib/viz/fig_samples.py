@@ -119,7 +119,8 @@ def fig_parametric_plane(
         cx, cy = _inset_centre(tri, loops, colour.get("facecolors"))
         w, h = side[2] * size[0] / (sx * zoom), side[3] * size[1] / (sy * zoom)
         inset = fig.add_axes(side)
-        inset.tripcolor(tri, **colour, **edges)
+        near, part = _within(tri, colour, (cx - w, cx + w), (cy - h, cy + h))  # and round it
+        inset.tripcolor(near, **part, **edges)
         _plot_loops(inset, loops)
         inset.set_xlim(cx - w / 2, cx + w / 2)
         inset.set_ylim(cy - h / 2, cy + h / 2)
@@ -127,6 +128,19 @@ def fig_parametric_plane(
         inset.set_xlabel("xi (rad)")
         ax.indicate_inset_zoom(inset, edgecolor="0.2")
     return FigureOutput(fig)
+
+
+def _within(tri, colour: dict, xs, ys):
+    """(the triangles of ``tri`` with a corner within the box ``xs`` x ``ys``, ``colour`` for
+    them): an inset draws those only, not all of them clipped."""
+    from matplotlib.tri import Triangulation
+
+    x, y = tri.x[tri.triangles], tri.y[tri.triangles]
+    keep = ((x >= xs[0]) & (x <= xs[1]) & (y >= ys[0]) & (y <= ys[1])).any(axis=1)
+    part = dict(colour)
+    if "facecolors" in part:
+        part["facecolors"] = np.asarray(part["facecolors"])[keep]
+    return Triangulation(tri.x, tri.y, tri.triangles[keep]), part
 
 
 def _inset_centre(tri, loops, patches) -> tuple[float, float]:
