@@ -38,8 +38,9 @@ where the input wall folds at up to 115 degrees between triangles, some degenera
 remeshed wall itself folds (17 pairs of neighbouring remeshed triangles more than 90 degrees
 apart, up to 180), and normals cannot mend that: vertex normals of the remeshed wall (0-5
 smoothing passes), turned towards each adjacent triangle they made more than 73 degrees with,
-still left 11 vertices with one (up to 139 degrees off), and 37-46 prisms predicted inverted. Refining by curvature (``Mesh.MeshSizeFromCurvature`` 12) made 3.5 times the
-tetrahedra in 155 s and 66 inverted prisms; smoothing the normals over a 1.5 mm ball of the
+still left 11 vertices with one (up to 139 degrees off), and 37-46 prisms predicted inverted.
+Refining by curvature (``Mesh.MeshSizeFromCurvature`` 12) made 3.5 times the tetrahedra in
+155 s and 66 inverted prisms; smoothing the normals over a 1.5 mm ball of the
 input instead of 5 rings left 29. With the creases rounded the first case meshes with no
 inverted prism (points moved up to 1.2 mm, the enclosed volume by -0.008 %), at about the
 cost of one try. The rounding is a second try, not the first, because the demo's second case,

@@ -487,8 +487,8 @@ def _whole_panel(surf, slots, title: str) -> dict:
 def _whole_rebuilt(model_ds: xr.Dataset, recon_ds: xr.Dataset, max_samples: int):
     """(sample, rows (n_vertex, 4)) of the first ``max_samples`` training samples rebuilt from
     all the model's modes, parent rows then head-vessel rows: stage 11's stored shapes where it
-    stored them (``reconstruction`` and ``vessel_reconstruction``), else the model's mean plus
-    the sample's scores times the modes, over each row's feature weights, exactly."""
+    stored them (``reconstruction`` and ``vessel_reconstruction``), else from the model's
+    scores (:meth:`ShapeModel.inverse_transform`), exactly."""
     if "vessel_reconstruction" in recon_ds:
         most = recon_ds["kept_modes"].values.max()
         sdim = _shape_sample_dim(recon_ds["reconstruction"])
@@ -499,12 +499,11 @@ def _whole_rebuilt(model_ds: xr.Dataset, recon_ds: xr.Dataset, max_samples: int)
         for i, sid in enumerate(recon_ds[sdim].values[:max_samples]):
             yield str(sid), np.vstack([parent[i], vessels[i]])
         return
-    mean = model_ds["mean"].transpose("vertex", "feature").values
-    modes = model_ds["components"].transpose("mode", "vertex", "feature").values
-    weight = model_ds["weight"].transpose("vertex", "feature").values  # each row's features'
-    scores = model_ds["scores"].transpose("sample", "mode").values
-    for i, sid in enumerate(model_ds["sample"].values[:max_samples]):
-        yield str(sid), mean + np.tensordot(scores[i], modes, axes=1) / weight
+    from ssm_lib.shape.model import ShapeModel
+
+    scores = model_ds["scores"].transpose("sample", "mode").values[:max_samples]
+    shapes = ShapeModel.from_dataset(model_ds).inverse_transform(scores)
+    yield from zip((str(s) for s in model_ds["sample"].values[:max_samples]), shapes)
 
 
 def fig_whole_reconstructions(
@@ -516,7 +515,8 @@ def fig_whole_reconstructions(
     size=(1600, 1600),
 ) -> FigureOutput:
     """Each training sample's whole surface (parent and head vessels, one surface) rebuilt from
-    all the model's modes (:func:`_whole_rebuilt`), the first ``max_samples``; with stage 11's ``whole`` dataset each title
+    all the model's modes (:func:`_whole_rebuilt`), the first ``max_samples``; with stage
+    11's ``whole`` dataset each title
     gives the mean and 95th-percentile distance (mm) to the sample's own input."""
     import json
 

@@ -58,7 +58,8 @@ def reconstruction_dataset(
     sample's shape from its first n modes is the model's mean plus its first n scores times the
     modes, which is how the figures rebuild it from stage 09's entry, exactly, when it is not
     stored: stored, 16 samples' shapes were 6.8 MB of the 24-aorta demo's registry, each a
-    copy of what the model already holds. ``dense`` is :class:`ssm_lib.io.dataset.Dense` (the aligned cohort); for a
+    copy of what the model already holds. ``dense`` is :class:`ssm_lib.io.dataset.Dense`
+    (the aligned cohort); for a
     whole-aorta model ``shapes`` are the model's
     (:func:`ssm_lib.pipeline.steps.pca.shapes_of_model`), and the vessels' rows rebuilt go to
     ``vessel_reconstruction(shape_sample, kept_modes, vessel_row, feature)`` (x, y, z,
