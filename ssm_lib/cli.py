@@ -115,6 +115,7 @@ def cmd_run(args) -> int:
         max_failures=args.max_failures,
         reports=args.reports,
         verbose=args.verbose,
+        parallel_stages=args.parallel_stages,
     )
     print(run_summary(reg, done, args.reports))
     return 0
@@ -439,6 +440,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=-1,
         metavar="K",
         help="stop when more than K samples fail (default: no limit)",
+    )
+    p.add_argument(
+        "--parallel-stages",
+        type=int,
+        default=2,
+        metavar="N",
+        help="run up to N stages at once when their inputs are made (default 2; 1: one after "
+        "the other); they share the dask workers",
     )
     p.add_argument(
         "--reports",

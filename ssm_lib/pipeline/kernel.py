@@ -149,6 +149,74 @@ def kernel_manager_class(verbose: bool = False, kernel: _Kernel | None = None):
     return StageKernelManager
 
 
+class NotebookRun:
+    """One stage notebook's ``papermill.execute_notebook`` of ``source`` into ``output`` (the
+    kernel's stderr, with the progress bars, streams to ``stderr`` unless None).
+
+    :meth:`run` executes it in the calling thread, which must not be the main one (see the
+    module docstring); the main thread stops it with :meth:`interrupt`, then :meth:`kill`.
+    :meth:`run` raises what papermill raises, or :class:`StageInterrupted` once stopped."""
+
+    def __init__(
+        self,
+        source,
+        output: str,
+        *,
+        parameters: dict,
+        cwd: str,
+        stage: str,
+        stderr=None,
+        verbose: bool = False,
+    ):
+        self.source, self.output, self.parameters, self.cwd = source, output, parameters, cwd
+        self.stage, self.verbose = stage, verbose
+        self.stderr = stderr if stderr is None or isinstance(stderr, _Stream) else _Stream(stderr)
+        self.kernel = _Kernel()
+
+    def run(self) -> None:
+        import papermill as pm
+
+        try:
+            pm.execute_notebook(
+                self.source,
+                self.output,
+                parameters=self.parameters,
+                progress_bar=False,
+                cwd=self.cwd,
+                stderr_file=self.stderr,
+                kernel_manager_class=kernel_manager_class(self.verbose, self.kernel),
+                on_cell_execute=self.kernel.refuse_cell,
+            )
+        except BaseException:
+            if self.kernel.stopping:
+                raise StageInterrupted(
+                    f"during stage {self.stage}: its entry was not written"
+                ) from None
+            raise
+
+    def interrupt(self) -> None:
+        """SIGINT to the kernel alone; no cell starts after it."""
+        self.kernel.interrupt()
+
+    def kill(self) -> None:
+        """SIGKILL to the kernel's process group (the kernel and what it started)."""
+        self.kernel.kill()
+
+
+def stop_runs(runs, done: threading.Event | None, grace: float = GRACE_SECONDS) -> None:
+    """Stop notebook runs in order (module docstring): interrupt each, wait until ``done`` is
+    set (at most ``grace`` seconds; a second Ctrl-C skips it), then kill what is left."""
+    for r in runs:
+        r.interrupt()
+    if done is not None:
+        try:
+            done.wait(grace)
+        except KeyboardInterrupt:
+            pass  # a second Ctrl-C: do not wait for the clusters to close
+    for r in runs:
+        r.kill()
+
+
 def execute_notebook(
     source,
     output: str,
@@ -160,27 +228,18 @@ def execute_notebook(
     verbose: bool = False,
     grace: float = GRACE_SECONDS,
 ) -> None:
-    """``papermill.execute_notebook`` of ``source`` into ``output`` (the kernel's stderr, with
-    the progress bars, streams to ``stderr`` unless None); raises what papermill raises, or
-    :class:`StageInterrupted` on Ctrl-C once the kernel and its workers are gone."""
-    import papermill as pm
-
-    kernel = _Kernel()
+    """:class:`NotebookRun` of one notebook from the main thread: it runs in a helper thread,
+    and Ctrl-C stops it (raising :class:`StageInterrupted` once the kernel and its workers are
+    gone); otherwise raises what papermill raises."""
+    nb = NotebookRun(
+        source, output, parameters=parameters, cwd=cwd, stage=stage, stderr=stderr,
+        verbose=verbose,
+    )  # fmt: skip
     outcome: dict[str, BaseException] = {}
-    stream = _Stream(stderr) if stderr is not None else None
 
     def work() -> None:
         try:
-            pm.execute_notebook(
-                source,
-                output,
-                parameters=parameters,
-                progress_bar=False,
-                cwd=cwd,
-                stderr_file=stream,
-                kernel_manager_class=kernel_manager_class(verbose, kernel),
-                on_cell_execute=kernel.refuse_cell,
-            )
+            nb.run()
         except BaseException as exc:  # noqa: BLE001 -- handed to the main thread
             outcome["error"] = exc
         finally:
@@ -196,15 +255,10 @@ def execute_notebook(
         while not done.wait(0.2):
             pass
     except KeyboardInterrupt:
-        kernel.interrupt()
-        try:
-            done.wait(grace)
-        except KeyboardInterrupt:
-            pass  # a second Ctrl-C: do not wait for the cluster to close
-        kernel.kill()
+        stop_runs([nb], done, grace)
         done.wait(10.0)
-        if stream is not None:
-            stream.end_line()
+        if nb.stderr is not None:
+            nb.stderr.end_line()
         raise StageInterrupted(f"during stage {stage}: its entry was not written") from None
     if "error" in outcome:
         raise outcome["error"]

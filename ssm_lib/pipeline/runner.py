@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import shutil
 import sys
+import threading
 import time
 from contextlib import ExitStack
 from dataclasses import dataclass
@@ -214,59 +215,172 @@ def run(
     log=print,
     progress: bool = True,
     verbose: bool = False,
+    parallel_stages: int = 2,
 ) -> list[tuple[str, str, str]]:
-    """Run the pipeline; returns (stage, id, "ran" | "fresh") per stage. A stage whose entry
-    exists is not run; ``<stage>/latest`` points at this run's entry afterwards. Each sample a
-    stage refused is logged in one line with its reason. ``verbose`` shows all the kernels and
-    dask print, library warnings included (:mod:`ssm_lib.pipeline.console`). With ``workers``
-    and no ``scheduler``, one local dask cluster serves every stage of the run."""
+    """Run the pipeline; returns (stage, id, "ran" | "fresh") per stage, in the stage table's
+    order. A stage whose entry exists is not run; ``<stage>/latest`` points at this run's entry
+    afterwards. Each sample a stage refused is logged in one line with its reason. ``verbose``
+    shows all the kernels and dask print, library warnings included
+    (:mod:`ssm_lib.pipeline.console`). With ``workers`` and no ``scheduler``, one local dask
+    cluster serves every stage of the run.
+
+    Up to ``parallel_stages`` stages whose inputs are all made run at the same time (1: one
+    after the other), started in the table's order; their tasks share the run's dask workers.
+    Only the first of them to start shows its progress bars. After a stage fails no other
+    starts, those running end, and the failure is raised."""
+    if parallel_stages < 1:
+        raise PipelineError(f"parallel_stages={parallel_stages}: at least 1 stage must run")
     with ExitStack() as cluster:
-        return _run(
-            params, registry, until, workers, scheduler, max_failures, reports, stages, log,
-            progress, verbose, cluster,
-        )  # fmt: skip
+        return _Run(
+            registry, workers, scheduler, max_failures, reports, log, progress, verbose, cluster
+        ).all(plan(params, until, stages), parallel_stages)
 
 
-def _run(
-    params, registry, until, workers, scheduler, max_failures, reports, stages, log, progress,
-    verbose, cluster: ExitStack,
-) -> list[tuple[str, str, str]]:  # fmt: skip
-    import papermill as pm
+class _Run:
+    """One ``ssm run``: the stages it starts, each in a thread of its own, and what they share
+    (the registry, the dask cluster, the console)."""
 
-    from ssm_lib.pipeline.kernel import execute_notebook
+    def __init__(
+        self, registry, workers, scheduler, max_failures, reports, log, progress, verbose,
+        cluster: ExitStack,
+    ):  # fmt: skip
+        from ssm_lib.pipeline.kernel import _Stream
 
-    done = []
-    writable = registry.writable()
-    local = ""  # the address of this run's one LocalCluster, started when a stage first runs
-    for p in plan(params, until, stages):
-        name = p.stage.name
-        if registry.exists(name, p.id):
-            try:  # reused only when whole: a changed byte must not spread downstream
-                entry = registry.checked_entry(name, p.id)
-            except CorruptEntryError as exc:
-                raise PipelineError(str(exc)) from None
-            if writable:
-                registry.set_ref(name, "latest", p.id)
-            if reports is not None:
-                _publish(entry.path, reports, p.stage.publish)
-            log(f"{name}: fresh ({p.id}), not run")
-            for line in refusal_lines(name, entry.failed):
-                log(line)
-            done.append((name, p.id, "fresh"))
-            continue
+        self.registry, self.workers, self.scheduler = registry, workers, scheduler
+        self.max_failures, self.reports, self.progress = max_failures, reports, progress
+        self.verbose, self.cluster = verbose, cluster
+        self.writable = registry.writable()
+        self.local = ""  # the address of the run's one LocalCluster, started when first needed
+        self.bars = _Stream(sys.stderr) if progress else None
+        self.bars_owner: str | None = None  # the stage whose progress bars stream now
+        self._log, self._lock = log, threading.Lock()
+        self.runs: dict[str, object] = {}  # stage -> its NotebookRun, while it runs
+        self.stopping = False  # Ctrl-C came: a stage starting now stops at once
+
+    def log(self, line: str) -> None:
+        with self._lock:
+            if self.bars is not None:
+                self.bars.end_line()  # not in the middle of another stage's progress bar
+            self._log(line)
+
+    def all(self, planned: list[Planned], parallel: int) -> list[tuple[str, str, str]]:
+        state: dict[str, tuple[str, str, str]] = {}  # stage -> (stage, id, "ran" | "fresh")
+        pending = list(planned)
+        threads: dict[str, threading.Thread] = {}
+        outcome: dict[str, BaseException] = {}
+        changed = threading.Event()  # a stage thread ended
+        error: BaseException | None = None
+
+        def work(p: Planned) -> None:
+            try:
+                state[p.stage.name] = self.stage(p)
+            except BaseException as exc:  # noqa: BLE001 -- handed to the main thread
+                outcome[p.stage.name] = exc
+            finally:
+                changed.set()
+
+        try:
+            while pending or threads:
+                for p in list(pending):
+                    if error is not None or len(threads) >= parallel:
+                        break
+                    if not all(i in state for i in p.stage.inputs):
+                        continue  # an input is still being made
+                    pending.remove(p)
+                    try:
+                        if self.fresh(p):
+                            state[p.stage.name] = (p.stage.name, p.id, "fresh")
+                            continue
+                        self.prepare(p)
+                    except (PipelineError, RegistryError) as exc:
+                        error = exc
+                        break
+                    t = threading.Thread(target=work, args=(p,), name=f"stage-{p.stage.name}")
+                    threads[p.stage.name] = t
+                    t.start()
+                if error is not None and not threads:
+                    break
+                if not threads:
+                    if pending:  # cannot happen with a table whose inputs come first
+                        raise PipelineError(f"stages {[p.stage.name for p in pending]} wait")
+                    break
+                # an Event, not Thread.join: see ssm_lib.pipeline.kernel.execute_notebook
+                changed.wait(0.2)
+                changed.clear()
+                for name in [n for n, t in threads.items() if not t.is_alive()]:
+                    del threads[name]
+                    if name in outcome and error is None:
+                        error = outcome[name]
+        except KeyboardInterrupt:
+            self.stop(threads, changed)
+        if error is not None:
+            raise error
+        done = [state[p.stage.name] for p in planned]
+        if done and all(s == "fresh" for _, _, s in done):
+            self.log("nothing changed: no stage ran")
+        return done
+
+    def stop(self, threads: dict[str, threading.Thread], changed: threading.Event) -> None:
+        """Ctrl-C: stop every running stage (``ssm_lib.pipeline.kernel.stop_runs``) and raise
+        StageInterrupted naming them; their entries are not written."""
+        from ssm_lib.pipeline.kernel import StageInterrupted, stop_runs
+
+        self.stopping = True
+        names = list(threads)
+        all_done = threading.Event()
+
+        def watch() -> None:
+            for t in list(threads.values()):
+                t.join()
+            all_done.set()
+
+        threading.Thread(target=watch, daemon=True).start()
+        stop_runs([self.runs[n] for n in names if n in self.runs], all_done)
+        all_done.wait(10.0)
+        if self.bars is not None:
+            self.bars.end_line()
+        which = (
+            f"stage {names[0]}: its entry was"
+            if len(names) == 1
+            else f"stages {', '.join(names)}: their entries were"
+        )
+        raise StageInterrupted(f"during {which} not written") from None
+
+    def fresh(self, p: Planned) -> bool:
+        """Whether ``p``'s entry exists (checked whole, then reused); logged."""
+        name, registry = p.stage.name, self.registry
+        if not registry.exists(name, p.id):
+            return False
+        try:  # reused only when whole: a changed byte must not spread downstream
+            entry = registry.checked_entry(name, p.id)
+        except CorruptEntryError as exc:
+            raise PipelineError(str(exc)) from None
+        if self.writable:
+            registry.set_ref(name, "latest", p.id)
+        if self.reports is not None:
+            _publish(entry.path, self.reports, p.stage.publish)
+        self.log(f"{name}: fresh ({p.id}), not run")
+        for line in refusal_lines(name, entry.failed):
+            self.log(line)
+        return True
+
+    def prepare(self, p: Planned) -> None:
+        """What must hold before ``p`` runs (raises PipelineError), and the run's cluster."""
+        import papermill as pm
+
+        name, registry = p.stage.name, self.registry
         if registry.incomplete(name, p.id):
             raise PipelineError(
                 f"[{name}] entry {p.id} is corrupt (its folder {registry.entry_path(name, p.id)} "
                 "has no meta.json): delete it or run ssm registry verify --repair"
             )
-        if not writable:
+        if not self.writable:
             raise PipelineError(
                 f"[{name}] the registry {registry.root} is read-only: stage "
                 f"{name} must run ({p.id} is not in it) and cannot be written; "
                 "use a writable registry (--registry DIR)"
             )
-        source = load_notebook(p.stage.path)  # a .py percent script, as a notebook
-        declared = set(pm.inspect_notebook(source))
+        declared = set(pm.inspect_notebook(load_notebook(p.stage.path)))
         unknown = (set(p.run_parameters) | set(RUN_SETTINGS)) - declared
         if unknown:
             raise PipelineError(
@@ -274,76 +388,100 @@ def _run(
                 f"{sorted(unknown)}: its parameters cell and the stage table "
                 "must agree"
             )
-        if workers and not scheduler and not local:
+        if self.workers and not self.scheduler and not self.local:
             from ssm_lib.pipeline.console import kernel_env
             from ssm_lib.pipeline.parallel import local_cluster
 
-            local = cluster.enter_context(local_cluster(int(workers), kernel_env(verbose)))
-        log(f"{name}: running {p.stage.notebook} -> {name}/{p.id}")
+            self.local = self.cluster.enter_context(
+                local_cluster(int(self.workers), kernel_env(self.verbose))
+            )
+
+    def stage(self, p: Planned) -> tuple[str, str, str]:
+        """Run ``p``'s notebook into its entry (in the stage's own thread)."""
+        import papermill as pm
+
+        from ssm_lib.pipeline.kernel import NotebookRun
+
+        name, registry, reports = p.stage.name, self.registry, self.reports
+        with self._lock:
+            bars = None
+            if self.bars is not None and self.bars_owner is None:
+                bars, self.bars_owner = self.bars, name
+        self.log(f"{name}: running {p.stage.notebook} -> {name}/{p.id}")
         t0 = time.perf_counter()
-        with registry.writer(
-            name,
-            p.id,
-            parameters=p.parameters,
-            inputs=p.inputs,
-            code_hash=p.code_hash,
-            code=p.code.record(),
-        ) as w:
-            executed = w.path / "notebook.ipynb"
-            if p.stage.per_sample:
-                (w.path / PLAN_FILE).write_text(
-                    json.dumps({"sample_salt": p.stage.salt(p.run_parameters, p.code_hash)})
-                )
-            settings = {
-                "registry_dir": str(registry.root),
-                "output_dir": str(w.path),
-                "input_ids": json.dumps(p.inputs),
-                "workers": int(workers),
-                "scheduler": scheduler or local,
-                "max_failures": int(max_failures),
-            }
-            try:
+        try:
+            with registry.writer(
+                name,
+                p.id,
+                parameters=p.parameters,
+                inputs=p.inputs,
+                code_hash=p.code_hash,
+                code=p.code.record(),
+            ) as w:
+                executed = w.path / "notebook.ipynb"
+                if p.stage.per_sample:
+                    (w.path / PLAN_FILE).write_text(
+                        json.dumps({"sample_salt": p.stage.salt(p.run_parameters, p.code_hash)})
+                    )
+                settings = {
+                    "registry_dir": str(registry.root),
+                    "output_dir": str(w.path),
+                    "input_ids": json.dumps(p.inputs),
+                    "workers": int(self.workers),
+                    "scheduler": self.scheduler or self.local,
+                    "max_failures": int(self.max_failures),
+                }
                 # The notebook's stderr (its per-sample tqdm bars) streams to ours as it runs;
-                # Ctrl-C stops the kernel and its workers and raises StageInterrupted.
-                execute_notebook(
-                    source,
+                # Ctrl-C stops the kernel and its workers (Run.stop).
+                nb = NotebookRun(
+                    load_notebook(p.stage.path),  # a .py percent script, as a notebook
                     str(executed),
                     parameters={**p.run_parameters, **settings},
                     cwd=str(w.path),
                     stage=name,
-                    stderr=sys.stderr if progress else None,
-                    verbose=verbose,
+                    stderr=bars,
+                    verbose=self.verbose,
                 )
-            except pm.PapermillExecutionError as exc:
-                if reports is not None:
-                    failed_copy = reports / f"{p.stage.path.stem}.failed.ipynb"
-                    failed_copy.parent.mkdir(parents=True, exist_ok=True)
-                    shutil.copyfile(executed, failed_copy)
-                    where = f"\nthe executed notebook is {failed_copy}"
-                else:
-                    where = ""
-                # Our own errors already say what failed and what to do; others keep their type.
-                what = exc.evalue if exc.ename in USER_ERRORS else f"{exc.ename}: {exc.evalue}"
-                raise PipelineError(f"stage {name} failed: {what}{where}") from None
-            canonical_notebook(
-                executed,
-                {
-                    str(w.path): f"$REGISTRY/{name}/{p.id}",
-                    str(registry.root): "$REGISTRY",
-                    **({local: "$LOCAL_CLUSTER"} if local else {}),
-                },
-            )
-            status_path = w.path / STATUS_FILE
-            if not status_path.is_file():
-                raise PipelineError(
-                    f"stage {name}: its notebook wrote no output (no "
-                    f"{STATUS_FILE}); it must end with StageContext.write"
+                self.runs[name] = nb
+                if self.stopping:  # Ctrl-C came while this stage started
+                    nb.interrupt()
+                try:
+                    nb.run()
+                except pm.PapermillExecutionError as exc:
+                    if reports is not None:
+                        failed_copy = reports / f"{p.stage.path.stem}.failed.ipynb"
+                        failed_copy.parent.mkdir(parents=True, exist_ok=True)
+                        shutil.copyfile(executed, failed_copy)
+                        where = f"\nthe executed notebook is {failed_copy}"
+                    else:
+                        where = ""
+                    # Our own errors already say what failed and what to do; others keep
+                    # their type.
+                    what = exc.evalue if exc.ename in USER_ERRORS else f"{exc.ename}: {exc.evalue}"
+                    raise PipelineError(f"stage {name} failed: {what}{where}") from None
+                canonical_notebook(
+                    executed,
+                    {
+                        str(w.path): f"$REGISTRY/{name}/{p.id}",
+                        str(registry.root): "$REGISTRY",
+                        **({self.local: "$LOCAL_CLUSTER"} if self.local else {}),
+                    },
                 )
-            status = json.loads(status_path.read_text())
-            status_path.unlink()
-            (w.path / PLAN_FILE).unlink(missing_ok=True)
-            w.samples, w.failed = status["samples"], status["failed"]
-            w.computed = status.get("computed")
+                status_path = w.path / STATUS_FILE
+                if not status_path.is_file():
+                    raise PipelineError(
+                        f"stage {name}: its notebook wrote no output (no "
+                        f"{STATUS_FILE}); it must end with StageContext.write"
+                    )
+                status = json.loads(status_path.read_text())
+                status_path.unlink()
+                (w.path / PLAN_FILE).unlink(missing_ok=True)
+                w.samples, w.failed = status["samples"], status["failed"]
+                w.computed = status.get("computed")
+        finally:
+            with self._lock:
+                if self.bars_owner == name:
+                    self.bars_owner = None
         if reports is not None:
             _export_html(w.entry.path / "notebook.ipynb", reports / f"{p.stage.path.stem}.html")
             _publish(w.entry.path, reports, p.stage.publish)
@@ -359,16 +497,13 @@ def _run(
             if w.reused
             else ""
         )
-        log(
+        self.log(
             f"{name}: done in {time.perf_counter() - t0:.1f} s ({len(w.samples)} samples"
             f"{failed}){kept}"
         )
         for line in refusal_lines(name, w.failed):
-            log(line)
-        done.append((name, p.id, "ran"))
-    if done and all(state == "fresh" for _, _, state in done):
-        log("nothing changed: no stage ran")
-    return done
+            self.log(line)
+        return (name, p.id, "ran")
 
 
 def refusal_lines(stage: str, failed: dict[str, str]) -> list[str]:
