@@ -179,10 +179,12 @@ class NotebookRun:
         try:
             pm.execute_notebook(
                 self.source,
-                self.output,
+                os.path.abspath(self.output),
                 parameters=self.parameters,
                 progress_bar=False,
-                cwd=self.cwd,
+                # the kernel starts in cwd (nbclient's resources path); papermill's own cwd=
+                # would chdir this whole process, which another stage's thread shares
+                resources={"metadata": {"path": os.path.abspath(self.cwd)}},
                 stderr_file=self.stderr,
                 kernel_manager_class=kernel_manager_class(self.verbose, self.kernel),
                 on_cell_execute=self.kernel.refuse_cell,

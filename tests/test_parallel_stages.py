@@ -1,0 +1,154 @@
+"""`ssm run --parallel-stages`: stages whose inputs are made run at the same time, each kernel in
+its own entry's folder, with the entries a one-after-the-other run writes; a failing stage lets the
+running ones end and starts no other."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import nbformat
+import pytest
+
+from ssm_lib.pipeline.registry import Registry
+from ssm_lib.pipeline.runner import PipelineError, resolve_parameters, run
+from ssm_lib.pipeline.stages import RUN_SETTINGS, Stage
+
+
+def _notebook(path: Path, body: str) -> None:
+    settings = "\n".join(
+        f"{k}: {type(v).__name__} = {v!r}  # run setting" for k, v in RUN_SETTINGS.items()
+    )
+    nb = nbformat.v4.new_notebook()
+    nb.cells = [
+        nbformat.v4.new_code_cell(
+            "meet: str = ''  # a toy parameter\nfail: bool = False  # a toy parameter\n"
+            "wait: float = 0.0  # a toy parameter\n" + settings,
+            metadata={"tags": ["parameters"]},
+        ),
+        nbformat.v4.new_code_cell(
+            "import os, time\nfrom pathlib import Path\nimport numpy as np, xarray as xr\n"
+            "from ssm_lib.pipeline.context import StageContext\n" + body
+        ),
+    ]
+    nb.metadata["kernelspec"] = {
+        "name": "python3",
+        "display_name": "Python 3",
+        "language": "python",
+    }
+    nbformat.write(nb, path)
+
+
+# A sibling stage: says it started (a file in `meet`), waits at most `wait` seconds for the other
+# one's file, records
+# whether it met it and the kernel's working folder, and fails if asked to.
+SIBLING = """
+ctx = StageContext(STAGE, registry_dir, output_dir, input_ids)
+ds = ctx.load('cohort')
+folder = Path(meet)
+(folder / STAGE).write_text('started')
+deadline = time.monotonic() + wait
+while not (folder / OTHER).exists() and time.monotonic() < deadline:
+    time.sleep(0.05)
+met = (folder / OTHER).exists()
+if fail:
+    raise RuntimeError(STAGE + ' fails on purpose')
+ds = ds.assign_attrs(met=int(met), cwd=os.getcwd(), output_dir=output_dir)
+ctx.write({'data': ds}, list(ds['sample'].values), {})
+"""
+
+
+@pytest.fixture
+def siblings(tmp_path):
+    """cohort, then parent and parameterize (both reading cohort only), then branches (reading
+    parent)."""
+    paths = {n: tmp_path / f"{n}.ipynb" for n in ("cohort", "parent", "parameterize", "branches")}
+    _notebook(
+        paths["cohort"],
+        "ctx = StageContext('cohort', registry_dir, output_dir, input_ids)\n"
+        "ds = xr.Dataset({'v': ('sample', np.arange(2.0))}, coords={'sample': ['sA', 'sB']})\n"
+        "ctx.write({'data': ds}, list(ds['sample'].values), {})",
+    )
+    for name, other in (("parent", "parameterize"), ("parameterize", "parent")):
+        _notebook(
+            paths[name],
+            f"STAGE, OTHER = {name!r}, {other!r}\n" + SIBLING,
+        )
+    _notebook(
+        paths["branches"],
+        "ctx = StageContext('branches', registry_dir, output_dir, input_ids)\n"
+        "ds = ctx.load('parent')\nctx.write({'data': ds}, list(ds['sample'].values), {})",
+    )
+    defaults = {"meet": "", "fail": False, "wait": 0.0}
+    stages = {
+        "cohort": Stage("cohort", str(paths["cohort"]), (), dict(defaults), "toy"),
+        "parent": Stage("parent", str(paths["parent"]), ("cohort",), dict(defaults), "toy"),
+        "parameterize": Stage(
+            "parameterize", str(paths["parameterize"]), ("cohort",), dict(defaults), "toy"
+        ),
+        "branches": Stage("branches", str(paths["branches"]), ("parent",), dict(defaults), "toy"),
+    }
+
+    def go(name: str, parallel: int, fail: str = "", wait: float = 120.0):
+        """Run into registry ``tmp_path/name``; siblings wait ``wait`` s for each other."""
+        meet = tmp_path / "meet"  # one path (a parameter: in the ids), emptied for each run
+        shutil.rmtree(meet, ignore_errors=True)
+        meet.mkdir()
+        over = {s: {"meet": str(meet), "fail": s == fail, "wait": wait} for s in stages}
+        reg = Registry(tmp_path / name)
+        done = run(
+            resolve_parameters(over, stages),
+            registry=reg,
+            workers=0,
+            reports=None,
+            stages=stages,
+            log=lambda *_: None,
+            parallel_stages=parallel,
+        )
+        return reg, done
+
+    go.root = tmp_path
+    return go
+
+
+@pytest.mark.slow
+def test_independent_stages_run_at_the_same_time_each_in_its_own_folder(siblings):
+    """With 2 parallel stages, parent and parameterize (inputs: cohort only) meet: each saw the
+    other's start file while it waited. Each kernel worked in its own entry's temporary folder
+    (papermill's cwd= would have moved the whole runner process between them)."""
+    reg, done = siblings("together", 2)
+    assert [s for s, _, state in done] == ["cohort", "parent", "parameterize", "branches"]
+    assert {state for _, _, state in done} == {"ran"}
+    for stage in ("parent", "parameterize"):
+        attrs = reg.entry(stage, "latest").open_dataset("data").attrs
+        assert attrs["met"] == 1, f"{stage} ran alone"
+        assert attrs["cwd"] == attrs["output_dir"], f"{stage}'s kernel ran in {attrs['cwd']}"
+
+
+@pytest.mark.slow
+def test_one_stage_at_a_time_gives_the_same_entries(siblings):
+    """--parallel-stages 1 runs the table in order: parent waits out its 1 s alone, and the
+    stages, ids and values are the concurrent run's."""
+    reg2, done2 = siblings("together", 2, wait=1.0)
+    reg1, done1 = siblings("alone", 1, wait=1.0)
+    assert done1 == done2  # the same stages, ids and states, in table order
+    # parent ran first, and alone; parameterize, after it, found its file
+    assert reg1.entry("parent", "latest").open_dataset("data").attrs["met"] == 0
+    for stage in ("parent", "parameterize"):
+        a = reg1.entry(stage, "latest").open_dataset("data")
+        b = reg2.entry(stage, "latest").open_dataset("data")
+        assert (a["v"].values == b["v"].values).all()
+
+
+@pytest.mark.slow
+def test_a_failing_stage_lets_its_sibling_end_and_starts_no_other(siblings):
+    """parameterize fails while parent runs: parent's entry is written whole, branches (after
+    parent) does not start, nothing is left half-written, and the failure names parameterize."""
+    with pytest.raises(PipelineError, match="stage parameterize failed: .*fails on purpose"):
+        siblings("failing", 2, fail="parameterize")
+    reg = Registry(siblings.root / "failing")
+    assert reg.entry("parent", "latest").open_dataset("data").attrs["met"] == 1
+    assert reg.get_ref("parameterize", "latest") is None
+    assert reg.get_ref("branches", "latest") is None
+    assert reg.ids("branches") == [] and reg.ids("parameterize") == []
+    assert not [p for p in (reg.root / ".tmp").iterdir() if p.is_dir()]
