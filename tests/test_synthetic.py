@@ -294,3 +294,32 @@ def test_invalid_params_raise():
         make_aorta(AortaParams(descending_length=50.0))
     with pytest.raises(ValueError, match="unknown"):
         AortaParams.from_dict({"arch_widht": 3.0})
+
+
+@pytest.mark.parametrize("i", [0, 4])  # sample 4 of the cohort is bovine
+def test_banded_field_gives_the_contour_of_the_field_everywhere(i):
+    """The grid field is evaluated exactly only near its zero (``_BAND_SPACINGS`` h, judged on
+    every second point), elsewhere given its sign: flying edges must then make, point for point
+    and triangle for triangle, the contour of the field evaluated at every grid point."""
+    p = S.cohort_params(24, seed=0)[i]
+    assert p.variant == ("bovine" if i == 4 else "normal")
+    rng = np.random.default_rng(p.seed)
+    _, tubes, *_ = S._build(p, rng)
+    state = rng.bit_generator.state
+    img = S._grid_field(p, tubes, rng)
+    dims = np.array(img.dimensions)
+    lo, h = np.array(img.origin), p.grid_spacing
+    # the same grid (the origin's jitter comes from the same generator state)
+    rng.bit_generator.state = state
+    assert np.allclose(lo, np.min([t.lo for t in tubes], axis=0) + rng.uniform(0.0, h, 3))
+    every = np.indices(dims).reshape(3, -1).T
+    full = S._field_at(every, lo, h, tubes, S._tube_blocks(tubes, lo, h, dims), p.blend_radius)
+    ref = img.copy()
+    ref.point_data["f"] = full.reshape(tuple(dims)).ravel(order="F")
+    banded = np.asarray(img.point_data["f"])
+    assert (np.sign(banded) == np.sign(ref.point_data["f"])).all()
+    assert (banded != ref.point_data["f"]).mean() > 0.05  # the shortcut was taken
+    a = img.contour([0.0], scalars="f", method="flying_edges")
+    b = ref.contour([0.0], scalars="f", method="flying_edges")
+    assert a.n_points > 10_000
+    assert np.array_equal(a.points, b.points) and np.array_equal(a.faces, b.faces)

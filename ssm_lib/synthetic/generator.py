@@ -544,23 +544,72 @@ def _build(params: AortaParams, rng: np.random.Generator):
     return Rw, tubes, centerlines, ends, exits, L
 
 
+#: the grid's union field is evaluated exactly where it may be within this many grid spacings
+#: of zero (judged on every second grid point); elsewhere only its sign matters to the contour
+_BAND_SPACINGS = 6.0
+
+
+def _tube_blocks(tubes: list[_Tube], lo: np.ndarray, h: float, dims: np.ndarray):
+    """Each tube's box of grid indices [i0, i1) per axis: where its distance is evaluated."""
+    return [
+        (
+            np.array([max(0, int(math.floor((t.lo[i] - lo[i]) / h))) for i in range(3)]),
+            np.array([min(dims[i], int(math.ceil((t.hi[i] - lo[i]) / h)) + 1) for i in range(3)]),
+        )
+        for t in tubes
+    ]
+
+
+def _field_at(idx: np.ndarray, lo, h, tubes, blocks, k) -> np.ndarray:
+    """The union field at grid points ``idx`` (n, 3) ints: the smooth minimum, tube after
+    tube, of each tube's distance where the point lies in that tube's box, ``far`` in none.
+    Point by point the same arithmetic as on the whole grid, so the same values."""
+    F = np.full(len(idx), tubes[0].far)
+    p = lo + h * idx
+    for n, (t, (i0, i1)) in enumerate(zip(tubes, blocks)):
+        inside = np.nonzero(np.all((idx >= i0) & (idx < i1), axis=1))[0]
+        f, _ = t.evaluate(p[inside])
+        F[inside] = f if n == 0 else _smin(F[inside], f, k)[0]
+    return F
+
+
 def _grid_field(params: AortaParams, tubes: list[_Tube], rng: np.random.Generator) -> pv.ImageData:
+    """The union field on the marching grid, for flying edges.
+
+    Flying edges reads a grid point's value only through its sign, except at the two ends of an
+    edge the zero crossing cuts, and there |f| < h. The field is therefore evaluated first on
+    every second grid point along each axis; where all eight of the surrounding coarse points
+    are at least ``_BAND_SPACINGS`` h from zero (the field is a distance, about 1-Lipschitz, and
+    a grid point lies within sqrt(3) h of one of them), it takes its coarse neighbour's sign
+    times ``far``; everywhere else it is evaluated exactly. The contour is then that of the
+    field evaluated at every point (tests/test_synthetic.py checks it point for point), from a
+    fifth of the evaluations.
+    """
     h = params.grid_spacing
     lo = np.min([t.lo for t in tubes], axis=0) + rng.uniform(0.0, h, 3)
     hi = np.max([t.hi for t in tubes], axis=0)
     dims = np.ceil((hi - lo) / h).astype(int) + 1
-    axes = [lo[i] + h * np.arange(dims[i]) for i in range(3)]
-    F = np.full(tuple(dims), tubes[0].far)
     k = params.blend_radius
-    for n, t in enumerate(tubes):
-        i0 = [max(0, int(math.floor((t.lo[i] - lo[i]) / h))) for i in range(3)]
-        i1 = [min(dims[i], int(math.ceil((t.hi[i] - lo[i]) / h)) + 1) for i in range(3)]
-        sub = np.meshgrid(*[axes[i][i0[i] : i1[i]] for i in range(3)], indexing="ij")
-        p = np.column_stack([c.ravel() for c in sub])
-        f, _ = t.evaluate(p)
-        f = f.reshape(sub[0].shape)
-        block = (slice(i0[0], i1[0]), slice(i0[1], i1[1]), slice(i0[2], i1[2]))
-        F[block] = f if n == 0 else _smin(F[block], f, k)[0]
+    blocks = _tube_blocks(tubes, lo, h, dims)
+    far = tubes[0].far
+
+    # every second grid point
+    coarse_dims = (dims + 1) // 2
+    ci = np.indices(coarse_dims).reshape(3, -1).T * 2
+    Fc = _field_at(ci, lo, h, tubes, blocks, k).reshape(tuple(coarse_dims))
+    # the smallest |f| at the corners of each coarse cell (the last cell repeats its face)
+    A = np.abs(Fc)
+    near = A.copy()
+    for axis in range(3):
+        nxt = np.concatenate([np.take(near, range(1, near.shape[axis]), axis=axis),
+                              np.take(near, [-1], axis=axis)], axis=axis)  # fmt: skip
+        near = np.minimum(near, nxt)
+    # each grid point, its coarse cell (lower corner)
+    cell = tuple(np.arange(dims[i]) // 2 for i in range(3))
+    band = near[np.ix_(*cell)] < _BAND_SPACINGS * h
+    F = np.where(Fc[np.ix_(*cell)] < 0, -far, far)
+    fine = np.argwhere(band)
+    F[band] = _field_at(fine, lo, h, tubes, blocks, k)
     img = pv.ImageData(dimensions=tuple(int(d) for d in dims), spacing=(h, h, h), origin=tuple(lo))
     img.point_data["f"] = F.ravel(order="F")
     return img
