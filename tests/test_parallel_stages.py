@@ -4,7 +4,12 @@ running ones end and starts no other."""
 
 from __future__ import annotations
 
+import os
 import shutil
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import nbformat
@@ -23,7 +28,8 @@ def _notebook(path: Path, body: str) -> None:
     nb.cells = [
         nbformat.v4.new_code_cell(
             "meet: str = ''  # a toy parameter\nfail: bool = False  # a toy parameter\n"
-            "wait: float = 0.0  # a toy parameter\n" + settings,
+            "wait: float = 0.0  # a toy parameter\nhold: float = 0.0  # a toy parameter\n"
+            + settings,
             metadata={"tags": ["parameters"]},
         ),
         nbformat.v4.new_code_cell(
@@ -40,7 +46,7 @@ def _notebook(path: Path, body: str) -> None:
 
 
 # A sibling stage: says it started (a file in `meet`), waits at most `wait` seconds for the other
-# one's file, records
+# one's file, holds on for `hold` seconds, records
 # whether it met it and the kernel's working folder, and fails if asked to.
 SIBLING = """
 ctx = StageContext(STAGE, registry_dir, output_dir, input_ids)
@@ -51,6 +57,7 @@ deadline = time.monotonic() + wait
 while not (folder / OTHER).exists() and time.monotonic() < deadline:
     time.sleep(0.05)
 met = (folder / OTHER).exists()
+time.sleep(hold)
 if fail:
     raise RuntimeError(STAGE + ' fails on purpose')
 ds = ds.assign_attrs(met=int(met), cwd=os.getcwd(), output_dir=output_dir)
@@ -79,7 +86,7 @@ def siblings(tmp_path):
         "ctx = StageContext('branches', registry_dir, output_dir, input_ids)\n"
         "ds = ctx.load('parent')\nctx.write({'data': ds}, list(ds['sample'].values), {})",
     )
-    defaults = {"meet": "", "fail": False, "wait": 0.0}
+    defaults = {"meet": "", "fail": False, "wait": 0.0, "hold": 0.0}
     stages = {
         "cohort": Stage("cohort", str(paths["cohort"]), (), dict(defaults), "toy"),
         "parent": Stage("parent", str(paths["parent"]), ("cohort",), dict(defaults), "toy"),
@@ -151,4 +158,64 @@ def test_a_failing_stage_lets_its_sibling_end_and_starts_no_other(siblings):
     assert reg.get_ref("parameterize", "latest") is None
     assert reg.get_ref("branches", "latest") is None
     assert reg.ids("branches") == [] and reg.ids("parameterize") == []
+    assert not [p for p in (reg.root / ".tmp").iterdir() if p.is_dir()]
+
+
+DRIVER = """
+import sys
+from ssm_lib.pipeline.registry import Registry
+from ssm_lib.pipeline.runner import resolve_parameters, run
+from ssm_lib.pipeline.stages import Stage
+
+folder, meet = sys.argv[1], sys.argv[2]
+defaults = {"meet": "", "fail": False, "wait": 0.0, "hold": 0.0}
+stages = {
+    "cohort": Stage("cohort", folder + "/cohort.ipynb", (), dict(defaults), "toy"),
+    "parent": Stage("parent", folder + "/parent.ipynb", ("cohort",), dict(defaults), "toy"),
+    "parameterize": Stage(
+        "parameterize", folder + "/parameterize.ipynb", ("cohort",), dict(defaults), "toy"
+    ),
+}
+over = {s: {"meet": meet, "wait": 60.0, "hold": 600.0} for s in stages}
+try:
+    run(resolve_parameters(over, stages), registry=Registry(folder + "/reg"), workers=0,
+        reports=None, stages=stages, log=print, parallel_stages=2)
+except KeyboardInterrupt as exc:  # as ssm_lib.cli says it
+    print("interrupted", exc, file=sys.stderr)
+    sys.exit(130)
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="needs /proc to follow the processes")
+def test_ctrl_c_stops_both_running_stages_and_writes_neither(siblings, tmp_path):
+    """Ctrl-C while parent and parameterize both run (met, and holding on for 10 minutes): one
+    line naming both, exit 130, neither entry written, no kernel left."""
+    from test_run_output import _alive, _as_a_terminal_job, _descendants
+
+    meet = tmp_path / "held"
+    meet.mkdir()
+    (tmp_path / "driver.py").write_text(DRIVER)
+    proc = subprocess.Popen(
+        [sys.executable, str(tmp_path / "driver.py"), str(tmp_path), str(meet)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+        preexec_fn=_as_a_terminal_job,
+    )
+    deadline = time.time() + 300
+    while not ((meet / "parent").exists() and (meet / "parameterize").exists()):
+        assert proc.poll() is None and time.time() < deadline, proc.communicate()
+        time.sleep(0.2)
+    below = _descendants(proc.pid)
+    assert len(below) >= 2, below  # the two kernels
+    os.killpg(proc.pid, signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    assert "interrupted during stages parent, parameterize: their entries were not written" in err
+    time.sleep(1.0)
+    assert [pid for pid in below if _alive(pid)] == []
+    reg = Registry(tmp_path / "reg")
+    assert reg.ids("parent") == [] and reg.ids("parameterize") == []
     assert not [p for p in (reg.root / ".tmp").iterdir() if p.is_dir()]
