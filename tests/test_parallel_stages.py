@@ -96,12 +96,16 @@ def siblings(tmp_path):
         "branches": Stage("branches", str(paths["branches"]), ("parent",), dict(defaults), "toy"),
     }
 
-    def go(name: str, parallel: int, fail: str = "", wait: float = 120.0):
-        """Run into registry ``tmp_path/name``; siblings wait ``wait`` s for each other."""
+    def go(name: str, parallel: int, fail: str = "", wait: float = 120.0, hold: str = ""):
+        """Run into registry ``tmp_path/name``; siblings wait ``wait`` s for each other, and
+        stage ``hold`` holds on for 5 s after."""
         meet = tmp_path / "meet"  # one path (a parameter: in the ids), emptied for each run
         shutil.rmtree(meet, ignore_errors=True)
         meet.mkdir()
-        over = {s: {"meet": str(meet), "fail": s == fail, "wait": wait} for s in stages}
+        over = {
+            s: {"meet": str(meet), "fail": s == fail, "wait": wait, "hold": 5.0 * (s == hold)}
+            for s in stages
+        }
         reg = Registry(tmp_path / name)
         done = run(
             resolve_parameters(over, stages),
@@ -149,10 +153,11 @@ def test_one_stage_at_a_time_gives_the_same_entries(siblings):
 
 @pytest.mark.slow
 def test_a_failing_stage_lets_its_sibling_end_and_starts_no_other(siblings):
-    """parameterize fails while parent runs: parent's entry is written whole, branches (after
-    parent) does not start, nothing is left half-written, and the failure names parameterize."""
+    """parameterize fails while parent runs (parent holds on 5 s after they met): parent's
+    entry is written whole, branches (after parent) does not start, nothing is left
+    half-written, and the failure names parameterize."""
     with pytest.raises(PipelineError, match="stage parameterize failed: .*fails on purpose"):
-        siblings("failing", 2, fail="parameterize")
+        siblings("failing", 2, fail="parameterize", hold="parent")
     reg = Registry(siblings.root / "failing")
     assert reg.entry("parent", "latest").open_dataset("data").attrs["met"] == 1
     assert reg.get_ref("parameterize", "latest") is None
@@ -219,3 +224,38 @@ def test_ctrl_c_stops_both_running_stages_and_writes_neither(siblings, tmp_path)
     reg = Registry(tmp_path / "reg")
     assert reg.ids("parent") == [] and reg.ids("parameterize") == []
     assert not [p for p in (reg.root / ".tmp").iterdir() if p.is_dir()]
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="needs /proc to follow the processes")
+def test_kernels_started_ahead_look_fresh_and_none_is_left(siblings, monkeypatch):
+    """Each stage after the first runs in a kernel started ahead, its imports done: its notebook
+    still counts its cells from 1 (the warm-up is not in the kernel's history), it works in its
+    entry's folder (the first test), and once the run ends no kernel of it is left, the spare
+    started for a next stage included."""
+    from test_run_output import _alive, _descendants
+
+    from ssm_lib.pipeline import kernel
+
+    warm = []
+    take = kernel.SpareKernel.take
+
+    def counted(self, *a):
+        km = take(self, *a)
+        warm.append(km is not None)
+        return km
+
+    monkeypatch.setattr(kernel.SpareKernel, "take", counted)
+    reg, done = siblings("counted", 2, wait=1.0)
+    assert warm == [True] * 4  # every stage ran in a kernel started ahead
+    for stage in ("cohort", "parent", "parameterize", "branches"):
+        nb = nbformat.read(reg.entry(stage, "latest").path / "notebook.ipynb", as_version=4)
+        counts = [c.execution_count for c in nb.cells if c.cell_type == "code"]
+        assert counts == list(range(1, len(counts) + 1)), (stage, counts)
+    time.sleep(1.0)
+    kernels = [
+        pid
+        for pid in _descendants(os.getpid())
+        if _alive(pid) and b"ipykernel" in Path(f"/proc/{pid}/cmdline").read_bytes()
+    ]
+    assert kernels == []

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import os
 import signal
+import sys
 import threading
 
 from ssm_lib.pipeline.console import QUIET_KERNEL_ARGUMENTS, kernel_env
@@ -102,7 +103,7 @@ class _Stream:
             self.flush()
 
 
-def kernel_manager_class(verbose: bool = False, kernel: _Kernel | None = None):
+def kernel_manager_class(verbose: bool = False, kernel: _Kernel | None = None, warm=None):
     """The kernel manager papermill starts a stage kernel with (``kernel_manager_class=``):
 
     - CurveZMQ-encrypted channels (``transport_encryption="auto"``: when the kernelspec declares
@@ -114,7 +115,9 @@ def kernel_manager_class(verbose: bool = False, kernel: _Kernel | None = None):
       interrupts explicitly (:func:`execute_notebook`);
     - unless verbose, :func:`ssm_lib.pipeline.console.quiet_kernel_logging` run at the kernel's
       start (its ``exec_lines``);
-    - the kernel's process reported to ``kernel`` once started.
+    - the kernel's process reported to ``kernel`` once started;
+    - with ``warm`` (a kernel manager whose kernel runs, :class:`SpareKernel`), that manager:
+      nbclient then finds its kernel started, and shuts it down at the end as its own.
     """
     from jupyter_client import AsyncKernelManager
     from traitlets import default
@@ -146,7 +149,120 @@ def kernel_manager_class(verbose: bool = False, kernel: _Kernel | None = None):
             if not self._shutting_down_quietly:
                 await super()._async_interrupt_kernel()
 
+    if warm is not None:
+
+        class WarmKernelManager(StageKernelManager):
+            def __new__(cls, *args, **kw):  # warm is no instance of cls: not initialised again
+                return warm
+
+        return WarmKernelManager
     return StageKernelManager
+
+
+#: what a kernel started ahead imports while the stage before it runs: what every stage notebook
+#: imports first, 1 to 2 s a kernel
+WARM_IMPORTS = (
+    "import numpy, scipy, pandas, xarray, pyvista, distributed, netCDF4\n"
+    "import ssm_lib.pipeline.context, ssm_lib.pipeline.parallel, ssm_lib.viz.notebook"
+)
+#: nbclient's own extra argument to an IPython kernel (its ``ipython_hist_file``)
+_NO_HISTORY_FILE = "--HistoryManager.hist_file=:memory:"
+
+
+def _blocking_client(km):
+    from jupyter_client import BlockingKernelClient
+
+    # as km.client() makes its own (asynchronous) client, CurveZMQ keys as bytes
+    kw = dict(km.get_connection_info(session=True), connection_file=km.connection_file, parent=km)
+    for key in ("curve_publickey", "curve_secretkey"):
+        if isinstance(kw.get(key), str):
+            kw[key] = kw[key].encode("ascii")
+    kc = BlockingKernelClient(**kw)
+    kc.start_channels()
+    return kc
+
+
+class SpareKernel:
+    """A stage kernel started ahead of its stage, in a helper thread, with
+    :data:`WARM_IMPORTS` done (without entering the kernel's history: the notebook's execution
+    counts start at 1 as in a fresh kernel). :meth:`take` hands it to one stage."""
+
+    def __init__(self, verbose: bool = False, timeout: float = 120.0):
+        self.verbose, self.timeout = verbose, timeout
+        self.km = None
+        self._taken = False
+        self._thread = threading.Thread(target=self._start, name="spare-kernel", daemon=True)
+        self._thread.start()
+
+    def _start(self) -> None:
+        from jupyter_core.utils import run_sync
+
+        km = kernel_manager_class(self.verbose)(kernel_name="python3")
+        try:
+            run_sync(km.start_kernel)(extra_arguments=[_NO_HISTORY_FILE])
+            kc = _blocking_client(km)
+            try:
+                kc.wait_for_ready(timeout=self.timeout)
+                reply = kc.execute_interactive(
+                    WARM_IMPORTS, store_history=False, timeout=self.timeout,
+                    output_hook=self._shown,
+                )  # fmt: skip
+            finally:
+                kc.stop_channels()
+            if reply["content"]["status"] != "ok":
+                raise RuntimeError("the warm-up imports failed")
+            self.km = km
+        except Exception:  # noqa: BLE001 -- no spare: the stage starts its own kernel
+            self._shutdown(km)
+
+    def _shown(self, msg) -> None:
+        """With verbose, what the warm-up imports print (library warnings) goes to stderr, as a
+        notebook's would; otherwise nowhere."""
+        if self.verbose and msg["msg_type"] == "stream":
+            sys.stderr.write(msg["content"]["text"])
+
+    def take(self, kernel: _Kernel, cwd: str):
+        """The started kernel's manager, in ``cwd`` now and reported to ``kernel``; None if it
+        could not be started (the stage then starts a kernel of its own)."""
+        self._thread.join()
+        km, self.km, self._taken = self.km, None, True
+        if km is None:
+            return None
+        try:
+            kc = _blocking_client(km)
+            try:
+                reply = kc.execute_interactive(
+                    f"import os as _os; _os.chdir({cwd!r}); del _os", store_history=False,
+                    timeout=self.timeout, output_hook=lambda msg: None,
+                )  # fmt: skip
+            finally:
+                kc.stop_channels()
+            if reply["content"]["status"] != "ok":
+                raise RuntimeError(f"the kernel could not work in {cwd}")
+        except Exception:  # noqa: BLE001
+            self._shutdown(km)
+            return None
+        process = getattr(km.provisioner, "process", None)
+        if process is not None:
+            kernel.started(process.pid, getattr(km.provisioner, "pgid", None))
+        return km
+
+    def kill(self) -> None:
+        """Stop the kernel unless taken (it may still be starting: waits for that)."""
+        self._thread.join()
+        km, self.km = self.km, None
+        if km is not None:
+            self._shutdown(km)
+
+    @staticmethod
+    def _shutdown(km) -> None:
+        from jupyter_core.utils import run_sync
+
+        try:
+            if km.has_kernel:
+                run_sync(km.shutdown_kernel)(now=True)
+        except Exception:  # noqa: BLE001 -- gone already
+            pass
 
 
 class NotebookRun:
@@ -154,7 +270,8 @@ class NotebookRun:
     kernel's stderr, with the progress bars, streams to ``stderr`` unless None).
 
     :meth:`run` executes it in the calling thread, which must not be the main one (see the
-    module docstring); the main thread stops it with :meth:`interrupt`, then :meth:`kill`.
+    module docstring); the main thread stops it with :meth:`interrupt`, then :meth:`kill`. With
+    ``spare``, the notebook runs in that kernel (started ahead) when it could be started.
     :meth:`run` raises what papermill raises, or :class:`StageInterrupted` once stopped."""
 
     def __init__(
@@ -167,8 +284,10 @@ class NotebookRun:
         stage: str,
         stderr=None,
         verbose: bool = False,
+        spare: SpareKernel | None = None,
     ):
         self.source, self.output, self.parameters, self.cwd = source, output, parameters, cwd
+        self.spare = spare
         self.stage, self.verbose = stage, verbose
         self.stderr = stderr if stderr is None or isinstance(stderr, _Stream) else _Stream(stderr)
         self.kernel = _Kernel()
@@ -177,6 +296,7 @@ class NotebookRun:
         import papermill as pm
 
         try:
+            warm = self.spare.take(self.kernel, os.path.abspath(self.cwd)) if self.spare else None
             pm.execute_notebook(
                 self.source,
                 os.path.abspath(self.output),
@@ -186,7 +306,7 @@ class NotebookRun:
                 # would chdir this whole process, which another stage's thread shares
                 resources={"metadata": {"path": os.path.abspath(self.cwd)}},
                 stderr_file=self.stderr,
-                kernel_manager_class=kernel_manager_class(self.verbose, self.kernel),
+                kernel_manager_class=kernel_manager_class(self.verbose, self.kernel, warm),
                 on_cell_execute=self.kernel.refuse_cell,
             )
         except BaseException:

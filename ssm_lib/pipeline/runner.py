@@ -255,6 +255,7 @@ class _Run:
         self.bars_owner: str | None = None  # the stage whose progress bars stream now
         self._log, self._lock = log, threading.Lock()
         self.runs: dict[str, object] = {}  # stage -> its NotebookRun, while it runs
+        self.spare = None  # a kernel started ahead for the next stage (kernel.SpareKernel)
         self.stopping = False  # Ctrl-C came: a stage starting now stops at once
 
     def log(self, line: str) -> None:
@@ -307,10 +308,10 @@ class _Run:
                 # an Event, not Thread.join: see ssm_lib.pipeline.kernel.execute_notebook
                 changed.wait(0.2)
                 changed.clear()
+                if error is None and outcome:  # failed, though its thread may not have ended
+                    error = next(iter(outcome.values()))
                 for name in [n for n, t in threads.items() if not t.is_alive()]:
                     del threads[name]
-                    if name in outcome and error is None:
-                        error = outcome[name]
         except KeyboardInterrupt:
             self.stop(threads, changed)
         if error is not None:
@@ -388,6 +389,7 @@ class _Run:
                 f"{sorted(unknown)}: its parameters cell and the stage table "
                 "must agree"
             )
+        self._spare()  # the first stage's kernel starts while the cluster does
         if self.workers and not self.scheduler and not self.local:
             from ssm_lib.pipeline.console import kernel_env
             from ssm_lib.pipeline.parallel import local_cluster
@@ -395,6 +397,20 @@ class _Run:
             self.local = self.cluster.enter_context(
                 local_cluster(int(self.workers), kernel_env(self.verbose))
             )
+
+    def _spare(self, take: bool = False):
+        """Start a kernel ahead when none is starting (its kill on the run's way out); with
+        ``take``, hand the one started to the caller and start the next."""
+        from ssm_lib.pipeline.kernel import SpareKernel
+
+        with self._lock:
+            if self.stopping:
+                return None
+            taken = self.spare if take else None
+            if take or self.spare is None:
+                self.spare = SpareKernel(self.verbose)
+                self.cluster.callback(self.spare.kill)
+            return taken
 
     def stage(self, p: Planned) -> tuple[str, str, str]:
         """Run ``p``'s notebook into its entry (in the stage's own thread)."""
@@ -441,6 +457,7 @@ class _Run:
                     stage=name,
                     stderr=bars,
                     verbose=self.verbose,
+                    spare=self._spare(take=True),  # started while earlier stages ran
                 )
                 self.runs[name] = nb
                 if self.stopping:  # Ctrl-C came while this stage started
