@@ -256,6 +256,7 @@ class _Run:
         self._log, self._lock = log, threading.Lock()
         self.runs: dict[str, object] = {}  # stage -> its NotebookRun, while it runs
         self.spare = None  # a kernel started ahead for the next stage (kernel.SpareKernel)
+        self.to_start = 0  # stages of the run not started yet
         self.stopping = False  # Ctrl-C came: a stage starting now stops at once
 
     def log(self, line: str) -> None:
@@ -288,6 +289,7 @@ class _Run:
                     if not all(i in state for i in p.stage.inputs):
                         continue  # an input is still being made
                     pending.remove(p)
+                    self.to_start = len(pending)
                     try:
                         if self.fresh(p):
                             state[p.stage.name] = (p.stage.name, p.id, "fresh")
@@ -400,14 +402,16 @@ class _Run:
 
     def _spare(self, take: bool = False):
         """Start a kernel ahead when none is starting (its kill on the run's way out); with
-        ``take``, hand the one started to the caller and start the next."""
+        ``take``, hand the one started to the caller and start the next if a stage is left."""
         from ssm_lib.pipeline.kernel import SpareKernel
 
         with self._lock:
             if self.stopping:
                 return None
             taken = self.spare if take else None
-            if take or self.spare is None:
+            if take:
+                self.spare = None
+            if self.spare is None and (self.to_start or not take):
                 self.spare = SpareKernel(self.verbose)
                 self.cluster.callback(self.spare.kill)
             return taken
