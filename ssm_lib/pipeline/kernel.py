@@ -339,24 +339,12 @@ def stop_runs(runs, done: threading.Event | None, grace: float = GRACE_SECONDS) 
         r.kill()
 
 
-def execute_notebook(
-    source,
-    output: str,
-    *,
-    parameters: dict,
-    cwd: str,
-    stage: str,
-    stderr=None,
-    verbose: bool = False,
-    grace: float = GRACE_SECONDS,
-) -> None:
-    """:class:`NotebookRun` of one notebook from the main thread: it runs in a helper thread,
-    and Ctrl-C stops it (raising :class:`StageInterrupted` once the kernel and its workers are
-    gone); otherwise raises what papermill raises."""
-    nb = NotebookRun(
-        source, output, parameters=parameters, cwd=cwd, stage=stage, stderr=stderr,
-        verbose=verbose,
-    )  # fmt: skip
+def execute_notebook(source, output: str, *, grace: float = GRACE_SECONDS, **kw) -> None:
+    """:class:`NotebookRun` of one notebook (``kw``: its keywords) from the main thread: it runs
+    in a helper thread, and Ctrl-C stops it (raising :class:`StageInterrupted` once the kernel
+    and its workers are gone); otherwise raises what papermill raises."""
+    nb = NotebookRun(source, output, **kw)
+    stage = nb.stage
     outcome: dict[str, BaseException] = {}
 
     def work() -> None:
