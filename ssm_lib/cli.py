@@ -91,7 +91,8 @@ def _run_parameters(args) -> dict:
 
 
 def cmd_run(args) -> int:
-    """Run the pipeline's stage notebooks in order (papermill), each into its registry entry;
+    """Run the pipeline's stage notebooks (papermill), each into its registry entry, a stage as
+    soon as the stages it reads are made (up to --parallel-stages at once, in the table's order);
     a stage whose entry exists (same parameters, inputs and code) is not run again. Each refused
     sample is named in one line with its reason; the run ends with what it made (per stage the
     samples in and refused, the model's first variances, the reports)."""

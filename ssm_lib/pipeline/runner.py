@@ -229,7 +229,10 @@ def run(
     Only the first of them to start shows its progress bars. After a stage fails no other
     starts, those running end, and the failure is raised."""
     if parallel_stages < 1:
-        raise PipelineError(f"parallel_stages={parallel_stages}: at least 1 stage must run")
+        raise PipelineError(
+            f"--parallel-stages {parallel_stages}: give at least 1 (1 runs the stages one after "
+            "the other)"
+        )
     with ExitStack() as cluster:
         return _Run(
             registry, workers, scheduler, max_failures, reports, log, progress, verbose, cluster
