@@ -159,8 +159,9 @@ def kernel_manager_class(verbose: bool = False, kernel: _Kernel | None = None, w
     return StageKernelManager
 
 
-#: what a kernel started ahead imports while the stage before it runs: what every stage notebook
-#: imports first, 1 to 2 s a kernel
+#: what a kernel started ahead imports while the stage before it runs: what the stage notebooks
+#: import first (numpy, scipy, pandas, xarray, ssm_lib's pipeline) and what most of them import
+#: when they read their inputs, map their samples or draw (netCDF4, distributed, pyvista)
 WARM_IMPORTS = (
     "import numpy, scipy, pandas, xarray, pyvista, distributed, netCDF4\n"
     "import ssm_lib.pipeline.context, ssm_lib.pipeline.parallel, ssm_lib.viz.notebook"
@@ -169,17 +170,28 @@ WARM_IMPORTS = (
 _NO_HISTORY_FILE = "--HistoryManager.hist_file=:memory:"
 
 
-def _blocking_client(km):
+def _execute_quietly(km, code: str, timeout: float, shown=None) -> None:
+    """Run ``code`` in ``km``'s kernel outside its history (the notebook's execution counts then
+    start at 1, as in a fresh kernel), through a blocking client of its own; its output goes to
+    ``shown`` (default nowhere). Raises RuntimeError if the code fails."""
     from jupyter_client import BlockingKernelClient
 
-    # as km.client() makes its own (asynchronous) client, CurveZMQ keys as bytes
+    # as km.client() makes its own (asynchronous) client: the CurveZMQ keys as bytes
     kw = dict(km.get_connection_info(session=True), connection_file=km.connection_file, parent=km)
     for key in ("curve_publickey", "curve_secretkey"):
         if isinstance(kw.get(key), str):
             kw[key] = kw[key].encode("ascii")
     kc = BlockingKernelClient(**kw)
     kc.start_channels()
-    return kc
+    try:
+        kc.wait_for_ready(timeout=timeout)
+        reply = kc.execute_interactive(
+            code, store_history=False, timeout=timeout, output_hook=shown or (lambda msg: None)
+        )
+    finally:
+        kc.stop_channels()
+    if reply["content"]["status"] != "ok":
+        raise RuntimeError(f"the kernel could not run {code!r}")
 
 
 class SpareKernel:
@@ -190,7 +202,6 @@ class SpareKernel:
     def __init__(self, verbose: bool = False, timeout: float = 120.0):
         self.verbose, self.timeout = verbose, timeout
         self.km = None
-        self._taken = False
         self._thread = threading.Thread(target=self._start, name="spare-kernel", daemon=True)
         self._thread.start()
 
@@ -200,17 +211,7 @@ class SpareKernel:
         km = kernel_manager_class(self.verbose)(kernel_name="python3")
         try:
             run_sync(km.start_kernel)(extra_arguments=[_NO_HISTORY_FILE])
-            kc = _blocking_client(km)
-            try:
-                kc.wait_for_ready(timeout=self.timeout)
-                reply = kc.execute_interactive(
-                    WARM_IMPORTS, store_history=False, timeout=self.timeout,
-                    output_hook=self._shown,
-                )  # fmt: skip
-            finally:
-                kc.stop_channels()
-            if reply["content"]["status"] != "ok":
-                raise RuntimeError("the warm-up imports failed")
+            _execute_quietly(km, WARM_IMPORTS, self.timeout, self._shown)
             self.km = km
         except Exception:  # noqa: BLE001 -- no spare: the stage starts its own kernel
             self._shutdown(km)
@@ -225,21 +226,12 @@ class SpareKernel:
         """The started kernel's manager, in ``cwd`` now and reported to ``kernel``; None if it
         could not be started (the stage then starts a kernel of its own)."""
         self._thread.join()
-        km, self.km, self._taken = self.km, None, True
+        km, self.km = self.km, None
         if km is None:
             return None
         try:
-            kc = _blocking_client(km)
-            try:
-                reply = kc.execute_interactive(
-                    f"import os as _os; _os.chdir({cwd!r}); del _os", store_history=False,
-                    timeout=self.timeout, output_hook=lambda msg: None,
-                )  # fmt: skip
-            finally:
-                kc.stop_channels()
-            if reply["content"]["status"] != "ok":
-                raise RuntimeError(f"the kernel could not work in {cwd}")
-        except Exception:  # noqa: BLE001
+            _execute_quietly(km, f"import os as _os; _os.chdir({cwd!r}); del _os", self.timeout)
+        except Exception:  # noqa: BLE001 -- the stage starts a kernel of its own
             self._shutdown(km)
             return None
         process = getattr(km.provisioner, "process", None)

@@ -250,7 +250,7 @@ class _Run:
         from ssm_lib.pipeline.kernel import _Stream
 
         self.registry, self.workers, self.scheduler = registry, workers, scheduler
-        self.max_failures, self.reports, self.progress = max_failures, reports, progress
+        self.max_failures, self.reports = max_failures, reports
         self.verbose, self.cluster = verbose, cluster
         self.writable = registry.writable()
         self.local = ""  # the address of the run's one LocalCluster, started when first needed
@@ -307,8 +307,9 @@ class _Run:
                 if error is not None and not threads:
                     break
                 if not threads:
-                    if pending:  # cannot happen with a table whose inputs come first
-                        raise PipelineError(f"stages {[p.stage.name for p in pending]} wait")
+                    if pending:  # plan() has put every stage after the stages it reads
+                        names = ", ".join(p.stage.name for p in pending)
+                        raise PipelineError(f"stages {names} read stages this run does not make")
                     break
                 # an Event, not Thread.join: see ssm_lib.pipeline.kernel.execute_notebook
                 changed.wait(0.2)
