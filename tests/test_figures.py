@@ -199,6 +199,14 @@ def test_figures_of_one_surface_share_a_page_that_carries_it_once(tmp_path):
         assert text.count(array["bdata"]) == 1
     assert "Plotly.newPlot" in (tmp_path / "d.html").read_text()
     assert (tmp_path / "plotly.min.js").stat().st_size > 1_000_000
+    # the same figures written again give the same bytes (no random div id)
+    again = tmp_path / "again"
+    again.mkdir()
+    _write_html(
+        again, [({"id": k, "title": k.upper(), "files": []}, fig) for k, fig in figs.items()]
+    )
+    for name in ["d.html", page, *(f"{k}.html" for k in "abc")]:
+        assert (again / name).read_bytes() == (tmp_path / name).read_bytes(), name
 
 
 @pytest.mark.slow

@@ -573,7 +573,11 @@ def _write_html(out: Path, pending: Sequence[tuple[dict, Any]]) -> None:
         if len(members) < 2 or key.startswith("id:"):
             for rec, fig, _ in members:
                 hp = out / f"{rec['id']}.html"
-                fig.write_html(str(hp), include_plotlyjs="directory", full_html=True)
+                # a fixed div id (plotly's default is a random uuid): the same figure, the
+                # same bytes
+                fig.write_html(
+                    str(hp), include_plotlyjs="directory", full_html=True, div_id=rec["id"]
+                )
                 rec["files"].append(hp.name)
             continue
         page = f"surfaces-{key}.html"
