@@ -583,7 +583,7 @@ def _grid_field(params: AortaParams, tubes: list[_Tube], rng: np.random.Generato
     a grid point lies within sqrt(3) h of one of them), it takes its coarse neighbour's sign
     times ``far``; everywhere else it is evaluated exactly. The contour is then that of the
     field evaluated at every point (tests/test_synthetic.py checks it point for point), from a
-    fifth of the evaluations.
+    third of the evaluations (0.33-0.37 of the grid points on the default cohort's first six).
     """
     h = params.grid_spacing
     lo = np.min([t.lo for t in tubes], axis=0) + rng.uniform(0.0, h, 3)
@@ -598,8 +598,7 @@ def _grid_field(params: AortaParams, tubes: list[_Tube], rng: np.random.Generato
     ci = np.indices(coarse_dims).reshape(3, -1).T * 2
     Fc = _field_at(ci, lo, h, tubes, blocks, k).reshape(tuple(coarse_dims))
     # the smallest |f| at the corners of each coarse cell (the last cell repeats its face)
-    A = np.abs(Fc)
-    near = A.copy()
+    near = np.abs(Fc)
     for axis in range(3):
         nxt = np.concatenate([np.take(near, range(1, near.shape[axis]), axis=axis),
                               np.take(near, [-1], axis=axis)], axis=axis)  # fmt: skip
