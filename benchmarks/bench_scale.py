@@ -11,8 +11,9 @@
 The synthetic surfaces are marched on a ``--grid`` of 1.5 mm (the demo's 1 mm costs about twice
 as much per aorta; N = 384 at 1 mm would take most of 2 h of 2 cores). For each N, in a fresh
 registry under ``--out``, one ``ssm run --synthetic N --until remesh`` and
-then one ``--until pca`` (a subprocess each, as a user runs them), while a sampler polls the
-process tree every 0.2 s. Reported per stage:
+then one ``--until pca`` (a subprocess each, as a user runs them, one stage at a time:
+``--parallel-stages 1``, so that each stage's seconds and CPU are its own), while a sampler polls
+the process tree every 0.2 s. Reported per stage:
 
 - seconds, and seconds per aorta (from the run's own "done in" lines);
 - the CPU seconds per aorta (user + system, the kernel and every worker): on a shared machine
@@ -121,6 +122,9 @@ def _run(n: int, registry: Path, until: str, workers: int, grid: float) -> tuple
         str(registry.parent / "reports"),
         "--workers",
         str(workers),
+        # one stage at a time: the sampler charges what it sees to the stage that started last
+        "--parallel-stages",
+        "1",
         "-p",
         f"cohort.grid_mm={grid}",
     ]
