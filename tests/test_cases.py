@@ -156,6 +156,43 @@ def test_boundary_layers_on_a_cylinder_are_shells_of_the_asked_heights():
     assert any("off its cap" in p for p in volume_problems(vm, [1, 2, 3], volume, 0.05, tilted))
 
 
+def test_a_prism_the_cap_plane_move_inverts_sends_the_mesher_to_its_next_try(monkeypatch):
+    """The layers' end faces are moved into the caps' planes after gmsh made the layers; where
+    that move inverts a prism (at a cap's rim), :func:`tetrahedralize` must not keep the mesh
+    (the case's own checks would then refuse the whole case) but go on to its next layered try,
+    and say why. Here the first move is made to invert prisms, by swapping the positions of two
+    neighbouring nodes of a layer's end face (a prism's edge, reversed); the second try's move
+    is the real one. The kept mesh has the asked layers and every prism positive, and its notes
+    name the first try's inverted prisms; with the real move alone there is one try."""
+    import ssm_lib.cfd.volume as volume
+    from ssm_lib.cfd.volume import prism_volumes
+
+    real = volume._onto_cap_planes
+    calls = []
+
+    def first_move_inverts(pts, points, tris, labels, wall, boundary, ids, quads, quad_ids):
+        moved = real(pts, points, tris, labels, wall, boundary, ids, quads, quad_ids)
+        calls.append(len(calls))
+        if len(calls) == 1:
+            a, b = quads[0, 0], quads[0, 1]
+            moved[[a, b]] = moved[[b, a]]
+        return moved
+
+    capped = cap_whole_surface(_tube(), [], np.array([0.0, 0.0, -1.0]), extension=1.0)
+    s = capped.mesh
+    pts, tris, ids = np.asarray(s.points), s.regular_faces, s.cell_data["CellEntityIds"]
+    one = tetrahedralize(pts, tris, ids, 2.0, layers=3, first_layer=0.2)
+    assert one.notes == []
+    monkeypatch.setattr(volume, "_onto_cap_planes", first_move_inverts)
+    vm = tetrahedralize(pts, tris, ids, 2.0, layers=3, first_layer=0.2)
+    assert len(calls) == 2
+    assert len(vm.notes) == 1
+    assert "once the layers' end faces were put in the caps' planes" in vm.notes[0]
+    assert int(vm.notes[0].split()[0]) >= 1
+    assert vm.layers == pytest.approx(one.layers) and len(vm.layers) == 3
+    assert (prism_volumes(vm.points, vm.prisms)[0] > 0).all()
+
+
 def test_rounding_a_creased_wall_moves_the_crease_only_and_flattens_it():
     """A capped cylinder of radius 5 whose middle ring (z = 20 mm) is pulled in to 3.5 mm: a
     V-groove 1.5 mm deep between the rings 2 mm either side, a crease of 73.7 degrees between

@@ -25,8 +25,9 @@ and its mesh is extruded inward into prism layers (the first a tenth of the edge
 default, each next 1.2 times thicker) along its vertex normals, smoothed over a few rings
 (:func:`smooth_normals`, given to gmsh as a vector view) so that they turn gradually at the
 wall's creases; a plane surface closes the core at each end and gmsh meshes the core with
-tetrahedra. The layers' end faces are put back in the caps' planes. Where prisms invert (where a
-remeshed triangle cuts across a bend tighter than the edge size, it can lie 60-80 degrees off the
+tetrahedra. The layers' end faces are put back in the caps' planes, and the prisms are checked
+both before and after that move (it can invert a prism at a cap's rim). Where prisms invert (where
+a remeshed triangle cuts across a bend tighter than the edge size, it can lie 60-80 degrees off the
 surface it remeshes), gmsh's own normals are tried, then no layers; ``case.json`` records what was
 tried and why (:data:`LAYER_TRIES`).
 
@@ -740,17 +741,30 @@ def tetrahedralize(
             failures.append("so no boundary layers")
             steps = [(0.0, None, False)]
         elif result is not None and heights:
+            normals = "gmsh's" if smoothing is None else f"{smoothing}-pass smoothed"
+            normals += " normals of the wall with its creases rounded" if soften else " normals"
             worst = _positive_prism_parts(result[0], result[2])
             if (worst <= 0).any():
-                normals = "gmsh's" if smoothing is None else f"{smoothing}-pass smoothed"
-                normals += " normals of the wall with its creases rounded" if soften else " normals"
                 failures.append(
                     f"{int((worst <= 0).sum())} prisms inverted with a first layer of {h:.3g} mm "
                     f"along {normals}"
                 )
                 result = None
-            else:
-                break
+                continue
+            # The layers' end faces go back in the caps' planes; that move can invert a prism
+            # at a cap's rim, so they are checked again where they end up.
+            pts, tets, prisms, boundary, ids, quads, quad_ids, *rest = result
+            pts = _onto_cap_planes(pts, points, tris, labels, wall, boundary, ids, quads, quad_ids)
+            worst = _positive_prism_parts(pts, prisms)
+            if (worst <= 0).any():
+                failures.append(
+                    f"{int((worst <= 0).sum())} prisms inverted once the layers' end faces were "
+                    f"put in the caps' planes, with a first layer of {h:.3g} mm along {normals}"
+                )
+                result = None
+                continue
+            result = (pts, tets, prisms, boundary, ids, quads, quad_ids, *rest)
+            break
         else:
             break
     if result is None:
@@ -761,8 +775,6 @@ def tetrahedralize(
         tets = tets[:, [0, 2, 1, 3]]
     if len(prisms) and np.median(prism_volumes(pts, prisms)[1]) < 0:
         prisms = prisms[:, _MIRROR]
-    if heights:
-        pts = _onto_cap_planes(pts, points, tris, labels, wall, boundary, ids, quads, quad_ids)
     cells = [tets.ravel(), prisms.ravel(), boundary.ravel(), quads.ravel()]
     used = np.unique(np.concatenate(cells))
     remap = np.full(len(pts), -1, dtype=np.int64)
