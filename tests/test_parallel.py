@@ -31,7 +31,7 @@ def work(arg):
     if kind == "sample_error":
         raise SampleError("s3", "no centerline found", "check the mesh is closed")
     if kind == "die":
-        time.sleep(0.2)
+        time.sleep(arg[1] if len(arg) > 1 else 0.2)
         os._exit(1)
     raise AssertionError(kind)
 
@@ -209,6 +209,39 @@ def test_one_cluster_for_a_run_serves_every_call_and_keeps_dead_workers_unretrie
         assert results == {} and "died" in failed["s1"]
         after, _ = map_samples(os.readlink, pid, scheduler=address, progress=False)
         assert after["a"] != first["a"]  # the nanny's new process
+
+
+@pytest.mark.slow
+def test_a_stage_beside_one_whose_worker_dies_loses_no_sample():
+    """Two stages at the same time (``ssm run --parallel-stages``) share the run's workers, each
+    from its own client. A stage must not queue its sample on a worker another stage's sample
+    is running on: when that sample kills its worker, the scheduler (allowed-failures 0) fails
+    every task the worker held, and the innocent sample would read "the worker process running
+    it died". Here one worker; stage a's sample dies after 2 s, and stage b submits its sample
+    while a's runs: b's waits for a free worker (the nanny's new one) and comes through, and
+    only a's is recorded as died."""
+    import threading
+
+    from ssm_lib.pipeline.parallel import local_cluster
+
+    here = str(Path(__file__).resolve().parent)
+    env = {"PYTHONPATH": os.pathsep.join([here, os.environ.get("PYTHONPATH", "")])}
+    out = {}
+
+    def stage(name, items):
+        out[name] = map_samples(
+            work, items, scheduler=address, progress=False, stage=name, require_one=False
+        )
+
+    with local_cluster(1, env=env) as address:
+        map_samples(work, {"warm": ("ok", 0.0, 1)}, scheduler=address, progress=False)
+        a = threading.Thread(target=stage, args=("a", {"crash": ("die", 2.0)}))
+        a.start()
+        time.sleep(1.0)  # a's sample is running on the only worker
+        stage("b", {"innocent": ("ok", 0.1, "fine")})
+        a.join()
+    assert out["b"] == ({"innocent": "fine"}, {})
+    assert out["a"][0] == {} and "died" in out["a"][1]["crash"]
 
 
 def test_empty_and_invalid():

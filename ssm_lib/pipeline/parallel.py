@@ -14,8 +14,10 @@ files is unpickled here.
 Why tasks are fed one per free worker thread (and not all submitted at once): when a worker
 process dies, the dask scheduler counts *every* task assigned to that worker as a suspect, also
 those still waiting behind the one that crashed, and with ``allowed-failures = 0`` all of them
-fail with ``KilledWorker``. Keeping at most one of our tasks per worker thread makes a
-``KilledWorker`` name exactly the sample that was running when the process died.
+fail with ``KilledWorker``. Keeping at most one task per worker thread makes a ``KilledWorker``
+name exactly the sample that was running when the process died. A thread is free when it holds
+no task of any client: two stages running at once (``ssm run --parallel-stages``) each feed
+their own samples, and neither queues one behind the other's.
 
 Why the workers' memory allocator is tuned (:func:`tune_worker_malloc`): dask's nanny starts
 every worker with ``MALLOC_TRIM_THRESHOLD_=65536``, so that freed memory goes back to the system.
@@ -330,6 +332,10 @@ def _feed(client, func, items, stage, results, failed, bar) -> None:
                         allow_other_workers=True,
                     )
                     running[future] = (sample, address)
+            if not running and client.nthreads():  # every worker busy with others' tasks
+                no_worker_since = None
+                time.sleep(_POLL_SECONDS)
+                continue
             if not running:  # no worker at all (yet): wait for one, but not forever
                 no_worker_since = no_worker_since or time.monotonic()
                 if time.monotonic() - no_worker_since > _NO_WORKER_TIMEOUT:
@@ -406,12 +412,18 @@ def tune_worker_malloc() -> bool:
 
 
 def _free_slots(client, running) -> list[str]:
-    """One worker address per worker thread not busy with one of our tasks."""
-    busy = Counter(address for _, address in running.values())
+    """One worker address per worker thread busy with no task at all: neither one of ours nor
+    one of another client's (another stage of the same ``ssm run``, or another user of a shared
+    scheduler). A task queued behind another client's on a worker whose process dies would fail
+    with it (``allowed-failures`` 0) and be recorded as having died. Ours are counted from
+    ``running`` too, since the scheduler may not list a task just submitted. (Two clients that
+    submit in the same few milliseconds can still both take one free thread.)"""
+    assigned = client.processing()  # {worker: keys assigned to it}, every client's
+    ours = Counter(address for _, address in running.values())
     return [
         address
         for address, nthreads in sorted(client.nthreads().items())
-        for _ in range(max(0, nthreads - busy[address]))
+        for _ in range(max(0, nthreads - max(ours[address], len(assigned.get(address, ())))))
     ]
 
 
