@@ -418,12 +418,13 @@ def _free_slots(client, running) -> list[str]:
     with it (``allowed-failures`` 0) and be recorded as having died. Ours are counted from
     ``running`` too, since the scheduler may not list a task just submitted. (Two clients that
     submit in the same few milliseconds can still both take one free thread.)"""
-    assigned = client.processing()  # {worker: keys assigned to it}, every client's
-    ours = Counter(address for _, address in running.values())
+    assigned = client.processing()  # {worker: the keys assigned to it}, every client's
+    listed = {key for keys in assigned.values() for key in keys}
+    unlisted = Counter(a for f, (_, a) in running.items() if f.key not in listed)
     return [
         address
         for address, nthreads in sorted(client.nthreads().items())
-        for _ in range(max(0, nthreads - max(ours[address], len(assigned.get(address, ())))))
+        for _ in range(max(0, nthreads - len(assigned.get(address, ())) - unlisted[address]))
     ]
 
 
