@@ -233,13 +233,22 @@ def test_a_stage_beside_one_whose_worker_dies_loses_no_sample():
             work, items, scheduler=address, progress=False, stage=name, require_one=False
         )
 
-    with local_cluster(1, env=env) as address:
-        map_samples(work, {"warm": ("ok", 0.0, 1)}, scheduler=address, progress=False)
-        a = threading.Thread(target=stage, args=("a", {"crash": ("die", 2.0)}))
-        a.start()
-        time.sleep(1.0)  # a's sample is running on the only worker
-        stage("b", {"innocent": ("ok", 0.1, "fine")})
-        a.join()
+    # Stages are kernels of their own; here they are two threads of one process, and
+    # Client.as_current sets dask's process-wide config (scheduler="dask.distributed") in each:
+    # interleaved, one thread's exit can leave the other's setting behind. Restored after.
+    saved = dask.config.config.get("scheduler")
+    try:
+        with local_cluster(1, env=env) as address:
+            map_samples(work, {"warm": ("ok", 0.0, 1)}, scheduler=address, progress=False)
+            a = threading.Thread(target=stage, args=("a", {"crash": ("die", 2.0)}))
+            a.start()
+            time.sleep(1.0)  # a's sample is running on the only worker
+            stage("b", {"innocent": ("ok", 0.1, "fine")})
+            a.join()
+    finally:
+        dask.config.config.pop("scheduler", None)
+        if saved is not None:
+            dask.config.config["scheduler"] = saved
     assert out["b"] == ({"innocent": "fine"}, {})
     assert out["a"][0] == {} and "died" in out["a"][1]["crash"]
 
